@@ -1,0 +1,170 @@
+"""Official ``.pth`` state dict <-> Flax params pytree, strictly, and the on-disk converted model format.
+
+Converted model directory: ``config.json`` (the official config string plus our numerics flags) and ``params/``
+(an orbax checkpoint of the plain params dict). Restored against the abstract tree built with ``jax.eval_shape``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Callable, Iterable, Mapping, Optional
+
+import jax
+import numpy as np
+from flax.traverse_util import flatten_dict, unflatten_dict
+
+from ttsa3r_jax.config import ModelConfig, config_to_string, parse_config_string
+from ttsa3r_jax.network import abstract_params
+
+from .key_table import alias_target, classify, to_flax, to_torch
+from .pth_reader import CheckpointError, read_checkpoint
+
+FORMAT_VERSION = 1
+
+
+class ConversionError(ValueError):
+    """The checkpoint does not fit the model: lists every problem at once."""
+
+
+def _problems_message(problems: Mapping[str, list[str]]) -> str:
+    lines = []
+    for title, items in problems.items():
+        if items:
+            shown = items[:40]
+            more = f" ... and {len(items) - 40} more" if len(items) > 40 else ""
+            lines.append(f"{title} ({len(items)}): " + ", ".join(shown) + more)
+    return "checkpoint does not match the model: " + "; ".join(lines)
+
+
+def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
+                         progress: Optional[Callable[[str], None]] = None):
+    """Map an official state dict to the Flax params tree of ``cfg``; raise listing every mismatch.
+
+    Returns ``(params, unused)`` where ``unused`` maps deliberately skipped keys to the reason.
+    """
+    target = flatten_dict(abstract_params(cfg))
+    filled: dict[tuple, np.ndarray] = {}
+    unused: dict[str, str] = {}
+    problems: dict[str, list[str]] = {"keys with no place in the model": [], "shape mismatches": [],
+                                      "dtype mismatches": [], "keys matched twice": [],
+                                      "aliases that differ from their target": []}
+    sd = {k[len("module."):] if k.startswith("module.") else k: v for k, v in state_dict.items()}
+    for key, value in sd.items():
+        if progress:
+            progress(key)
+        original = alias_target(key)
+        if original is not None:
+            if original not in sd or not np.array_equal(sd[original], value):
+                problems["aliases that differ from their target"].append(key)
+            else:
+                unused[key] = f"same tensor as {original} (DPT scratch.layer_rn alias)"
+            continue
+        try:
+            path, kind = classify(key)
+        except KeyError:
+            problems["keys with no place in the model"].append(key)
+            continue
+        if path not in target:
+            problems["keys with no place in the model"].append(key)
+            continue
+        if path in filled:
+            problems["keys matched twice"].append(key)
+            continue
+        arr = to_flax(kind, np.asarray(value))
+        want = target[path]
+        if tuple(arr.shape) != tuple(want.shape):
+            problems["shape mismatches"].append(f"{key} {tuple(value.shape)} -> {'/'.join(path)} "
+                                                f"expects {tuple(want.shape)} (torch layout {kind})")
+            continue
+        if arr.dtype != want.dtype:
+            problems["dtype mismatches"].append(f"{key} is {arr.dtype}, expected {want.dtype}")
+            continue
+        filled[path] = arr
+    missing = ["/".join(p) for p in target if p not in filled]
+    problems["model parameters not in the checkpoint"] = missing
+    if any(problems.values()):
+        raise ConversionError(_problems_message(problems))
+    return unflatten_dict(filled), unused
+
+
+def params_to_state_dict(params, key_order: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+    """Inverse map (official layout, official key names); aliases are not re-created."""
+    flat = flatten_dict(params)
+    out: dict[str, np.ndarray] = {}
+    if key_order is None:
+        raise ValueError("params_to_state_dict needs the official key list (e.g. from a manifest or checkpoint)")
+    for key in key_order:
+        if alias_target(key) is not None:
+            continue
+        path, kind = classify(key)
+        out[key] = to_torch(kind, np.asarray(flat[path]))
+    return out
+
+
+def read_official(path: str | os.PathLike):
+    """Read an official checkpoint: ``(cfg, state_dict, checkpoint)``."""
+    ckpt = read_checkpoint(path)
+    if ckpt.model_config is None:
+        raise CheckpointError(f"{path}: no model configuration (args.model) in the checkpoint; "
+                              "not a CUT3R training checkpoint")
+    cfg = parse_config_string(ckpt.model_config)
+    return cfg, ckpt.state_dict, ckpt
+
+
+def save_converted(dst: str | os.PathLike, params, cfg: ModelConfig, extra_meta: Optional[dict] = None,
+                   overwrite: bool = False) -> Path:
+    """Write ``dst/config.json`` and ``dst/params`` atomically (a temporary sibling directory renamed at the end)."""
+    import orbax.checkpoint as ocp
+
+    dst = Path(dst).resolve()
+    if dst.exists() and any(dst.iterdir()) if dst.is_dir() else dst.exists():
+        if not overwrite:
+            raise FileExistsError(f"{dst} already exists and is not empty (pass overwrite=True / --overwrite)")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}.partial-", dir=dst.parent))
+    try:
+        meta = {"format_version": FORMAT_VERSION, "model_config": config_to_string(cfg),
+                "encoder_fp16_rope": cfg.encoder_fp16_rope}
+        meta.update(extra_meta or {})
+        (tmp / "config.json").write_text(json.dumps(meta, indent=2))
+        with ocp.StandardCheckpointer() as ckptr:
+            ckptr.save(tmp / "params", jax.tree_util.tree_map(np.asarray, params))
+        if dst.exists():
+            shutil.rmtree(dst)
+        os.replace(tmp, dst)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return dst
+
+
+def load_converted(src: str | os.PathLike):
+    """``(cfg, params)`` from a directory written by :func:`save_converted`."""
+    import orbax.checkpoint as ocp
+
+    src = Path(src).resolve()
+    meta_path = src / "config.json"
+    if not meta_path.is_file() or not (src / "params").is_dir():
+        raise FileNotFoundError(f"{src} is not a converted model directory (expected config.json and params/)")
+    meta = json.loads(meta_path.read_text())
+    cfg = parse_config_string(meta["model_config"]).replace(
+        encoder_fp16_rope=bool(meta.get("encoder_fp16_rope", True)))
+    abstract = abstract_params(cfg)
+    with ocp.StandardCheckpointer() as ckptr:
+        params = ckptr.restore(src / "params", abstract)
+    return cfg, params
+
+
+def convert_checkpoint(src, dst, overwrite: bool = False, progress: Optional[Callable[[str], None]] = None):
+    """Convert an official ``.pth`` into a model directory; returns a summary dict."""
+    cfg, sd, ckpt = read_official(src)
+    params, unused = state_dict_to_params(sd, cfg, progress=progress)
+    n_params = int(sum(np.size(x) for x in jax.tree_util.tree_leaves(params)))
+    save_converted(dst, params, cfg, {"source": str(Path(src).name), "n_parameters": n_params,
+                                      "unused_keys": unused}, overwrite=overwrite)
+    return {"config": config_to_string(cfg), "n_parameters": n_params, "n_checkpoint_keys": len(sd),
+            "unused_keys": unused, "destination": str(Path(dst).resolve())}

@@ -1,0 +1,282 @@
+"""Read PyTorch ``torch.save`` checkpoints (zip format) into numpy arrays without importing torch.
+
+The pickle inside the archive is replayed by a restricted unpickler: tensors are rebuilt as numpy arrays
+from the raw storage records, a few harmless containers are rebuilt for real, and every other class or
+function becomes an inert :class:`PickledObject` that only stores the data it was given. Nothing named
+in the file is imported or executed; globals from system modules (``os``, ``builtins.eval``, ...) are refused.
+"""
+from __future__ import annotations
+
+import _compat_pickle
+import argparse
+import builtins
+import collections
+import dataclasses
+import io
+import os
+import pickle
+import sys
+import zipfile
+
+import ml_dtypes
+import numpy as np
+
+from convert.errors import CheckpointError
+
+__all__ = ["Checkpoint", "CheckpointError", "PickledObject", "read_checkpoint"]
+
+# torch storage class name -> element dtype of its raw record.
+_STORAGE_DTYPES = {
+    "FloatStorage": np.float32, "DoubleStorage": np.float64, "HalfStorage": np.float16,
+    "BFloat16Storage": ml_dtypes.bfloat16, "LongStorage": np.int64, "IntStorage": np.int32,
+    "ShortStorage": np.int16, "CharStorage": np.int8, "ByteStorage": np.uint8, "BoolStorage": np.bool_,
+    "ComplexFloatStorage": np.complex64, "ComplexDoubleStorage": np.complex128, "UntypedStorage": np.uint8,
+}
+# Data constructors that protocol-2 pickles use for sets, bytes, complex numbers and the like.
+_SAFE_BUILTINS = {"set", "frozenset", "bytearray", "bytes", "complex", "slice", "range",
+                  "int", "float", "str", "bool", "tuple", "list", "dict"}
+# Top-level modules whose globals never belong in a checkpoint; naming one is treated as an attack.
+_DENIED_MODULES = {"builtins", "os", "posix", "nt", "subprocess", "sys", "shutil", "importlib", "runpy",
+                   "pickle", "_pickle", "marshal", "types", "code", "codeop", "ctypes", "socket", "pty",
+                   "webbrowser", "io", "_io", "operator", "functools", "inspect", "pdb", "timeit",
+                   "multiprocessing", "signal", "platform", "tempfile", "pathlib", "shlex", "asyncio"}
+
+
+@dataclasses.dataclass
+class Checkpoint:
+    """Contents of a checkpoint: weights by key, the ``args.model`` constructor string, other entries."""
+
+    state_dict: dict[str, np.ndarray]
+    model_config: str | None
+    extras: dict
+
+
+class PickledObject:
+    """Inert stand-in for an untrusted class or function: records what the pickle passed to it, runs nothing."""
+
+    module = ""
+    name = ""
+
+    def __new__(cls, *args, **kwargs):
+        obj = object.__new__(cls)
+        obj.args, obj.kwargs, obj.state, obj.items, obj.list = args, kwargs, None, {}, []
+        return obj
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __setstate__(self, state):
+        self.state = state
+
+    def __setitem__(self, key, value):
+        self.items[key] = value
+
+    def append(self, value):
+        self.list.append(value)
+
+    def extend(self, values):
+        self.list.extend(values)
+
+    def __repr__(self):
+        return f"PickledObject({self.module}.{self.name}, args={self.args!r:.60}, state={self.state!r:.60})"
+
+
+@dataclasses.dataclass(frozen=True)
+class _StorageType:
+    """Marker for a torch storage class named in the pickle (not callable on purpose)."""
+
+    name: str
+    dtype: np.dtype
+
+
+@dataclasses.dataclass
+class _Storage:
+    """Raw bytes of one storage record plus how to interpret them."""
+
+    raw: bytes
+    dtype: np.dtype
+    numel: int
+    swap: bool  # stored byte order differs from this machine's
+
+    def array(self, dtype=None) -> np.ndarray:
+        return np.frombuffer(self.raw, dtype=dtype or self.dtype, count=self.numel)
+
+
+def _to_native(arr: np.ndarray, swap: bool) -> np.ndarray:
+    """Byte-swap a freshly copied contiguous array in place when the file's byte order is foreign."""
+    if swap and arr.dtype.itemsize > 1:
+        unit = arr.dtype.itemsize // (2 if arr.dtype.kind == "c" else 1)
+        arr.reshape(-1).view(f"u{unit}").byteswap(inplace=True)
+    return arr
+
+
+def _as_int_tuple(value, what: str) -> tuple[int, ...]:
+    if isinstance(value, int):
+        value = (value,)
+    if not isinstance(value, (tuple, list)) or not all(isinstance(v, int) and v >= 0 for v in value):
+        raise CheckpointError(f"tensor {what} must be non-negative integers, got {value!r:.80}")
+    return tuple(value)
+
+
+def _rebuild_tensor(storage, storage_offset, size, stride, *_ignored) -> np.ndarray:
+    """Materialise ``storage[offset]`` viewed with ``size``/``stride`` as an independent contiguous array."""
+    if not isinstance(storage, _Storage):
+        raise CheckpointError(f"tensor rebuilt from a non-storage object {storage!r:.80}")
+    (offset,) = _as_int_tuple(storage_offset, "storage offset")
+    size, stride = _as_int_tuple(size, "sizes"), _as_int_tuple(stride, "strides")
+    if len(size) != len(stride):
+        raise CheckpointError(f"tensor has {len(size)} sizes but {len(stride)} strides")
+    if 0 in size:
+        return np.zeros(size, dtype=storage.dtype)
+    extent = offset + sum((n - 1) * s for n, s in zip(size, stride)) + 1
+    if extent > storage.numel:
+        raise CheckpointError(f"tensor view needs {extent} elements but its storage holds {storage.numel}")
+    flat = storage.array()
+    view = np.lib.stride_tricks.as_strided(flat[offset:], shape=size,
+                                           strides=[s * flat.itemsize for s in stride], writeable=False)
+    return _to_native(np.array(view, copy=True, order="C"), storage.swap)
+
+
+def _rebuild_parameter(data, *_ignored):
+    """A saved ``nn.Parameter`` is just its data here."""
+    return data
+
+
+_ALLOWED = {
+    ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor,
+    ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
+    ("torch._utils", "_rebuild_parameter_with_state"): _rebuild_parameter,
+    ("collections", "OrderedDict"): collections.OrderedDict,
+    ("argparse", "Namespace"): argparse.Namespace,
+    ("_codecs", "encode"): lambda text, encoding="latin1": text.encode(encoding),
+}
+
+
+class _RestrictedUnpickler(pickle.Unpickler):
+    """Unpickler that resolves only allow-listed globals and reads storages lazily from the archive."""
+
+    def __init__(self, data: bytes, zf: zipfile.ZipFile, prefix: str, swap: bool):
+        super().__init__(io.BytesIO(data), encoding="utf-8")
+        self._zf, self._prefix, self._swap = zf, prefix, swap
+        self._raw: dict[str, bytes] = {}
+        self._record_types: dict[tuple[str, str], type] = {}
+
+    def find_class(self, module, name):
+        # Undo protocol-2 Python 2 renames (``__builtin__``, ``commands``, ...) exactly as pickle itself would.
+        if (module, name) in _compat_pickle.NAME_MAPPING:
+            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
+        module = _compat_pickle.IMPORT_MAPPING.get(module, module)
+        if (module, name) in _ALLOWED:
+            return _ALLOWED[(module, name)]
+        if module in ("torch", "torch.storage") and name in _STORAGE_DTYPES:
+            return _StorageType(name, np.dtype(_STORAGE_DTYPES[name]))
+        if module == "builtins" and name in _SAFE_BUILTINS:
+            return getattr(builtins, name)
+        if module.split(".")[0] in _DENIED_MODULES:
+            raise CheckpointError(f"refusing to load: the pickle references {module}.{name}")
+        key = (module, name)
+        if key not in self._record_types:
+            self._record_types[key] = type("PickledObject", (PickledObject,), {"module": module, "name": name})
+        return self._record_types[key]
+
+    def persistent_load(self, pid):
+        if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"
+                and isinstance(pid[1], _StorageType) and isinstance(pid[4], int)):
+            raise CheckpointError(f"unsupported persistent id {pid!r:.80}")
+        _, stype, key, _location, numel = pid
+        key = str(key)
+        if key not in self._raw:  # each storage record is read once, however many tensors alias it
+            record = f"{self._prefix}data/{key}"
+            try:
+                self._raw[key] = self._zf.read(record)
+            except KeyError:
+                raise CheckpointError(f"missing storage record {record!r}") from None
+        raw, need = self._raw[key], numel * stype.dtype.itemsize
+        if len(raw) < need:
+            raise CheckpointError(f"storage record {key!r} has {len(raw)} bytes, expected {need}")
+        return _Storage(raw, stype.dtype, numel, self._swap)
+
+
+def _load_archive(zf: zipfile.ZipFile):
+    """Find the pickle record and byte order of a torch zip archive and replay the pickle."""
+    names = zf.namelist()
+    pkls = [n for n in names if n == "data.pkl" or (n.endswith("/data.pkl") and n.count("/") == 1)]
+    if not pkls:
+        raise CheckpointError("zip archive has no data.pkl record, so it is not a torch checkpoint")
+    prefix = pkls[0][: -len("data.pkl")]
+    order = "little"
+    if prefix + "byteorder" in names:
+        order = zf.read(prefix + "byteorder").decode("ascii", "replace").strip()
+        if order not in ("little", "big"):
+            raise CheckpointError(f"unknown byteorder record {order!r}")
+    unpickler = _RestrictedUnpickler(zf.read(pkls[0]), zf, prefix, swap=order != sys.byteorder)
+    return unpickler.load()
+
+
+def _plain(obj):
+    """Turn containers, Namespaces and omegaconf records into dicts/lists; other values pass through."""
+    if isinstance(obj, argparse.Namespace):
+        return {k: _plain(v) for k, v in vars(obj).items()}
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_plain(v) for v in obj)
+    if isinstance(obj, _Storage):
+        return _to_native(obj.array().copy(), obj.swap)
+    if isinstance(obj, PickledObject) and obj.module.startswith("omegaconf") and isinstance(obj.state, dict):
+        if "_val" in obj.state:  # a value node (AnyNode, StringNode, ...)
+            return _plain(obj.state["_val"])
+        if "_content" in obj.state:  # a DictConfig / ListConfig
+            return _plain(obj.state["_content"])
+    return obj
+
+
+def _model_config(args) -> str | None:
+    """The ``args.model`` constructor string from a Namespace, a DictConfig record or a plain dict."""
+    args = _plain(args)
+    if isinstance(args, PickledObject) and isinstance(args.state, dict):
+        args = _plain(args.state)
+    model = args.get("model") if isinstance(args, dict) else None
+    return model if isinstance(model, str) else None
+
+
+def _tensor_dict(obj, what: str) -> dict[str, np.ndarray]:
+    bad = [k for k, v in obj.items() if not (isinstance(k, str) and isinstance(v, np.ndarray))]
+    if bad:
+        raise CheckpointError(f"{what} entry {bad[0]!r:.80} is not a tensor")
+    out: dict[str, np.ndarray] = {}
+    seen: set[int] = set()
+    for key, value in obj.items():
+        key = key[len("module."):] if key.startswith("module.") else key
+        if key in out:
+            raise CheckpointError(f"{what} has key {key!r} both with and without the 'module.' prefix")
+        out[key] = value.copy() if id(value) in seen else value  # tied weights: give each key its own array
+        seen.add(id(value))
+    return out
+
+
+def read_checkpoint(path) -> Checkpoint:
+    """Read a ``torch.save`` zip checkpoint into numpy without torch; raises CheckpointError on bad input."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise CheckpointError(f"checkpoint file not found: {path}")
+    if not zipfile.is_zipfile(path):
+        with open(path, "rb") as f:
+            head = f.read(4)
+        if head.startswith(b"PK\x03\x04"):
+            raise CheckpointError(f"{path}: truncated or corrupt zip archive (no central directory)")
+        raise CheckpointError(f"{path}: not a zip archive, so not a PyTorch (>= 1.6) checkpoint")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            top = _load_archive(zf)
+        if isinstance(top, dict) and isinstance(top.get("model"), dict):
+            state_dict = _tensor_dict(top["model"], "state dict 'model'")
+            extras = {k: _plain(v) for k, v in top.items() if k != "model"}
+            return Checkpoint(state_dict, _model_config(top.get("args")), extras)
+        if isinstance(top, dict) and top and all(isinstance(v, np.ndarray) for v in top.values()):
+            return Checkpoint(_tensor_dict(top, "state dict"), None, {})
+        raise CheckpointError("no state dict found (expected a 'model' entry or a top-level dict of tensors)")
+    except CheckpointError as err:
+        raise CheckpointError(f"{path}: {err}") from None
+    except Exception as err:  # corrupt records, bad pickle opcodes, CRC errors, ...
+        raise CheckpointError(f"{path}: corrupt checkpoint ({type(err).__name__}: {err})") from err

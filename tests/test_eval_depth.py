@@ -1,0 +1,168 @@
+"""Video-depth alignment/metrics: known answers, official quirks, readers."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from ttsa3r_jax.eval import depth_metrics as D
+
+
+def _rng(seed=0):
+    return np.random.default_rng(seed)
+
+
+def test_scale_mode_recovers_factor_two():
+    gt = _rng().uniform(1.0, 20.0, (4, 12, 16))
+    pred = (gt / 2.0).astype(np.float32)
+    out = D.depth_metrics(pred, gt, "scale", max_depth=70)
+    assert abs(out["scale"] - 2.0) < 1e-6
+    assert out["Abs Rel"] < 1e-6 and out["RMSE"] < 1e-5
+    assert out["δ < 1.25"] == 1.0 and out["valid_pixels"] == gt.size
+
+
+def test_metric_mode_hand_computed():
+    # 5 pixels: one invalid (gt=0) and one above max_depth; 4 valid with gt=1.
+    gt = np.array([[[1.0, 1.0, 1.0], [1.0, 0.0, 80.0]]])
+    pred = np.array([[[1.1, 1.5, 1.9], [3.0, 7.0, 7.0]]], dtype=np.float32)
+    out = D.depth_metrics(pred, gt, "metric", max_depth=70)
+    p = np.array([1.1, 1.5, 1.9, 3.0], dtype=np.float32).astype(np.float64)
+    assert out["valid_pixels"] == 4
+    assert math.isclose(out["Abs Rel"], np.mean(np.abs(p - 1)), rel_tol=1e-12)
+    assert math.isclose(out["Sq Rel"], np.mean((p - 1) ** 2), rel_tol=1e-12)
+    assert math.isclose(out["RMSE"], math.sqrt(np.mean((p - 1) ** 2)), rel_tol=1e-12)
+    assert math.isclose(out["Log RMSE"], math.sqrt(np.mean(np.log(p) ** 2)), rel_tol=1e-7)
+    assert (out["δ < 1.25"], out["δ < 1.25^2"], out["δ < 1.25^3"]) == (0.25, 0.5, 0.75)
+    assert out["δ < 1."] == 0.0
+
+
+def test_scale_and_shift_recovers_median_scale():
+    gt = _rng(1).uniform(0.5, 30.0, (3, 10, 10)).astype(np.float32)
+    pred = gt / 3.0
+    aligned, s, t, info = D.align_depth(pred, gt, gt > 0, "scale&shift")
+    assert abs(s - 3.0) < 2e-3 and abs(t) < 2e-3
+    out = D.depth_metrics(pred, gt, "scale&shift")
+    assert out["Abs Rel"] < 1e-3
+
+
+def test_scale_and_shift_early_stop_rule():
+    gt = _rng(2).uniform(1.0, 5.0, (2, 8, 8)).astype(np.float32)
+    # Perfect prediction: loss 0, zero gradient -> the second loss equals the first -> 2 steps.
+    _, s, t, info = D.align_depth(gt.copy(), gt, gt > 0, "scale&shift")
+    assert info["steps"] == 2 and s == 1.0 and t == 0.0
+    # A noisy prediction keeps improving: runs to the step cap.
+    noisy = gt * _rng(3).uniform(0.5, 1.5, gt.shape).astype(np.float32)
+    _, _, _, info = D.align_depth(noisy, gt, gt > 0, "scale&shift", max_iters=40)
+    assert info["steps"] == 40
+
+
+def test_scale_and_shift_matches_a_torch_adam_loop():
+    torch = pytest.importorskip("torch")
+    rng = _rng(4)
+    gt = rng.uniform(1.0, 10.0, 3000).astype(np.float32)
+    pred = (gt * 0.4 + rng.normal(0, 0.2, gt.shape)).astype(np.float32)
+    _, s, t, info = D.align_depth(pred, gt, np.ones_like(gt, bool), "scale&shift", max_iters=300)
+    # Independent torch reference of the documented rule: Adam(lr=1e-4) on (s, t), sum-L1 loss.
+    p_t, g_t = torch.from_numpy(pred), torch.from_numpy(gt)
+    s_t = torch.tensor([float(np.sort(gt)[(gt.size - 1) // 2] / np.sort(pred)[(pred.size - 1) // 2])], requires_grad=True)
+    t_t = torch.zeros(1, requires_grad=True)
+    opt = torch.optim.Adam([s_t, t_t], lr=1e-4)
+    steps, last = 0, None
+    for _ in range(300):
+        opt.zero_grad()
+        loss = (s_t * p_t + t_t - g_t).abs().sum()
+        loss.backward()
+        opt.step()
+        steps += 1
+        if last is not None and abs(last - loss.item()) < 1e-6:
+            break
+        last = loss.item()
+    assert info["steps"] == steps
+    assert abs(s - s_t.item()) <= 1e-5 * abs(s_t.item())
+    assert abs(t - t_t.item()) <= 1e-5
+
+
+def test_irls_scale_reference_and_clamp():
+    rng = _rng(5)
+    g = rng.uniform(1, 10, 500)
+    p = (g * rng.uniform(0.3, 0.35, 500)).astype(np.float32)
+    s = g.mean() / p.astype(np.float64).mean()
+    for _ in range(10):
+        w = 1 / (np.abs(s * p.astype(np.float64) - g) + 1e-8)
+        s = np.sum(w * p * g) / np.sum(w * p.astype(np.float64) ** 2)
+    _, s_ours, _, _ = D.align_depth(p, g, np.ones(500, bool), "scale")
+    assert abs(s_ours - s) < 1e-6 * s
+    _, s_small, _, _ = D.align_depth(p * np.float32(1e6), g, np.ones(500, bool), "scale")
+    assert s_small == pytest.approx(1e-3)
+
+
+def test_clip_after_alignment_and_masking():
+    gt = np.full((1, 4, 4), 60.0, dtype=np.float32)
+    gt[0, 0, 0] = 75.0  # excluded by max_depth=70
+    pred = np.full((1, 4, 4), 30.0, dtype=np.float32)
+    pred[0, 1, 1] = 45.0  # aligned x2 -> 90, clipped to 70
+    out = D.depth_metrics(pred, gt, "metric", max_depth=70, clip_pred=70)
+    assert out["valid_pixels"] == 15
+    errs = np.array([30.0] * 14 + [25.0]) / 60.0
+    assert out["Abs Rel"] == pytest.approx(errs.mean(), rel=1e-7)
+
+
+def test_bicubic_resize_to_gt_size():
+    rng = _rng(6)
+    gt = rng.uniform(1, 5, (2, 24, 32))
+    pred = rng.uniform(1, 5, (2, 12, 16)).astype(np.float32)
+    out = D.depth_metrics(pred, gt, "metric")
+    up = np.stack([cv2.resize(f, (32, 24), interpolation=cv2.INTER_CUBIC) for f in pred])
+    assert out["Abs Rel"] == pytest.approx(np.mean(np.abs(up - gt) / gt), rel=1e-7)
+    same = D.resize_to_gt(up, 24, 32)
+    assert np.array_equal(same, up)  # equal size: exact copy
+
+
+def test_nan_prediction_propagates_and_bad_inputs():
+    gt = np.ones((1, 3, 3))
+    pred = np.ones((1, 3, 3), dtype=np.float32)
+    pred[0, 0, 0] = np.nan
+    assert math.isnan(D.depth_metrics(pred, gt, "scale&shift")["Abs Rel"])
+    with pytest.raises(ValueError, match="alignment mode"):
+        D.depth_metrics(pred, gt, "median")
+    with pytest.raises(ValueError, match="frames"):
+        D.depth_metrics(pred[:0], gt, "metric")
+    empty = D.depth_metrics(np.ones((1, 2, 2), np.float32), np.zeros((1, 2, 2)), "scale")
+    assert empty["valid_pixels"] == 0 and empty["Abs Rel"] == 0.0
+
+
+def test_average_sequences_weights_by_valid_pixels():
+    a = {k: 1.0 for k in D.METRIC_KEYS} | {"valid_pixels": 1}
+    b = {k: 3.0 for k in D.METRIC_KEYS} | {"valid_pixels": 3}
+    avg = D.average_sequences([a, b])
+    assert avg["Abs Rel"] == pytest.approx(2.5) and avg["valid_pixels"] == 4
+    with pytest.raises(ValueError):
+        D.average_sequences([])
+
+
+def _write_dpt(path, depth):
+    with open(path, "wb") as f:
+        np.array([D.SINTEL_TAG], np.float32).tofile(f)
+        np.array([depth.shape[1], depth.shape[0]], np.int32).tofile(f)
+        depth.astype(np.float32).tofile(f)
+
+
+def test_readers(tmp_path):
+    depth = _rng(7).uniform(0.1, 50, (5, 7)).astype(np.float32)
+    _write_dpt(tmp_path / "a.dpt", depth)
+    got = D.read_sintel_depth(tmp_path / "a.dpt")
+    assert got.dtype == np.float32 and np.array_equal(got, depth)
+    (tmp_path / "bad.dpt").write_bytes(b"\x00" * 16)
+    with pytest.raises(ValueError, match="tag"):
+        D.read_sintel_depth(tmp_path / "bad.dpt")
+    raw = np.array([[0, 5000], [10000, 256]], dtype=np.uint16)
+    Image.fromarray(raw).save(tmp_path / "d.png")
+    bonn = D.read_bonn_depth(tmp_path / "d.png")
+    assert bonn.dtype == np.float64 and np.array_equal(bonn, [[-1.0, 1.0], [2.0, 256 / 5000]])
+    kitti = D.read_kitti_depth(tmp_path / "d.png")
+    assert np.array_equal(kitti, [[-1.0, 5000 / 256], [10000 / 256, 1.0]])
+    Image.fromarray(np.full((2, 2), 200, np.uint8)).save(tmp_path / "e.png")
+    with pytest.raises(ValueError, match="16-bit"):
+        D.read_bonn_depth(tmp_path / "e.png")

@@ -1,0 +1,1 @@
+"""TTSA3R / CUT3R in JAX."""

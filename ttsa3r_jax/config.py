@@ -1,0 +1,207 @@
+"""Model configuration: every field of the official ``ARCroco3DStereoConfig`` and the CroCo fields it forwards.
+
+The checkpoint stores its configuration as a Python-call string,
+``"ARCroco3DStereo(ARCroco3DStereoConfig(field=value, ...))"``. :func:`parse_config_string` reads it with
+``ast`` (literals, tuples, ``inf``, negative numbers) and never evaluates it.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import math
+from typing import Any
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Hyperparameters of the CUT3R network (official names and defaults)."""
+
+    # ARCroco3DStereoConfig fields.
+    output_mode: str = "pts3d"
+    head_type: str = "linear"
+    depth_mode: tuple = ("exp", -math.inf, math.inf)
+    conf_mode: tuple = ("exp", 1, math.inf)
+    pose_mode: tuple = ("exp", -math.inf, math.inf)
+    freeze: str = "none"
+    landscape_only: bool = True
+    patch_embed_cls: str = "PatchEmbedDust3R"
+    ray_enc_depth: int = 2
+    state_size: int = 324
+    local_mem_size: int = 256
+    state_pe: str = "2d"
+    state_dec_num_heads: int = 16
+    depth_head: bool = False
+    rgb_head: bool = False
+    pose_conf_head: bool = False
+    pose_head: bool = False
+    model_update_type: str = "cut3r"
+    # CroCo fields passed through **croco_kwargs.
+    img_size: tuple = (224, 224)
+    patch_size: int = 16
+    mask_ratio: float = 0.9
+    enc_embed_dim: int = 768
+    enc_depth: int = 12
+    enc_num_heads: int = 12
+    dec_embed_dim: int = 512
+    dec_depth: int = 8
+    dec_num_heads: int = 16
+    mlp_ratio: float = 4.0
+    norm_im2_in_dec: bool = True
+    pos_embed: str = "cosine"
+    # Numerics switch (not an official field): the official image encoder rounds q and k to float16 around
+    # RoPE. True reproduces the official numbers; False keeps them in float32.
+    encoder_fp16_rope: bool = True
+
+    def __post_init__(self):
+        object.__setattr__(self, "img_size", _pair(self.img_size))
+        for name in ("depth_mode", "conf_mode", "pose_mode"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+
+    # Derived sizes -------------------------------------------------------------------------------
+    @property
+    def rope_freq(self) -> float:
+        return float(self.pos_embed[len("RoPE"):])
+
+    @property
+    def ray_map_num_heads(self) -> int:
+        return 16  # hard-coded in the official constructor
+
+    @property
+    def head_hooks(self) -> tuple[int, int, int, int]:
+        L = self.dec_depth
+        return (0, L * 2 // 4, L * 3 // 4, L)
+
+    @property
+    def state_width(self) -> int:
+        width = int(self.state_size ** 0.5)
+        return width + 1 if width % 2 == 1 else width
+
+    def validate(self) -> None:
+        problems = []
+        if not str(self.pos_embed).startswith("RoPE"):
+            problems.append(f"pos_embed={self.pos_embed!r} (only RoPE<freq> is supported)")
+        if self.output_mode != "pts3d+pose" or not self.pose_head:
+            problems.append(f"output_mode={self.output_mode!r}, pose_head={self.pose_head} "
+                            "(CUT3R checkpoints use 'pts3d+pose' with a pose head)")
+        if self.head_type not in ("dpt", "linear"):
+            problems.append(f"head_type={self.head_type!r} (expected 'dpt' or 'linear')")
+        if self.state_pe != "2d":
+            problems.append(f"state_pe={self.state_pe!r} (only '2d' is supported)")
+        for name, dim, heads in (("enc", self.enc_embed_dim, self.enc_num_heads),
+                                 ("dec", self.dec_embed_dim, self.dec_num_heads),
+                                 ("state_dec", self.dec_embed_dim, self.state_dec_num_heads),
+                                 ("ray_map", self.enc_embed_dim, 16)):
+            if dim % heads or (dim // heads) % 4:
+                problems.append(f"{name}: dim {dim} / {heads} heads must give a head dim divisible by 4 (2D RoPE)")
+        for name in ("depth_mode", "conf_mode", "pose_mode"):
+            mode = getattr(self, name)
+            if len(mode) != 3 or mode[0] != "exp":
+                problems.append(f"{name}={mode!r} (only ('exp', vmin, vmax) is supported)")
+        for name in ("depth_mode", "pose_mode"):
+            mode = getattr(self, name)
+            if len(mode) == 3 and (mode[1] != -math.inf or mode[2] != math.inf):
+                problems.append(f"{name}={mode!r} (official code asserts unbounded modes)")
+        if problems:
+            raise ValueError("unsupported model configuration: " + "; ".join(problems))
+
+    def replace(self, **changes) -> "ModelConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def _pair(x) -> tuple[int, int]:
+    if isinstance(x, (tuple, list)):
+        return tuple(int(v) for v in x)
+    return (int(x), int(x))
+
+
+FIELD_NAMES = frozenset(f.name for f in dataclasses.fields(ModelConfig)) - {"encoder_fp16_rope"}
+
+
+def cut3r_512_dpt() -> ModelConfig:
+    """Preset of the released ``cut3r_512_dpt_4_64.pth`` (config/dpt_512_vary_4_64.yaml)."""
+    return ModelConfig(
+        freeze="encoder", state_size=768, state_pe="2d", pos_embed="RoPE100", rgb_head=True, pose_head=True,
+        patch_embed_cls="ManyAR_PatchEmbed", img_size=(512, 512), head_type="dpt", output_mode="pts3d+pose",
+        enc_embed_dim=1024, enc_depth=24, enc_num_heads=16, dec_embed_dim=768, dec_depth=12, dec_num_heads=12,
+        landscape_only=False)
+
+
+def cut3r_224_linear() -> ModelConfig:
+    """Preset of the released ``cut3r_224_linear_4.pth`` (config/linear_224_fixed_16.yaml)."""
+    return ModelConfig(
+        freeze="encoder", state_size=768, state_pe="2d", pos_embed="RoPE100", rgb_head=True, pose_head=True,
+        img_size=(224, 224), head_type="linear", output_mode="pts3d+pose",
+        enc_embed_dim=1024, enc_depth=24, enc_num_heads=16, dec_embed_dim=768, dec_depth=12, dec_num_heads=12,
+        landscape_only=False)
+
+
+PRESETS = {"cut3r_512_dpt": cut3r_512_dpt, "cut3r_224_linear": cut3r_224_linear}
+
+
+# Parsing ---------------------------------------------------------------------------------------
+
+_NAMES = {"inf": math.inf, "True": True, "False": False, "None": None}
+
+
+def _literal(node: ast.AST) -> Any:
+    if isinstance(node, ast.Constant):
+        return node.value
+    if isinstance(node, ast.Name) and node.id in _NAMES:
+        return _NAMES[node.id]
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+        value = _literal(node.operand)
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return -value if isinstance(node.op, ast.USub) else value
+    if isinstance(node, (ast.Tuple, ast.List)):
+        return tuple(_literal(e) for e in node.elts)
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "float" \
+            and len(node.args) == 1 and not node.keywords:
+        value = _literal(node.args[0])
+        if isinstance(value, str):
+            return float(value)
+    raise ValueError(f"unsupported expression in model config: {ast.unparse(node)!r}")
+
+
+def parse_config_string(text: str) -> ModelConfig:
+    """Parse ``ARCroco3DStereo(ARCroco3DStereoConfig(k=v, ...))`` into a :class:`ModelConfig` (no eval)."""
+    try:
+        tree = ast.parse(text.strip(), mode="eval")
+    except SyntaxError as err:
+        raise ValueError(f"model config string is not valid syntax: {err.msg}") from None
+    call = tree.body
+    if isinstance(call, ast.Call) and isinstance(call.func, ast.Name) and call.func.id == "ARCroco3DStereo" \
+            and len(call.args) == 1 and not call.keywords:
+        call = call.args[0]
+    if not (isinstance(call, ast.Call) and isinstance(call.func, ast.Name)
+            and call.func.id == "ARCroco3DStereoConfig" and not call.args):
+        raise ValueError("model config string must look like "
+                         "'ARCroco3DStereo(ARCroco3DStereoConfig(name=value, ...))'")
+    kwargs = {kw.arg: _literal(kw.value) for kw in call.keywords}
+    unknown = sorted(k for k in kwargs if k not in FIELD_NAMES)
+    if unknown:
+        raise ValueError(f"unknown model config field(s): {', '.join(unknown)}")
+    if kwargs.get("norm_im2_in_dec", True) is not True:
+        raise ValueError("norm_im2_in_dec=False is not supported")
+    cfg = ModelConfig(**kwargs)
+    cfg.validate()
+    return cfg
+
+
+def config_to_string(cfg: ModelConfig) -> str:
+    """Inverse of :func:`parse_config_string` (all official fields written out)."""
+    parts = []
+    for f in dataclasses.fields(cfg):
+        if f.name not in FIELD_NAMES:
+            continue
+        parts.append(f"{f.name}={_format(getattr(cfg, f.name))}")
+    return "ARCroco3DStereo(ARCroco3DStereoConfig(" + ", ".join(parts) + "))"
+
+
+def _format(value) -> str:
+    if isinstance(value, float) and math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    if isinstance(value, tuple):
+        inner = ", ".join(_format(v) for v in value)
+        return f"({inner},)" if len(value) == 1 else f"({inner})"
+    return repr(value)

@@ -1,0 +1,246 @@
+"""Video-depth alignment and error metrics with the semantics of the official `eval/video_depth` code.
+
+One alignment is fitted per sequence over all valid pixels of all frames pooled. The arithmetic runs
+in the promoted dtype of (prediction, GT), as the official torch code does: float32 for Sintel
+(.dpt is float32) and float64 for Bonn/KITTI (their PNG readers return float64).  The JAX Adam loop
+of `scale&shift` runs in float32 unless `jax_enable_x64` is on (the official loss is float64 for
+Bonn/KITTI; in practice the fitted scale differs by far less than the metric precision).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Iterable, Mapping
+
+import cv2
+import numpy as np
+from PIL import Image
+
+ALIGN_MODES = ("scale", "scale&shift", "metric")
+# Keys exactly as the official result JSON names them (so outputs can be compared key by key).
+METRIC_KEYS = (
+    "Abs Rel",
+    "Sq Rel",
+    "RMSE",
+    "Log RMSE",
+    "δ < 1.",
+    "δ < 1.25",
+    "δ < 1.25^2",
+    "δ < 1.25^3",
+)
+SINTEL_TAG = 202021.25
+
+
+# ----------------------------------------------------------------------------------------- readers
+def read_sintel_depth(path) -> np.ndarray:
+    """Read a Sintel .dpt file (float32 tag 202021.25, int32 width, int32 height, float32 data)."""
+    with open(path, "rb") as f:
+        tag = np.fromfile(f, dtype=np.float32, count=1)
+        if tag.size != 1 or tag[0] != np.float32(SINTEL_TAG):
+            raise ValueError(f"{path}: not a Sintel .dpt file (bad tag {tag[:1]})")
+        width = int(np.fromfile(f, dtype=np.int32, count=1)[0])
+        height = int(np.fromfile(f, dtype=np.int32, count=1)[0])
+        size = width * height
+        if not (width > 0 and height > 0 and 1 < size < 100_000_000):
+            raise ValueError(f"{path}: bad .dpt size {width}x{height}")
+        data = np.fromfile(f, dtype=np.float32, count=-1)
+    if data.size != size:
+        raise ValueError(f"{path}: .dpt holds {data.size} values, header says {width}x{height}")
+    return data.reshape(height, width)
+
+
+def _read_png16(path, divisor: float) -> np.ndarray:
+    raw = np.asarray(Image.open(path)).astype(np.int64)
+    if raw.ndim != 2 or raw.max() <= 255:
+        raise ValueError(f"{path}: expected a 16-bit single-channel depth PNG")
+    depth = raw.astype(np.float64) / divisor
+    depth[raw == 0] = -1.0
+    return depth
+
+
+def read_bonn_depth(path) -> np.ndarray:
+    """Bonn RGB-D depth: 16-bit PNG / 5000 (metres), float64; a 0 becomes -1 (invalid)."""
+    return _read_png16(path, 5000.0)
+
+
+def read_kitti_depth(path) -> np.ndarray:
+    """KITTI depth: 16-bit PNG / 256 (metres), float64; a 0 becomes -1 (invalid)."""
+    return _read_png16(path, 256.0)
+
+
+# ----------------------------------------------------------------------------------------- helpers
+def lower_median(x) -> np.generic:
+    """torch.median semantics: the lower of the two middle values; NaN if any element is NaN."""
+    x = np.asarray(x).ravel()
+    if x.size == 0:
+        raise ValueError("median of an empty array")
+    if np.isnan(x).any():
+        return x.dtype.type(np.nan)
+    k = (x.size - 1) // 2
+    return np.partition(x, k)[k]
+
+
+def resize_to_gt(pred_seq, height: int, width: int) -> np.ndarray:
+    """Resize every predicted frame to (height, width) with OpenCV bicubic, always (as officially)."""
+    pred_seq = np.asarray(pred_seq)
+    if pred_seq.dtype not in (np.float32, np.float64):
+        pred_seq = pred_seq.astype(np.float32)
+    return np.stack(
+        [cv2.resize(f, (width, height), interpolation=cv2.INTER_CUBIC) for f in pred_seq], axis=0
+    )
+
+
+def _irls_scale(p: np.ndarray, g: np.ndarray, iters: int = 10, min_scale: float = 1e-3):
+    """Scale-only fit: mean-ratio start, then `iters` reweighted least-squares steps (L1-like).
+
+    Mirrors torch promotion: s*p stays in the prediction dtype, sums run in the promoted dtype.
+    """
+    s = np.nanmean(g) / np.nanmean(p)
+    for _ in range(iters):
+        sp = (s * p).astype(p.dtype)
+        w = 1.0 / (np.abs(sp - g) + 1e-8)
+        s = np.sum(w * p * g) / np.sum(w * (p * p))
+    return np.maximum(s, min_scale)  # NaN propagates, as torch.clamp does
+
+
+@functools.lru_cache(maxsize=None)
+def _adam_l1_fitter(lr: float, max_iters: int, tol: float):
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    opt = optax.adam(lr)  # b1=0.9, b2=0.999, eps=1e-8: torch.optim.Adam defaults
+
+    def fit(p, g, s0):
+        params = jnp.stack([s0, jnp.zeros_like(s0)]).astype(jnp.float32)
+        loss_dtype = jnp.result_type(params.dtype, p.dtype, g.dtype)
+
+        def cond(c):
+            return (c[3] < max_iters) & jnp.logical_not(c[4])
+
+        def body(c):
+            params, state, prev, i, _ = c
+            r = params[0] * p + params[1] - g
+            loss = jnp.sum(jnp.abs(r))
+            sgn = jnp.sign(r)  # d|r|/dr = sign(r), 0 at 0 (torch), not 1 (jax.grad of abs)
+            grads = jnp.stack([jnp.sum(sgn * p), jnp.sum(sgn)]).astype(params.dtype)
+            updates, state = opt.update(grads, state, params)
+            params = optax.apply_updates(params, updates)
+            done = (i > 0) & (jnp.abs(prev - loss) < tol)
+            return params, state, loss.astype(loss_dtype), i + 1, done
+
+        init = (params, opt.init(params), jnp.asarray(jnp.inf, loss_dtype), jnp.asarray(0), jnp.asarray(False))
+        params, _, _, n, _ = jax.lax.while_loop(cond, body, init)
+        return params[0], params[1], n
+
+    return jax.jit(fit)
+
+
+def _adam_l1_scale_shift(p, g, lr=1e-4, max_iters=1000, tol=1e-6):
+    """Adam on (s, t) minimising sum|s p + t - g|; s starts at the median ratio, t at 0."""
+    import jax.numpy as jnp
+
+    s0 = float(lower_median(g) / lower_median(p))
+    s, t, n = _adam_l1_fitter(float(lr), int(max_iters), float(tol))(
+        jnp.asarray(p), jnp.asarray(g), jnp.float32(s0)
+    )
+    return float(s), float(t), int(n)
+
+
+# ----------------------------------------------------------------------------------------- public
+def align_depth(pred, gt, mask, mode: str, *, lr: float = 1e-4, max_iters: int = 1000):
+    """Fit the official per-sequence alignment on `mask` and apply it to the whole `pred`.
+
+    Returns (aligned_pred, scale, shift, info); info has 'steps' (Adam steps for scale&shift).
+    """
+    if mode not in ALIGN_MODES:
+        raise ValueError(f"unknown alignment mode {mode!r}; expected one of {ALIGN_MODES}")
+    pred = np.asarray(pred)
+    gt = np.asarray(gt)
+    mask = np.asarray(mask, dtype=bool)
+    if pred.shape != gt.shape or mask.shape != gt.shape:
+        raise ValueError(f"shape mismatch: pred {pred.shape}, gt {gt.shape}, mask {mask.shape}")
+    if pred.dtype not in (np.float32, np.float64):
+        pred = pred.astype(np.float32)
+    p = pred[mask]
+    g = gt[mask]
+    if p.size == 0:
+        raise ValueError("no valid pixels to align on")
+    if mode == "metric":
+        return pred, 1.0, 0.0, {"steps": 0}
+    if mode == "scale":
+        s, t, n = float(_irls_scale(p, g)), 0.0, 10
+    else:
+        s, t, n = _adam_l1_scale_shift(p, g, lr=lr, max_iters=max_iters)
+    aligned = pred.dtype.type(s) * pred + pred.dtype.type(t)
+    return aligned.astype(pred.dtype), s, t, {"steps": n}
+
+
+def _metrics_on(p: np.ndarray, g: np.ndarray) -> dict:
+    diff = p - g
+    out = {
+        "Abs Rel": np.mean(np.abs(diff) / g),
+        "Sq Rel": np.mean(diff**2 / g),
+        "RMSE": np.sqrt(np.mean(diff**2)),
+    }
+    pc = np.maximum(p, p.dtype.type(1e-5))
+    out["Log RMSE"] = np.sqrt(np.mean((np.log(pc) - np.log(g)) ** 2))
+    ratio = np.maximum(pc / g, g / pc)
+    for key, thr in zip(METRIC_KEYS[4:], (1.0, 1.25, 1.25**2, 1.25**3)):
+        out[key] = np.mean(ratio < thr)
+    return {k: float(v) for k, v in out.items()}
+
+
+def depth_metrics(
+    pred_seq,
+    gt_seq,
+    mode: str,
+    max_depth: float | None = None,
+    clip_pred: float | None = None,
+    *,
+    lr: float = 1e-4,
+    max_iters: int = 1000,
+) -> dict:
+    """Official video-depth metrics of one sequence.
+
+    pred_seq (T,h,w) is resized to the GT size (T,H,W) with bicubic; valid = gt>0 (& gt<max_depth);
+    `clip_pred` clips the aligned prediction from above (Sintel: 70). Returns METRIC_KEYS plus
+    'valid_pixels', 'scale', 'shift'.
+    """
+    gt = np.asarray(gt_seq)
+    pred = np.asarray(pred_seq)
+    if gt.ndim != 3 or pred.ndim != 3:
+        raise ValueError(f"expected (T,H,W) arrays, got pred {pred.shape} and gt {gt.shape}")
+    if gt.shape[0] != pred.shape[0]:
+        raise ValueError(f"{pred.shape[0]} predicted frames for {gt.shape[0]} GT frames")
+    if gt.dtype.kind != "f":
+        gt = gt.astype(np.float64)
+    pred = resize_to_gt(pred, gt.shape[1], gt.shape[2])
+    mask = gt > 0
+    if max_depth is not None:
+        mask &= gt < max_depth
+    n_valid = int(mask.sum())
+    if n_valid == 0:
+        return {**{k: 0.0 for k in METRIC_KEYS}, "valid_pixels": 0, "scale": float("nan"), "shift": 0.0}
+    aligned, s, t, _ = align_depth(pred, gt, mask, mode, lr=lr, max_iters=max_iters)
+    p = aligned[mask]
+    g = gt[mask]
+    if clip_pred is not None:
+        p = np.minimum(p, p.dtype.type(clip_pred))
+    out = _metrics_on(p, g)
+    out.update(valid_pixels=n_valid, scale=s, shift=t)
+    return out
+
+
+def average_sequences(results: Iterable[Mapping]) -> dict:
+    """Average per-sequence metrics weighted by their valid pixel counts (as the official JSON)."""
+    results = list(results)
+    if not results:
+        raise ValueError("no sequence results to average")
+    weights = np.array([r["valid_pixels"] for r in results], dtype=np.float64)
+    if weights.sum() <= 0:
+        raise ValueError("all sequences have zero valid pixels")
+    out = {k: float(np.average([r[k] for r in results], weights=weights)) for k in METRIC_KEYS}
+    out["valid_pixels"] = int(weights.sum())
+    out["num_sequences"] = len(results)
+    return out

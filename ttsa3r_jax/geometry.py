@@ -1,0 +1,331 @@
+"""Camera geometry for CUT3R-style outputs: pose encodings, point transforms, focal estimation, pose chaining.
+
+All functions are written in ``jax.numpy`` and jitted (shape/size arguments static; nest freely in other jits), and
+accept arbitrary leading batch dimensions; ``ttt3r_demo_kept_views`` is the one host-side (numpy) helper.
+Conventions follow the official code: a pose encoding is ``[tx, ty, tz, qw, qx, qy, qz]`` (real part first)
+describing camera-to-world; matrices are 4x4 with ``c2w @ [p_cam, 1] = [p_world, 1]``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "quaternion_to_rotation",
+    "rotation_to_quaternion",
+    "pose_encoding_to_c2w",
+    "c2w_to_pose_encoding",
+    "invert_rigid",
+    "transform_points",
+    "depth_from_pts3d",
+    "pixel_grid",
+    "estimate_focal",
+    "estimate_focal_weiszfeld",
+    "estimate_focal_median",
+    "intrinsics_from_focal",
+    "chain_reset_poses",
+    "ttt3r_demo_kept_views",
+    "chain_reset_poses_ttt3r_demo",
+]
+
+_HIGHEST = jax.lax.Precision.HIGHEST
+
+
+def _matmul(a, b):
+    """Batched matrix product at full float32 precision (TPU/GPU default would use bf16 passes)."""
+    return jnp.matmul(a, b, precision=_HIGHEST)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Quaternions and pose encodings
+
+
+@jax.jit
+def quaternion_to_rotation(q):
+    """(..., 4) quaternion (w, x, y, z) -> (..., 3, 3) rotation; q need not be unit (scaled by 2/|q|^2)."""
+    q = jnp.asarray(q)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    s = 2.0 / jnp.sum(q * q, axis=-1)
+    rows = (
+        (1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)),
+        (s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)),
+        (s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)),
+    )
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+@jax.jit
+def rotation_to_quaternion(rot):
+    """(..., 3, 3) rotation -> unit quaternion (w, x, y, z) with w >= 0.
+
+    Numerically stable: four candidate quaternions are formed, each from one of 1+-m00+-m11+-m22 (which equal
+    4w^2, 4x^2, 4y^2, 4z^2), and the candidate whose pivot component is largest is kept.
+    """
+    m = jnp.asarray(rot)
+    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    four_sq = jnp.stack(
+        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1
+    )
+    pivot = jnp.sqrt(jnp.maximum(four_sq, 0.0))  # 2|w|, 2|x|, 2|y|, 2|z|
+    # candidate k is 2*q*q_k (so dividing by 2*q_k gives q), rows k = pivot on w, x, y, z
+    cand = jnp.stack(
+        [
+            jnp.stack([four_sq[..., 0], m21 - m12, m02 - m20, m10 - m01], axis=-1),
+            jnp.stack([m21 - m12, four_sq[..., 1], m10 + m01, m02 + m20], axis=-1),
+            jnp.stack([m02 - m20, m10 + m01, four_sq[..., 2], m12 + m21], axis=-1),
+            jnp.stack([m10 - m01, m02 + m20, m12 + m21, four_sq[..., 3]], axis=-1),
+        ],
+        axis=-2,
+    )
+    best = jnp.argmax(pivot, axis=-1)
+    chosen = jnp.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
+    denom = 2.0 * jnp.take_along_axis(pivot, best[..., None], axis=-1)
+    quat = chosen / jnp.maximum(denom, 1e-12)  # denom >= 2 for a true rotation
+    quat = quat / jnp.maximum(jnp.linalg.norm(quat, axis=-1, keepdims=True), 1e-12)
+    return jnp.where(quat[..., :1] < 0, -quat, quat)
+
+
+@jax.jit
+def pose_encoding_to_c2w(pose7):
+    """(..., 7) ``[tx, ty, tz, qw, qx, qy, qz]`` -> (..., 4, 4) camera-to-world (official absT_quaR decoding)."""
+    pose7 = jnp.asarray(pose7)
+    if pose7.shape[-1] != 7:
+        raise ValueError(f"pose encoding must end with 7 values [t(3), q(4)], got shape {pose7.shape}")
+    rot = quaternion_to_rotation(pose7[..., 3:7])
+    top = jnp.concatenate([rot, pose7[..., :3, None]], axis=-1)
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype=top.dtype), top.shape[:-2] + (1, 4))
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+@jax.jit
+def c2w_to_pose_encoding(c2w):
+    """(..., 4, 4) or (..., 3, 4) camera-to-world -> (..., 7) ``[t, q]`` with unit q and q_w >= 0."""
+    c2w = jnp.asarray(c2w)
+    if c2w.shape[-2:] not in ((4, 4), (3, 4)):
+        raise ValueError(f"c2w must have shape (..., 4, 4) or (..., 3, 4), got {c2w.shape}")
+    return jnp.concatenate([c2w[..., :3, 3], rotation_to_quaternion(c2w[..., :3, :3])], axis=-1)
+
+
+@jax.jit
+def invert_rigid(c2w):
+    """Inverse of a rigid (rotation + translation) 4x4 transform: [R^T, -R^T t]; assumes R orthonormal."""
+    c2w = jnp.asarray(c2w)
+    rot_t = jnp.swapaxes(c2w[..., :3, :3], -1, -2)
+    trans = -jnp.einsum("...ij,...j->...i", rot_t, c2w[..., :3, 3], precision=_HIGHEST)
+    top = jnp.concatenate([rot_t, trans[..., None]], axis=-1)
+    return jnp.concatenate([top, c2w[..., 3:4, :]], axis=-2)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Points
+
+
+@jax.jit
+def transform_points(c2w, pts):
+    """Apply ``R p + t`` (official geotrf with a 4x4 / 3x4 matrix).
+
+    ``c2w``: (*B, 4, 4) or (*B, 3, 4); ``pts``: (*B, *P, 3), i.e. the leading dims of pts start with the batch dims
+    of c2w and any number of point dims follow (e.g. c2w (T, 4, 4) with pts (T, H, W, 3)).
+    """
+    c2w = jnp.asarray(c2w)
+    pts = jnp.asarray(pts)
+    if c2w.shape[-2:] not in ((4, 4), (3, 4)) or pts.shape[-1] != 3:
+        raise ValueError(f"transform_points needs c2w (..., 4, 4) and pts (..., 3), got {c2w.shape} and {pts.shape}")
+    batch = c2w.ndim - 2
+    n_point_dims = pts.ndim - 1 - batch
+    if n_point_dims < 0 or pts.shape[:batch] != c2w.shape[:batch]:
+        raise ValueError(f"pts {pts.shape} must start with the batch dims of c2w {c2w.shape[:batch]}")
+    expand = (slice(None),) * batch + (None,) * n_point_dims
+    rot = c2w[..., :3, :3][expand]
+    trans = c2w[..., :3, 3][expand]
+    return jnp.einsum("...ij,...j->...i", rot, pts, precision=_HIGHEST) + trans
+
+
+@jax.jit
+def depth_from_pts3d(pts3d_self):
+    """Depth map of points in their own camera frame: the z channel, (..., H, W, 3) -> (..., H, W)."""
+    return jnp.asarray(pts3d_self)[..., 2]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Focal length from known depth
+
+
+def pixel_grid(H: int, W: int, dtype=jnp.float32):
+    """(H, W, 2) pixel coordinates: [..., 0] = column index x, [..., 1] = row index y."""
+    xs, ys = jnp.meshgrid(jnp.arange(W, dtype=dtype), jnp.arange(H, dtype=dtype), indexing="xy")
+    return jnp.stack([xs, ys], axis=-1)
+
+
+def _default_pp(batch_shape, H, W, dtype):
+    return jnp.broadcast_to(jnp.array([W // 2, H // 2], dtype=dtype), tuple(batch_shape) + (2,))
+
+
+def _centred_pixels(pts3d, pp):
+    """Flattened (..., HW, 2) pixel coordinates minus the principal point, and (..., HW, 3) points."""
+    pts3d = jnp.asarray(pts3d)
+    if pts3d.ndim < 3 or pts3d.shape[-1] != 3:
+        raise ValueError(f"pts3d must have shape (..., H, W, 3), got {pts3d.shape}")
+    H, W = pts3d.shape[-3], pts3d.shape[-2]
+    batch = pts3d.shape[:-3]
+    pp = _default_pp(batch, H, W, pts3d.dtype) if pp is None else jnp.asarray(pp, dtype=pts3d.dtype)
+    if pp.shape[-1] != 2:
+        raise ValueError(f"pp must have shape (..., 2), got {pp.shape}")
+    pix = pixel_grid(H, W, pts3d.dtype).reshape(H * W, 2) - pp[..., None, :]
+    pix = jnp.broadcast_to(pix, batch + (H * W, 2))
+    return pix, pts3d.reshape(batch + (H * W, 3)), H, W
+
+
+def _clip_focal(focal, H, W, min_focal, max_focal):
+    """Clip to [min_focal, max_focal] in units of the focal of a 60 deg field of view over max(H, W)."""
+    base = max(H, W) / (2.0 * math.tan(math.radians(60.0) / 2.0))
+    return jnp.clip(focal, min_focal * base, max_focal * base)
+
+
+@functools.partial(jax.jit, static_argnames=("iters", "min_focal", "max_focal"))
+def estimate_focal_weiszfeld(pts3d, pp=None, iters: int = 10, min_focal: float = 0.0, max_focal: float = float("inf")):
+    """Focal f (...,) minimising sum_i |p_i - f * (x_i/z_i, y_i/z_i)| by Weiszfeld iterations (official demo mode).
+
+    ``pts3d`` (..., H, W, 3) in the camera frame; ``pp`` (..., 2), default (W//2, H//2); p_i = pixel (column, row)
+    minus pp. x/z, y/z that are inf or NaN count as 0. Start: least squares; each iteration reweights by
+    1/max(residual, 1e-8). Result clipped as in the official code (by default: to >= 0).
+    """
+    pix, pts, H, W = _centred_pixels(pts3d, pp)
+    ray = pts[..., :2] / pts[..., 2:3]
+    ray = jnp.where(jnp.isfinite(ray), ray, 0.0)
+    dot_rp = jnp.sum(ray * pix, axis=-1)
+    dot_rr = jnp.sum(ray * ray, axis=-1)
+    focal = jnp.mean(dot_rp, axis=-1) / jnp.mean(dot_rr, axis=-1)
+
+    def step(f, _):
+        resid = jnp.linalg.norm(pix - f[..., None, None] * ray, axis=-1)
+        w = 1.0 / jnp.maximum(resid, 1e-8)
+        return jnp.mean(w * dot_rp, axis=-1) / jnp.mean(w * dot_rr, axis=-1), None
+
+    focal, _ = jax.lax.scan(step, focal, None, length=iters)
+    return _clip_focal(focal, H, W, min_focal, max_focal)
+
+
+@functools.partial(jax.jit, static_argnames=("min_focal", "max_focal"))
+def estimate_focal_median(pts3d, pp=None, min_focal: float = 0.0, max_focal: float = float("inf")):
+    """Focal (...,) as the median of the per-pixel votes u*z/x and v*z/y (official "median" mode).
+
+    Like torch.nanmedian: NaN votes are ignored and for an even count the lower middle value is taken.
+    """
+    pix, pts, H, W = _centred_pixels(pts3d, pp)
+    fx = (pix[..., 0] * pts[..., 2]) / pts[..., 0]
+    fy = (pix[..., 1] * pts[..., 2]) / pts[..., 1]
+    votes = jnp.sort(jnp.concatenate([fx, fy], axis=-1), axis=-1)  # NaNs sort last
+    n_valid = jnp.sum(~jnp.isnan(votes), axis=-1)
+    idx = jnp.maximum((n_valid - 1) // 2, 0)
+    focal = jnp.take_along_axis(votes, idx[..., None], axis=-1)[..., 0]
+    return _clip_focal(focal, H, W, min_focal, max_focal)
+
+
+def estimate_focal(
+    pts3d, pp=None, mode: str = "weiszfeld", iters: int = 10, min_focal: float = 0.0, max_focal: float = float("inf")
+):
+    """Dispatch to :func:`estimate_focal_weiszfeld` (default, what the demos use) or :func:`estimate_focal_median`."""
+    if mode == "weiszfeld":
+        return estimate_focal_weiszfeld(pts3d, pp, iters=iters, min_focal=min_focal, max_focal=max_focal)
+    if mode == "median":
+        return estimate_focal_median(pts3d, pp, min_focal=min_focal, max_focal=max_focal)
+    raise ValueError(f"focal mode must be 'weiszfeld' or 'median', got {mode!r}")
+
+
+@functools.partial(jax.jit, static_argnames=("H", "W"))
+def intrinsics_from_focal(focal, H: int, W: int):
+    """(...,) focal -> (..., 3, 3) pinhole K = [[f, 0, W//2], [0, f, H//2], [0, 0, 1]] (demo convention)."""
+    focal = jnp.asarray(focal, dtype=jnp.float32)
+    zero = jnp.zeros_like(focal)
+    one = jnp.ones_like(focal)
+    cx = jnp.full_like(focal, W // 2)
+    cy = jnp.full_like(focal, H // 2)
+    return jnp.stack(
+        [jnp.stack([focal, zero, cx], -1), jnp.stack([zero, focal, cy], -1), jnp.stack([zero, zero, one], -1)], -2
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Chaining poses across state resets
+
+
+def _cumulative_matmul(mats, axis):
+    """Inclusive prefix product M_0 @ M_1 @ ... @ M_t along ``axis`` (parallel associative scan)."""
+    return jax.lax.associative_scan(_matmul, mats, axis=axis)
+
+
+@jax.jit
+def chain_reset_poses(c2w, reset_after):
+    """Express chunks estimated independently after state resets in one world frame (anchored chaining).
+
+    ``c2w`` (..., T, 4, 4): per-frame camera-to-world, each relative to its own chunk's frame. ``reset_after``
+    (..., T) bool: the state is reset after frame t, so frame t+1 opens a new chunk k (first frame t_k). Chunk 0 is
+    unchanged; chunk k is anchored so that its first frame lands on the pose of the previous frame:
+        G(t) = G(t_k - 1) @ inv(L(t_k)) @ L(t)     for t in chunk k,
+    i.e. the relative motion L(t_k)^-1 L(t) inside the chunk is kept and frames t_k - 1 and t_k are assumed to
+    be the same camera (true for the duplicated reset view of the TTT3R demo; an approximation otherwise).
+    Unlike :func:`chain_reset_poses_ttt3r_demo` this removes the chunk's own first pose L(t_k) instead of
+    assuming it is the identity. Rigid inputs assumed (inverse = [R^T, -R^T t]). No resets -> identity map.
+    On the TTT3R demo's view list pass all V views with ``reset_after = reset_flag`` (the duplicate view is then
+    each chunk's first frame) and drop the duplicates afterwards with :func:`ttt3r_demo_kept_views`.
+    """
+    c2w = jnp.asarray(c2w)
+    reset_after = jnp.asarray(reset_after, dtype=bool)
+    if c2w.ndim < 3 or c2w.shape[-2:] != (4, 4) or reset_after.shape != c2w.shape[:-2]:
+        raise ValueError(f"need c2w (..., T, 4, 4) and reset_after (..., T), got {c2w.shape} and {reset_after.shape}")
+    axis = c2w.ndim - 3
+    # step into frame t: L(t-1) @ inv(L(t)) where a chunk starts at t, identity elsewhere
+    prev = jnp.concatenate([c2w[..., :1, :, :], c2w[..., :-1, :, :]], axis=-3)
+    starts = jnp.concatenate([jnp.zeros_like(reset_after[..., :1]), reset_after[..., :-1]], axis=-1)
+    step = _matmul(prev, invert_rigid(c2w))
+    eye = jnp.eye(4, dtype=c2w.dtype)
+    step = jnp.where(starts[..., None, None], step, eye)
+    anchors = _cumulative_matmul(step, axis)
+    return _matmul(anchors, c2w)
+
+
+def ttt3r_demo_kept_views(reset_flag) -> np.ndarray:
+    """(V,) bool mask of the views TTT3R's demo keeps: every view except the duplicate that follows a reset view.
+
+    Host-side helper (numpy): dropping views changes shapes, so it is not meant to be jitted.
+    """
+    reset_flag = np.asarray(reset_flag, dtype=bool)
+    if reset_flag.ndim != 1:
+        raise ValueError(f"reset_flag must be 1-D (V,), got shape {reset_flag.shape}")
+    follows_reset = np.concatenate([[False], reset_flag[:-1]])
+    return ~follows_reset
+
+
+@jax.jit
+def chain_reset_poses_ttt3r_demo(c2w, is_reset_view):
+    """Reproduce TTT3R ``demo.prepare_output`` pose chaining on the kept views (duplicates already dropped).
+
+    ``c2w`` (..., T, 4, 4) kept views' camera-to-world as predicted (each relative to its chunk);
+    ``is_reset_view`` (..., T) bool: the kept view was a reset view (the last view processed with the old state).
+    Returns B(t) @ c2w(t) with B(t) = product, in order, of c2w(s) over reset views s < t (identity if none).
+    Difference to :func:`chain_reset_poses`: the demo takes the reset view's chunk-local pose as the next chunk's
+    anchor and multiplies by the next chunk's poses as they are, i.e. it assumes the dropped duplicate view
+    (first frame of the new chunk) has identity pose; the anchored variant divides by that pose instead.
+    To get the demo's input from all V processed views: ``kept = ttt3r_demo_kept_views(reset_flag)``, then
+    ``c2w[kept]``, ``reset_flag[kept]``.
+    """
+    c2w = jnp.asarray(c2w)
+    is_reset_view = jnp.asarray(is_reset_view, dtype=bool)
+    if c2w.ndim < 3 or c2w.shape[-2:] != (4, 4) or is_reset_view.shape != c2w.shape[:-2]:
+        raise ValueError(
+            f"need c2w (..., T, 4, 4) and is_reset_view (..., T), got {c2w.shape} and {is_reset_view.shape}"
+        )
+    axis = c2w.ndim - 3
+    eye = jnp.eye(4, dtype=c2w.dtype)
+    factors = jnp.where(is_reset_view[..., None, None], c2w, eye)
+    shifted = jnp.concatenate([jnp.broadcast_to(eye, factors[..., :1, :, :].shape), factors[..., :-1, :, :]], axis=-3)
+    bases = _cumulative_matmul(shifted, axis)
+    return _matmul(bases, c2w)

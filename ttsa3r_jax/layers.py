@@ -1,0 +1,173 @@
+"""Transformer building blocks shared by the encoder, the decoders, the pose memory and the heads.
+
+Module and parameter names mirror the official state-dict paths (``attn/qkv``, ``cross_attn/projq``, ``norm_y``...),
+so the converter is a table of renames. Shapes are written per sample: ``(N, C)`` tokens, ``(N, 2)`` positions.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+
+def layer_norm(name: Optional[str] = None, eps: float = 1e-6) -> nn.LayerNorm:
+    """torch.nn.LayerNorm equivalent: two-pass variance (flax's fast variance loses float32 digits)."""
+    return nn.LayerNorm(epsilon=eps, use_fast_variance=False, name=name)
+
+
+def gelu(x: Array) -> Array:
+    """torch ``nn.GELU()`` is the exact erf form, not the tanh approximation."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+def rope_2d(x: Array, pos: Array, base: float) -> Array:
+    """2D rotary embedding on ``x (N, H, Dh)`` with integer positions ``pos (N, 2)`` as ``(y, x)``.
+
+    Same layout as the official curope kernel: the first half of each head is rotated by y and the second by x;
+    inside a half, channel ``d`` pairs with ``d + Dh/4``. Angles are computed from the position value itself, so a
+    negative position (the pose token sits at (-1, -1)) is a rotation by a negative angle, never a wrapped index.
+    """
+    dh = x.shape[-1]
+    q = dh // 4
+    freq = jnp.power(jnp.float32(base), jnp.arange(q, dtype=jnp.float32) / jnp.float32(q))
+    out = []
+    for axis in range(2):
+        angle = pos[:, axis].astype(jnp.float32)[:, None] / freq[None, :]   # (N, q)
+        cos = jnp.cos(angle)[:, None, :]
+        sin = jnp.sin(angle)[:, None, :]
+        u = x[..., axis * 2 * q: axis * 2 * q + q]
+        v = x[..., axis * 2 * q + q: axis * 2 * q + 2 * q]
+        out += [u * cos - v * sin, v * cos + u * sin]
+    return jnp.concatenate(out, axis=-1)
+
+
+def _round_fp16(x: Array) -> Array:
+    return x.astype(jnp.float16).astype(jnp.float32)
+
+
+def apply_rope(x: Array, pos: Optional[Array], base: Optional[float], fp16: bool) -> Array:
+    """RoPE with the official image-encoder quirk: q/k rounded to float16 before and after rotation."""
+    if base is None or pos is None:
+        return x
+    if not fp16:
+        return rope_2d(x, pos, base)
+    return _round_fp16(rope_2d(_round_fp16(x), pos, base))
+
+
+def attention(q: Array, k: Array, v: Array, scale: float) -> tuple[Array, Array]:
+    """Explicit softmax attention. ``q (Nq,H,Dh)``, ``k/v (Nk,H,Dh)`` -> output (Nq, H*Dh), logits (H, Nq, Nk)."""
+    logits = jnp.einsum("qhd,khd->hqk", q, k) * scale
+    probs = jax.nn.softmax(logits, axis=-1)
+    out = jnp.einsum("hqk,khd->qhd", probs, v)
+    return out.reshape(out.shape[0], -1), logits
+
+
+class Mlp(nn.Module):
+    """fc1 -> exact GELU -> fc2."""
+    hidden: int
+    out: int
+
+    @nn.compact
+    def __call__(self, x):
+        return nn.Dense(self.out, name="fc2")(gelu(nn.Dense(self.hidden, name="fc1")(x)))
+
+
+class SelfAttention(nn.Module):
+    """Multi-head self-attention with a fused qkv projection and optional 2D RoPE."""
+    num_heads: int
+    rope_base: Optional[float] = None
+    fp16_rope: bool = False
+
+    @nn.compact
+    def __call__(self, x, pos):
+        n, c = x.shape
+        dh = c // self.num_heads
+        qkv = nn.Dense(3 * c, name="qkv")(x).reshape(n, 3, self.num_heads, dh)
+        q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]
+        q = apply_rope(q, pos, self.rope_base, self.fp16_rope)
+        k = apply_rope(k, pos, self.rope_base, self.fp16_rope)
+        out, _ = attention(q, k, v, dh ** -0.5)
+        return nn.Dense(c, name="proj")(out)
+
+
+class CrossAttention(nn.Module):
+    """Multi-head cross-attention; also returns the pre-softmax logits ``(H, Nq, Nk)``."""
+    num_heads: int
+    rope_base: Optional[float] = None
+
+    @nn.compact
+    def __call__(self, x, y, xpos, ypos):
+        c = x.shape[-1]
+        dh = c // self.num_heads
+        split = lambda t: t.reshape(t.shape[0], self.num_heads, dh)
+        q = split(nn.Dense(c, name="projq")(x))
+        k = split(nn.Dense(c, name="projk")(y))
+        v = split(nn.Dense(c, name="projv")(y))
+        q = apply_rope(q, xpos, self.rope_base, False)
+        k = apply_rope(k, ypos, self.rope_base, False)
+        out, logits = attention(q, k, v, dh ** -0.5)
+        return nn.Dense(c, name="proj")(out), logits
+
+
+class EncoderBlock(nn.Module):
+    """Pre-norm ViT block (croco ``Block``)."""
+    num_heads: int
+    mlp_ratio: float = 4.0
+    rope_base: Optional[float] = None
+    fp16_rope: bool = False
+
+    @nn.compact
+    def __call__(self, x, pos):
+        c = x.shape[-1]
+        x = x + SelfAttention(self.num_heads, self.rope_base, self.fp16_rope, name="attn")(layer_norm("norm1")(x), pos)
+        return x + Mlp(int(c * self.mlp_ratio), c, name="mlp")(layer_norm("norm2")(x))
+
+
+class DecoderBlock(nn.Module):
+    """Self-attention, cross-attention to ``y`` (normalised by ``norm_y``), MLP.
+
+    Returns the new tokens and the cross-attention logits averaged over heads, both plain and in absolute value
+    (``(Nq, Nk)`` each): the gates need only these running averages, never the per-head maps.
+    """
+    num_heads: int
+    mlp_ratio: float = 4.0
+    rope_base: Optional[float] = None
+
+    @nn.compact
+    def __call__(self, x, y, xpos, ypos):
+        c = x.shape[-1]
+        x = x + SelfAttention(self.num_heads, self.rope_base, name="attn")(layer_norm("norm1")(x), xpos)
+        y_ = layer_norm("norm_y")(y)
+        ca, logits = CrossAttention(self.num_heads, self.rope_base, name="cross_attn")(
+            layer_norm("norm2")(x), y_, xpos, ypos)
+        x = x + ca
+        x = x + Mlp(int(c * self.mlp_ratio), c, name="mlp")(layer_norm("norm3")(x))
+        return x, jnp.mean(logits, axis=0), jnp.mean(jnp.abs(logits), axis=0)
+
+
+class ModLN(nn.Module):
+    """adaLN: LayerNorm then ``x * (1 + scale) + shift`` with (shift, scale) = Linear(SiLU(mod))."""
+
+    @nn.compact
+    def __call__(self, x, mod):
+        c = x.shape[-1]
+        shift, scale = jnp.split(nn.Dense(2 * c, name="mlp_1")(jax.nn.silu(mod)), 2, axis=-1)
+        return layer_norm("norm")(x) * (1 + scale) + shift
+
+
+class ConditionModulationBlock(nn.Module):
+    """Pose-conditioned ViT block of the cross-view head (adaLN on both sub-layers, RoPE in float32)."""
+    num_heads: int
+    mlp_ratio: float = 4.0
+    rope_base: Optional[float] = None
+
+    @nn.compact
+    def __call__(self, x, mod, pos):
+        c = x.shape[-1]
+        x = x + SelfAttention(self.num_heads, self.rope_base, name="attn")(ModLN(name="norm1")(x, mod), pos)
+        return x + Mlp(int(c * self.mlp_ratio), c, name="mlp")(ModLN(name="norm2")(x, mod))

@@ -1,0 +1,17 @@
+"""Camera pose head: an MLP (D -> 4D -> 7, exact GELU) on the refined pose token."""
+
+from __future__ import annotations
+
+import flax.linen as nn
+
+from .layers import Mlp
+from .postprocess import pose_exp
+
+
+class PoseDecoder(nn.Module):
+    dim: int
+
+    @nn.compact
+    def __call__(self, pose_token):
+        """``(D,)`` -> official ``[tx, ty, tz, qw, qx, qy, qz]``."""
+        return pose_exp(Mlp(4 * self.dim, 7, name="mlp")(pose_token))

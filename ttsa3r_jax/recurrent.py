@@ -1,0 +1,131 @@
+"""The recurrence: a pure per-view step ``(carry, view) -> (carry, outputs)`` and its ``lax.scan``.
+
+The carry (:class:`RecurrentState`) holds everything a step needs from the past, including the previous frame's
+candidate state and encoder tokens that the TTSA3R gate compares against. Nothing lives on the Python side.
+
+Resets follow the official TTT3R path: a view after which the state is reset is processed, then state and memory
+return to their initial values and the SAME frame is decoded again as the first view of the next chunk (rate 1);
+that duplicate's outputs are dropped. Views are laid out once, statically, by :func:`view_schedule`.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import gates as gates_lib
+from .config import ModelConfig
+from .network import CUT3RNet
+
+
+@flax.struct.dataclass
+class RecurrentState:
+    state: jax.Array      # (S, D) persistent state S_{t-1}
+    mem: jax.Array        # (M, 2D) pose-retriever memory
+    prev_cand: jax.Array  # (S, D) candidate state of the previously decoded view
+    prev_feat: jax.Array  # (N, C) encoder tokens of the previously decoded view
+    index: jax.Array      # int32 (): views decoded so far (0 -> the very first view)
+    first: jax.Array      # bool (): the next view starts a chunk (start of the sequence or right after a reset)
+
+
+@flax.struct.dataclass
+class StepOptions:
+    """Static choices of the step (Python values; part of the compiled program)."""
+    pose_param_after_reset: bool = flax.struct.field(pytree_node=False, default=True)
+    return_states: bool = flax.struct.field(pytree_node=False, default=False)
+
+
+def initial_carry(params, cfg: ModelConfig, num_tokens: int) -> RecurrentState:
+    """Carry before the first view, for images with ``num_tokens`` patches."""
+    state, mem = CUT3RNet(cfg).apply({"params": params}, method=CUT3RNet.initial_state)
+    return RecurrentState(state=state, mem=mem, prev_cand=jnp.zeros_like(state),
+                          prev_feat=jnp.zeros((num_tokens, cfg.enc_embed_dim), jnp.float32),
+                          index=jnp.zeros((), jnp.int32), first=jnp.ones((), jnp.bool_))
+
+
+def encode(params, cfg: ModelConfig, image):
+    """``image (H, W, 3)`` in [-1, 1] -> encoder tokens ``(N, C)`` and patch positions ``(N, 2)``."""
+    return CUT3RNet(cfg).apply({"params": params}, image, method=CUT3RNet.encode)
+
+
+def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentState, feat, pos, hw,
+         reset_after=False, valid=True, options: StepOptions = StepOptions()):
+    """Decode one view with the update rule ``gate``; returns the next carry and the view's outputs.
+
+    ``reset_after`` (bool): return state and memory to their initial values after this view.
+    ``valid`` (bool): False for padding views of a batch; the carry then passes through unchanged.
+    """
+    net = CUT3RNet(cfg)
+    use_pose_param = (carry.index == 0) | (carry.first & options.pose_param_after_reset)
+    d = net.apply({"params": params}, carry.state, carry.mem, feat, pos, use_pose_param, hw,
+                  method=CUT3RNet.decode)
+    g = gates_lib.update_rate(gate, gates_lib.GateInputs(
+        cand=d["cand"], prev_cand=carry.prev_cand, feat=feat, prev_feat=carry.prev_feat,
+        logit_mean=d["logit_mean"], abs_logit_mean=d["abs_logit_mean"], first=carry.first))
+    new_state = gates_lib.apply_update(g["update_rate"], d["cand"], carry.state)
+    new_mem = d["mem"]  # the pose memory is always replaced, as officially
+    init_state, init_mem = net.apply({"params": params}, method=CUT3RNet.initial_state)
+    reset_after = jnp.asarray(reset_after, jnp.bool_)
+    new_state = jnp.where(reset_after, init_state, new_state)
+    new_mem = jnp.where(reset_after, init_mem, new_mem)
+    nxt = RecurrentState(state=new_state, mem=new_mem, prev_cand=d["cand"], prev_feat=feat,
+                         index=carry.index + 1, first=reset_after)
+    valid = jnp.asarray(valid, jnp.bool_)
+    nxt = jax.tree_util.tree_map(lambda n, o: jnp.where(valid, n, o), nxt, carry)
+
+    out = dict(d["heads"])
+    for key in ("update_rate", "temporal_mask", "spatial_mask", "state_change", "feat_dissimilarity",
+                "spatial_signal", "ttt3r_logit_mean"):
+        out[key] = g[key]
+    if options.return_states:
+        out.update(state_in=carry.state, state_cand=d["cand"], state_out=new_state, mem_in=carry.mem,
+                   mem_out=new_mem, pose_in=d["pose_in"], pose_out=d["pose_out"])
+    return nxt, out
+
+
+def view_schedule(num_frames: int, reset_every: Optional[int]):
+    """Static view layout for a sequence: ``(frame_of_view, reset_after, is_duplicate)`` numpy arrays.
+
+    Without resets, views are the frames. With ``reset_every=N``, every frame whose (index + 1) is a multiple of N
+    (and is not the last frame) is followed by a reset and by a duplicate view of itself, exactly as TTT3R's
+    ``prepare_input(reset_interval=N)`` lays the views out.
+    """
+    frames, resets, dups = [], [], []
+    for t in range(num_frames):
+        is_reset = bool(reset_every) and (t + 1) % reset_every == 0 and t + 1 < num_frames
+        frames.append(t); resets.append(is_reset); dups.append(False)
+        if is_reset:
+            frames.append(t); resets.append(False); dups.append(True)
+    return np.array(frames, np.int32), np.array(resets, bool), np.array(dups, bool)
+
+
+def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, view_frames, view_resets,
+               view_valid, options: StepOptions, sweep: bool = False):
+    """Scan over views: encode each view's frame once, then run the recurrent step (vmapped over a stacked
+    ``gate`` when ``sweep``). ``images (T, H, W, 3)``; view arrays ``(V,)``. Returns stacked outputs ``(V, ...)``
+    (``(V, K, ...)`` for a sweep)."""
+    hw = images.shape[1:3]
+    n_tokens = (hw[0] // cfg.patch_size) * (hw[1] // cfg.patch_size)
+    carry0 = initial_carry(params, cfg, n_tokens)
+    if sweep:
+        k = gate.tau.shape[0]
+        carry0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), carry0)
+
+    def body(carry, view):
+        frame, reset_after, valid = view
+        feat, pos = encode(params, cfg, images[frame])
+
+        def rec(c, g):
+            return step(params, cfg, g, c, feat, pos, hw, reset_after, valid, options)
+
+        if sweep:
+            return jax.vmap(rec)(carry, gate)
+        return rec(carry, gate)
+
+    _, outs = jax.lax.scan(body, carry0, (jnp.asarray(view_frames), jnp.asarray(view_resets),
+                                          jnp.asarray(view_valid)))
+    return outs
