@@ -102,11 +102,16 @@ def test_clip_after_alignment_and_masking():
     gt = np.full((1, 4, 4), 60.0, dtype=np.float32)
     gt[0, 0, 0] = 75.0  # excluded by max_depth=70
     pred = np.full((1, 4, 4), 30.0, dtype=np.float32)
-    pred[0, 1, 1] = 45.0  # aligned x2 -> 90, clipped to 70
+    pred[0, 1, 1] = 90.0  # clipped to 70 after (here: no) alignment
     out = D.depth_metrics(pred, gt, "metric", max_depth=70, clip_pred=70)
     assert out["valid_pixels"] == 15
-    errs = np.array([30.0] * 14 + [25.0]) / 60.0
+    errs = np.array([30.0] * 14 + [10.0]) / 60.0
     assert out["Abs Rel"] == pytest.approx(errs.mean(), rel=1e-7)
+    # scale mode: IRLS converges to the common ratio 2 (the outlier has no pull), then the clip.
+    out = D.depth_metrics(pred, gt, "scale", max_depth=70, clip_pred=70)
+    assert out["scale"] == pytest.approx(2.0, rel=1e-4)
+    errs = np.array([0.0] * 14 + [10.0]) / 60.0
+    assert out["Abs Rel"] == pytest.approx(errs.mean(), rel=1e-3, abs=1e-5)
 
 
 def test_bicubic_resize_to_gt_size():

@@ -188,8 +188,7 @@ def test_reset_views_ttt3r_row_by_row():
     _, first = views_to_frames(gold["reset_flag"])
     np.testing.assert_array_equal(np.isnan(gold["ttt3r_attn_logit_mean"]).all(axis=1), first)
     gate = gate_config("ttt3r")
-    s, d = gold["state_cand"].shape[1:]
-    n_img = 18
+    n_img = 18  # any token count works: a constant logit row has that constant as its mean
     zeros_feat = jnp.zeros((n_img, 8))
     report = Parity(f"tiny_dpt ttt3r_reset3, first views {np.flatnonzero(first).tolist()}")
     for v in range(len(first)):
@@ -303,7 +302,7 @@ def test_vmap_over_stacked_configs_equals_single_calls():
 
 
 def test_broadcasting_of_sweep_lists():
-    stacked, k = stack_gate_configs(update="ttsa3r", tau=[1.0, 1.5, 2.0], fusion=["max"])
+    stacked, k = stack_gate_configs(update="ttsa3r", tau=np.float32([1.0, 1.5, 2.0]), fusion=["max"])
     assert k == 3
     np.testing.assert_array_equal(np.asarray(stacked.tau), np.float32([1.0, 1.5, 2.0]))
     np.testing.assert_array_equal(np.asarray(stacked.rule), [gates.RULES.index("ttsa3r")] * 3)
@@ -355,7 +354,7 @@ def test_first_frame_rate_is_one_without_nans(rule):
     def total(fields):
         return sum(jnp.sum(v) for v in update_rate(gate, x.replace(**fields)).values())
 
-    grads = jax.grad(total)(float_fields(x))
+    grads = jax.jit(jax.grad(total))(float_fields(x))
     for name, g in grads.items():
         assert np.all(np.isfinite(np.asarray(g))), f"gradient wrt {name} not finite on a first frame"
 
@@ -388,6 +387,8 @@ def test_zero_state_change_on_regular_frame_is_finite():
     (dict(tau=float("nan")), "tau must be finite"),
     (dict(tau=float("inf")), "tau must be finite"),
     (dict(tau="1.5"), "tau must be a finite real number"),
+    (dict(tau=1j), "tau must be a finite real number"),
+    (dict(update=3), "unknown update rule 3"),
     (dict(abs_after_mean=1), "abs_after_mean must be a bool"),
 ])
 def test_gate_config_rejects_bad_values(kwargs, match):
@@ -395,6 +396,27 @@ def test_gate_config_rejects_bad_values(kwargs, match):
         gate_config(**kwargs)
     with pytest.raises(ValueError, match=match.replace("(", r"\(")):
         stack_gate_configs(**{k: [v] for k, v in kwargs.items()})
+
+
+def test_bad_config_fails_before_anything_is_traced():
+    events = []
+
+    def listener(name, duration, **kwargs):
+        events.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        jax.jit(lambda v: v * 7.0 - 2.0)(jnp.ones(5))  # positive control: this does trace and compile
+        assert any("compile" in e for e in events), "compile events are not observable"
+        events.clear()
+        for kwargs in (dict(update="nope"), dict(fusion="nope"), dict(tau=float("nan"))):
+            with pytest.raises(ValueError):
+                gate_config(**kwargs)
+        with pytest.raises(ValueError):
+            stack_gate_configs(update=["ttsa3r", "taum"], tau=[1.0, 1.5, 2.0])
+        assert not [e for e in events if "compile" in e], f"validation traced/compiled: {events}"
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
 
 
 def test_stack_rejects_mismatched_lengths():
@@ -410,3 +432,5 @@ def test_update_rate_rejects_bad_shapes():
         update_rate(gate_config(), x.replace(logit_mean=x.logit_mean[:, 1:]))
     with pytest.raises(ValueError, match="prev_cand shape"):
         update_rate(gate_config(), x.replace(prev_cand=x.prev_cand[1:]))
+    with pytest.raises(ValueError, match="vmap update_rate over stacked configs"):
+        update_rate(stack_gate_configs(tau=[1.0, 2.0])[0], x)

@@ -55,7 +55,9 @@ def _index_of(name, valid: tuple[str, ...], what: str) -> int:
 
 
 def _check_tau(tau) -> float:
-    if isinstance(tau, bool) or not isinstance(tau, (int, float, np.integer, np.floating)):
+    is_real = np.ndim(tau) == 0 and np.issubdtype(np.asarray(tau).dtype, np.number) \
+        and not np.issubdtype(np.asarray(tau).dtype, np.complexfloating)
+    if isinstance(tau, bool) or not is_real:
         raise ValueError(f"tau must be a finite real number, got {tau!r}")
     if not math.isfinite(float(tau)):
         raise ValueError(f"tau must be finite, got {tau!r}")
@@ -85,14 +87,14 @@ def gate_config(update: str = "ttsa3r", tau: float = DEFAULT_TAU, fusion: str = 
 
 def _as_list(value) -> list:
     if isinstance(value, (list, tuple)):
-        if len(value) == 0:
-            raise ValueError("gate sweep lists must not be empty")
-        return list(value)
-    if isinstance(value, np.ndarray) and value.ndim == 1:
-        if value.size == 0:
-            raise ValueError("gate sweep lists must not be empty")
-        return value.tolist()
-    return [value]
+        items = list(value)
+    elif not isinstance(value, str) and np.ndim(value) == 1:  # numpy / jax vector
+        items = np.asarray(value).tolist()
+    else:
+        return [value]
+    if not items:
+        raise ValueError("gate sweep lists must not be empty")
+    return items
 
 
 def stack_gate_configs(update: str | Sequence[str] = "ttsa3r", tau: float | Sequence[float] = DEFAULT_TAU,
@@ -107,9 +109,13 @@ def stack_gate_configs(update: str | Sequence[str] = "ttsa3r", tau: float | Sequ
     if bad:
         raise ValueError(f"gate sweep lists must have length 1 or a common length; got lengths {lengths}")
     columns = {name: col * k if len(col) == 1 else col for name, col in columns.items()}
-    configs = [gate_config(update=u, tau=t, fusion=f, abs_after_mean=a)
-               for u, t, f, a in zip(columns["update"], columns["tau"], columns["fusion"], columns["abs_after_mean"])]
-    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *configs), k
+    rules = [_index_of(u, RULES, "update rule") for u in columns["update"]]  # validate everything first
+    fusions = [_index_of(f, FUSIONS, "fusion") for f in columns["fusion"]]
+    taus = [_check_tau(t) for t in columns["tau"]]
+    flags = [_check_bool(a) for a in columns["abs_after_mean"]]
+    stacked = GateConfig(rule=jnp.asarray(rules, jnp.int32), fusion=jnp.asarray(fusions, jnp.int32),
+                         tau=jnp.asarray(taus, jnp.float32), abs_after_mean=jnp.asarray(flags, jnp.bool_))
+    return stacked, k
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -168,7 +174,11 @@ def temporal_signal(change: jax.Array, tau) -> jax.Array:
     return ratio - tau
 
 
-def _check_inputs(x: GateInputs) -> None:
+def _check_inputs(gate: GateConfig, x: GateInputs) -> None:
+    for name in ("rule", "fusion", "tau", "abs_after_mean"):
+        if jnp.ndim(getattr(gate, name)) != 0:
+            raise ValueError(f"GateConfig.{name} must be a scalar (got shape {jnp.shape(getattr(gate, name))}); "
+                             "vmap update_rate over stacked configs")
     s, d = x.cand.shape
     n, c = x.feat.shape
     if x.prev_cand.shape != (s, d):
@@ -183,12 +193,12 @@ def _check_inputs(x: GateInputs) -> None:
 
 
 def update_rate(gate: GateConfig, x: GateInputs) -> dict[str, jax.Array]:
-    """Per-state-token update rate of the configured rule plus the signals behind it (all NaN-free).
+    """Per-state-token update rate of the configured rule plus the signals behind it (NaN-free for finite inputs).
 
     On a first frame the rate and both masks are 1 and the frame-difference signals (state_change,
     feat_dissimilarity, spatial_signal) are reported as 0; gradients stay finite there as well.
     """
-    _check_inputs(x)
+    _check_inputs(gate, x)
     first = jnp.asarray(x.first, jnp.bool_)
 
     ttt3r_logit = jnp.mean(x.logit_mean, axis=-1)  # all 1+N keys, pose key included

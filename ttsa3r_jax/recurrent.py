@@ -87,16 +87,17 @@ def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentS
     return nxt, out
 
 
-def view_schedule(num_frames: int, reset_every: Optional[int]):
+def view_schedule(num_frames: int, reset_every: Optional[int], start: int = 0):
     """Static view layout for a sequence: ``(frame_of_view, reset_after, is_duplicate)`` numpy arrays.
 
     Without resets, views are the frames. With ``reset_every=N``, every frame whose (index + 1) is a multiple of N
-    (and is not the last frame) is followed by a reset and by a duplicate view of itself, exactly as TTT3R's
-    ``prepare_input(reset_interval=N)`` lays the views out.
+    (the last frame included) is followed by a reset and by a duplicate view of itself, exactly as TTT3R's
+    ``prepare_input(reset_interval=N)`` lays the views out. ``start`` offsets the frame numbering (for chunks of
+    a longer stream); returned frame indices are relative to the chunk.
     """
     frames, resets, dups = [], [], []
     for t in range(num_frames):
-        is_reset = bool(reset_every) and (t + 1) % reset_every == 0 and t + 1 < num_frames
+        is_reset = bool(reset_every) and (start + t + 1) % reset_every == 0
         frames.append(t); resets.append(is_reset); dups.append(False)
         if is_reset:
             frames.append(t); resets.append(False); dups.append(True)
@@ -104,28 +105,30 @@ def view_schedule(num_frames: int, reset_every: Optional[int]):
 
 
 def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, view_frames, view_resets,
-               view_valid, options: StepOptions, sweep: bool = False):
+               view_valid, options: StepOptions, sweep: bool = False, carry: Optional[RecurrentState] = None):
     """Scan over views: encode each view's frame once, then run the recurrent step (vmapped over a stacked
-    ``gate`` when ``sweep``). ``images (T, H, W, 3)``; view arrays ``(V,)``. Returns stacked outputs ``(V, ...)``
-    (``(V, K, ...)`` for a sweep)."""
-    hw = images.shape[1:3]
-    n_tokens = (hw[0] // cfg.patch_size) * (hw[1] // cfg.patch_size)
-    carry0 = initial_carry(params, cfg, n_tokens)
-    if sweep:
-        k = gate.tau.shape[0]
-        carry0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), carry0)
+    ``gate`` when ``sweep``). ``images (T, H, W, 3)``; view arrays ``(V,)`` (indices into ``images``).
 
-    def body(carry, view):
+    ``carry``: state to start from (a previous chunk's final carry); None starts a new sequence.
+    Returns ``(final carry, stacked outputs (V, ...))`` (``(V, K, ...)`` and a K-stacked carry for a sweep).
+    """
+    hw = images.shape[1:3]
+    if carry is None:
+        n_tokens = (hw[0] // cfg.patch_size) * (hw[1] // cfg.patch_size)
+        carry = initial_carry(params, cfg, n_tokens)
+        if sweep:
+            k = gate.tau.shape[0]
+            carry = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), carry)
+
+    def body(c, view):
         frame, reset_after, valid = view
         feat, pos = encode(params, cfg, images[frame])
 
-        def rec(c, g):
-            return step(params, cfg, g, c, feat, pos, hw, reset_after, valid, options)
+        def rec(c1, g):
+            return step(params, cfg, g, c1, feat, pos, hw, reset_after, valid, options)
 
         if sweep:
-            return jax.vmap(rec)(carry, gate)
-        return rec(carry, gate)
+            return jax.vmap(rec)(c, gate)
+        return rec(c, gate)
 
-    _, outs = jax.lax.scan(body, carry0, (jnp.asarray(view_frames), jnp.asarray(view_resets),
-                                          jnp.asarray(view_valid)))
-    return outs
+    return jax.lax.scan(body, carry, (jnp.asarray(view_frames), jnp.asarray(view_resets), jnp.asarray(view_valid)))

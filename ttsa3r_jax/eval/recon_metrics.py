@@ -20,26 +20,35 @@ from typing import Iterable, Mapping
 import numpy as np
 from scipy.spatial import cKDTree
 
-try:  # optional: exact official ICP and normal estimation
-    import open3d as _o3d
-except (ImportError, OSError):  # OSError: missing system libraries such as libusb
-    _o3d = None
+_O3D_STATE: dict = {}
+
+
+def _open3d():
+    """open3d module or None, imported lazily once (it is optional and slow to import)."""
+    if "mod" not in _O3D_STATE:
+        try:
+            import open3d
+
+            _O3D_STATE["mod"] = open3d
+        except (ImportError, OSError):  # OSError: missing system libraries such as libusb
+            _O3D_STATE["mod"] = None
+    return _O3D_STATE["mod"]
 
 RECON_KEYS = ("acc", "acc_med", "comp", "comp_med", "nc1", "nc1_med", "nc2", "nc2_med", "nc", "nc_med")
 
 
 def has_open3d() -> bool:
     """True when open3d imported (then backend='auto' uses it)."""
-    return _o3d is not None
+    return _open3d() is not None
 
 
 def _backend(backend: str) -> str:
     if backend not in ("auto", "open3d", "numpy"):
         raise ValueError(f"backend must be 'auto', 'open3d' or 'numpy', got {backend!r}")
-    if backend == "open3d" and _o3d is None:
+    if backend == "open3d" and not has_open3d():
         raise ImportError("backend='open3d' requested but open3d is not importable")
     if backend == "auto":
-        return "open3d" if _o3d is not None else "numpy"
+        return "open3d" if has_open3d() else "numpy"
     return backend
 
 
@@ -166,7 +175,7 @@ def icp_point_to_point(
     init = np.eye(4) if init is None else np.asarray(init, dtype=np.float64)
     if _backend(backend) == "numpy":
         return _icp_numpy(src, dst, threshold, init, max_iteration, relative_fitness, relative_rmse)
-    reg = _o3d.pipelines.registration
+    reg = _open3d().pipelines.registration
     res = reg.registration_icp(
         _o3d_cloud(src),
         _o3d_cloud(dst),
@@ -179,8 +188,9 @@ def icp_point_to_point(
 
 
 def _o3d_cloud(pts: np.ndarray):
-    pcd = _o3d.geometry.PointCloud()
-    pcd.points = _o3d.utility.Vector3dVector(pts)
+    o3d = _open3d()
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(pts)
     return pcd
 
 
@@ -190,7 +200,7 @@ def estimate_normals(points, knn: int = 30, *, backend: str = "auto", chunk: int
     pts = _points("points", points)
     if _backend(backend) == "open3d":
         pcd = _o3d_cloud(pts)
-        pcd.estimate_normals(_o3d.geometry.KDTreeSearchParamKNN(knn))
+        pcd.estimate_normals(_open3d().geometry.KDTreeSearchParamKNN(knn))
         return np.asarray(pcd.normals).copy()
     normals = np.tile(np.array([0.0, 0.0, 1.0]), (len(pts), 1))  # open3d's value for < 3 neighbours
     k = min(knn, len(pts))

@@ -1,0 +1,214 @@
+"""Public entry points: ``load_model``, ``reconstruct``, ``reconstruct_sweep`` and the ``Predictions`` they return.
+
+Every check of the arguments happens here, before anything is traced or compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import gates as gates_lib
+from . import geometry
+from .config import ModelConfig
+from .recurrent import StepOptions, scan_views, view_schedule
+
+# Rules whose official reset path is TTSA3R's forward_recurrent (the view after a reset reads the memory);
+# cut3r/ttt3r follow TTT3R's forward_recurrent_lighter (the view after a reset uses the pose_token parameter).
+TTSA3R_FAMILY = ("ttsa3r", "taum", "scum")
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """A CUT3R network: its configuration and its plain params dict (what the converter writes)."""
+    cfg: ModelConfig
+    params: Any
+
+    def __hash__(self):
+        return id(self)
+
+
+def load_model(path: str | os.PathLike, encoder_fp16_rope: Optional[bool] = None) -> Model:
+    """Load an official ``.pth`` checkpoint (converted in memory) or a directory written by the converter."""
+    from convert.converter import load_converted, read_official, state_dict_to_params
+
+    p = Path(path)
+    if p.is_dir():
+        cfg, params = load_converted(p)
+    elif p.is_file():
+        cfg, sd, _ = read_official(p)
+        params, _ = state_dict_to_params(sd, cfg)
+        params = jax.tree_util.tree_map(jnp.asarray, params)
+    else:
+        raise FileNotFoundError(f"no checkpoint at {p} (expected an official .pth file or a converted directory)")
+    if encoder_fp16_rope is not None:
+        cfg = cfg.replace(encoder_fp16_rope=encoder_fp16_rope)
+    return Model(cfg, params)
+
+
+class Predictions(dict):
+    """Per-frame arrays by official key name; also readable as attributes (``pred.depth``)."""
+
+    def __getattr__(self, name):
+        try:
+            return self[name]
+        except KeyError:
+            raise AttributeError(f"no prediction named {name!r}; available: {', '.join(sorted(self))}") from None
+
+    def __dir__(self):
+        return list(super().__dir__()) + list(self)
+
+
+def _check_images(images, patch: int, batched: bool) -> np.ndarray | jax.Array:
+    if isinstance(images, (list, tuple)):
+        raise TypeError("images must be an array (T, H, W, 3); use ttsa3r_jax.load_images(paths) to read files")
+    shape = tuple(np.shape(images))
+    want = "(B, T, H, W, 3)" if batched else "(T, H, W, 3)"
+    if len(shape) != (5 if batched else 4):
+        raise ValueError(f"images must have shape {want} in [-1, 1], got {shape}")
+    if shape[-1] != 3:
+        if shape[-3] == 3:
+            raise ValueError(f"images have shape {shape}, which looks like official (T, 3, H, W) tensors; "
+                             f"pass channels-last {want} arrays (e.g. images.transpose(0, 2, 3, 1))")
+        raise ValueError(f"images must have 3 colour channels last, got shape {shape}")
+    if shape[-4] == 0:
+        raise ValueError("images hold no frames (T = 0)")
+    h, w = shape[-3], shape[-2]
+    if h % patch or w % patch or h == 0 or w == 0:
+        raise ValueError(f"image size {h}x{w} (HxW) must be a positive multiple of the patch size {patch}; "
+                         "load_images crops to such sizes")
+    dtype = np.asarray(images).dtype if not isinstance(images, jax.Array) else images.dtype
+    if not np.issubdtype(dtype, np.floating):
+        raise ValueError(f"images must be float in [-1, 1] (as load_images returns), got dtype {dtype}")
+    return jnp.asarray(images, jnp.float32)
+
+
+def _check_reset_every(reset_every) -> Optional[int]:
+    if reset_every is None:
+        return None
+    if isinstance(reset_every, bool) or not isinstance(reset_every, (int, np.integer)) or reset_every < 1:
+        raise ValueError(f"reset_every must be an integer >= 1 or None, got {reset_every!r}")
+    return int(reset_every)
+
+
+def _reset_pose_param(update: str | Sequence[str], reset_pose: Optional[str]) -> bool:
+    if reset_pose is None:
+        rules = [update] if isinstance(update, str) else list(update)
+        families = {r in TTSA3R_FAMILY for r in rules}
+        if len(families) > 1:
+            return True  # mixed sweep: one program, TTT3R's path for everyone (documented)
+        return not families.pop()
+    if reset_pose not in ("token", "inquire"):
+        raise ValueError(f"reset_pose must be 'token', 'inquire' or None, got {reset_pose!r}")
+    return reset_pose == "token"
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled(cfg: ModelConfig, options: StepOptions, sweep: bool, batched: bool):
+    def run(params, gate, images, frames, resets, valid):
+        return scan_views(params, cfg, gate, images, frames, resets, valid, options, sweep)[1]
+
+    if batched:
+        run = jax.vmap(run, in_axes=(None, None, 0, None, None, 0))
+    return jax.jit(run)
+
+
+POSE_CHAININGS = ("anchored", "ttt3r_demo")
+
+
+def _derive(pred: dict, view_resets: np.ndarray, view_is_dup: np.ndarray, time_axis: int,
+            pose_chaining: str) -> Predictions:
+    """Drop duplicate views, chain poses across resets, add cam_to_world, depth, focal and intrinsics."""
+    kept = np.flatnonzero(~view_is_dup)
+    out = {k: jnp.take(v, kept, axis=time_axis) for k, v in pred.items()}
+    # chain along the view axis, moved next to the 4x4 axes: (..., V, 4, 4)
+    c2w_local = jnp.moveaxis(geometry.pose_encoding_to_c2w(pred["camera_pose"]), time_axis, -3)
+    if pose_chaining == "anchored":
+        resets = jnp.broadcast_to(jnp.asarray(view_resets), c2w_local.shape[:-2])
+        c2w = jnp.take(geometry.chain_reset_poses(c2w_local, resets), kept, axis=-3)
+    else:
+        resets = jnp.broadcast_to(jnp.asarray(view_resets[kept]), c2w_local.shape[:-3] + (len(kept),))
+        c2w = geometry.chain_reset_poses_ttt3r_demo(jnp.take(c2w_local, kept, axis=-3), resets)
+    out["cam_to_world"] = jnp.moveaxis(c2w, -3, time_axis)
+    pts = out["pts3d_in_self_view"]
+    h, w = pts.shape[-3], pts.shape[-2]
+    out["depth"] = geometry.depth_from_pts3d(pts)
+    out["focal"] = geometry.estimate_focal_weiszfeld(pts)
+    out["intrinsics"] = geometry.intrinsics_from_focal(out["focal"], h, w)
+    return Predictions(out)
+
+
+def reconstruct(model: Model, images, update: str = "cut3r", *, tau: float = gates_lib.DEFAULT_TAU,
+                fusion: str = "mul", abs_after_mean: bool = True, reset_every: Optional[int] = None,
+                reset_pose: Optional[str] = None, pose_chaining: str = "anchored",
+                lengths: Optional[Sequence[int]] = None, return_states: bool = False) -> Predictions:
+    """Reconstruct a video ``(T, H, W, 3)`` (or a batch ``(B, T, H, W, 3)`` with ``lengths``) in one jitted scan.
+
+    ``update``: cut3r | ttt3r | ttsa3r | taum | scum. ``reset_every=N`` resets state and memory after every N-th
+    frame (TTT3R's reset path, poses chained into one world frame). ``reset_pose``: what the view after a reset
+    uses as pose token: 'token' (the pose_token parameter, TTT3R) or 'inquire' (read the reset memory, TTSA3R);
+    default follows the rule's own official code. ``pose_chaining``: 'anchored' (chunk k starts at the last pose of
+    chunk k-1, its own first pose divided out) or 'ttt3r_demo' (TTT3R demo.prepare_output: left-multiplied by the
+    product of earlier reset views' poses).
+    """
+    gate = gates_lib.gate_config(update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
+    return _run(model, images, gate, update, reset_every, reset_pose, pose_chaining, lengths, return_states,
+                sweep=False)
+
+
+def reconstruct_sweep(model: Model, images, update="ttsa3r", *, tau=gates_lib.DEFAULT_TAU, fusion="mul",
+                      abs_after_mean=True, reset_every: Optional[int] = None, reset_pose: Optional[str] = None,
+                      pose_chaining: str = "anchored", lengths: Optional[Sequence[int]] = None,
+                      return_states: bool = False) -> Predictions:
+    """Run K gate settings at once: any of ``update``, ``tau``, ``fusion``, ``abs_after_mean`` may be a list (lists
+    broadcast). The encoder runs once per frame; only the recurrence is vmapped. Arrays gain a leading K axis."""
+    gate, _ = gates_lib.stack_gate_configs(update=update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
+    return _run(model, images, gate, update, reset_every, reset_pose, pose_chaining, lengths, return_states,
+                sweep=True)
+
+
+def _run(model, images, gate, update, reset_every, reset_pose, pose_chaining, lengths, return_states, sweep):
+    if not isinstance(model, Model):
+        raise TypeError(f"model must be a ttsa3r_jax.Model (from load_model), got {type(model).__name__}")
+    if pose_chaining not in POSE_CHAININGS:
+        raise ValueError(f"pose_chaining must be one of {', '.join(POSE_CHAININGS)}, got {pose_chaining!r}")
+    cfg = model.cfg
+    batched = lengths is not None
+    imgs = _check_images(images, cfg.patch_size, batched)
+    reset_every = _check_reset_every(reset_every)
+    t = imgs.shape[-4]
+    if batched:
+        lengths = np.asarray(lengths)
+        if lengths.ndim != 1 or lengths.shape[0] != imgs.shape[0]:
+            raise ValueError(f"lengths must list one length per video ({imgs.shape[0]}), got {lengths.tolist()}")
+        if (lengths < 1).any() or (lengths > t).any():
+            raise ValueError(f"every length must be in [1, {t}] (frames in the batch), got {lengths.tolist()}")
+    pose_param = _reset_pose_param(update, reset_pose) if reset_every else True  # irrelevant without resets
+    options = StepOptions(pose_param_after_reset=pose_param,
+                          return_states=return_states)
+    frames, resets, dups = view_schedule(t, reset_every)
+    if batched:
+        valid = frames[None, :] < lengths[:, None]
+    else:
+        valid = np.ones(frames.shape, bool)
+    fn = _compiled(cfg, options, sweep, batched)
+    raw = fn(model.params, gate, imgs, frames, resets, valid)
+    view_axis = 1 if batched else 0
+    if sweep:  # move K in front: (V, K) or (B, V, K)
+        raw = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, view_axis + 1, 0), raw)
+        view_axis += 1
+    pred = _derive(raw, resets, dups, view_axis, pose_chaining)
+    if batched:
+        keep_t = jnp.asarray(np.arange(t)[None, :] < lengths[:, None])  # (B, T)
+        mask = keep_t if not sweep else keep_t[None]
+        pred = Predictions({k: jnp.where(mask.reshape(mask.shape + (1,) * (v.ndim - mask.ndim)), v, 0)
+                            for k, v in pred.items()})
+    return pred
