@@ -50,6 +50,7 @@ class Decoder(nn.Module):
         state (S, D), feat F_t (N, C), pos (N, 2), pose_token (D,) ->
           cand: candidate state S~_t after dec_norm_state (S, D);
           dec: [F_t, image tokens of layers 1..L] with the pose token at index 0 (layer L after dec_norm);
+          dec_state: state tokens of layers 1..L (layer L after dec_norm_state, i.e. ``cand``);
           logit_mean / abs_logit_mean: (S, 1+N) state->image cross-attention pre-softmax logits averaged over
             layers and heads (plain and absolute), accumulated layer by layer.
         """
@@ -59,6 +60,7 @@ class Decoder(nn.Module):
         img_pos = jnp.concatenate([jnp.array([POSE_POSITION], jnp.int32), pos.astype(jnp.int32)], axis=0)
         f_state, f_img = state, img
         dec = [feat]
+        dec_state = []
         logit_sum = jnp.zeros((cfg.state_size, img.shape[0]), jnp.float32)
         abs_sum = jnp.zeros_like(logit_sum)
         for blk_state, blk_img in zip(self.dec_blocks_state, self.dec_blocks):
@@ -68,7 +70,9 @@ class Decoder(nn.Module):
             logit_sum = logit_sum + lm
             abs_sum = abs_sum + am
             dec.append(f_img)
+            dec_state.append(f_state)
         cand = self.dec_norm_state(f_state)
         dec[-1] = self.dec_norm(f_img)
+        dec_state[-1] = cand
         n_layers = len(self.dec_blocks)
-        return cand, dec, logit_sum / n_layers, abs_sum / n_layers
+        return cand, dec, dec_state, logit_sum / n_layers, abs_sum / n_layers

@@ -57,14 +57,28 @@ class CUT3RNet(nn.Module):
         global_feat = jnp.mean(feat, axis=0)
         read = self.pose_retriever.inquire(global_feat, mem)
         pose_in = jnp.where(use_pose_param, self.pose_token[0, 0], read)
-        cand, dec, logit_mean, abs_logit_mean = self.decoder(state, feat, pos, pose_in)
+        cand, dec, dec_state, logit_mean, abs_logit_mean = self.decoder(state, feat, pos, pose_in)
         pose_out = dec[-1][0]
         new_mem = self.pose_retriever.update(mem, global_feat, pose_out)
         hooks = self.cfg.head_hooks
         head_in = [dec[0], dec[hooks[1]][1:], dec[hooks[2]][1:], dec[hooks[3]]]
-        heads = self.downstream_head(head_in, pos, hw)
+        heads = self.head(head_in, pos, hw)
         return dict(cand=cand, mem=new_mem, pose_in=pose_in, pose_out=pose_out, logit_mean=logit_mean,
-                    abs_logit_mean=abs_logit_mean, dec=dec, heads=heads)
+                    abs_logit_mean=abs_logit_mean, dec=dec, dec_state=dec_state, heads=heads)
+
+    def head(self, head_in, pos, hw):
+        """Head outputs from ``[F_t, dec[L/2][1:], dec[3L/4][1:], dec[L]]`` (pose token at index 0 of the last)."""
+        return self.downstream_head(head_in, pos, hw)
+
+    def decode_tokens(self, state, feat, pos, pose_token):
+        """The two decoders alone (see :class:`~ttsa3r_jax.decoder.Decoder`)."""
+        return self.decoder(state, feat, pos, pose_token)
+
+    def inquire(self, global_feat, mem):
+        return self.pose_retriever.inquire(global_feat, mem)
+
+    def update_memory(self, mem, global_feat, pose_out):
+        return self.pose_retriever.update(mem, global_feat, pose_out)
 
     def __call__(self, image):
         """Touch every parameter (used only by ``init`` / ``eval_shape`` to build the tree)."""

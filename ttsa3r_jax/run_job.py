@@ -1,0 +1,511 @@
+"""The ``ttsa3r run`` pipeline: stream a video / image folder through a model and write every export.
+
+Frames are read chunk by chunk (:class:`~ttsa3r_jax.video.FrameSource`), pushed through one
+:class:`~ttsa3r_jax.streaming.Reconstructor` (the recurrent state carries across chunks, so the result equals one
+``reconstruct`` call), and each chunk's per-frame files are written as soon as it is decoded. Memory stays bounded:
+
+* per-frame prediction arrays are appended to raw files on disk and assembled into ``predictions.npz`` at the end
+  (streamed, never loaded as a whole);
+* the fused point cloud keeps a uniform random sample of at most ``max_points`` points (exact reservoir sampling);
+* the summary plot uses small thumbnails (long side <= 192 px), the only per-frame images kept in memory.
+
+Everything is written into a hidden temporary sibling of the output directory, which is renamed to the output
+directory only once complete (and removed on any error), so the output is never half-written.
+
+Output layout (``DIR/``)::
+
+    predictions.npz       every per-frame prediction (official key names) plus cam_to_world (OpenCV, first frame =
+                          world), intrinsics, depth, focal, source_index, timestamp, focal_replaced
+    depth/frame_XXXXX.png 16-bit depth, value = round(depth * depth_png_scale), 0 = invalid (<= 0 or too far)
+    depth_preview/, conf_preview/  colour-mapped 8-bit previews (per-frame 2-98 percentile range)
+    images/frame_XXXXX.png the model-resolution input frames (referenced by transforms.json and COLMAP)
+    cameras/frame_XXXXX.npz (with save_cameras) cam_to_world, intrinsics, focal of that frame
+    pointcloud.ply, scene.glb, trajectory_tum.txt, transforms.json, colmap/{cameras,images,points3D}.txt,
+    summary.png, run_info.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+import zipfile
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from . import exports
+from .video import FrameSource
+
+__all__ = ["RunOptions", "RunResult", "FrameStats", "run_job", "check_output_dir", "DEPTH_PNG_SCALE",
+           "RUN_INFO_NAME", "is_run_output"]
+
+#: depth PNGs store round(depth * DEPTH_PNG_SCALE): thousandths of the model's depth unit (max 65.535 units)
+DEPTH_PNG_SCALE = 1000.0
+RUN_INFO_NAME = "run_info.json"
+_GENERATOR = "ttsa3r_jax run"
+_THUMB_SIDE = 192
+UPDATE_RULES = ("cut3r", "ttt3r", "ttsa3r", "taum", "scum")
+FUSIONS = ("mul", "avg", "max", "min")
+
+
+@dataclasses.dataclass
+class RunOptions:
+    """Every option of a run (the CLI flags, one to one)."""
+    update: str = "ttsa3r"
+    tau: float = 1.5
+    fusion: str = "mul"
+    reset_every: Optional[int] = None
+    size: int = 512
+    frame_interval: int = 1
+    max_frames: Optional[int] = None
+    chunk_size: int = 16
+    conf_threshold: float = 1.5
+    voxel_size: Optional[float] = None
+    stride: int = 2
+    max_points: int = 2_000_000
+    glb: bool = True
+    previews: bool = True
+    save_cameras: bool = False
+    overwrite: bool = False
+    progress: bool = True
+    seed: int = 0
+
+    def validate(self) -> "RunOptions":
+        """Raise ValueError naming the first bad option."""
+        if self.update not in UPDATE_RULES:
+            raise ValueError(f"unknown update rule {self.update!r}; choose one of {', '.join(UPDATE_RULES)}")
+        if self.fusion not in FUSIONS:
+            raise ValueError(f"unknown fusion {self.fusion!r}; choose one of {', '.join(FUSIONS)}")
+        if not (isinstance(self.tau, (int, float)) and math.isfinite(self.tau) and self.tau > 0):
+            raise ValueError(f"--tau must be a positive number, got {self.tau!r}")
+        for name in ("frame_interval", "chunk_size", "stride", "max_points"):
+            _positive_int(getattr(self, name), name)
+        for name in ("reset_every", "max_frames"):
+            if getattr(self, name) is not None:
+                _positive_int(getattr(self, name), name)
+        _positive_int(self.size, "size")
+        if self.size != 224 and (self.size % 16 or self.size < 32):
+            raise ValueError(f"--size must be 224 or a multiple of 16 that is >= 32 (512 for the 512 models), "
+                             f"got {self.size}")
+        if not (isinstance(self.conf_threshold, (int, float)) and math.isfinite(self.conf_threshold)):
+            raise ValueError(f"--conf-threshold must be a finite number, got {self.conf_threshold!r}")
+        if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
+            raise ValueError(f"--voxel-size must be a positive number, got {self.voxel_size!r}")
+        return self
+
+
+def _positive_int(value, name: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
+
+
+@dataclasses.dataclass
+class FrameStats:
+    """A few numbers per frame, for the demo's printout."""
+    frame: int
+    source_index: int
+    depth_min: float
+    depth_max: float
+    mean_conf: float
+    position: tuple[float, float, float]
+    mean_update_rate: float
+
+
+@dataclasses.dataclass
+class RunResult:
+    out_dir: Path
+    num_frames: int
+    frame_size: tuple[int, int]
+    num_points: int
+    seconds: float
+    fps: float
+    frames: list[FrameStats]
+    focal_replaced: list[int]
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# output directory handling
+# ---------------------------------------------------------------------------------------------------------------------
+
+def is_run_output(path) -> bool:
+    """True when ``path/run_info.json`` was written by a previous ``ttsa3r run`` (our marker)."""
+    info = Path(path) / RUN_INFO_NAME
+    try:
+        return json.loads(info.read_text()).get("generator") == _GENERATOR
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def check_output_dir(out, overwrite: bool, protected=()) -> Path:
+    """Resolve ``out``; refuse a file, a non-empty directory without ``overwrite``, or a directory that contains
+    one of ``protected`` (the input, the checkpoint) or is the home / root directory."""
+    out = Path(out).expanduser().resolve()
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"output {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise FileExistsError(f"output directory {out} is not empty (pass --overwrite to replace it)")
+        danger = [Path(p).expanduser().resolve() for p in protected if p is not None]
+        if out == Path(out.anchor) or out == Path.home().resolve() or out == Path.cwd().resolve() or any(
+                p == out or out in p.parents for p in danger):
+            raise ValueError(f"refusing to overwrite {out}: it is the home, root or current directory, "
+                             "or it contains the input or the checkpoint")
+    return out
+
+
+class _Staging:
+    """A hidden temporary sibling of ``out``; :meth:`commit` swaps it in, :meth:`discard` removes it."""
+
+    def __init__(self, out: Path):
+        out.parent.mkdir(parents=True, exist_ok=True)
+        self.out = out
+        self.path = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+
+    def commit(self) -> None:
+        old = None
+        if self.out.exists():
+            old = self.out.parent / f".{self.out.name}.old-{os.getpid()}-{time.monotonic_ns()}"
+            os.replace(self.out, old)
+        os.replace(self.path, self.out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+    def discard(self) -> None:
+        shutil.rmtree(self.path, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# bounded-memory accumulators
+# ---------------------------------------------------------------------------------------------------------------------
+
+class _NpzStream:
+    """Append per-frame arrays key by key to raw files; :meth:`write` assembles an uncompressed ``.npz``
+    (standard ``np.load`` format) by streaming those files, so the arrays are never all in memory."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        folder.mkdir()
+        self.meta: dict[str, tuple[np.dtype, tuple, int]] = {}
+
+    def append(self, key: str, array) -> None:
+        a = np.ascontiguousarray(array)
+        if key not in self.meta:
+            self.meta[key] = (a.dtype, a.shape[1:], 0)
+        dtype, tail, n = self.meta[key]
+        if a.dtype != dtype or a.shape[1:] != tail:
+            raise RuntimeError(f"prediction {key!r} changed from {dtype}{tail} to {a.dtype}{a.shape[1:]}")
+        with open(self.folder / f"{key}.raw", "ab") as f:
+            f.write(a.tobytes())
+        self.meta[key] = (dtype, tail, n + a.shape[0])
+
+    def memmap(self, key: str) -> np.ndarray:
+        dtype, tail, n = self.meta[key]
+        return np.memmap(self.folder / f"{key}.raw", dtype=dtype, mode="r", shape=(n,) + tail)
+
+    def write(self, path: Path) -> None:
+        with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for key, (dtype, tail, n) in self.meta.items():
+                with zf.open(f"{key}.npy", "w", force_zip64=True) as dst:
+                    header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+                              "shape": (n,) + tail}
+                    np.lib.format.write_array_header_1_0(dst, header)
+                    with open(self.folder / f"{key}.raw", "rb") as src:
+                        shutil.copyfileobj(src, dst, 16 << 20)
+
+    def remove(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+class _PointSample:
+    """Uniform sample without replacement of at most ``cap`` points from a stream (each point gets a random key;
+    the ``cap`` smallest keys are kept), pruned whenever the buffer exceeds twice the cap."""
+
+    def __init__(self, cap: int, seed: int):
+        self.cap = cap
+        self.rng = np.random.default_rng(seed)
+        self.parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self.count = 0
+        self.seen = 0
+
+    def add(self, pts: np.ndarray, col: np.ndarray) -> None:
+        if not len(pts):
+            return
+        self.parts.append((pts, col, self.rng.random(len(pts))))
+        self.count += len(pts)
+        self.seen += len(pts)
+        if self.count > 2 * self.cap:
+            self._prune()
+
+    def _prune(self) -> None:
+        pts, col, keys = (np.concatenate(x) for x in zip(*self.parts))
+        if len(keys) > self.cap:
+            keep = np.sort(np.argpartition(keys, self.cap - 1)[: self.cap])
+            pts, col, keys = pts[keep], col[keep], keys[keep]
+        self.parts, self.count = [(pts, col, keys)], len(keys)
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        if not self.parts:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
+        self._prune()
+        return self.parts[0][0], self.parts[0][1]
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# helpers
+# ---------------------------------------------------------------------------------------------------------------------
+
+def checkpoint_sha256(path) -> str:
+    """sha256 of a ``.pth`` file, or of a converted directory (relative paths and contents, sorted)."""
+    p = Path(path)
+    h = hashlib.sha256()
+    files = [p] if p.is_file() else sorted(f for f in p.rglob("*") if f.is_file())
+    for f in files:
+        if p.is_dir():
+            h.update(str(f.relative_to(p)).encode() + b"\0")
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for dist in ("ttsa3r-jax", "jax", "jaxlib", "flax", "numpy", "opencv-python-headless", "orbax-checkpoint"):
+        try:
+            out[dist] = md.version(dist)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def _device() -> dict:
+    import jax
+
+    d = jax.devices()[0]
+    return {"platform": d.platform, "kind": getattr(d, "device_kind", ""), "count": jax.device_count()}
+
+
+def _default_focal(h: int, w: int) -> float:
+    """Focal of a 60 degree field of view over the longer image side (used where the model's focal is unusable)."""
+    return max(h, w) / (2.0 * math.tan(math.radians(30.0)))
+
+
+def _export_intrinsics(focal: np.ndarray, intrinsics: np.ndarray, h: int, w: int):
+    """Intrinsics for the exports; frames whose estimated focal is non-finite or outside [0.01, 100] x the
+    60-degree focal (e.g. untrained weights) get the 60-degree focal. Returns ``(K (n,3,3), replaced (n,))``."""
+    base = _default_focal(h, w)
+    f = np.asarray(focal, np.float64)
+    bad = ~np.isfinite(f) | (f < 0.01 * base) | (f > 100.0 * base)
+    k = np.array(intrinsics, np.float64)
+    k[bad, 0, 0] = k[bad, 1, 1] = base
+    k[bad, 0, 2], k[bad, 1, 2] = w // 2, h // 2
+    return k, bad
+
+
+def _thumbnail(a: np.ndarray) -> np.ndarray:
+    step = max(1, math.ceil(max(a.shape[:2]) / _THUMB_SIDE))
+    return np.ascontiguousarray(a[::step, ::step])
+
+
+def _masked_depth(depth: np.ndarray) -> np.ndarray:
+    d = np.asarray(depth, np.float64)
+    return np.where(np.isfinite(d) & (d > 0), d, np.nan)
+
+
+def _frame_name(i: int) -> str:
+    return f"frame_{i:05d}"
+
+
+def _write_png_rgb(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise RuntimeError(f"OpenCV could not encode {path}")
+    exports.atomic_write_bytes(path, buf.tobytes())
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# the run
+# ---------------------------------------------------------------------------------------------------------------------
+
+def run_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *, model=None,
+            log: Callable[[str], None] = print) -> RunResult:
+    """Reconstruct ``input_path`` (video file, image folder or glob) with ``checkpoint`` into directory ``out``.
+
+    ``model``: an already loaded :class:`~ttsa3r_jax.api.Model` for ``checkpoint`` (skips loading). Raises
+    ValueError / FileNotFoundError / FileExistsError (and the converter's CheckpointError / ConversionError) on bad
+    input, before anything is written or with the partial output removed.
+    """
+    opts = (options or RunOptions()).validate()
+    out = check_output_dir(out, opts.overwrite, protected=(input_path, checkpoint))
+    source = FrameSource(input_path, size=opts.size, frame_interval=opts.frame_interval,
+                         max_frames=opts.max_frames)
+    try:
+        if model is None:
+            from .api import load_model
+            model = load_model(checkpoint)
+        staging = _Staging(out)
+        try:
+            result = _run(source, model, checkpoint, out, staging.path, opts, log)
+            staging.commit()
+        except BaseException:
+            staging.discard()
+            raise
+    finally:
+        source.close()
+    return result
+
+
+def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: RunOptions, log) -> RunResult:
+    from tqdm import tqdm
+
+    from .streaming import Reconstructor
+    from .summary_plot import plot_summary
+
+    started = time.time()
+    rec = Reconstructor(model, opts.update, tau=opts.tau, fusion=opts.fusion, reset_every=opts.reset_every)
+    folders = ["depth", "images"] + (["depth_preview", "conf_preview"] if opts.previews else []) + \
+        (["cameras"] if opts.save_cameras else [])
+    for name in folders:
+        (tmp / name).mkdir()
+    arrays = _NpzStream(tmp / ".arrays")
+    cloud = _PointSample(opts.max_points, opts.seed)
+    thumbs_rgb, thumbs_depth, c2w_all, k_all, stats, names, timestamps = [], [], [], [], [], [], []
+    replaced_frames: list[int] = []
+    compute_s = 0.0
+    n_done = 0
+    hw = None
+    bar = tqdm(total=source.num_frames, unit="frame", desc="reconstructing", disable=not opts.progress,
+               dynamic_ncols=True, file=sys.stderr)
+    try:
+        for chunk in source.chunks(opts.chunk_size):
+            t0 = time.perf_counter()
+            pred = {k: np.asarray(v) for k, v in rec.push_chunk(chunk.images).items()}
+            compute_s += time.perf_counter() - t0
+            n, h, w = pred["depth"].shape
+            hw = (h, w)
+            k_exp, replaced = _export_intrinsics(pred["focal"], pred["intrinsics"], h, w)
+            c2w = pred["cam_to_world"].astype(np.float64)
+            for key, value in pred.items():
+                arrays.append(key, value)
+            arrays.append("source_index", chunk.indices)
+            arrays.append("timestamp", chunk.timestamps)
+            arrays.append("focal_replaced", replaced)
+            # fused cloud: self-view points moved to the world by the chained pose, filtered by conf_self
+            # (the official demo's use_pose path; consistent across resets)
+            world = np.einsum("tij,thwj->thwi", c2w[:, :3, :3], pred["pts3d_in_self_view"]) + c2w[:, None, None, :3, 3]
+            pts, col = exports.fuse_point_cloud(world.astype(np.float32), chunk.rgb, pred["conf_self"],
+                                                conf_threshold=opts.conf_threshold, stride=opts.stride,
+                                                voxel_size=opts.voxel_size)
+            cloud.add(pts, col)
+            for j in range(n):
+                i = n_done + j
+                stem = _frame_name(i)
+                exports.write_depth_png16(tmp / "depth" / f"{stem}.png", pred["depth"][j], scale=DEPTH_PNG_SCALE)
+                _write_png_rgb(tmp / "images" / f"{stem}.png", chunk.rgb[j])
+                if opts.previews:
+                    exports.write_preview_png(tmp / "depth_preview" / f"{stem}.png", _masked_depth(pred["depth"][j]))
+                    exports.write_preview_png(tmp / "conf_preview" / f"{stem}.png", pred["conf"][j], cmap="viridis")
+                if opts.save_cameras:
+                    buf_path = tmp / "cameras" / f"{stem}.npz"
+                    with open(buf_path, "wb") as f:
+                        np.savez(f, cam_to_world=c2w[j], intrinsics=k_exp[j], focal=pred["focal"][j],
+                                 source_index=chunk.indices[j])
+                d = _masked_depth(pred["depth"][j])
+                finite = np.isfinite(d)
+                stats.append(FrameStats(
+                    frame=i, source_index=int(chunk.indices[j]),
+                    depth_min=float(np.min(d[finite])) if finite.any() else float("nan"),
+                    depth_max=float(np.max(d[finite])) if finite.any() else float("nan"),
+                    mean_conf=float(np.mean(pred["conf"][j])), position=tuple(float(v) for v in c2w[j, :3, 3]),
+                    mean_update_rate=float(np.mean(pred["update_rate"][j]))))
+                thumbs_rgb.append(_thumbnail(chunk.rgb[j]))
+                thumbs_depth.append(_thumbnail(pred["depth"][j].astype(np.float32)))
+                if replaced[j]:
+                    replaced_frames.append(i)
+            c2w_all.append(c2w)
+            k_all.append(k_exp)
+            names.extend(chunk.names)
+            timestamps.append(chunk.timestamps)
+            n_done += n
+            bar.update(n)
+    finally:
+        bar.close()
+    if n_done == 0:
+        raise ValueError(f"{source.path}: no frames to process")
+
+    log(f"writing exports for {n_done} frames to {out}")
+    c2w = np.concatenate(c2w_all)
+    k_exp = np.concatenate(k_all)
+    ts = np.concatenate(timestamps)
+    h, w = hw
+    image_names = [f"{_frame_name(i)}.png" for i in range(n_done)]
+    points, colors = cloud.result()
+
+    arrays.write(tmp / "predictions.npz")
+    update_rate = np.array(arrays.memmap("update_rate"))  # (T, S): small
+    arrays.remove()
+    exports.write_tum(tmp / "trajectory_tum.txt", c2w, timestamps=ts)
+    exports.write_colmap_text(tmp / "colmap", c2w, k_exp, (h, w), image_names, points=points, colors=colors)
+    exports.write_transforms_json(tmp / "transforms.json", c2w, k_exp, (h, w),
+                                  [f"images/{name}" for name in image_names])
+    exports.write_ply(tmp / "pointcloud.ply", points, colors)
+    if opts.glb:
+        exports.write_glb(tmp / "scene.glb", points, colors, c2w, k_exp, (h, w))
+    plot_summary(tmp / "summary.png", c2w, np.stack(thumbs_rgb), np.stack(thumbs_depth), update_rate=update_rate,
+                 title=f"{Path(source.path).name}: {opts.update}, {n_done} frames")
+    seconds = time.time() - started
+    fps = n_done / compute_s if compute_s > 0 else float("nan")
+    info = {
+        "generator": _GENERATOR,
+        "command": "run",
+        "input": os.path.abspath(source.path),
+        "input_kind": source.kind,
+        "input_description": source.describe(),
+        "source_fps": source.source_fps,
+        "checkpoint": os.path.abspath(os.fspath(checkpoint)),
+        "checkpoint_sha256": checkpoint_sha256(checkpoint),
+        "model_config": _model_config_string(model),
+        "options": dataclasses.asdict(opts),
+        "frames": n_done,
+        "frame_size_hw": [h, w],
+        "source_frames": names,
+        "depth_png_scale": DEPTH_PNG_SCALE,
+        "depth_png_note": "depth/*.png store round(depth * depth_png_scale) as uint16; 0 = invalid (depth <= 0 "
+                          "or not finite); depth is in the model's (scale-free) units",
+        "pointcloud": {"points": int(len(points)), "points_before_sampling": int(cloud.seen),
+                       "source": "cam_to_world @ pts3d_in_self_view, conf_self >= conf_threshold",
+                       "max_points": opts.max_points},
+        "focal_replaced_frames": replaced_frames,
+        "focal_note": "exports use a 60-degree focal for frames whose estimated focal is unusable; predictions.npz "
+                      "keeps the model's focal/intrinsics and marks those frames in focal_replaced",
+        "timing": {"total_seconds": round(seconds, 3), "model_seconds": round(compute_s, 3),
+                   "model_fps": round(fps, 4), "note": "model time includes JIT compilation"},
+        "device": _device(),
+        "versions": _versions(),
+        "created_unix": time.time(),
+    }
+    exports.atomic_write_bytes(tmp / RUN_INFO_NAME, (json.dumps(info, indent=2) + "\n").encode())
+    return RunResult(out_dir=out, num_frames=n_done, frame_size=(h, w), num_points=int(len(points)),
+                     seconds=seconds, fps=fps, frames=stats, focal_replaced=replaced_frames)
+
+
+def _model_config_string(model) -> str:
+    from .config import config_to_string
+
+    try:
+        return config_to_string(model.cfg)
+    except Exception:  # informational only
+        return repr(model.cfg)
