@@ -331,7 +331,7 @@ def test_rope_fp16_rounding_path():
     # The float16 rounding is visible: the float32 path differs by about one half-precision ulp.
     plain = np.asarray(layers.apply_rope(jnp.asarray(x), jnp.asarray(pos), BASE, fp16=False))
     check_differs(plain, ref, "apply_rope(fp16=False) vs the float16 reference", 1e-4)
-    assert layers.apply_rope(jnp.asarray(x), None, BASE, True) is not None
+    assert np.array_equal(np.asarray(layers.apply_rope(jnp.asarray(x), None, BASE, True)), x), "no pos: not identity"
 
 
 # --------------------------------------------------------------------------------------------- 2. GELU
@@ -357,7 +357,7 @@ def _torch_ln(x, scale, bias, eps):
 
 
 def _flax_ln(module, x, scale, bias):
-    return np.asarray(module.apply({"params": {"scale": jnp.asarray(scale), "bias": jnp.asarray(bias)}},
+    return np.asarray(jax.jit(module.apply)({"params": {"scale": jnp.asarray(scale), "bias": jnp.asarray(bias)}},
                                    jnp.asarray(x)))
 
 
@@ -410,7 +410,7 @@ def test_encoder_block_matches_torch(fp16):
     fm = layers.EncoderBlock(heads, 4.0, BASE, fp16)
     params = flax_params(tm)
     assert_same_tree(params, fm, jnp.asarray(x), jnp.asarray(pos))
-    ours = fm.apply(params, jnp.asarray(x), jnp.asarray(pos))
+    ours = jax.jit(fm.apply)(params, jnp.asarray(x), jnp.asarray(pos))
     check(ours, ref, f"EncoderBlock (fp16_rope={fp16}) vs torch", 2e-6)
 
 
@@ -422,11 +422,11 @@ def test_self_attention_and_mlp_match_torch():
     fa = layers.SelfAttention(heads, BASE)
     params = flax_params(ta)
     assert_same_tree(params, fa, jnp.asarray(x), jnp.asarray(pos))
-    check(fa.apply(params, jnp.asarray(x), jnp.asarray(pos)),
+    check(jax.jit(fa.apply)(params, jnp.asarray(x), jnp.asarray(pos)),
           t2n(ta(torch.from_numpy(x)[None], torch.from_numpy(pos)[None].long()))[0], "SelfAttention vs torch", 1e-6)
     tmlp = randomize(TMlp(c, 3 * c, c + 5), 51)
     fmlp = layers.Mlp(3 * c, c + 5)
-    check(fmlp.apply(flax_params(tmlp), jnp.asarray(x)), t2n(tmlp(torch.from_numpy(x))), "Mlp vs torch", 1e-6)
+    check(jax.jit(fmlp.apply)(flax_params(tmlp), jnp.asarray(x)), t2n(tmlp(torch.from_numpy(x))), "Mlp vs torch", 1e-6)
 
 
 def test_decoder_block_and_head_averaged_logits_match_torch():
@@ -442,7 +442,7 @@ def test_decoder_block_and_head_averaged_logits_match_torch():
     params = flax_params(tm)
     args = tuple(jnp.asarray(a) for a in (x, y, xpos, ypos))
     assert_same_tree(params, fm, *args)
-    ours, mean_logits, mean_abs_logits = fm.apply(params, *args)
+    ours, mean_logits, mean_abs_logits = jax.jit(fm.apply)(params, *args)
     check(ours, ref, "DecoderBlock tokens vs torch", 2e-6)
     check(mean_logits, ref_logits.mean(0), "DecoderBlock head-mean cross logits vs torch", 2e-6)
     check(mean_abs_logits, np.abs(ref_logits).mean(0), "DecoderBlock head-mean |cross logits| vs torch", 2e-6)
@@ -459,10 +459,11 @@ def test_cross_attention_logits_use_query_and_key_positions():
     ref, ref_logits = tm(*(torch.from_numpy(a)[None] for a in (x, y)),
                          torch.from_numpy(xpos)[None].long(), torch.from_numpy(ypos)[None].long())
     fm = layers.CrossAttention(heads, BASE)
-    out, logits = fm.apply(flax_params(tm), *(jnp.asarray(a) for a in (x, y, xpos, ypos)))
+    run = jax.jit(fm.apply)
+    out, logits = run(flax_params(tm), *(jnp.asarray(a) for a in (x, y, xpos, ypos)))
     check(out, t2n(ref)[0], "CrossAttention output vs torch", 1e-6)
     check(logits, t2n(ref_logits)[0], "CrossAttention per-head logits vs torch", 1e-6)
-    _, swapped = fm.apply(flax_params(tm), *(jnp.asarray(a) for a in (x, y, ypos[:1].repeat(nq, 0), xpos[:nk])))
+    _, swapped = run(flax_params(tm), *(jnp.asarray(a) for a in (x, y, ypos[:1].repeat(nq, 0), xpos[:nk])))
     check_differs(swapped, t2n(ref_logits)[0], "CrossAttention logits with wrong positions", 1e-2)
 
 
@@ -475,14 +476,15 @@ def test_modln_and_condition_modulation_block_match_torch():
     fln = layers.ModLN()
     params = flax_params(tln)
     assert_same_tree(params, fln, jnp.asarray(x), jnp.asarray(mod))
-    check(fln.apply(params, jnp.asarray(x), jnp.asarray(mod)),
+    run = jax.jit(fln.apply)
+    check(run(params, jnp.asarray(x), jnp.asarray(mod)),
           t2n(tln(torch.from_numpy(x)[None], torch.from_numpy(mod)[None]))[0], "ModLN vs torch", 1e-6)
     # shift comes first: a ModLN reading (scale, shift) would differ.
     p_sw = jax.tree_util.tree_map(lambda a: a, params)
     k, b = params["params"]["mlp_1"]["kernel"], params["params"]["mlp_1"]["bias"]
     p_sw["params"]["mlp_1"] = {"kernel": jnp.concatenate([k[:, c:], k[:, :c]], 1),
                                "bias": jnp.concatenate([b[c:], b[:c]])}
-    check_differs(fln.apply(p_sw, jnp.asarray(x), jnp.asarray(mod)),
+    check_differs(run(p_sw, jnp.asarray(x), jnp.asarray(mod)),
                   t2n(tln(torch.from_numpy(x)[None], torch.from_numpy(mod)[None]))[0], "ModLN with (scale, shift)", 1e-2)
 
     tb = randomize(TCondBlock(c, heads), 81)
@@ -491,7 +493,7 @@ def test_modln_and_condition_modulation_block_match_torch():
     args = tuple(jnp.asarray(a) for a in (x, mod, pos))
     assert_same_tree(params, fb, *args)
     ref = t2n(tb(torch.from_numpy(x)[None], torch.from_numpy(mod)[None], torch.from_numpy(pos)[None].long()))[0]
-    check(fb.apply(params, *args), ref, "ConditionModulationBlock vs torch", 2e-6)
+    check(jax.jit(fb.apply)(params, *args), ref, "ConditionModulationBlock vs torch", 2e-6)
 
 
 # --------------------------------------------------------------------------------------------- 6. bilinear x2
@@ -500,7 +502,7 @@ def test_upsample2x_align_corners_matches_torch(hw):
     rng = np.random.default_rng(9)
     x = rng.standard_normal((*hw, 3)).astype(np.float32)
     ref = t2n(t_up2(torch.from_numpy(x).permute(2, 0, 1)[None]))[0].transpose(1, 2, 0)
-    ours = np.asarray(dpt_head.upsample2x_align_corners(jnp.asarray(x)))
+    ours = np.asarray(jax.jit(dpt_head.upsample2x_align_corners)(jnp.asarray(x)))
     check(ours, ref, f"upsample2x_align_corners {hw[0]}x{hw[1]} vs torch", 1e-6)
     if min(hw) > 1:
         half_pixel = jax.image.resize(jnp.asarray(x), (2 * hw[0], 2 * hw[1], 3), "bilinear")
@@ -517,7 +519,7 @@ def test_conv_transpose_kernel_flip(k):
     ref = t2n(tm(torch.from_numpy(x).permute(2, 0, 1)[None]))[0].transpose(1, 2, 0)
     wt, b = t2n(tm.weight), t2n(tm.bias)
     fm = nn.ConvTranspose(co, (k, k), strides=(k, k), padding="VALID")
-    run = lambda kern: np.asarray(fm.apply({"params": {"kernel": jnp.asarray(kern), "bias": jnp.asarray(b)}},  # noqa
+    run = lambda kern: np.asarray(jax.jit(fm.apply)({"params": {"kernel": jnp.asarray(kern), "bias": jnp.asarray(b)}},  # noqa
                                            jnp.asarray(x)))
     check(run(key_table.to_flax("conv_transpose", wt)), ref, f"ConvTranspose k{k} s{k} vs torch", 1e-6)
     check_differs(run(wt.transpose(2, 3, 0, 1)), ref, f"ConvTranspose k{k} without the kernel flip", 0.1)
@@ -534,7 +536,7 @@ def test_conv2d_layout(ksize, stride, hw):
     fm = dpt_head.conv3x3(co, strides=stride) if ksize == 3 else dpt_head.conv1x1(co)
     params = {"params": {"kernel": jnp.asarray(key_table.to_flax("conv", t2n(tm.weight))),
                          "bias": jnp.asarray(t2n(tm.bias))}}
-    check(fm.apply(params, jnp.asarray(x)), ref, f"Conv2d {ksize}x{ksize} stride {stride} on {hw} vs torch", 1e-6)
+    check(jax.jit(fm.apply)(params, jnp.asarray(x)), ref, f"Conv2d {ksize}x{ksize} stride {stride} on {hw} vs torch", 1e-6)
 
 
 def test_key_table_round_trip_bit_exact():
@@ -566,26 +568,36 @@ def test_feature_fusion_block_matches_torch():
     with torch.no_grad():
         ref = t2n(tm(to_t(x), to_t(skip)))[0].transpose(1, 2, 0)
         ref_noskip = t2n(tm(to_t(x)))[0].transpose(1, 2, 0)
-    check(fm.apply(params, jnp.asarray(x), jnp.asarray(skip)), ref, "FeatureFusionBlock with skip vs torch", 1e-6)
-    check(fm.apply(params, jnp.asarray(x)), ref_noskip, "FeatureFusionBlock without skip vs torch", 1e-6)
+    run = jax.jit(fm.apply)
+    check(run(params, jnp.asarray(x), jnp.asarray(skip)), ref, "FeatureFusionBlock with skip vs torch", 1e-6)
+    check(run(params, jnp.asarray(x)), ref_noskip, "FeatureFusionBlock without skip vs torch", 1e-6)
+
+
+TOKEN_DIMS = (12, 8, 8, 8)
+
+
+@pytest.fixture(scope="module")
+def dpt_pair():
+    """One random torch DPT adapter (4 output channels) and its converted flax params, shared by the grid cases."""
+    tm = randomize(TDPT(TOKEN_DIMS, 4), 410)
+    return tm, flax_params(tm)
 
 
 @pytest.mark.parametrize("grid", [(3, 6), (4, 4)], ids=["3x6_crop", "4x4"])
-def test_dpt_adapter_matches_torch(grid):
+def test_dpt_adapter_matches_torch(grid, dpt_pair):
     rng = np.random.default_rng(41)
     hp, wp = grid
-    patch, token_dims, nc = 16, (12, 8, 8, 8), 4
-    tokens = [rng.standard_normal((hp * wp, d)).astype(np.float32) for d in token_dims]
-    tm = randomize(TDPT(token_dims, nc), 410)
+    patch, nc = 16, 4
+    tm, params = dpt_pair
+    tokens = [rng.standard_normal((hp * wp, d)).astype(np.float32) for d in TOKEN_DIMS]
     fm = dpt_head.DPTAdapter(nc, patch)
-    params = flax_params(tm)
     hw = (hp * patch, wp * patch)
     assert_same_tree(params, fm, [jnp.asarray(t) for t in tokens], hw)
     with torch.no_grad():
         ref = t2n(tm([torch.from_numpy(t)[None] for t in tokens], hp, wp))[0].transpose(1, 2, 0)
-    ours = fm.apply(params, [jnp.asarray(t) for t in tokens], hw)
+    ours = jax.jit(fm.apply, static_argnums=2)(params, [jnp.asarray(t) for t in tokens], hw)
     assert ref.shape == (*hw, nc)
-    check(ours, ref, f"DPTAdapter on a {hp}x{wp} grid vs torch", 1e-5)
+    check(ours, ref, f"DPTAdapter on a {hp}x{wp} grid vs torch", 5e-6)
 
 
 # --------------------------------------------------------------------------------------------- 9. pixel shuffle
@@ -611,6 +623,9 @@ def _t_points(v, pos_z):
 
 
 def test_postprocess_matches_torch():
+    points_exp = jax.jit(postprocess.points_exp, static_argnums=1)
+    conf_exp = jax.jit(postprocess.conf_exp, static_argnums=(1, 2))
+    rgb_sigmoid, pose_exp = jax.jit(postprocess.rgb_sigmoid), jax.jit(postprocess.pose_exp)
     rng = np.random.default_rng(60)
     raw = (rng.standard_normal((5, 7, 4)) * 1.5).astype(np.float32)
     raw[0, 0, :3] = 0.0           # zero vector
@@ -618,18 +633,18 @@ def test_postprocess_matches_torch():
     tr = torch.from_numpy(raw)
     assert (raw[..., 2] < 0).any()
     for pos_z in (False, True):
-        check(postprocess.points_exp(jnp.asarray(raw[..., :3]), pos_z), t2n(_t_points(tr[..., :3], pos_z)),
+        check(points_exp(jnp.asarray(raw[..., :3]), pos_z), t2n(_t_points(tr[..., :3], pos_z)),
               f"points_exp(pos_z={pos_z}) vs torch", 1e-6)
-    check_differs(postprocess.points_exp(jnp.asarray(raw[..., :3]), True), t2n(_t_points(tr[..., :3], False)),
+    check_differs(points_exp(jnp.asarray(raw[..., :3]), True), t2n(_t_points(tr[..., :3], False)),
                   "points_exp pos_z=True vs pos_z=False", 0.1)
-    assert float(np.abs(np.asarray(postprocess.points_exp(jnp.asarray(raw[..., :3]), True))[1, 1]).max()) == 0.0
+    assert float(np.abs(np.asarray(points_exp(jnp.asarray(raw[..., :3]), True))[1, 1]).max()) == 0.0
 
     conf_ref = t2n(1.0 + tr[..., 3].exp().clip(max=float("inf")))
-    check(postprocess.conf_exp(jnp.asarray(raw[..., 3])), conf_ref, "conf_exp(1, inf) vs torch", 1e-6)
-    check(postprocess.conf_exp(jnp.asarray(raw[..., 3]), 1.0, 3.0), t2n(1.0 + tr[..., 3].exp().clip(max=2.0)),
+    check(conf_exp(jnp.asarray(raw[..., 3])), conf_ref, "conf_exp(1, inf) vs torch", 1e-6)
+    check(conf_exp(jnp.asarray(raw[..., 3]), 1.0, 3.0), t2n(1.0 + tr[..., 3].exp().clip(max=2.0)),
           "conf_exp(1, 3) vs torch", 1e-6)
     rgb_ref = t2n((torch.sigmoid(tr[..., :3]) * (1 - 2e-6) + 1e-6 - 0.5) * 2)
-    check(postprocess.rgb_sigmoid(jnp.asarray(raw[..., :3])), rgb_ref, "rgb_sigmoid vs torch", 1e-6)
+    check(rgb_sigmoid(jnp.asarray(raw[..., :3])), rgb_ref, "rgb_sigmoid vs torch", 1e-6)
 
     raw7 = (rng.standard_normal((6, 7)) * 0.8).astype(np.float32)
     raw7[0, 3] = -abs(raw7[0, 3]) - 0.5          # negative real part: must be flipped
@@ -640,7 +655,7 @@ def test_postprocess_matches_torch():
     d = t.norm(dim=-1, keepdim=True)
     q = F.normalize(q, p=2, dim=-1)
     pose_ref = t2n(torch.cat([t * (torch.expm1(d) / d.clip(min=1e-8)), torch.where(q[..., :1] < 0, -q, q)], -1))
-    ours = np.asarray(postprocess.pose_exp(jnp.asarray(raw7)))
+    ours = np.asarray(pose_exp(jnp.asarray(raw7)))
     check(ours, pose_ref, "pose_exp vs torch", 1e-6)
     assert (ours[:, 3] >= 0).all() and ours[0, 3] > 0, "quaternion real part not made non-negative"
     np.testing.assert_allclose(np.linalg.norm(ours[:, 3:], axis=-1), 1.0, rtol=1e-6)

@@ -83,7 +83,7 @@ def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentS
         out[key] = g[key]
     if options.return_states:
         out.update(state_in=carry.state, state_cand=d["cand"], state_out=new_state, mem_in=carry.mem,
-                   mem_out=new_mem, pose_in=d["pose_in"], pose_out=d["pose_out"])
+                   mem_cand=d["mem"], mem_out=new_mem, pose_in=d["pose_in"], pose_out=d["pose_out"])
     return nxt, out
 
 

@@ -169,6 +169,9 @@ class _Staging:
         out.parent.mkdir(parents=True, exist_ok=True)
         self.out = out
         self.path = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+        umask = os.umask(0o22)
+        os.umask(umask)
+        os.chmod(self.path, 0o777 & ~umask)  # mkdtemp makes it private; the output should get normal permissions
 
     def commit(self) -> None:
         old = None
@@ -453,6 +456,11 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
     h, w = hw
     image_names = [f"{_frame_name(i)}.png" for i in range(n_done)]
     points, colors = cloud.result()
+    if opts.voxel_size is not None and len(points):  # merge cells shared by points of different chunks
+        n_pts = len(points)
+        points, colors = exports.fuse_point_cloud(points.reshape(1, n_pts, 1, 3), colors.reshape(1, n_pts, 1, 3),
+                                                  np.full((1, n_pts, 1), 2.0, np.float32), conf_threshold=1.0,
+                                                  voxel_size=opts.voxel_size)
 
     arrays.write(tmp / "predictions.npz")
     update_rate = np.array(arrays.memmap("update_rate"))  # (T, S): small

@@ -209,7 +209,7 @@ def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequen
     """Run every setting on one clip; returns one {key: numpy array} per setting, in `settings` order.
 
     Settings sharing a reset interval go through one `reconstruct_sweep` (encoder once, recurrence vmapped);
-    with sweep=False each setting is a plain `reconstruct` call.
+    with sweep=False, and for a group of one, each setting is a plain `reconstruct` call.
     """
     from ..api import reconstruct, reconstruct_sweep
     from ..gates import DEFAULT_TAU
@@ -225,7 +225,7 @@ def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequen
             rules = [settings[i].update for i in chunk]
             taus = [DEFAULT_TAU if settings[i].tau is None else settings[i].tau for i in chunk]
             start = time.perf_counter()
-            if sweep:
+            if len(chunk) > 1:
                 pred = reconstruct_sweep(model, images, update=rules, tau=taus, reset_every=reset_every)
                 arrays = {k: np.asarray(pred[k]) for k in keys}
                 per = [{k: v[j] for k, v in arrays.items()} for j in range(len(chunk))]

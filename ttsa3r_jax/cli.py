@@ -1,0 +1,351 @@
+"""The ``ttsa3r`` command line: ``convert``, ``run``, ``demo`` and ``eval``.
+
+Heavy imports (jax, the model) happen inside the command handlers, so ``--help`` is instant. Expected failures
+(missing files, unreadable videos, bad checkpoints, bad option values) print one line ``ttsa3r: error: ...`` and
+exit with status 2; set ``TTSA3R_TRACEBACK=1`` to see the traceback of such errors too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+__all__ = ["main", "build_parser", "EXAMPLES_DIR", "DEMO_CHECKPOINT"]
+
+EXAMPLES_DIR = Path(__file__).resolve().parent / "examples"
+DEMO_CHECKPOINT = EXAMPLES_DIR / "tiny_dpt.pth"
+#: demo resolution: the long side of the frames; 512 takes over a minute on a 2-core CPU, 320 about 20 s
+DEMO_SIZE = 320
+UPDATE_RULES = ("cut3r", "ttt3r", "ttsa3r", "taum", "scum")
+FUSIONS = ("mul", "avg", "max", "min")
+
+
+class _OneLineErrorParser(argparse.ArgumentParser):
+    """argparse parser whose usage errors are one line: ``ttsa3r: error: <message> (see <prog> --help)``."""
+
+    def error(self, message):
+        raise _UsageError(f"{message} (see '{self.prog} --help')")
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def _image_size(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 512, 224 or another multiple of 16, got {text!r}") from None
+    if value != 224 and (value < 32 or value % 16):
+        raise argparse.ArgumentTypeError(f"expected 512, 224 or a multiple of 16 that is >= 32, got {text!r}")
+    return value
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# parser
+# ---------------------------------------------------------------------------------------------------------------------
+
+def _add_model_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("state update")
+    g.add_argument("--update", choices=UPDATE_RULES, default="ttsa3r",
+                   help="state update rule: cut3r (full update), ttt3r (attention-based rate), ttsa3r (temporal x "
+                        "spatial gate, default), taum (temporal gate only), scum (spatial gate only)")
+    g.add_argument("--tau", type=_positive_float, default=1.5, metavar="T",
+                   help="temporal threshold of the ttsa3r/taum gate (default: %(default)s, the official value)")
+    g.add_argument("--fusion", choices=FUSIONS, default="mul",
+                   help="how ttsa3r fuses its temporal and spatial rates (default: %(default)s)")
+    g.add_argument("--reset-every", type=_positive_int, default=None, metavar="N",
+                   help="reset state and memory after every N-th frame (TTT3R's long-video mode); poses are "
+                        "chained into one world frame (default: never)")
+
+
+def _add_output_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("frames")
+    g.add_argument("--frame-interval", type=_positive_int, default=1, metavar="K",
+                   help="use every K-th source frame (default: every frame)")
+    g.add_argument("--max-frames", type=_positive_int, default=None, metavar="N",
+                   help="stop after N used frames (default: all)")
+    g.add_argument("--chunk-size", type=_positive_int, default=16, metavar="N",
+                   help="frames per jitted step; the recurrent state carries across chunks, so this only trades "
+                        "memory for speed (default: %(default)s)")
+    g = p.add_argument_group("point cloud")
+    g.add_argument("--conf-threshold", type=_finite_float, default=1.5, metavar="C",
+                   help="keep pixels whose confidence (conf_self, always >= 1) is >= C (default: %(default)s)")
+    g.add_argument("--stride", type=_positive_int, default=2, metavar="S",
+                   help="keep every S-th pixel row and column in the point cloud (default: %(default)s)")
+    g.add_argument("--voxel-size", type=_positive_float, default=None, metavar="V",
+                   help="average the points falling in each cell of a voxel grid of size V (model units; "
+                        "default: no voxel grid)")
+    g.add_argument("--max-points", type=_positive_int, default=2_000_000, metavar="N",
+                   help="keep a uniform random sample of at most N points (default: %(default)s)")
+    g = p.add_argument_group("outputs")
+    g.add_argument("--no-glb", action="store_true", help="do not write scene.glb")
+    g.add_argument("--no-previews", action="store_true",
+                   help="do not write the colour-mapped depth and confidence preview PNGs")
+    g.add_argument("--save-cameras", action="store_true",
+                   help="also write cameras/frame_XXXXX.npz (cam_to_world, intrinsics, focal) per frame")
+    g.add_argument("--overwrite", action="store_true", help="replace DIR if it exists and is not empty")
+    g.add_argument("--quiet", action="store_true", help="no progress bar and no messages")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full ``ttsa3r`` argument parser (subcommands convert, run, demo, eval)."""
+    parser = _OneLineErrorParser(
+        prog="ttsa3r",
+        description="Streaming 3D reconstruction with CUT3R / TTT3R / TTSA3R in JAX.",
+        epilog="Run 'ttsa3r COMMAND --help' for the options of a command. Try 'ttsa3r demo' first.")
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("convert", help="convert an official CUT3R .pth checkpoint into a JAX model directory",
+                       description="Convert an official CUT3R/TTT3R .pth checkpoint (no torch needed) into a "
+                                   "directory (config.json + orbax params) that --checkpoint and load_model read.")
+    p.add_argument("src", metavar="SRC.pth", help="official checkpoint, e.g. cut3r_512_dpt_4_64.pth")
+    p.add_argument("dst", metavar="DST_DIR", help="directory to create")
+    p.add_argument("--overwrite", action="store_true", help="replace DST_DIR if it exists and is not empty")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(_ttsa3r_handler=_cmd_convert)
+
+    p = sub.add_parser(
+        "run", help="reconstruct a video, an image folder or a glob",
+        description="Reconstruct a video file (anything OpenCV reads), a folder of images or a quoted glob, "
+                    "streaming it chunk by chunk through the model, and write depth maps, previews, cameras "
+                    "(TUM, COLMAP text, nerfstudio transforms.json), a fused point cloud (PLY, GLB with camera "
+                    "frusta), predictions.npz, summary.png and run_info.json into DIR.",
+        epilog="DIR is written as a hidden temporary sibling and renamed at the end, so it is either complete "
+               "or absent. Example: ttsa3r run clip.mp4 --checkpoint cut3r_512 --out out/clip --frame-interval 2")
+    p.add_argument("input", metavar="INPUT", help="video file, image folder, or glob such as 'frames/*.jpg'")
+    p.add_argument("--checkpoint", required=True, metavar="PATH",
+                   help="official .pth checkpoint or a directory written by 'ttsa3r convert'")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (must not exist or be empty)")
+    p.add_argument("--size", type=_image_size, default=512, metavar="{512,224}",
+                   help="model resolution: 512 (long side, for the 512 DPT models; default) or 224 (square "
+                        "crop, for the 224 linear model); other multiples of 16 work for experiments")
+    _add_model_options(p)
+    _add_output_options(p)
+    p.set_defaults(_ttsa3r_handler=_cmd_run)
+
+    p = sub.add_parser(
+        "demo", help="run the bundled example (tiny random-weight model, 6 frames) end to end",
+        description="Run the bundled example end to end: a tiny CUT3R-format model with random weights on the "
+                    "6 example frames. It checks the installation and shows every output; the geometry itself "
+                    "is meaningless (untrained weights).")
+    p.add_argument("--out", default="demo_output", metavar="DIR",
+                   help="output directory (default: %(default)s); replaced if it holds an earlier run's output")
+    p.add_argument("--size", type=_image_size, default=DEMO_SIZE, metavar="N",
+                   help=f"long side of the frames (default: {DEMO_SIZE}, which keeps the CPU demo under a minute; "
+                        "512 is the real models' size)")
+    p.add_argument("--update", choices=UPDATE_RULES, default="ttsa3r", help="state update rule (default: ttsa3r)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no per-frame table")
+    p.set_defaults(_ttsa3r_handler=_cmd_demo)
+
+    _add_eval(sub)
+    return parser
+
+
+def _add_eval(sub) -> None:
+    """Wire ``ttsa3r_jax.eval.cli`` as the eval subcommand, or a stub that reports it missing."""
+    try:
+        from .eval.cli import add_eval_parser, run_eval
+    except ModuleNotFoundError as err:
+        if err.name not in ("ttsa3r_jax.eval.cli", "ttsa3r_jax.eval"):
+            raise
+        reason = f"{err}"
+        p = sub.add_parser("eval", help="benchmark evaluation (not available in this installation)", add_help=False)
+        p.add_argument("rest", nargs=argparse.REMAINDER)
+        p.set_defaults(_ttsa3r_handler=lambda args: _fail(f"the eval command is not available ({reason})"))
+        return
+    before = set(sub.choices)
+    returned = add_eval_parser(sub)
+    p = returned if isinstance(returned, argparse.ArgumentParser) else sub.choices.get("eval")
+    if p is None:
+        added = set(sub.choices) - before
+        p = sub.choices[added.pop()] if added else None
+    if p is not None:
+        p.set_defaults(_ttsa3r_handler=run_eval)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# handlers
+# ---------------------------------------------------------------------------------------------------------------------
+
+class _Failure(Exception):
+    pass
+
+
+def _fail(message: str) -> int:
+    raise _Failure(message)
+
+
+def _cmd_convert(args) -> int:
+    from tqdm import tqdm
+
+    from convert.converter import read_official, save_converted, state_dict_to_params
+    from .config import config_to_string
+    from .run_job import check_output_dir
+
+    src = Path(args.src)
+    if not src.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {src}")
+    dst = check_output_dir(args.dst, args.overwrite, protected=(src,))
+    cfg, sd, _ = read_official(src)
+    with tqdm(total=len(sd), unit="tensor", desc="converting", disable=args.quiet, file=sys.stderr) as bar:
+        params, unused = state_dict_to_params(sd, cfg, progress=lambda key: bar.update(1))
+    import numpy as np
+
+    n_params = int(sum(np.size(x) for x in _leaves(params)))
+    if not args.quiet:
+        print(f"writing {dst} ...", file=sys.stderr)
+    save_converted(dst, params, cfg, {"source": src.name, "n_parameters": n_params, "unused_keys": unused},
+                   overwrite=args.overwrite)
+    print(f"converted {src} ({len(sd)} tensors)")
+    print(f"  parameters : {n_params:,}")
+    print(f"  config     : {config_to_string(cfg)}")
+    if unused:
+        print(f"  unused keys: {len(unused)} (deliberately skipped)")
+        for key, reason in sorted(unused.items()):
+            print(f"    {key}: {reason}")
+    else:
+        print("  unused keys: none")
+    print(f"  destination: {dst}")
+    return 0
+
+
+def _leaves(tree):
+    import jax
+
+    return jax.tree_util.tree_leaves(tree)
+
+
+def _run_options(args, **overrides):
+    from .run_job import RunOptions
+
+    fields = {f: getattr(args, f) for f in ("update", "tau", "fusion", "reset_every", "size", "frame_interval",
+                                             "max_frames", "chunk_size", "conf_threshold", "voxel_size", "stride",
+                                             "max_points", "overwrite") if hasattr(args, f)}
+    fields.update(glb=not getattr(args, "no_glb", False), previews=not getattr(args, "no_previews", False),
+                  save_cameras=getattr(args, "save_cameras", False), progress=not args.quiet)
+    fields.update(overrides)
+    return RunOptions(**fields)
+
+
+def _cmd_run(args) -> int:
+    from .run_job import run_job
+
+    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    result = run_job(args.input, args.checkpoint, args.out, _run_options(args), log=log)
+    if not args.quiet:
+        print(f"{result.num_frames} frames at {result.frame_size[1]}x{result.frame_size[0]} (WxH), "
+              f"{result.num_points} points, {result.seconds:.1f} s -> {result.out_dir}")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from .run_job import check_output_dir, is_run_output, run_job
+
+    if not DEMO_CHECKPOINT.is_file():
+        raise FileNotFoundError(f"bundled demo checkpoint missing: {DEMO_CHECKPOINT} (broken installation)")
+    out = Path(args.out).expanduser().resolve()
+    overwrite = out.is_dir() and any(out.iterdir()) and is_run_output(out)
+    check_output_dir(out, overwrite)  # refuses a non-empty directory that is not an earlier run's output
+    opts = _run_options(argparse.Namespace(update=args.update, size=args.size, quiet=args.quiet),
+                        overwrite=overwrite, chunk_size=16)
+    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    if not args.quiet:
+        print(f"demo: tiny random-weight model {DEMO_CHECKPOINT.name}, frames from {EXAMPLES_DIR}, "
+              f"size {args.size}, update {args.update}", file=sys.stderr)
+    result = run_job(EXAMPLES_DIR, DEMO_CHECKPOINT, out, opts, log=log)
+    if not args.quiet:
+        print(f"{'frame':>5}  {'depth min':>9}  {'depth max':>9}  {'mean conf':>9}  "
+              f"{'camera position (x, y, z)':>28}  {'update rate':>11}")
+        for s in result.frames:
+            pos = "(" + ", ".join(f"{v:+.3f}" for v in s.position) + ")"
+            print(f"{s.frame:>5}  {s.depth_min:>9.3f}  {s.depth_max:>9.3f}  {s.mean_conf:>9.3f}  "
+                  f"{pos:>28}  {s.mean_update_rate:>11.3f}")
+        print(f"outputs in {result.out_dir}: predictions.npz, pointcloud.ply ({result.num_points} points), "
+              "scene.glb, trajectory_tum.txt, colmap/, transforms.json, depth/, summary.png, run_info.json")
+        print("(random weights: the numbers show the pipeline works, not a real reconstruction)")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# entry point
+# ---------------------------------------------------------------------------------------------------------------------
+
+def _expected_errors() -> tuple:
+    errors = [ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError,
+              PermissionError, _Failure]
+    try:
+        from convert.errors import CheckpointError
+        from convert.converter import ConversionError
+        errors += [CheckpointError, ConversionError]
+    except ImportError:
+        pass
+    return tuple(errors)
+
+
+def _one_line(message: str) -> str:
+    return " ".join(str(message).split())
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the ``ttsa3r`` command line; returns the exit status (0 ok, 2 on a usage or input error)."""
+    try:
+        args = build_parser().parse_args(argv)
+    except _UsageError as err:
+        print(f"ttsa3r: error: {_one_line(err)}", file=sys.stderr)
+        return 2
+    except SystemExit as exit_:  # --help / --version
+        return exit_.code if isinstance(exit_.code, int) else 0
+    try:
+        return int(args._ttsa3r_handler(args) or 0)
+    except _expected_errors() as err:
+        if os.environ.get("TTSA3R_TRACEBACK"):
+            raise
+        message = _one_line(err) or type(err).__name__
+        if isinstance(err, OSError) and err.filename and str(err.filename) not in message:
+            message = f"{message}: {err.filename}"
+        print(f"ttsa3r: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ttsa3r: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
