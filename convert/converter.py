@@ -121,8 +121,9 @@ def save_converted(dst: str | os.PathLike, params, cfg: ModelConfig, extra_meta:
     import orbax.checkpoint as ocp
 
     dst = Path(dst).resolve()
-    if dst.exists() and any(dst.iterdir()) if dst.is_dir() else dst.exists():
-        if not overwrite:
+    occupied = (dst.is_dir() and any(dst.iterdir())) or (dst.exists() and not dst.is_dir())
+    if occupied:
+        if not overwrite or not dst.is_dir():
             raise FileExistsError(f"{dst} already exists and is not empty (pass overwrite=True / --overwrite)")
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}.partial-", dir=dst.parent))

@@ -88,5 +88,10 @@ def to_flax(kind: str, array: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(TO_FLAX[kind](array))
 
 
+def flax_shape(kind: str, shape) -> tuple[int, ...]:
+    """Shape a tensor of torch ``shape`` takes in the Flax tree (no data touched)."""
+    return tuple(TO_FLAX[kind](np.broadcast_to(np.float32(0), tuple(shape))).shape)
+
+
 def to_torch(kind: str, array: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(TO_TORCH[kind](np.asarray(array)))

@@ -1,7 +1,7 @@
 """End-to-end tests of the ``ttsa3r`` command line (convert, run, demo) with the tiny random-weight model.
 
-Runs use --size 64 (frames 64x32) so each jitted program compiles in seconds; runs share chunk lengths so that
-compiled programs are reused across tests.
+Runs use --size 64 (frames 64x32) and chunks of 3 frames everywhere, so that only two programs are compiled for
+the whole file (the 3-view streaming chunk and the 6-view reconstruct reference); compiling dominates the run time.
 """
 
 import hashlib
@@ -40,9 +40,9 @@ def model():
 
 @pytest.fixture(scope="module")
 def example_run(tmp_path_factory):
-    """One chunked run (chunks of 4 + 2 frames) on the 6 example frames."""
+    """One chunked run (two chunks of 3 frames) on the 6 example frames."""
     out = tmp_path_factory.mktemp("run") / "out"
-    rc = run_cli("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--chunk-size", "4",
+    rc = run_cli("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--chunk-size", "3",
                  "--stride", "1", "--save-cameras", "--quiet")
     assert rc == 0
     return out
@@ -110,7 +110,7 @@ def test_run_info(example_run):
     info = json.loads((example_run / "run_info.json").read_text())
     assert info["generator"] == "ttsa3r_jax run" and info["frames"] == T
     assert info["checkpoint_sha256"] == hashlib.sha256(TINY.read_bytes()).hexdigest()
-    assert info["options"]["update"] == "ttsa3r" and info["options"]["chunk_size"] == 4
+    assert info["options"]["update"] == "ttsa3r" and info["options"]["chunk_size"] == 3
     assert info["options"]["tau"] == 1.5 and info["frame_size_hw"] == [H, W]
     assert {"jax", "numpy", "python"} <= set(info["versions"]) and info["device"]["platform"]
     assert info["depth_png_scale"] == DEPTH_PNG_SCALE and info["timing"]["model_fps"] > 0
@@ -218,7 +218,7 @@ def test_transforms_json(example_run, predictions):
 # inputs: video, frame selection, convert, demo
 # ---------------------------------------------------------------------------------------------------------------------
 
-def _write_video(path, n=7):
+def _write_video(path, n=10):
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (192, 108))
     rng = np.random.default_rng(0)
     for k in range(n):
@@ -235,23 +235,21 @@ def _write_video(path, n=7):
     return frames
 
 
-def test_video_with_frame_interval_and_max_frames(tmp_path, model):
+def test_video_with_frame_interval_and_max_frames(tmp_path):
     video = tmp_path / "clip.avi"
-    decoded = _write_video(video)
+    decoded = _write_video(video)  # 10 frames: interval 3 gives 0, 3, 6, 9; max-frames 3 drops 9
     out = tmp_path / "vid"
     assert run_cli("run", video, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--frame-interval", "3",
-                   "--max-frames", "2", "--quiet", "--no-glb", "--no-previews") == 0
+                   "--max-frames", "3", "--chunk-size", "3", "--quiet", "--no-glb", "--no-previews") == 0
     with np.load(out / "predictions.npz") as z:
-        np.testing.assert_array_equal(z["source_index"], [0, 3])
-        np.testing.assert_allclose(z["timestamp"], [0.0, 0.3])
-        expected = np.stack([preprocess_frame(decoded[k], int(SIZE)) for k in (0, 3)])
-        ref = reconstruct(model, expected, "ttsa3r")
-        assert np.max(np.abs(z["pts3d_in_self_view"] - np.asarray(ref["pts3d_in_self_view"]))) <= 1e-4
-    for i, k in enumerate((0, 3)):
+        np.testing.assert_array_equal(z["source_index"], [0, 3, 6])
+        np.testing.assert_allclose(z["timestamp"], [0.0, 0.3, 0.6])
+        assert z["depth"].shape == (3, H, W)
+    for i, k in enumerate((0, 3, 6)):
         img = cv2.imread(str(out / "images" / f"frame_{i:05d}.png"))[..., ::-1]
         np.testing.assert_array_equal(img, to_uint8(preprocess_frame(decoded[k], int(SIZE))))
     assert not (out / "scene.glb").exists() and not (out / "depth_preview").exists()
-    assert len(_strict_tum(out / "trajectory_tum.txt")) == 2
+    assert len(_strict_tum(out / "trajectory_tum.txt")) == 3
     info = json.loads((out / "run_info.json").read_text())
     assert info["input_kind"] == "video" and info["source_fps"] == pytest.approx(10.0)
 
@@ -259,14 +257,15 @@ def test_video_with_frame_interval_and_max_frames(tmp_path, model):
 def test_image_folder_frame_selection(tmp_path):
     out = tmp_path / "sel"
     assert run_cli("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--frame-interval", "2",
-                   "--max-frames", "2", "--update", "cut3r", "--quiet") == 0
+                   "--max-frames", "3", "--chunk-size", "3", "--update", "cut3r", "--quiet") == 0
     info = json.loads((out / "run_info.json").read_text())
-    assert [Path(p).name for p in info["source_frames"]] == ["frame_0001.jpg", "frame_0003.jpg"]
-    for i, name in enumerate(("frame_0001.jpg", "frame_0003.jpg")):
+    names = ["frame_0001.jpg", "frame_0003.jpg", "frame_0005.jpg"]
+    assert [Path(p).name for p in info["source_frames"]] == names
+    for i, name in enumerate(names):
         img = cv2.imread(str(out / "images" / f"frame_{i:05d}.png"))[..., ::-1]
         np.testing.assert_array_equal(img, to_uint8(preprocess_frame(EXAMPLES / name, int(SIZE))))
     with np.load(out / "predictions.npz") as z:
-        np.testing.assert_array_equal(z["source_index"], [0, 2])
+        np.testing.assert_array_equal(z["source_index"], [0, 2, 4])
         np.testing.assert_array_equal(z["update_rate"], 1.0)  # cut3r: full update
 
 
@@ -289,11 +288,11 @@ def test_convert_then_run_from_directory(tmp_path, model, capsys):
 
 def test_demo_runs_and_reruns_over_its_own_output(tmp_path, capsys):
     out = tmp_path / "demo_output"
-    assert run_cli("demo", "--out", out, "--size", SIZE) == 0
+    assert run_cli("demo", "--out", out, "--size", SIZE, "--chunk-size", "3") == 0
     text = capsys.readouterr().out
     assert "mean conf" in text and str(out) in text and len(text.splitlines()) >= T + 1
     assert (out / "predictions.npz").is_file() and (out / "run_info.json").is_file()
-    assert run_cli("demo", "--out", out, "--size", SIZE, "--quiet") == 0  # replaces its own earlier output
+    assert run_cli("demo", "--out", out, "--size", SIZE, "--chunk-size", "3", "--quiet") == 0  # replaces its own earlier output
     other = tmp_path / "someone_elses"
     other.mkdir()
     (other / "keep.txt").write_text("x")

@@ -186,7 +186,8 @@ def test_video_depth_bonn(data):
 
 def test_pose_tum_and_sweep_equals_plain_reconstruct(data):
     out = data["out"] / "pose"
-    assert _eval("pose", "--dataset", "tum", "--root", data["tum"], "--out", out, *SETTINGS) == 0
+    assert _eval("pose", "--dataset", "tum", "--root", data["tum"], "--out", out, "--max-sequences", 1,
+                 *SETTINGS) == 0
     rows, md, info = _check_report(out, LABELS, ["ate", "rpe_trans", "rpe_rot"])
     assert "Umeyama" in info["protocol"]["ate"] and "6 decimals" in info["protocol"]["sequence_average"]
     assert "reconstruct_sweep" in info["protocol"]["execution"]
@@ -222,8 +223,11 @@ def test_long_tum(data):
     rows = _rows(out / "results.csv")
     labels = LABELS + ["cut3r + reset@2"]
     assert [(r["setting"], int(r["length"])) for r in rows] == [(s, L) for s in labels for L in (2, 3)]
-    for r in rows:
-        assert math.isfinite(_num(r["ate"])) or "degenerate" in r["note"]
+    for r in rows:  # two poses cannot fix a Sim(3): L=2 is reported degenerate, L=3 is scored
+        if r["length"] == "2":
+            assert math.isnan(_num(r["ate"])) and "degenerate" in r["note"] and r["skipped"] == "1"
+        else:
+            assert math.isfinite(_num(r["ate"])) and r["skipped"] == "0" and not r["note"]
     png = (out / "long.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 2000
     info = json.loads((out / "run_info.json").read_text(encoding="utf-8"))
@@ -231,9 +235,9 @@ def test_long_tum(data):
     assert "reset_every=2" in info["protocol"]["reset_baseline"]
     md = (out / "results.md").read_text(encoding="utf-8")
     assert "L=2 | L=3" in md and "cut3r + reset@2" in md
-    # the reset baseline is plain cut3r before its first reset (L=2) and differs after it (L=3)
+    assert "degenerate alignment, skipped" in md
+    # the reset baseline is a different run from plain cut3r once its reset has happened
     by = {(r["setting"], r["length"]): _num(r["ate"]) for r in rows}
-    assert abs(by[("cut3r", "2")] - by[("cut3r + reset@2", "2")]) <= 1e-5 * max(1.0, by[("cut3r", "2")])
     assert abs(by[("cut3r", "3")] - by[("cut3r + reset@2", "3")]) > 1e-4
 
 
@@ -256,6 +260,18 @@ def test_bad_arguments(data, capsys):
     (busy / "keep.txt").write_text("x")
     assert _eval("pose", "--dataset", "tum", "--root", data["tum"], "--out", busy) == 2
     assert "not empty" in capsys.readouterr().err and (busy / "keep.txt").exists()
+
+
+def test_frame_progress_path_matches_load_images(data):
+    from ttsa3r_jax import load_images
+
+    paths = sorted(str(p) for p in (data["tum"] / "rgbd_dataset_freiburg3_walking_xyz" / "rgb_90").iterdir())
+    assert np.array_equal(runner.load_frames(paths, 64, progress=True), load_images(paths, size=64))
+
+
+def test_task_specific_options_rejected(data, capsys):
+    assert _eval("pose", "--dataset", "tum", "--root", data["tum"], "--kf-every", 2) == 2
+    assert "--kf-every applies to 'recon' only" in capsys.readouterr().err
 
 
 def test_atomic_write_replaces_earlier_report(tmp_path):

@@ -47,8 +47,15 @@ assert not np.allclose(rates[0], rates[1]), "fusions mul and avg gave the same r
 }
 
 
+def _jax_cache_dir(config, fallback: Path) -> Path:
+    """JAX's persistent compilation cache in pytest's cache (kept between runs; keys include the program and the
+    jax version, so stale entries are never used), or a temporary one under ``-p no:cacheprovider``."""
+    cache = getattr(config, "cache", None)
+    return Path(cache.mkdir("jax_compilation_cache")) if cache is not None else fallback / "jax_cache"
+
+
 @pytest.fixture(scope="module")
-def kernel_env(tmp_path_factory):
+def kernel_env(request, tmp_path_factory):
     """Environment for the kernels: a python3 kernelspec pointing at sys.executable, a shared JAX compile cache."""
     root = tmp_path_factory.mktemp("jupyter")
     spec_dir = root / "kernels" / "python3"
@@ -63,7 +70,7 @@ def kernel_env(tmp_path_factory):
     mp.delenv("TTSA3R_CHECKPOINT", raising=False)  # exercise the default lookup of examples/tiny_dpt.pth
     mp.setenv("JAX_PLATFORMS", "cpu")
     # Both notebooks compile the same single-run program; a shared cache lets the second one load it.
-    mp.setenv("JAX_COMPILATION_CACHE_DIR", str(root / "jax_cache"))
+    mp.setenv("JAX_COMPILATION_CACHE_DIR", str(_jax_cache_dir(request.config, root)))
     yield
     mp.undo()
 

@@ -171,6 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"long side of the frames (default: {DEMO_SIZE}, which keeps the CPU demo under a minute; "
                         "512 is the real models' size)")
     p.add_argument("--update", choices=UPDATE_RULES, default="ttsa3r", help="state update rule (default: ttsa3r)")
+    p.add_argument("--chunk-size", type=_positive_int, default=16, metavar="N",
+                   help="frames per jitted step (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no per-frame table")
     p.set_defaults(_ttsa3r_handler=_cmd_demo)
 
@@ -283,8 +285,8 @@ def _cmd_demo(args) -> int:
     out = Path(args.out).expanduser().resolve()
     overwrite = out.is_dir() and any(out.iterdir()) and is_run_output(out)
     check_output_dir(out, overwrite)  # refuses a non-empty directory that is not an earlier run's output
-    opts = _run_options(argparse.Namespace(update=args.update, size=args.size, quiet=args.quiet),
-                        overwrite=overwrite, chunk_size=16)
+    opts = _run_options(argparse.Namespace(update=args.update, size=args.size, chunk_size=args.chunk_size,
+                                           quiet=args.quiet), overwrite=overwrite)
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     if not args.quiet:
         print(f"demo: tiny random-weight model {DEMO_CHECKPOINT.name}, frames from {EXAMPLES_DIR}, "

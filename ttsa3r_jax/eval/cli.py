@@ -94,6 +94,11 @@ def config_from_args(args):
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     if args.reset_baseline < 0:
         raise ValueError(f"--reset-baseline must be >= 0, got {args.reset_baseline}")
+    only = {"recon": ("recon_protocol", "kf_every", "crop", "icp_threshold"), "long": ("lengths",)}
+    for task, names in only.items():
+        for name in names:
+            if args.task != task and getattr(args, name) not in (None, "cut3r"):
+                raise ValueError(f"--{name.replace('_', '-')} applies to '{task}' only, not to '{args.task}'")
     updates = _split(args.update, str, "--update") or list(DEFAULT_UPDATES)
     taus = _split(args.tau, float, "--tau")
     lengths = _split(args.lengths, int, "--lengths") or None

@@ -50,7 +50,7 @@ def device_info() -> list[str]:
     """`jax.devices()` as strings (platform, kind)."""
     import jax
 
-    return [f"{d.platform}:{getattr(d, 'device_kind', '')}:{d}" for d in jax.devices()]
+    return [f"{d} ({d.platform}, {getattr(d, 'device_kind', 'unknown')})" for d in jax.devices()]
 
 
 def build_run_info(result: EvalResult, checkpoint: str, sha256: str, command: Sequence[str] | None = None) -> dict:

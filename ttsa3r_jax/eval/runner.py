@@ -291,15 +291,18 @@ def _base_protocol(cfg: EvalConfig) -> dict:
     from ..api import TTSA3R_FAMILY
 
     resets = sorted({s.reset_every for s in cfg.settings if s.reset_every is not None})
-    mixed = len({s.update in TTSA3R_FAMILY for s in cfg.settings}) > 1
+    groups = [[s for s in cfg.settings if s.reset_every == r] for r in resets]
+    # api: one sweep mixing the two reset families runs TTT3R's reset path for all of its settings
+    mixed = any(cfg.sweep and len(g) > 1 and len({s.update in TTSA3R_FAMILY for s in g}) > 1 for g in groups)
     return {
         "task": cfg.task, "dataset": cfg.dataset, "root": str(cfg.root), "image_size": cfg.size,
         "settings": [s.label for s in cfg.settings],
         "execution": "reconstruct_sweep (encoder shared by all settings)" if cfg.sweep
         else "one reconstruct call per setting",
         "reset_every": resets[0] if len(resets) == 1 else (resets or None),
-        "reset_pose_after_reset": ("TTT3R path (pose_token parameter) for every setting: mixed sweep"
-                                   if resets and mixed and cfg.sweep else "each rule's official path")
+        "reset_pose_after_reset": ("TTT3R path (pose_token parameter) for every setting of a mixed sweep"
+                                   if mixed else "each rule's official path (cut3r/ttt3r: pose_token parameter; "
+                                   "ttsa3r/taum/scum: read from the reset memory)")
         if resets else "n/a (no resets)",
         "max_sequences": cfg.max_sequences, "sequences_requested": cfg.sequences,
         "max_frames_cap": cfg.max_frames,
@@ -416,6 +419,16 @@ def _check_pose_gt(seq: DS.EvalSequence, n: int):
         raise ValueError(f"{seq.name}: {n} images but {len(seq.c2w)} ground-truth poses")
 
 
+def _score_pose(pred_c2w: np.ndarray, gt_c2w: np.ndarray):
+    """`evaluate_poses`, with a non-finite prediction reported as a skipped sequence instead of an abort."""
+    from .pose_metrics import PoseResult
+
+    if not np.all(np.isfinite(pred_c2w)):
+        nan = float("nan")
+        return PoseResult(nan, nan, nan, len(gt_c2w), degenerate=True, reason="non-finite predicted poses")
+    return evaluate_poses(pred_c2w, gt_c2w)
+
+
 def _pose_row(result) -> dict:
     return {"ate": result.ate, "rpe_trans": result.rpe_trans, "rpe_rot": result.rpe_rot,
             "num_poses": result.num_poses, "sim3_scale": result.scale, "degenerate": result.degenerate,
@@ -447,7 +460,7 @@ def run_pose(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
         _check_pose_gt(seq, len(images))
         preds = predict(model, images, cfg.settings, ["cam_to_world"], timer, cfg.sweep)
         for i, (s, p) in enumerate(zip(cfg.settings, preds)):
-            r = evaluate_poses(p["cam_to_world"], seq.c2w)
+            r = _score_pose(p["cam_to_world"], seq.c2w)
             by_setting[i][seq.name] = r
             per_seq.append({**_setting_cols(s), "sequence": seq.name, "frames": len(images), **_pose_row(r)})
     rows = [{**_setting_cols(s), **_pose_summary(r, cfg.pose_decimals)} for s, r in zip(cfg.settings, by_setting)]
@@ -551,7 +564,10 @@ def run_recon(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
                              f"{images.shape[1:3]}")
         preds = predict(model, images, cfg.settings, ["pts3d_in_other_view"], timer, cfg.sweep)
         for i, (s, p) in enumerate(zip(cfg.settings, preds)):
-            pred, gt = official_prealign(p["pts3d_in_other_view"], gt_pts, valid, seq.c2w[0], crop=proto.crop)
+            try:
+                pred, gt = official_prealign(p["pts3d_in_other_view"], gt_pts, valid, seq.c2w[0], crop=proto.crop)
+            except ValueError as e:
+                raise ValueError(f"{seq.name}: {e}") from None
             m = recon_metrics(pred, gt, icp_threshold=proto.icp_threshold, backend=backend)
             m = {key: m[key] for key in RECON_KEYS}
             by_setting[i].append(m)
@@ -576,6 +592,7 @@ def run_recon(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
         "scene_average": "plain mean",
         "open3d_available": has_open3d(),
         "num_sequences": len(seqs),
+        "max_frames_cap": None,  # recon: --max-frames is the protocol's max_frames above
     }
     if proto.crop != 224:
         record["deviation_crop"] = f"centre crop {proto.crop} instead of the official 224"
@@ -629,7 +646,7 @@ def run_long(cfg: EvalConfig, model=None) -> EvalResult:
                 m = _score_depth(p["depth"][:n], gt_full[:n], proto, cfg.align)
                 results.setdefault((i, length), []).append(m)
             else:
-                r = evaluate_poses(p["cam_to_world"][:n], seq.c2w[:n])
+                r = _score_pose(p["cam_to_world"][:n], seq.c2w[:n])
                 results.setdefault((i, length), {})[seq.name] = r
                 m = _pose_row(r)
             per_seq.append({**_setting_cols(s), "length": length, "sequence": seq.name, "frames": n, **m})

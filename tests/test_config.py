@@ -1,0 +1,58 @@
+"""Config string parsing (ast, never eval) and presets."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from ttsa3r_jax.config import (ModelConfig, config_to_string, cut3r_224_linear, cut3r_512_dpt, parse_config_string)
+
+from conftest import FIXTURES
+
+TINY = (FIXTURES / "OFFICIAL_README.md").read_text()
+
+
+def _strings():
+    import re
+    return re.findall(r"^ARCroco3DStereo\(ARCroco3DStereoConfig\(.*\)\)$", TINY, flags=re.M)
+
+
+def test_parses_the_fixture_strings():
+    strings = _strings()
+    assert len(strings) == 2
+    dpt, lin = (parse_config_string(s) for s in strings)
+    assert dpt.head_type == "dpt" and lin.head_type == "linear"
+    assert dpt.state_size == 36 and dpt.state_dec_num_heads == 8 and dpt.local_mem_size == 16
+    assert dpt.depth_mode == ("exp", -math.inf, math.inf) and dpt.conf_mode == ("exp", 1, math.inf)
+    assert dpt.img_size == (128, 128) and dpt.rope_freq == 100.0 and dpt.state_width == 6
+
+
+def test_round_trip_through_string():
+    for cfg in (cut3r_512_dpt(), cut3r_224_linear()):
+        assert parse_config_string(config_to_string(cfg)) == cfg
+
+
+def test_released_defaults():
+    cfg = cut3r_512_dpt()
+    assert cfg.state_dec_num_heads == 16 and cfg.local_mem_size == 256 and cfg.state_width == 28
+    assert cfg.head_hooks == (0, 6, 9, 12)
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("ARCroco3DStereo(ARCroco3DStereoConfig(bogus=1))", "unknown model config field"),
+    ("__import__('os').system('echo hi')", "must look like"),
+    ("ARCroco3DStereo(ARCroco3DStereoConfig(state_size=__import__('os')))", "unsupported expression"),
+    ("ARCroco3DStereo(ARCroco3DStereoConfig(state_size=", "not valid syntax"),
+    ("ARCroco3DStereo(ARCroco3DStereoConfig(pos_embed='cosine', pose_head=True, output_mode='pts3d+pose'))",
+     "pos_embed"),
+])
+def test_bad_strings(text, needle):
+    with pytest.raises(ValueError, match=needle):
+        parse_config_string(text)
+
+
+def test_head_dim_must_suit_rope():
+    with pytest.raises(ValueError, match="divisible by 4"):
+        cut3r_512_dpt().replace(enc_embed_dim=96, enc_num_heads=4).validate()
+    ModelConfig().replace(pos_embed="RoPE100", pose_head=True, output_mode="pts3d+pose").validate()

@@ -1,0 +1,191 @@
+"""Converter: strict key table, lossless round trip, full released configs accounted for, safe failure modes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import zipfile
+
+import jax
+import numpy as np
+import pytest
+from flax.traverse_util import flatten_dict
+
+import ttsa3r_jax
+from convert import (CheckpointError, ConversionError, convert_checkpoint, load_converted, params_to_state_dict,
+                     read_checkpoint, read_official, state_dict_to_params)
+from convert.key_table import alias_target, classify, flax_shape
+from ttsa3r_jax.config import cut3r_224_linear, cut3r_512_dpt, parse_config_string
+from ttsa3r_jax.network import abstract_params
+
+from conftest import FIXTURES
+
+CHECKPOINTS = ["tiny_dpt.pth", "tiny_linear.pth"]
+
+
+@pytest.mark.parametrize("name", CHECKPOINTS)
+def test_round_trip_is_bit_exact(name):
+    cfg, sd, _ = read_official(FIXTURES / name)
+    params, unused = state_dict_to_params(sd, cfg)
+    back = params_to_state_dict(params, key_order=list(sd))
+    for key, value in sd.items():
+        target = alias_target(key)
+        ours = back[target] if target else back[key]
+        assert ours.dtype == value.dtype and ours.shape == value.shape, key
+        np.testing.assert_array_equal(ours, value, err_msg=key)
+    assert set(unused) == {k for k in sd if alias_target(k)}
+    assert all("alias" in why for why in unused.values())
+
+
+@pytest.mark.parametrize("manifest,preset", [("full_512_dpt_manifest.json", cut3r_512_dpt),
+                                             ("full_224_linear_manifest.json", cut3r_224_linear)])
+def test_full_released_config_accounts_for_every_key(manifest, preset):
+    info = json.loads((FIXTURES / manifest).read_text())
+    cfg = parse_config_string(info["model"])
+    # load_model forces landscape_only=False; it has no effect on parameters
+    assert cfg.replace(landscape_only=False) == preset()
+    target = flatten_dict(abstract_params(cfg))  # jax.eval_shape: no weights allocated
+    filled = {}
+    for key, meta in info["keys"].items():
+        assert meta["dtype"].endswith("float32"), key
+        if alias_target(key):
+            assert meta.get("alias_of") == alias_target(key), key
+            continue
+        path, kind = classify(key)
+        assert path in target, f"{key} -> {'/'.join(path)} not in the Flax tree"
+        assert flax_shape(kind, meta["shape"]) == tuple(target[path].shape), key
+        assert path not in filled, f"{key} and {filled.get(path)} map to the same leaf"
+        filled[path] = key
+    assert set(filled) == set(target), sorted("/".join(p) for p in set(target) - set(filled))
+    n = sum(int(np.prod(v.shape)) for v in target.values())
+    assert n == info["n_params_unique"]
+
+
+def test_tiny_key_set_equals_full_key_set_at_tiny_depth():
+    full = json.loads((FIXTURES / "full_224_linear_manifest.json").read_text())["keys"]
+    _, sd, _ = read_official(FIXTURES / "tiny_linear.pth")
+    import re
+
+    def restrict(k):
+        m = re.match(r"^(enc_blocks|enc_blocks_ray_map|dec_blocks|dec_blocks_state)\.(\d+)\.", k)
+        return m is None or int(m.group(2)) < {"enc_blocks": 2, "enc_blocks_ray_map": 2}.get(m.group(1), 4)
+
+    assert {k for k in full if restrict(k)} == set(sd)
+
+
+def test_converted_directory_loads_and_reconstructs_identically(tmp_path):
+    summary = convert_checkpoint(FIXTURES / "tiny_dpt.pth", tmp_path / "model")
+    assert summary["n_parameters"] > 0 and summary["unused_keys"]
+    cfg, params = load_converted(tmp_path / "model")
+    cfg0, sd, _ = read_official(FIXTURES / "tiny_dpt.pth")
+    assert cfg == cfg0
+    ref, _ = state_dict_to_params(sd, cfg0)
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(ref)):
+        np.testing.assert_array_equal(np.asarray(a), b)
+    images = np.load(FIXTURES / "tiny_dpt_inputs.npz")["img"][:2].transpose(0, 2, 3, 1)
+    p1 = ttsa3r_jax.reconstruct(ttsa3r_jax.load_model(tmp_path / "model"), images)
+    p2 = ttsa3r_jax.reconstruct(ttsa3r_jax.load_model(FIXTURES / "tiny_dpt.pth"), images)
+    for k in p1:
+        np.testing.assert_array_equal(np.asarray(p1[k]), np.asarray(p2[k]), err_msg=k)
+
+
+def test_command_line_converter(tmp_path):
+    dst = tmp_path / "out"
+    res = subprocess.run([sys.executable, "-m", "convert", str(FIXTURES / "tiny_linear.pth"), str(dst)],
+                         capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr
+    assert (dst / "config.json").is_file() and (dst / "params").is_dir()
+    assert "parameters" in res.stdout
+    res = subprocess.run([sys.executable, "-m", "convert", str(FIXTURES / "tiny_linear.pth"), str(dst)],
+                         capture_output=True, text=True, check=False)
+    assert res.returncode == 2 and "already exists" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_the_converter_never_imports_torch(tmp_path):
+    code = ("import sys, convert, ttsa3r_jax; "
+            f"convert.convert_checkpoint({str(FIXTURES / 'tiny_dpt.pth')!r}, {str(tmp_path / 'm')!r}); "
+            "m = ttsa3r_jax.load_model(" + repr(str(tmp_path / 'm')) + "); "
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+
+
+# --- bad input ---------------------------------------------------------------------------------------------------
+
+def _sd_and_cfg():
+    cfg, sd, _ = read_official(FIXTURES / "tiny_dpt.pth")
+    return cfg, dict(sd)
+
+
+def test_missing_extra_and_misshaped_keys_are_all_listed():
+    cfg, sd = _sd_and_cfg()
+    del sd["enc_norm.weight"]
+    del sd["dec_blocks.1.mlp.fc1.bias"]
+    sd["surprise.weight"] = np.zeros(3, np.float32)
+    sd["decoder_embed.weight"] = np.zeros((3, 3), np.float32)
+    sd["pose_token"] = sd["pose_token"].astype(np.float64)
+    with pytest.raises(ConversionError) as err:
+        state_dict_to_params(sd, cfg)
+    msg = str(err.value)
+    for needle in ("enc_norm/scale", "dec_blocks_1/mlp/fc1/bias", "surprise.weight", "decoder_embed.weight",
+                   "pose_token is float64"):
+        assert needle in msg, needle
+
+
+def test_alias_that_differs_from_its_target_is_refused():
+    cfg, sd = _sd_and_cfg()
+    key = "downstream_head.dpt_self.scratch.layer_rn.0.weight"
+    sd[key] = sd[key] + 1
+    with pytest.raises(ConversionError, match="aliases that differ"):
+        state_dict_to_params(sd, cfg)
+
+
+def test_module_prefix_is_stripped():
+    cfg, sd = _sd_and_cfg()
+    params, _ = state_dict_to_params({f"module.{k}": v for k, v in sd.items()}, cfg)
+    assert "enc_norm" in params
+
+
+def test_truncated_or_foreign_checkpoints(tmp_path):
+    data = (FIXTURES / "tiny_dpt.pth").read_bytes()
+    (tmp_path / "trunc.pth").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError):
+        convert_checkpoint(tmp_path / "trunc.pth", tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["trunc.pth"]  # no partial directory left behind
+    (tmp_path / "junk.pth").write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError):
+        ttsa3r_jax.load_model(tmp_path / "junk.pth")
+    with pytest.raises(FileNotFoundError):
+        ttsa3r_jax.load_model(tmp_path / "nothing_here.pth")
+
+
+def test_unknown_config_field_is_named(tmp_path):
+    ckpt = read_checkpoint(FIXTURES / "tiny_dpt.pth")
+    bad = ckpt.model_config.replace("landscape_only=False", "landscape_only=False, wormhole=3, flux=1")
+    with pytest.raises(ValueError, match="unknown model config field.*flux, wormhole"):
+        parse_config_string(bad)
+
+
+def test_conversion_failure_leaves_nothing(tmp_path, monkeypatch):
+    import convert.converter as conv
+
+    def boom(*a, **k):
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(conv.ocp if hasattr(conv, "ocp") else __import__("orbax.checkpoint").checkpoint,
+                        "StandardCheckpointer", boom)
+    with pytest.raises(RuntimeError):
+        convert_checkpoint(FIXTURES / "tiny_dpt.pth", tmp_path / "model")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_not_a_cut3r_checkpoint(tmp_path):
+    torch = pytest.importorskip("torch")
+    torch.save({"model": {"w": torch.zeros(2)}}, tmp_path / "other.pth")
+    with pytest.raises(CheckpointError, match="args.model"):
+        ttsa3r_jax.load_model(tmp_path / "other.pth")
+    torch.save({"model": {"w": torch.zeros(2)}, "args": {"model": "ResNet50()"}}, tmp_path / "other2.pth")
+    with pytest.raises(ValueError, match="ARCroco3DStereo"):
+        ttsa3r_jax.load_model(tmp_path / "other2.pth")
