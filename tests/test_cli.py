@@ -39,6 +39,12 @@ def model():
 
 
 @pytest.fixture(scope="module")
+def reference(model):
+    """One reconstruct call on the same 6 frames: what the chunked CLI run must equal."""
+    return {k: np.asarray(v) for k, v in reconstruct(model, load_images(EXAMPLES, size=int(SIZE)), "ttsa3r").items()}
+
+
+@pytest.fixture(scope="module")
 def example_run(tmp_path_factory):
     """One chunked run (two chunks of 3 frames) on the 6 example frames."""
     out = tmp_path_factory.mktemp("run") / "out"
@@ -71,10 +77,9 @@ def test_predictions_npz_keys_and_shapes(predictions):
     assert all(v.shape[0] == T for v in p.values())
 
 
-def test_chunked_run_equals_one_reconstruct_call(predictions, model):
-    ref = reconstruct(model, load_images(EXAMPLES, size=int(SIZE)), "ttsa3r")
+def test_chunked_run_equals_one_reconstruct_call(predictions, reference):
     worst = {}
-    for key, value in ref.items():
+    for key, value in reference.items():
         r = np.asarray(value, np.float64)
         got = predictions[key].astype(np.float64)
         assert got.shape == r.shape, key
@@ -269,17 +274,14 @@ def test_image_folder_frame_selection(tmp_path):
         np.testing.assert_array_equal(z["update_rate"], 1.0)  # cut3r: full update
 
 
-def test_convert_then_run_from_directory(tmp_path, model, capsys):
+def test_convert_then_run_from_directory(tmp_path, reference, capsys):
     dst = tmp_path / "converted"
     assert run_cli("convert", TINY, dst, "--quiet") == 0
     text = capsys.readouterr().out
     assert "parameters" in text and "config" in text and str(dst) in text
-    converted = load_model(dst)
-    imgs = load_images(EXAMPLES, size=int(SIZE))
-    a = reconstruct(converted, imgs, "ttsa3r")
-    b = reconstruct(model, imgs, "ttsa3r")
-    for key in b:
-        np.testing.assert_array_equal(np.asarray(a[key]), np.asarray(b[key]), err_msg=key)
+    converted = reconstruct(load_model(dst), load_images(EXAMPLES, size=int(SIZE)), "ttsa3r")
+    for key, value in reference.items():
+        np.testing.assert_array_equal(np.asarray(converted[key]), value, err_msg=key)
     # refusing to overwrite, then overwriting
     assert run_cli("convert", TINY, dst, "--quiet") == 2
     assert "not empty" in capsys.readouterr().err
@@ -373,6 +375,19 @@ def test_existing_output_is_refused_without_overwrite(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not empty" in err[0] and "--overwrite" in err[0]
     assert [p.name for p in out.iterdir()] == ["precious.txt"]
+    assert run_cli("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--quiet", "--overwrite",
+                   "--max-frames", "3", "--chunk-size", "3") == 0
+    assert not (out / "precious.txt").exists() and (out / "run_info.json").is_file()
+    assert not list(tmp_path.glob(".out.*"))
+
+
+def test_eval_stub_when_the_eval_module_is_missing(monkeypatch, capsys):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ttsa3r_jax.eval.cli", None)  # makes the import fail like a missing file
+    assert run_cli("eval", "anything", "--flag") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ttsa3r: error: the eval command is not available")
 
 
 def test_convert_rejects_a_non_cut3r_checkpoint(tmp_path, capsys):

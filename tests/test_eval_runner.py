@@ -130,7 +130,7 @@ def _check_report(out, labels, metric_keys):
     assert len(info["checkpoint_sha256"]) == 64 and info["devices"] and info["software"]["jax"]
     assert info["software"]["flax"] and info["software"]["numpy"] and "evo" in info["software"]
     assert info["timing"]["fps"] > 0 and info["timing"]["frames"] > 0
-    assert "sha256" in md and "frames/s" in md and "cpu" in md.lower()
+    assert "sha256" in md and "frames/s" in md and info["devices"][0] in md
     assert (out / "per_sequence.csv").is_file()
     return rows, md, info
 
@@ -216,12 +216,25 @@ def test_recon_7scenes(data):
     assert all(0 <= _num(r["nc"]) <= 1 for r in rows)
 
 
-def test_long_tum(data):
+def test_long_tum(data, monkeypatch):
+    import ttsa3r_jax.api as api
+
+    calls = []
+    plain = api.reconstruct
+
+    def spy(model, images, update="cut3r", **kw):
+        calls.append((update, kw.get("reset_every"), len(images)))
+        return plain(model, images, update, **kw)
+
+    monkeypatch.setattr(api, "reconstruct", spy)
     out = data["out"] / "long"
+    # the default reset baseline (every 100 frames) never fires on 3 frames, which keeps the test to the
+    # programs compiled by the other tests; the spy checks that the baseline really asks for the resets
     assert _eval("long", "--dataset", "tum", "--root", data["long_tum"], "--out", out, "--lengths", "2,3",
-                 "--reset-baseline", 2, *SETTINGS) == 0
+                 *SETTINGS) == 0
+    assert calls == [("cut3r", 100, T)]  # prefix mode: one run of the longest clip; the sweep is not a plain call
     rows = _rows(out / "results.csv")
-    labels = LABELS + ["cut3r + reset@2"]
+    labels = LABELS + ["cut3r + reset@100"]
     assert [(r["setting"], int(r["length"])) for r in rows] == [(s, L) for s in labels for L in (2, 3)]
     for r in rows:  # two poses cannot fix a Sim(3): L=2 is reported degenerate, L=3 is scored
         if r["length"] == "2":
@@ -231,14 +244,32 @@ def test_long_tum(data):
     png = (out / "long.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 2000
     info = json.loads((out / "run_info.json").read_text(encoding="utf-8"))
-    assert info["protocol"]["lengths"] == [2, 3] and "deviation_lengths" in info["protocol"]
-    assert "reset_every=2" in info["protocol"]["reset_baseline"]
+    p = info["protocol"]
+    assert p["lengths"] == [2, 3] and "deviation_lengths" in p and "deviation_reset" not in p
+    assert p["reset_baseline"] == "cut3r with reset_every=100" and p["long_source"].startswith("prefix")
+    assert p["official_lengths"][-1] == 1000
     md = (out / "results.md").read_text(encoding="utf-8")
-    assert "L=2 | L=3" in md and "cut3r + reset@2" in md
-    assert "degenerate alignment, skipped" in md
-    # the reset baseline is a different run from plain cut3r once its reset has happened
+    assert "L=2 | L=3" in md and "cut3r + reset@100" in md and "degenerate alignment, skipped" in md
+    # with no reset inside the clip, the plain baseline run equals the swept cut3r row
     by = {(r["setting"], r["length"]): _num(r["ate"]) for r in rows}
-    assert abs(by[("cut3r", "3")] - by[("cut3r + reset@2", "3")]) > 1e-4
+    assert abs(by[("cut3r", "3")] - by[("cut3r + reset@100", "3")]) <= 1e-5 * max(1.0, by[("cut3r", "3")])
+
+
+def test_long_folders_mode_matches_prefix_mode(data):
+    """Official per-length folders (one run per length) give the prefix-mode numbers (causal model)."""
+    out = data["out"] / "long_folders"
+    assert _eval("long", "--dataset", "tum", "--root", data["long_tum"], "--out", out, "--lengths", T,
+                 "--long-source", "folders", "--reset-baseline", 0, *SETTINGS) == 0
+    rows = _rows(out / "results.csv")
+    assert [r["setting"] for r in rows] == LABELS
+    ref = data["out"] / "long_prefix"
+    assert _eval("long", "--dataset", "tum", "--root", data["long_tum"], "--out", ref, "--lengths", f"2,{T}",
+                 "--reset-baseline", 0, *SETTINGS) == 0
+    prefix = {r["setting"]: r for r in _rows(ref / "results.csv") if r["length"] == str(T)}
+    for r in rows:
+        a, b = _num(r["ate"]), _num(prefix[r["setting"]]["ate"])
+        assert abs(a - b) <= 1e-5 * max(1.0, abs(b)), (r["setting"], a, b)
+    assert json.loads((out / "run_info.json").read_text())["protocol"]["long_source"].startswith("folders")
 
 
 def test_missing_dataset_folder(data, capsys):

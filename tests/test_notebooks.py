@@ -26,8 +26,9 @@ CHECKS = {
     "quickstart.ipynb": """
 import sys
 assert sys.executable == {exe!r}, sys.executable
+assert CHECKPOINT == EXAMPLES / "tiny_dpt.pth" and SIZE == {size}, (CHECKPOINT, SIZE)
 assert images.shape == (6, 48, 96, 3), images.shape
-assert ply_path.is_file() and len(points) > 0
+assert ply_path.is_file() and len(points) > 0 and ply_path.is_relative_to({tmp!r})
 header = ply_path.read_bytes()[:400].split(b"end_header")[0].decode()
 assert f"element vertex {{len(points)}}" in header, header
 assert ply_path.stat().st_size == len(header) + len("end_header\\n") + 15 * len(points)
@@ -36,6 +37,7 @@ assert np.isfinite(depth).all() and (conf >= 1).all()
     "gates.ipynb": """
 import sys
 assert sys.executable == {exe!r}, sys.executable
+assert CHECKPOINT == EXAMPLES / "tiny_dpt.pth" and SIZE == {size}, (CHECKPOINT, SIZE)
 assert rate.shape == (len(TAUS), 6, model.cfg.state_size), rate.shape
 assert np.allclose(rate[:, 0], 1.0)  # first frame: state replaced
 assert (np.diff(temporal[:, 1].mean(-1)) < 0).all(), "a larger tau must lower the frame-1 temporal mask"
@@ -88,9 +90,11 @@ def test_committed_notebook_is_clean(name):
 
 
 @pytest.mark.parametrize("name", ["quickstart.ipynb", "gates.ipynb"])
-def test_notebook_executes(name, kernel_env, tmp_path):
+def test_notebook_executes(name, kernel_env, tmp_path, monkeypatch):
+    monkeypatch.setenv("TMPDIR", str(tmp_path))  # the quickstart's PLY lands in pytest's temporary folder
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
-    nb.cells.append(nbformat.v4.new_code_cell(CHECKS[name].format(exe=sys.executable)))
+    checks = CHECKS[name].format(exe=sys.executable, size=TEST_SIZE, tmp=str(tmp_path))
+    nb.cells.append(nbformat.v4.new_code_cell(checks))
     client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
                                      resources={"metadata": {"path": str(tmp_path)}})
     client.execute()  # raises CellExecutionError naming the failing cell

@@ -12,6 +12,11 @@ Frames are read chunk by chunk (:class:`~ttsa3r_jax.video.FrameSource`), pushed 
 Everything is written into a hidden temporary sibling of the output directory, which is renamed to the output
 directory only once complete (and removed on any error), so the output is never half-written.
 
+Poses are the model's camera-to-world matrices (OpenCV axes), unchanged: the world is the first frame's camera
+frame as the model defines it (its predicted pose for frame 0 is close to, but not forced to, the identity), so
+poses stay consistent with ``pts3d_in_other_view``. TUM timestamps are seconds (video with a known fps) or source
+frame indices (images).
+
 Output layout (``DIR/``)::
 
     predictions.npz       every per-frame prediction (official key names) plus cam_to_world (OpenCV, first frame =
@@ -357,8 +362,7 @@ def run_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *
                          max_frames=opts.max_frames)
     try:
         if model is None:
-            from .api import load_model
-            model = load_model(checkpoint)
+            model = _load_model_cached(checkpoint)
         staging = _Staging(out)
         try:
             result = _run(source, model, checkpoint, out, staging.path, opts, log)
@@ -508,6 +512,25 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
     exports.atomic_write_bytes(tmp / RUN_INFO_NAME, (json.dumps(info, indent=2) + "\n").encode())
     return RunResult(out_dir=out, num_frames=n_done, frame_size=(h, w), num_points=int(len(points)),
                      seconds=seconds, fps=fps, frames=stats, focal_replaced=replaced_frames)
+
+
+_MODEL_CACHE: dict = {}
+
+
+def _load_model_cached(checkpoint):
+    """load_model, remembering the last model per process (keyed by path, size and mtime) so repeated runs in one
+    process (the demo, tests, notebooks) do not re-read the checkpoint."""
+    from .api import load_model
+
+    p = Path(checkpoint).expanduser().resolve()
+    if not p.exists():
+        return load_model(p)  # raises the usual FileNotFoundError
+    st = p.stat()
+    key = (str(p), st.st_size, st.st_mtime_ns, p.is_dir())
+    if key not in _MODEL_CACHE:
+        _MODEL_CACHE.clear()  # hold at most one model
+        _MODEL_CACHE[key] = load_model(p)
+    return _MODEL_CACHE[key]
 
 
 def _model_config_string(model) -> str:

@@ -97,6 +97,17 @@ def _json_default(o):
     return str(o)
 
 
+def _json_safe(o):
+    """NaN/inf -> None so run_info.json stays strict JSON."""
+    if isinstance(o, dict):
+        return {str(k): _json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_json_safe(v) for v in o]
+    if isinstance(o, (float, np.floating)) and not math.isfinite(float(o)):
+        return None
+    return o
+
+
 def _csv_value(v):
     if isinstance(v, (np.floating, float)) and not isinstance(v, bool):
         return repr(float(v))  # full precision, 'nan' for NaN
@@ -191,6 +202,8 @@ def plot_long(result: EvalResult, path: Path) -> None:
             xs, ys = zip(*pts)
             style = "--" if "reset@" in s else "-"
             ax.plot(xs, ys, style, marker="o", markersize=3, label=s)
+        if len(result.lengths) <= 13:
+            ax.set_xticks(result.lengths)
         ax.set_xlabel("sequence length (frames)")
         ax.set_ylabel(_header_name(key))
         ax.set_title(f"{result.dataset}: {key}")
@@ -223,7 +236,8 @@ def write_report(result: EvalResult, out_dir, info: dict) -> Path:
         write_csv(tmp / "results.csv", result.rows)
         write_csv(tmp / "per_sequence.csv", result.per_sequence)
         (tmp / "results.md").write_text(markdown_report(result, info), encoding="utf-8")
-        (tmp / "run_info.json").write_text(json.dumps(info, indent=2, default=_json_default, ensure_ascii=False),
+        (tmp / "run_info.json").write_text(json.dumps(_json_safe(info), indent=2, default=_json_default,
+                                                      ensure_ascii=False, allow_nan=False),
                                            encoding="utf-8")
         if result.task == "long":
             plot_long(result, tmp / "long.png")

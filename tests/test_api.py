@@ -1,0 +1,141 @@
+"""Public API behaviour: sweeps, batches of videos, argument checking before compilation, memory in T."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+import ttsa3r_jax
+from ttsa3r_jax import api
+
+from conftest import golden, rel_err
+
+
+@pytest.fixture(scope="module")
+def images():
+    return golden("tiny_dpt_inputs.npz")["img"].transpose(0, 2, 3, 1)
+
+
+def _max_rel(a: dict, b: dict):
+    """Worst relative error over every output but the focal: with random weights the Weiszfeld focal is a tiny
+    (~1e-3 px), ill-conditioned estimate dominated by pixels with z ~ 0, so 1e-5 changes of the points move it by
+    10 %. Each focal is instead checked against its own points."""
+    from ttsa3r_jax.geometry import estimate_focal_weiszfeld
+    for p in (a, b):
+        np.testing.assert_array_equal(np.asarray(p["focal"]), np.asarray(estimate_focal_weiszfeld(p["pts3d_in_self_view"])))
+    return max(rel_err(a[k], b[k])[1] for k in b if k not in ("focal", "intrinsics"))
+
+
+def test_sweep_slices_equal_their_own_runs(tiny_dpt, images):
+    taus = [0.5, 1.0, 1.5]
+    sweep = ttsa3r_jax.reconstruct_sweep(tiny_dpt, images, update="ttsa3r", tau=taus)
+    assert sweep.update_rate.shape == (3,) + (images.shape[0], 36)
+    assert sweep.pts3d_in_self_view.shape == (3,) + images.shape
+    for i, tau in enumerate(taus):
+        single = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", tau=tau)
+        assert _max_rel({k: v[i] for k, v in sweep.items()}, single) < 1e-4, tau
+    # the settings really differ
+    assert np.abs(np.asarray(sweep.update_rate[0] - sweep.update_rate[2])).max() > 1e-2
+
+
+def test_fusion_and_rule_ablation_in_one_sweep(tiny_dpt, images):
+    sweep = ttsa3r_jax.reconstruct_sweep(tiny_dpt, images[:3], update=["ttsa3r", "ttsa3r", "taum", "scum", "ttt3r"],
+                                         fusion=["mul", "min", "mul", "mul", "mul"])
+    rate = np.asarray(sweep.update_rate)[:, 1:]
+    t, s = np.asarray(sweep.temporal_mask)[:, 1:], np.asarray(sweep.spatial_mask)[:, 1:]
+    np.testing.assert_allclose(rate[0], t[0] * s[0], rtol=1e-6)
+    np.testing.assert_allclose(rate[1], np.minimum(t[1], s[1]), rtol=1e-6)
+    np.testing.assert_allclose(rate[2], t[2], rtol=1e-6)
+    np.testing.assert_allclose(rate[3], s[3], rtol=1e-6)
+    np.testing.assert_allclose(rate[4], 1 / (1 + np.exp(-np.asarray(sweep.ttt3r_logit_mean)[4, 1:])), rtol=1e-5)
+
+
+def test_batch_of_videos_with_lengths(tiny_dpt, images):
+    batch = np.stack([images, np.concatenate([images[3:], images[:3]]), images])
+    lengths = [6, 4, 2]
+    pred = ttsa3r_jax.reconstruct(tiny_dpt, batch, update="ttsa3r", lengths=lengths, reset_every=3)
+    assert pred.camera_pose.shape == (3, 6, 7)
+    for b, n in enumerate(lengths):
+        own = ttsa3r_jax.reconstruct(tiny_dpt, batch[b, :n], update="ttsa3r", reset_every=3)
+        assert _max_rel({k: v[b, :n] for k, v in pred.items()}, own) < 1e-4, b
+        # padded frames are zeroed and never influence anything
+        assert np.all(np.asarray(pred.update_rate[b, n:]) == 0)
+
+
+def test_sweep_over_a_batch(tiny_dpt, images):
+    batch = np.stack([images[:3], images[3:]])
+    pred = ttsa3r_jax.reconstruct_sweep(tiny_dpt, batch, tau=[1.0, 2.0], lengths=[3, 2])
+    assert pred.update_rate.shape == (2, 2, 3, 36)
+    own = ttsa3r_jax.reconstruct(tiny_dpt, images[3:5], update="ttsa3r", tau=2.0)
+    assert _max_rel({k: v[1, 1, :2] for k, v in pred.items()}, own) < 1e-4
+
+
+def test_one_program_serves_every_gate_setting(tiny_dpt, images, monkeypatch):
+    """Rule, tau and fusion are traced: changing them reuses the compiled program."""
+    api._compiled.cache_clear()
+    traced = []
+    real = api.scan_views
+    monkeypatch.setattr(api, "scan_views", lambda *a, **k: traced.append(1) or real(*a, **k))
+    for update, tau, fusion in [("cut3r", 1.5, "mul"), ("ttt3r", 1.5, "mul"), ("ttsa3r", 0.7, "avg"),
+                                ("taum", 2.0, "max")]:
+        ttsa3r_jax.reconstruct(tiny_dpt, images[:2], update=update, tau=tau, fusion=fusion)
+    assert len(traced) == 1
+
+
+@pytest.mark.parametrize("kwargs,needle", [
+    (dict(update="ttt4r"), "unknown"),
+    (dict(update="ttsa3r", fusion="xor"), "fusion"),
+    (dict(update="ttsa3r", tau=float("nan")), "tau"),
+    (dict(update="ttsa3r", tau=float("inf")), "tau"),
+    (dict(reset_every=0), "reset_every"),
+    (dict(reset_every=2.5), "reset_every"),
+    (dict(pose_chaining="magic"), "pose_chaining"),
+    (dict(reset_pose="maybe", reset_every=2), "reset_pose"),
+])
+def test_bad_options_fail_before_compiling(tiny_dpt, images, kwargs, needle, monkeypatch):
+    monkeypatch.setattr(api, "_compiled", lambda *a, **k: pytest.fail("compiled before validating"))
+    with pytest.raises(ValueError, match=needle):
+        ttsa3r_jax.reconstruct(tiny_dpt, images, **kwargs)
+
+
+def test_bad_images(tiny_dpt, images, monkeypatch):
+    monkeypatch.setattr(api, "_compiled", lambda *a, **k: pytest.fail("compiled before validating"))
+    with pytest.raises(ValueError, match=r"\(T, 3, H, W\)"):
+        ttsa3r_jax.reconstruct(tiny_dpt, images.transpose(0, 3, 1, 2))
+    with pytest.raises(ValueError, match="no frames"):
+        ttsa3r_jax.reconstruct(tiny_dpt, images[:0])
+    with pytest.raises(ValueError, match="multiple of the patch size"):
+        ttsa3r_jax.reconstruct(tiny_dpt, images[:, :40])
+    with pytest.raises(ValueError, match="float"):
+        ttsa3r_jax.reconstruct(tiny_dpt, (images * 100).astype(np.uint8))
+    with pytest.raises(ValueError, match="shape"):
+        ttsa3r_jax.reconstruct(tiny_dpt, images[0])
+    with pytest.raises(TypeError, match="load_images"):
+        ttsa3r_jax.reconstruct(tiny_dpt, ["a.jpg"])
+    batch = np.stack([images, images])
+    with pytest.raises(ValueError, match="every length"):
+        ttsa3r_jax.reconstruct(tiny_dpt, batch, lengths=[6, 7])
+    with pytest.raises(ValueError, match="one length per video"):
+        ttsa3r_jax.reconstruct(tiny_dpt, batch, lengths=[6])
+    with pytest.raises(ValueError, match="lists"):
+        ttsa3r_jax.reconstruct_sweep(tiny_dpt, images, tau=[1.0, 2.0], fusion=["mul", "avg", "min"])
+
+
+def test_memory_does_not_grow_with_frames(tiny_dpt, images):
+    """The compiled scan's temporary buffers are the same for 6 and 24 frames (only the stacked outputs grow)."""
+    from ttsa3r_jax import gates
+    from ttsa3r_jax.recurrent import StepOptions, view_schedule
+
+    fn = api._compiled(tiny_dpt.cfg, StepOptions(), False, False)
+    gate = gates.gate_config("ttsa3r")
+    temps = []
+    for t in (6, 24):
+        imgs = np.resize(images, (t,) + images.shape[1:])
+        frames, resets, _ = view_schedule(t, None)
+        compiled = fn.lower(tiny_dpt.params, gate, imgs, frames, resets, np.ones(t, bool)).compile()
+        stats = compiled.memory_analysis()
+        if stats is None:
+            pytest.skip("backend gives no memory analysis")
+        temps.append(stats.temp_size_in_bytes)
+    assert temps[1] <= temps[0] * 1.05 + 65536, temps
