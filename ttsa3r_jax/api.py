@@ -32,9 +32,6 @@ class Model:
     cfg: ModelConfig
     params: Any
 
-    def __hash__(self):
-        return id(self)
-
 
 def load_model(path: str | os.PathLike, encoder_fp16_rope: Optional[bool] = None) -> Model:
     """Load an official ``.pth`` checkpoint (converted in memory) or a directory written by the converter."""

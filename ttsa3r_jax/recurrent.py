@@ -53,11 +53,13 @@ def encode(params, cfg: ModelConfig, image):
 
 
 def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentState, feat, pos, hw,
-         reset_after=False, valid=True, options: StepOptions = StepOptions()):
+         reset_after=False, valid=True, options: StepOptions = StepOptions(), initial=None):
     """Decode one view with the update rule ``gate``; returns the next carry and the view's outputs.
 
     ``reset_after`` (bool): return state and memory to their initial values after this view.
     ``valid`` (bool): False for padding views of a batch; the carry then passes through unchanged.
+    ``initial``: ``(state, memory)`` to reset to (computed from the params when None; pass it to avoid
+    recomputing it every view).
     """
     net = CUT3RNet(cfg)
     use_pose_param = (carry.index == 0) | (carry.first & options.pose_param_after_reset)
@@ -68,7 +70,8 @@ def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentS
         logit_mean=d["logit_mean"], abs_logit_mean=d["abs_logit_mean"], first=carry.first))
     new_state = gates_lib.apply_update(g["update_rate"], d["cand"], carry.state)
     new_mem = d["mem"]  # the pose memory is always replaced, as officially
-    init_state, init_mem = net.apply({"params": params}, method=CUT3RNet.initial_state)
+    init_state, init_mem = initial if initial is not None else net.apply({"params": params},
+                                                                         method=CUT3RNet.initial_state)
     reset_after = jnp.asarray(reset_after, jnp.bool_)
     new_state = jnp.where(reset_after, init_state, new_state)
     new_mem = jnp.where(reset_after, init_mem, new_mem)
@@ -113,6 +116,7 @@ def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, vie
     Returns ``(final carry, stacked outputs (V, ...))`` (``(V, K, ...)`` and a K-stacked carry for a sweep).
     """
     hw = images.shape[1:3]
+    initial = CUT3RNet(cfg).apply({"params": params}, method=CUT3RNet.initial_state)
     if carry is None:
         n_tokens = (hw[0] // cfg.patch_size) * (hw[1] // cfg.patch_size)
         carry = initial_carry(params, cfg, n_tokens)
@@ -125,7 +129,7 @@ def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, vie
         feat, pos = encode(params, cfg, images[frame])
 
         def rec(c1, g):
-            return step(params, cfg, g, c1, feat, pos, hw, reset_after, valid, options)
+            return step(params, cfg, g, c1, feat, pos, hw, reset_after, valid, options, initial)
 
         if sweep:
             return jax.vmap(rec)(c, gate)
