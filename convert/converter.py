@@ -41,10 +41,11 @@ def _problems_message(problems: Mapping[str, list[str]]) -> str:
 
 
 def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
-                         progress: Optional[Callable[[str], None]] = None):
+                         progress: Optional[Callable[[int, int], None]] = None):
     """Map an official state dict to the Flax params tree of ``cfg``; raise listing every mismatch.
 
-    Returns ``(params, unused)`` where ``unused`` maps deliberately skipped keys to the reason.
+    ``progress(done, total)`` is called after each tensor. Returns ``(params, unused)`` where ``unused`` maps
+    deliberately skipped keys to the reason.
     """
     target = flatten_dict(abstract_params(cfg))
     filled: dict[tuple, np.ndarray] = {}
@@ -53,9 +54,9 @@ def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
                                       "dtype mismatches": [], "keys matched twice": [],
                                       "aliases that differ from their target": []}
     sd = {k[len("module."):] if k.startswith("module.") else k: v for k, v in state_dict.items()}
-    for key, value in sd.items():
+    for done, (key, value) in enumerate(sd.items(), 1):
         if progress:
-            progress(key)
+            progress(done, len(sd))
         original = alias_target(key)
         if original is not None:
             if original not in sd or not np.array_equal(sd[original], value):
@@ -160,8 +161,11 @@ def load_converted(src: str | os.PathLike):
     return cfg, params
 
 
-def convert_checkpoint(src, dst, overwrite: bool = False, progress: Optional[Callable[[str], None]] = None):
-    """Convert an official ``.pth`` into a model directory; returns a summary dict."""
+def convert_checkpoint(src, dst, overwrite: bool = False, progress: Optional[Callable[[int, int], None]] = None):
+    """Convert an official ``.pth`` into a model directory; returns a summary dict.
+
+    ``progress(done, total)`` is called after each tensor is mapped.
+    """
     cfg, sd, ckpt = read_official(src)
     params, unused = state_dict_to_params(sd, cfg, progress=progress)
     n_params = int(sum(np.size(x) for x in jax.tree_util.tree_leaves(params)))

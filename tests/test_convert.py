@@ -99,7 +99,7 @@ def test_command_line_converter(tmp_path):
     assert "parameters" in res.stdout
     res = subprocess.run([sys.executable, "-m", "convert", str(FIXTURES / "tiny_linear.pth"), str(dst)],
                          capture_output=True, text=True, check=False)
-    assert res.returncode == 2 and "already exists" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert res.returncode == 2 and "not empty" in res.stderr and len(res.stderr.strip().splitlines()) == 1
 
 
 def test_the_converter_never_imports_torch(tmp_path):

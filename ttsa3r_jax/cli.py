@@ -217,41 +217,37 @@ def _fail(message: str) -> int:
 def _cmd_convert(args) -> int:
     from tqdm import tqdm
 
-    from convert.converter import read_official, save_converted, state_dict_to_params
-    from .config import config_to_string
+    from convert.converter import convert_checkpoint
     from .run_job import check_output_dir
 
     src = Path(args.src)
     if not src.is_file():
         raise FileNotFoundError(f"checkpoint not found: {src}")
     dst = check_output_dir(args.dst, args.overwrite, protected=(src,))
-    cfg, sd, _ = read_official(src)
-    with tqdm(total=len(sd), unit="tensor", desc="converting", disable=args.quiet, file=sys.stderr) as bar:
-        params, unused = state_dict_to_params(sd, cfg, progress=lambda key: bar.update(1))
-    import numpy as np
+    bars = []  # created on the first tensor, so a checkpoint that fails to read prints only the error line
 
-    n_params = int(sum(np.size(x) for x in _leaves(params)))
-    if not args.quiet:
-        print(f"writing {dst} ...", file=sys.stderr)
-    save_converted(dst, params, cfg, {"source": src.name, "n_parameters": n_params, "unused_keys": unused},
-                   overwrite=args.overwrite)
-    print(f"converted {src} ({len(sd)} tensors)")
-    print(f"  parameters : {n_params:,}")
-    print(f"  config     : {config_to_string(cfg)}")
+    def progress(done, total):
+        if not bars:
+            bars.append(tqdm(total=total, unit="tensor", desc="converting", disable=args.quiet, file=sys.stderr))
+        bars[0].update(done - bars[0].n)
+
+    try:
+        summary = convert_checkpoint(src, dst, overwrite=args.overwrite, progress=progress)
+    finally:
+        for bar in bars:
+            bar.close()
+    unused = summary["unused_keys"]
+    print(f"converted {src} ({summary['n_checkpoint_keys']} tensors)")
+    print(f"  parameters : {summary['n_parameters']:,}")
+    print(f"  config     : {summary['config']}")
     if unused:
         print(f"  unused keys: {len(unused)} (deliberately skipped)")
         for key, reason in sorted(unused.items()):
             print(f"    {key}: {reason}")
     else:
         print("  unused keys: none")
-    print(f"  destination: {dst}")
+    print(f"  destination: {summary['destination']}")
     return 0
-
-
-def _leaves(tree):
-    import jax
-
-    return jax.tree_util.tree_leaves(tree)
 
 
 def _run_options(args, **overrides):
