@@ -58,12 +58,12 @@ def main() -> None:
     images = np.random.default_rng(0).uniform(-1, 1, (args.frames, h, w, 3)).astype(np.float32)
     for update in args.updates.split(","):
         t0 = time.perf_counter()
-        jax.block_until_ready(ttsa3r_jax.reconstruct(model, images, update=update))
+        jax.block_until_ready(dict(ttsa3r_jax.reconstruct(model, images, update=update)))
         first = time.perf_counter() - t0
         best = float("inf")
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            jax.block_until_ready(ttsa3r_jax.reconstruct(model, images, update=update))
+            jax.block_until_ready(dict(ttsa3r_jax.reconstruct(model, images, update=update)))
             best = min(best, time.perf_counter() - t0)
         print(f"{update:8s} first call {first:7.1f} s (incl. compile)  {best / args.frames:7.3f} s/frame  "
               f"{args.frames / best:6.2f} frames/s  peak RSS {peak_rss_gib():.2f} GiB")
@@ -76,9 +76,9 @@ def main() -> None:
               f"output {mem.output_size_in_bytes / 2**20:.1f} MiB, argument {mem.argument_size_in_bytes / 2**20:.1f} MiB")
     if args.sweep:
         taus = list(np.linspace(0.5, 3.0, args.sweep))
-        jax.block_until_ready(ttsa3r_jax.reconstruct_sweep(model, images, tau=taus))
+        jax.block_until_ready(dict(ttsa3r_jax.reconstruct_sweep(model, images, tau=taus)))
         t0 = time.perf_counter()
-        jax.block_until_ready(ttsa3r_jax.reconstruct_sweep(model, images, tau=taus))
+        jax.block_until_ready(dict(ttsa3r_jax.reconstruct_sweep(model, images, tau=taus)))
         dt = time.perf_counter() - t0
         print(f"sweep K={args.sweep}: {dt / args.frames:.3f} s/frame for all K settings "
               f"({dt / args.frames / args.sweep:.3f} s/frame/setting; encoder shared)")

@@ -287,7 +287,16 @@ def _cmd_demo(args) -> int:
     if not args.quiet:
         print(f"demo: tiny random-weight model {DEMO_CHECKPOINT.name}, frames from {EXAMPLES_DIR}, "
               f"size {args.size}, update {args.update}", file=sys.stderr)
-    result = run_job(EXAMPLES_DIR, DEMO_CHECKPOINT, out, opts, log=log)
+    import tempfile
+
+    from convert.converter import convert_checkpoint
+
+    # The main job as a user runs it: convert the official-format checkpoint, then reconstruct from the result.
+    with tempfile.TemporaryDirectory(prefix="ttsa3r-demo-") as tmp:
+        summary = convert_checkpoint(DEMO_CHECKPOINT, Path(tmp) / "model")
+        log(f"demo: converted {DEMO_CHECKPOINT.name} ({summary['n_checkpoint_keys']} tensors, "
+            f"{summary['n_parameters']:,} parameters, {len(summary['unused_keys'])} alias keys skipped)")
+        result = run_job(EXAMPLES_DIR, Path(tmp) / "model", out, opts, log=log)
     if not args.quiet:
         print(f"{'frame':>5}  {'depth min':>9}  {'depth max':>9}  {'mean conf':>9}  "
               f"{'camera position (x, y, z)':>28}  {'update rate':>11}")
