@@ -116,7 +116,8 @@ def test_heads_teacher_forced(tiny_dpt, inputs, ref):
         head_in = [dec[0], dec[hooks[1]][1:], dec[hooks[2]][1:], dec[hooks[3]]]
         out = fn(head_in, inputs["enc_pos"][t])
         for key in HEAD_KEYS:
-            assert_rel(out[key], ref[key][t], HEAD_BAR, f"{key} frame {t} (teacher-forced head)")
+            # fed the official decoder outputs, the heads meet the state bar too (measured <= 2.7e-6)
+            assert_rel(out[key], ref[key][t], STATE_BAR, f"{key} frame {t} (teacher-forced head)")
 
 
 @pytest.fixture(scope="module")

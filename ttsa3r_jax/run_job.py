@@ -439,7 +439,7 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
                     mean_conf=float(np.mean(pred["conf"][j])), position=tuple(float(v) for v in c2w[j, :3, 3]),
                     mean_update_rate=float(np.mean(pred["update_rate"][j]))))
                 thumbs_rgb.append(_thumbnail(chunk.rgb[j]))
-                thumbs_depth.append(_thumbnail(pred["depth"][j].astype(np.float32)))
+                thumbs_depth.append(_thumbnail(_masked_depth(pred["depth"][j]).astype(np.float32)))  # z <= 0: invalid
                 if replaced[j]:
                     replaced_frames.append(i)
             c2w_all.append(c2w)
