@@ -13,13 +13,9 @@ import pytest
 import ttsa3r_jax
 from ttsa3r_jax.network import CUT3RNet
 
-from conftest import assert_rel, golden
+from conftest import FREE_STATE_BAR, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, assert_rel, golden
 
-# Free-running states: the official bar is 1e-5; the TTSA3R goldens' decoder outputs come from SDPA (ours: explicit
-# softmax, like TTT3R) and the encoder tokens carry float16-rounding noise, which together reach 1.01e-5 on one
-# frame of tiny_dpt ttsa3r. Teacher-forced decoder checks meet 1e-5 (test_parity_tiny_dpt).
-STATE_BAR = 2e-5
-HEAD_KEYS = ("pts3d_in_self_view", "conf_self", "rgb", "camera_pose", "pts3d_in_other_view", "conf")
+STATE_BAR = FREE_STATE_BAR
 
 
 @pytest.fixture(scope="module")
@@ -40,10 +36,10 @@ def _check_frames(pred, ref, rows, view_rows, what):
             assert_rel(pred["state_out"][t], ref["state_out"][v], STATE_BAR, f"{what} state_out frame {t}")
         assert_rel(pred["mem_cand"][t], ref["mem_cand"][v], 1e-5, f"{what} memory written at frame {t}")
         for key in ("pose_in", "pose_out"):
-            assert_rel(pred[key][t], ref[key][v], 3e-5, f"{what} {key} frame {t}")
+            assert_rel(pred[key][t], ref[key][v], POSE_FREE_BAR, f"{what} {key} frame {t}")
         for key in HEAD_KEYS:
             if key in ref:
-                assert_rel(pred[key][t], ref[key][v], 1e-4, f"{what} {key} frame {t}")
+                assert_rel(pred[key][t], ref[key][v], HEAD_BAR, f"{what} {key} frame {t}")
 
 
 @pytest.mark.parametrize("mode", ["ttt3r", "ttsa3r"])

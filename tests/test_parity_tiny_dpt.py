@@ -18,14 +18,9 @@ import ttsa3r_jax
 from ttsa3r_jax.network import CUT3RNet
 from ttsa3r_jax.recurrent import encode
 
-from conftest import EXAMPLES, assert_rel, golden, rel_err
+from conftest import (ENCODER_BAR, EXAMPLES, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, STATE_BAR, assert_rel, golden,
+                      rel_err)
 
-HEAD_KEYS = ("pts3d_in_self_view", "conf_self", "rgb", "camera_pose", "pts3d_in_other_view", "conf")
-STATE_BAR = 1e-5
-HEAD_BAR = 1e-4
-# Free-running pose tokens are read from mean(F_t) and so inherit the encoder's rounding noise (F_t at ~5e-5 of the
-# golden); teacher-forced they meet STATE_BAR (test_pose_memory_read_and_write_teacher_forced).
-POSE_FREE_BAR = 3e-5
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +54,8 @@ def test_encoder_tokens(tiny_dpt, inputs, images):
     for t in range(images.shape[0]):
         feat, pos = fn(images[t])
         np.testing.assert_array_equal(np.asarray(pos), inputs["enc_pos"][t])
-        worst = max(worst, assert_rel(feat, inputs["enc_feat"][t], 1e-4, f"F_t frame {t}"))
-        assert_rel(jnp.mean(feat, axis=0), inputs["global_img_feat"][t], 1e-4, f"mean F_t frame {t}")
+        worst = max(worst, assert_rel(feat, inputs["enc_feat"][t], ENCODER_BAR, f"F_t frame {t}"))
+        assert_rel(jnp.mean(feat, axis=0), inputs["global_img_feat"][t], ENCODER_BAR, f"mean F_t frame {t}")
     assert worst > 0  # a real comparison happened
 
 

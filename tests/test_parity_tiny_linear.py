@@ -10,13 +10,8 @@ import ttsa3r_jax
 from ttsa3r_jax.network import CUT3RNet
 from ttsa3r_jax.recurrent import encode
 
-from conftest import EXAMPLES, assert_rel, golden
+from conftest import ENCODER_BAR, EXAMPLES, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, STATE_BAR, assert_rel, golden
 
-# Free-running states: the official bar is 1e-5; the TTSA3R goldens' decoder outputs come from SDPA (ours: explicit
-# softmax, like TTT3R) and the encoder tokens carry float16-rounding noise, which together reach 1.01e-5 on one
-# frame of tiny_dpt ttsa3r. Teacher-forced decoder checks meet 1e-5 (test_parity_tiny_dpt).
-STATE_BAR = 2e-5
-HEAD_KEYS = ("pts3d_in_self_view", "conf_self", "rgb", "camera_pose", "pts3d_in_other_view", "conf")
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +33,7 @@ def test_encoder_tokens(tiny_linear, inputs, images):
     for t in range(images.shape[0]):
         feat, pos = encode(tiny_linear.params, tiny_linear.cfg, images[t])
         np.testing.assert_array_equal(np.asarray(pos), inputs["enc_pos"][t])
-        assert_rel(feat, inputs["enc_feat"][t], 1e-4, f"F_t frame {t}")
+        assert_rel(feat, inputs["enc_feat"][t], ENCODER_BAR, f"F_t frame {t}")
 
 
 def test_linear_head_teacher_forced(tiny_linear, inputs):
@@ -50,7 +45,7 @@ def test_linear_head_teacher_forced(tiny_linear, inputs):
         dec = [inputs["enc_feat"][t]] + list(ref["dec_img"][t])
         out = fn([dec[0], dec[hooks[1]][1:], dec[hooks[2]][1:], dec[hooks[3]]], inputs["enc_pos"][t])
         for key in HEAD_KEYS:
-            assert_rel(out[key], ref[key][t], 1e-4, f"{key} frame {t}")
+            assert_rel(out[key], ref[key][t], STATE_BAR, f"{key} frame {t} (teacher-forced)")
         assert (np.asarray(out["pts3d_in_self_view"])[..., 2] >= 0).all()  # pos_z on the self view
 
 
@@ -62,9 +57,9 @@ def test_free_running(tiny_linear, images, mode):
         for key in ("state_in", "state_cand", "state_out", "mem_in", "mem_cand", "mem_out", "update_rate"):
             assert_rel(pred[key][t], ref[key][t], STATE_BAR, f"{mode} {key} frame {t}")
         for key in ("pose_in", "pose_out"):
-            assert_rel(pred[key][t], ref[key][t], 3e-5, f"{mode} {key} frame {t}")
+            assert_rel(pred[key][t], ref[key][t], POSE_FREE_BAR, f"{mode} {key} frame {t}")
         for key in HEAD_KEYS:
-            assert_rel(pred[key][t], ref[key][t], 1e-4, f"{mode} {key} frame {t}")
+            assert_rel(pred[key][t], ref[key][t], HEAD_BAR, f"{mode} {key} frame {t}")
     assert_rel(pred.cam_to_world, ref["demo_c2w"], 1e-4, "cam_to_world vs demo_c2w")
     np.testing.assert_array_equal(np.asarray(pred.intrinsics)[:, :2, 2], ref["demo_pp"])
     if mode == "ttsa3r":
