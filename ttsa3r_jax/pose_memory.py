@@ -7,7 +7,6 @@ the memory, write blocks let the memory attend that single token. No RoPE.
 from __future__ import annotations
 
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 
 from .config import ModelConfig

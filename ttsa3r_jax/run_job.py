@@ -32,11 +32,9 @@ Output layout (``DIR/``)::
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
-import platform
 import shutil
 import sys
 import tempfile
@@ -48,6 +46,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import exports
+from .provenance import checkpoint_sha256, device_info, load_model_cached, software_versions
 from .video import FrameSource
 
 __all__ = ["RunOptions", "RunResult", "FrameStats", "run_job", "check_output_dir", "DEPTH_PNG_SCALE",
@@ -271,39 +270,6 @@ class _PointSample:
 # helpers
 # ---------------------------------------------------------------------------------------------------------------------
 
-def checkpoint_sha256(path) -> str:
-    """sha256 of a ``.pth`` file, or of a converted directory (relative paths and contents, sorted)."""
-    p = Path(path)
-    h = hashlib.sha256()
-    files = [p] if p.is_file() else sorted(f for f in p.rglob("*") if f.is_file())
-    for f in files:
-        if p.is_dir():
-            h.update(str(f.relative_to(p)).encode() + b"\0")
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
-
-
-def _versions() -> dict:
-    import importlib.metadata as md
-
-    out = {"python": platform.python_version()}
-    for dist in ("ttsa3r-jax", "jax", "jaxlib", "flax", "numpy", "opencv-python-headless", "orbax-checkpoint"):
-        try:
-            out[dist] = md.version(dist)
-        except md.PackageNotFoundError:
-            pass
-    return out
-
-
-def _device() -> dict:
-    import jax
-
-    d = jax.devices()[0]
-    return {"platform": d.platform, "kind": getattr(d, "device_kind", ""), "count": jax.device_count()}
-
-
 def _default_focal(h: int, w: int) -> float:
     """Focal of a 60 degree field of view over the longer image side (used where the model's focal is unusable)."""
     return max(h, w) / (2.0 * math.tan(math.radians(30.0)))
@@ -362,7 +328,7 @@ def run_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *
                          max_frames=opts.max_frames)
     try:
         if model is None:
-            model = _load_model_cached(checkpoint)
+            model = load_model_cached(checkpoint)
         staging = _Staging(out)
         try:
             result = _run(source, model, checkpoint, out, staging.path, opts, log)
@@ -505,32 +471,13 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
                       "keeps the model's focal/intrinsics and marks those frames in focal_replaced",
         "timing": {"total_seconds": round(seconds, 3), "model_seconds": round(compute_s, 3),
                    "model_fps": round(fps, 4), "note": "model time includes JIT compilation"},
-        "device": _device(),
-        "versions": _versions(),
+        "device": device_info(),
+        "versions": software_versions(),
         "created_unix": time.time(),
     }
     exports.atomic_write_bytes(tmp / RUN_INFO_NAME, (json.dumps(info, indent=2) + "\n").encode())
     return RunResult(out_dir=out, num_frames=n_done, frame_size=(h, w), num_points=int(len(points)),
                      seconds=seconds, fps=fps, frames=stats, focal_replaced=replaced_frames)
-
-
-_MODEL_CACHE: dict = {}
-
-
-def _load_model_cached(checkpoint):
-    """load_model, remembering the last model per process (keyed by path, size and mtime) so repeated runs in one
-    process (the demo, tests, notebooks) do not re-read the checkpoint."""
-    from .api import load_model
-
-    p = Path(checkpoint).expanduser().resolve()
-    if not p.exists():
-        return load_model(p)  # raises the usual FileNotFoundError
-    st = p.stat()
-    key = (str(p), st.st_size, st.st_mtime_ns, p.is_dir())
-    if key not in _MODEL_CACHE:
-        _MODEL_CACHE.clear()  # hold at most one model
-        _MODEL_CACHE[key] = load_model(p)
-    return _MODEL_CACHE[key]
 
 
 def _model_config_string(model) -> str:

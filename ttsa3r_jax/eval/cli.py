@@ -127,6 +127,7 @@ def _fail(msg) -> int:
 
 def run_eval(args) -> int:
     """Run the evaluation described by parsed `eval` arguments; 0 on success, 2 on bad input or missing data."""
+    from .. import provenance
     from . import report, runner
 
     try:
@@ -137,7 +138,7 @@ def run_eval(args) -> int:
             raise FileNotFoundError(f"no checkpoint at {cfg.checkpoint} (expected an official .pth file or a "
                                     "converted directory)")
         result = runner.run(cfg)  # loads the sequence lists first: a missing folder fails before the model loads
-        info = report.build_run_info(result, cfg.checkpoint, runner.checkpoint_sha256(cfg.checkpoint))
+        info = report.build_run_info(result, cfg.checkpoint, provenance.checkpoint_sha256(cfg.checkpoint))
         report.write_report(result, out, info)
     except (FileNotFoundError, FileExistsError, ValueError, ImportError) as e:
         return _fail(e)

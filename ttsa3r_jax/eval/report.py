@@ -22,6 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .. import provenance
 from .runner import EvalResult
 
 # Which way is better, for the arrows of the markdown header.
@@ -32,25 +33,9 @@ TITLES = {"video_depth": "Video depth", "pose": "Camera pose", "recon": "3D reco
           "long": "Long sequences"}
 
 
-def software_versions() -> dict:
-    """Versions of the packages the numbers depend on (None when a package is absent)."""
-    from importlib import metadata
-
-    out = {"python": platform.python_version()}
-    for dist in ("jax", "jaxlib", "flax", "numpy", "scipy", "opencv-python-headless", "optax", "evo", "open3d",
-                 "ttsa3r-jax"):
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = None
-    return out
-
-
 def device_info() -> list[str]:
     """`jax.devices()` as strings (platform, kind)."""
-    import jax
-
-    return [f"{d} ({d.platform}, {getattr(d, 'device_kind', 'unknown')})" for d in jax.devices()]
+    return provenance.device_info()["devices"]
 
 
 def build_run_info(result: EvalResult, checkpoint: str, sha256: str, command: Sequence[str] | None = None) -> dict:
@@ -62,7 +47,7 @@ def build_run_info(result: EvalResult, checkpoint: str, sha256: str, command: Se
         "checkpoint": str(checkpoint), "checkpoint_sha256": sha256,
         "protocol": result.protocol,
         "timing": result.timing,
-        "software": software_versions(),
+        "software": provenance.software_versions(),
         "devices": device_info(),
         "platform": platform.platform(),
     }

@@ -10,15 +10,13 @@ dict that records every choice made (written into the report header by `report.p
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
-import os
 import time
-from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ..provenance import load_model_cached  # shared with ttsa3r run
 from . import datasets as DS
 from . import protocols as P
 from .depth_metrics import ALIGN_MODES, METRIC_KEYS, average_sequences, depth_metrics
@@ -119,44 +117,6 @@ class EvalResult:
     timing: dict
     primary: list[str] = dataclasses.field(default_factory=list)  # metrics plotted/tabulated for `long`
     lengths: list[int] = dataclasses.field(default_factory=list)
-
-
-# ------------------------------------------------------------------------------------------- model access
-_MODELS: dict = {}
-_SHA: dict = {}
-
-
-def _file_key(path: str):
-    st = os.stat(path)
-    return os.path.realpath(path), st.st_mtime_ns, st.st_size
-
-
-def load_model_cached(path: str):
-    """`api.load_model`, memoised on (real path, mtime, size) so repeated runs in one process load once."""
-    from ..api import load_model
-
-    key = _file_key(path) if os.path.exists(path) else path
-    if key not in _MODELS:
-        _MODELS[key] = load_model(path)
-    return _MODELS[key]
-
-
-def checkpoint_sha256(path: str) -> str:
-    """sha256 of the checkpoint file (of every file, in sorted order, for a converted directory)."""
-    p = Path(path)
-    key = _file_key(path)
-    if key in _SHA:
-        return _SHA[key]
-    h = hashlib.sha256()
-    files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
-    for f in files:
-        if p.is_dir():
-            h.update(str(f.relative_to(p)).encode())
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-    _SHA[key] = h.hexdigest()
-    return _SHA[key]
 
 
 class Timer:
