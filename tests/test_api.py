@@ -138,3 +138,14 @@ def test_memory_does_not_grow_with_frames(tiny_dpt, images):
             pytest.skip("backend gives no memory analysis")
         temps.append(stats.temp_size_in_bytes)
     assert temps[1] <= temps[0] * 1.05 + 65536, temps
+
+
+def test_mixed_sweep_with_resets_follows_each_rules_reset_path(tiny_dpt, images):
+    """One program for a sweep over ttt3r and ttsa3r with resets; each slice keeps its own official reset path
+    (pose_token parameter after a reset for ttt3r, memory read for ttsa3r) and equals its own run."""
+    sweep = ttsa3r_jax.reconstruct_sweep(tiny_dpt, images, update=["ttt3r", "ttsa3r"], reset_every=3)
+    for i, update in enumerate(["ttt3r", "ttsa3r"]):
+        own = ttsa3r_jax.reconstruct(tiny_dpt, images, update=update, reset_every=3)
+        assert _max_rel({k: v[i] for k, v in sweep.items()}, own) < 1e-4, update
+    forced = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", reset_every=3, reset_pose="token")
+    assert np.abs(np.asarray(forced.camera_pose[3:]) - np.asarray(sweep.camera_pose[1, 3:])).max() > 1e-4

@@ -20,10 +20,6 @@ from . import geometry
 from .config import ModelConfig
 from .recurrent import StepOptions, scan_views, view_schedule
 
-# Rules whose official reset path is TTSA3R's forward_recurrent (the view after a reset reads the memory);
-# cut3r/ttt3r follow TTT3R's forward_recurrent_lighter (the view after a reset uses the pose_token parameter).
-TTSA3R_FAMILY = ("ttsa3r", "taum", "scum")
-
 
 @dataclasses.dataclass(frozen=True)
 class Model:
@@ -95,13 +91,10 @@ def _check_reset_every(reset_every) -> Optional[int]:
     return int(reset_every)
 
 
-def _reset_pose_param(update: str | Sequence[str], reset_pose: Optional[str]) -> bool:
+def _reset_pose_param(reset_pose: Optional[str]) -> Optional[bool]:
+    """``StepOptions.pose_param_after_reset`` for the user's ``reset_pose`` (None: each rule's official path)."""
     if reset_pose is None:
-        rules = [update] if isinstance(update, str) else list(update)
-        families = {r in TTSA3R_FAMILY for r in rules}
-        if len(families) > 1:
-            return True  # mixed sweep: one program, TTT3R's path for everyone (documented)
-        return not families.pop()
+        return None
     if reset_pose not in ("token", "inquire"):
         raise ValueError(f"reset_pose must be 'token', 'inquire' or None, got {reset_pose!r}")
     return reset_pose == "token"
@@ -187,8 +180,7 @@ def _run(model, images, gate, update, reset_every, reset_pose, pose_chaining, le
             raise ValueError(f"lengths must list one length per video ({imgs.shape[0]}), got {lengths.tolist()}")
         if (lengths < 1).any() or (lengths > t).any():
             raise ValueError(f"every length must be in [1, {t}] (frames in the batch), got {lengths.tolist()}")
-    pose_param = _reset_pose_param(update, reset_pose) if reset_every else True  # irrelevant without resets
-    options = StepOptions(pose_param_after_reset=pose_param,
+    options = StepOptions(pose_param_after_reset=_reset_pose_param(reset_pose),
                           return_states=return_states)
     frames, resets, dups = view_schedule(t, reset_every)
     if batched:

@@ -34,8 +34,14 @@ class RecurrentState:
 
 @flax.struct.dataclass
 class StepOptions:
-    """Static choices of the step (Python values; part of the compiled program)."""
-    pose_param_after_reset: bool = flax.struct.field(pytree_node=False, default=True)
+    """Static choices of the step (Python values; part of the compiled program).
+
+    ``pose_param_after_reset``: what the first view after a reset uses as pose token. None (default) follows each
+    rule's official code, per gate setting (traced, so a mixed sweep needs one program): cut3r/ttt3r use the
+    ``pose_token`` parameter (TTT3R forward_recurrent_lighter), ttsa3r/taum/scum read the reset memory (TTSA3R
+    forward_recurrent). True / False force one behaviour for every rule.
+    """
+    pose_param_after_reset: Optional[bool] = flax.struct.field(pytree_node=False, default=None)
     return_states: bool = flax.struct.field(pytree_node=False, default=False)
 
 
@@ -62,7 +68,11 @@ def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentS
     recomputing it every view).
     """
     net = CUT3RNet(cfg)
-    use_pose_param = (carry.index == 0) | (carry.first & options.pose_param_after_reset)
+    if options.pose_param_after_reset is None:
+        ttt3r_path = (gate.rule == gates_lib.RULES.index("cut3r")) | (gate.rule == gates_lib.RULES.index("ttt3r"))
+    else:
+        ttt3r_path = jnp.asarray(options.pose_param_after_reset)
+    use_pose_param = (carry.index == 0) | (carry.first & ttt3r_path)
     d = net.apply({"params": params}, carry.state, carry.mem, feat, pos, use_pose_param, hw,
                   method=CUT3RNet.decode)
     g = gates_lib.update_rate(gate, gates_lib.GateInputs(

@@ -48,8 +48,7 @@ class Reconstructor:
         self.update = update
         self.gate = gates_lib.gate_config(update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
         self.reset_every = _check_reset_every(reset_every)
-        pose_param = _reset_pose_param(update, reset_pose) if self.reset_every else True
-        self.options = StepOptions(pose_param_after_reset=pose_param, return_states=return_states)
+        self.options = StepOptions(pose_param_after_reset=_reset_pose_param(reset_pose), return_states=return_states)
         self.pose_chaining = pose_chaining
         self.frame_size: Optional[tuple[int, int]] = None
         self.state: Optional[RecurrentState] = None

@@ -248,22 +248,15 @@ def _frames_text(sel: P.FrameSelection) -> str:
 
 
 def _base_protocol(cfg: EvalConfig) -> dict:
-    from ..api import TTSA3R_FAMILY
-
     resets = sorted({s.reset_every for s in cfg.settings if s.reset_every is not None})
-    groups = [[s for s in cfg.settings if s.reset_every == r] for r in resets]
-    # api: one sweep mixing the two reset families runs TTT3R's reset path for all of its settings
-    mixed = any(cfg.sweep and len(g) > 1 and len({s.update in TTSA3R_FAMILY for s in g}) > 1 for g in groups)
     return {
         "task": cfg.task, "dataset": cfg.dataset, "root": str(cfg.root), "image_size": cfg.size,
         "settings": [s.label for s in cfg.settings],
         "execution": "reconstruct_sweep (encoder shared by all settings)" if cfg.sweep
         else "one reconstruct call per setting",
         "reset_every": resets[0] if len(resets) == 1 else (resets or None),
-        "reset_pose_after_reset": ("TTT3R path (pose_token parameter) for every setting of a mixed sweep"
-                                   if mixed else "each rule's official path (cut3r/ttt3r: pose_token parameter; "
-                                   "ttsa3r/taum/scum: read from the reset memory)")
-        if resets else "n/a (no resets)",
+        "reset_pose_after_reset": ("each rule's official path (cut3r/ttt3r: pose_token parameter; "
+                                   "ttsa3r/taum/scum: read from the reset memory)") if resets else "n/a (no resets)",
         "max_sequences": cfg.max_sequences, "sequences_requested": cfg.sequences,
         "max_frames_cap": cfg.max_frames,
     }
