@@ -51,6 +51,18 @@ def assert_rel(ours, ref, bar: float, what: str) -> float:
     return rel
 
 
+def max_rel_predictions(a: dict, b: dict, check_focal: bool = True) -> float:
+    """Worst relative error over every prediction but the focal: with random weights the Weiszfeld focal is a tiny
+    (~1e-3 px), ill-conditioned estimate dominated by pixels with z ~ 0, so 1e-5 changes of the points move it by
+    10 %. With ``check_focal`` each focal is instead checked bit for bit against its own points (not possible for
+    predictions stacked from several calls, whose focals were estimated in other batch shapes)."""
+    from ttsa3r_jax.geometry import estimate_focal_weiszfeld
+    for p in (a, b) if check_focal else ():
+        np.testing.assert_array_equal(np.asarray(p["focal"]),
+                                      np.asarray(estimate_focal_weiszfeld(p["pts3d_in_self_view"])))
+    return max(rel_err(a[k], b[k])[1] for k in b if k not in ("focal", "intrinsics"))
+
+
 @pytest.fixture(scope="session")
 def tiny_dpt():
     import ttsa3r_jax

@@ -8,22 +8,12 @@ import pytest
 import ttsa3r_jax
 from ttsa3r_jax import api
 
-from conftest import golden, rel_err
+from conftest import golden, max_rel_predictions
 
 
 @pytest.fixture(scope="module")
 def images():
     return golden("tiny_dpt_inputs.npz")["img"].transpose(0, 2, 3, 1)
-
-
-def _max_rel(a: dict, b: dict):
-    """Worst relative error over every output but the focal: with random weights the Weiszfeld focal is a tiny
-    (~1e-3 px), ill-conditioned estimate dominated by pixels with z ~ 0, so 1e-5 changes of the points move it by
-    10 %. Each focal is instead checked against its own points."""
-    from ttsa3r_jax.geometry import estimate_focal_weiszfeld
-    for p in (a, b):
-        np.testing.assert_array_equal(np.asarray(p["focal"]), np.asarray(estimate_focal_weiszfeld(p["pts3d_in_self_view"])))
-    return max(rel_err(a[k], b[k])[1] for k in b if k not in ("focal", "intrinsics"))
 
 
 def test_sweep_slices_equal_their_own_runs(tiny_dpt, images):
@@ -33,7 +23,7 @@ def test_sweep_slices_equal_their_own_runs(tiny_dpt, images):
     assert sweep.pts3d_in_self_view.shape == (3,) + images.shape
     for i, tau in enumerate(taus):
         single = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", tau=tau)
-        assert _max_rel({k: v[i] for k, v in sweep.items()}, single) < 1e-4, tau
+        assert max_rel_predictions({k: v[i] for k, v in sweep.items()}, single) < 1e-4, tau
     # the settings really differ
     assert np.abs(np.asarray(sweep.update_rate[0] - sweep.update_rate[2])).max() > 1e-2
 
@@ -57,7 +47,7 @@ def test_batch_of_videos_with_lengths(tiny_dpt, images):
     assert pred.camera_pose.shape == (3, 6, 7)
     for b, n in enumerate(lengths):
         own = ttsa3r_jax.reconstruct(tiny_dpt, batch[b, :n], update="ttsa3r", reset_every=3)
-        assert _max_rel({k: v[b, :n] for k, v in pred.items()}, own) < 1e-4, b
+        assert max_rel_predictions({k: v[b, :n] for k, v in pred.items()}, own) < 1e-4, b
         # padded frames are zeroed and never influence anything
         assert np.all(np.asarray(pred.update_rate[b, n:]) == 0)
 
@@ -67,7 +57,7 @@ def test_sweep_over_a_batch(tiny_dpt, images):
     pred = ttsa3r_jax.reconstruct_sweep(tiny_dpt, batch, tau=[1.0, 2.0], lengths=[3, 2])
     assert pred.update_rate.shape == (2, 2, 3, 36)
     own = ttsa3r_jax.reconstruct(tiny_dpt, images[3:5], update="ttsa3r", tau=2.0)
-    assert _max_rel({k: v[1, 1, :2] for k, v in pred.items()}, own) < 1e-4
+    assert max_rel_predictions({k: v[1, 1, :2] for k, v in pred.items()}, own) < 1e-4
 
 
 def test_one_program_serves_every_gate_setting(tiny_dpt, images, monkeypatch):
@@ -146,6 +136,6 @@ def test_mixed_sweep_with_resets_follows_each_rules_reset_path(tiny_dpt, images)
     sweep = ttsa3r_jax.reconstruct_sweep(tiny_dpt, images, update=["ttt3r", "ttsa3r"], reset_every=3)
     for i, update in enumerate(["ttt3r", "ttsa3r"]):
         own = ttsa3r_jax.reconstruct(tiny_dpt, images, update=update, reset_every=3)
-        assert _max_rel({k: v[i] for k, v in sweep.items()}, own) < 1e-4, update
+        assert max_rel_predictions({k: v[i] for k, v in sweep.items()}, own) < 1e-4, update
     forced = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", reset_every=3, reset_pose="token")
     assert np.abs(np.asarray(forced.camera_pose[3:]) - np.asarray(sweep.camera_pose[1, 3:])).max() > 1e-4

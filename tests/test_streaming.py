@@ -8,7 +8,7 @@ import pytest
 import ttsa3r_jax
 from ttsa3r_jax.streaming import Reconstructor
 
-from conftest import golden, rel_err
+from conftest import golden, max_rel_predictions
 
 
 @pytest.fixture(scope="module")
@@ -21,10 +21,7 @@ def _stack(preds):
 
 
 def _assert_same(stream: dict, ref, bar=1e-5):
-    for key in ref:
-        if key in ("focal", "intrinsics"):  # ill-conditioned with random weights; see test_api._max_rel
-            continue
-        assert rel_err(stream[key], ref[key])[1] <= bar, key
+    assert max_rel_predictions(stream, ref, check_focal=False) <= bar
 
 
 @pytest.mark.parametrize("pose_chaining", ["anchored", "ttt3r_demo"])

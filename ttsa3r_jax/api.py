@@ -127,11 +127,15 @@ def _derive(pred: dict, view_resets: np.ndarray, view_is_dup: np.ndarray, time_a
         resets = jnp.broadcast_to(jnp.asarray(view_resets[kept]), c2w_local.shape[:-3] + (len(kept),))
         c2w = geometry.chain_reset_poses_ttt3r_demo(jnp.take(c2w_local, kept, axis=-3), resets)
     out["cam_to_world"] = jnp.moveaxis(c2w, -3, time_axis)
+    return with_camera_geometry(out)
+
+
+def with_camera_geometry(out: dict) -> Predictions:
+    """Add ``depth`` (z of the self-view points), the official Weiszfeld ``focal`` and ``intrinsics``."""
     pts = out["pts3d_in_self_view"]
-    h, w = pts.shape[-3], pts.shape[-2]
     out["depth"] = geometry.depth_from_pts3d(pts)
     out["focal"] = geometry.estimate_focal_weiszfeld(pts)
-    out["intrinsics"] = geometry.intrinsics_from_focal(out["focal"], h, w)
+    out["intrinsics"] = geometry.intrinsics_from_focal(out["focal"], pts.shape[-3], pts.shape[-2])
     return Predictions(out)
 
 

@@ -19,7 +19,8 @@ import numpy as np
 
 from . import gates as gates_lib
 from . import geometry
-from .api import POSE_CHAININGS, Model, Predictions, _check_images, _check_reset_every, _reset_pose_param
+from .api import (POSE_CHAININGS, Model, Predictions, _check_images, _check_reset_every, _reset_pose_param,
+                  with_camera_geometry)
 from .config import ModelConfig
 from .recurrent import RecurrentState, StepOptions, initial_carry, scan_views, view_schedule
 
@@ -98,11 +99,7 @@ class Reconstructor:
         kept = np.flatnonzero(~dups)
         out = {k: jnp.take(v, kept, axis=0) for k, v in raw.items()}
         out["cam_to_world"] = jnp.asarray(np.stack(poses), jnp.float32)
-        pts = out["pts3d_in_self_view"]
-        out["depth"] = geometry.depth_from_pts3d(pts)
-        out["focal"] = geometry.estimate_focal_weiszfeld(pts)
-        out["intrinsics"] = geometry.intrinsics_from_focal(out["focal"], pts.shape[-3], pts.shape[-2])
-        return Predictions(out)
+        return with_camera_geometry(out)
 
     # --- saving and resuming -------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
