@@ -21,7 +21,7 @@ from ttsa3r_jax.config import ModelConfig, config_to_string, parse_config_string
 from ttsa3r_jax.network import abstract_params
 
 from .key_table import alias_target, classify, to_flax, to_torch
-from .pth_reader import CheckpointError, read_checkpoint
+from .pth_reader import CheckpointError, read_checkpoint, release_pages
 
 FORMAT_VERSION = 1
 
@@ -41,11 +41,13 @@ def _problems_message(problems: Mapping[str, list[str]]) -> str:
 
 
 def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
-                         progress: Optional[Callable[[int, int], None]] = None):
+                         progress: Optional[Callable[[int, int], None]] = None,
+                         finalize: Optional[Callable[[np.ndarray], object]] = None):
     """Map an official state dict to the Flax params tree of ``cfg``; raise listing every mismatch.
 
-    ``progress(done, total)`` is called after each tensor. Returns ``(params, unused)`` where ``unused`` maps
-    deliberately skipped keys to the reason.
+    ``progress(done, total)`` is called after each tensor. ``finalize`` (e.g. ``jax.device_put``) is applied to
+    each converted tensor, after which the checkpoint pages behind it are released (one copy held at a time).
+    Returns ``(params, unused)`` where ``unused`` maps deliberately skipped keys to the reason.
     """
     target = flatten_dict(abstract_params(cfg))
     filled: dict[tuple, np.ndarray] = {}
@@ -84,6 +86,9 @@ def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
         if arr.dtype != want.dtype:
             problems["dtype mismatches"].append(f"{key} is {arr.dtype}, expected {want.dtype}")
             continue
+        if finalize is not None:
+            arr = finalize(arr)
+            release_pages(value)
         filled[path] = arr
     missing = ["/".join(p) for p in target if p not in filled]
     problems["model parameters not in the checkpoint"] = missing

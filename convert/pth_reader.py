@@ -4,6 +4,11 @@ The pickle inside the archive is replayed by a restricted unpickler: tensors are
 from the raw storage records, a few harmless containers are rebuilt for real, and every other class or
 function becomes an inert :class:`PickledObject` that only stores the data it was given. Nothing named
 in the file is imported or executed; globals from system modules (``os``, ``builtins.eval``, ...) are refused.
+
+Memory: the file is memory-mapped and every tensor of the state dict is a read-only view of its stored record
+(``torch.save`` writes records uncompressed), checked against its storage's size before any byte is touched;
+a compressed record is inflated only up to the size its storage declares. :func:`release_pages` lets a consumer
+drop a tensor's pages once it has copied it, so conversion holds one copy of the weights.
 """
 from __future__ import annotations
 
@@ -13,17 +18,20 @@ import builtins
 import collections
 import dataclasses
 import io
+import mmap
 import os
 import pickle
+import struct
 import sys
 import zipfile
+import zlib
 
 import ml_dtypes
 import numpy as np
 
 from convert.errors import CheckpointError
 
-__all__ = ["Checkpoint", "CheckpointError", "PickledObject", "read_checkpoint"]
+__all__ = ["Checkpoint", "CheckpointError", "PickledObject", "read_checkpoint", "release_pages"]
 
 # torch storage class name -> element dtype of its raw record.
 _STORAGE_DTYPES = {
@@ -91,15 +99,88 @@ class _StorageType:
 
 @dataclasses.dataclass
 class _Storage:
-    """Raw bytes of one storage record plus how to interpret them."""
+    """One storage record: a byte buffer (a memory-mapped view of a stored record, or a bounded inflated copy)
+    plus how to interpret it."""
 
-    raw: bytes
+    raw: object  # buffer of at least numel * itemsize bytes
     dtype: np.dtype
     numel: int
     swap: bool  # stored byte order differs from this machine's
 
     def array(self, dtype=None) -> np.ndarray:
         return np.frombuffer(self.raw, dtype=dtype or self.dtype, count=self.numel)
+
+
+@dataclasses.dataclass
+class _TensorView:
+    """A tensor as the pickle declared it (storage, offset, size, stride); checked and viewed by :meth:`resolve`."""
+
+    storage: object
+    offset: object
+    size: object
+    stride: object
+
+    def resolve(self, what: str) -> np.ndarray:
+        """Check the view's byte extent against its storage before touching any data, then return it: a read-only
+        view of the memory-mapped record (no copy) unless the byte order must be swapped."""
+        if not isinstance(self.storage, _Storage):
+            raise CheckpointError(f"{what}: tensor rebuilt from a non-storage object {self.storage!r:.80}")
+        storage = self.storage
+        (offset,) = _as_int_tuple(self.offset, f"{what}: storage offset")
+        size, stride = _as_int_tuple(self.size, f"{what}: sizes"), _as_int_tuple(self.stride, f"{what}: strides")
+        if len(size) != len(stride):
+            raise CheckpointError(f"{what}: tensor has {len(size)} sizes but {len(stride)} strides")
+        if 0 in size:
+            return np.zeros(size, dtype=storage.dtype)
+        if any(s == 0 and n > 1 for n, s in zip(size, stride)):
+            raise CheckpointError(f"{what}: zero stride (a broadcast view); checkpoint weights are never broadcast")
+        extent = offset + sum((n - 1) * s for n, s in zip(size, stride)) + 1
+        if extent > storage.numel:
+            raise CheckpointError(f"{what}: tensor view needs {extent} elements but its storage holds "
+                                  f"{storage.numel}")
+        flat = storage.array()
+        view = np.lib.stride_tricks.as_strided(flat[offset:], shape=size,
+                                               strides=[s * flat.itemsize for s in stride], writeable=False)
+        if storage.swap and flat.itemsize > 1:
+            return _to_native(np.array(view, copy=True, order="C"), True)
+        return view
+
+
+def _release_range(mm: mmap.mmap, start: int, length: int) -> None:
+    if not hasattr(mm, "madvise") or not hasattr(mmap, "MADV_DONTNEED"):
+        return
+    page = mmap.PAGESIZE
+    lo = (start // page) * page
+    hi = min(len(mm), -(-(start + length) // page) * page)
+    if 0 <= lo < hi:
+        mm.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
+
+
+def _check_crc(mm: mmap.mmap, start: int, size: int, crc: int, key: str, block: int = 1 << 26) -> None:
+    """The zip CRC-32 of a stored record, read in blocks whose pages are released as it goes (a damaged file is
+    caught here, as ``zipfile`` would, without holding the record resident)."""
+    value = 0
+    for lo in range(start, start + size, block):
+        hi = min(lo + block, start + size)
+        value = zlib.crc32(mm[lo:hi], value)
+        _release_range(mm, lo, hi - lo)
+    if value != crc:
+        raise CheckpointError(f"corrupt checkpoint: bad CRC-32 for storage record {key!r}")
+
+
+def release_pages(arr) -> None:
+    """Let the OS drop the resident pages of the memory-mapped record behind ``arr`` (no-op for other arrays).
+
+    Called once a tensor has been copied into the converted tree, so reading a checkpoint never holds two
+    resident copies of the weights; the data stay readable (pages fault back in from the file).
+    """
+    base = arr
+    while isinstance(base, np.ndarray):
+        base = base.base
+    if not isinstance(base, mmap.mmap):
+        return
+    start = arr.__array_interface__["data"][0] - np.frombuffer(base, np.uint8, count=1).__array_interface__["data"][0]
+    _release_range(base, start, arr.nbytes)
 
 
 def _to_native(arr: np.ndarray, swap: bool) -> np.ndarray:
@@ -118,23 +199,9 @@ def _as_int_tuple(value, what: str) -> tuple[int, ...]:
     return tuple(value)
 
 
-def _rebuild_tensor(storage, storage_offset, size, stride, *_ignored) -> np.ndarray:
-    """Materialise ``storage[offset]`` viewed with ``size``/``stride`` as an independent contiguous array."""
-    if not isinstance(storage, _Storage):
-        raise CheckpointError(f"tensor rebuilt from a non-storage object {storage!r:.80}")
-    (offset,) = _as_int_tuple(storage_offset, "storage offset")
-    size, stride = _as_int_tuple(size, "sizes"), _as_int_tuple(stride, "strides")
-    if len(size) != len(stride):
-        raise CheckpointError(f"tensor has {len(size)} sizes but {len(stride)} strides")
-    if 0 in size:
-        return np.zeros(size, dtype=storage.dtype)
-    extent = offset + sum((n - 1) * s for n, s in zip(size, stride)) + 1
-    if extent > storage.numel:
-        raise CheckpointError(f"tensor view needs {extent} elements but its storage holds {storage.numel}")
-    flat = storage.array()
-    view = np.lib.stride_tricks.as_strided(flat[offset:], shape=size,
-                                           strides=[s * flat.itemsize for s in stride], writeable=False)
-    return _to_native(np.array(view, copy=True, order="C"), storage.swap)
+def _rebuild_tensor(storage, storage_offset, size, stride, *_ignored) -> _TensorView:
+    """Record the tensor's view; nothing is read or allocated until :meth:`_TensorView.resolve` checks it."""
+    return _TensorView(storage, storage_offset, size, stride)
 
 
 def _rebuild_parameter(data, *_ignored):
@@ -155,10 +222,10 @@ _ALLOWED = {
 class _RestrictedUnpickler(pickle.Unpickler):
     """Unpickler that resolves only allow-listed globals and reads storages lazily from the archive."""
 
-    def __init__(self, data: bytes, zf: zipfile.ZipFile, prefix: str, swap: bool):
+    def __init__(self, data: bytes, zf: zipfile.ZipFile, prefix: str, swap: bool, mm=None):
         super().__init__(io.BytesIO(data), encoding="utf-8")
-        self._zf, self._prefix, self._swap = zf, prefix, swap
-        self._raw: dict[str, bytes] = {}
+        self._zf, self._prefix, self._swap, self._mm = zf, prefix, swap, mm
+        self._raw: dict[str, object] = {}
         self._record_types: dict[tuple[str, str], type] = {}
 
     def find_class(self, module, name):
@@ -185,19 +252,40 @@ class _RestrictedUnpickler(pickle.Unpickler):
             raise CheckpointError(f"unsupported persistent id {pid!r:.80}")
         _, stype, key, _location, numel = pid
         key = str(key)
-        if key not in self._raw:  # each storage record is read once, however many tensors alias it
-            record = f"{self._prefix}data/{key}"
-            try:
-                self._raw[key] = self._zf.read(record)
-            except KeyError:
-                raise CheckpointError(f"missing storage record {record!r}") from None
-        raw, need = self._raw[key], numel * stype.dtype.itemsize
+        need = numel * stype.dtype.itemsize
+        if key not in self._raw:  # each storage record is mapped once, however many tensors alias it
+            self._raw[key] = self._record(f"{self._prefix}data/{key}", key, need)
+        raw = self._raw[key]
         if len(raw) < need:
             raise CheckpointError(f"storage record {key!r} has {len(raw)} bytes, expected {need}")
         return _Storage(raw, stype.dtype, numel, self._swap)
 
+    def _record(self, record: str, key: str, need: int):
+        """The record's bytes: a zero-copy view of the file for a stored record (``torch.save`` writes those),
+        else inflated only up to the ``need`` bytes the storage declares."""
+        try:
+            info = self._zf.getinfo(record)
+        except KeyError:
+            raise CheckpointError(f"missing storage record {record!r}") from None
+        if info.file_size < need:
+            raise CheckpointError(f"storage record {key!r} has {info.file_size} bytes, expected {need}")
+        if info.compress_type == zipfile.ZIP_STORED and self._mm is not None:
+            header = self._mm[info.header_offset: info.header_offset + 30]
+            if len(header) < 30 or header[:4] != b"PK\x03\x04":
+                raise CheckpointError(f"storage record {key!r}: bad local zip header")
+            name_len, extra_len = struct.unpack("<HH", header[26:30])
+            start = info.header_offset + 30 + name_len + extra_len
+            if start + need > len(self._mm):
+                raise CheckpointError(f"storage record {key!r} runs past the end of the file")
+            if start + info.file_size > len(self._mm):
+                raise CheckpointError(f"storage record {key!r} runs past the end of the file")
+            _check_crc(self._mm, start, info.file_size, info.CRC, key)
+            return np.frombuffer(self._mm, np.uint8, count=need, offset=start)
+        with self._zf.open(info) as f:
+            return f.read(need)
 
-def _load_archive(zf: zipfile.ZipFile):
+
+def _load_archive(zf: zipfile.ZipFile, mm=None):
     """Find the pickle record and byte order of a torch zip archive and replay the pickle."""
     names = zf.namelist()
     pkls = [n for n in names if n == "data.pkl" or (n.endswith("/data.pkl") and n.count("/") == 1)]
@@ -209,7 +297,7 @@ def _load_archive(zf: zipfile.ZipFile):
         order = zf.read(prefix + "byteorder").decode("ascii", "replace").strip()
         if order not in ("little", "big"):
             raise CheckpointError(f"unknown byteorder record {order!r}")
-    unpickler = _RestrictedUnpickler(zf.read(pkls[0]), zf, prefix, swap=order != sys.byteorder)
+    unpickler = _RestrictedUnpickler(zf.read(pkls[0]), zf, prefix, swap=order != sys.byteorder, mm=mm)
     return unpickler.load()
 
 
@@ -223,6 +311,8 @@ def _plain(obj):
         return type(obj)(_plain(v) for v in obj)
     if isinstance(obj, _Storage):
         return _to_native(obj.array().copy(), obj.swap)
+    if isinstance(obj, _TensorView):
+        return np.array(obj.resolve("tensor outside the state dict"))
     if isinstance(obj, PickledObject) and obj.module.startswith("omegaconf") and isinstance(obj.state, dict):
         if "_val" in obj.state:  # a value node (AnyNode, StringNode, ...)
             return _plain(obj.state["_val"])
@@ -241,17 +331,15 @@ def _model_config(args) -> str | None:
 
 
 def _tensor_dict(obj, what: str) -> dict[str, np.ndarray]:
-    bad = [k for k, v in obj.items() if not (isinstance(k, str) and isinstance(v, np.ndarray))]
+    bad = [k for k, v in obj.items() if not (isinstance(k, str) and isinstance(v, _TensorView))]
     if bad:
         raise CheckpointError(f"{what} entry {bad[0]!r:.80} is not a tensor")
     out: dict[str, np.ndarray] = {}
-    seen: set[int] = set()
     for key, value in obj.items():
         key = key[len("module."):] if key.startswith("module.") else key
         if key in out:
             raise CheckpointError(f"{what} has key {key!r} both with and without the 'module.' prefix")
-        out[key] = value.copy() if id(value) in seen else value  # tied weights: give each key its own array
-        seen.add(id(value))
+        out[key] = value.resolve(f"tensor {key!r}")  # tied weights: each key gets its own (read-only) view
     return out
 
 
@@ -267,13 +355,15 @@ def read_checkpoint(path) -> Checkpoint:
             raise CheckpointError(f"{path}: truncated or corrupt zip archive (no central directory)")
         raise CheckpointError(f"{path}: not a zip archive, so not a PyTorch (>= 1.6) checkpoint")
     try:
+        with open(path, "rb") as f:
+            mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
         with zipfile.ZipFile(path) as zf:
-            top = _load_archive(zf)
+            top = _load_archive(zf, mm)
         if isinstance(top, dict) and isinstance(top.get("model"), dict):
             state_dict = _tensor_dict(top["model"], "state dict 'model'")
             extras = {k: _plain(v) for k, v in top.items() if k != "model"}
             return Checkpoint(state_dict, _model_config(top.get("args")), extras)
-        if isinstance(top, dict) and top and all(isinstance(v, np.ndarray) for v in top.values()):
+        if isinstance(top, dict) and top and all(isinstance(v, _TensorView) for v in top.values()):
             return Checkpoint(_tensor_dict(top, "state dict"), None, {})
         raise CheckpointError("no state dict found (expected a 'model' entry or a top-level dict of tensors)")
     except CheckpointError as err:

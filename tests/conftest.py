@@ -4,11 +4,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import os
+
 import jax
 import numpy as np
 import pytest
 
 jax.config.update("jax_default_matmul_precision", "highest")
+# The CLI turns JAX's persistent compilation cache on; in the suite it stays off (hermetic, and compile counts
+# mean what they say). tests/test_outputs_and_compile.py tests the cache in a subprocess with its own folder.
+os.environ.setdefault("TTSA3R_COMPILE_CACHE", "off")
 
 FIXTURES = Path(__file__).parent / "fixtures"
 EXAMPLES = Path(__file__).parent.parent / "ttsa3r_jax" / "examples"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 
@@ -114,9 +115,10 @@ def test_bad_images(tiny_dpt, images, monkeypatch):
 def test_memory_does_not_grow_with_frames(tiny_dpt, images):
     """The compiled scan's temporary buffers are the same for 6 and 24 frames (only the stacked outputs grow)."""
     from ttsa3r_jax import gates
-    from ttsa3r_jax.recurrent import StepOptions, view_schedule
+    from ttsa3r_jax.recurrent import StepOptions, scan_views, view_schedule
 
-    fn = api._compiled(tiny_dpt.cfg, StepOptions(), False, False)
+    cfg = tiny_dpt.cfg
+    fn = jax.jit(lambda p, g, im, f, r, v: scan_views(p, cfg, g, im, f, r, v, StepOptions()))
     gate = gates.gate_config("ttsa3r")
     temps = []
     for t in (6, 24):

@@ -43,7 +43,8 @@ def _assert_bit_equal(ours: np.ndarray, ref: np.ndarray, key: str):
     assert ours.tobytes() == ref.tobytes(), f"{key}: values differ"
     if ref.dtype != ml_dtypes.bfloat16:
         assert np.array_equal(ours, ref, equal_nan=ref.dtype.kind in "fc"), key
-    assert ours.flags.c_contiguous and ours.flags.writeable and ours.flags.owndata, key
+    # zero-copy: a read-only view of the memory-mapped record (or an own copy where bytes had to be swapped)
+    assert not ours.flags.writeable or ours.flags.owndata, key
 
 
 def _readme_configs() -> list[str]:
@@ -108,14 +109,16 @@ def test_tiny_dpt_matches_manifest():
     assert worst_rel < 1e-9
 
 
-def test_aliased_and_overlapping_tensors_are_independent_copies():
+def test_aliased_and_overlapping_tensors_are_read_only_views():
+    """Tensors are zero-copy views of the mapped file, so aliases share memory; none of them can be written."""
     manifest = json.loads((FIXTURES / "tiny_dpt_weights_manifest.json").read_text())
     ckpt = read_checkpoint(FIXTURES / "tiny_dpt.pth")
     key, other = next((k, v["alias_of"]) for k, v in manifest["keys"].items() if v["alias_of"])
     a, b = ckpt.state_dict[key], ckpt.state_dict[other]
-    assert not np.shares_memory(a, b)
+    assert np.array_equal(a, b)
     before = b.copy()
-    a += 1.0
+    with pytest.raises(ValueError, match="read-only"):
+        a += 1.0
     assert np.array_equal(b, before)
     # Strided pool windows overlap their own rows: row 1 starts stride0 elements after row 0.
     strided = next(k for k, v in manifest["layout"].items() if v["stride0"])
@@ -326,7 +329,7 @@ def test_crafted_view_geometry(torch, tmp_path):
     _write_archive(good, {"x/data.pkl": _crafted_tensor_pickle(torch, (2, 2), (1, 2)), "x/data/0": storage})
     assert np.array_equal(read_checkpoint(good).state_dict["t"], np.array([[0, 2], [1, 3]], np.float32))
     _write_archive(bad, {"x/data.pkl": _crafted_tensor_pickle(torch, (3, 2), (2, 1)), "x/data/0": storage})
-    with pytest.raises(CheckpointError, match="bad.pth: tensor view needs 6 elements but its storage holds 4"):
+    with pytest.raises(CheckpointError, match="bad.pth: tensor 't': tensor view needs 6 elements but its storage holds 4"):
         read_checkpoint(bad)
     short = tmp_path / "short.pth"
     _write_archive(short, {"x/data.pkl": _crafted_tensor_pickle(torch, (2,), (1,)), "x/data/0": storage[:8]})

@@ -64,6 +64,15 @@ def _finite_float(text: str) -> float:
     return value
 
 
+def _output_list(text: str) -> tuple:
+    from .api import _check_outputs
+
+    try:
+        return _check_outputs(text, False)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def _image_size(text: str) -> int:
     try:
         value = int(text)
@@ -112,6 +121,10 @@ def _add_output_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-points", type=_positive_int, default=2_000_000, metavar="N",
                    help="keep a uniform random sample of at most N points (default: %(default)s)")
     g = p.add_argument_group("outputs")
+    g.add_argument("--outputs", type=_output_list, default=None, metavar="LIST",
+                   help="comma-separated outputs to compute and keep in predictions.npz besides those the exports "
+                        "need (pts3d_in_self_view, conf_self, depth, focal, intrinsics, cam_to_world, update_rate); "
+                        "e.g. 'camera_pose' skips the world-frame and colour heads; default: all")
     g.add_argument("--no-glb", action="store_true", help="do not write scene.glb")
     g.add_argument("--no-previews", action="store_true",
                    help="do not write the colour-mapped depth and confidence preview PNGs")
@@ -130,6 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="do not use JAX's persistent compilation cache (default location "
+                             "$TTSA3R_COMPILE_CACHE or ~/.cache/ttsa3r_jax/xla; TTSA3R_COMPILE_CACHE=off also "
+                             "turns it off)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     p = sub.add_parser("convert", help="convert an official CUT3R .pth checkpoint into a JAX model directory",
@@ -255,7 +272,7 @@ def _run_options(args, **overrides):
 
     fields = {f: getattr(args, f) for f in ("update", "tau", "fusion", "reset_every", "size", "frame_interval",
                                              "max_frames", "chunk_size", "conf_threshold", "voxel_size", "stride",
-                                             "max_points", "overwrite") if hasattr(args, f)}
+                                             "max_points", "overwrite", "outputs") if hasattr(args, f)}
     fields.update(glb=not getattr(args, "no_glb", False), previews=not getattr(args, "no_previews", False),
                   save_cameras=getattr(args, "save_cameras", False), progress=not args.quiet)
     fields.update(overrides)
@@ -326,6 +343,32 @@ def _expected_errors() -> tuple:
     return tuple(errors)
 
 
+def compile_cache_dir() -> Optional[Path]:
+    """Where compiled programs are kept between runs (None: turned off by TTSA3R_COMPILE_CACHE=off)."""
+    value = os.environ.get("TTSA3R_COMPILE_CACHE", "")
+    if value.lower() in ("0", "off", "no", "false"):
+        return None
+    return Path(value).expanduser() if value else Path.home() / ".cache" / "ttsa3r_jax" / "xla"
+
+
+def enable_compile_cache() -> Optional[Path]:
+    """Turn on JAX's persistent compilation cache, so a second ``ttsa3r run`` of the same shapes starts in seconds
+    (every program that took over a second to compile is stored). Returns the directory (None when off)."""
+    path = compile_cache_dir()
+    if path is None:
+        return None
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None  # read-only home: run without the cache
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
 def _one_line(message: str) -> str:
     return " ".join(str(message).split())
 
@@ -339,6 +382,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     except SystemExit as exit_:  # --help / --version
         return exit_.code if isinstance(exit_.code, int) else 0
+    if not args.no_compile_cache:
+        enable_compile_cache()
     try:
         return int(args._ttsa3r_handler(args) or 0)
     except _expected_errors() as err:

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from .config import ModelConfig
 from .layers import ConditionModulationBlock
 from .pose_head import PoseDecoder
-from .postprocess import pts_conf, rgb_sigmoid
+from .postprocess import HEADS, pts_conf, rgb_sigmoid
 
 FEATURE_DIM = 256
 LAYER_DIMS = (96, 192, 384, 768)
@@ -127,27 +127,31 @@ class DPTAdapter(nn.Module):
 
 
 class DPTHead(nn.Module):
-    """``DPTPts3dPose``: head inputs ``[F_t, dec[L/2] image, dec[3L/4] image, dec[L] with pose token]``."""
+    """``DPTPts3dPose``: head inputs ``[F_t, dec[L/2] image, dec[3L/4] image, dec[L] with pose token]``.
+
+    ``heads`` (static) names the branches to run: ``self`` (points and confidence in the view's own frame),
+    ``cross`` (pose-conditioned blocks, then world-frame points and confidence), ``rgb``. The camera pose is
+    always computed (one small MLP).
+    """
     cfg: ModelConfig
 
     @nn.compact
-    def __call__(self, head_in, pos, hw):
+    def __call__(self, head_in, pos, hw, heads=HEADS):
         cfg = self.cfg
         p = cfg.patch_size
         pose_token, tokens = head_in[3][0], head_in[3][1:]
-        camera_pose = PoseDecoder(cfg.dec_embed_dim, name="pose_head")(pose_token)
-        cross = tokens
-        for i in range(2):
-            cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq,
-                                             name=f"final_transform_{i}")(cross, pose_token, pos)
+        out = dict(camera_pose=PoseDecoder(cfg.dec_embed_dim, name="pose_head")(pose_token))
         plain = [head_in[0], head_in[1], head_in[2], tokens]
-        self_pts, self_conf = pts_conf(DPTAdapter(4, p, name="dpt_self")(plain, hw), cfg.conf_mode)
-        out = dict(pts3d_in_self_view=self_pts, conf_self=self_conf)
-        if cfg.rgb_head:
+        if "self" in heads:
+            out["pts3d_in_self_view"], out["conf_self"] = pts_conf(DPTAdapter(4, p, name="dpt_self")(plain, hw),
+                                                                   cfg.conf_mode)
+        if cfg.rgb_head and "rgb" in heads:
             out["rgb"] = rgb_sigmoid(DPTAdapter(3, p, name="dpt_rgb")(plain, hw))
-        out["camera_pose"] = camera_pose
-        other_pts, other_conf = pts_conf(
-            DPTAdapter(4, p, name="dpt_cross")([head_in[0], head_in[1], head_in[2], cross], hw), cfg.conf_mode)
-        out["pts3d_in_other_view"] = other_pts
-        out["conf"] = other_conf
+        if "cross" in heads:
+            cross = tokens
+            for i in range(2):
+                cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq,
+                                                 name=f"final_transform_{i}")(cross, pose_token, pos)
+            out["pts3d_in_other_view"], out["conf"] = pts_conf(
+                DPTAdapter(4, p, name="dpt_cross")([head_in[0], head_in[1], head_in[2], cross], hw), cfg.conf_mode)
         return out

@@ -67,6 +67,18 @@ def attention(q: Array, k: Array, v: Array, scale: float) -> tuple[Array, Array]
     return out.reshape(out.shape[0], -1), logits
 
 
+def head_mean(x: Array) -> Array:
+    """Mean over the leading (head) axis as an unrolled sum of slices.
+
+    Same value as ``jnp.mean(x, 0)`` up to summation order; XLA's CPU reduction over a major axis is slow
+    (16 ms vs 3 ms for 12 x 768 x 289 logits).
+    """
+    acc = x[0]
+    for h in range(1, x.shape[0]):
+        acc = acc + x[h]
+    return acc / x.shape[0]
+
+
 class Mlp(nn.Module):
     """fc1 -> exact GELU -> fc2."""
     hidden: int
@@ -147,7 +159,7 @@ class DecoderBlock(nn.Module):
             layer_norm("norm2")(x), y_, xpos, ypos)
         x = x + ca
         x = x + Mlp(int(c * self.mlp_ratio), c, name="mlp")(layer_norm("norm3")(x))
-        return x, jnp.mean(logits, axis=0), jnp.mean(jnp.abs(logits), axis=0)
+        return x, head_mean(logits), head_mean(jnp.abs(logits))
 
 
 class ModLN(nn.Module):

@@ -8,7 +8,7 @@ import jax
 from .config import ModelConfig
 from .layers import ConditionModulationBlock, Mlp
 from .pose_head import PoseDecoder
-from .postprocess import pts_conf, rgb_sigmoid
+from .postprocess import HEADS, pts_conf, rgb_sigmoid
 
 
 def unpatchify(feat: jax.Array, hp: int, wp: int, p: int) -> jax.Array:
@@ -23,24 +23,25 @@ class LinearHead(nn.Module):
     cfg: ModelConfig
 
     @nn.compact
-    def __call__(self, head_in, pos, hw):
+    def __call__(self, head_in, pos, hw, heads=HEADS):
+        """``heads`` (static): the branches to run (see :class:`~ttsa3r_jax.dpt_head.DPTHead`)."""
         cfg = self.cfg
         d, p = cfg.dec_embed_dim, cfg.patch_size
         hp, wp = hw[0] // p, hw[1] // p
         pose_token, tokens = head_in[-1][0], head_in[-1][1:]
-        camera_pose = PoseDecoder(d, name="pose_head")(pose_token)
-        cross = tokens
-        for i in range(2):
-            cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq,
-                                             name=f"final_transform_{i}")(cross, pose_token, pos)
+        out = dict(camera_pose=PoseDecoder(d, name="pose_head")(pose_token))
         hidden = int(4.0 * d)
-        raw = unpatchify(Mlp(hidden, 4 * p * p, name="proj")(tokens), hp, wp, p)
-        # Only the self-view branch forces z >= 0 (pos_z), as officially.
-        self_pts, self_conf = pts_conf(raw, cfg.conf_mode, pos_z=True)
-        out = dict(pts3d_in_self_view=self_pts, conf_self=self_conf)
-        if cfg.rgb_head:
+        if "self" in heads:
+            raw = unpatchify(Mlp(hidden, 4 * p * p, name="proj")(tokens), hp, wp, p)
+            # Only the self-view branch forces z >= 0 (pos_z), as officially.
+            out["pts3d_in_self_view"], out["conf_self"] = pts_conf(raw, cfg.conf_mode, pos_z=True)
+        if cfg.rgb_head and "rgb" in heads:
             out["rgb"] = rgb_sigmoid(unpatchify(Mlp(hidden, 3 * p * p, name="rgb_proj")(tokens), hp, wp, p))
-        out["camera_pose"] = camera_pose
-        raw_cross = unpatchify(Mlp(hidden, 4 * p * p, name="cross_proj")(cross), hp, wp, p)
-        out["pts3d_in_other_view"], out["conf"] = pts_conf(raw_cross, cfg.conf_mode)
+        if "cross" in heads:
+            cross = tokens
+            for i in range(2):
+                cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq,
+                                                 name=f"final_transform_{i}")(cross, pose_token, pos)
+            raw_cross = unpatchify(Mlp(hidden, 4 * p * p, name="cross_proj")(cross), hp, wp, p)
+            out["pts3d_in_other_view"], out["conf"] = pts_conf(raw_cross, cfg.conf_mode)
         return out

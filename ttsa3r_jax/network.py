@@ -16,6 +16,7 @@ from .dpt_head import DPTHead
 from .encoder import ImageEncoder, RayMapEncoder
 from .linear_head import LinearHead
 from .pose_memory import PoseMemory
+from .postprocess import HEADS
 
 
 class CUT3RNet(nn.Module):
@@ -48,10 +49,11 @@ class CUT3RNet(nn.Module):
         state, _ = self.decoder.init_state()
         return state, self.pose_retriever.initial()
 
-    def decode(self, state, mem, feat, pos, use_pose_param, hw):
+    def decode(self, state, mem, feat, pos, use_pose_param, hw, heads=HEADS):
         """One recurrent step of the network without the update rule.
 
         ``use_pose_param`` (bool scalar) selects the ``pose_token`` parameter instead of reading the memory.
+        ``heads`` (static): the head branches to run (``postprocess.HEADS``).
         Returns a dict of the candidate state, new memory, pose tokens, gate statistics and head outputs.
         """
         global_feat = jnp.mean(feat, axis=0)
@@ -62,13 +64,13 @@ class CUT3RNet(nn.Module):
         new_mem = self.pose_retriever.update(mem, global_feat, pose_out)
         hooks = self.cfg.head_hooks
         head_in = [dec[0], dec[hooks[1]][1:], dec[hooks[2]][1:], dec[hooks[3]]]
-        heads = self.head(head_in, pos, hw)
+        heads = self.head(head_in, pos, hw, heads)
         return dict(cand=cand, mem=new_mem, pose_in=pose_in, pose_out=pose_out, logit_mean=logit_mean,
                     abs_logit_mean=abs_logit_mean, dec=dec, dec_state=dec_state, heads=heads)
 
-    def head(self, head_in, pos, hw):
+    def head(self, head_in, pos, hw, heads=HEADS):
         """Head outputs from ``[F_t, dec[L/2][1:], dec[3L/4][1:], dec[L]]`` (pose token at index 0 of the last)."""
-        return self.downstream_head(head_in, pos, hw)
+        return self.downstream_head(head_in, pos, hw, heads)
 
     def decode_tokens(self, state, feat, pos, pose_token):
         """The two decoders alone (see :class:`~ttsa3r_jax.decoder.Decoder`)."""

@@ -5,6 +5,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+HEADS = ("self", "cross", "rgb")  # head branches: own-view points, world-frame points (pose-conditioned), colour
+
 
 def points_exp(xyz, pos_z: bool = False):
     """``v / max(|v|, 1e-8) * expm1(|v|)``; with ``pos_z`` the vector is first multiplied by sign(v_z)."""

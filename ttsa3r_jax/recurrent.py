@@ -20,6 +20,7 @@ import numpy as np
 from . import gates as gates_lib
 from .config import ModelConfig
 from .network import CUT3RNet
+from .postprocess import HEADS
 
 
 @flax.struct.dataclass
@@ -43,6 +44,7 @@ class StepOptions:
     """
     pose_param_after_reset: Optional[bool] = flax.struct.field(pytree_node=False, default=None)
     return_states: bool = flax.struct.field(pytree_node=False, default=False)
+    heads: tuple = flax.struct.field(pytree_node=False, default=HEADS)  # head branches to run
 
 
 def initial_carry(params, cfg: ModelConfig, num_tokens: int) -> RecurrentState:
@@ -74,7 +76,7 @@ def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentS
         ttt3r_path = jnp.asarray(options.pose_param_after_reset)
     use_pose_param = (carry.index == 0) | (carry.first & ttt3r_path)
     d = net.apply({"params": params}, carry.state, carry.mem, feat, pos, use_pose_param, hw,
-                  method=CUT3RNet.decode)
+                  options.heads, method=CUT3RNet.decode)
     g = gates_lib.update_rate(gate, gates_lib.GateInputs(
         cand=d["cand"], prev_cand=carry.prev_cand, feat=feat, prev_feat=carry.prev_feat,
         logit_mean=d["logit_mean"], abs_logit_mean=d["abs_logit_mean"], first=carry.first))
@@ -117,32 +119,61 @@ def view_schedule(num_frames: int, reset_every: Optional[int], start: int = 0):
     return np.array(frames, np.int32), np.array(resets, bool), np.array(dups, bool)
 
 
-def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, view_frames, view_resets,
-               view_valid, options: StepOptions, sweep: bool = False, carry: Optional[RecurrentState] = None):
-    """Scan over views: encode each view's frame once, then run the recurrent step (vmapped over a stacked
-    ``gate`` when ``sweep``). ``images (T, H, W, 3)``; view arrays ``(V,)`` (indices into ``images``).
+def bucket_size(n: int, minimum: int = 4) -> int:
+    """Padded length of a view or frame axis: the next power of two >= ``n`` (at least ``minimum``).
 
-    ``carry``: state to start from (a previous chunk's final carry); None starts a new sequence.
-    Returns ``(final carry, stacked outputs (V, ...))`` (``(V, K, ...)`` and a K-stacked carry for a sweep).
+    Sequences are padded to these sizes (padding views are marked invalid and skipped), so one compiled program
+    serves every length in a bucket and a new length compiles at most once per power of two.
     """
-    hw = images.shape[1:3]
+    return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
+
+
+def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, view_frames, view_resets,
+               view_valid, options: StepOptions, sweep: bool = False, carry: Optional[RecurrentState] = None,
+               batched: bool = False):
+    """Scan over views: encode each view's frame once, then run the recurrent step (vmapped over a stacked
+    ``gate`` when ``sweep``, and over videos when ``batched``).
+
+    ``images (T, H, W, 3)`` (``(B, T, H, W, 3)`` when batched); ``view_frames`` / ``view_resets`` ``(V,)`` (indices
+    into the frame axis; shared by the videos of a batch); ``view_valid`` ``(V,)`` (``(B, V)`` when batched).
+    A view that is invalid for every video (padding up to a bucket size) is skipped with ``lax.cond``: the carry
+    passes through and its outputs are zeros. In a batch, a view valid for some videos only is computed for all
+    and the others keep their carry (``step``'s ``valid``).
+    ``carry``: state to start from (a previous chunk's final carry); None starts a new sequence.
+    Returns ``(final carry, stacked outputs)`` with output axes ``(V, [B], [K], ...)`` (and the carry
+    ``([B], [K], ...)``).
+    """
+    hw = images.shape[-3:-1]
     initial = CUT3RNet(cfg).apply({"params": params}, method=CUT3RNet.initial_state)
     if carry is None:
         n_tokens = (hw[0] // cfg.patch_size) * (hw[1] // cfg.patch_size)
         carry = initial_carry(params, cfg, n_tokens)
-        if sweep:
-            k = gate.tau.shape[0]
-            carry = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), carry)
+        lead = ((images.shape[0],) if batched else ()) + ((gate.tau.shape[0],) if sweep else ())
+        carry = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, lead + x.shape), carry)
+    view_valid = jnp.asarray(view_valid, jnp.bool_)
+    valid_xs = view_valid.T if batched else view_valid  # (V, B) or (V,)
 
     def body(c, view):
         frame, reset_after, valid = view
-        feat, pos = encode(params, cfg, images[frame])
 
-        def rec(c1, g):
-            return step(params, cfg, g, c1, feat, pos, hw, reset_after, valid, options, initial)
+        def run(c):
+            if batched:
+                feat, pos = jax.vmap(lambda im: encode(params, cfg, im))(images[:, frame])
+                pos = pos[0]
+            else:
+                feat, pos = encode(params, cfg, images[frame])
 
-        if sweep:
-            return jax.vmap(rec)(c, gate)
-        return rec(c, gate)
+            def rec(c1, g, f, v):
+                return step(params, cfg, g, c1, f, pos, hw, reset_after, v, options, initial)
 
-    return jax.lax.scan(body, carry, (jnp.asarray(view_frames), jnp.asarray(view_resets), jnp.asarray(view_valid)))
+            if sweep:
+                rec = jax.vmap(rec, in_axes=(0, 0, None, None))
+            if batched:
+                rec = jax.vmap(rec, in_axes=(0, None, 0, 0))
+            return rec(c, gate, feat, valid)
+
+        out_shape = jax.eval_shape(run, c)[1]
+        skip = lambda c: (c, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape))
+        return jax.lax.cond(jnp.any(valid), run, skip, c)
+
+    return jax.lax.scan(body, carry, (jnp.asarray(view_frames), jnp.asarray(view_resets), valid_xs))

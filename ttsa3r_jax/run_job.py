@@ -61,6 +61,10 @@ UPDATE_RULES = ("cut3r", "ttt3r", "ttsa3r", "taum", "scum")
 FUSIONS = ("mul", "avg", "max", "min")
 
 
+# What the exports need: always computed, whatever --outputs asks for (no world-frame or colour head among them).
+EXPORT_OUTPUTS = ("pts3d_in_self_view", "conf_self", "depth", "focal", "intrinsics", "cam_to_world", "update_rate")
+
+
 @dataclasses.dataclass
 class RunOptions:
     """Every option of a run (the CLI flags, one to one)."""
@@ -82,6 +86,8 @@ class RunOptions:
     overwrite: bool = False
     progress: bool = True
     seed: int = 0
+    outputs: Optional[tuple] = None  # extra outputs for predictions.npz (None: all); EXPORT_OUTPUTS always
+
 
     def validate(self) -> "RunOptions":
         """Raise ValueError naming the first bad option."""
@@ -102,6 +108,9 @@ class RunOptions:
                              f"got {self.size}")
         if not (isinstance(self.conf_threshold, (int, float)) and math.isfinite(self.conf_threshold)):
             raise ValueError(f"--conf-threshold must be a finite number, got {self.conf_threshold!r}")
+        if self.outputs is not None:
+            from .api import _check_outputs
+            _check_outputs(self.outputs, False)
         if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
             raise ValueError(f"--voxel-size must be a positive number, got {self.voxel_size!r}")
         return self
@@ -348,7 +357,9 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
     from .summary_plot import plot_summary
 
     started = time.time()
-    rec = Reconstructor(model, opts.update, tau=opts.tau, fusion=opts.fusion, reset_every=opts.reset_every)
+    outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
+    rec = Reconstructor(model, opts.update, tau=opts.tau, fusion=opts.fusion, reset_every=opts.reset_every,
+                        outputs=outputs)
     folders = ["depth", "images"] + (["depth_preview", "conf_preview"] if opts.previews else []) + \
         (["cameras"] if opts.save_cameras else [])
     for name in folders:
@@ -368,6 +379,7 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
             pred = {k: np.asarray(v) for k, v in rec.push_chunk(chunk.images).items()}
             compute_s += time.perf_counter() - t0
             n, h, w = pred["depth"].shape
+            conf = pred.get("conf", pred["conf_self"])  # world-frame confidence unless --outputs left it out
             hw = (h, w)
             k_exp, replaced = _export_intrinsics(pred["focal"], pred["intrinsics"], h, w)
             c2w = pred["cam_to_world"].astype(np.float64)
@@ -390,7 +402,7 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
                 _write_png_rgb(tmp / "images" / f"{stem}.png", chunk.rgb[j])
                 if opts.previews:
                     exports.write_preview_png(tmp / "depth_preview" / f"{stem}.png", _masked_depth(pred["depth"][j]))
-                    exports.write_preview_png(tmp / "conf_preview" / f"{stem}.png", pred["conf"][j], cmap="viridis")
+                    exports.write_preview_png(tmp / "conf_preview" / f"{stem}.png", conf[j], cmap="viridis")
                 if opts.save_cameras:
                     buf_path = tmp / "cameras" / f"{stem}.npz"
                     with open(buf_path, "wb") as f:
@@ -402,7 +414,7 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
                     frame=i, source_index=int(chunk.indices[j]),
                     depth_min=float(np.min(d[finite])) if finite.any() else float("nan"),
                     depth_max=float(np.max(d[finite])) if finite.any() else float("nan"),
-                    mean_conf=float(np.mean(pred["conf"][j])), position=tuple(float(v) for v in c2w[j, :3, 3]),
+                    mean_conf=float(np.mean(conf[j])), position=tuple(float(v) for v in c2w[j, :3, 3]),
                     mean_update_rate=float(np.mean(pred["update_rate"][j]))))
                 thumbs_rgb.append(_thumbnail(chunk.rgb[j]))
                 thumbs_depth.append(_thumbnail(_masked_depth(pred["depth"][j]).astype(np.float32)))  # z <= 0: invalid

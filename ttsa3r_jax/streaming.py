@@ -19,17 +19,21 @@ import numpy as np
 
 from . import gates as gates_lib
 from . import geometry
-from .api import (POSE_CHAININGS, Model, Predictions, _check_images, _check_reset_every, _reset_pose_param,
-                  with_camera_geometry)
+from .api import (POSE_CHAININGS, Model, Predictions, _check_images, _check_outputs, _check_reset_every,
+                  _pad_axis, _reset_pose_param, add_camera_geometry, heads_for)
 from .config import ModelConfig
-from .recurrent import RecurrentState, StepOptions, initial_carry, scan_views, view_schedule
+from .recurrent import RecurrentState, StepOptions, bucket_size, initial_carry, scan_views, view_schedule
 
 
 @functools.lru_cache(maxsize=16)
 def _chunk_fn(cfg: ModelConfig, options: StepOptions):
-    def run(params, gate, carry, images, frames, resets):
-        valid = jnp.ones(frames.shape, jnp.bool_)
-        return scan_views(params, cfg, gate, images, frames, resets, valid, options, carry=carry)
+    """One jitted chunk: scan (views padded to a bucket, padding invalid), kept views, camera geometry and the
+    chunk-local camera-to-world of every view (chained on the host)."""
+    def run(params, gate, carry, images, frames, resets, valid, kept):
+        carry, raw = scan_views(params, cfg, gate, images, frames, resets, valid, options, carry=carry)
+        local = geometry.pose_encoding_to_c2w(raw["camera_pose"])
+        out = add_camera_geometry({k: jnp.take(v, kept, axis=0) for k, v in raw.items()})
+        return carry, out, local
     return jax.jit(run)
 
 
@@ -37,19 +41,24 @@ class Reconstructor:
     """``Reconstructor(model, update="ttsa3r", ...)``; ``push(frame)`` -> one frame's :class:`Predictions`.
 
     ``frame``: ``(H, W, 3)`` float in [-1, 1] (as ``load_images`` / ``images.preprocess_frame`` give). Every frame
-    of a stream must have the same size. Options are those of :func:`ttsa3r_jax.reconstruct`.
+    of a stream must have the same size. Options are those of :func:`ttsa3r_jax.reconstruct` (``outputs`` too).
+    Chunks are padded to a power-of-two number of views, so a stream of equal chunks compiles once (plus once
+    for a shorter last chunk of another bucket).
     """
 
     def __init__(self, model: Model, update: str = "ttsa3r", *, tau: float = gates_lib.DEFAULT_TAU,
                  fusion: str = "mul", abs_after_mean: bool = True, reset_every: Optional[int] = None,
-                 reset_pose: Optional[str] = None, pose_chaining: str = "anchored", return_states: bool = False):
+                 reset_pose: Optional[str] = None, pose_chaining: str = "anchored", return_states: bool = False,
+                 outputs=None):
         if pose_chaining not in POSE_CHAININGS:
             raise ValueError(f"pose_chaining must be one of {', '.join(POSE_CHAININGS)}, got {pose_chaining!r}")
         self.model = model
         self.update = update
         self.gate = gates_lib.gate_config(update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
         self.reset_every = _check_reset_every(reset_every)
-        self.options = StepOptions(pose_param_after_reset=_reset_pose_param(reset_pose), return_states=return_states)
+        self.outputs = _check_outputs(outputs, return_states)
+        self.options = StepOptions(pose_param_after_reset=_reset_pose_param(reset_pose), return_states=return_states,
+                                   heads=heads_for(self.outputs))
         self.pose_chaining = pose_chaining
         self.frame_size: Optional[tuple[int, int]] = None
         self.state: Optional[RecurrentState] = None
@@ -62,7 +71,7 @@ class Reconstructor:
     # --- pushing -----------------------------------------------------------------------------------------------
     def push(self, frame) -> Predictions:
         """Process one frame; returns its predictions (no time axis)."""
-        pred = self.push_chunk(jnp.asarray(frame)[None])
+        pred = self.push_chunk(np.asarray(frame)[None])
         return Predictions({k: v[0] for k, v in pred.items()})
 
     def push_chunk(self, frames) -> Predictions:
@@ -77,13 +86,23 @@ class Reconstructor:
             raise ValueError(f"frame size {hw[0]}x{hw[1]} differs from the stream's {self.frame_size[0]}x"
                              f"{self.frame_size[1]} (HxW); start a new Reconstructor")
         frames_idx, resets, dups = view_schedule(imgs.shape[0], self.reset_every, start=self.frames_seen)
+        n_views, n_frames = len(frames_idx), imgs.shape[0]
+        v_pad, t_pad = bucket_size(n_views), bucket_size(n_frames)
+        valid = _pad_axis(np.ones(n_views, bool), v_pad)
+        kept = _pad_axis(np.flatnonzero(~dups).astype(np.int32), t_pad)
         fn = _chunk_fn(self.model.cfg, self.options)
-        self.state, raw = fn(self.model.params, self.gate, self.state, imgs, frames_idx, resets)
-        self.frames_seen += imgs.shape[0]
-        return self._finish(raw, resets, dups)
+        self.state, raw, local = fn(self.model.params, self.gate, self.state, _pad_axis(imgs, t_pad),
+                                    _pad_axis(frames_idx, v_pad), _pad_axis(resets, v_pad), valid, kept)
+        raw, local = jax.device_get((raw, local))
+        self.frames_seen += n_frames
+        keep = raw if self.outputs is None else {k: raw[k] for k in self.outputs if k in raw}
+        pred = self._finish({k: v[:n_frames] for k, v in keep.items()}, local[:n_views], resets, dups)
+        if self.outputs is not None and "cam_to_world" not in self.outputs:
+            del pred["cam_to_world"]
+        return pred
 
-    def _finish(self, raw, resets, dups) -> Predictions:
-        local = np.asarray(geometry.pose_encoding_to_c2w(raw["camera_pose"]), np.float64)
+    def _finish(self, out, local, resets, dups) -> Predictions:
+        local = np.asarray(local, np.float64)
         poses = []
         for v in range(local.shape[0]):
             if self.pose_chaining == "anchored" and self._new_chunk and self._views_decoded > 0:
@@ -96,10 +115,8 @@ class Reconstructor:
             self._last_pose = g
             self._new_chunk = bool(resets[v])
             self._views_decoded += 1
-        kept = np.flatnonzero(~dups)
-        out = {k: jnp.take(v, kept, axis=0) for k, v in raw.items()}
-        out["cam_to_world"] = jnp.asarray(np.stack(poses), jnp.float32)
-        return with_camera_geometry(out)
+        out["cam_to_world"] = np.stack(poses).astype(np.float32)
+        return Predictions(out)
 
     # --- saving and resuming -------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:

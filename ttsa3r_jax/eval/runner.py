@@ -169,7 +169,8 @@ def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequen
     """Run every setting on one clip; returns one {key: numpy array} per setting, in `settings` order.
 
     Settings sharing a reset interval go through one `reconstruct_sweep` (encoder once, recurrence vmapped);
-    with sweep=False, and for a group of one, each setting is a plain `reconstruct` call.
+    with sweep=False, and for a group of one, each setting is a plain `reconstruct` call. Only the head branches
+    that ``keys`` need are computed (poses alone skip every DPT head).
     """
     from ..api import reconstruct, reconstruct_sweep
     from ..gates import DEFAULT_TAU
@@ -186,11 +187,13 @@ def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequen
             taus = [DEFAULT_TAU if settings[i].tau is None else settings[i].tau for i in chunk]
             start = time.perf_counter()
             if len(chunk) > 1:
-                pred = reconstruct_sweep(model, images, update=rules, tau=taus, reset_every=reset_every)
+                pred = reconstruct_sweep(model, images, update=rules, tau=taus, reset_every=reset_every,
+                                         outputs=keys)
                 arrays = {k: np.asarray(pred[k]) for k in keys}
                 per = [{k: v[j] for k, v in arrays.items()} for j in range(len(chunk))]
             else:
-                pred = reconstruct(model, images, update=rules[0], tau=taus[0], reset_every=reset_every)
+                pred = reconstruct(model, images, update=rules[0], tau=taus[0], reset_every=reset_every,
+                                  outputs=keys)
                 per = [{k: np.asarray(pred[k]) for k in keys}]
             timer.add(time.perf_counter() - start, t, len(chunk))
             del pred

@@ -1,0 +1,147 @@
+"""Per-component profile of one frame: seconds and XLA cost-analysis GFLOP for every part of the step.
+
+    python benchmarks/profile_components.py --model cut3r_512_dpt --hw 144x512     # released size, random weights
+    python benchmarks/profile_components.py --model tiny_dpt --hw 288x512
+
+Each part is jitted alone with its own parameter subtree as an argument, on inputs of the shapes the real step
+feeds it; the time is the best of ``--repeats`` calls after the first. Prints a markdown table (part, ms/frame,
+GFLOP, GFLOP/s) and the sum of the parts next to the whole step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ttsa3r_jax import gates as gates_lib
+from ttsa3r_jax import geometry
+from ttsa3r_jax.config import PRESETS
+from ttsa3r_jax.dpt_head import DPTAdapter
+from ttsa3r_jax.layers import ConditionModulationBlock
+from ttsa3r_jax.network import CUT3RNet, random_params
+from ttsa3r_jax.pose_head import PoseDecoder
+from ttsa3r_jax.postprocess import pts_conf
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def timed(fn, *args, repeats: int):
+    """(best seconds, GFLOP) of ``jax.jit(fn)(*args)``."""
+    jfn = jax.jit(fn)
+    compiled = jfn.lower(*args).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    jax.block_until_ready(compiled(*args))
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best, float(cost.get("flops", 0.0)) / 1e9
+
+
+def build(name):
+    if name in ("tiny_dpt", "tiny_linear"):
+        import ttsa3r_jax
+        m = ttsa3r_jax.load_model(ROOT / "tests" / "fixtures" / f"{name}.pth")
+        return m.cfg, m.params
+    cfg = PRESETS[name]()
+    return cfg, random_params(cfg)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", default="tiny_dpt", choices=["tiny_dpt", "tiny_linear", *PRESETS])
+    p.add_argument("--hw", default="144x512", help="HxW of the frame")
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args()
+    jax.config.update("jax_default_matmul_precision", "highest")
+    h, w = (int(v) for v in args.hw.split("x"))
+    cfg, params = build(args.model)
+    if cfg.head_type != "dpt":
+        raise SystemExit("the per-head rows are written for the DPT head; use a dpt model")
+    net = CUT3RNet(cfg)
+    rng = np.random.default_rng(0)
+    image = jnp.asarray(rng.uniform(-1, 1, (h, w, 3)).astype(np.float32))
+    hw = (h, w)
+    pp = cfg.patch_size
+    n = (h // pp) * (w // pp)
+    apply = lambda method, *a: net.apply({"params": params}, *a, method=method)
+
+    feat, pos = jax.jit(lambda im: apply(CUT3RNet.encode, im))(image)
+    state, mem = apply(CUT3RNet.initial_state)
+    state = state + 0.1 * jnp.asarray(rng.normal(size=state.shape).astype(np.float32))
+    pose_tok = params["pose_token"][0, 0]
+    cand, dec, dec_state, lm, am = jax.jit(
+        lambda s, f, ps: net.apply({"params": params}, s, f, pos, ps, method=CUT3RNet.decode_tokens))(
+        state, feat, pose_tok)
+    hooks = cfg.head_hooks
+    head_in = [dec[0], dec[hooks[1]][1:], dec[hooks[2]][1:], dec[hooks[3]]]
+    dh = params["downstream_head"]
+    tokens, ptok = head_in[3][1:], head_in[3][0]
+    plain = [head_in[0], head_in[1], head_in[2], tokens]
+
+    def cross_head(ph, plain, ptok):
+        cross = plain[3]
+        for i in range(2):
+            cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq).apply(
+                {"params": ph[f"final_transform_{i}"]}, cross, ptok, pos)
+        return pts_conf(DPTAdapter(4, pp).apply({"params": ph["dpt_cross"]}, plain[:3] + [cross], hw),
+                        cfg.conf_mode)
+
+    # CUT3RNet methods need the whole tree (setup declares every parameter); unused leaves cost nothing.
+    gate = gates_lib.gate_config("ttsa3r")
+    head_pts = jax.jit(lambda ph, x: DPTAdapter(4, pp).apply({"params": ph}, x, hw))(dh["dpt_self"], plain)
+    self_pts, _ = pts_conf(head_pts, cfg.conf_mode)
+    parts = {
+        "encoder (patch embed + blocks + norm)": (
+            lambda pr, im: net.apply({"params": pr}, im, method=CUT3RNet.encode), params, image),
+        "state + image decoders": (
+            lambda pr, s, f, pt: net.apply({"params": pr}, s, f, pos, pt, method=CUT3RNet.decode_tokens)[:1]
+            + (net.apply({"params": pr}, s, f, pos, pt, method=CUT3RNet.decode_tokens)[3],),
+            params, state, feat, pose_tok),
+        "pose memory read (inquire)": (
+            lambda pr, g, m: net.apply({"params": pr}, g, m, method=CUT3RNet.inquire),
+            params, jnp.mean(feat, 0), mem),
+        "pose memory write (update)": (
+            lambda pr, g, m, po: net.apply({"params": pr}, m, g, po, method=CUT3RNet.update_memory),
+            params, jnp.mean(feat, 0), mem, ptok),
+        "pose head": (lambda ph, t: PoseDecoder(cfg.dec_embed_dim).apply({"params": ph}, t), dh["pose_head"], ptok),
+        "DPT self-view head (pts3d_in_self_view, conf_self)": (
+            lambda ph, x: pts_conf(DPTAdapter(4, pp).apply({"params": ph}, x, hw), cfg.conf_mode),
+            dh["dpt_self"], plain),
+        "DPT rgb head": (lambda ph, x: DPTAdapter(3, pp).apply({"params": ph}, x, hw), dh["dpt_rgb"], plain),
+        "pose-conditioned blocks + DPT cross head (pts3d_in_other_view, conf)": (cross_head, dh, plain, ptok),
+        "all heads in one program (as in the step)": (
+            lambda pr, hi: net.apply({"params": pr}, hi, pos, hw, method=CUT3RNet.head), params, head_in),
+        "gates (ttsa3r update rate + state update)": (
+            lambda c, pc, f, pf, lm, am, s: gates_lib.apply_update(gates_lib.update_rate(gate, gates_lib.GateInputs(
+                cand=c, prev_cand=pc, feat=f, prev_feat=pf, logit_mean=lm, abs_logit_mean=am,
+                first=jnp.array(False)))["update_rate"], c, s),
+            cand, state, feat, feat * 0.9, lm, am, state),
+        "post-processing (c2w, depth, focal, intrinsics)": (
+            lambda pts, cam: (geometry.pose_encoding_to_c2w(cam), geometry.depth_from_pts3d(pts),
+                              geometry.intrinsics_from_focal(geometry.estimate_focal_weiszfeld(pts), h, w)),
+            self_pts, jnp.zeros((7,)).at[3].set(1.0)),
+    }
+    print(f"# {args.model}, one frame {h}x{w} ({n} tokens), {platform.machine()} {platform.processor()}, "
+          f"{jax.devices()}, jax {jax.__version__}; best of {args.repeats}")
+    print("| part | ms/frame | GFLOP | GFLOP/s |")
+    print("|---|---|---|---|")
+    total_t = total_f = 0.0
+    for name, (fn, *a) in parts.items():
+        t, f = timed(fn, *a, repeats=args.repeats)
+        total_t += t
+        total_f += f
+        print(f"| {name} | {t * 1e3:.1f} | {f:.1f} | {f / t if t else 0:.0f} |", flush=True)
+    print(f"| sum of parts | {total_t * 1e3:.1f} | {total_f:.1f} | {total_f / total_t:.0f} |")
+
+
+if __name__ == "__main__":
+    main()
