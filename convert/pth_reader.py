@@ -175,7 +175,11 @@ def release_pages(arr) -> None:
     resident copies of the weights; the data stay readable (pages fault back in from the file).
     """
     base = arr
-    while isinstance(base, np.ndarray):
+    for _ in range(16):  # views, as_strided's DummyArray and frombuffer's memoryview lead back to the mmap
+        if isinstance(base, memoryview):
+            base = base.obj
+        if isinstance(base, mmap.mmap) or getattr(base, "base", None) is None:
+            break
         base = base.base
     if not isinstance(base, mmap.mmap):
         return

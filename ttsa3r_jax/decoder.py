@@ -44,7 +44,7 @@ class Decoder(nn.Module):
         tokens = self.register_tokens(jnp.arange(cfg.state_size))
         return self.decoder_embed_state(tokens), state_positions(cfg.state_size, cfg.state_width)
 
-    def __call__(self, state, feat, pos, pose_token):
+    def __call__(self, state, feat, pos, pose_token, need_abs=True):
         """Decode one frame.
 
         state (S, D), feat F_t (N, C), pos (N, 2), pose_token (D,) ->
@@ -52,7 +52,8 @@ class Decoder(nn.Module):
           dec: [F_t, image tokens of layers 1..L] with the pose token at index 0 (layer L after dec_norm);
           dec_state: state tokens of layers 1..L (layer L after dec_norm_state, i.e. ``cand``);
           logit_mean / abs_logit_mean: (S, 1+N) state->image cross-attention pre-softmax logits averaged over
-            layers and heads (plain and absolute), accumulated layer by layer.
+            layers and heads (plain and absolute), accumulated layer by layer; the absolute one only where
+            ``need_abs`` (bool, may be traced), zeros otherwise.
         """
         cfg = self.cfg
         state_pos = state_positions(cfg.state_size, cfg.state_width)
@@ -64,8 +65,8 @@ class Decoder(nn.Module):
         logit_sum = jnp.zeros((cfg.state_size, img.shape[0]), jnp.float32)
         abs_sum = jnp.zeros_like(logit_sum)
         for blk_state, blk_img in zip(self.dec_blocks_state, self.dec_blocks):
-            new_state, lm, am = blk_state(f_state, f_img, state_pos, img_pos)
-            new_img, _, _ = blk_img(f_img, f_state, img_pos, state_pos)
+            new_state, lm, am = blk_state(f_state, f_img, state_pos, img_pos, need_abs)
+            new_img, _, _ = blk_img(f_img, f_state, img_pos, state_pos, False)
             f_state, f_img = new_state, new_img
             logit_sum = logit_sum + lm
             abs_sum = abs_sum + am

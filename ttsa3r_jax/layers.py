@@ -67,18 +67,6 @@ def attention(q: Array, k: Array, v: Array, scale: float) -> tuple[Array, Array]
     return out.reshape(out.shape[0], -1), logits
 
 
-def head_mean(x: Array) -> Array:
-    """Mean over the leading (head) axis as an unrolled sum of slices.
-
-    Same value as ``jnp.mean(x, 0)`` up to summation order; XLA's CPU reduction over a major axis is slow
-    (16 ms vs 3 ms for 12 x 768 x 289 logits).
-    """
-    acc = x[0]
-    for h in range(1, x.shape[0]):
-        acc = acc + x[h]
-    return acc / x.shape[0]
-
-
 class Mlp(nn.Module):
     """fc1 -> exact GELU -> fc2."""
     hidden: int
@@ -107,13 +95,37 @@ class SelfAttention(nn.Module):
         return nn.Dense(c, name="proj")(out)
 
 
+def logit_head_means(q: Array, k: Array, scale: float, need_abs=True) -> tuple[Array, Array]:
+    """Mean over heads of the pre-softmax logits ``scale * q_h . k_h`` and of their absolute values, ``(Nq, Nk)``
+    each, without the ``(H, Nq, Nk)`` stack: the plain mean is one product over all channels
+    (``sum_h q_h . k_h = q . k``), the absolute one a sum of per-head products, computed only where ``need_abs``
+    (a bool, traced or not; zeros otherwise: only the paper's mean-of-|logits| variant of TTSA3R reads it).
+    Same values as ``mean(logits, 0)`` up to summation order. Measured at 512x384: the stacked logits of every
+    layer, kept for a later reduction, cost XLA ~400 MB of temporaries, and its major-axis reduction is slow on CPU.
+    """
+    h = q.shape[1]
+    mean = jnp.einsum("qhd,khd->qk", q, k) * (scale / h)
+
+    def abs_mean():
+        acc = jnp.abs(jnp.einsum("qd,kd->qk", q[:, 0], k[:, 0]))
+        for i in range(1, h):
+            acc = acc + jnp.abs(jnp.einsum("qd,kd->qk", q[:, i], k[:, i]))
+        return acc * (scale / h)
+
+    if isinstance(need_abs, bool):
+        return mean, abs_mean() if need_abs else jnp.zeros_like(mean)
+    return mean, jax.lax.cond(need_abs, abs_mean, lambda: jnp.zeros_like(mean))
+
+
 class CrossAttention(nn.Module):
-    """Multi-head cross-attention; also returns the pre-softmax logits ``(H, Nq, Nk)``."""
+    """Multi-head cross-attention; also returns the pre-softmax logits ``(H, Nq, Nk)``, or with ``head_means``
+    their mean over heads, plain and absolute (:func:`logit_head_means`)."""
     num_heads: int
     rope_base: Optional[float] = None
+    head_means: bool = False
 
     @nn.compact
-    def __call__(self, x, y, xpos, ypos):
+    def __call__(self, x, y, xpos, ypos, need_abs=True):
         c = x.shape[-1]
         dh = c // self.num_heads
         split = lambda t: t.reshape(t.shape[0], self.num_heads, dh)
@@ -123,6 +135,8 @@ class CrossAttention(nn.Module):
         q = apply_rope(q, xpos, self.rope_base, False)
         k = apply_rope(k, ypos, self.rope_base, False)
         out, logits = attention(q, k, v, dh ** -0.5)
+        if self.head_means:
+            return nn.Dense(c, name="proj")(out), logit_head_means(q, k, dh ** -0.5, need_abs)
         return nn.Dense(c, name="proj")(out), logits
 
 
@@ -144,22 +158,24 @@ class DecoderBlock(nn.Module):
     """Self-attention, cross-attention to ``y`` (normalised by ``norm_y``), MLP.
 
     Returns the new tokens and the cross-attention logits averaged over heads, both plain and in absolute value
-    (``(Nq, Nk)`` each): the gates need only these running averages, never the per-head maps.
+    (``(Nq, Nk)`` each; the absolute one only where ``need_abs``, else zeros): the gates need only these running
+    averages, never the per-head maps.
     """
     num_heads: int
     mlp_ratio: float = 4.0
     rope_base: Optional[float] = None
 
     @nn.compact
-    def __call__(self, x, y, xpos, ypos):
+    def __call__(self, x, y, xpos, ypos, need_abs=True):
         c = x.shape[-1]
         x = x + SelfAttention(self.num_heads, self.rope_base, name="attn")(layer_norm("norm1")(x), xpos)
         y_ = layer_norm("norm_y")(y)
-        ca, logits = CrossAttention(self.num_heads, self.rope_base, name="cross_attn")(
-            layer_norm("norm2")(x), y_, xpos, ypos)
+        ca, (logit_mean, abs_logit_mean) = CrossAttention(self.num_heads, self.rope_base, head_means=True,
+                                                          name="cross_attn")(layer_norm("norm2")(x), y_, xpos, ypos,
+                                                                             need_abs)
         x = x + ca
         x = x + Mlp(int(c * self.mlp_ratio), c, name="mlp")(layer_norm("norm3")(x))
-        return x, head_mean(logits), head_mean(jnp.abs(logits))
+        return x, logit_mean, abs_logit_mean
 
 
 class ModLN(nn.Module):

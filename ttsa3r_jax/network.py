@@ -49,17 +49,18 @@ class CUT3RNet(nn.Module):
         state, _ = self.decoder.init_state()
         return state, self.pose_retriever.initial()
 
-    def decode(self, state, mem, feat, pos, use_pose_param, hw, heads=HEADS):
+    def decode(self, state, mem, feat, pos, use_pose_param, hw, heads=HEADS, need_abs=True):
         """One recurrent step of the network without the update rule.
 
         ``use_pose_param`` (bool scalar) selects the ``pose_token`` parameter instead of reading the memory.
-        ``heads`` (static): the head branches to run (``postprocess.HEADS``).
+        ``heads`` (static): the head branches to run (``postprocess.HEADS``); ``need_abs`` (bool, may be traced):
+        compute the mean of |logits| (only the paper's TTSA3R variant reads it).
         Returns a dict of the candidate state, new memory, pose tokens, gate statistics and head outputs.
         """
         global_feat = jnp.mean(feat, axis=0)
         read = self.pose_retriever.inquire(global_feat, mem)
         pose_in = jnp.where(use_pose_param, self.pose_token[0, 0], read)
-        cand, dec, dec_state, logit_mean, abs_logit_mean = self.decoder(state, feat, pos, pose_in)
+        cand, dec, dec_state, logit_mean, abs_logit_mean = self.decoder(state, feat, pos, pose_in, need_abs)
         pose_out = dec[-1][0]
         new_mem = self.pose_retriever.update(mem, global_feat, pose_out)
         hooks = self.cfg.head_hooks
@@ -72,9 +73,9 @@ class CUT3RNet(nn.Module):
         """Head outputs from ``[F_t, dec[L/2][1:], dec[3L/4][1:], dec[L]]`` (pose token at index 0 of the last)."""
         return self.downstream_head(head_in, pos, hw, heads)
 
-    def decode_tokens(self, state, feat, pos, pose_token):
+    def decode_tokens(self, state, feat, pos, pose_token, need_abs=True):
         """The two decoders alone (see :class:`~ttsa3r_jax.decoder.Decoder`)."""
-        return self.decoder(state, feat, pos, pose_token)
+        return self.decoder(state, feat, pos, pose_token, need_abs)
 
     def inquire(self, global_feat, mem):
         return self.pose_retriever.inquire(global_feat, mem)

@@ -34,12 +34,12 @@ class PoseMemory(nn.Module):
         d = self.cfg.dec_embed_dim
         x = jnp.concatenate([self.proj_q(global_feat[None]), self.masked_token[0]], axis=-1)
         for blk in self.read_blocks:
-            x, _, _ = blk(x, mem, None, None)
+            x, _, _ = blk(x, mem, None, None, False)
         return x[0, -d:]
 
     def update(self, mem, global_feat, pose_out):
         """New memory ``(M, 2D)`` after writing ``[proj_q(global_feat), pose_out]``."""
         feat = jnp.concatenate([self.proj_q(global_feat[None]), pose_out[None]], axis=-1)
         for blk in self.write_blocks:
-            mem, _, _ = blk(mem, feat, None, None)
+            mem, _, _ = blk(mem, feat, None, None, False)
         return mem

@@ -61,13 +61,14 @@ def encode(params, cfg: ModelConfig, image):
 
 
 def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentState, feat, pos, hw,
-         reset_after=False, valid=True, options: StepOptions = StepOptions(), initial=None):
+         reset_after=False, valid=True, options: StepOptions = StepOptions(), initial=None, need_abs=None):
     """Decode one view with the update rule ``gate``; returns the next carry and the view's outputs.
 
     ``reset_after`` (bool): return state and memory to their initial values after this view.
     ``valid`` (bool): False for padding views of a batch; the carry then passes through unchanged.
     ``initial``: ``(state, memory)`` to reset to (computed from the params when None; pass it to avoid
-    recomputing it every view).
+    recomputing it every view). ``need_abs``: compute the mean of |logits| (default: where the gate reads it;
+    a sweep passes one unbatched flag so that the choice stays a real branch under ``vmap``).
     """
     net = CUT3RNet(cfg)
     if options.pose_param_after_reset is None:
@@ -75,8 +76,10 @@ def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentS
     else:
         ttt3r_path = jnp.asarray(options.pose_param_after_reset)
     use_pose_param = (carry.index == 0) | (carry.first & ttt3r_path)
+    if need_abs is None:
+        need_abs = ~jnp.asarray(gate.abs_after_mean)
     d = net.apply({"params": params}, carry.state, carry.mem, feat, pos, use_pose_param, hw,
-                  options.heads, method=CUT3RNet.decode)
+                  options.heads, need_abs, method=CUT3RNet.decode)
     g = gates_lib.update_rate(gate, gates_lib.GateInputs(
         cand=d["cand"], prev_cand=carry.prev_cand, feat=feat, prev_feat=carry.prev_feat,
         logit_mean=d["logit_mean"], abs_logit_mean=d["abs_logit_mean"], first=carry.first))
@@ -136,9 +139,10 @@ def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, vie
 
     ``images (T, H, W, 3)`` (``(B, T, H, W, 3)`` when batched); ``view_frames`` / ``view_resets`` ``(V,)`` (indices
     into the frame axis; shared by the videos of a batch); ``view_valid`` ``(V,)`` (``(B, V)`` when batched).
-    A view that is invalid for every video (padding up to a bucket size) is skipped with ``lax.cond``: the carry
-    passes through and its outputs are zeros. In a batch, a view valid for some videos only is computed for all
-    and the others keep their carry (``step``'s ``valid``).
+    Views that are invalid for every video (padding up to a bucket size) must come last: the loop runs only over
+    the views before them (a ``fori_loop`` with a traced trip count; their outputs stay zero and the carry is
+    untouched). In a batch, a view valid for some videos only is computed for all and the others keep their carry
+    (``step``'s ``valid``).
     ``carry``: state to start from (a previous chunk's final carry); None starts a new sequence.
     Returns ``(final carry, stacked outputs)`` with output axes ``(V, [B], [K], ...)`` (and the carry
     ``([B], [K], ...)``).
@@ -150,30 +154,37 @@ def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, vie
         carry = initial_carry(params, cfg, n_tokens)
         lead = ((images.shape[0],) if batched else ()) + ((gate.tau.shape[0],) if sweep else ())
         carry = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, lead + x.shape), carry)
+    view_frames = jnp.asarray(view_frames)
+    view_resets = jnp.asarray(view_resets)
     view_valid = jnp.asarray(view_valid, jnp.bool_)
     valid_xs = view_valid.T if batched else view_valid  # (V, B) or (V,)
+    n_views = view_frames.shape[0]
+    need_abs = jnp.any(~jnp.asarray(gate.abs_after_mean))  # one flag for all settings of a sweep
 
-    def body(c, view):
-        frame, reset_after, valid = view
+    def run(c, frame, reset_after, valid):
+        if batched:
+            feat, pos = jax.vmap(lambda im: encode(params, cfg, im))(images[:, frame])
+            pos = pos[0]
+        else:
+            feat, pos = encode(params, cfg, images[frame])
 
-        def run(c):
-            if batched:
-                feat, pos = jax.vmap(lambda im: encode(params, cfg, im))(images[:, frame])
-                pos = pos[0]
-            else:
-                feat, pos = encode(params, cfg, images[frame])
+        def rec(c1, g, f, v):
+            return step(params, cfg, g, c1, f, pos, hw, reset_after, v, options, initial, need_abs)
 
-            def rec(c1, g, f, v):
-                return step(params, cfg, g, c1, f, pos, hw, reset_after, v, options, initial)
+        if sweep:
+            rec = jax.vmap(rec, in_axes=(0, 0, None, None))
+        if batched:
+            rec = jax.vmap(rec, in_axes=(0, None, 0, 0))
+        return rec(c, gate, feat, valid)
 
-            if sweep:
-                rec = jax.vmap(rec, in_axes=(0, 0, None, None))
-            if batched:
-                rec = jax.vmap(rec, in_axes=(0, None, 0, 0))
-            return rec(c, gate, feat, valid)
+    out_shape = jax.eval_shape(run, carry, view_frames[0], view_resets[0], valid_xs[0])[1]
+    outs = jax.tree_util.tree_map(lambda s: jnp.zeros((n_views,) + s.shape, s.dtype), out_shape)
 
-        out_shape = jax.eval_shape(run, c)[1]
-        skip = lambda c: (c, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape))
-        return jax.lax.cond(jnp.any(valid), run, skip, c)
+    def body(i, state):
+        c, buffers = state
+        c, out = run(c, view_frames[i], view_resets[i], valid_xs[i])
+        buffers = jax.tree_util.tree_map(lambda b, o: jax.lax.dynamic_update_index_in_dim(b, o, i, 0), buffers, out)
+        return c, buffers
 
-    return jax.lax.scan(body, carry, (jnp.asarray(view_frames), jnp.asarray(view_resets), valid_xs))
+    n_run = jnp.sum(jnp.any(valid_xs, axis=-1) if batched else valid_xs).astype(jnp.int32)
+    return jax.lax.fori_loop(0, n_run, body, (carry, outs))
