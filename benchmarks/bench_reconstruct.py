@@ -18,12 +18,31 @@ import jax
 import numpy as np
 
 import ttsa3r_jax
-from ttsa3r_jax import api, gates
 from ttsa3r_jax.config import PRESETS
 from ttsa3r_jax.network import random_params
-from ttsa3r_jax.recurrent import StepOptions, view_schedule
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+COMPILE_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+                  "/jax/core/compile/backend_compile_duration": "XLA compile"}
+COMPILE_SECONDS: dict[str, float] = {}
+
+
+def _on_event(event, duration, **kwargs):
+    if event in COMPILE_EVENTS:
+        COMPILE_SECONDS[COMPILE_EVENTS[event]] = COMPILE_SECONDS.get(COMPILE_EVENTS[event], 0.0) + duration
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_event)
+
+
+def compile_summary() -> str:
+    """Seconds spent tracing, lowering and compiling since the last call (then reset)."""
+    text = ", ".join(f"{k} {v:.1f} s" for k, v in COMPILE_SECONDS.items()) or "nothing compiled"
+    COMPILE_SECONDS.clear()
+    return text
 
 
 def peak_rss_gib() -> float:
@@ -42,47 +61,66 @@ def main() -> None:
     p.add_argument("--model", default="tiny_dpt", choices=["tiny_dpt", "tiny_linear", *PRESETS])
     p.add_argument("--hw", default="288x512", help="HxW of the input frames (multiples of 16)")
     p.add_argument("--frames", type=int, default=8)
-    p.add_argument("--updates", default="cut3r,ttt3r,ttsa3r")
+    p.add_argument("--updates", default="cut3r,ttt3r,ttsa3r", help="rules to time one by one ('' for none)")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--sweep", type=int, default=0, help="also time a ttsa3r tau sweep of this many settings")
+    p.add_argument("--batches", default="", help="also time batches of this many videos, e.g. 1,2,4")
+    p.add_argument("--checkpoint", default=None, help="an official .pth or converted directory instead of --model")
     args = p.parse_args()
     jax.config.update("jax_default_matmul_precision", "highest")
     h, w = (int(v) for v in args.hw.split("x"))
     print(f"# machine: {platform.machine()} {platform.processor() or ''}, devices: {jax.devices()}, "
           f"jax {jax.__version__}")
     t0 = time.perf_counter()
-    model = build(args.model)
+    model = ttsa3r_jax.load_model(args.checkpoint) if args.checkpoint else build(args.model)
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(model.params))
     print(f"# model {args.model}: {n_params:,} parameters, built in {time.perf_counter() - t0:.1f} s, "
           f"RSS {peak_rss_gib():.2f} GiB; input {args.frames} frames of {h}x{w}")
     images = np.random.default_rng(0).uniform(-1, 1, (args.frames, h, w, 3)).astype(np.float32)
-    for update in args.updates.split(","):
+    for update in [u for u in args.updates.split(",") if u]:
+        compile_summary()
         t0 = time.perf_counter()
-        jax.block_until_ready(dict(ttsa3r_jax.reconstruct(model, images, update=update)))
+        ttsa3r_jax.reconstruct(model, images, update=update)
         first = time.perf_counter() - t0
         best = float("inf")
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            jax.block_until_ready(dict(ttsa3r_jax.reconstruct(model, images, update=update)))
+            ttsa3r_jax.reconstruct(model, images, update=update)
             best = min(best, time.perf_counter() - t0)
-        print(f"{update:8s} first call {first:7.1f} s (incl. compile)  {best / args.frames:7.3f} s/frame  "
-              f"{args.frames / best:6.2f} frames/s  peak RSS {peak_rss_gib():.2f} GiB")
-    fn = api._compiled(model.cfg, StepOptions(), False, False)
-    frames, resets, _ = view_schedule(args.frames, None)
-    mem = fn.lower(model.params, gates.gate_config("ttsa3r"), images, frames, resets,
-                   np.ones(args.frames, bool)).compile().memory_analysis()
-    if mem is not None:
-        print(f"# compiled scan: temp {mem.temp_size_in_bytes / 2**20:.1f} MiB, "
-              f"output {mem.output_size_in_bytes / 2**20:.1f} MiB, argument {mem.argument_size_in_bytes / 2**20:.1f} MiB")
+        print(f"{update:8s} first call {first:7.1f} s ({compile_summary()})  {best / args.frames:7.3f} s/frame  "
+              f"{args.frames / best:6.2f} frames/s  peak RSS {peak_rss_gib():.2f} GiB", flush=True)
+    if args.batches:
+        print("| videos B | s per call | frames/s | frames/s vs B=1 |")
+        print("|---|---|---|---|")
+        base = None
+        for b in (int(v) for v in args.batches.split(",")):
+            batch = np.stack([np.roll(images, i, axis=0) for i in range(b)])
+            lengths = [args.frames] * b
+            ttsa3r_jax.reconstruct(model, batch, update="ttsa3r", lengths=lengths)
+            best = float("inf")
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                ttsa3r_jax.reconstruct(model, batch, update="ttsa3r", lengths=lengths)
+                best = min(best, time.perf_counter() - t0)
+            fps = b * args.frames / best
+            base = base or fps
+            print(f"| {b} | {best:.2f} | {fps:.3f} | {fps / base:.2f}x |", flush=True)
     if args.sweep:
         taus = list(np.linspace(0.5, 3.0, args.sweep))
-        jax.block_until_ready(dict(ttsa3r_jax.reconstruct_sweep(model, images, tau=taus)))
-        t0 = time.perf_counter()
-        jax.block_until_ready(dict(ttsa3r_jax.reconstruct_sweep(model, images, tau=taus)))
-        dt = time.perf_counter() - t0
-        print(f"sweep K={args.sweep}: {dt / args.frames:.3f} s/frame for all K settings "
-              f"({dt / args.frames / args.sweep:.3f} s/frame/setting; encoder shared)")
-
+        ttsa3r_jax.reconstruct(model, images, update="ttsa3r")
+        one = float("inf")
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            ttsa3r_jax.reconstruct(model, images, update="ttsa3r")
+            one = min(one, time.perf_counter() - t0)
+        ttsa3r_jax.reconstruct_sweep(model, images, tau=taus)
+        dt = float("inf")
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            ttsa3r_jax.reconstruct_sweep(model, images, tau=taus)
+            dt = min(dt, time.perf_counter() - t0)
+        print(f"sweep K={args.sweep}: {dt / args.frames:.3f} s/frame for all K settings, one run "
+              f"{one / args.frames:.3f} s/frame: {dt / one:.2f}x one run (encoder shared)")
 
 if __name__ == "__main__":
     main()

@@ -29,6 +29,8 @@ from ttsa3r_jax.pose_head import PoseDecoder
 from ttsa3r_jax.postprocess import pts_conf
 
 ROOT = Path(__file__).resolve().parent.parent
+IN_ALL_HEADS = ("pose head", "DPT self-view head (pts3d_in_self_view, conf_self)", "DPT rgb head",
+                "pose-conditioned blocks + DPT cross head (pts3d_in_other_view, conf)")
 
 
 def timed(fn, *args, repeats: int):
@@ -137,10 +139,13 @@ def main() -> None:
     total_t = total_f = 0.0
     for name, (fn, *a) in parts.items():
         t, f = timed(fn, *a, repeats=args.repeats)
-        total_t += t
-        total_f += f
+        if name in IN_ALL_HEADS:
+            name = f"  {name} (alone; in the row below)"
+        else:
+            total_t += t
+            total_f += f
         print(f"| {name} | {t * 1e3:.1f} | {f:.1f} | {f / t if t else 0:.0f} |", flush=True)
-    print(f"| sum of parts | {total_t * 1e3:.1f} | {total_f:.1f} | {total_f / total_t:.0f} |")
+    print(f"| sum of parts (heads counted once) | {total_t * 1e3:.1f} | {total_f:.1f} | {total_f / total_t:.0f} |")
 
 
 if __name__ == "__main__":

@@ -1,10 +1,10 @@
 """TTSA3R / TTT3R / CUT3R streaming 3D reconstruction in JAX/Flax, numerically matching the official PyTorch code."""
 
-from .api import Model, Predictions, load_model, reconstruct, reconstruct_sweep
+from .api import Model, Predictions, load_model, reconstruct, reconstruct_sweep, with_dtype
 from .config import ModelConfig, cut3r_224_linear, cut3r_512_dpt, parse_config_string
 from .gates import GateConfig, gate_config
 from .images import load_images
 
-__all__ = ["Model", "Predictions", "load_model", "reconstruct", "reconstruct_sweep", "ModelConfig",
+__all__ = ["Model", "Predictions", "load_model", "reconstruct", "reconstruct_sweep", "with_dtype", "ModelConfig",
            "cut3r_224_linear", "cut3r_512_dpt", "parse_config_string", "GateConfig", "gate_config", "load_images"]
 __version__ = "0.1.0"

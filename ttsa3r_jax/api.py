@@ -29,10 +29,20 @@ class Model:
     params: Any
 
 
-def load_model(path: str | os.PathLike, encoder_fp16_rope: Optional[bool] = None) -> Model:
-    """Load an official ``.pth`` checkpoint (converted in memory) or a directory written by the converter."""
+def load_model(path: str | os.PathLike, encoder_fp16_rope: Optional[bool] = None,
+               dtype: str = "float32") -> Model:
+    """Load an official ``.pth`` checkpoint (converted in memory) or a directory written by the converter.
+
+    ``dtype``: compute dtype of the matmuls and convolutions. "float32" (default) is the parity path;
+    "bfloat16" is an opt-in for accelerators (weight matrices stored in bfloat16, half the memory; LayerNorm,
+    softmax, gates and output activations in float32; errors against float32 in benchmarks/RESULTS.md).
+    """
     from convert.converter import load_converted, read_official, state_dict_to_params
 
+    from .config import COMPUTE_DTYPES
+
+    if dtype not in COMPUTE_DTYPES:
+        raise ValueError(f"dtype must be one of {', '.join(COMPUTE_DTYPES)}, got {dtype!r}")
     p = Path(path)
     if p.is_dir():
         cfg, params = load_converted(p)
@@ -45,6 +55,19 @@ def load_model(path: str | os.PathLike, encoder_fp16_rope: Optional[bool] = None
         raise FileNotFoundError(f"no checkpoint at {p} (expected an official .pth file or a converted directory)")
     if encoder_fp16_rope is not None:
         cfg = cfg.replace(encoder_fp16_rope=encoder_fp16_rope)
+    return with_dtype(Model(cfg, params), dtype)
+
+
+def with_dtype(model: Model, dtype: str) -> Model:
+    """The model with another compute dtype; for bfloat16 the Dense / Conv kernels are cast once here (biases,
+    norms, tokens, the memory and the state embeddings stay float32)."""
+    cfg = model.cfg.replace(compute_dtype=dtype)
+    cfg.validate()
+    params = model.params
+    if dtype != "float32":
+        def cast(path, x):
+            return x.astype(dtype) if getattr(path[-1], "key", None) == "kernel" else x
+        params = jax.tree_util.tree_map_with_path(cast, params)
     return Model(cfg, params)
 
 

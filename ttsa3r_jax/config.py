@@ -52,11 +52,22 @@ class ModelConfig:
     # Numerics switch (not an official field): the official image encoder rounds q and k to float16 around
     # RoPE. True reproduces the official numbers; False keeps them in float32.
     encoder_fp16_rope: bool = True
+    # Compute dtype of matmuls and convolutions (not an official field): "float32" (default, the parity path) or
+    # "bfloat16" (opt-in, for accelerators; LayerNorm, softmax, the gates and the output activations stay float32).
+    compute_dtype: str = "float32"
 
     def __post_init__(self):
         object.__setattr__(self, "img_size", _pair(self.img_size))
         for name in ("depth_mode", "conf_mode", "pose_mode"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
+
+    @property
+    def dtype(self):
+        """The layers' compute dtype: None for float32 (Flax's default promotion), else the jnp dtype."""
+        if self.compute_dtype == "float32":
+            return None
+        import jax.numpy as jnp
+        return jnp.dtype(self.compute_dtype)
 
     # Derived sizes -------------------------------------------------------------------------------
     @property
@@ -79,6 +90,8 @@ class ModelConfig:
 
     def validate(self) -> None:
         problems = []
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            problems.append(f"compute_dtype={self.compute_dtype!r} (expected 'float32' or 'bfloat16')")
         if not str(self.pos_embed).startswith("RoPE"):
             problems.append(f"pos_embed={self.pos_embed!r} (only RoPE<freq> is supported)")
         if self.output_mode != "pts3d+pose" or not self.pose_head:
@@ -115,7 +128,8 @@ def _pair(x) -> tuple[int, int]:
     return (int(x), int(x))
 
 
-FIELD_NAMES = frozenset(f.name for f in dataclasses.fields(ModelConfig)) - {"encoder_fp16_rope"}
+FIELD_NAMES = frozenset(f.name for f in dataclasses.fields(ModelConfig)) - {"encoder_fp16_rope", "compute_dtype"}
+COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
 def cut3r_512_dpt() -> ModelConfig:

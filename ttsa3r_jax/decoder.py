@@ -30,11 +30,12 @@ class Decoder(nn.Module):
         cfg = self.cfg
         base = cfg.rope_freq
         self.register_tokens = nn.Embed(cfg.state_size, cfg.enc_embed_dim)
-        self.decoder_embed_state = nn.Dense(cfg.dec_embed_dim)
-        self.decoder_embed = nn.Dense(cfg.dec_embed_dim)
-        self.dec_blocks_state = [DecoderBlock(cfg.state_dec_num_heads, cfg.mlp_ratio, base)
+        self.decoder_embed_state = nn.Dense(cfg.dec_embed_dim)  # once per sequence: float32
+        self.decoder_embed = nn.Dense(cfg.dec_embed_dim, dtype=cfg.dtype)
+        self.dec_blocks_state = [DecoderBlock(cfg.state_dec_num_heads, cfg.mlp_ratio, base, cfg.dtype)
                                  for _ in range(cfg.dec_depth)]
-        self.dec_blocks = [DecoderBlock(cfg.dec_num_heads, cfg.mlp_ratio, base) for _ in range(cfg.dec_depth)]
+        self.dec_blocks = [DecoderBlock(cfg.dec_num_heads, cfg.mlp_ratio, base, cfg.dtype)
+                           for _ in range(cfg.dec_depth)]
         self.dec_norm_state = layer_norm()
         self.dec_norm = layer_norm()
 
@@ -57,7 +58,7 @@ class Decoder(nn.Module):
         """
         cfg = self.cfg
         state_pos = state_positions(cfg.state_size, cfg.state_width)
-        img = jnp.concatenate([pose_token[None, :], self.decoder_embed(feat)], axis=0)
+        img = jnp.concatenate([pose_token[None, :], self.decoder_embed(feat).astype(jnp.float32)], axis=0)
         img_pos = jnp.concatenate([jnp.array([POSE_POSITION], jnp.int32), pos.astype(jnp.int32)], axis=0)
         f_state, f_img = state, img
         dec = [feat]

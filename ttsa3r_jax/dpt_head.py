@@ -47,29 +47,33 @@ def upsample2x_align_corners(x):
     return hw0[:, None, None] * top + hw1[:, None, None] * bot
 
 
-def conv3x3(features: int, bias: bool = True, strides: int = 1, name=None):
-    return nn.Conv(features, (3, 3), strides=(strides, strides), padding=((1, 1), (1, 1)), use_bias=bias, name=name)
+def conv3x3(features: int, bias: bool = True, strides: int = 1, name=None, dtype=None):
+    return nn.Conv(features, (3, 3), strides=(strides, strides), padding=((1, 1), (1, 1)), use_bias=bias,
+                   dtype=dtype, name=name)
 
 
-def conv1x1(features: int, name=None):
-    return nn.Conv(features, (1, 1), padding="VALID", name=name)
+def conv1x1(features: int, name=None, dtype=None):
+    return nn.Conv(features, (1, 1), padding="VALID", dtype=dtype, name=name)
 
 
 class ResidualConvUnit(nn.Module):
+    dtype: object = None
+
     @nn.compact
     def __call__(self, x):
-        out = conv3x3(FEATURE_DIM, name="conv1")(jax.nn.relu(x))
-        out = conv3x3(FEATURE_DIM, name="conv2")(jax.nn.relu(out))
+        out = conv3x3(FEATURE_DIM, name="conv1", dtype=self.dtype)(jax.nn.relu(x))
+        out = conv3x3(FEATURE_DIM, name="conv2", dtype=self.dtype)(jax.nn.relu(out))
         return out + x
 
 
 class FeatureFusionBlock(nn.Module):
     """``out_conv(up2(rcu2(x + rcu1(skip))))``."""
+    dtype: object = None
 
     def setup(self):
-        self.resConfUnit1 = ResidualConvUnit()
-        self.resConfUnit2 = ResidualConvUnit()
-        self.out_conv = conv1x1(FEATURE_DIM)
+        self.resConfUnit1 = ResidualConvUnit(self.dtype)
+        self.resConfUnit2 = ResidualConvUnit(self.dtype)
+        self.out_conv = conv1x1(FEATURE_DIM, dtype=self.dtype)
 
     def __call__(self, x, skip=None):
         if skip is not None:
@@ -83,15 +87,17 @@ class FeatureFusionBlock(nn.Module):
 
 
 class Scratch(nn.Module):
+    dtype: object = None
+
     def setup(self):
-        self.layer1_rn = conv3x3(FEATURE_DIM, bias=False)
-        self.layer2_rn = conv3x3(FEATURE_DIM, bias=False)
-        self.layer3_rn = conv3x3(FEATURE_DIM, bias=False)
-        self.layer4_rn = conv3x3(FEATURE_DIM, bias=False)
-        self.refinenet1 = FeatureFusionBlock()
-        self.refinenet2 = FeatureFusionBlock()
-        self.refinenet3 = FeatureFusionBlock()
-        self.refinenet4 = FeatureFusionBlock()
+        self.layer1_rn = conv3x3(FEATURE_DIM, bias=False, dtype=self.dtype)
+        self.layer2_rn = conv3x3(FEATURE_DIM, bias=False, dtype=self.dtype)
+        self.layer3_rn = conv3x3(FEATURE_DIM, bias=False, dtype=self.dtype)
+        self.layer4_rn = conv3x3(FEATURE_DIM, bias=False, dtype=self.dtype)
+        self.refinenet1 = FeatureFusionBlock(self.dtype)
+        self.refinenet2 = FeatureFusionBlock(self.dtype)
+        self.refinenet3 = FeatureFusionBlock(self.dtype)
+        self.refinenet4 = FeatureFusionBlock(self.dtype)
 
     def __call__(self, l1, l2, l3, l4):
         l1, l2, l3, l4 = self.layer1_rn(l1), self.layer2_rn(l2), self.layer3_rn(l3), self.layer4_rn(l4)
@@ -106,24 +112,27 @@ class DPTAdapter(nn.Module):
     """Reassemble four token maps at 1/4, 1/8, 1/16, 1/32 of the image, fuse, regress ``num_channels``."""
     num_channels: int
     patch: int
+    dtype: object = None
 
     @nn.compact
     def __call__(self, tokens: Sequence[jax.Array], hw: tuple[int, int]):
         hp, wp = hw[0] // self.patch, hw[1] // self.patch
         maps = [t.reshape(hp, wp, t.shape[-1]) for t in tokens]
-        d = LAYER_DIMS
-        l1 = conv1x1(d[0], name="act_postprocess_0_0")(maps[0])
-        l1 = nn.ConvTranspose(d[0], (4, 4), strides=(4, 4), padding="VALID", name="act_postprocess_0_1")(l1)
-        l2 = conv1x1(d[1], name="act_postprocess_1_0")(maps[1])
-        l2 = nn.ConvTranspose(d[1], (2, 2), strides=(2, 2), padding="VALID", name="act_postprocess_1_1")(l2)
-        l3 = conv1x1(d[2], name="act_postprocess_2_0")(maps[2])
-        l4 = conv1x1(d[3], name="act_postprocess_3_0")(maps[3])
-        l4 = conv3x3(d[3], strides=2, name="act_postprocess_3_1")(l4)
-        x = Scratch(name="scratch")(l1, l2, l3, l4)
-        x = conv3x3(FEATURE_DIM // 2, name="head_0")(x)
+        d, dt = LAYER_DIMS, self.dtype
+        l1 = conv1x1(d[0], name="act_postprocess_0_0", dtype=dt)(maps[0])
+        l1 = nn.ConvTranspose(d[0], (4, 4), strides=(4, 4), padding="VALID", dtype=dt,
+                              name="act_postprocess_0_1")(l1)
+        l2 = conv1x1(d[1], name="act_postprocess_1_0", dtype=dt)(maps[1])
+        l2 = nn.ConvTranspose(d[1], (2, 2), strides=(2, 2), padding="VALID", dtype=dt,
+                              name="act_postprocess_1_1")(l2)
+        l3 = conv1x1(d[2], name="act_postprocess_2_0", dtype=dt)(maps[2])
+        l4 = conv1x1(d[3], name="act_postprocess_3_0", dtype=dt)(maps[3])
+        l4 = conv3x3(d[3], strides=2, name="act_postprocess_3_1", dtype=dt)(l4)
+        x = Scratch(dt, name="scratch")(l1, l2, l3, l4)
+        x = conv3x3(FEATURE_DIM // 2, name="head_0", dtype=dt)(x)
         x = upsample2x_align_corners(x)
-        x = jax.nn.relu(conv3x3(LAST_DIM, name="head_2")(x))
-        return conv1x1(self.num_channels, name="head_4")(x)
+        x = jax.nn.relu(conv3x3(LAST_DIM, name="head_2", dtype=dt)(x))
+        return conv1x1(self.num_channels, name="head_4", dtype=dt)(x).astype(jnp.float32)
 
 
 class DPTHead(nn.Module):
@@ -140,18 +149,18 @@ class DPTHead(nn.Module):
         cfg = self.cfg
         p = cfg.patch_size
         pose_token, tokens = head_in[3][0], head_in[3][1:]
-        out = dict(camera_pose=PoseDecoder(cfg.dec_embed_dim, name="pose_head")(pose_token))
+        out = dict(camera_pose=PoseDecoder(cfg.dec_embed_dim, cfg.dtype, name="pose_head")(pose_token))
         plain = [head_in[0], head_in[1], head_in[2], tokens]
         if "self" in heads:
-            out["pts3d_in_self_view"], out["conf_self"] = pts_conf(DPTAdapter(4, p, name="dpt_self")(plain, hw),
+            out["pts3d_in_self_view"], out["conf_self"] = pts_conf(DPTAdapter(4, p, cfg.dtype, name="dpt_self")(plain, hw),
                                                                    cfg.conf_mode)
         if cfg.rgb_head and "rgb" in heads:
-            out["rgb"] = rgb_sigmoid(DPTAdapter(3, p, name="dpt_rgb")(plain, hw))
+            out["rgb"] = rgb_sigmoid(DPTAdapter(3, p, cfg.dtype, name="dpt_rgb")(plain, hw))
         if "cross" in heads:
             cross = tokens
             for i in range(2):
-                cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq,
+                cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq, cfg.dtype,
                                                  name=f"final_transform_{i}")(cross, pose_token, pos)
             out["pts3d_in_other_view"], out["conf"] = pts_conf(
-                DPTAdapter(4, p, name="dpt_cross")([head_in[0], head_in[1], head_in[2], cross], hw), cfg.conf_mode)
+                DPTAdapter(4, p, cfg.dtype, name="dpt_cross")([head_in[0], head_in[1], head_in[2], cross], hw), cfg.conf_mode)
         return out

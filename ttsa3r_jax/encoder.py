@@ -23,13 +23,14 @@ class PatchEmbed(nn.Module):
     """Conv(k=p, stride=p) then flatten row-major; no additive position embedding (RoPE carries positions)."""
     dim: int
     patch: int
+    dtype: object = None
 
     @nn.compact
     def __call__(self, image):
         h, w, _ = image.shape
         x = nn.Conv(self.dim, (self.patch, self.patch), strides=(self.patch, self.patch), padding="VALID",
-                    name="proj")(image)
-        return x.reshape(-1, self.dim), patch_positions(h // self.patch, w // self.patch)
+                    dtype=self.dtype, name="proj")(image)
+        return x.reshape(-1, self.dim).astype(jnp.float32), patch_positions(h // self.patch, w // self.patch)
 
 
 class ImageEncoder(nn.Module):
@@ -38,9 +39,10 @@ class ImageEncoder(nn.Module):
 
     def setup(self):
         cfg = self.cfg
-        self.patch_embed = PatchEmbed(cfg.enc_embed_dim, cfg.patch_size)
+        self.patch_embed = PatchEmbed(cfg.enc_embed_dim, cfg.patch_size, cfg.dtype)
         # croco Block: q and k rounded to float16 around RoPE (cfg.encoder_fp16_rope, official default).
-        self.enc_blocks = [EncoderBlock(cfg.enc_num_heads, cfg.mlp_ratio, cfg.rope_freq, cfg.encoder_fp16_rope)
+        self.enc_blocks = [EncoderBlock(cfg.enc_num_heads, cfg.mlp_ratio, cfg.rope_freq, cfg.encoder_fp16_rope,
+                                        cfg.dtype)
                            for _ in range(cfg.enc_depth)]
         self.enc_norm = layer_norm()
 

@@ -6,7 +6,7 @@ so the converter is a table of renames. Shapes are written per sample: ``(N, C)`
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Any, Optional
 
 import flax.linen as nn
 import jax
@@ -16,8 +16,9 @@ Array = jax.Array
 
 
 def layer_norm(name: Optional[str] = None, eps: float = 1e-6) -> nn.LayerNorm:
-    """torch.nn.LayerNorm equivalent: two-pass variance (flax's fast variance loses float32 digits)."""
-    return nn.LayerNorm(epsilon=eps, use_fast_variance=False, name=name)
+    """torch.nn.LayerNorm equivalent: two-pass variance (flax's fast variance loses float32 digits); always
+    computed in float32, whatever the compute dtype of the layers around it."""
+    return nn.LayerNorm(epsilon=eps, use_fast_variance=False, dtype=jnp.float32, name=name)
 
 
 def gelu(x: Array) -> Array:
@@ -59,11 +60,42 @@ def apply_rope(x: Array, pos: Optional[Array], base: Optional[float], fp16: bool
     return _round_fp16(rope_2d(_round_fp16(x), pos, base))
 
 
-def attention(q: Array, k: Array, v: Array, scale: float) -> tuple[Array, Array]:
-    """Explicit softmax attention. ``q (Nq,H,Dh)``, ``k/v (Nk,H,Dh)`` -> output (Nq, H*Dh), logits (H, Nq, Nk)."""
-    logits = jnp.einsum("qhd,khd->hqk", q, k) * scale
-    probs = jax.nn.softmax(logits, axis=-1)
-    out = jnp.einsum("hqk,khd->qhd", probs, v)
+Dtype = Optional[Any]  # compute dtype of the matmuls and convolutions: None = float32 (the parity path)
+
+
+def _cast(x: Array, dtype: Dtype) -> Array:
+    return x if dtype is None else x.astype(dtype)
+
+
+def _use_fused_attention() -> bool:
+    """``jax.nn.dot_product_attention`` (cuDNN / fused kernels) where the logits are not needed, on accelerators;
+    on CPU the explicit softmax stays (it is XLA's own lowering there anyway, and the parity path)."""
+    return FUSED_ATTENTION == "always" or (FUSED_ATTENTION == "auto" and jax.default_backend() != "cpu")
+
+
+FUSED_ATTENTION = "auto"  # "auto" (accelerators only), "always", "never"
+
+
+def attention(q: Array, k: Array, v: Array, scale: float, need_logits: bool = True,
+              dtype: Dtype = None) -> tuple[Array, Optional[Array]]:
+    """Softmax attention. ``q (Nq,H,Dh)``, ``k/v (Nk,H,Dh)`` -> output (Nq, H*Dh), logits (H, Nq, Nk) or None.
+
+    float32 (``dtype`` None): explicit products and softmax, as the official code. With a compute ``dtype``
+    (bfloat16) the products take that dtype with float32 accumulation and the softmax runs in float32.
+    Without ``need_logits`` on an accelerator, :func:`jax.nn.dot_product_attention` (fused kernels).
+    """
+    if not need_logits and _use_fused_attention():
+        out = jax.nn.dot_product_attention(_cast(q, dtype), _cast(k, dtype), _cast(v, dtype), scale=scale)
+        return out.reshape(out.shape[0], -1), None
+    if dtype is None:
+        logits = jnp.einsum("qhd,khd->hqk", q, k) * scale
+        probs = jax.nn.softmax(logits, axis=-1)
+        out = jnp.einsum("hqk,khd->qhd", probs, v)
+    else:
+        logits = jnp.einsum("qhd,khd->hqk", _cast(q, dtype), _cast(k, dtype),
+                            preferred_element_type=jnp.float32) * scale
+        probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
+        out = jnp.einsum("hqk,khd->qhd", probs, _cast(v, dtype), preferred_element_type=jnp.float32)
     return out.reshape(out.shape[0], -1), logits
 
 
@@ -71,10 +103,12 @@ class Mlp(nn.Module):
     """fc1 -> exact GELU -> fc2."""
     hidden: int
     out: int
+    dtype: Dtype = None
 
     @nn.compact
     def __call__(self, x):
-        return nn.Dense(self.out, name="fc2")(gelu(nn.Dense(self.hidden, name="fc1")(x)))
+        h = gelu(nn.Dense(self.hidden, dtype=self.dtype, name="fc1")(x))
+        return nn.Dense(self.out, dtype=self.dtype, name="fc2")(h)
 
 
 class SelfAttention(nn.Module):
@@ -82,34 +116,39 @@ class SelfAttention(nn.Module):
     num_heads: int
     rope_base: Optional[float] = None
     fp16_rope: bool = False
+    dtype: Dtype = None
 
     @nn.compact
     def __call__(self, x, pos):
         n, c = x.shape
         dh = c // self.num_heads
-        qkv = nn.Dense(3 * c, name="qkv")(x).reshape(n, 3, self.num_heads, dh)
+        qkv = nn.Dense(3 * c, dtype=self.dtype, name="qkv")(x).reshape(n, 3, self.num_heads, dh)
         q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]
         q = apply_rope(q, pos, self.rope_base, self.fp16_rope)
         k = apply_rope(k, pos, self.rope_base, self.fp16_rope)
-        out, _ = attention(q, k, v, dh ** -0.5)
-        return nn.Dense(c, name="proj")(out)
+        out, _ = attention(q, k, v, dh ** -0.5, need_logits=False, dtype=self.dtype)
+        return nn.Dense(c, dtype=self.dtype, name="proj")(out)
 
 
-def logit_head_means(q: Array, k: Array, scale: float, need_abs=True) -> tuple[Array, Array]:
+def logit_head_means(q: Array, k: Array, scale: float, need_abs=True, dtype: Dtype = None) -> tuple[Array, Array]:
     """Mean over heads of the pre-softmax logits ``scale * q_h . k_h`` and of their absolute values, ``(Nq, Nk)``
     each, without the ``(H, Nq, Nk)`` stack: the plain mean is one product over all channels
     (``sum_h q_h . k_h = q . k``), the absolute one a sum of per-head products, computed only where ``need_abs``
     (a bool, traced or not; zeros otherwise: only the paper's mean-of-|logits| variant of TTSA3R reads it).
     Same values as ``mean(logits, 0)`` up to summation order. Measured at 512x384: the stacked logits of every
     layer, kept for a later reduction, cost XLA ~400 MB of temporaries, and its major-axis reduction is slow on CPU.
+    Always float32 (accumulated in float32 from ``dtype`` operands).
     """
     h = q.shape[1]
-    mean = jnp.einsum("qhd,khd->qk", q, k) * (scale / h)
+    q, k = _cast(q, dtype), _cast(k, dtype)
+    acc_type = None if dtype is None else jnp.float32
+    mean = jnp.einsum("qhd,khd->qk", q, k, preferred_element_type=acc_type) * (scale / h)
 
     def abs_mean():
-        acc = jnp.abs(jnp.einsum("qd,kd->qk", q[:, 0], k[:, 0]))
+        prod = lambda i: jnp.abs(jnp.einsum("qd,kd->qk", q[:, i], k[:, i], preferred_element_type=acc_type))
+        acc = prod(0)
         for i in range(1, h):
-            acc = acc + jnp.abs(jnp.einsum("qd,kd->qk", q[:, i], k[:, i]))
+            acc = acc + prod(i)
         return acc * (scale / h)
 
     if isinstance(need_abs, bool):
@@ -123,21 +162,23 @@ class CrossAttention(nn.Module):
     num_heads: int
     rope_base: Optional[float] = None
     head_means: bool = False
+    dtype: Dtype = None
 
     @nn.compact
     def __call__(self, x, y, xpos, ypos, need_abs=True):
         c = x.shape[-1]
         dh = c // self.num_heads
         split = lambda t: t.reshape(t.shape[0], self.num_heads, dh)
-        q = split(nn.Dense(c, name="projq")(x))
-        k = split(nn.Dense(c, name="projk")(y))
-        v = split(nn.Dense(c, name="projv")(y))
+        q = split(nn.Dense(c, dtype=self.dtype, name="projq")(x))
+        k = split(nn.Dense(c, dtype=self.dtype, name="projk")(y))
+        v = split(nn.Dense(c, dtype=self.dtype, name="projv")(y))
         q = apply_rope(q, xpos, self.rope_base, False)
         k = apply_rope(k, ypos, self.rope_base, False)
-        out, logits = attention(q, k, v, dh ** -0.5)
+        out, logits = attention(q, k, v, dh ** -0.5, need_logits=not self.head_means, dtype=self.dtype)
+        proj = nn.Dense(c, dtype=self.dtype, name="proj")(out)
         if self.head_means:
-            return nn.Dense(c, name="proj")(out), logit_head_means(q, k, dh ** -0.5, need_abs)
-        return nn.Dense(c, name="proj")(out), logits
+            return proj, logit_head_means(q, k, dh ** -0.5, need_abs, self.dtype)
+        return proj, logits
 
 
 class EncoderBlock(nn.Module):
@@ -146,12 +187,14 @@ class EncoderBlock(nn.Module):
     mlp_ratio: float = 4.0
     rope_base: Optional[float] = None
     fp16_rope: bool = False
+    dtype: Dtype = None
 
     @nn.compact
     def __call__(self, x, pos):
         c = x.shape[-1]
-        x = x + SelfAttention(self.num_heads, self.rope_base, self.fp16_rope, name="attn")(layer_norm("norm1")(x), pos)
-        return x + Mlp(int(c * self.mlp_ratio), c, name="mlp")(layer_norm("norm2")(x))
+        x = x + SelfAttention(self.num_heads, self.rope_base, self.fp16_rope, self.dtype, name="attn")(
+            layer_norm("norm1")(x), pos)
+        return x + Mlp(int(c * self.mlp_ratio), c, self.dtype, name="mlp")(layer_norm("norm2")(x))
 
 
 class DecoderBlock(nn.Module):
@@ -164,27 +207,30 @@ class DecoderBlock(nn.Module):
     num_heads: int
     mlp_ratio: float = 4.0
     rope_base: Optional[float] = None
+    dtype: Dtype = None
 
     @nn.compact
     def __call__(self, x, y, xpos, ypos, need_abs=True):
         c = x.shape[-1]
-        x = x + SelfAttention(self.num_heads, self.rope_base, name="attn")(layer_norm("norm1")(x), xpos)
+        x = x + SelfAttention(self.num_heads, self.rope_base, dtype=self.dtype, name="attn")(
+            layer_norm("norm1")(x), xpos)
         y_ = layer_norm("norm_y")(y)
         ca, (logit_mean, abs_logit_mean) = CrossAttention(self.num_heads, self.rope_base, head_means=True,
-                                                          name="cross_attn")(layer_norm("norm2")(x), y_, xpos, ypos,
-                                                                             need_abs)
+                                                          dtype=self.dtype, name="cross_attn")(
+            layer_norm("norm2")(x), y_, xpos, ypos, need_abs)
         x = x + ca
-        x = x + Mlp(int(c * self.mlp_ratio), c, name="mlp")(layer_norm("norm3")(x))
+        x = x + Mlp(int(c * self.mlp_ratio), c, self.dtype, name="mlp")(layer_norm("norm3")(x))
         return x, logit_mean, abs_logit_mean
 
 
 class ModLN(nn.Module):
     """adaLN: LayerNorm then ``x * (1 + scale) + shift`` with (shift, scale) = Linear(SiLU(mod))."""
+    dtype: Dtype = None
 
     @nn.compact
     def __call__(self, x, mod):
         c = x.shape[-1]
-        shift, scale = jnp.split(nn.Dense(2 * c, name="mlp_1")(jax.nn.silu(mod)), 2, axis=-1)
+        shift, scale = jnp.split(nn.Dense(2 * c, dtype=self.dtype, name="mlp_1")(jax.nn.silu(mod)), 2, axis=-1)
         return layer_norm("norm")(x) * (1 + scale) + shift
 
 
@@ -193,9 +239,11 @@ class ConditionModulationBlock(nn.Module):
     num_heads: int
     mlp_ratio: float = 4.0
     rope_base: Optional[float] = None
+    dtype: Dtype = None
 
     @nn.compact
     def __call__(self, x, mod, pos):
         c = x.shape[-1]
-        x = x + SelfAttention(self.num_heads, self.rope_base, name="attn")(ModLN(name="norm1")(x, mod), pos)
-        return x + Mlp(int(c * self.mlp_ratio), c, name="mlp")(ModLN(name="norm2")(x, mod))
+        x = x + SelfAttention(self.num_heads, self.rope_base, dtype=self.dtype, name="attn")(
+            ModLN(self.dtype, name="norm1")(x, mod), pos)
+        return x + Mlp(int(c * self.mlp_ratio), c, self.dtype, name="mlp")(ModLN(self.dtype, name="norm2")(x, mod))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 
 from .config import ModelConfig
 from .layers import ConditionModulationBlock, Mlp
@@ -29,19 +30,19 @@ class LinearHead(nn.Module):
         d, p = cfg.dec_embed_dim, cfg.patch_size
         hp, wp = hw[0] // p, hw[1] // p
         pose_token, tokens = head_in[-1][0], head_in[-1][1:]
-        out = dict(camera_pose=PoseDecoder(d, name="pose_head")(pose_token))
+        out = dict(camera_pose=PoseDecoder(d, cfg.dtype, name="pose_head")(pose_token))
         hidden = int(4.0 * d)
         if "self" in heads:
-            raw = unpatchify(Mlp(hidden, 4 * p * p, name="proj")(tokens), hp, wp, p)
+            raw = unpatchify(Mlp(hidden, 4 * p * p, cfg.dtype, name="proj")(tokens).astype(jnp.float32), hp, wp, p)
             # Only the self-view branch forces z >= 0 (pos_z), as officially.
             out["pts3d_in_self_view"], out["conf_self"] = pts_conf(raw, cfg.conf_mode, pos_z=True)
         if cfg.rgb_head and "rgb" in heads:
-            out["rgb"] = rgb_sigmoid(unpatchify(Mlp(hidden, 3 * p * p, name="rgb_proj")(tokens), hp, wp, p))
+            out["rgb"] = rgb_sigmoid(unpatchify(Mlp(hidden, 3 * p * p, cfg.dtype, name="rgb_proj")(tokens).astype(jnp.float32), hp, wp, p))
         if "cross" in heads:
             cross = tokens
             for i in range(2):
-                cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq,
+                cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq, cfg.dtype,
                                                  name=f"final_transform_{i}")(cross, pose_token, pos)
-            raw_cross = unpatchify(Mlp(hidden, 4 * p * p, name="cross_proj")(cross), hp, wp, p)
+            raw_cross = unpatchify(Mlp(hidden, 4 * p * p, cfg.dtype, name="cross_proj")(cross).astype(jnp.float32), hp, wp, p)
             out["pts3d_in_other_view"], out["conf"] = pts_conf(raw_cross, cfg.conf_mode)
         return out

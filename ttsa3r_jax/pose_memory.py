@@ -19,11 +19,11 @@ class PoseMemory(nn.Module):
     def setup(self):
         cfg = self.cfg
         d = cfg.dec_embed_dim
-        self.proj_q = nn.Dense(d)
+        self.proj_q = nn.Dense(d, dtype=cfg.dtype)
         self.masked_token = self.param("masked_token", nn.initializers.normal(0.2), (1, 1, d))
         self.mem = self.param("mem", nn.initializers.normal(0.2), (1, cfg.local_mem_size, 2 * d))
-        self.write_blocks = [DecoderBlock(cfg.dec_num_heads, 4.0, None) for _ in range(2)]
-        self.read_blocks = [DecoderBlock(cfg.dec_num_heads, 4.0, None) for _ in range(2)]
+        self.write_blocks = [DecoderBlock(cfg.dec_num_heads, 4.0, None, cfg.dtype) for _ in range(2)]
+        self.read_blocks = [DecoderBlock(cfg.dec_num_heads, 4.0, None, cfg.dtype) for _ in range(2)]
 
     def initial(self):
         """Initial memory ``(M, 2D)``."""
@@ -32,14 +32,14 @@ class PoseMemory(nn.Module):
     def inquire(self, global_feat, mem):
         """Pose token ``(D,)`` for a frame with mean encoder token ``global_feat (C,)``."""
         d = self.cfg.dec_embed_dim
-        x = jnp.concatenate([self.proj_q(global_feat[None]), self.masked_token[0]], axis=-1)
+        x = jnp.concatenate([self.proj_q(global_feat[None]).astype(jnp.float32), self.masked_token[0]], axis=-1)
         for blk in self.read_blocks:
             x, _, _ = blk(x, mem, None, None, False)
         return x[0, -d:]
 
     def update(self, mem, global_feat, pose_out):
         """New memory ``(M, 2D)`` after writing ``[proj_q(global_feat), pose_out]``."""
-        feat = jnp.concatenate([self.proj_q(global_feat[None]), pose_out[None]], axis=-1)
+        feat = jnp.concatenate([self.proj_q(global_feat[None]).astype(jnp.float32), pose_out[None]], axis=-1)
         for blk in self.write_blocks:
             mem, _, _ = blk(mem, feat, None, None, False)
         return mem
