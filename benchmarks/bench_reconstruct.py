@@ -45,6 +45,16 @@ def compile_summary() -> str:
     return text
 
 
+def best_of(fn, repeats: int) -> float:
+    """Seconds of the fastest of ``repeats`` calls of ``fn()`` (results are numpy, so each call has finished)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def peak_rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
@@ -74,7 +84,7 @@ def main() -> None:
     t0 = time.perf_counter()
     model = ttsa3r_jax.load_model(args.checkpoint) if args.checkpoint else build(args.model)
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(model.params))
-    print(f"# model {args.model}: {n_params:,} parameters, built in {time.perf_counter() - t0:.1f} s, "
+    print(f"# model {args.checkpoint or args.model}: {n_params:,} parameters, built in {time.perf_counter() - t0:.1f} s, "
           f"RSS {peak_rss_gib():.2f} GiB; input {args.frames} frames of {h}x{w}")
     images = np.random.default_rng(0).uniform(-1, 1, (args.frames, h, w, 3)).astype(np.float32)
     for update in [u for u in args.updates.split(",") if u]:
@@ -82,11 +92,7 @@ def main() -> None:
         t0 = time.perf_counter()
         ttsa3r_jax.reconstruct(model, images, update=update)
         first = time.perf_counter() - t0
-        best = float("inf")
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            ttsa3r_jax.reconstruct(model, images, update=update)
-            best = min(best, time.perf_counter() - t0)
+        best = best_of(lambda: ttsa3r_jax.reconstruct(model, images, update=update), args.repeats)
         print(f"{update:8s} first call {first:7.1f} s ({compile_summary()})  {best / args.frames:7.3f} s/frame  "
               f"{args.frames / best:6.2f} frames/s  peak RSS {peak_rss_gib():.2f} GiB", flush=True)
     if args.batches:
@@ -97,30 +103,20 @@ def main() -> None:
             batch = np.stack([np.roll(images, i, axis=0) for i in range(b)])
             lengths = [args.frames] * b
             ttsa3r_jax.reconstruct(model, batch, update="ttsa3r", lengths=lengths)
-            best = float("inf")
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                ttsa3r_jax.reconstruct(model, batch, update="ttsa3r", lengths=lengths)
-                best = min(best, time.perf_counter() - t0)
+            best = best_of(lambda: ttsa3r_jax.reconstruct(model, batch, update="ttsa3r", lengths=lengths),
+                           args.repeats)
             fps = b * args.frames / best
             base = base or fps
             print(f"| {b} | {best:.2f} | {fps:.3f} | {fps / base:.2f}x |", flush=True)
     if args.sweep:
         taus = list(np.linspace(0.5, 3.0, args.sweep))
         ttsa3r_jax.reconstruct(model, images, update="ttsa3r")
-        one = float("inf")
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            ttsa3r_jax.reconstruct(model, images, update="ttsa3r")
-            one = min(one, time.perf_counter() - t0)
+        one = best_of(lambda: ttsa3r_jax.reconstruct(model, images, update="ttsa3r"), args.repeats)
         ttsa3r_jax.reconstruct_sweep(model, images, tau=taus)
-        dt = float("inf")
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            ttsa3r_jax.reconstruct_sweep(model, images, tau=taus)
-            dt = min(dt, time.perf_counter() - t0)
+        dt = best_of(lambda: ttsa3r_jax.reconstruct_sweep(model, images, tau=taus), args.repeats)
         print(f"sweep K={args.sweep}: {dt / args.frames:.3f} s/frame for all K settings, one run "
               f"{one / args.frames:.3f} s/frame: {dt / one:.2f}x one run (encoder shared)")
+
 
 if __name__ == "__main__":
     main()

@@ -104,9 +104,10 @@ def main() -> None:
     parts = {
         "encoder (patch embed + blocks + norm)": (
             lambda pr, im: net.apply({"params": pr}, im, method=CUT3RNet.encode), params, image),
+        # need_abs=False: the mean of |logits| is computed only for the paper's variant of TTSA3R
         "state + image decoders": (
-            lambda pr, s, f, pt: net.apply({"params": pr}, s, f, pos, pt, method=CUT3RNet.decode_tokens)[:1]
-            + (net.apply({"params": pr}, s, f, pos, pt, method=CUT3RNet.decode_tokens)[3],),
+            lambda pr, s, f, pt: (lambda o: (o[0], o[3]))(
+                net.apply({"params": pr}, s, f, pos, pt, False, method=CUT3RNet.decode_tokens)),
             params, state, feat, pose_tok),
         "pose memory read (inquire)": (
             lambda pr, g, m: net.apply({"params": pr}, g, m, method=CUT3RNet.inquire),
