@@ -163,7 +163,12 @@ def load_converted(src: str | os.PathLike):
     abstract = abstract_params(cfg)
     with ocp.StandardCheckpointer() as ckptr:
         params = ckptr.restore(src / "params", abstract)
-    return cfg, params
+    # orbax gives numpy arrays for an abstract target without shardings; a jitted call would then copy every
+    # weight to the device on every call (and hold a second copy). Put them on the device once, leaf by leaf.
+    flat = flatten_dict(params)
+    for key in list(flat):
+        flat[key] = jax.device_put(flat[key])
+    return cfg, unflatten_dict(flat)
 
 
 def convert_checkpoint(src, dst, overwrite: bool = False, progress: Optional[Callable[[int, int], None]] = None):

@@ -38,3 +38,16 @@ def test_loading_a_pth_holds_one_copy_of_the_weights():
     # holding the checkpoint's pages and the converted tree together would be >= 2x
     assert grew < 1.5 * m["params"], (grew / 2**20, m["params"] / 2**20)
     assert m["after"] - m["before"] < 1.5 * m["params"]
+
+
+def test_a_converted_directory_loads_onto_the_device(tmp_path):
+    """Restored weights are device arrays: numpy leaves would be copied to the device on every jitted call."""
+    import jax
+
+    import ttsa3r_jax
+    from convert.converter import convert_checkpoint
+
+    convert_checkpoint(FIXTURES / "tiny_dpt.pth", tmp_path / "model")
+    model = ttsa3r_jax.load_model(tmp_path / "model")
+    leaves = jax.tree_util.tree_leaves(model.params)
+    assert leaves and all(isinstance(x, jax.Array) for x in leaves)
