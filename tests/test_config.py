@@ -56,3 +56,34 @@ def test_head_dim_must_suit_rope():
     with pytest.raises(ValueError, match="divisible by 4"):
         cut3r_512_dpt().replace(enc_embed_dim=96, enc_num_heads=4).validate()
     ModelConfig().replace(pos_embed="RoPE100", pose_head=True, output_mode="pts3d+pose").validate()
+
+
+@pytest.mark.parametrize("field,value", [("enc_depth", 1000000), ("dec_embed_dim", -64), ("state_size", 0),
+                                         ("enc_num_heads", 0), ("patch_size", 1000), ("dec_depth", 2.5),
+                                         ("img_size", (512, -1)), ("mlp_ratio", -4.0)])
+def test_out_of_range_fields_are_refused_before_tracing(field, value):
+    import time
+
+    text = config_to_string(cut3r_512_dpt()).replace("))", f", {field}={value!r}))")
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match=rf"unsupported model configuration: {field}="):
+        parse_config_string(text)
+    assert time.perf_counter() - t0 < 1.0
+
+
+def test_hostile_config_in_a_checkpoint_is_one_cli_line(tmp_path, capsys):
+    torch = pytest.importorskip("torch")
+    import argparse
+
+    from ttsa3r_jax.cli import main
+
+    text = config_to_string(cut3r_512_dpt()).replace("enc_depth=24", "enc_depth=1000000")
+    path = tmp_path / "bomb.pth"
+    torch.save({"model": {"pose_token": torch.zeros(1, 1, 4)}, "args": argparse.Namespace(model=text)}, path)
+    for argv in (["convert", str(path), str(tmp_path / "out")],
+                 ["run", str(FIXTURES.parent.parent / "ttsa3r_jax" / "examples"), "--checkpoint", str(path),
+                  "--out", str(tmp_path / "run")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("ttsa3r: error:") and err.count("\n") == 1 and "enc_depth=1000000" in err
+        assert not (tmp_path / "out").exists() and not (tmp_path / "run").exists()

@@ -89,7 +89,18 @@ class ModelConfig:
         return width + 1 if width % 2 == 1 else width
 
     def validate(self) -> None:
+        """Raise ValueError listing every unsupported or out-of-range field, before anything is traced."""
         problems = []
+        for name, (lo, hi) in FIELD_BOUNDS.items():
+            value = getattr(self, name)
+            values = value if isinstance(value, tuple) else (value,)
+            if not values or not all(isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi
+                                     for v in values):
+                problems.append(f"{name}={value!r} (expected integers in [{lo}, {hi}])")
+        if not (isinstance(self.mlp_ratio, (int, float)) and 0 < self.mlp_ratio <= 16):
+            problems.append(f"mlp_ratio={self.mlp_ratio!r} (expected a number in (0, 16])")
+        if problems:  # the checks below assume sane sizes
+            raise ValueError("unsupported model configuration: " + "; ".join(problems))
         if self.compute_dtype not in ("float32", "bfloat16"):
             problems.append(f"compute_dtype={self.compute_dtype!r} (expected 'float32' or 'bfloat16')")
         if not str(self.pos_embed).startswith("RoPE"):
@@ -120,6 +131,17 @@ class ModelConfig:
 
     def replace(self, **changes) -> "ModelConfig":
         return dataclasses.replace(self, **changes)
+
+
+# Ranges an architecture of this family can mean (released models: depths 24/12, widths 1024/768, 768 state
+# tokens, 256 memory slots, patch 16, images up to 512): checked before any tracing, so a hostile config string
+# (enc_depth=1000000, dec_embed_dim=-64) is one clear error instead of minutes of tracing or a JAX traceback.
+FIELD_BOUNDS = {
+    "enc_depth": (1, 64), "dec_depth": (1, 64), "ray_enc_depth": (0, 64),
+    "enc_embed_dim": (4, 8192), "dec_embed_dim": (4, 8192),
+    "enc_num_heads": (1, 256), "dec_num_heads": (1, 256), "state_dec_num_heads": (1, 256),
+    "state_size": (1, 16384), "local_mem_size": (1, 16384), "patch_size": (1, 64), "img_size": (1, 8192),
+}
 
 
 def _pair(x) -> tuple[int, int]:
