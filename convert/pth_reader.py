@@ -223,6 +223,43 @@ _ALLOWED = {
 }
 
 
+# Containers and buffers that a pickle can make allocate from a number (``bytearray(2**31)``, ``list(range(2**28))``)
+# are built only up to this many elements; a checkpoint's own containers (keys, args) are far smaller.
+MAX_PICKLED_ITEMS = 1 << 20
+
+
+def _bounded(name: str):
+    """The builtin ``name``, refusing arguments that would allocate more than MAX_PICKLED_ITEMS elements."""
+    real = getattr(builtins, name)
+
+    def size_of(arg):
+        if isinstance(arg, int) and not isinstance(arg, bool):
+            return arg if name in ("bytearray", "bytes") else 0
+        if isinstance(arg, range):
+            return len(arg)
+        try:
+            return len(arg)
+        except TypeError:
+            return MAX_PICKLED_ITEMS + 1 if name in ("list", "tuple", "set", "frozenset", "dict", "bytearray",
+                                                     "bytes") else 0  # an iterator of unknown length
+
+    def build(*args, **kwargs):
+        if name == "range":
+            made = real(*args)
+            if len(made) > MAX_PICKLED_ITEMS:
+                raise CheckpointError(f"refusing to load: the pickle builds range() of {len(made)} items")
+            return made
+        for arg in args[:1]:
+            n = size_of(arg)
+            if n > MAX_PICKLED_ITEMS:
+                raise CheckpointError(f"refusing to load: the pickle builds {name}() of {n} items "
+                                      f"(more than {MAX_PICKLED_ITEMS})")
+        return real(*args, **kwargs)
+
+    build.__name__ = name
+    return build
+
+
 class _RestrictedUnpickler(pickle.Unpickler):
     """Unpickler that resolves only allow-listed globals and reads storages lazily from the archive."""
 
@@ -242,7 +279,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
         if module in ("torch", "torch.storage") and name in _STORAGE_DTYPES:
             return _StorageType(name, np.dtype(_STORAGE_DTYPES[name]))
         if module == "builtins" and name in _SAFE_BUILTINS:
-            return getattr(builtins, name)
+            return _bounded(name)
         if module.split(".")[0] in _DENIED_MODULES:
             raise CheckpointError(f"refusing to load: the pickle references {module}.{name}")
         key = (module, name)

@@ -387,3 +387,48 @@ def test_reader_never_imports_torch():
             f"c = read_checkpoint({str(FIXTURES / 'tiny_linear.pth')!r}); "
             "assert len(c.state_dict) == 408; assert 'torch' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, timeout=120)
+
+
+class _Alloc:
+    """Pickles as ``builtins.<name>(arg)``: what a hostile checkpoint would put inside its args."""
+
+    def __init__(self, name, arg):
+        self.name, self.arg = name, arg
+
+    def __reduce__(self):
+        import builtins
+        return (getattr(builtins, self.name), (self.arg,))
+
+
+class _ListOfRange:
+    def __reduce__(self):
+        return (list, (range(2 ** 28),))
+
+
+@pytest.mark.parametrize("obj,needle", [
+    (_Alloc("bytearray", 2 ** 31), "bytearray"),
+    (_Alloc("bytes", 2 ** 31), "bytes"),
+    (_ListOfRange(), "range"),
+    (_Alloc("range", 2 ** 40), "range"),
+])
+def test_pickled_allocations_are_bounded(tmp_path, obj, needle):
+    import resource
+    import time
+
+    path = tmp_path / "alloc.pth"
+    data = pickle.dumps({"model": {}, "args": obj}, protocol=2)
+    _write_archive(path, {"x/data.pkl": data})
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    with pytest.raises(CheckpointError, match=f"refusing to load: the pickle builds {needle}"):
+        read_checkpoint(path)
+    assert time.perf_counter() - t0 < 2.0
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100 * 1024  # < 100 MiB more
+
+
+def test_small_pickled_containers_still_load(tmp_path):
+    path = tmp_path / "small.pth"
+    data = pickle.dumps({"model": {}, "args": {"tags": list(range(10)), "blob": bytearray(8)}}, protocol=2)
+    _write_archive(path, {"x/data.pkl": data})
+    ckpt = read_checkpoint(path)
+    assert ckpt.extras["args"]["tags"] == list(range(10)) and ckpt.extras["args"]["blob"] == bytearray(8)
