@@ -304,17 +304,27 @@ def official_worker(args) -> dict:
                           for k in ress[0] if isinstance(ress[0][k], torch.Tensor)}
                 np.savez(_npz_path(args.outdir, f"official-{repo['kind']}", args.size, rule), **arrays)
             del ress
-            best = float("inf")
-            for _ in range(args.repeats):
-                views = _official_views(torch, frames)
-                t0 = time.perf_counter()
-                ress = _official_call(model, entry, views)
-                best = min(best, time.perf_counter() - t0)
-                del ress
-            result["rules"][rule] = {"first_s": first, "s_per_frame": best / args.frames if args.repeats else None,
-                                     "memory": _memory()}
+            best = _best_of(lambda views: _official_call(model, entry, views), args.repeats,
+                            prepare=lambda: _official_views(torch, frames))
+            result["rules"][rule] = _rule_result(first, best, args)
     result["memory"] = _memory()
     return result
+
+
+def _best_of(call, repeats: int, prepare=lambda: None) -> float:
+    """Seconds of the fastest of ``repeats`` timed ``call(prepare())`` (``prepare`` is not timed); inf if none."""
+    best = float("inf")
+    for _ in range(repeats):
+        arg = prepare()
+        t0 = time.perf_counter()
+        out = call(arg)
+        best = min(best, time.perf_counter() - t0)
+        del out
+    return best
+
+
+def _rule_result(first: float, best: float, args) -> dict:
+    return {"first_s": first, "s_per_frame": best / args.frames if args.repeats else None, "memory": _memory()}
 
 
 # ------------------------------------------------------------------------------------------------ our worker
@@ -352,14 +362,9 @@ def ours_worker(args) -> dict:
             np.savez(_npz_path(args.outdir, "ours", args.size, rule),
                      **{k: np.asarray(v) for k, v in pred.items() if k in CHECK_KEYS or k == "depth"})
         del pred
-        best = float("inf")
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            pred = jax.block_until_ready(dict(ttsa3r_jax.reconstruct(model, images, update=rule, **kwargs)))
-            best = min(best, time.perf_counter() - t0)
-            del pred
-        result["rules"][rule] = {"first_s": first, "s_per_frame": best / args.frames if args.repeats else None,
-                                 "memory": _memory()}
+        best = _best_of(lambda _: jax.block_until_ready(dict(ttsa3r_jax.reconstruct(model, images, update=rule,
+                                                                                    **kwargs))), args.repeats)
+        result["rules"][rule] = _rule_result(first, best, args)
     result["memory"] = _memory()
     return result
 
