@@ -235,8 +235,6 @@ def _bounded(name: str):
     def size_of(arg):
         if isinstance(arg, int) and not isinstance(arg, bool):
             return arg if name in ("bytearray", "bytes") else 0
-        if isinstance(arg, range):
-            return len(arg)
         try:
             return len(arg)
         except TypeError:
@@ -316,9 +314,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
                 raise CheckpointError(f"storage record {key!r}: bad local zip header")
             name_len, extra_len = struct.unpack("<HH", header[26:30])
             start = info.header_offset + 30 + name_len + extra_len
-            if start + need > len(self._mm):
-                raise CheckpointError(f"storage record {key!r} runs past the end of the file")
-            if start + info.file_size > len(self._mm):
+            if start + info.file_size > len(self._mm):  # file_size >= need was checked above
                 raise CheckpointError(f"storage record {key!r} runs past the end of the file")
             _check_crc(self._mm, start, info.file_size, info.CRC, key)
             return np.frombuffer(self._mm, np.uint8, count=need, offset=start)

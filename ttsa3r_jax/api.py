@@ -99,7 +99,7 @@ class Predictions(dict):
         return list(super().__dir__()) + list(self)
 
 
-def _check_images(images, patch: int, batched: bool) -> np.ndarray | jax.Array:
+def _check_images(images, patch: int, batched: bool) -> np.ndarray:
     if isinstance(images, (list, tuple)):
         raise TypeError("images must be an array (T, H, W, 3); use ttsa3r_jax.load_images(paths) to read files")
     shape = tuple(np.shape(images))
@@ -220,11 +220,6 @@ def add_camera_geometry(out: dict) -> dict:
         out["focal"] = geometry.estimate_focal_weiszfeld(pts)
         out["intrinsics"] = geometry.intrinsics_from_focal(out["focal"], pts.shape[-3], pts.shape[-2])
     return out
-
-
-def with_camera_geometry(out: dict) -> Predictions:
-    """:func:`add_camera_geometry` as :class:`Predictions`."""
-    return Predictions(add_camera_geometry(dict(out)))
 
 
 @functools.lru_cache(maxsize=32)

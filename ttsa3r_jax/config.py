@@ -101,8 +101,8 @@ class ModelConfig:
             problems.append(f"mlp_ratio={self.mlp_ratio!r} (expected a number in (0, 16])")
         if problems:  # the checks below assume sane sizes
             raise ValueError("unsupported model configuration: " + "; ".join(problems))
-        if self.compute_dtype not in ("float32", "bfloat16"):
-            problems.append(f"compute_dtype={self.compute_dtype!r} (expected 'float32' or 'bfloat16')")
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            problems.append(f"compute_dtype={self.compute_dtype!r} (expected one of {', '.join(COMPUTE_DTYPES)})")
         if not str(self.pos_embed).startswith("RoPE"):
             problems.append(f"pos_embed={self.pos_embed!r} (only RoPE<freq> is supported)")
         if self.output_mode != "pts3d+pose" or not self.pose_head:

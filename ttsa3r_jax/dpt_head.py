@@ -152,8 +152,8 @@ class DPTHead(nn.Module):
         out = dict(camera_pose=PoseDecoder(cfg.dec_embed_dim, cfg.dtype, name="pose_head")(pose_token))
         plain = [head_in[0], head_in[1], head_in[2], tokens]
         if "self" in heads:
-            out["pts3d_in_self_view"], out["conf_self"] = pts_conf(DPTAdapter(4, p, cfg.dtype, name="dpt_self")(plain, hw),
-                                                                   cfg.conf_mode)
+            raw = DPTAdapter(4, p, cfg.dtype, name="dpt_self")(plain, hw)
+            out["pts3d_in_self_view"], out["conf_self"] = pts_conf(raw, cfg.conf_mode)
         if cfg.rgb_head and "rgb" in heads:
             out["rgb"] = rgb_sigmoid(DPTAdapter(3, p, cfg.dtype, name="dpt_rgb")(plain, hw))
         if "cross" in heads:
@@ -161,6 +161,6 @@ class DPTHead(nn.Module):
             for i in range(2):
                 cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq, cfg.dtype,
                                                  name=f"final_transform_{i}")(cross, pose_token, pos)
-            out["pts3d_in_other_view"], out["conf"] = pts_conf(
-                DPTAdapter(4, p, cfg.dtype, name="dpt_cross")([head_in[0], head_in[1], head_in[2], cross], hw), cfg.conf_mode)
+            raw = DPTAdapter(4, p, cfg.dtype, name="dpt_cross")([head_in[0], head_in[1], head_in[2], cross], hw)
+            out["pts3d_in_other_view"], out["conf"] = pts_conf(raw, cfg.conf_mode)
         return out

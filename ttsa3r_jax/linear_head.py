@@ -32,17 +32,20 @@ class LinearHead(nn.Module):
         pose_token, tokens = head_in[-1][0], head_in[-1][1:]
         out = dict(camera_pose=PoseDecoder(d, cfg.dtype, name="pose_head")(pose_token))
         hidden = int(4.0 * d)
+
+        def pixels(name, channels, x):  # per-token MLP in the compute dtype -> float32 pixel map
+            return unpatchify(Mlp(hidden, channels * p * p, cfg.dtype, name=name)(x).astype(jnp.float32), hp, wp, p)
+
         if "self" in heads:
-            raw = unpatchify(Mlp(hidden, 4 * p * p, cfg.dtype, name="proj")(tokens).astype(jnp.float32), hp, wp, p)
+            raw = pixels("proj", 4, tokens)
             # Only the self-view branch forces z >= 0 (pos_z), as officially.
             out["pts3d_in_self_view"], out["conf_self"] = pts_conf(raw, cfg.conf_mode, pos_z=True)
         if cfg.rgb_head and "rgb" in heads:
-            out["rgb"] = rgb_sigmoid(unpatchify(Mlp(hidden, 3 * p * p, cfg.dtype, name="rgb_proj")(tokens).astype(jnp.float32), hp, wp, p))
+            out["rgb"] = rgb_sigmoid(pixels("rgb_proj", 3, tokens))
         if "cross" in heads:
             cross = tokens
             for i in range(2):
                 cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq, cfg.dtype,
                                                  name=f"final_transform_{i}")(cross, pose_token, pos)
-            raw_cross = unpatchify(Mlp(hidden, 4 * p * p, cfg.dtype, name="cross_proj")(cross).astype(jnp.float32), hp, wp, p)
-            out["pts3d_in_other_view"], out["conf"] = pts_conf(raw_cross, cfg.conf_mode)
+            out["pts3d_in_other_view"], out["conf"] = pts_conf(pixels("cross_proj", 4, cross), cfg.conf_mode)
         return out

@@ -26,13 +26,15 @@ from .recurrent import RecurrentState, StepOptions, bucket_size, initial_carry, 
 
 
 @functools.lru_cache(maxsize=16)
-def _chunk_fn(cfg: ModelConfig, options: StepOptions):
-    """One jitted chunk: scan (views padded to a bucket, padding invalid), kept views, camera geometry and the
-    chunk-local camera-to-world of every view (chained on the host)."""
+def _chunk_fn(cfg: ModelConfig, options: StepOptions, outputs: Optional[tuple[str, ...]]):
+    """One jitted chunk: scan (views padded to a bucket, padding invalid), kept views, camera geometry, the
+    requested ``outputs`` (None: all) and the chunk-local camera-to-world of every view (chained on the host)."""
     def run(params, gate, carry, images, frames, resets, valid, kept):
         carry, raw = scan_views(params, cfg, gate, images, frames, resets, valid, options, carry=carry)
         local = geometry.pose_encoding_to_c2w(raw["camera_pose"])
         out = add_camera_geometry({k: jnp.take(v, kept, axis=0) for k, v in raw.items()})
+        if outputs is not None:
+            out = {k: out[k] for k in outputs if k in out}  # cam_to_world is chained on the host
         return carry, out, local
     return jax.jit(run)
 
@@ -90,13 +92,12 @@ class Reconstructor:
         v_pad, t_pad = bucket_size(n_views), bucket_size(n_frames)
         valid = _pad_axis(np.ones(n_views, bool), v_pad)
         kept = _pad_axis(np.flatnonzero(~dups).astype(np.int32), t_pad)
-        fn = _chunk_fn(self.model.cfg, self.options)
+        fn = _chunk_fn(self.model.cfg, self.options, self.outputs)
         self.state, raw, local = fn(self.model.params, self.gate, self.state, _pad_axis(imgs, t_pad),
                                     _pad_axis(frames_idx, v_pad), _pad_axis(resets, v_pad), valid, kept)
         raw, local = jax.device_get((raw, local))
         self.frames_seen += n_frames
-        keep = raw if self.outputs is None else {k: raw[k] for k in self.outputs if k in raw}
-        pred = self._finish({k: v[:n_frames] for k, v in keep.items()}, local[:n_views], resets, dups)
+        pred = self._finish({k: v[:n_frames] for k, v in raw.items()}, local[:n_views], resets, dups)
         if self.outputs is not None and "cam_to_world" not in self.outputs:
             del pred["cam_to_world"]
         return pred
