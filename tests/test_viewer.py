@@ -1,0 +1,217 @@
+"""The viser viewer of a ``ttsa3r run`` output (``ttsa3r view``, ``ttsa3r run --view``).
+
+One CLI run of 3 example frames at --size 64 (frames 64x32, one chunk of 3: the program test_cli compiles too)
+with ``--view``, whose end-of-run viewer call is intercepted; the tests then build the viewer on a free port
+without blocking and check its page, its scene nodes and what its controls select against predictions.npz.
+"""
+
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+viser = pytest.importorskip("viser", reason="the viewer extra (viser) is not installed")
+
+import viser.transforms as vtf  # noqa: E402
+
+from ttsa3r_jax.app import cli, viewer as viewer_mod  # noqa: E402
+from ttsa3r_jax.app.cli import main  # noqa: E402
+from ttsa3r_jax.app.viewer import build_viewer, find_chromium, screenshot  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+TINY = HERE / "fixtures" / "tiny_dpt.pth"
+EXAMPLES = HERE.parent / "ttsa3r_jax" / "examples"
+T = 3
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """``ttsa3r run ... --view --port 0``: the run completes, then the viewer is opened on its output."""
+    out = tmp_path_factory.mktemp("viewer") / "out"
+    calls = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cli, "_serve_viewer", lambda out_dir, port, max_points=1_000_000: calls.append((out_dir, port)))
+        rc = main([str(a) for a in ("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", 64,
+                                    "--chunk-size", 3, "--max-frames", T, "--stride", 1, "--no-glb",
+                                    "--no-previews", "--quiet", "--view", "--port", 0)])
+    assert rc == 0
+    assert calls == [(out.resolve(), 0)], calls  # --view opened the viewer on the finished output
+    return out
+
+
+@pytest.fixture(scope="module")
+def pred(run_dir):
+    with np.load(run_dir / "predictions.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.fixture()
+def view(run_dir):
+    v = build_viewer(run_dir, port=0)
+    yield v
+    v.close()
+
+
+def _sorted_rows(a):
+    a = np.asarray(a)
+    return a[np.lexsort(a.T[::-1])]
+
+
+def _expected_points(pred, run_dir, source, thr, frames):
+    from ttsa3r_jax.app.viewer import RunOutput
+
+    run = RunOutput.open(run_dir)
+    pts, cols = [], []
+    for i in frames:
+        if source == "self view + pose":
+            c2w = pred["cam_to_world"][i].astype(np.float64)
+            p = pred["pts3d_in_self_view"][i].astype(np.float64) @ c2w[:3, :3].T + c2w[:3, 3]
+            keep = pred["conf_self"][i] >= thr
+        else:
+            p = pred["pts3d_in_other_view"][i]
+            keep = pred["conf"][i] >= thr
+        pts.append(p[keep].astype(np.float32))
+        cols.append(run.image(i)[keep])
+    return np.concatenate(pts), np.concatenate(cols)
+
+
+def test_serves_its_page_on_a_free_port(view):
+    assert view.port > 0 and view.url == f"http://127.0.0.1:{view.port}/"
+    with urllib.request.urlopen(view.url, timeout=30) as r:
+        assert r.status == 200
+        assert r.headers.get("content-type", "").startswith("text/html")
+        assert b"<html" in r.read().lower()
+
+
+def test_scene_nodes_one_frustum_per_frame(view, pred):
+    names = set(view.server.scene._handle_from_node_name)  # viser's own registry of scene nodes
+    assert "/points" in names and "/trajectory" in names
+    frusta = sorted(n for n in names if n.startswith("/cameras/frame_"))
+    assert frusta == [f"/cameras/frame_{i:05d}" for i in range(T)]
+    assert len(view.frusta) == T
+    h = pred["depth"].shape[1]
+    for i, fr in enumerate(view.frusta):
+        c2w = pred["cam_to_world"][i].astype(np.float64)
+        np.testing.assert_allclose(fr.position, c2w[:3, 3], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(vtf.SO3(np.asarray(fr.wxyz)).as_matrix(), c2w[:3, :3], rtol=0, atol=1e-5)
+        fy = view.run.intrinsics[i, 1, 1]
+        np.testing.assert_allclose(fr.fov, 2 * np.arctan2(h / 2, fy), rtol=1e-6)
+        assert fr.image is not None and fr.image.ndim == 3
+    # the trajectory joins consecutive camera centres
+    seg = np.asarray(view.trajectory.points)
+    c = pred["cam_to_world"][:, :3, 3]
+    np.testing.assert_allclose(seg[:, 0], c[:-1], atol=1e-6)
+    np.testing.assert_allclose(seg[:, 1], c[1:], atol=1e-6)
+
+
+def test_fused_cloud_and_confidence_slider(view, pred, run_dir):
+    thr = float(view.gui["conf"].value)
+    assert thr == pytest.approx(1.5)  # the run's --conf-threshold
+    for source in ("self view + pose", "world frame"):
+        view.gui["source"].value = source
+        for t in (thr, thr + 0.4):
+            view.gui["conf"].value = round(t, 3)
+            want_p, want_c = _expected_points(pred, run_dir, source, float(view.gui["conf"].value), range(T))
+            got_p, got_c = np.asarray(view.points.points), np.asarray(view.points.colors)
+            assert len(got_p) == len(want_p) > 0
+            order_got, order_want = np.lexsort(got_p.T[::-1]), np.lexsort(want_p.T[::-1])
+            np.testing.assert_array_equal(got_p[order_got], want_p[order_want])
+            np.testing.assert_array_equal(got_c[order_got], want_c[order_want])
+    assert len(np.asarray(view.points.points)) < len(_expected_points(pred, run_dir, "world frame", thr,
+                                                                       range(T))[0])
+    view.gui["point_size"].value = view.gui["point_size"].value * 2
+    assert view.points.point_size == pytest.approx(view.gui["point_size"].value)
+
+
+def test_max_points_caps_the_cloud(run_dir):
+    v = build_viewer(run_dir, port=0, max_points=100)
+    try:
+        pts = np.asarray(v.points.points)
+        assert len(pts) == 100 and len(np.unique(pts, axis=0)) == 100  # a sample without repeats
+        cand = v.candidates["self view + pose"]
+        passing = {tuple(p) for p in cand.pts[cand.conf >= v.gui["conf"].value]}
+        assert len(passing) > 100 and all(tuple(p) in passing for p in pts)
+    finally:
+        v.close()
+
+
+def test_frame_slider_modes_and_frusta(view, pred, run_dir):
+    thr = float(view.gui["conf"].value)
+    view.gui["show"].value = "current frame"
+    view.gui["frame"].value = 1
+    want, _ = _expected_points(pred, run_dir, "self view + pose", thr, [1])
+    np.testing.assert_array_equal(_sorted_rows(view.points.points), _sorted_rows(want))
+    assert [f.color for f in view.frusta] == [viewer_mod._CAMERA_COLOUR, viewer_mod._CURRENT_COLOUR,
+                                              viewer_mod._CAMERA_COLOUR]
+    view.gui["show"].value = "frames up to current"
+    want, _ = _expected_points(pred, run_dir, "self view + pose", thr, [0, 1])
+    np.testing.assert_array_equal(_sorted_rows(view.points.points), _sorted_rows(want))
+    view.gui["frusta"].value = "current only"
+    assert [f.visible for f in view.frusta] == [False, True, False]
+    view.gui["frusta"].value = "all"
+    assert all(f.visible for f in view.frusta)
+    view.set_frame(99)  # clamped to the last frame
+    assert view.gui["frame"].value == T - 1 and "frame 2" in view.gui["info"].content
+    view.gui["trajectory"].value = False
+    assert view.trajectory.visible is False
+
+
+def test_play_advances_frames(view):
+    view.gui["fps"].value = 30
+    view.gui["play"].value = True
+    import time
+
+    deadline = time.time() + 20
+    seen = set()
+    while time.time() < deadline and len(seen) < T:
+        seen.add(int(view.gui["frame"].value))
+        time.sleep(0.01)
+    view.gui["play"].value = False
+    assert seen == set(range(T))
+
+
+def test_view_refuses_a_directory_that_is_not_a_run_output(tmp_path, capsys):
+    (tmp_path / "some.txt").write_text("x")
+    assert main(["view", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ttsa3r: error:") and "not a 'ttsa3r run' output" in err[0]
+    assert main(["view", str(tmp_path / "absent")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no such directory" in err[0]
+    assert main(["view", str(tmp_path / "some.txt")]) == 2
+    assert "not a directory" in capsys.readouterr().err
+    assert main(["view", str(tmp_path), "--port", "70000"]) == 2
+    assert "port" in capsys.readouterr().err
+
+
+def test_view_rejects_a_run_output_with_missing_predictions(run_dir, tmp_path, capsys):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(run_dir, broken)
+    (broken / "predictions.npz").unlink()
+    assert main(["view", str(broken)]) == 2
+    assert "predictions.npz is missing" in capsys.readouterr().err
+
+
+def test_run_view_without_viser_fails_before_running(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(viewer_mod, "viser_missing", lambda: "the viewer needs viser (test)")
+    out = tmp_path / "out"
+    rc = main([str(a) for a in ("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", 64, "--quiet",
+                                "--view")])
+    assert rc == 2 and "the viewer needs viser (test)" in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_headless_chromium_screenshot(view, tmp_path):
+    browser = find_chromium()
+    if browser is None:
+        pytest.skip("headless Chromium is not installed (Debian: apt-get install chromium); no screenshot taken")
+    from PIL import Image
+
+    path = screenshot(view.url, tmp_path / "viewer.png", size=(1024, 640), wait_ms=8000, browser=browser)
+    img = np.asarray(Image.open(path).convert("RGB"))
+    assert img.shape == (640, 1024, 3)
+    # the page rendered something: the viewer's GUI panel and the scene, not a blank page
+    assert img.std() > 5.0 and len(np.unique(img.reshape(-1, 3), axis=0)) > 50
