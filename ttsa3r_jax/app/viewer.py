@@ -349,7 +349,7 @@ def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_poin
         conf_max = float(np.percentile(finite, 99.5)) if finite.size else 2.0
         conf_max = max(conf_max, run.conf_threshold + 0.1, 1.1)
         conf_init = float(min(max(run.conf_threshold, 1.0), conf_max))
-        size_init = extent / 400.0
+        size_init = extent / 600.0
         gui = {}
         with server.gui.add_folder("Points"):
             gui["source"] = server.gui.add_dropdown(
@@ -392,7 +392,7 @@ def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_poin
                                                         thickness=fov_scale / 20.0)
         # start behind and above the first camera, looking at the middle of the scene
         c0 = run.cam_to_world[0]
-        server.initial_camera.position = tuple(c0[:3, 3] - c0[:3, 2] * 0.6 * extent - c0[:3, 1] * 0.3 * extent)
+        server.initial_camera.position = tuple(c0[:3, 3] - c0[:3, 2] * 1.0 * extent - c0[:3, 1] * 0.5 * extent)
         server.initial_camera.look_at = tuple(middle)
         server.initial_camera.up = tuple(-c0[:3, 1])
 
