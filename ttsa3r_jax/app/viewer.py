@@ -376,7 +376,7 @@ def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_poin
 
         points = server.scene.add_point_cloud("/points", np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8),
                                               point_size=size_init, point_shape="rounded", precision="float32")
-        fov_scale = extent / 20.0
+        fov_scale = extent / 12.0
         frusta = []
         for i in range(t):
             c2w, k = run.cam_to_world[i], run.intrinsics[i]
