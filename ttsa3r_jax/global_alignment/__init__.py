@@ -8,6 +8,7 @@ depth maps, poses and focals plus one pose and scale per edge, and ``clean_point
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Optional
 
@@ -26,19 +27,26 @@ __all__ = ["pair_predictions", "global_align", "view_sequences", "pair_edges", "
 INITS = ("mst",)
 
 
-def scene_state(params: dict, h: int, w: int, conf: np.ndarray) -> dict:
-    """The per-image outputs of a parameter state: ``c2w (n, 4, 4)``, ``focals (n,)``, ``pp (n, 2)``,
-    ``depth (n, H, W)``, ``pts3d (n, H, W, 3)`` (world) and the given ``conf (n, H, W)``; numpy float32."""
+@functools.partial(jax.jit, static_argnames=("h", "w"))
+def _scene_arrays(params: dict, h: int, w: int) -> dict:
     n = params["im_poses"].shape[0]
-    c2w = _opt.poses_to_4x4(jnp.asarray(params["im_poses"]))
-    out = {
-        "c2w": c2w,
+    return {
+        "c2w": _opt.poses_to_4x4(params["im_poses"]),
         "focals": _opt.focals_of(params),
         "pp": _opt.principal_points(n, h, w),
-        "depth": jnp.exp(jnp.asarray(params["im_depthmaps"])).reshape(n, h, w),
+        "depth": jnp.exp(params["im_depthmaps"]).reshape(n, h, w),
         "pts3d": _opt.world_points(params, h, w).reshape(n, h, w, 3),
+        "pw_poses": _opt.pw_poses_scaled(params["pw_poses"]),
+        "pw_scale": _opt.pw_scales(params["pw_poses"]),
     }
-    out = {k: np.asarray(v, np.float32) for k, v in out.items()}
+
+
+def scene_state(params: dict, h: int, w: int, conf: np.ndarray) -> dict:
+    """The outputs of a raw parameter state: per image ``c2w (n, 4, 4)``, ``focals (n,)``, ``pp (n, 2)``,
+    ``depth (n, H, W)``, ``pts3d (n, H, W, 3)`` (world) and the given ``conf (n, H, W)``; per edge ``pw_poses
+    (E, 4, 4)`` (scaled pairwise poses) and ``pw_scale (E,)``; numpy float32."""
+    params = {k: jnp.asarray(v, jnp.float32) for k, v in params.items()}
+    out = {k: np.asarray(v, np.float32) for k, v in _scene_arrays(params, h, w).items()}
     out["conf"] = np.asarray(conf, np.float32)
     return out
 
@@ -80,10 +88,6 @@ def global_align(edges, pts_i, conf_i, pts_j, conf_j, *, niter: int = 300, lr: f
     if clean:
         final_out["conf"] = _clean.clean_pointcloud(state["im_conf"], final_out["c2w"], final_out["focals"],
                                                     final_out["pp"], final_out["depth"], final_out["pts3d"])
-    init_out["pw_poses"] = np.asarray(_opt.pw_poses_scaled(jnp.asarray(params0["pw_poses"])), np.float32)
-    init_out["pw_scale"] = np.asarray(_opt.pw_scales(jnp.asarray(params0["pw_poses"])), np.float32)
-    final_out["pw_poses"] = np.asarray(_opt.pw_poses_scaled(params["pw_poses"]), np.float32)
-    final_out["pw_scale"] = np.asarray(_opt.pw_scales(params["pw_poses"]), np.float32)
     return {
         "init": init_out,
         "final": final_out,
