@@ -18,8 +18,8 @@ import jax
 import numpy as np
 
 import ttsa3r_jax
-from ttsa3r_jax.config import PRESETS
-from ttsa3r_jax.network import random_params
+from ttsa3r_jax.model.config import PRESETS
+from ttsa3r_jax.model.network import random_params
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -21,12 +21,12 @@ import numpy as np
 
 from ttsa3r_jax import gates as gates_lib
 from ttsa3r_jax import geometry
-from ttsa3r_jax.config import PRESETS
-from ttsa3r_jax.dpt_head import DPTAdapter
-from ttsa3r_jax.layers import ConditionModulationBlock
-from ttsa3r_jax.network import CUT3RNet, random_params
-from ttsa3r_jax.pose_head import PoseDecoder
-from ttsa3r_jax.postprocess import pts_conf
+from ttsa3r_jax.model.config import PRESETS
+from ttsa3r_jax.model.dpt_head import DPTAdapter
+from ttsa3r_jax.model.layers import ConditionModulationBlock
+from ttsa3r_jax.model.network import CUT3RNet, random_params
+from ttsa3r_jax.model.pose_head import PoseDecoder
+from ttsa3r_jax.model.postprocess import pts_conf
 
 ROOT = Path(__file__).resolve().parent.parent
 IN_ALL_HEADS = ("pose head", "DPT self-view head (pts3d_in_self_view, conf_self)", "DPT rgb head",

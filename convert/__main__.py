@@ -6,7 +6,7 @@ import sys
 
 
 def main(argv=None) -> int:
-    from ttsa3r_jax.cli import main as cli_main
+    from ttsa3r_jax.app.cli import main as cli_main
 
     return cli_main(["convert", *(sys.argv[1:] if argv is None else argv)])
 

@@ -17,8 +17,8 @@ import jax
 import numpy as np
 from flax.traverse_util import flatten_dict, unflatten_dict
 
-from ttsa3r_jax.config import ModelConfig, config_to_string, parse_config_string
-from ttsa3r_jax.network import abstract_params
+from ttsa3r_jax.model.config import ModelConfig, config_to_string, parse_config_string
+from ttsa3r_jax.model.network import abstract_params
 
 from .key_table import alias_target, classify, to_flax, to_torch
 from .pth_reader import CheckpointError, read_checkpoint, release_pages

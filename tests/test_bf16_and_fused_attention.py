@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 import ttsa3r_jax
-from ttsa3r_jax import api, layers
+from ttsa3r_jax import api
+from ttsa3r_jax.model import layers
 
 from conftest import FIXTURES, golden, rel_err
 

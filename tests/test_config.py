@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from ttsa3r_jax.config import (ModelConfig, config_to_string, cut3r_224_linear, cut3r_512_dpt, parse_config_string)
+from ttsa3r_jax.model.config import (ModelConfig, config_to_string, cut3r_224_linear, cut3r_512_dpt, parse_config_string)
 
 from conftest import FIXTURES
 
@@ -75,7 +75,7 @@ def test_hostile_config_in_a_checkpoint_is_one_cli_line(tmp_path, capsys):
     torch = pytest.importorskip("torch")
     import argparse
 
-    from ttsa3r_jax.cli import main
+    from ttsa3r_jax.app.cli import main
 
     text = config_to_string(cut3r_512_dpt()).replace("enc_depth=24", "enc_depth=1000000")
     path = tmp_path / "bomb.pth"

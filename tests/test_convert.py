@@ -15,8 +15,8 @@ import ttsa3r_jax
 from convert import (CheckpointError, ConversionError, convert_checkpoint, load_converted, params_to_state_dict,
                      read_checkpoint, read_official, state_dict_to_params)
 from convert.key_table import alias_target, classify, flax_shape
-from ttsa3r_jax.config import cut3r_224_linear, cut3r_512_dpt, parse_config_string
-from ttsa3r_jax.network import abstract_params
+from ttsa3r_jax.model.config import cut3r_224_linear, cut3r_512_dpt, parse_config_string
+from ttsa3r_jax.model.network import abstract_params
 
 from conftest import FIXTURES
 
@@ -173,8 +173,7 @@ def test_conversion_failure_leaves_nothing(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("disk on fire")
 
-    monkeypatch.setattr(conv.ocp if hasattr(conv, "ocp") else __import__("orbax.checkpoint").checkpoint,
-                        "StandardCheckpointer", boom)
+    monkeypatch.setattr(__import__("orbax.checkpoint").checkpoint, "Checkpointer", boom)  # what save_converted uses
     with pytest.raises(RuntimeError):
         convert_checkpoint(FIXTURES / "tiny_dpt.pth", tmp_path / "model")
     assert list(tmp_path.iterdir()) == []

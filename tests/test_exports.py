@@ -1,4 +1,4 @@
-"""Tests for ttsa3r_jax.exports and ttsa3r_jax.summary_plot on small synthetic scenes (cameras on a circle)."""
+"""Tests for ttsa3r_jax.app.exports and ttsa3r_jax.app.summary_plot on small synthetic scenes (cameras on a circle)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from ttsa3r_jax import exports as ex
-from ttsa3r_jax.summary_plot import plot_summary, strip_frame_indices
+from ttsa3r_jax.app import exports as ex
+from ttsa3r_jax.app.summary_plot import plot_summary, strip_frame_indices
 
 T, H, W = 3, 8, 12
 FLOAT = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"

@@ -21,7 +21,10 @@ F = torch.nn.functional
 tnn = torch.nn
 
 from convert import key_table  # noqa: E402
-from ttsa3r_jax import dpt_head, layers, linear_head, postprocess  # noqa: E402
+from ttsa3r_jax.model import dpt_head
+from ttsa3r_jax.model import layers
+from ttsa3r_jax.model import linear_head
+from ttsa3r_jax.model import postprocess  # noqa: E402
 
 BASE = 100.0          # RoPE100
 REL_BAR = 1e-6        # single module: max abs err / max |torch|

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import ttsa3r_jax
-from ttsa3r_jax.network import CUT3RNet
+from ttsa3r_jax.model.network import CUT3RNet
 
 from conftest import FREE_STATE_BAR, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, assert_rel, golden
 

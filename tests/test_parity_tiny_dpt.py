@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import ttsa3r_jax
-from ttsa3r_jax.network import CUT3RNet
+from ttsa3r_jax.model.network import CUT3RNet
 from ttsa3r_jax.recurrent import encode
 
 from conftest import (ENCODER_BAR, EXAMPLES, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, STATE_BAR, assert_rel, golden,
@@ -72,7 +72,7 @@ def test_initial_state_memory_and_positions(tiny_dpt, inputs):
     state, mem = _apply(tiny_dpt, CUT3RNet.initial_state)
     assert_rel(state, inputs["state_init"], STATE_BAR, "state_init")
     np.testing.assert_array_equal(np.asarray(mem), inputs["mem_init"])
-    from ttsa3r_jax.decoder import POSE_POSITION, state_positions
+    from ttsa3r_jax.model.decoder import POSE_POSITION, state_positions
     np.testing.assert_array_equal(np.asarray(state_positions(tiny_dpt.cfg.state_size, tiny_dpt.cfg.state_width)),
                                   inputs["state_pos"])
     np.testing.assert_array_equal(np.array(POSE_POSITION), inputs["pose_pos"])

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import ttsa3r_jax
-from ttsa3r_jax.network import CUT3RNet
+from ttsa3r_jax.model.network import CUT3RNet
 from ttsa3r_jax.recurrent import encode
 
 from conftest import ENCODER_BAR, EXAMPLES, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, STATE_BAR, assert_rel, golden

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 
@@ -46,8 +47,19 @@ def test_save_and_restore_resume_the_stream(tiny_dpt, images, tmp_path):
     _assert_same(_stack(first + rest), ref)
     with pytest.raises(FileExistsError):
         rec.save(tmp_path / "stream")
-    with pytest.raises(ValueError, match="reset"):
+    with pytest.raises(ValueError, match="reset_every=4"):
         Reconstructor(tiny_dpt, "ttt3r", reset_every=2).restore(tmp_path / "stream")
+    with pytest.raises(ValueError, match="update='ttt3r'"):
+        Reconstructor(tiny_dpt, "ttsa3r", reset_every=4).restore(tmp_path / "stream")
+    with pytest.raises(ValueError, match="tau="):
+        Reconstructor(tiny_dpt, "ttt3r", reset_every=4, tau=2.0).restore(tmp_path / "stream")
+    with pytest.raises(ValueError, match="fusion="):
+        Reconstructor(tiny_dpt, "ttt3r", reset_every=4, fusion="max").restore(tmp_path / "stream")
+    with pytest.raises(ValueError, match="abs_after_mean="):
+        Reconstructor(tiny_dpt, "ttt3r", reset_every=4, abs_after_mean=False).restore(tmp_path / "stream")
+    other = ttsa3r_jax.Model(tiny_dpt.cfg, jax.tree_util.tree_map(lambda x: x * 1.0001, tiny_dpt.params))
+    with pytest.raises(ValueError, match="other weights"):
+        Reconstructor(other, "ttt3r", reset_every=4).restore(tmp_path / "stream")
     with pytest.raises(FileNotFoundError):
         Reconstructor(tiny_dpt, "ttt3r").restore(tmp_path / "nothing")
 
@@ -65,3 +77,13 @@ def test_stream_rejects_other_frame_sizes_and_bad_options(tiny_dpt, images):
         Reconstructor(tiny_dpt, "ttsa3r", reset_every=0)
     with pytest.raises(ValueError, match="nothing to save"):
         Reconstructor(tiny_dpt, "cut3r").save("/tmp/never")
+
+
+def test_pose_chain_stays_on_device_and_matches_geometry(tiny_dpt, images):
+    """The chaining carry is a device pytree (no host round trip per push) and one chunk of the whole video gives
+    the same world poses as the one-shot reconstruct, which chains with ``geometry.chain_reset_poses``."""
+    rec = Reconstructor(tiny_dpt, "cut3r", reset_every=2)
+    pred = rec.push_chunk(images)
+    assert all(isinstance(x, jax.Array) for x in jax.tree_util.tree_leaves(rec.chain))
+    ref = ttsa3r_jax.reconstruct(tiny_dpt, images, update="cut3r", reset_every=2)
+    np.testing.assert_allclose(pred["cam_to_world"], ref["cam_to_world"], rtol=0, atol=1e-6)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ttsa3r_jax.images import normalize_uint8, preprocess_frame
-from ttsa3r_jax.video import FrameSource, to_uint8
+from ttsa3r_jax.app.video import FrameSource, to_uint8
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "ttsa3r_jax" / "examples"
 

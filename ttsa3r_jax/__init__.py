@@ -1,7 +1,9 @@
 """TTSA3R / TTT3R / CUT3R streaming 3D reconstruction in JAX/Flax, numerically matching the official PyTorch code."""
 
-from .api import Model, Predictions, load_model, reconstruct, reconstruct_sweep, with_dtype
-from .config import ModelConfig, cut3r_224_linear, cut3r_512_dpt, parse_config_string
+from .api import reconstruct, reconstruct_sweep
+from .loading import Model, load_model, with_dtype
+from .predictions import Predictions
+from .model.config import ModelConfig, cut3r_224_linear, cut3r_512_dpt, parse_config_string
 from .gates import GateConfig, gate_config
 from .images import load_images
 

@@ -54,13 +54,15 @@ def _index_of(name, valid: tuple[str, ...], what: str) -> int:
     return valid.index(name)
 
 
-def _check_tau(tau) -> float:
+def check_tau(tau) -> float:
+    """The one check of tau (API, sweeps, CLI, evaluation): a finite real number > 0. TAUM compares the
+    non-negative ratio delta / mean(delta) with tau, so tau <= 0 would open every token's gate past one half."""
     is_real = np.ndim(tau) == 0 and np.issubdtype(np.asarray(tau).dtype, np.number) \
         and not np.issubdtype(np.asarray(tau).dtype, np.complexfloating)
     if isinstance(tau, bool) or not is_real:
-        raise ValueError(f"tau must be a finite real number, got {tau!r}")
-    if not math.isfinite(float(tau)):
-        raise ValueError(f"tau must be finite, got {tau!r}")
+        raise ValueError(f"tau must be a finite real number > 0, got {tau!r}")
+    if not (math.isfinite(float(tau)) and float(tau) > 0):
+        raise ValueError(f"tau must be a finite number > 0, got {tau!r}")
     return float(tau)
 
 
@@ -72,10 +74,10 @@ def _check_bool(flag) -> bool:
 
 def gate_config(update: str = "ttsa3r", tau: float = DEFAULT_TAU, fusion: str = "mul",
                 abs_after_mean: bool = True) -> GateConfig:
-    """Build a validated GateConfig from names; raises ValueError on an unknown rule/fusion or a non-finite tau."""
+    """Build a validated GateConfig from names; raises ValueError on an unknown rule/fusion or a bad tau."""
     rule_i = _index_of(update, RULES, "update rule")
     fusion_i = _index_of(fusion, FUSIONS, "fusion")
-    tau_f = _check_tau(tau)
+    tau_f = check_tau(tau)
     flag = _check_bool(abs_after_mean)
     return GateConfig(
         rule=jnp.asarray(rule_i, jnp.int32),
@@ -111,7 +113,7 @@ def stack_gate_configs(update: str | Sequence[str] = "ttsa3r", tau: float | Sequ
     columns = {name: col * k if len(col) == 1 else col for name, col in columns.items()}
     rules = [_index_of(u, RULES, "update rule") for u in columns["update"]]  # validate everything first
     fusions = [_index_of(f, FUSIONS, "fusion") for f in columns["fusion"]]
-    taus = [_check_tau(t) for t in columns["tau"]]
+    taus = [check_tau(t) for t in columns["tau"]]
     flags = [_check_bool(a) for a in columns["abs_after_mean"]]
     stacked = GateConfig(rule=jnp.asarray(rules, jnp.int32), fusion=jnp.asarray(fusions, jnp.int32),
                          tau=jnp.asarray(taus, jnp.float32), abs_after_mean=jnp.asarray(flags, jnp.bool_))

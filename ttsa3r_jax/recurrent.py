@@ -18,9 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import gates as gates_lib
-from .config import ModelConfig
-from .network import CUT3RNet
-from .postprocess import HEADS
+from .model.config import ModelConfig
+from .model.network import CUT3RNet
+from .model.postprocess import HEADS
 
 
 @flax.struct.dataclass

@@ -1,42 +1,100 @@
 """Streaming reconstruction for live sources: push frames (or chunks), get predictions as they come.
 
 Built on the same scan as :func:`ttsa3r_jax.reconstruct` (``recurrent.scan_views``); the carry between pushes is the
-same :class:`~ttsa3r_jax.recurrent.RecurrentState`, so streaming a video equals reconstructing it at once. The
-carry can be saved with orbax and restored to resume a stream.
+same :class:`~ttsa3r_jax.recurrent.RecurrentState` plus a small :class:`PoseChain` (how chunk-local poses map into
+the world frame), both kept on the device, so streaming a video equals reconstructing it at once and a push needs
+no device->host round trip before the next. The carry can be saved with orbax and restored to resume a stream;
+the saved stream records every setting and a digest of the weights, and a mismatch is refused.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import os
 from pathlib import Path
 from typing import Optional
 
+import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import gates as gates_lib
 from . import geometry
-from .api import (POSE_CHAININGS, Model, Predictions, _check_images, _check_outputs, _check_reset_every,
-                  _pad_axis, _reset_pose_param, add_camera_geometry, heads_for)
-from .config import ModelConfig
+from .loading import Model
+from .model.config import ModelConfig, config_to_string
+from .predictions import Predictions, add_camera_geometry, heads_for
 from .recurrent import RecurrentState, StepOptions, bucket_size, initial_carry, scan_views, view_schedule
+from .validation import (check_images, check_outputs, check_pose_chaining, check_reset_every, pad_axis,
+                         reset_pose_param)
+
+
+@flax.struct.dataclass
+class PoseChain:
+    """Where the stream's chunk-local poses sit in the world frame (the pose part of the carry).
+
+    ``anchor (4, 4)``: world <- current chunk (anchored chaining) or the product of earlier reset views' poses
+    (TTT3R demo chaining); ``last_local (4, 4)``: chunk-local pose of the last decoded view; ``new_chunk ()``: the
+    state was reset after the last decoded view.
+    """
+    anchor: jax.Array
+    last_local: jax.Array
+    new_chunk: jax.Array
+
+    @classmethod
+    def start(cls) -> "PoseChain":
+        eye = jnp.eye(4, dtype=jnp.float32)
+        return cls(anchor=eye, last_local=eye, new_chunk=jnp.zeros((), jnp.bool_))
+
+
+def chain_chunk(chain: PoseChain, local, resets, n_views, pose_chaining: str):
+    """World poses of a chunk's ``local (V, 4, 4)`` views (``resets (V,)``; views from ``n_views`` on are padding)
+    and the chain after its last real view; :func:`geometry.chain_reset_poses` /
+    :func:`geometry.chain_reset_poses_ttt3r_demo` over the stream so far."""
+    last = n_views - 1
+    if pose_chaining == "anchored":
+        # the previous view leads the sequence, so a reset after it anchors this chunk's first view to it
+        seq = jnp.concatenate([chain.last_local[None], local], axis=0)
+        flags = jnp.concatenate([chain.new_chunk[None], resets], axis=0)
+        world = geometry._matmul(chain.anchor, geometry.chain_reset_poses(seq, flags)[1:])
+        anchor = geometry._matmul(world[last], geometry.invert_rigid(local[last]))
+    else:
+        # an identity view appended after the chunk reads off the product of its reset views' poses
+        seq = jnp.concatenate([local, jnp.eye(4, dtype=local.dtype)[None]], axis=0)
+        flags = jnp.concatenate([resets, jnp.zeros((1,), bool)], axis=0)
+        flags = flags & (jnp.arange(flags.shape[0]) < n_views)
+        chained = geometry.chain_reset_poses_ttt3r_demo(seq, flags)
+        world = geometry._matmul(chain.anchor, chained[:-1])
+        anchor = geometry._matmul(chain.anchor, chained[-1])
+    return world, PoseChain(anchor=anchor, last_local=local[last], new_chunk=resets[last])
 
 
 @functools.lru_cache(maxsize=16)
-def _chunk_fn(cfg: ModelConfig, options: StepOptions, outputs: Optional[tuple[str, ...]]):
-    """One jitted chunk: scan (views padded to a bucket, padding invalid), kept views, camera geometry, the
-    requested ``outputs`` (None: all) and the chunk-local camera-to-world of every view (chained on the host)."""
-    def run(params, gate, carry, images, frames, resets, valid, kept):
+def _chunk_fn(cfg: ModelConfig, options: StepOptions, outputs: Optional[tuple[str, ...]], pose_chaining: str):
+    """One jitted chunk: scan (views padded to a bucket, padding invalid), pose chaining, kept views, camera
+    geometry and the requested ``outputs`` (None: all)."""
+    def run(params, gate, carry, chain, images, frames, resets, valid, kept, n_views):
         carry, raw = scan_views(params, cfg, gate, images, frames, resets, valid, options, carry=carry)
         local = geometry.pose_encoding_to_c2w(raw["camera_pose"])
+        world, chain = chain_chunk(chain, local, resets, n_views, pose_chaining)
         out = add_camera_geometry({k: jnp.take(v, kept, axis=0) for k, v in raw.items()})
+        out["cam_to_world"] = jnp.take(world, kept, axis=0)
         if outputs is not None:
-            out = {k: out[k] for k in outputs if k in out}  # cam_to_world is chained on the host
-        return carry, out, local
+            out = {k: out[k] for k in outputs}
+        return carry, chain, out
     return jax.jit(run)
+
+
+def params_digest(params) -> str:
+    """BLAKE2b of every weight (path, dtype, shape, bytes) in path order: identifies the weights of a stream."""
+    h = hashlib.blake2b(digest_size=16)
+    for path, leaf in sorted(jax.tree_util.tree_leaves_with_path(params), key=lambda pl: jax.tree_util.keystr(pl[0])):
+        arr = np.asarray(leaf)
+        h.update(f"{jax.tree_util.keystr(path)}|{arr.dtype}|{arr.shape}|".encode())
+        h.update(np.ascontiguousarray(arr).view(np.uint8).reshape(-1).data)
+    return h.hexdigest()
 
 
 class Reconstructor:
@@ -52,23 +110,28 @@ class Reconstructor:
                  fusion: str = "mul", abs_after_mean: bool = True, reset_every: Optional[int] = None,
                  reset_pose: Optional[str] = None, pose_chaining: str = "anchored", return_states: bool = False,
                  outputs=None):
-        if pose_chaining not in POSE_CHAININGS:
-            raise ValueError(f"pose_chaining must be one of {', '.join(POSE_CHAININGS)}, got {pose_chaining!r}")
         self.model = model
-        self.update = update
         self.gate = gates_lib.gate_config(update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
-        self.reset_every = _check_reset_every(reset_every)
-        self.outputs = _check_outputs(outputs, return_states)
-        self.options = StepOptions(pose_param_after_reset=_reset_pose_param(reset_pose), return_states=return_states,
+        self.reset_every = check_reset_every(reset_every)
+        self.outputs = check_outputs(outputs, return_states)
+        self.options = StepOptions(pose_param_after_reset=reset_pose_param(reset_pose), return_states=return_states,
                                    heads=heads_for(self.outputs))
-        self.pose_chaining = pose_chaining
+        self.pose_chaining = check_pose_chaining(pose_chaining)
+        # every setting that shapes the stream's results; a saved stream resumes only under the same ones
+        self.settings = {"update": update, "tau": float(tau), "fusion": fusion, "abs_after_mean": bool(abs_after_mean),
+                         "reset_every": self.reset_every, "reset_pose": reset_pose, "pose_chaining": pose_chaining,
+                         "return_states": bool(return_states),
+                         "outputs": None if self.outputs is None else list(self.outputs),
+                         "model_config": config_to_string(model.cfg), "compute_dtype": model.cfg.compute_dtype}
         self.frame_size: Optional[tuple[int, int]] = None
         self.state: Optional[RecurrentState] = None
+        self.chain = PoseChain.start()
         self.frames_seen = 0
-        self._anchor = np.eye(4)          # anchored chaining: world <- current chunk
-        self._last_pose = np.eye(4)       # global pose of the last decoded view
-        self._new_chunk = True            # the next decoded view opens a chunk
-        self._views_decoded = 0
+        self._digest: Optional[str] = None
+
+    @property
+    def update(self) -> str:
+        return self.settings["update"]
 
     # --- pushing -----------------------------------------------------------------------------------------------
     def push(self, frame) -> Predictions:
@@ -78,50 +141,38 @@ class Reconstructor:
 
     def push_chunk(self, frames) -> Predictions:
         """Process ``(n, H, W, 3)`` frames in one scan; returns predictions with a leading n axis."""
-        imgs = _check_images(frames, self.model.cfg.patch_size, batched=False)
+        imgs = check_images(frames, self.model.cfg.patch_size, batched=False)
         hw = tuple(imgs.shape[1:3])
         if self.frame_size is None:
             self.frame_size = hw
-            n_tokens = (hw[0] // self.model.cfg.patch_size) * (hw[1] // self.model.cfg.patch_size)
-            self.state = initial_carry(self.model.params, self.model.cfg, n_tokens)
+            self.state = initial_carry(self.model.params, self.model.cfg, self._num_tokens(hw))
         elif hw != self.frame_size:
             raise ValueError(f"frame size {hw[0]}x{hw[1]} differs from the stream's {self.frame_size[0]}x"
                              f"{self.frame_size[1]} (HxW); start a new Reconstructor")
         frames_idx, resets, dups = view_schedule(imgs.shape[0], self.reset_every, start=self.frames_seen)
         n_views, n_frames = len(frames_idx), imgs.shape[0]
         v_pad, t_pad = bucket_size(n_views), bucket_size(n_frames)
-        valid = _pad_axis(np.ones(n_views, bool), v_pad)
-        kept = _pad_axis(np.flatnonzero(~dups).astype(np.int32), t_pad)
-        fn = _chunk_fn(self.model.cfg, self.options, self.outputs)
-        self.state, raw, local = fn(self.model.params, self.gate, self.state, _pad_axis(imgs, t_pad),
-                                    _pad_axis(frames_idx, v_pad), _pad_axis(resets, v_pad), valid, kept)
-        raw, local = jax.device_get((raw, local))
+        valid = pad_axis(np.ones(n_views, bool), v_pad)
+        kept = pad_axis(np.flatnonzero(~dups).astype(np.int32), t_pad)
+        fn = _chunk_fn(self.model.cfg, self.options, self.outputs, self.pose_chaining)
+        self.state, self.chain, out = fn(self.model.params, self.gate, self.state, self.chain, pad_axis(imgs, t_pad),
+                                         pad_axis(frames_idx, v_pad), pad_axis(resets, v_pad), valid, kept,
+                                         np.int32(n_views))
         self.frames_seen += n_frames
-        pred = self._finish({k: v[:n_frames] for k, v in raw.items()}, local[:n_views], resets, dups)
-        if self.outputs is not None and "cam_to_world" not in self.outputs:
-            del pred["cam_to_world"]
-        return pred
+        return Predictions({k: v[:n_frames] for k, v in jax.device_get(out).items()})
 
-    def _finish(self, out, local, resets, dups) -> Predictions:
-        local = np.asarray(local, np.float64)
-        poses = []
-        for v in range(local.shape[0]):
-            if self.pose_chaining == "anchored" and self._new_chunk and self._views_decoded > 0:
-                self._anchor = self._last_pose @ np.linalg.inv(local[v])
-            g = self._anchor @ local[v]
-            if not dups[v]:
-                poses.append(g)
-            if self.pose_chaining == "ttt3r_demo" and resets[v]:
-                self._anchor = self._anchor @ local[v]   # TTT3R demo: product of earlier reset views' poses
-            self._last_pose = g
-            self._new_chunk = bool(resets[v])
-            self._views_decoded += 1
-        out["cam_to_world"] = np.stack(poses).astype(np.float32)
-        return Predictions(out)
+    def _num_tokens(self, hw) -> int:
+        patch = self.model.cfg.patch_size
+        return (hw[0] // patch) * (hw[1] // patch)
+
+    def _weights_digest(self) -> str:
+        if self._digest is None:
+            self._digest = params_digest(self.model.params)
+        return self._digest
 
     # --- saving and resuming -------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
-        """Save the stream position (carry, pose anchors, counters) to a new directory with orbax."""
+        """Save the stream position (carry, pose chain, counters, settings, weights digest) to a new directory."""
         import orbax.checkpoint as ocp
 
         if self.state is None:
@@ -129,17 +180,15 @@ class Reconstructor:
         path = Path(path).resolve()
         if path.exists():
             raise FileExistsError(f"{path} already exists")
-        meta = {"frame_size": list(self.frame_size), "frames_seen": self.frames_seen, "update": self.update,
-                "reset_every": self.reset_every, "pose_chaining": self.pose_chaining,
-                "new_chunk": self._new_chunk, "views_decoded": self._views_decoded}
-        tree = {"carry": jax.tree_util.tree_map(np.asarray, self.state), "anchor": self._anchor,
-                "last_pose": self._last_pose}
+        meta = {"frame_size": list(self.frame_size), "frames_seen": self.frames_seen, "settings": self.settings,
+                "weights_digest": self._weights_digest()}
+        tree = jax.tree_util.tree_map(np.asarray, {"carry": self.state, "chain": self.chain})
         with ocp.StandardCheckpointer() as ckptr:
             ckptr.save(path / "state", tree)
         (path / "stream.json").write_text(json.dumps(meta, indent=2))
 
     def restore(self, path: str | os.PathLike) -> "Reconstructor":
-        """Resume from :meth:`save` output (same model and options); returns self."""
+        """Resume from :meth:`save` output; the model's weights and every setting must be the saved ones."""
         import orbax.checkpoint as ocp
 
         path = Path(path).resolve()
@@ -147,19 +196,20 @@ class Reconstructor:
         if not meta_file.is_file():
             raise FileNotFoundError(f"{path} is not a saved stream (no stream.json)")
         meta = json.loads(meta_file.read_text())
-        if meta["reset_every"] != self.reset_every or meta["pose_chaining"] != self.pose_chaining:
-            raise ValueError("saved stream used other reset/pose options: "
-                             f"reset_every={meta['reset_every']}, pose_chaining={meta['pose_chaining']}")
+        saved = meta.get("settings", {})
+        differ = [f"{k}={saved.get(k)!r} (now {v!r})" for k, v in self.settings.items() if saved.get(k) != v]
+        if differ:
+            raise ValueError(f"the saved stream {path} used other settings: {'; '.join(differ)}")
+        if meta.get("weights_digest") != self._weights_digest():
+            raise ValueError(f"the saved stream {path} was made with other weights (digest "
+                             f"{meta.get('weights_digest')}, this model {self._weights_digest()})")
         hw = tuple(meta["frame_size"])
-        cfg = self.model.cfg
-        n_tokens = (hw[0] // cfg.patch_size) * (hw[1] // cfg.patch_size)
-        abstract = {"carry": jax.tree_util.tree_map(np.asarray, initial_carry(self.model.params, cfg, n_tokens)),
-                    "anchor": np.eye(4), "last_pose": np.eye(4)}
+        abstract = jax.tree_util.tree_map(np.asarray, {
+            "carry": initial_carry(self.model.params, self.model.cfg, self._num_tokens(hw)),
+            "chain": PoseChain.start()})
         with ocp.StandardCheckpointer() as ckptr:
             tree = ckptr.restore(path / "state", abstract)
         self.state = jax.tree_util.tree_map(jnp.asarray, tree["carry"])
-        self._anchor, self._last_pose = np.asarray(tree["anchor"]), np.asarray(tree["last_pose"])
+        self.chain = jax.tree_util.tree_map(jnp.asarray, tree["chain"])
         self.frame_size, self.frames_seen = hw, int(meta["frames_seen"])
-        self._new_chunk = bool(meta["new_chunk"])
-        self._views_decoded = int(meta["views_decoded"])
         return self

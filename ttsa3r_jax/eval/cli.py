@@ -127,8 +127,9 @@ def _fail(msg) -> int:
 
 def run_eval(args) -> int:
     """Run the evaluation described by parsed `eval` arguments; 0 on success, 2 on bad input or missing data."""
-    from .. import provenance
-    from . import report, runner
+    from ..app import provenance
+    from . import report
+    from . import runner
 
     try:
         cfg = config_from_args(args)

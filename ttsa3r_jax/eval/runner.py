@@ -10,13 +10,12 @@ dict that records every choice made (written into the report header by `report.p
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ..provenance import load_model_cached  # shared with ttsa3r run
+from ..app.provenance import load_model_cached  # shared with ttsa3r run
 from . import datasets as DS
 from . import protocols as P
 from .depth_metrics import ALIGN_MODES, METRIC_KEYS, average_sequences, depth_metrics
@@ -54,7 +53,7 @@ class Setting:
 
 def expand_settings(updates: Sequence[str], taus: Sequence[float], reset_every: int | None = None) -> list[Setting]:
     """Every update rule x every tau for rules that use tau (ttsa3r, taum); one setting for the others."""
-    from ..gates import DEFAULT_TAU, RULES
+    from ..gates import DEFAULT_TAU, RULES, check_tau
 
     if not updates:
         raise ValueError("at least one --update rule is needed")
@@ -64,8 +63,8 @@ def expand_settings(updates: Sequence[str], taus: Sequence[float], reset_every: 
         if u not in RULES:
             raise ValueError(f"unknown update rule {u!r}; valid names: {', '.join(RULES)}")
         for tau in (taus if u in TAU_RULES else [None]):
-            if tau is not None and not math.isfinite(float(tau)):
-                raise ValueError(f"tau must be finite, got {tau!r}")
+            if tau is not None:
+                check_tau(tau)
             s = Setting(u, None if tau is None else float(tau), reset_every)
             if s not in out:
                 out.append(s)

@@ -17,7 +17,7 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from .images import IMAGE_EXTENSIONS, list_image_files, preprocess_frame
+from ..images import IMAGE_EXTENSIONS, list_image_files, preprocess_frame
 
 __all__ = ["Frame", "FrameChunk", "FrameSource", "to_uint8"]
 

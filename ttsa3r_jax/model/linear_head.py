@@ -25,7 +25,7 @@ class LinearHead(nn.Module):
 
     @nn.compact
     def __call__(self, head_in, pos, hw, heads=HEADS):
-        """``heads`` (static): the branches to run (see :class:`~ttsa3r_jax.dpt_head.DPTHead`)."""
+        """``heads`` (static): the branches to run (see :class:`~ttsa3r_jax.model.dpt_head.DPTHead`)."""
         cfg = self.cfg
         d, p = cfg.dec_embed_dim, cfg.patch_size
         hp, wp = hw[0] // p, hw[1] // p

@@ -15,12 +15,11 @@ from typing import Optional, Sequence
 
 __all__ = ["main", "build_parser", "EXAMPLES_DIR", "DEMO_CHECKPOINT"]
 
-EXAMPLES_DIR = Path(__file__).resolve().parent / "examples"
+EXAMPLES_DIR = Path(__file__).resolve().parent.parent / "examples"
 DEMO_CHECKPOINT = EXAMPLES_DIR / "tiny_dpt.pth"
 #: demo resolution: the long side of the frames; 512 takes over a minute on a 2-core CPU, 320 about 20 s
 DEMO_SIZE = 320
-UPDATE_RULES = ("cut3r", "ttt3r", "ttsa3r", "taum", "scum")
-FUSIONS = ("mul", "avg", "max", "min")
+from ..gates import FUSIONS, RULES, check_tau
 
 
 class _OneLineErrorParser(argparse.ArgumentParser):
@@ -54,6 +53,13 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _tau(text: str) -> float:
+    try:
+        return check_tau(float(text))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"{e} (got {text!r})") from None
+
+
 def _finite_float(text: str) -> float:
     try:
         value = float(text)
@@ -65,10 +71,10 @@ def _finite_float(text: str) -> float:
 
 
 def _output_list(text: str) -> tuple:
-    from .api import _check_outputs
+    from ..validation import check_outputs
 
     try:
-        return _check_outputs(text, False)
+        return check_outputs(text, False)
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
 
@@ -89,10 +95,10 @@ def _image_size(text: str) -> int:
 
 def _add_model_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("state update")
-    g.add_argument("--update", choices=UPDATE_RULES, default="ttsa3r",
+    g.add_argument("--update", choices=RULES, default="ttsa3r",
                    help="state update rule: cut3r (full update), ttt3r (attention-based rate), ttsa3r (temporal x "
                         "spatial gate, default), taum (temporal gate only), scum (spatial gate only)")
-    g.add_argument("--tau", type=_positive_float, default=1.5, metavar="T",
+    g.add_argument("--tau", type=_tau, default=1.5, metavar="T",
                    help="temporal threshold of the ttsa3r/taum gate (default: %(default)s, the official value)")
     g.add_argument("--fusion", choices=FUSIONS, default="mul",
                    help="how ttsa3r fuses its temporal and spatial rates (default: %(default)s)")
@@ -140,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ttsa3r",
         description="Streaming 3D reconstruction with CUT3R / TTT3R / TTSA3R in JAX.",
         epilog="Run 'ttsa3r COMMAND --help' for the options of a command. Try 'ttsa3r demo' first.")
-    from . import __version__
+    from .. import __version__
 
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("--no-compile-cache", action="store_true",
@@ -175,6 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "crop, for the 224 linear model); other multiples of 16 work for experiments")
     _add_model_options(p)
     _add_output_options(p)
+    _add_viewer_options(p)
     p.set_defaults(_ttsa3r_handler=_cmd_run)
 
     p = sub.add_parser(
@@ -187,12 +194,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=_image_size, default=DEMO_SIZE, metavar="N",
                    help=f"long side of the frames (default: {DEMO_SIZE}, which keeps the CPU demo under a minute; "
                         "512 is the real models' size)")
-    p.add_argument("--update", choices=UPDATE_RULES, default="ttsa3r", help="state update rule (default: ttsa3r)")
+    p.add_argument("--update", choices=RULES, default="ttsa3r", help="state update rule (default: ttsa3r)")
     p.add_argument("--chunk-size", type=_positive_int, default=16, metavar="N",
                    help="frames per jitted step (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no per-frame table")
     p.set_defaults(_ttsa3r_handler=_cmd_demo)
 
+    _add_view(sub)
+    from .batch import add_batch_parser  # ttsa3r batch: many inputs, device-sized batches (app/batch.py)
+
+    add_batch_parser(sub)
     _add_eval(sub)
     return parser
 
@@ -200,7 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _add_eval(sub) -> None:
     """Wire ``ttsa3r_jax.eval.cli`` as the eval subcommand, or a stub that reports it missing."""
     try:
-        from .eval.cli import add_eval_parser, run_eval
+        from ..eval.cli import add_eval_parser, run_eval
     except ModuleNotFoundError as err:
         if err.name not in ("ttsa3r_jax.eval.cli", "ttsa3r_jax.eval"):
             raise
@@ -283,11 +294,99 @@ def _cmd_run(args) -> int:
     from .run_job import run_job
 
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    result = run_job(args.input, args.checkpoint, args.out, _run_options(args), log=log)
+    finalize, view = _viewer_hooks(args, log)  # extras and the .rrd path are checked before anything runs
+    result = run_job(args.input, args.checkpoint, args.out, _run_options(args), log=log, finalize=finalize)
     if not args.quiet:
         print(f"{result.num_frames} frames at {result.frame_size[1]}x{result.frame_size[0]} (WxH), "
               f"{result.num_points} points, {result.seconds:.1f} s -> {result.out_dir}")
+    if view is not None:
+        view(result.out_dir)
     return 0
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# viewer (viser) and Rerun recording: optional extras
+# ---------------------------------------------------------------------------------------------------------------------
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {text!r}")
+    return value
+
+
+def _add_viewer_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("viewer and recording (optional extras)")
+    g.add_argument("--view", action="store_true",
+                   help="open the interactive viewer (viser, extra 'viewer') on the output at the end")
+    g.add_argument("--port", type=_port, default=8080, metavar="P",
+                   help="viewer port on localhost (default: %(default)s; 0 picks a free port)")
+    g.add_argument("--rerun", default=None, metavar="FILE.rrd",
+                   help="also write a Rerun recording (rerun-sdk, extra 'rerun'): per-frame image, depth, "
+                        "confidence, points and pinhole camera with its pose on a 'frame' timeline")
+
+
+def _add_view(sub) -> None:
+    p = sub.add_parser(
+        "view", help="interactive 3D viewer of a 'ttsa3r run' output directory (viser)",
+        description="Serve an interactive viewer (viser, optional extra 'viewer') of a 'ttsa3r run' output "
+                    "directory on localhost: fused point cloud with confidence and point-size controls, camera "
+                    "frusta with their images, frame slider with playback, world-frame vs self-view points, "
+                    "trajectory. Stop it with Ctrl-C.")
+    p.add_argument("out_dir", metavar="OUT_DIR", help="a directory written by 'ttsa3r run'")
+    p.add_argument("--port", type=_port, default=8080, metavar="P",
+                   help="port on localhost (default: %(default)s; 0 picks a free port)")
+    p.add_argument("--max-points", type=_positive_int, default=1_000_000, metavar="N",
+                   help="most points drawn at once (default: %(default)s)")
+    p.set_defaults(_ttsa3r_handler=_cmd_view)
+
+
+def _serve_viewer(out_dir, port: int, max_points: int = 1_000_000) -> None:
+    from .viewer import serve
+
+    serve(out_dir, port=port, max_points=max_points, log=lambda msg: print(msg, flush=True))
+
+
+def _cmd_view(args) -> int:
+    from .viewer import RunOutput, viser_missing
+
+    RunOutput.open(args.out_dir)  # a clear error for a directory that is not a run output, before the extra
+    missing = viser_missing()
+    if missing:
+        _fail(missing)
+    _serve_viewer(args.out_dir, args.port, args.max_points)
+    return 0
+
+
+def _viewer_hooks(args, log):
+    """(finalize, view) for run_job from --rerun / --view, after checking the extras and the .rrd path."""
+    finalize = view = None
+    if getattr(args, "view", False):
+        from .viewer import viser_missing
+
+        missing = viser_missing()
+        if missing:
+            _fail(missing)
+        port = args.port
+        view = lambda out_dir: _serve_viewer(out_dir, port)  # noqa: E731
+    if getattr(args, "rerun", None):
+        from .rerun_log import check_rrd_path, rerun_missing, write_recording
+
+        missing = rerun_missing()
+        if missing:
+            _fail(missing)
+        rrd = check_rrd_path(args.rerun, overwrite=args.overwrite)
+        out = Path(args.out).expanduser().resolve()
+
+        def finalize(tmp_dir):
+            # a recording inside the output directory is written into its temporary copy
+            target = Path(tmp_dir) / rrd.relative_to(out) if out in rrd.parents else rrd
+            write_recording(tmp_dir, target)
+            log(f"rerun recording: {rrd}")
+    return finalize, view
 
 
 def _cmd_demo(args) -> int:

@@ -74,7 +74,7 @@ class CUT3RNet(nn.Module):
         return self.downstream_head(head_in, pos, hw, heads)
 
     def decode_tokens(self, state, feat, pos, pose_token, need_abs=True):
-        """The two decoders alone (see :class:`~ttsa3r_jax.decoder.Decoder`)."""
+        """The two decoders alone (see :class:`~ttsa3r_jax.model.decoder.Decoder`)."""
         return self.decoder(state, feat, pos, pose_token, need_abs)
 
     def inquire(self, global_feat, mem):

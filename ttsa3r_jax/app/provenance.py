@@ -25,7 +25,7 @@ def _file_key(path) -> tuple:
 def load_model_cached(path):
     """``load_model``, remembering the last model (keyed by real path, size, mtime) so repeated runs in one process
     (the demo, tests, notebooks, several benchmarks) do not re-read the checkpoint. Holds at most one model."""
-    from .api import load_model
+    from ..loading import load_model
 
     if not Path(path).expanduser().exists():
         return load_model(path)  # raises the usual FileNotFoundError

@@ -438,7 +438,7 @@ def write_glb(
 
     binary = b"".join(bin_parts)
     gltf = {
-        "asset": {"version": "2.0", "generator": "ttsa3r_jax.exports"},
+        "asset": {"version": "2.0", "generator": "ttsa3r_jax.app.exports"},
         "scene": 0,
         "scenes": [{"nodes": list(range(len(nodes)))}],
         "nodes": nodes,

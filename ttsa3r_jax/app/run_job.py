@@ -1,6 +1,6 @@
 """The ``ttsa3r run`` pipeline: stream a video / image folder through a model and write every export.
 
-Frames are read chunk by chunk (:class:`~ttsa3r_jax.video.FrameSource`), pushed through one
+Frames are read chunk by chunk (:class:`~ttsa3r_jax.app.video.FrameSource`), pushed through one
 :class:`~ttsa3r_jax.streaming.Reconstructor` (the recurrent state carries across chunks, so the result equals one
 ``reconstruct`` call), and each chunk's per-frame files are written as soon as it is decoded. Memory stays bounded:
 
@@ -57,8 +57,6 @@ DEPTH_PNG_SCALE = 1000.0
 RUN_INFO_NAME = "run_info.json"
 _GENERATOR = "ttsa3r_jax run"
 _THUMB_SIDE = 192
-UPDATE_RULES = ("cut3r", "ttt3r", "ttsa3r", "taum", "scum")
-FUSIONS = ("mul", "avg", "max", "min")
 
 
 # What the exports need: always computed, whatever --outputs asks for (no world-frame or colour head among them).
@@ -91,12 +89,9 @@ class RunOptions:
 
     def validate(self) -> "RunOptions":
         """Raise ValueError naming the first bad option."""
-        if self.update not in UPDATE_RULES:
-            raise ValueError(f"unknown update rule {self.update!r}; choose one of {', '.join(UPDATE_RULES)}")
-        if self.fusion not in FUSIONS:
-            raise ValueError(f"unknown fusion {self.fusion!r}; choose one of {', '.join(FUSIONS)}")
-        if not (isinstance(self.tau, (int, float)) and math.isfinite(self.tau) and self.tau > 0):
-            raise ValueError(f"--tau must be a positive number, got {self.tau!r}")
+        from ..gates import gate_config
+
+        gate_config(self.update, tau=self.tau, fusion=self.fusion)  # the one check of rule, fusion and tau
         for name in ("frame_interval", "chunk_size", "stride", "max_points"):
             _positive_int(getattr(self, name), name)
         for name in ("reset_every", "max_frames"):
@@ -109,8 +104,8 @@ class RunOptions:
         if not (isinstance(self.conf_threshold, (int, float)) and math.isfinite(self.conf_threshold)):
             raise ValueError(f"--conf-threshold must be a finite number, got {self.conf_threshold!r}")
         if self.outputs is not None:
-            from .api import _check_outputs
-            _check_outputs(self.outputs, False)
+            from ..validation import check_outputs
+            check_outputs(self.outputs, False)
         if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
             raise ValueError(f"--voxel-size must be a positive number, got {self.voxel_size!r}")
         return self
@@ -324,10 +319,12 @@ def _write_png_rgb(path: Path, rgb: np.ndarray) -> None:
 # ---------------------------------------------------------------------------------------------------------------------
 
 def run_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *, model=None,
-            log: Callable[[str], None] = print) -> RunResult:
+            log: Callable[[str], None] = print, finalize: Optional[Callable[[Path], None]] = None) -> RunResult:
     """Reconstruct ``input_path`` (video file, image folder or glob) with ``checkpoint`` into directory ``out``.
 
-    ``model``: an already loaded :class:`~ttsa3r_jax.api.Model` for ``checkpoint`` (skips loading). Raises
+    ``model``: an already loaded :class:`~ttsa3r_jax.api.Model` for ``checkpoint`` (skips loading). ``finalize``:
+    called with the complete, still temporary output directory just before it is renamed into place (e.g. to write
+    a Rerun recording from it); an exception there discards the output like any other. Raises
     ValueError / FileNotFoundError / FileExistsError (and the converter's CheckpointError / ConversionError) on bad
     input, before anything is written or with the partial output removed.
     """
@@ -341,6 +338,8 @@ def run_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *
         staging = _Staging(out)
         try:
             result = _run(source, model, checkpoint, out, staging.path, opts, log)
+            if finalize is not None:
+                finalize(staging.path)
             staging.commit()
         except BaseException:
             staging.discard()
@@ -350,16 +349,18 @@ def run_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *
     return result
 
 
-def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: RunOptions, log) -> RunResult:
+def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: RunOptions, log,
+         rec=None) -> RunResult:
     from tqdm import tqdm
 
-    from .streaming import Reconstructor
+    from ..streaming import Reconstructor
     from .summary_plot import plot_summary
 
     started = time.time()
     outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
-    rec = Reconstructor(model, opts.update, tau=opts.tau, fusion=opts.fusion, reset_every=opts.reset_every,
-                        outputs=outputs)
+    if rec is None:  # ttsa3r batch passes a stand-in that replays predictions computed for a whole batch
+        rec = Reconstructor(model, opts.update, tau=opts.tau, fusion=opts.fusion, reset_every=opts.reset_every,
+                            outputs=outputs)
     folders = ["depth", "images"] + (["depth_preview", "conf_preview"] if opts.previews else []) + \
         (["cameras"] if opts.save_cameras else [])
     for name in folders:
@@ -493,7 +494,7 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
 
 
 def _model_config_string(model) -> str:
-    from .config import config_to_string
+    from ..model.config import config_to_string
 
     try:
         return config_to_string(model.cfg)

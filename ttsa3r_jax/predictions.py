@@ -1,0 +1,79 @@
+"""What a reconstruction returns: the output names, the head branch each needs, and the outputs derived inside
+the jit (kept views, chained poses, depth, focal, intrinsics); ``Predictions``, a dict that is also a pytree."""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from . import geometry
+from .model.postprocess import HEADS
+
+
+class Predictions(dict):
+    """Per-frame arrays by official key name; also readable as attributes (``pred.depth``)."""
+
+    def __getattr__(self, name):
+        try:
+            return self[name]
+        except KeyError:
+            raise AttributeError(f"no prediction named {name!r}; available: {', '.join(sorted(self))}") from None
+
+    def __dir__(self):
+        return list(super().__dir__()) + list(self)
+
+
+jax.tree_util.register_pytree_with_keys(
+    Predictions,
+    lambda p: (tuple((jax.tree_util.DictKey(k), p[k]) for k in sorted(p)), tuple(sorted(p))),
+    lambda keys, leaves: Predictions(zip(keys, leaves)),
+    flatten_func=lambda p: (tuple(p[k] for k in sorted(p)), tuple(sorted(p))))
+
+
+# Every output by name, and the head branch it needs (None: always computed, cheap).
+OUTPUTS = {
+    "pts3d_in_self_view": "self", "conf_self": "self", "depth": "self", "focal": "self", "intrinsics": "self",
+    "pts3d_in_other_view": "cross", "conf": "cross",
+    "rgb": "rgb",
+    "camera_pose": None, "cam_to_world": None,
+    "update_rate": None, "temporal_mask": None, "spatial_mask": None, "state_change": None,
+    "feat_dissimilarity": None, "spatial_signal": None, "ttt3r_logit_mean": None,
+}
+STATE_OUTPUTS = ("state_in", "state_cand", "state_out", "mem_in", "mem_cand", "mem_out", "pose_in", "pose_out")
+
+
+def heads_for(outputs: Optional[Sequence[str]]) -> tuple[str, ...]:
+    """The head branches (``postprocess.HEADS`` order) that the requested outputs need."""
+    if outputs is None:
+        return HEADS
+    need = {OUTPUTS.get(o) for o in outputs}
+    return tuple(h for h in HEADS if h in need)
+
+
+def derive(raw: dict, view_resets, kept, time_axis: int, pose_chaining: str) -> dict:
+    """Inside the jit: keep the non-duplicate views, chain poses across resets, add cam_to_world, depth, focal
+    and intrinsics. ``view_resets (V,)`` bool and ``kept (T,)`` view indices are traced arrays."""
+    out = {k: jnp.take(v, kept, axis=time_axis) for k, v in raw.items()}
+    # chain along the view axis, moved next to the 4x4 axes: (..., V, 4, 4)
+    c2w_local = jnp.moveaxis(geometry.pose_encoding_to_c2w(raw["camera_pose"]), time_axis, -3)
+    if pose_chaining == "anchored":
+        resets = jnp.broadcast_to(view_resets, c2w_local.shape[:-2])
+        c2w = jnp.take(geometry.chain_reset_poses(c2w_local, resets), kept, axis=-3)
+    else:
+        resets = jnp.broadcast_to(jnp.take(view_resets, kept), c2w_local.shape[:-3] + kept.shape)
+        c2w = geometry.chain_reset_poses_ttt3r_demo(jnp.take(c2w_local, kept, axis=-3), resets)
+    out["cam_to_world"] = jnp.moveaxis(c2w, -3, time_axis)
+    return add_camera_geometry(out)
+
+
+def add_camera_geometry(out: dict) -> dict:
+    """Add ``depth`` (z of the self-view points), the official Weiszfeld ``focal`` and ``intrinsics`` (traceable;
+    nothing is added when the self-view points were not computed)."""
+    if "pts3d_in_self_view" in out:
+        pts = out["pts3d_in_self_view"]
+        out["depth"] = geometry.depth_from_pts3d(pts)
+        out["focal"] = geometry.estimate_focal_weiszfeld(pts)
+        out["intrinsics"] = geometry.intrinsics_from_focal(out["focal"], pts.shape[-3], pts.shape[-2])
+    return out
