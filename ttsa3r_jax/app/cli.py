@@ -182,6 +182,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_options(p)
     _add_output_options(p)
     _add_viewer_options(p)
+    p.add_argument("--global-align", action="store_true",
+                   help="instead of one streaming pass, run the official demo_ga.py global alignment (pair "
+                        "predictions of forward/backward frame sequences, MST init, 300 Adam iterations, "
+                        "clean_pointcloud) and write the exports of the aligned result plus ga_loss.png; at most "
+                        "16 frames (pairs grow as n^2; see ttsa3r_jax/app/ga_job.py)")
     p.set_defaults(_ttsa3r_handler=_cmd_run)
 
     p = sub.add_parser(
@@ -295,6 +300,8 @@ def _cmd_run(args) -> int:
 
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     finalize, view = _viewer_hooks(args, log)  # extras and the .rrd path are checked before anything runs
+    if getattr(args, "global_align", False):
+        from .ga_job import run_ga_job as run_job  # same outputs, from the globally aligned result
     result = run_job(args.input, args.checkpoint, args.out, _run_options(args), log=log, finalize=finalize)
     if not args.quiet:
         print(f"{result.num_frames} frames at {result.frame_size[1]}x{result.frame_size[0]} (WxH), "
