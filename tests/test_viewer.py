@@ -171,6 +171,29 @@ def test_play_advances_frames(view):
     assert seen == set(range(T))
 
 
+def test_view_command_prints_the_url_serves_and_stops(run_dir, capsys, monkeypatch):
+    """``ttsa3r view DIR --port 0``: prints the URL, serves the page until Ctrl-C, then stops the server."""
+    built, pages = [], []
+    real_build = viewer_mod.build_viewer
+
+    def build(*args, **kwargs):
+        built.append(real_build(*args, **kwargs))
+        return built[-1]
+
+    def block():  # stands for the user: load the page, then press Ctrl-C
+        with urllib.request.urlopen(built[0].url, timeout=30) as r:
+            pages.append(r.status)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(viewer_mod, "build_viewer", build)
+    monkeypatch.setattr(viewer_mod, "_block", block)
+    assert main(["view", str(run_dir), "--port", "0"]) == 0
+    out = capsys.readouterr().out
+    assert pages == [200] and built[0].url in out and f"({T} frames)" in out
+    with pytest.raises(OSError):  # stopped: nothing answers on that port any more
+        urllib.request.urlopen(built[0].url, timeout=5)
+
+
 def test_view_refuses_a_directory_that_is_not_a_run_output(tmp_path, capsys):
     (tmp_path / "some.txt").write_text("x")
     assert main(["view", str(tmp_path)]) == 2

@@ -334,8 +334,12 @@ def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_poin
         stride = max(run.stride, math.ceil(math.sqrt(t * h * w / 4_000_000)))
     sources = {label: keys for label, keys in POINT_SOURCES.items() if run.has(keys[0]) and run.has(keys[1])}
     candidates = {label: _candidates(run, *keys, stride) for label, keys in sources.items()}
-    images = [run.image(i) for i in range(t)]
-    colors = np.stack([im[::stride, ::stride] for im in images])
+    colors, thumbs = [], []  # one full-resolution frame in memory at a time
+    for i in range(t):
+        image = run.image(i)
+        colors.append(image[::stride, ::stride])
+        thumbs.append(_thumbnail(image, image_side))
+    colors = np.stack(colors)
     default_source = "self view + pose"
     centres = run.cam_to_world[:, :3, 3]
     extent, middle = _scene_extent(candidates[default_source].pts, centres)
@@ -383,7 +387,7 @@ def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_poin
             frusta.append(server.scene.add_camera_frustum(
                 f"/cameras/frame_{i:05d}", fov=float(2 * math.atan2(h / 2.0, k[1, 1])), aspect=w / h,
                 scale=fov_scale, thickness=fov_scale / 40.0, color=_CAMERA_COLOUR,
-                image=_thumbnail(images[i], image_side), wxyz=vtf.SO3.from_matrix(c2w[:3, :3]).wxyz,
+                image=thumbs[i], wxyz=vtf.SO3.from_matrix(c2w[:3, :3]).wxyz,
                 position=c2w[:3, 3]))
         trajectory = None
         if t > 1:
@@ -416,13 +420,18 @@ def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_poin
     return viewer
 
 
+def _block() -> None:
+    """Wait until Ctrl-C (KeyboardInterrupt)."""
+    while True:
+        time.sleep(3600)
+
+
 def serve(out_dir, *, port: int = 8080, host: str = "127.0.0.1", log=print, **kwargs) -> None:
     """Build the viewer of ``out_dir``, print its URL and serve until Ctrl-C."""
     viewer = build_viewer(out_dir, port=port, host=host, **kwargs)
     log(f"ttsa3r viewer of {viewer.run.path} ({viewer.run.num_frames} frames): {viewer.url}  (Ctrl-C to stop)")
     try:
-        while True:
-            time.sleep(3600)
+        _block()
     except KeyboardInterrupt:
         pass
     finally:
