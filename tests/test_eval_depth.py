@@ -84,6 +84,89 @@ def test_scale_and_shift_matches_a_torch_adam_loop():
     assert abs(t - t_t.item()) <= 1e-5
 
 
+def _near_flat_kitti_case():
+    """KITTI-like case (GT = 16-bit/256, float64) whose loss is ~5e5 while the late Adam steps
+    change it by ~0.03-1: consecutive float32 losses round equal (ulp 0.03) long before two
+    float64 losses come within 1e-6."""
+    rng = _rng(1)
+    p = rng.uniform(5, 10, 20000).astype(np.float32)
+    g = np.round((20 * p.astype(np.float64) + 0.3 + rng.laplace(0, 20, p.size)) * 256) / 256
+    keep = g > 0
+    return p[keep], g[keep]
+
+
+def test_scale_and_shift_loss_in_promoted_dtype():
+    # The official loss is float64 for float64 GT: it must not stop where a float32 loss would.
+    p, g = _near_flat_kitti_case()
+    ones = np.ones(p.size, bool)
+    _, s64, t64, info64 = D.align_depth(p, g, ones, "scale&shift", max_iters=400)
+    _, s32, t32, info32 = D.align_depth(p, g.astype(np.float32), ones, "scale&shift", max_iters=400)
+    assert info64["steps"] == 400
+    assert info32["steps"] < 400  # float32 GT: float32 loss, stops on an equal pair
+    assert abs(t64 - t32) > 1e-4  # and the early stop is visible in the shift
+
+
+def _torch_lad_adam(torch, p, g, iters, lr=1e-4, tol=1e-6):
+    """Our re-statement of the official rule in torch: (s, t) in the prediction dtype, L1 loss in
+    the promoted dtype, stop after the step once |previous loss - loss| < tol. Also returns the
+    smallest consecutive loss change seen, to show the reference is not near its own threshold."""
+    p_t, g_t = torch.from_numpy(p), torch.from_numpy(g)
+    s0 = (torch.median(g_t) / torch.median(p_t)).item()
+    s = torch.tensor([s0], dtype=p_t.dtype, requires_grad=True)
+    t = torch.tensor([0.0], dtype=p_t.dtype, requires_grad=True)
+    opt = torch.optim.Adam([s, t], lr=lr)
+    prev, steps, min_change = None, 0, float("inf")
+    for _ in range(iters):
+        opt.zero_grad()
+        loss = torch.abs(s * p_t + t - g_t).sum()
+        loss.backward()
+        opt.step()
+        steps += 1
+        if prev is not None:
+            min_change = min(min_change, abs(prev - loss.item()))
+            if torch.abs(prev - loss) < tol:
+                break
+        prev = loss.item()
+    return s.item(), t.item(), steps, min_change
+
+
+def test_scale_and_shift_float64_gt_matches_torch():
+    torch = pytest.importorskip("torch")
+    p, g = _near_flat_kitti_case()
+    s_ref, t_ref, steps_ref, min_change = _torch_lad_adam(torch, p, g, 400)
+    assert steps_ref == 400 and min_change > 1e-3  # the reference runs to the cap, robustly
+    _, s, t, info = D.align_depth(p, g, np.ones(p.size, bool), "scale&shift", max_iters=400)
+    assert info["steps"] == steps_ref
+    assert abs(s - s_ref) <= 1e-6 * abs(s_ref)
+    assert abs(t - t_ref) <= 1e-6
+
+
+def test_scale_and_shift_compiles_once_per_size_bucket():
+    import jax
+
+    count = [0]
+
+    def listen(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            count[0] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    rng = _rng(8)
+    gt = rng.uniform(1.0, 10.0, (2, 40, 50))
+    pred = (gt * 0.5 + rng.normal(0, 0.1, gt.shape)).astype(np.float32)
+    first = gt.copy()
+    first[:, :5] = -1.0  # 3500 valid pixels
+    second = gt.copy()
+    second[:, :13] = -1.0  # 2700 valid pixels, same padded size (4096)
+    a = D.depth_metrics(pred, first, "scale&shift", max_iters=50)
+    before = count[0]
+    b = D.depth_metrics(pred, second, "scale&shift", max_iters=50)
+    assert (a["valid_pixels"], b["valid_pixels"]) == (3500, 2700)
+    assert count[0] == before  # another valid-pixel count: no new compile
+    assert a["shift"] != b["shift"]  # and the second fit did run on its own pixels
+    # (That padding carries no weight is covered by the torch comparison: 20000 pixels in 32768.)
+
+
 def test_irls_scale_reference_and_clamp():
     rng = _rng(5)
     g = rng.uniform(1, 10, 500)

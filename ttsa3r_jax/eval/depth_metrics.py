@@ -2,9 +2,15 @@
 
 One alignment is fitted per sequence over all valid pixels of all frames pooled. The arithmetic runs
 in the promoted dtype of (prediction, GT), as the official torch code does: float32 for Sintel
-(.dpt is float32) and float64 for Bonn/KITTI (their PNG readers return float64).  The JAX Adam loop
-of `scale&shift` runs in float32 unless `jax_enable_x64` is on (the official loss is float64 for
-Bonn/KITTI; in practice the fitted scale differs by far less than the metric precision).
+(.dpt is float32) and float64 for Bonn/KITTI (their PNG readers return float64).
+
+The `scale&shift` Adam fit keeps (s, t), their gradients and Adam moments in the prediction dtype
+but its L1 loss -- and so the early-stop test |previous loss - loss| < 1e-6 -- in the promoted
+dtype, float64 for Bonn/KITTI GT; the jitted loop runs under `jax.enable_x64` for that. (A float32
+loss stops as soon as two consecutive losses round to the same float32, which on near-flat steps
+happens hundreds of steps before the float64 loss stops: that moved the fitted shift by up to
+0.01 on a KITTI sequence.) The pooled pixels are padded to a power-of-two length with a False
+weight, so the fit compiles once per size bucket, not once per valid-pixel count.
 """
 
 from __future__ import annotations
@@ -97,54 +103,108 @@ def _irls_scale(p: np.ndarray, g: np.ndarray, iters: int = 10, min_scale: float 
     """
     s = np.nanmean(g) / np.nanmean(p)
     for _ in range(iters):
-        sp = (s * p).astype(p.dtype)
+        sp = p.dtype.type(s) * p  # torch casts the 0-dim scale to the prediction dtype first
         w = 1.0 / (np.abs(sp - g) + 1e-8)
         s = np.sum(w * p * g) / np.sum(w * (p * p))
     return np.maximum(s, min_scale)  # NaN propagates, as torch.clamp does
 
 
+def _fit_bucket(n: int) -> int:
+    """Padded length for `n` pooled pixels: a power of two (>= 4096), so the jitted fit compiles
+    once per bucket, not once per valid-pixel count."""
+    return max(4096, 1 << (int(n) - 1).bit_length())
+
+
 @functools.lru_cache(maxsize=None)
-def _adam_l1_fitter(lr: float, max_iters: int, tol: float):
+def _adam_l1_fitter(lr: float, max_iters: int, tol: float, param_dtype: str, loss_dtype: str):
+    """Jitted Adam L1 fit; built and called under `jax.enable_x64` so float64 is honoured."""
     import jax
     import jax.numpy as jnp
-    import optax
 
-    opt = optax.adam(lr)  # b1=0.9, b2=0.999, eps=1e-8: torch.optim.Adam defaults
+    pdt, ldt = jnp.dtype(param_dtype), jnp.dtype(loss_dtype)
+    b1, b2, eps = 0.9, 0.999, 1e-8  # torch.optim.Adam defaults
 
-    def fit(p, g, s0):
-        params = jnp.stack([s0, jnp.zeros_like(s0)]).astype(jnp.float32)
-        loss_dtype = jnp.result_type(params.dtype, p.dtype, g.dtype)
+    def fit(p, g, w, s0):
+        # p: prediction (param dtype), g: GT, w: bool weight (False on padding), s0: start scale.
+        def loss_and_grads(params):
+            aligned = params[0] * p + params[1]  # in the parameter dtype, as torch does
+            r = aligned.astype(ldt) - g.astype(ldt)  # promoted: float64 for float64 GT
+            # Terms in the loss dtype; the sum accumulated in float64 and rounded once (the
+            # closest stand-in for torch's cascade summation).
+            loss = jnp.sum(jnp.where(w, jnp.abs(r), 0).astype(jnp.float64)).astype(ldt)
+            # d|r|/dr = sign(r) (0 at 0, as torch), cast back to the parameter dtype as autograd does.
+            sgn = jnp.where(w, jnp.sign(r), 0).astype(pdt)
+            gs = jnp.sum((sgn * p).astype(jnp.float64)).astype(pdt)
+            gt_ = jnp.sum(sgn.astype(jnp.float64)).astype(pdt)
+            return loss, jnp.stack([gs, gt_])
+
+        def fused(a, b, c):
+            # a*b + c rounded once (torch's vectorised CPU kernels use FMA): exact in float64 for
+            # float32 operands up to a rare double rounding; plain arithmetic for float64 parameters.
+            if pdt == jnp.float32:
+                return (a.astype(jnp.float64) * b.astype(jnp.float64) + c.astype(jnp.float64)).astype(pdt)
+            return a * b + c
+
+        def adam(params, m, v, k, grads):
+            # torch.optim.Adam, single-tensor CPU path, operation for operation: m.lerp_(g, 1-b1),
+            # v.mul_(b2).addcmul_(g, g, value=1-b2), bias corrections in float64 (Python floats),
+            # denom = sqrt(v)/sqrt(bc2) + eps, param.addcdiv_(m, denom, value=-lr/bc1).
+            m = fused(pdt.type(1 - b1), grads - m, m)
+            v = fused(pdt.type(1 - b2) * grads, grads, v * pdt.type(b2))
+            kf = k.astype(jnp.float64)
+            bc1 = 1.0 - jnp.float64(b1) ** kf
+            bc2 = 1.0 - jnp.float64(b2) ** kf
+            step = (lr / bc1).astype(pdt)
+            denom = jnp.sqrt(v) / jnp.sqrt(bc2).astype(pdt) + pdt.type(eps)
+            return params + (-step * m) / denom, m, v
 
         def cond(c):
-            return (c[3] < max_iters) & jnp.logical_not(c[4])
+            return (c[4] < max_iters) & jnp.logical_not(c[5])
 
         def body(c):
-            params, state, prev, i, _ = c
-            r = params[0] * p + params[1] - g
-            loss = jnp.sum(jnp.abs(r))
-            sgn = jnp.sign(r)  # d|r|/dr = sign(r), 0 at 0 (torch), not 1 (jax.grad of abs)
-            grads = jnp.stack([jnp.sum(sgn * p), jnp.sum(sgn)]).astype(params.dtype)
-            updates, state = opt.update(grads, state, params)
-            params = optax.apply_updates(params, updates)
-            done = (i > 0) & (jnp.abs(prev - loss) < tol)
-            return params, state, loss.astype(loss_dtype), i + 1, done
+            params, m, v, prev, i, _ = c
+            loss, grads = loss_and_grads(params)
+            params, m, v = adam(params, m, v, i + 1, grads)
+            # Official rule: stop once |previous loss - loss| < tol, checked after the step, in the
+            # loss dtype (float64 for Bonn/KITTI GT, float32 for Sintel).
+            done = (i > 0) & (jnp.abs(prev - loss) < ldt.type(tol))
+            return params, m, v, loss, i + 1, done
 
-        init = (params, opt.init(params), jnp.asarray(jnp.inf, loss_dtype), jnp.asarray(0), jnp.asarray(False))
-        params, _, _, n, _ = jax.lax.while_loop(cond, body, init)
+        params = jnp.stack([s0.astype(pdt), jnp.zeros((), pdt)])
+        zeros = jnp.zeros_like(params)
+        init = (params, zeros, zeros, jnp.asarray(jnp.inf, ldt), jnp.asarray(0, jnp.int32), jnp.asarray(False))
+        params, _, _, _, n, _ = jax.lax.while_loop(cond, body, init)
         return params[0], params[1], n
 
     return jax.jit(fit)
 
 
 def _adam_l1_scale_shift(p, g, lr=1e-4, max_iters=1000, tol=1e-6):
-    """Adam on (s, t) minimising sum|s p + t - g|; s starts at the median ratio, t at 0."""
+    """Adam on (s, t) minimising sum|s p + t - g|; s starts at the median ratio, t at 0.
+
+    Parameters and gradients are in the prediction dtype; the loss (and so the early-stop test)
+    is in the promoted dtype of (prediction, GT), as in the official torch code: float64 for
+    Bonn/KITTI. A float32 loss stops early on near-flat steps where the float64 one does not.
+    The pooled pixels are padded to a power-of-two bucket with a False weight (one compile per bucket).
+    """
+    import jax
     import jax.numpy as jnp
 
+    pdt = np.dtype(p.dtype)
+    ldt = np.result_type(p.dtype, g.dtype)
     s0 = float(lower_median(g) / lower_median(p))
-    s, t, n = _adam_l1_fitter(float(lr), int(max_iters), float(tol))(
-        jnp.asarray(p), jnp.asarray(g), jnp.float32(s0)
-    )
-    return float(s), float(t), int(n)
+    n = p.size
+    size = _fit_bucket(n)
+    pp = np.zeros(size, pdt)
+    pp[:n] = p
+    gg = np.zeros(size, g.dtype)
+    gg[:n] = g
+    ww = np.zeros(size, bool)
+    ww[:n] = True
+    with jax.enable_x64(True):
+        fitter = _adam_l1_fitter(float(lr), int(max_iters), float(tol), pdt.name, ldt.name)
+        s, t, steps = fitter(jnp.asarray(pp), jnp.asarray(gg), jnp.asarray(ww), jnp.float64(s0))
+        return float(s), float(t), int(steps)
 
 
 # ----------------------------------------------------------------------------------------- public
