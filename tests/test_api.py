@@ -141,3 +141,23 @@ def test_mixed_sweep_with_resets_follows_each_rules_reset_path(tiny_dpt, images)
         assert max_rel_predictions({k: v[i] for k, v in sweep.items()}, own) < 1e-4, update
     forced = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", reset_every=3, reset_pose="token")
     assert np.abs(np.asarray(forced.camera_pose[3:]) - np.asarray(sweep.camera_pose[1, 3:])).max() > 1e-4
+
+
+def test_predictions_are_a_pytree_with_a_shape_contract(tiny_dpt, images):
+    """``Predictions`` flattens to one leaf per output (so block_until_ready / tree_map work) and keeps its
+    class through tree_map; every output has the documented leading time axis and float32 dtype."""
+    import chex
+
+    pred = ttsa3r_jax.reconstruct(tiny_dpt, images[:3], update="ttsa3r", outputs=("depth", "cam_to_world", "conf"))
+    assert len(jax.tree_util.tree_leaves(pred)) == 3
+    doubled = jax.tree_util.tree_map(lambda x: 2 * x, pred)
+    assert isinstance(doubled, ttsa3r_jax.Predictions) and sorted(doubled) == sorted(pred)
+    np.testing.assert_array_equal(doubled.depth, 2 * pred.depth)
+    jax.block_until_ready(jax.tree_util.tree_map(jax.numpy.asarray, pred))
+    t, h, w = images[:3].shape[:3]
+    chex.assert_shape(pred.depth, (t, h, w))
+    chex.assert_shape(pred.conf, (t, h, w))
+    chex.assert_shape(pred.cam_to_world, (t, 4, 4))
+    chex.assert_type([pred.depth, pred.conf, pred.cam_to_world], np.float32)
+    paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(pred)]
+    assert paths == ["['cam_to_world']", "['conf']", "['depth']"]
