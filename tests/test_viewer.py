@@ -171,6 +171,31 @@ def test_play_advances_frames(view):
     assert seen == set(range(T))
 
 
+def test_predictions_are_memory_mapped_unchanged(run_dir, pred):
+    arrays = viewer_mod._npz_arrays(run_dir / "predictions.npz")
+    assert sorted(arrays) == sorted(pred)
+    for key, value in pred.items():
+        assert isinstance(arrays[key], np.memmap), key
+        assert arrays[key].dtype == value.dtype and arrays[key].shape == value.shape, key
+        np.testing.assert_array_equal(arrays[key], value)
+
+
+def test_run_without_the_world_frame_head_offers_only_self_view(run_dir, pred, tmp_path):
+    """A run with --outputs that left out pts3d_in_other_view/conf: the toggle keeps the self-view source."""
+    import shutil
+
+    lean = tmp_path / "lean"
+    shutil.copytree(run_dir, lean)
+    np.savez(lean / "predictions.npz", **{k: v for k, v in pred.items() if k not in ("pts3d_in_other_view", "conf")})
+    v = build_viewer(lean, port=0)
+    try:
+        assert v.gui["source"].options == ("self view + pose",) and v.gui["source"].disabled
+        want, _ = _expected_points(pred, run_dir, "self view + pose", float(v.gui["conf"].value), range(T))
+        np.testing.assert_array_equal(_sorted_rows(v.points.points), _sorted_rows(want))
+    finally:
+        v.close()
+
+
 def test_view_command_prints_the_url_serves_and_stops(run_dir, capsys, monkeypatch):
     """``ttsa3r view DIR --port 0``: prints the URL, serves the page until Ctrl-C, then stops the server."""
     built, pages = [], []

@@ -9,7 +9,8 @@ The viewer reads what ``ttsa3r run`` wrote (``run_info.json``, ``predictions.npz
   limited to the current frame or to the frames up to it;
 * a toggle between the two point sources of the model: ``pts3d_in_other_view`` (the world-frame head, confidence
   ``conf``) and ``pts3d_in_self_view`` moved to the world by the frame's camera pose (confidence ``conf_self``, the
-  source of ``pointcloud.ply``). The first is only offered where the run kept it (``--outputs`` may leave it out).
+  source of ``pointcloud.ply``). The first is only offered where the run kept it (``--outputs`` may leave it out);
+  with ``--reset-every`` it is in each chunk's own frame, while the poses are chained into one world.
 
 Coordinates are the run's world frame (OpenCV axes: x right, y down, z forward of the first camera); the scene's up
 direction is -y. :func:`build_viewer` builds the scene and returns its handles without blocking (tests use it);
@@ -348,8 +349,7 @@ def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_poin
     try:
         server.scene.set_up_direction("-y")
         server.scene.world_axes.visible = False
-        all_conf = candidates[default_source].conf
-        finite = all_conf[np.isfinite(all_conf)]
+        finite = np.concatenate([c.conf[np.isfinite(c.conf)] for c in candidates.values()])
         conf_max = float(np.percentile(finite, 99.5)) if finite.size else 2.0
         conf_max = max(conf_max, run.conf_threshold + 0.1, 1.1)
         conf_init = float(min(max(run.conf_threshold, 1.0), conf_max))
@@ -359,8 +359,8 @@ def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_poin
             gui["source"] = server.gui.add_dropdown(
                 "source", tuple(sources), initial_value=default_source,
                 disabled=len(sources) < 2,
-                hint="world frame: pts3d_in_other_view (conf); self view + pose: pts3d_in_self_view moved by "
-                     "cam_to_world (conf_self, as pointcloud.ply)")
+                hint="world frame: pts3d_in_other_view (conf; with --reset-every each chunk's own frame); "
+                     "self view + pose: pts3d_in_self_view moved by cam_to_world (conf_self, as pointcloud.ply)")
             gui["conf"] = server.gui.add_slider("confidence >=", min=1.0, max=round(conf_max, 3),
                                                 step=round(max((conf_max - 1.0) / 200.0, 1e-3), 4),
                                                 initial_value=round(conf_init, 3))
