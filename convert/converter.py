@@ -6,6 +6,7 @@ Converted model directory: ``config.json`` (the official config string plus our 
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -20,10 +21,15 @@ from flax.traverse_util import flatten_dict, unflatten_dict
 from ttsa3r_jax.model.config import ModelConfig, config_to_string, parse_config_string
 from ttsa3r_jax.model.network import abstract_params
 
-from .key_table import alias_target, classify, to_flax, to_torch
+from .key_table import WEIGHT_LEAF, alias_target, classify, flax_shape, to_flax, to_torch
 from .pth_reader import CheckpointError, read_checkpoint, release_pages
 
 FORMAT_VERSION = 1
+# orbax's OCDBT store buffers a data file in memory until it reaches this size (default 2 GB: the whole released
+# model); 64 MiB files keep the writer's own memory small.
+_DATA_FILE_BYTES = 64 << 20
+# A released model's constructor string is ~1 KB; parsing a huge one (an AST per character) is refused unread.
+_MAX_CONFIG_CHARS = 1 << 16
 
 
 class ConversionError(ValueError):
@@ -47,9 +53,11 @@ def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
 
     ``progress(done, total)`` is called after each tensor. ``finalize`` (e.g. ``jax.device_put``) is applied to
     each converted tensor, after which the checkpoint pages behind it are released (one copy held at a time).
-    Returns ``(params, unused)`` where ``unused`` maps deliberately skipped keys to the reason.
+    Returns ``(params, unused)`` where ``unused`` maps deliberately skipped keys to the reason. Shapes and dtypes
+    are checked on the checkpoint's views before any tensor is copied (a hostile view of a huge declared size is a
+    mismatch, never materialised).
     """
-    target = flatten_dict(abstract_params(cfg))
+    target = _target_leaves(cfg)
     filled: dict[tuple, np.ndarray] = {}
     unused: dict[str, str] = {}
     problems: dict[str, list[str]] = {"keys with no place in the model": [], "shape mismatches": [],
@@ -77,15 +85,16 @@ def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
         if path in filled:
             problems["keys matched twice"].append(key)
             continue
-        arr = to_flax(kind, np.asarray(value))
+        value = np.asarray(value)
         want = target[path]
-        if tuple(arr.shape) != tuple(want.shape):
+        if flax_shape(kind, value.shape) != tuple(want.shape):
             problems["shape mismatches"].append(f"{key} {tuple(value.shape)} -> {'/'.join(path)} "
                                                 f"expects {tuple(want.shape)} (torch layout {kind})")
             continue
-        if arr.dtype != want.dtype:
-            problems["dtype mismatches"].append(f"{key} is {arr.dtype}, expected {want.dtype}")
+        if value.dtype != want.dtype:
+            problems["dtype mismatches"].append(f"{key} is {value.dtype}, expected {want.dtype}")
             continue
+        arr = to_flax(kind, value)
         if finalize is not None:
             arr = finalize(arr)
             release_pages(value)
@@ -97,12 +106,51 @@ def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
     return unflatten_dict(filled), unused
 
 
+@functools.lru_cache(maxsize=8)
+def _target_leaves(cfg: ModelConfig) -> dict:
+    """Flattened abstract params of ``cfg`` (traced once per config; a trace of the tiny model takes seconds)."""
+    return flatten_dict(abstract_params(cfg))
+
+
+def official_key(path: tuple[str, ...]) -> str:
+    """The official state-dict key of a Flax parameter path: the key table read backwards, checked by reading it
+    forwards again (``classify(official_key(p))[0] == p``)."""
+    *modules, leaf = path
+
+    def torch_module(parts) -> str:
+        out = []
+        for part in parts:  # "enc_blocks_3" -> "enc_blocks.3", "act_postprocess_0_1" -> "act_postprocess.0.1"
+            pieces = part.split("_")
+            tail = []
+            while len(pieces) > 1 and pieces[-1].isdigit():
+                tail.insert(0, pieces.pop())
+            out.append(".".join(["_".join(pieces)] + tail))
+        return ".".join(out)
+
+    candidates = [torch_module(path)]  # a bare parameter (pose_token, pose_retriever.mem, ...)
+    if leaf == "bias" or leaf in WEIGHT_LEAF.values():
+        module = torch_module(modules)
+        candidates.insert(0, f"{module}.{'bias' if leaf == 'bias' else 'weight'}")
+    for key in candidates:
+        try:
+            if classify(key)[0] == tuple(path):
+                return key
+        except KeyError:
+            pass
+    raise KeyError(f"no official key maps to the parameter {'/'.join(path)}")
+
+
 def params_to_state_dict(params, key_order: Iterable[str] | None = None) -> dict[str, np.ndarray]:
-    """Inverse map (official layout, official key names); aliases are not re-created."""
+    """Inverse map (official layout, official key names); aliases are not re-created.
+
+    ``key_order`` lists the official keys to write, in order (e.g. ``list(state_dict)`` of the checkpoint, so the
+    result compares key by key); by default every parameter in the canonical order of the table: the Flax params
+    tree's own order, each leaf under its official key (:func:`official_key`).
+    """
     flat = flatten_dict(params)
     out: dict[str, np.ndarray] = {}
     if key_order is None:
-        raise ValueError("params_to_state_dict needs the official key list (e.g. from a manifest or checkpoint)")
+        key_order = [official_key(path) for path in flat]
     for key in key_order:
         if alias_target(key) is not None:
             continue
@@ -117,7 +165,17 @@ def read_official(path: str | os.PathLike):
     if ckpt.model_config is None:
         raise CheckpointError(f"{path}: no model configuration (args.model) in the checkpoint; "
                               "not a CUT3R training checkpoint")
-    cfg = parse_config_string(ckpt.model_config)
+    text = ckpt.model_config
+    if len(text) > _MAX_CONFIG_CHARS:
+        raise CheckpointError(f"{path}: model configuration string is {len(text)} characters long "
+                              f"(at most {_MAX_CONFIG_CHARS})")
+    try:
+        cfg = parse_config_string(text)
+    except ValueError:
+        raise  # a config error naming the field
+    except (RecursionError, MemoryError, TypeError, ArithmeticError) as err:
+        raise CheckpointError(f"{path}: model configuration string cannot be parsed "
+                              f"({type(err).__name__}: {' '.join(str(err).split())[:200]})") from None
     return cfg, ckpt.state_dict, ckpt
 
 
@@ -138,8 +196,7 @@ def save_converted(dst: str | os.PathLike, params, cfg: ModelConfig, extra_meta:
                 "encoder_fp16_rope": cfg.encoder_fp16_rope}
         meta.update(extra_meta or {})
         (tmp / "config.json").write_text(json.dumps(meta, indent=2))
-        with ocp.StandardCheckpointer() as ckptr:
-            ckptr.save(tmp / "params", jax.tree_util.tree_map(np.asarray, params))
+        _save_params(tmp / "params", jax.tree_util.tree_map(np.asarray, params))
         if dst.exists():
             shutil.rmtree(dst)
         os.replace(tmp, dst)
@@ -147,6 +204,26 @@ def save_converted(dst: str | os.PathLike, params, cfg: ModelConfig, extra_meta:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return dst
+
+
+def _save_params(path: Path, params) -> None:
+    """The orbax checkpoint of a numpy params tree (what ``StandardCheckpointer`` writes and restores), written
+    without a second copy of the weights: orbax's numpy handler deep-copies every array before writing unless
+    told not to (our save is synchronous, nothing can change the arrays meanwhile), and its OCDBT store holds a
+    data file in memory until it is complete (64 MiB files instead of one of 2 GB)."""
+    import orbax.checkpoint as ocp
+
+    try:
+        registry = ocp.type_handlers.create_type_handler_registry(
+            (np.ndarray, ocp.type_handlers.NumpyHandler(deepcopy_host_arrays=False)))
+        handler = ocp.PyTreeCheckpointHandler(type_handler_registry=registry, save_concurrent_gb=1)
+        save_args = ocp.args.PyTreeSave(params, ocdbt_target_data_file_size=_DATA_FILE_BYTES)
+    except (TypeError, AttributeError):  # an orbax without these options: the same format, more memory
+        with ocp.StandardCheckpointer() as ckptr:
+            ckptr.save(path, params)
+        return
+    with ocp.Checkpointer(handler) as ckptr:
+        ckptr.save(path, args=save_args)
 
 
 def load_converted(src: str | os.PathLike):
@@ -177,7 +254,10 @@ def convert_checkpoint(src, dst, overwrite: bool = False, progress: Optional[Cal
     ``progress(done, total)`` is called after each tensor is mapped.
     """
     cfg, sd, ckpt = read_official(src)
-    params, unused = state_dict_to_params(sd, cfg, progress=progress)
+    # Each converted tensor owns its memory and the checkpoint pages behind it are released at once, so the
+    # conversion holds one copy of the weights (the checkpoint's views would otherwise stay resident beside it).
+    params, unused = state_dict_to_params(sd, cfg, progress=progress,
+                                          finalize=lambda a: a if a.flags.owndata else np.array(a))
     n_params = int(sum(np.size(x) for x in jax.tree_util.tree_leaves(params)))
     save_converted(dst, params, cfg, {"source": str(Path(src).name), "n_parameters": n_params,
                                       "unused_keys": unused}, overwrite=overwrite)

@@ -187,3 +187,43 @@ def test_not_a_cut3r_checkpoint(tmp_path):
     torch.save({"model": {"w": torch.zeros(2)}, "args": {"model": "ResNet50()"}}, tmp_path / "other2.pth")
     with pytest.raises(ValueError, match="ARCroco3DStereo"):
         ttsa3r_jax.load_model(tmp_path / "other2.pth")
+
+
+def test_params_to_state_dict_default_key_order():
+    """Without a key list, every parameter comes back under its official key, in the params tree's order."""
+    from convert.converter import official_key
+
+    cfg, sd, _ = read_official(FIXTURES / "tiny_dpt.pth")
+    params, _ = state_dict_to_params(sd, cfg)
+    back = params_to_state_dict(params)
+    assert list(back) == [official_key(p) for p in flatten_dict(params)]
+    assert set(back) == {k for k in sd if not alias_target(k)}
+    for key, value in back.items():
+        assert value.dtype == sd[key].dtype and value.shape == sd[key].shape, key
+        np.testing.assert_array_equal(value, sd[key], err_msg=key)
+    assert params_to_state_dict(params, key_order=list(back)).keys() == back.keys()
+
+
+@pytest.mark.parametrize("manifest", ["full_512_dpt_manifest.json", "full_224_linear_manifest.json"])
+def test_official_key_inverts_the_table_for_released_models(manifest):
+    from convert.converter import official_key
+
+    info = json.loads((FIXTURES / manifest).read_text())
+    target = flatten_dict(abstract_params(parse_config_string(info["model"])))
+    keys = [official_key(p) for p in target]
+    assert set(keys) == {k for k in info["keys"] if not alias_target(k)}
+    with pytest.raises(KeyError, match="no official key"):
+        official_key(("enc_norm", "kernel"))  # a LayerNorm has a scale, no kernel
+
+
+def test_a_hostile_view_is_a_shape_mismatch_not_a_copy():
+    """A 1-element-stride view of a huge declared size (stride amplification) is refused before it is copied."""
+    import resource
+
+    cfg, sd = _sd_and_cfg()
+    base = np.zeros(32768 * 2, np.float32)
+    sd["decoder_embed.weight"] = np.lib.stride_tricks.as_strided(base, (32768, 32768), (4, 4), writeable=False)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(ConversionError, match=r"decoder_embed.weight \(32768, 32768\)"):
+        state_dict_to_params(sd, cfg)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 256 * 1024  # KiB: 4 GiB if materialised

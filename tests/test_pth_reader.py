@@ -432,3 +432,107 @@ def test_small_pickled_containers_still_load(tmp_path):
     _write_archive(path, {"x/data.pkl": data})
     ckpt = read_checkpoint(path)
     assert ckpt.extras["args"]["tags"] == list(range(10)) and ckpt.extras["args"]["blob"] == bytearray(8)
+
+
+# ---------------------------------------------------------------- one budget for everything the pickle builds
+
+
+class _ManyBuffers:
+    """``[bytearray(2**20)] * n`` spelled as n separate calls: each under MAX_PICKLED_ITEMS, together past the cap."""
+
+    def __init__(self, n):
+        self.n = n
+
+    def __reduce__(self):
+        return (tuple, ([_Alloc("bytearray", 2 ** 20) for _ in range(self.n)],))
+
+
+def _memo_bomb() -> bytes:
+    # PROTO 2, EMPTY_LIST, LONG_BINPUT 2**31 - 1 (the C unpickler would grow its memo array to 16 GiB), STOP
+    return b"\x80\x02]r" + struct.pack("<I", 2 ** 31 - 1) + b"."
+
+
+def _dup_bomb(n) -> bytes:
+    # a list of n references to one string: 1 byte of pickle ('2' = DUP) per 8-byte slot, then APPENDS
+    return b"\x80\x02]X\x01\x00\x00\x00a(" + b"2" * n + b"e."
+
+
+@pytest.mark.parametrize("case", ["many_buffers", "memo_bomb", "dup_bomb", "str_of_list"])
+def test_total_pickle_allocation_is_capped(tmp_path, case):
+    import resource
+    import time
+
+    from convert.pth_reader import MAX_PICKLE_ALLOCATION, MAX_PICKLED_ITEMS
+
+    if case == "many_buffers":
+        n = MAX_PICKLE_ALLOCATION // MAX_PICKLED_ITEMS + 8  # every single buffer is allowed, their sum is not
+        data = pickle.dumps({"model": {}, "args": _ManyBuffers(n)}, protocol=2)
+    elif case == "memo_bomb":
+        data = _memo_bomb()
+    elif case == "dup_bomb":
+        data = _dup_bomb(3_000_000)
+    else:  # str() of a list of 2**19 references to a 2**19-character string would be 2**38 characters
+        big = "x" * 2 ** 19
+        body = pickle.dumps([big] * 2 ** 19, protocol=2)[2:-1]  # the list, memoised string referenced by BINGET
+        data = b"\x80\x02}(X\x05\x00\x00\x00modelN" + b"X\x04\x00\x00\x00argsc__builtin__\nstr\n" + body + b"\x85Ru."
+    path = tmp_path / "bomb.pth"
+    _write_archive(path, {"x/data.pkl": data})
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    with pytest.raises(CheckpointError) as err:
+        read_checkpoint(path)
+    elapsed = time.perf_counter() - t0
+    msg = str(err.value)
+    if case == "str_of_list":
+        assert "refusing to load: the pickle builds str() of a list" in msg
+    else:
+        assert "refusing to load: the pickle allocates more than 256 MiB (MAX_PICKLE_ALLOCATION" in msg, msg
+    assert "MemoryError" not in msg and not isinstance(err.value.__cause__, MemoryError)
+    assert elapsed < 15.0, elapsed
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 400 * 1024  # < 400 MiB more (KiB units)
+
+
+def test_pickle_allocation_of_a_released_checkpoint_is_small():
+    """The budget is three orders of magnitude above what a real checkpoint's pickle costs."""
+    from convert.pth_reader import MAX_PICKLE_ALLOCATION, _Budget, _charge_opcodes
+
+    with zipfile.ZipFile(FIXTURES / "tiny_dpt.pth") as zf:
+        data = zf.read("tiny_dpt/data.pkl")
+    budget = _Budget()
+    _charge_opcodes(data, budget)
+    assert 0 < budget.used < MAX_PICKLE_ALLOCATION / 50, budget.used
+
+
+def test_oversized_or_inflating_pickle_record_is_refused_unread(tmp_path):
+    from convert.pth_reader import MAX_PICKLE_BYTES
+
+    path = tmp_path / "deflated.pth"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:  # inflates to 65 MiB from ~65 KB
+        zf.writestr("x/data.pkl", b"\x80\x02N" + b"0" * (MAX_PICKLE_BYTES + 2) + b".")
+    with pytest.raises(CheckpointError, match="record 'x/data.pkl' declares .* bytes"):
+        read_checkpoint(path)
+
+
+def test_overlapping_and_duplicated_records_are_refused(tmp_path, torch):
+    storage = np.arange(4, dtype="<f4").tobytes()
+    dup = tmp_path / "dup.pth"
+    with zipfile.ZipFile(dup, "w") as zf:
+        zf.writestr("x/data.pkl", _crafted_tensor_pickle(torch, (2, 2), (1, 2)))
+        zf.writestr("x/data/0", storage)
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            zf.writestr("x/data/0", storage[::-1])
+    with pytest.raises(CheckpointError, match="record 'x/data/0' appears twice"):
+        read_checkpoint(dup)
+
+
+def test_extras_tensors_are_views_not_copies(torch, tmp_path):
+    """A tensor outside the state dict is a read-only view too: an amplifying view is never materialised."""
+    path = tmp_path / "extras_view.pth"
+    base = torch.arange(8192, dtype=torch.float32)  # viewed as 4096 x 4096 (64 MiB) over 32 KiB
+    torch.save({"model": {"w": base}, "optimizer": {"m": torch.as_strided(base, (4096, 4096), (1, 1))}}, path)
+    ckpt = read_checkpoint(path)
+    m = ckpt.extras["optimizer"]["m"]
+    assert m.shape == (4096, 4096) and not m.flags.writeable and not m.flags.owndata
+    assert m[3, 4] == 7.0 and m[4095, 4095] == 8190.0
