@@ -238,6 +238,10 @@ def test_view_rejects_a_run_output_with_missing_predictions(run_dir, tmp_path, c
 
     broken = tmp_path / "broken"
     shutil.copytree(run_dir, broken)
+    (broken / "predictions.npz").write_bytes(b"not a zip file")
+    assert main(["view", str(broken)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ttsa3r: error:") and "predictions.npz: unreadable" in err[0]
     (broken / "predictions.npz").unlink()
     assert main(["view", str(broken)]) == 2
     assert "predictions.npz is missing" in capsys.readouterr().err

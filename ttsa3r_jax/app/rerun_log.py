@@ -27,6 +27,7 @@ from typing import Optional
 
 import numpy as np
 
+from ..errors import UserError
 from .viewer import RunOutput
 
 __all__ = ["write_recording", "rerun_missing", "check_rrd_path", "ENTITIES", "TIMELINE"]
@@ -51,7 +52,7 @@ def check_rrd_path(path, overwrite: bool = False) -> Path:
     existing file, before anything is computed."""
     p = Path(path).expanduser().resolve()
     if p.suffix.lower() != ".rrd":
-        raise ValueError(f"--rerun expects a file name ending in .rrd, got {path}")
+        raise UserError(f"--rerun expects a file name ending in .rrd, got {path}")
     if p.is_dir():
         raise IsADirectoryError(f"--rerun {path} is a directory")
     if p.exists() and not overwrite:

@@ -34,6 +34,8 @@ from typing import Optional
 
 import numpy as np
 
+from ..errors import UserError
+
 __all__ = ["RunOutput", "Viewer", "build_viewer", "serve", "viser_missing", "find_chromium", "screenshot",
            "POINT_SOURCES"]
 
@@ -78,7 +80,7 @@ def _npz_arrays(path: Path) -> dict[str, np.ndarray]:
             f.seek(info.header_offset)
             local = f.read(30)
             if local[:4] != b"PK\x03\x04":
-                raise ValueError(f"{path}: corrupt zip member {info.filename}")
+                raise UserError(f"{path}: corrupt zip member {info.filename}")
             name_len, extra_len = int.from_bytes(local[26:28], "little"), int.from_bytes(local[28:30], "little")
             f.seek(info.header_offset + 30 + name_len + extra_len)
             version = np.lib.format.read_magic(f)
@@ -87,7 +89,7 @@ def _npz_arrays(path: Path) -> dict[str, np.ndarray]:
             else:
                 shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
             if dtype.hasobject:
-                raise ValueError(f"{path}: member {key} holds Python objects")
+                raise UserError(f"{path}: member {key} holds Python objects")
             if int(np.prod(shape)) == 0:
                 out[key] = np.zeros(shape, dtype)
             else:
@@ -116,7 +118,7 @@ class RunOutput:
 
     @classmethod
     def open(cls, path) -> "RunOutput":
-        """Open ``path``; ValueError / FileNotFoundError (one line) when it is not a complete run output."""
+        """Open ``path``; UserError / FileNotFoundError (one line) when it is not a complete run output."""
         from .run_job import RUN_INFO_NAME, _export_intrinsics, is_run_output
 
         path = Path(path).expanduser()
@@ -125,7 +127,7 @@ class RunOutput:
         if not path.is_dir():
             raise NotADirectoryError(f"not a directory: {path} (expected a 'ttsa3r run' output directory)")
         if not is_run_output(path):
-            raise ValueError(f"{path} is not a 'ttsa3r run' output directory (no {RUN_INFO_NAME} written by "
+            raise UserError(f"{path} is not a 'ttsa3r run' output directory (no {RUN_INFO_NAME} written by "
                              "'ttsa3r run')")
         info = json.loads((path / RUN_INFO_NAME).read_text())
         npz = path / "predictions.npz"
@@ -134,16 +136,19 @@ class RunOutput:
         try:
             arrays = _npz_arrays(npz)
         except (zipfile.BadZipFile, OSError, ValueError) as err:
-            raise ValueError(f"{npz}: unreadable ({err})") from None
+            raise UserError(f"{npz}: unreadable ({err})") from None
         missing = [k for k in _REQUIRED if k not in arrays]
         if missing:
-            raise ValueError(f"{npz} lacks {', '.join(missing)} (not written by 'ttsa3r run'?)")
+            raise UserError(f"{npz} lacks {', '.join(missing)} (not written by 'ttsa3r run'?)")
+        if arrays["pts3d_in_self_view"].ndim != 4 or arrays["pts3d_in_self_view"].shape[-1] != 3:
+            raise UserError(f"{npz}: pts3d_in_self_view has shape {arrays['pts3d_in_self_view'].shape}, "
+                            "expected (T, H, W, 3)")
         t, h, w, _ = arrays["pts3d_in_self_view"].shape
         for key in ("conf_self", "cam_to_world", "intrinsics", "focal"):
             if arrays[key].shape[0] != t:
-                raise ValueError(f"{npz}: {key} has {arrays[key].shape[0]} frames, pts3d_in_self_view {t}")
+                raise UserError(f"{npz}: {key} has {arrays[key].shape[0]} frames, pts3d_in_self_view {t}")
         if t == 0:
-            raise ValueError(f"{npz}: no frames")
+            raise UserError(f"{npz}: no frames")
         c2w = np.asarray(arrays["cam_to_world"], np.float64)
         k, _ = _export_intrinsics(np.asarray(arrays["focal"]), np.asarray(arrays["intrinsics"]), h, w)
         for i in range(t):
@@ -160,7 +165,7 @@ class RunOutput:
 
         bgr = cv2.imread(str(self.path / "images" / f"frame_{i:05d}.png"), cv2.IMREAD_COLOR)
         if bgr is None:
-            raise ValueError(f"{self.path}: cannot read images/frame_{i:05d}.png")
+            raise UserError(f"{self.path}: cannot read images/frame_{i:05d}.png")
         return np.ascontiguousarray(bgr[..., ::-1])
 
     def has(self, key: str) -> bool:
