@@ -330,7 +330,7 @@ def _add_viewer_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--view", action="store_true",
                    help="open the interactive viewer (viser, extra 'viewer') on the output at the end")
     g.add_argument("--port", type=_port, default=8080, metavar="P",
-                   help="viewer port on localhost (default: %(default)s; 0 picks a free port)")
+                   help="viewer port on localhost, with --view (default: %(default)s; 0 picks a free port)")
     g.add_argument("--rerun", default=None, metavar="FILE.rrd",
                    help="also write a Rerun recording (rerun-sdk, extra 'rerun'): per-frame image, depth, "
                         "confidence, points and pinhole camera with its pose on a 'frame' timeline")
