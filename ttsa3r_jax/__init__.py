@@ -6,7 +6,9 @@ from .predictions import Predictions
 from .model.config import ModelConfig, cut3r_224_linear, cut3r_512_dpt, parse_config_string
 from .gates import GateConfig, gate_config
 from .images import load_images
+from .training.default_model import load_default_model  # the bundled synthetic-trained model
 
 __all__ = ["Model", "Predictions", "load_model", "reconstruct", "reconstruct_sweep", "with_dtype", "ModelConfig",
-           "cut3r_224_linear", "cut3r_512_dpt", "parse_config_string", "GateConfig", "gate_config", "load_images"]
+           "cut3r_224_linear", "cut3r_512_dpt", "parse_config_string", "GateConfig", "gate_config", "load_images",
+           "load_default_model"]
 __version__ = "0.1.0"

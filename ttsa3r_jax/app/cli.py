@@ -1,8 +1,10 @@
 """The ``ttsa3r`` command line: ``convert``, ``run``, ``demo`` and ``eval``.
 
 Heavy imports (jax, the model) happen inside the command handlers, so ``--help`` is instant. Expected failures
-(missing files, unreadable videos, bad checkpoints, bad option values) print one line ``ttsa3r: error: ...`` and
-exit with status 2; set ``TTSA3R_TRACEBACK=1`` to see the traceback of such errors too.
+(missing files, unreadable videos, bad checkpoints, bad option values: `ttsa3r_jax.errors.UserError`, OS file
+errors, checkpoint errors) print one line ``ttsa3r: error: ...`` and exit with status 2; set ``TTSA3R_TRACEBACK=1``
+to see the traceback of such errors too. Anything else (a plain ``ValueError`` included) is a bug: its traceback
+is printed with a "this is a bug" line and the exit status is 1.
 """
 
 from __future__ import annotations
@@ -210,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_batch_parser(sub)
     _add_eval(sub)
+    from .train_job import add_train_parser  # ttsa3r train (training/; the job lives in app/train_job.py)
+
+    add_train_parser(sub)
     return parser
 
 
@@ -438,7 +443,10 @@ def _cmd_demo(args) -> int:
 # ---------------------------------------------------------------------------------------------------------------------
 
 def _expected_errors() -> tuple:
-    errors = [ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError,
+    """User errors: printed as one line, exit 2. A plain ValueError is not among them (it may be a bug)."""
+    from ..errors import UserError
+
+    errors = [UserError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError,
               PermissionError, _Failure]
     try:
         from convert.errors import CheckpointError
@@ -480,7 +488,8 @@ def _one_line(message: str) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Run the ``ttsa3r`` command line; returns the exit status (0 ok, 2 on a usage or input error)."""
+    """Run the ``ttsa3r`` command line; returns the exit status (0 ok, 2 on a usage or input error, 1 on an
+    internal error, which is printed with its traceback)."""
     try:
         args = build_parser().parse_args(argv)
     except _UsageError as err:
@@ -503,6 +512,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except KeyboardInterrupt:
         print("ttsa3r: interrupted", file=sys.stderr)
         return 130
+    except Exception:  # not a user error: a defect; show where it happened
+        import traceback
+
+        traceback.print_exc()
+        print(f"ttsa3r: internal error: this is a bug in ttsa3r_jax, not a problem with your input; please report "
+              f"it with the traceback above (command: {getattr(args, 'command', None) or '?'})", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

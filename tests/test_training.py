@@ -1,0 +1,117 @@
+"""The trainer: data plan, the lean forward against the inference step, a falling loss, bit-exact resume, CLI."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ttsa3r_jax.synthetic import render_sequence
+from ttsa3r_jax.training import trainer as T
+
+# A short recipe for the tests: the tiny architecture, no validation unless asked.
+QUICK = T.train_config("tiny", steps=4, warmup=2, ckpt_every=2, keep=2, val_sequences=0)
+
+
+def test_batch_plan_is_a_function_of_key_and_position():
+    tc = T.train_config("tiny", batch_size=3)
+    a = T.batch_plan(tc, jax.random.PRNGKey(5), 12)
+    assert a == T.batch_plan(tc, jax.random.PRNGKey(5), 12)
+    assert [s for s, _, _ in a] == [12, 13, 14]
+    assert all(1 <= st <= tc.max_stride and 0 <= s0 < tc.max_start for _, st, s0 in a)
+    assert a != T.batch_plan(tc, jax.random.PRNGKey(6), 12)
+
+
+def test_render_clip_is_the_strided_sequence():
+    clip = T.render_clip(7, 3, (32, 48), stride=2, start=1)
+    full = render_sequence(7, 6, size=(32, 48))
+    for key in ("images", "depth", "cam_to_world", "intrinsics"):
+        np.testing.assert_array_equal(clip[key], full[key][1:6:2])
+
+
+def test_recipe_checks():
+    with pytest.raises(ValueError, match="multiples of 16"):
+        T.TrainConfig(size=(30, 32))
+    with pytest.raises(ValueError, match="clip_len"):
+        T.TrainConfig(clip_len=0)
+    with pytest.raises(ValueError, match="unknown training config"):
+        T.train_config("huge")
+    tc = T.train_config("small", steps=7)
+    assert T.TrainConfig.from_json(tc.to_json()) == tc
+
+
+@pytest.mark.slow
+def test_lean_forward_equals_inference_step():
+    """The training forward (no gate signals) gives the heads of the inference scan with update='cut3r'."""
+    import ttsa3r_jax
+    from ttsa3r_jax import Model
+
+    cfg = T.model_preset("tiny")
+    params = T.init_state(QUICK)["params"]
+    images = jnp.asarray(T.render_clip(3, 3, (32, 32))["images"])
+    ours = jax.jit(T.forward_clip, static_argnums=1)(params, cfg, images)
+    ref = ttsa3r_jax.reconstruct(Model(cfg, params), np.asarray(images), update="cut3r")
+    for key in T.HEAD_KEYS:
+        a, b = np.asarray(ours[key]), np.asarray(ref[key])
+        assert np.max(np.abs(a - b)) <= 1e-5 * max(1.0, np.max(np.abs(b))), key
+
+
+def _params_equal(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+@pytest.mark.slow
+def test_resume_is_bit_exact(tmp_path):
+    """4 steps in one go == 2 steps, stop, resume from the checkpoint, 2 more (params, optimizer state, key,
+    data position and the logged losses all identical, bit for bit)."""
+    full = T.train(QUICK, tmp_path / "full", progress=False)
+    part = T.train(QUICK, tmp_path / "part", stop_at=2, progress=False)
+    assert int(part["state"]["step"]) == 2
+    resumed = T.train(QUICK, tmp_path / "part", resume=True, progress=False)
+    assert int(resumed["state"]["step"]) == 4 == int(full["state"]["step"])
+    for key in ("params", "opt_state", "key", "data_index"):
+        assert _params_equal(full["state"][key], resumed["state"][key]), key
+    with open(tmp_path / "full" / "metrics.csv") as f:
+        a = [r["loss"] for r in csv.DictReader(f)]
+    with open(tmp_path / "part" / "metrics.csv") as f:
+        b = [r["loss"] for r in csv.DictReader(f)]
+    assert a == b and len(a) == 4
+    # keep-last-K: only the 2 newest checkpoints remain
+    steps = sorted(int(p.name) for p in (tmp_path / "full" / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps == [2, 4]
+
+
+@pytest.mark.slow
+def test_tiny_run_loss_falls(tmp_path):
+    """200 steps of the tiny recipe with validation: the loss falls and every artefact is written."""
+    tc = T.train_config("tiny", val_every=100, val_sequences=1, val_len=3)
+    result = T.train(tc, tmp_path / "run", progress=False)
+    with open(tmp_path / "run" / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 200
+    loss = np.array([float(r["loss"]) for r in rows])
+    assert np.all(np.isfinite(loss))
+    assert loss[-20:].mean() < 0.6 * loss[:20].mean(), (loss[:20].mean(), loss[-20:].mean())
+    val = [r for r in rows if r["val_loss"]]
+    assert [int(r["step"]) for r in val] == [100, 200]
+    assert (tmp_path / "run" / "loss.png").stat().st_size > 0
+    assert result["metrics"]["step"] == 200
+
+
+def test_cli_errors(tmp_path, capsys):
+    from ttsa3r_jax.app.cli import main
+
+    assert main(["train", "--config", "tiny", "--out", str(tmp_path / "none"), "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ttsa3r: error:") and "resume" in err[0]
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "x").write_text("x")
+    assert main(["train", "--config", "tiny", "--out", str(tmp_path / "busy"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not empty" in err[0]
+    assert main(["train", "--config", "nope", "--out", str(tmp_path / "z")]) == 2

@@ -1,0 +1,66 @@
+"""``ttsa3r train --config NAME --out DIR [--steps N] [--resume]``: train CUT3R on synthetic scenes."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def add_train_parser(sub) -> argparse.ArgumentParser:
+    from ..training.trainer import TRAIN_PRESETS
+
+    p = sub.add_parser(
+        "train", help="train a small CUT3R on synthetic scenes (CPU-sized configs)",
+        description="Train a CUT3R model of the official architecture on procedural synthetic sequences with "
+                    "exact ground truth: the recurrent scan is differentiated through (truncated at the clip "
+                    "length), AdamW with warm-up + cosine decay and global-norm clipping, orbax checkpoints "
+                    "(DIR/checkpoints, keep-last-K, exact resume), DIR/metrics.csv, DIR/loss.png and held-out "
+                    "validation every N steps.")
+    p.add_argument("--config", required=True, choices=sorted(TRAIN_PRESETS), help="training recipe")
+    p.add_argument("--out", required=True, metavar="DIR", help="run directory (new, or an earlier run with --resume)")
+    p.add_argument("--steps", type=_positive, default=None, metavar="N",
+                   help="total optimisation steps (default: the recipe's; on --resume it may extend the run, "
+                        "which stretches the cosine schedule)")
+    p.add_argument("--resume", action="store_true", help="continue the run in DIR from its latest checkpoint")
+    p.add_argument("--batch-size", type=_positive, default=None, metavar="B", help="override the recipe's batch")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(_ttsa3r_handler=run_train)
+    return p
+
+
+def run_train(args) -> int:
+    from pathlib import Path
+
+    from ..training.trainer import TrainConfig, train, train_config
+
+    overrides = {}
+    if args.steps is not None:
+        overrides["steps"] = args.steps
+    if args.batch_size is not None:
+        overrides["batch_size"] = args.batch_size
+    out = Path(args.out)
+    if args.resume:
+        cfg_path = out / "train_config.json"
+        if not cfg_path.is_file():
+            raise FileNotFoundError(f"--resume: {out} holds no run (train_config.json missing)")
+        tc = TrainConfig.from_json(cfg_path.read_text())
+        if args.steps is not None:
+            tc = TrainConfig(**{**tc.__dict__, "steps": args.steps})
+    else:
+        tc = train_config(args.config, **overrides)
+    result = train(tc, out, resume=args.resume, progress=not args.quiet)
+    m = result["metrics"]
+    if m:
+        extra = "".join(f", {k} {m[k]:.4g}" for k in ("val_loss", "val_abs_rel", "val_delta", "val_ate_pct") if k in m)
+        print(f"step {m['step']}: loss {m['loss']:.4g}{extra}")
+    print(f"run directory: {out.resolve()}")
+    return 0

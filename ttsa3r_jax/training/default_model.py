@@ -1,0 +1,75 @@
+"""The bundled default model: a small CUT3R trained here on synthetic scenes (see ``training/README.md``).
+
+``ttsa3r_jax/examples/default_model/`` holds it twice: as our converted directory (``config.json`` + orbax
+``params/``, what :func:`load_default_model` reads) and as ``cut3r_small_synthetic.pth`` in the official CUT3R
+checkpoint layout (``{"model": state_dict, "args": Namespace(model=<constructor string>)}``), written through the
+round-trip converter (``convert.converter.params_to_state_dict``), so the official PyTorch code can load it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_DIR = Path(__file__).resolve().parent.parent / "examples" / "default_model"
+PTH_NAME = "cut3r_small_synthetic.pth"
+# The official key list of the linear-head architecture (every key our smaller config has is among them).
+KEY_MANIFEST = Path(__file__).resolve().parents[2] / "tests" / "fixtures" / "full_224_linear_manifest.json"
+
+
+def load_default_model(dtype: str = "float32"):
+    """The bundled synthetic-trained model (128x128 inputs, linear head) as a :class:`ttsa3r_jax.Model`."""
+    from .. import load_model
+
+    if not (DEFAULT_DIR / "config.json").is_file():
+        raise FileNotFoundError(f"the default model is missing from this installation ({DEFAULT_DIR})")
+    return load_model(DEFAULT_DIR, dtype=dtype)
+
+
+def official_key_order(params, manifest: Path = KEY_MANIFEST) -> list[str]:
+    """Official state-dict keys of ``params`` (in the official order), taken from the released model's key list."""
+    from flax.traverse_util import flatten_dict
+    from convert.key_table import alias_target, classify
+
+    flat = flatten_dict(params)
+    keys = []
+    for key in json.loads(Path(manifest).read_text())["keys"]:
+        if alias_target(key) is not None:
+            continue
+        path, _ = classify(key)
+        if path in flat:
+            keys.append(key)
+    covered = {classify(k)[0] for k in keys}
+    missing = ["/".join(p) for p in flat if p not in covered]
+    if missing:
+        raise ValueError(f"parameters with no official key: {', '.join(missing[:5])}")
+    return keys
+
+
+def export(params, cfg, dst: Path = DEFAULT_DIR, meta: dict | None = None, overwrite: bool = True) -> dict:
+    """Write ``dst`` (converted directory) and ``dst/PTH_NAME`` (official layout; needs torch), then read the
+    .pth back through the converter and check that it gives the same parameters bit for bit."""
+    import argparse
+
+    import jax
+    import torch
+
+    from convert.converter import params_to_state_dict, read_official, save_converted, state_dict_to_params
+    from flax.traverse_util import flatten_dict
+
+    from ..model.config import config_to_string
+
+    dst = Path(dst)
+    save_converted(dst, params, cfg, extra_meta=meta or {}, overwrite=overwrite)
+    sd = params_to_state_dict(jax.tree_util.tree_map(np.asarray, params), official_key_order(params))
+    torch_sd = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sd.items()}
+    args = argparse.Namespace(model=config_to_string(cfg), exp_name="ttsa3r_jax synthetic default", seed=0)
+    torch.save({"model": torch_sd, "args": args, "epoch": int((meta or {}).get("steps", 0))}, dst / PTH_NAME)
+    cfg2, sd2, _ = read_official(dst / PTH_NAME)
+    back, unused = state_dict_to_params(sd2, cfg2)
+    a, b = flatten_dict(jax.tree_util.tree_map(np.asarray, params)), flatten_dict(back)
+    if a.keys() != b.keys() or not all(np.array_equal(a[k], b[k]) for k in a):
+        raise AssertionError("the .pth does not round-trip to the same parameters")
+    return dict(n_keys=len(sd), n_parameters=int(sum(v.size for v in a.values())), unused=unused)

@@ -1,0 +1,109 @@
+"""Held-out evaluation on synthetic sequences through the inference API (any update rule).
+
+Metrics per sequence: depth Abs Rel and delta < 1.25 after ONE median scale for the whole sequence (the model's
+depth is z of ``pts3d_in_self_view``), per frame and overall, and the trajectory ATE after a Sim(3) Umeyama
+alignment (``ttsa3r_jax.eval.pose_metrics``), also in percent of the trajectory's extent (the largest distance
+between two ground-truth camera centres).
+
+    python -m ttsa3r_jax.training.evaluate [--model DIR] [--frames 16] [--sequences 8] [--update cut3r ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Iterable, Optional
+
+import numpy as np
+
+from .trainer import VAL_SEED_BASE
+
+TEST_SEED_BASE = VAL_SEED_BASE + 500_000  # never seen in training nor used for validation during training
+
+
+def depth_errors(pred_depth, gt_depth):
+    """``(overall, per_frame)`` Abs Rel and delta<1.25 after one median scale (gt / pred medians)."""
+    pred = np.asarray(pred_depth, np.float64)
+    gt = np.asarray(gt_depth, np.float64)
+    mask = gt > 0
+    scale = np.median(gt[mask]) / max(float(np.median(pred[mask])), 1e-12)
+    p = np.maximum(pred * scale, 1e-5)
+
+    def metrics(pp, gg):
+        return dict(abs_rel=float(np.mean(np.abs(pp - gg) / gg)),
+                    delta=float(np.mean(np.maximum(pp / gg, gg / pp) < 1.25)))
+
+    per_frame = [metrics(p[t][mask[t]], gt[t][mask[t]]) for t in range(len(gt))]
+    return dict(metrics(p[mask], gt[mask]), scale=float(scale)), per_frame
+
+
+def trajectory_errors(pred_c2w, gt_c2w):
+    from ..eval.pose_metrics import evaluate_poses
+
+    gt = np.asarray(gt_c2w, np.float64)
+    gt = np.linalg.inv(gt[0]) @ gt  # the model's world frame is the first camera
+    centres = gt[:, :3, 3]
+    extent = float(np.max(np.linalg.norm(centres[:, None] - centres[None], axis=-1)))
+    res = evaluate_poses(np.asarray(pred_c2w, np.float64), gt)
+    pct = 100.0 * res.ate / extent if extent > 0 and np.isfinite(res.ate) else float("nan")
+    return dict(ate=float(res.ate), ate_pct=float(pct), extent=extent)
+
+
+def evaluate_model(model, seeds: Iterable[int], num_frames: int = 16, size=(128, 128), update: str = "cut3r",
+                   reset_every: Optional[int] = None, stride: int = 2, sequences=None) -> dict:
+    """Run ``model`` (a :class:`ttsa3r_jax.Model`) on synthetic sequences and score them. ``sequences``: already
+    rendered sequences (else rendered from ``seeds``: frames 0, stride, 2*stride, ...)."""
+    import ttsa3r_jax
+
+    from .trainer import render_clip
+
+    rows = []
+    seqs = sequences if sequences is not None else [render_clip(s, num_frames, size, stride=stride) for s in seeds]
+    for seq in seqs:
+        pred = ttsa3r_jax.reconstruct(model, seq["images"], update=update, reset_every=reset_every,
+                                      outputs=("depth", "cam_to_world"))
+        depth, per_frame = depth_errors(pred["depth"], seq["depth"])
+        rows.append(dict(kind=seq.get("kind", ""), **depth, **trajectory_errors(pred["cam_to_world"],
+                                                                                 seq["cam_to_world"]),
+                         per_frame=per_frame))
+    summary = {k: float(np.nanmean([r[k] for r in rows])) for k in ("abs_rel", "delta", "ate", "ate_pct")}
+    return dict(summary=summary, sequences=rows)
+
+
+def main(argv=None) -> int:
+    import ttsa3r_jax
+    from ..model.network import random_params
+    from .default_model import DEFAULT_DIR
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default=str(DEFAULT_DIR))
+    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--sequences", type=int, default=8)
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--update", default="cut3r")
+    ap.add_argument("--random-baseline", action="store_true", help="also score the same architecture, random weights")
+    ap.add_argument("--json", default=None, help="write the results here")
+    args = ap.parse_args(argv)
+    model = ttsa3r_jax.load_model(args.model)
+    seeds = [TEST_SEED_BASE + i for i in range(args.sequences)]
+    from .trainer import render_clip
+    seqs = [render_clip(s, args.frames, (args.size, args.size), stride=2) for s in seeds]
+    results = {"trained": evaluate_model(model, seeds, args.frames, update=args.update, sequences=seqs)}
+    if args.random_baseline:
+        rnd = ttsa3r_jax.Model(model.cfg, random_params(model.cfg, seed=0, hw=(args.size, args.size)))
+        results["random"] = evaluate_model(rnd, seeds, args.frames, update=args.update, sequences=seqs)
+    for name, res in results.items():
+        s = res["summary"]
+        print(f"{name:8s} depth Abs Rel {s['abs_rel']:.4f}  delta<1.25 {s['delta']:.4f}  "
+              f"ATE {s['ate']:.4f} m ({s['ate_pct']:.2f} % of extent)")
+        for i, r in enumerate(res["sequences"]):
+            print(f"  seq {i} ({r['kind']}): Abs Rel {r['abs_rel']:.4f} delta {r['delta']:.4f} "
+                  f"ATE {r['ate_pct']:.2f} %")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

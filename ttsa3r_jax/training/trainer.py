@@ -1,0 +1,452 @@
+"""Train CUT3R on synthetic sequences: the recurrent scan differentiated end to end (truncated at the clip length),
+optax AdamW with warm-up + cosine decay and global-norm clipping, orbax checkpoints with exact resume.
+
+Everything a step depends on is in the checkpoint: parameters, optimizer state, the PRNG key and the data position
+(the index of the next training sequence). Step ``k``'s batch is a pure function of ``(key after k steps, data
+position)``, so a run stopped after step k and resumed continues exactly as the uninterrupted run would (bit for
+bit on CPU: the same compiled program sees the same inputs).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ..geometry import pose_encoding_to_c2w
+from ..model.config import ModelConfig
+from ..model.network import CUT3RNet, random_params
+from ..synthetic.render import make_sequence, render_views
+from . import losses
+
+VAL_SEED_BASE = 1_000_000  # training sequences use seeds below this; held-out ones start here
+
+
+def model_preset(name: str) -> ModelConfig:
+    """Architectures of the official family that this CPU can train (linear head, RGB and pose heads)."""
+    common = dict(freeze="none", pos_embed="RoPE100", rgb_head=True, pose_head=True, head_type="linear",
+                  output_mode="pts3d+pose", landscape_only=False, state_pe="2d", patch_size=16,
+                  encoder_fp16_rope=False)
+    if name == "tiny":   # tests: a few seconds per step
+        cfg = ModelConfig(**common, enc_embed_dim=64, enc_depth=1, enc_num_heads=4, dec_embed_dim=32, dec_depth=2,
+                          dec_num_heads=2, state_dec_num_heads=2, state_size=16, local_mem_size=8,
+                          ray_enc_depth=0, img_size=(32, 32))
+    elif name == "small":  # the bundled default: 3.6 M parameters
+        cfg = ModelConfig(**common, enc_embed_dim=128, enc_depth=4, enc_num_heads=4, dec_embed_dim=64, dec_depth=4,
+                          dec_num_heads=4, state_dec_num_heads=4, state_size=64, local_mem_size=64,
+                          ray_enc_depth=0, img_size=(128, 128))
+    elif name == "base":   # the size the issue suggested (42.7 M parameters; too big to bundle)
+        cfg = ModelConfig(**common, enc_embed_dim=256, enc_depth=6, enc_num_heads=8, dec_embed_dim=256, dec_depth=6,
+                          dec_num_heads=8, state_dec_num_heads=8, state_size=64, local_mem_size=64,
+                          ray_enc_depth=0, img_size=(128, 128))
+    else:
+        raise ValueError(f"unknown training config {name!r}; expected one of {', '.join(TRAIN_PRESETS)}")
+    cfg.validate()
+    return cfg
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Hyperparameters of a run (saved as ``train_config.json`` in the output directory)."""
+
+    model: str = "small"
+    size: tuple = (128, 128)
+    clip_len: int = 4            # views per training clip (the scan is truncated here)
+    batch_size: int = 2
+    steps: int = 2000
+    lr: float = 3e-4
+    min_lr: float = 1e-5
+    warmup: int = 100
+    weight_decay: float = 0.05
+    clip_norm: float = 1.0
+    b2: float = 0.95
+    seed: int = 0
+    max_stride: int = 3          # frames between consecutive views of a clip: 1..max_stride
+    max_start: int = 48          # clips start at a random frame of the path, below this
+    metric: bool = True          # synthetic depth is metric: '?avg_dis' keeps the prediction's scale
+    ckpt_every: int = 50
+    keep: int = 3
+    val_every: int = 100
+    val_sequences: int = 4       # 0: no validation
+    val_len: int = 8
+    log_every: int = 1
+
+    def __post_init__(self):
+        object.__setattr__(self, "size", tuple(int(v) for v in self.size))
+        for name in ("clip_len", "batch_size", "steps", "ckpt_every", "keep", "val_every", "max_stride",
+                     "val_len", "log_every", "max_start"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if any(s % 16 or s < 16 for s in self.size):
+            raise ValueError(f"image size must be multiples of 16, got {self.size}")
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2)
+
+    @classmethod
+    def from_json(cls, text: str) -> "TrainConfig":
+        return cls(**json.loads(text))
+
+
+TRAIN_PRESETS = {
+    "tiny": TrainConfig(model="tiny", size=(32, 32), clip_len=3, batch_size=1, steps=200, lr=1e-3, warmup=10,
+                        ckpt_every=20, val_every=50, val_sequences=2, val_len=3, max_start=16),
+    "small": TrainConfig(model="small"),
+    "base": TrainConfig(model="base", lr=2e-4),
+}
+
+
+def train_config(name: str, **overrides) -> TrainConfig:
+    if name not in TRAIN_PRESETS:
+        raise ValueError(f"unknown training config {name!r}; expected one of {', '.join(TRAIN_PRESETS)}")
+    return dataclasses.replace(TRAIN_PRESETS[name], **overrides)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# data
+
+def render_clip(seed: int, clip_len: int, size, stride: int = 1, start: int = 0, trajectory=None) -> dict:
+    """Views ``start, start + stride, ...`` of synthetic sequence ``seed`` (only those frames are rendered)."""
+    n = start + stride * (clip_len - 1) + 1
+    scene, c2w, fov, kind = make_sequence(seed, n, trajectory)
+    from ..synthetic.render import intrinsics_for
+    c2w = c2w[start::stride][:clip_len]
+    K = np.broadcast_to(intrinsics_for(fov, *size), (clip_len, 3, 3))
+    images, depth = render_views(scene, c2w, K, size)
+    return dict(images=(images * 2.0 - 1.0).astype(np.float32), depth=depth.astype(np.float32),
+                cam_to_world=c2w.astype(np.float32), intrinsics=np.array(K, np.float32), kind=kind)
+
+
+def batch_plan(tc: TrainConfig, key, data_index: int):
+    """The clips of one batch: ``[(seed, stride, start)]`` from the step's key and the data position."""
+    k1, k2 = jax.random.split(key)
+    strides = np.asarray(jax.random.randint(k1, (tc.batch_size,), 1, tc.max_stride + 1))
+    starts = np.asarray(jax.random.randint(k2, (tc.batch_size,), 0, max(tc.max_start, 1)))
+    return [(int(data_index + b) % VAL_SEED_BASE, int(strides[b]), int(starts[b])) for b in range(tc.batch_size)]
+
+
+def make_batch(tc: TrainConfig, plan) -> dict:
+    clips = [render_clip(seed, tc.clip_len, tc.size, stride, start) for seed, stride, start in plan]
+    return {k: np.stack([c[k] for c in clips]) for k in ("images", "depth", "cam_to_world", "intrinsics")}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# model forward over a clip (differentiable)
+
+HEAD_KEYS = ("pts3d_in_self_view", "conf_self", "pts3d_in_other_view", "conf", "camera_pose", "rgb")
+
+
+def forward_clip(params, cfg: ModelConfig, images):
+    """``images (T, H, W, 3)`` -> per-view head outputs stacked on T: a ``lax.scan`` over the views with CUT3R's
+    update (the state is replaced by the candidate, the pose memory by its update; the first view reads the
+    ``pose_token`` parameter). Equal to :func:`ttsa3r_jax.recurrent.step` with ``update="cut3r"`` (tested), but
+    without the gate signals, which the loss does not need and which would triple the compile time of the
+    backward pass."""
+    net = CUT3RNet(cfg)
+    hw = images.shape[1:3]
+    state0, mem0 = net.apply({"params": params}, method=CUT3RNet.initial_state)
+
+    def body(carry, image):
+        state, mem, first = carry
+        feat, pos = net.apply({"params": params}, image, method=CUT3RNet.encode)
+        d = net.apply({"params": params}, state, mem, feat, pos, first, hw, ("self", "cross", "rgb"),
+                      jnp.asarray(False), method=CUT3RNet.decode)
+        return (d["cand"], d["mem"], jnp.zeros_like(first)), {k: d["heads"][k] for k in HEAD_KEYS if k in d["heads"]}
+
+    _, outs = jax.lax.scan(body, (state0, mem0, jnp.ones((), jnp.bool_)), images)
+    return outs
+
+
+def batch_loss(params, cfg: ModelConfig, batch: dict, metric: bool):
+    def one(images, depth, c2w, K):
+        pred = forward_clip(params, cfg, images)
+        return losses.cut3r_loss(pred, dict(images=images, depth=depth, cam_to_world=c2w, intrinsics=K),
+                                 metric=metric)
+    total, parts = jax.vmap(one)(batch["images"], batch["depth"], batch["cam_to_world"], batch["intrinsics"])
+    return jnp.mean(total), jax.tree_util.tree_map(jnp.mean, parts)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# optimizer and state
+
+def make_schedule(tc: TrainConfig):
+    return optax.warmup_cosine_decay_schedule(0.0, tc.lr, min(tc.warmup, tc.steps), max(tc.steps, tc.warmup + 1),
+                                              tc.min_lr)
+
+
+def make_optimizer(tc: TrainConfig):
+    decay_mask = lambda params: jax.tree_util.tree_map(lambda p: p.ndim >= 2, params)  # no decay: biases, norms
+    return optax.chain(optax.clip_by_global_norm(tc.clip_norm),
+                       optax.adamw(make_schedule(tc), b1=0.9, b2=tc.b2, weight_decay=tc.weight_decay,
+                                   mask=decay_mask))
+
+
+def init_state(tc: TrainConfig) -> dict:
+    cfg = model_preset(tc.model)
+    key = jax.random.PRNGKey(tc.seed)
+    key, init_key = jax.random.split(key)
+    params = random_params(cfg, seed=int(jax.random.randint(init_key, (), 0, 2 ** 31 - 1)), hw=tc.size)
+    opt_state = make_optimizer(tc).init(params)
+    return dict(params=params, opt_state=opt_state, key=key, step=jnp.zeros((), jnp.int32),
+                data_index=jnp.zeros((), jnp.int64 if jax.config.jax_enable_x64 else jnp.int32))
+
+
+@functools.lru_cache(maxsize=8)
+def make_train_step(tc: TrainConfig):
+    """The jitted step of a recipe (cached: runs of one recipe in a process share one compiled program)."""
+    cfg = model_preset(tc.model)
+    opt = make_optimizer(tc)
+    schedule = make_schedule(tc)
+
+    @jax.jit
+    def train_step(state, batch):
+        (loss, parts), grads = jax.value_and_grad(batch_loss, has_aux=True)(state["params"], cfg, batch, tc.metric)
+        updates, opt_state = opt.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        parts = dict(parts, grad_norm=optax.tree.norm(grads), lr=schedule(state["step"]))
+        new = dict(state, params=params, opt_state=opt_state, step=state["step"] + 1,
+                   data_index=state["data_index"] + tc.batch_size)
+        return new, parts
+
+    return train_step
+
+
+def next_key(state):
+    """The step's data key and the carried key (split once per step)."""
+    key, sub = jax.random.split(state["key"])
+    return key, sub
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# evaluation
+
+def evaluate_sequence(params, cfg: ModelConfig, seq: dict) -> dict:
+    """Depth Abs Rel and delta < 1.25 after one median scale per sequence, and ATE (Sim(3) Umeyama) in % of the
+    trajectory's extent (largest distance between two ground-truth camera centres), of one sequence."""
+    from ..eval.pose_metrics import evaluate_poses
+
+    pred = _forward_jit(params, cfg, jnp.asarray(seq["images"]))
+    depth = np.asarray(pred["pts3d_in_self_view"][..., 2], np.float64)
+    gt = np.asarray(seq["depth"], np.float64)
+    mask = gt > 0
+    scale = np.median(gt[mask]) / max(np.median(depth[mask]), 1e-8)
+    p = np.maximum(depth * scale, 1e-5)[mask]
+    g = gt[mask]
+    abs_rel = float(np.mean(np.abs(p - g) / g))
+    delta = float(np.mean(np.maximum(p / g, g / p) < 1.25))
+    c2w = np.asarray(pose_encoding_to_c2w(pred["camera_pose"]), np.float64)
+    gt_c2w = np.asarray(seq["cam_to_world"], np.float64)
+    rel_gt = np.linalg.inv(gt_c2w[0]) @ gt_c2w
+    centres = rel_gt[:, :3, 3]
+    extent = float(np.max(np.linalg.norm(centres[:, None] - centres[None], axis=-1)))
+    res = evaluate_poses(c2w, rel_gt)
+    ate_pct = float(100.0 * res.ate / extent) if extent > 0 and np.isfinite(res.ate) else float("nan")
+    return dict(abs_rel=abs_rel, delta=delta, ate=float(res.ate), ate_pct=ate_pct, extent=extent,
+                per_frame_abs_rel=[float(np.mean(np.abs(np.maximum(depth[t] * scale, 1e-5)[mask[t]] - gt[t][mask[t]])
+                                                  / gt[t][mask[t]])) for t in range(len(gt))])
+
+
+def validation_sequences(tc: TrainConfig):
+    return [render_clip(VAL_SEED_BASE + i, tc.val_len, tc.size, stride=2) for i in range(tc.val_sequences)]
+
+
+_forward_jit = jax.jit(forward_clip, static_argnums=1)
+_loss_jit = jax.jit(batch_loss, static_argnums=(1, 3))
+
+
+def validate(params, cfg, tc: TrainConfig, seqs) -> dict:
+    loss_fn = _loss_jit
+    totals, metrics = [], []
+    for s in seqs:
+        batch = {k: jnp.asarray(s[k])[None] for k in ("images", "depth", "cam_to_world", "intrinsics")}
+        totals.append(float(loss_fn(params, cfg, batch, tc.metric)[0]))
+        metrics.append(evaluate_sequence(params, cfg, s))
+    return dict(val_loss=float(np.mean(totals)), val_abs_rel=float(np.mean([m["abs_rel"] for m in metrics])),
+                val_delta=float(np.mean([m["delta"] for m in metrics])),
+                val_ate_pct=float(np.nanmean([m["ate_pct"] for m in metrics])))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# checkpoints
+
+def _manager(ckpt_dir: Path, tc: TrainConfig):
+    import orbax.checkpoint as ocp
+    opts = ocp.CheckpointManagerOptions(max_to_keep=tc.keep, save_interval_steps=1, enable_async_checkpointing=False,
+                                        create=True)
+    return ocp.CheckpointManager(ckpt_dir.resolve(), options=opts)
+
+
+def _save(mgr, state):
+    import orbax.checkpoint as ocp
+    step = int(state["step"])
+    mgr.save(step, args=ocp.args.StandardSave(jax.tree_util.tree_map(np.asarray, state)), force=True)
+    mgr.wait_until_finished()
+
+
+def _restore(mgr, template, step=None):
+    import orbax.checkpoint as ocp
+    step = mgr.latest_step() if step is None else step
+    abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), template)
+    restored = mgr.restore(step, args=ocp.args.StandardRestore(abstract))
+    return jax.tree_util.tree_map(jnp.asarray, restored)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the run
+
+METRIC_FIELDS = ("step", "loss", "conf", "pose", "rgb", "regr_self", "regr_cross", "grad_norm", "lr", "seconds",
+                 "val_loss", "val_abs_rel", "val_delta", "val_ate_pct")
+
+
+def _prefetch(fn, items):
+    """Yield ``fn(item)`` for each item, computing the next one in a background thread (numpy releases the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+    items = iter(items)
+    with ThreadPoolExecutor(1) as pool:
+        nxt = None
+        try:
+            first = next(items)
+        except StopIteration:
+            return
+        nxt = pool.submit(fn, first)
+        for item in items:
+            cur, nxt = nxt, pool.submit(fn, item)
+            yield cur.result()
+        yield nxt.result()
+
+
+def train(tc: TrainConfig, out: os.PathLike, resume: bool = False, stop_at: Optional[int] = None,
+          progress: bool = True, on_step: Optional[Callable] = None) -> dict:
+    """Run (or resume) training into ``out``: ``checkpoints/``, ``train_config.json``, ``metrics.csv``,
+    ``loss.png``. ``stop_at``: stop after this step (as if interrupted; the schedule still spans ``tc.steps``).
+    Returns the final state and the last metrics."""
+    out = Path(out)
+    cfg_path = out / "train_config.json"
+    if resume:
+        if not cfg_path.is_file():
+            raise FileNotFoundError(f"--resume: no run to resume in {out} (train_config.json missing)")
+        saved = TrainConfig.from_json(cfg_path.read_text())
+        if dataclasses.replace(saved, steps=tc.steps) != tc:
+            tc = dataclasses.replace(saved, steps=tc.steps)  # the saved recipe wins; --steps may extend it
+    else:
+        if out.exists() and any(out.iterdir()):
+            raise FileExistsError(f"{out} already exists and is not empty (use --resume to continue a run)")
+        out.mkdir(parents=True, exist_ok=True)
+        cfg_path.write_text(tc.to_json())
+    cfg = model_preset(tc.model)
+    mgr = _manager(out / "checkpoints", tc)
+    state = init_state(tc)
+    if resume and mgr.latest_step() is not None:
+        state = _restore(mgr, state)
+    start = int(state["step"])
+    rows = _read_metrics(out / "metrics.csv", upto=start)
+    _write_metrics(out / "metrics.csv", rows)
+    train_step = make_train_step(tc)
+    val_seqs = validation_sequences(tc)
+    end = min(tc.steps, stop_at) if stop_at is not None else tc.steps
+
+    # the key schedule is deterministic: precompute each step's data key from the carried key
+    def plans(key=state["key"], index=int(state["data_index"])):
+        for _ in range(start, end):
+            key, sub = jax.random.split(key)
+            yield batch_plan(tc, sub, index)
+            index += tc.batch_size
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=end, initial=start, desc="train", unit="step", dynamic_ncols=True)
+    last = {}
+    t0 = time.perf_counter()
+    try:
+        for batch in _prefetch(lambda plan: make_batch(tc, plan), plans()):
+            key, _ = next_key(state)
+            state, parts = train_step(dict(state, key=key), {k: jnp.asarray(v) for k, v in batch.items()})
+            step = int(state["step"])
+            row = {k: float(parts[k]) for k in ("conf", "pose", "rgb", "regr_self", "regr_cross", "grad_norm", "lr")}
+            row.update(step=step, loss=float(parts["total"]), seconds=round(time.perf_counter() - t0, 3))
+            if val_seqs and (step % tc.val_every == 0 or step == end):
+                row.update(validate(state["params"], cfg, tc, val_seqs))
+            rows.append(row)
+            last = row
+            if step % tc.ckpt_every == 0 or step == end:
+                _save(mgr, state)
+                _write_metrics(out / "metrics.csv", rows)
+                plot_losses(rows, out / "loss.png")
+            if bar is not None:
+                bar.set_postfix(loss=f"{row['loss']:.3f}", val=f"{row.get('val_loss', float('nan')):.3f}")
+                bar.update(1)
+            if on_step is not None:
+                on_step(step, row)
+    finally:
+        if bar is not None:
+            bar.close()
+        _write_metrics(out / "metrics.csv", rows)
+        mgr.close()
+    return dict(state=state, metrics=last, config=tc, model_config=cfg)
+
+
+def _read_metrics(path: Path, upto: int) -> list:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        rows = [{k: (float(v) if v not in ("", None) else None) for k, v in r.items()} for r in csv.DictReader(f)]
+    rows = [{k: v for k, v in r.items() if v is not None} for r in rows]
+    for r in rows:
+        r["step"] = int(r["step"])
+    return [r for r in rows if r["step"] <= upto]
+
+
+def _write_metrics(path: Path, rows: list) -> None:
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRIC_FIELDS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in METRIC_FIELDS})
+    os.replace(tmp, path)
+
+
+def plot_losses(rows: list, path: Path) -> None:
+    if not rows:
+        return
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = np.array([r["step"] for r in rows])
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for key in ("loss", "conf", "pose", "rgb"):
+        y = np.array([r[key] for r in rows])
+        k = max(1, len(y) // 50)
+        smooth = np.convolve(y, np.ones(k) / k, mode="valid")
+        axes[0].plot(steps[k - 1:], smooth, label=key)
+    axes[0].set_title("training loss (moving mean)")
+    axes[0].set_xlabel("step")
+    axes[0].legend()
+    val = [r for r in rows if "val_loss" in r]
+    if val:
+        vs = [r["step"] for r in val]
+        axes[1].plot(vs, [r["val_loss"] for r in val], "o-", label="val loss")
+        axes[1].set_title("held-out loss")
+        axes[1].set_xlabel("step")
+        axes[2].plot(vs, [r["val_abs_rel"] for r in val], "o-", label="depth Abs Rel")
+        axes[2].plot(vs, [r["val_delta"] for r in val], "o-", label="delta < 1.25")
+        axes[2].plot(vs, [r["val_ate_pct"] / 100 for r in val], "o-", label="ATE / extent")
+        axes[2].set_title("held-out metrics")
+        axes[2].set_xlabel("step")
+        axes[2].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
