@@ -20,6 +20,7 @@ from typing import Iterable, Sequence, Union
 import numpy as np
 import PIL.Image
 from PIL.ImageOps import exif_transpose
+from .errors import UserError
 
 __all__ = [
     "IMAGE_EXTENSIONS",
@@ -39,9 +40,9 @@ FrameLike = Union[str, os.PathLike, PIL.Image.Image, np.ndarray]
 def _check_size(size) -> int:
     """Accept any positive Python/numpy integer (bool excluded); 224 selects the square-crop branch."""
     if isinstance(size, (bool, np.bool_)) or not isinstance(size, (int, np.integer)):
-        raise ValueError(f"size must be a positive int (224 or e.g. 512), got {size!r}")
+        raise UserError(f"size must be a positive int (224 or e.g. 512), got {size!r}")
     if int(size) <= 0:
-        raise ValueError(f"size must be a positive int (224 or e.g. 512), got {size!r}")
+        raise UserError(f"size must be a positive int (224 or e.g. 512), got {size!r}")
     return int(size)
 
 
@@ -58,7 +59,7 @@ def resize_and_crop(img: PIL.Image.Image, size: int = 512, square_ok: bool = Fal
     size = _check_size(size)
     w0, h0 = img.size
     if w0 <= 0 or h0 <= 0:
-        raise ValueError(f"image has an empty size {w0}x{h0}")
+        raise UserError(f"image has an empty size {w0}x{h0}")
     if size == 224:
         img = _resize_long_side(img, round(size * max(w0 / h0, h0 / w0)))
     else:
@@ -76,7 +77,7 @@ def resize_and_crop(img: PIL.Image.Image, size: int = 512, square_ok: bool = Fal
         box = (cx - half_w, cy - half_h, cx + half_w, cy + half_h)
     out = img.crop(box)
     if out.size[0] == 0 or out.size[1] == 0:
-        raise ValueError(f"image {w0}x{h0} is too small for size={size}: crop would be {out.size[0]}x{out.size[1]}")
+        raise UserError(f"image {w0}x{h0} is too small for size={size}: crop would be {out.size[0]}x{out.size[1]}")
     return out
 
 
@@ -97,17 +98,17 @@ def _to_rgb_pil(image: FrameLike, name: str) -> PIL.Image.Image:
                 opened.load()
                 pil = exif_transpose(opened).convert("RGB")
         except (PIL.UnidentifiedImageError, OSError, SyntaxError) as err:
-            raise ValueError(f"cannot read image {path}: {err}") from None
+            raise UserError(f"cannot read image {path}: {err}") from None
         return pil
     if isinstance(image, PIL.Image.Image):
         return exif_transpose(image).convert("RGB")
     if isinstance(image, np.ndarray):
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise ValueError(
+            raise UserError(
                 f"{name}: arrays must be RGB uint8 of shape (H, W, 3), got {image.dtype} {image.shape}"
             )
         return PIL.Image.fromarray(np.ascontiguousarray(image))
-    raise ValueError(f"{name}: unsupported frame type {type(image).__name__} (use a path, PIL image or uint8 array)")
+    raise UserError(f"{name}: unsupported frame type {type(image).__name__} (use a path, PIL image or uint8 array)")
 
 
 def preprocess_frame(image: FrameLike, size: int = 512, square_ok: bool = False) -> np.ndarray:
@@ -153,7 +154,7 @@ def _expand_source(source) -> list:
         return [source]
     if isinstance(source, Iterable):
         return list(source)
-    raise ValueError(f"unsupported input type {type(source).__name__} for load_images")
+    raise UserError(f"unsupported input type {type(source).__name__} for load_images")
 
 
 def _describe(frame, index: int) -> str:
@@ -173,13 +174,13 @@ def load_images(paths: Union[FrameLike, Sequence[FrameLike]], size: int = 512, s
     size = _check_size(size)
     frames = _expand_source(paths)
     if not frames:
-        raise ValueError("load_images got an empty list of frames")
+        raise UserError("load_images got an empty list of frames")
     out = []
     for i, frame in enumerate(frames):
         pil = _to_rgb_pil(frame, _describe(frame, i))
         arr = normalize_uint8(np.asarray(resize_and_crop(pil, size, square_ok)))
         if out and arr.shape != out[0].shape:
-            raise ValueError(
+            raise UserError(
                 f"{_describe(frame, i)} preprocesses to {arr.shape[1]}x{arr.shape[0]} (WxH) but "
                 f"{_describe(frames[0], 0)} gave {out[0].shape[1]}x{out[0].shape[0]}: all frames need one size"
             )

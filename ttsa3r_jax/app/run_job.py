@@ -48,6 +48,7 @@ import numpy as np
 from . import exports
 from .provenance import checkpoint_sha256, device_info, load_model_cached, software_versions
 from .video import FrameSource
+from ..errors import UserError
 
 __all__ = ["RunOptions", "RunResult", "FrameStats", "run_job", "check_output_dir", "DEPTH_PNG_SCALE",
            "RUN_INFO_NAME", "is_run_output"]
@@ -99,21 +100,21 @@ class RunOptions:
                 _positive_int(getattr(self, name), name)
         _positive_int(self.size, "size")
         if self.size != 224 and (self.size % 16 or self.size < 32):
-            raise ValueError(f"--size must be 224 or a multiple of 16 that is >= 32 (512 for the 512 models), "
+            raise UserError(f"--size must be 224 or a multiple of 16 that is >= 32 (512 for the 512 models), "
                              f"got {self.size}")
         if not (isinstance(self.conf_threshold, (int, float)) and math.isfinite(self.conf_threshold)):
-            raise ValueError(f"--conf-threshold must be a finite number, got {self.conf_threshold!r}")
+            raise UserError(f"--conf-threshold must be a finite number, got {self.conf_threshold!r}")
         if self.outputs is not None:
             from ..validation import check_outputs
             check_outputs(self.outputs, False)
         if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
-            raise ValueError(f"--voxel-size must be a positive number, got {self.voxel_size!r}")
+            raise UserError(f"--voxel-size must be a positive number, got {self.voxel_size!r}")
         return self
 
 
 def _positive_int(value, name: str) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
+        raise UserError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
 
 
 @dataclasses.dataclass
@@ -165,7 +166,7 @@ def check_output_dir(out, overwrite: bool, protected=()) -> Path:
         danger = [Path(p).expanduser().resolve() for p in protected if p is not None]
         if out == Path(out.anchor) or out == Path.home().resolve() or out == Path.cwd().resolve() or any(
                 p == out or out in p.parents for p in danger):
-            raise ValueError(f"refusing to overwrite {out}: it is the home, root or current directory, "
+            raise UserError(f"refusing to overwrite {out}: it is the home, root or current directory, "
                              "or it contains the input or the checkpoint")
     return out
 
@@ -430,7 +431,7 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
     finally:
         bar.close()
     if n_done == 0:
-        raise ValueError(f"{source.path}: no frames to process")
+        raise UserError(f"{source.path}: no frames to process")
 
     log(f"writing exports for {n_done} frames to {out}")
     c2w = np.concatenate(c2w_all)

@@ -18,6 +18,7 @@ from typing import Iterator, Optional
 import numpy as np
 
 from ..images import IMAGE_EXTENSIONS, list_image_files, preprocess_frame
+from ..errors import UserError
 
 __all__ = ["Frame", "FrameChunk", "FrameSource", "to_uint8"]
 
@@ -54,7 +55,7 @@ def _check_positive_int(value, name: str, allow_none: bool = False) -> Optional[
     if value is None and allow_none:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        raise UserError(f"{name} must be an integer >= 1, got {value!r}")
     return int(value)
 
 
@@ -103,7 +104,7 @@ class FrameSource:
         cap = cv2.VideoCapture(self.path)
         if not cap.isOpened():
             cap.release()
-            raise ValueError(f"cannot open video {self.path}: OpenCV cannot decode this file")
+            raise UserError(f"cannot open video {self.path}: OpenCV cannot decode this file")
         self._capture = cap
         fps = cap.get(cv2.CAP_PROP_FPS)
         self.source_fps = float(fps) if math.isfinite(fps) and fps > 0 else None
@@ -142,7 +143,7 @@ class FrameSource:
         finally:
             self.close()
         if taken == 0:
-            raise ValueError(f"video {self.path} has no decodable frames")
+            raise UserError(f"video {self.path} has no decodable frames")
 
     # --- common ----------------------------------------------------------------------------------------------------
     def _make(self, rgb_or_path, index: int, name: str, timestamp: float) -> Frame:
@@ -161,7 +162,7 @@ class FrameSource:
             if first_shape is None:
                 first_shape = frame.image.shape
             elif frame.image.shape != first_shape:
-                raise ValueError(f"{frame.name} preprocesses to {frame.image.shape[1]}x{frame.image.shape[0]} (WxH) "
+                raise UserError(f"{frame.name} preprocesses to {frame.image.shape[1]}x{frame.image.shape[0]} (WxH) "
                                  f"but the first frame gave {first_shape[1]}x{first_shape[0]}: all frames need one size")
             yield frame
 

@@ -13,6 +13,7 @@ from pathlib import Path
 from . import protocols as P
 from .depth_metrics import ALIGN_MODES
 from .runner import TASK_DATASETS, TASKS
+from ..errors import UserError
 
 DEFAULT_UPDATES = ("cut3r", "ttt3r", "ttsa3r")
 ERROR_PREFIX = "ttsa3r: error: "
@@ -29,7 +30,7 @@ def _split(values, cast, what: str) -> list:
             try:
                 out.append(cast(item))
             except ValueError:
-                raise ValueError(f"bad {what} value {item!r}") from None
+                raise UserError(f"bad {what} value {item!r}") from None
     return out
 
 
@@ -86,28 +87,28 @@ def config_from_args(args):
     from .runner import EvalConfig, expand_settings
 
     if args.dataset not in TASK_DATASETS[args.task]:
-        raise ValueError(f"dataset {args.dataset!r} is not a {args.task} benchmark; "
+        raise UserError(f"dataset {args.dataset!r} is not a {args.task} benchmark; "
                          f"expected one of {', '.join(TASK_DATASETS[args.task])}")
     for name in ("size", "reset_every", "max_sequences", "max_frames", "kf_every", "crop"):
         v = getattr(args, name)
         if v is not None and v < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+            raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     if args.reset_baseline < 0:
-        raise ValueError(f"--reset-baseline must be >= 0, got {args.reset_baseline}")
+        raise UserError(f"--reset-baseline must be >= 0, got {args.reset_baseline}")
     only = {"recon": ("recon_protocol", "kf_every", "crop", "icp_threshold"), "long": ("lengths",)}
     for task, names in only.items():
         for name in names:
             if args.task != task and getattr(args, name) not in (None, "cut3r"):
-                raise ValueError(f"--{name.replace('_', '-')} applies to '{task}' only, not to '{args.task}'")
+                raise UserError(f"--{name.replace('_', '-')} applies to '{task}' only, not to '{args.task}'")
     updates = _split(args.update, str, "--update") or list(DEFAULT_UPDATES)
     taus = _split(args.tau, float, "--tau")
     lengths = _split(args.lengths, int, "--lengths") or None
     if args.task == "long" and lengths and min(lengths) < 2:
-        raise ValueError(f"--lengths must be >= 2, got {lengths}")
+        raise UserError(f"--lengths must be >= 2, got {lengths}")
     from ..gates import RULES
 
     if args.reset_baseline_update not in RULES:
-        raise ValueError(f"unknown --reset-baseline-update {args.reset_baseline_update!r}; valid: {', '.join(RULES)}")
+        raise UserError(f"unknown --reset-baseline-update {args.reset_baseline_update!r}; valid: {', '.join(RULES)}")
     return EvalConfig(
         task=args.task, dataset=args.dataset, root=args.root, checkpoint=args.checkpoint,
         settings=expand_settings(updates, taus, args.reset_every), size=args.size, align=args.align,
@@ -123,6 +124,19 @@ def config_from_args(args):
 def _fail(msg) -> int:
     print(ERROR_PREFIX + " ".join(str(msg).split()), file=sys.stderr)
     return 2
+
+
+def _user_errors() -> tuple:
+    """Errors caused by the input (bad options, missing data, bad checkpoints, a missing optional package)."""
+    errors = [UserError, FileNotFoundError, FileExistsError, NotADirectoryError, PermissionError, ImportError]
+    try:
+        from convert.converter import ConversionError
+        from convert.errors import CheckpointError
+
+        errors += [CheckpointError, ConversionError]
+    except ImportError:
+        pass
+    return tuple(errors)
 
 
 def run_eval(args) -> int:
@@ -141,7 +155,7 @@ def run_eval(args) -> int:
         result = runner.run(cfg)  # loads the sequence lists first: a missing folder fails before the model loads
         info = report.build_run_info(result, cfg.checkpoint, provenance.checkpoint_sha256(cfg.checkpoint))
         report.write_report(result, out, info)
-    except (FileNotFoundError, FileExistsError, ValueError, ImportError) as e:
+    except _user_errors() as e:  # anything else propagates: the main CLI reports it as a bug
         return _fail(e)
     if not args.quiet:
         print(f"wrote {out}/results.md")

@@ -18,6 +18,7 @@ from PIL import Image
 from . import protocols as P
 from .depth_metrics import SINTEL_TAG, read_bonn_depth, read_kitti_depth, read_sintel_depth
 from .pose_metrics import tum_to_c2w
+from ..errors import UserError
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 
@@ -61,7 +62,7 @@ def read_tum_trajectory(path) -> tuple[np.ndarray, np.ndarray]:
     rows = [ln.split() for ln in Path(path).read_text().splitlines() if ln.strip() and not ln.startswith("#")]
     data = np.array(rows, dtype=np.float64)
     if data.ndim != 2 or data.shape[1] != 8:
-        raise ValueError(f"{path}: expected 8 columns per TUM trajectory line")
+        raise UserError(f"{path}: expected 8 columns per TUM trajectory line")
     tum = np.concatenate([data[:, 1:4], data[:, 7:8], data[:, 4:7]], axis=1)  # -> xyz, w, xyz
     return data[:, 0], tum_to_c2w(tum)
 
@@ -70,7 +71,7 @@ def read_flat_poses(path) -> np.ndarray:
     """One row-major 3x4 or 4x4 camera-to-world per line (ScanNet pose_N.txt) -> (T,4,4)."""
     data = np.loadtxt(path, dtype=np.float64, ndmin=2)
     if data.shape[1] not in (12, 16):
-        raise ValueError(f"{path}: expected 12 or 16 values per line, got {data.shape[1]}")
+        raise UserError(f"{path}: expected 12 or 16 values per line, got {data.shape[1]}")
     out = np.tile(np.eye(4), (len(data), 1, 1))
     out[:, :3, :] = data[:, :12].reshape(-1, 3, 4)
     return out
@@ -81,11 +82,11 @@ def read_sintel_cam(path) -> tuple[np.ndarray, np.ndarray]:
     with open(path, "rb") as f:
         tag = np.fromfile(f, dtype=np.float32, count=1)
         if tag.size != 1 or tag[0] != np.float32(SINTEL_TAG):
-            raise ValueError(f"{path}: not a Sintel .cam file")
+            raise UserError(f"{path}: not a Sintel .cam file")
         k = np.fromfile(f, dtype=np.float64, count=9)
         rt = np.fromfile(f, dtype=np.float64, count=12)
     if k.size != 9 or rt.size != 12:
-        raise ValueError(f"{path}: truncated Sintel .cam file")
+        raise UserError(f"{path}: truncated Sintel .cam file")
     return k.reshape(3, 3), rt.reshape(3, 4)
 
 
@@ -118,7 +119,7 @@ DEPTH_READERS = {
 def read_depth_sequence(dataset: str, paths) -> np.ndarray:
     """Stack the GT depth maps of one sequence with the dataset's official reader."""
     if dataset not in DEPTH_READERS:
-        raise ValueError(f"no depth reader for {dataset!r}; known: {sorted(DEPTH_READERS)}")
+        raise UserError(f"no depth reader for {dataset!r}; known: {sorted(DEPTH_READERS)}")
     return np.stack([DEPTH_READERS[dataset](p) for p in paths], axis=0)
 
 
@@ -224,7 +225,7 @@ def load_7scenes(root, kf_every: int = 200, max_frames: int | None = None, split
     root = _need_dir(Path(root), SEVEN_SCENES_LAYOUT)
     split_file = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}.get(split)
     if split_file is None:
-        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        raise UserError(f"split must be 'train' or 'test', got {split!r}")
     k = _intrinsics(*P.SEVEN_SCENES_INTRINSICS)
     out = []
     for scene in _subdirs(root):
@@ -269,7 +270,7 @@ def load_nrgbd(root, kf_every: int = 500, max_frames: int | None = None) -> list
         n = len(os.listdir(img_dir))
         step = min(kf_every, n // 2)
         if step < 1:
-            raise ValueError(f"{img_dir}: need at least 2 images, found {n}")
+            raise UserError(f"{img_dir}: need at least 2 images, found {n}")
         ids = [str(i) for i in range(n)][::step][:max_frames]
         poses, valid = read_nrgbd_poses(_need_file(root / scene / "poses.txt", NRGBD_LAYOUT))
         sel = [int(i) for i in ids]

@@ -21,6 +21,7 @@ from typing import Iterable, Mapping
 import cv2
 import numpy as np
 from PIL import Image
+from ..errors import UserError
 
 ALIGN_MODES = ("scale", "scale&shift", "metric")
 # Keys exactly as the official result JSON names them (so outputs can be compared key by key).
@@ -43,22 +44,22 @@ def read_sintel_depth(path) -> np.ndarray:
     with open(path, "rb") as f:
         tag = np.fromfile(f, dtype=np.float32, count=1)
         if tag.size != 1 or tag[0] != np.float32(SINTEL_TAG):
-            raise ValueError(f"{path}: not a Sintel .dpt file (bad tag {tag[:1]})")
+            raise UserError(f"{path}: not a Sintel .dpt file (bad tag {tag[:1]})")
         width = int(np.fromfile(f, dtype=np.int32, count=1)[0])
         height = int(np.fromfile(f, dtype=np.int32, count=1)[0])
         size = width * height
         if not (width > 0 and height > 0 and 1 < size < 100_000_000):
-            raise ValueError(f"{path}: bad .dpt size {width}x{height}")
+            raise UserError(f"{path}: bad .dpt size {width}x{height}")
         data = np.fromfile(f, dtype=np.float32, count=-1)
     if data.size != size:
-        raise ValueError(f"{path}: .dpt holds {data.size} values, header says {width}x{height}")
+        raise UserError(f"{path}: .dpt holds {data.size} values, header says {width}x{height}")
     return data.reshape(height, width)
 
 
 def _read_png16(path, divisor: float) -> np.ndarray:
     raw = np.asarray(Image.open(path)).astype(np.int64)
     if raw.ndim != 2 or raw.max() <= 255:
-        raise ValueError(f"{path}: expected a 16-bit single-channel depth PNG")
+        raise UserError(f"{path}: expected a 16-bit single-channel depth PNG")
     depth = raw.astype(np.float64) / divisor
     depth[raw == 0] = -1.0
     return depth

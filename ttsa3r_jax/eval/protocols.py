@@ -7,6 +7,7 @@ the `run*.sh` scripts and TTT3R's `datasets_preprocess/long_prepare_*.py`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from ..errors import UserError
 
 SINTEL_SEQUENCES = (
     "alley_2", "ambush_4", "ambush_5", "ambush_6", "cave_2", "cave_4", "market_2",
@@ -110,7 +111,7 @@ def long_depth_protocol(name: str, length: int) -> DepthProtocol:
         return DepthProtocol(f"bonn_s1_{length}", 70.0, None, FrameSelection(start=30, num_frames=length), BONN_SEQUENCES)
     if name == "kitti":
         return DepthProtocol(f"kitti_s1_{length}", None, None, FrameSelection(num_frames=length), None)
-    raise ValueError(f"no long depth protocol for {name!r}; expected 'bonn' or 'kitti'")
+    raise UserError(f"no long depth protocol for {name!r}; expected 'bonn' or 'kitti'")
 
 
 def long_pose_protocol(name: str, length: int) -> PoseProtocol:
@@ -120,7 +121,7 @@ def long_pose_protocol(name: str, length: int) -> PoseProtocol:
     if name == "scannet":
         frames = FrameSelection(stride=3, num_frames=length, whole_strides=True)
         return PoseProtocol(f"scannet_s3_{length}", frames, None, "replica")
-    raise ValueError(f"no long pose protocol for {name!r}; expected 'tum' or 'scannet'")
+    raise UserError(f"no long pose protocol for {name!r}; expected 'tum' or 'scannet'")
 
 
 DEPTH_PROTOCOLS = {p.name: p for p in (SINTEL_DEPTH, BONN_DEPTH, KITTI_DEPTH)}

@@ -19,6 +19,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 from scipy.spatial import cKDTree
+from ..errors import UserError
 
 _O3D_STATE: dict = {}
 
@@ -44,7 +45,7 @@ def has_open3d() -> bool:
 
 def _backend(backend: str) -> str:
     if backend not in ("auto", "open3d", "numpy"):
-        raise ValueError(f"backend must be 'auto', 'open3d' or 'numpy', got {backend!r}")
+        raise UserError(f"backend must be 'auto', 'open3d' or 'numpy', got {backend!r}")
     if backend == "open3d" and not has_open3d():
         raise ImportError("backend='open3d' requested but open3d is not importable")
     if backend == "auto":
@@ -95,7 +96,7 @@ def official_prealign(pred_pts, gt_pts_world, valid, first_c2w, crop: int = 224)
         raise ValueError("no valid GT pixels")
     _, h, w, _ = pred.shape
     if h < crop or w < crop:
-        raise ValueError(f"images {h}x{w} smaller than the {crop}x{crop} centre crop")
+        raise UserError(f"images {h}x{w} smaller than the {crop}x{crop} centre crop")
     gt = _transform(np.linalg.inv(c2w), gt_world).astype(np.float32)  # GT in camera-0 frame
 
     gt_shift = _nan_lower_median(gt[..., 2][valid])

@@ -21,6 +21,7 @@ from . import protocols as P
 from .depth_metrics import ALIGN_MODES, METRIC_KEYS, average_sequences, depth_metrics
 from .pose_metrics import evaluate_poses, mean_over_sequences
 from .recon_metrics import RECON_KEYS, has_open3d, mean_over_scenes, official_prealign, recon_metrics
+from ..errors import UserError
 
 TASKS = ("video_depth", "pose", "recon", "long")
 DEPTH_DATASETS = ("sintel", "bonn", "kitti")
@@ -56,12 +57,12 @@ def expand_settings(updates: Sequence[str], taus: Sequence[float], reset_every: 
     from ..gates import DEFAULT_TAU, RULES, check_tau
 
     if not updates:
-        raise ValueError("at least one --update rule is needed")
+        raise UserError("at least one --update rule is needed")
     taus = list(taus) or [DEFAULT_TAU]
     out: list[Setting] = []
     for u in updates:
         if u not in RULES:
-            raise ValueError(f"unknown update rule {u!r}; valid names: {', '.join(RULES)}")
+            raise UserError(f"unknown update rule {u!r}; valid names: {', '.join(RULES)}")
         for tau in (taus if u in TAU_RULES else [None]):
             if tau is not None:
                 check_tau(tau)
@@ -159,7 +160,7 @@ def load_frames(paths: Sequence[str], size: int, progress: bool = False, desc: s
     frames = [preprocess_frame(p, size=size) for p in _progress(paths, True, desc=desc, leave=False, unit="frame")]
     shapes = {f.shape for f in frames}
     if len(shapes) != 1:
-        raise ValueError(f"{desc}: frames preprocess to different sizes {sorted(shapes)}")
+        raise UserError(f"{desc}: frames preprocess to different sizes {sorted(shapes)}")
     return np.stack(frames)
 
 
@@ -211,12 +212,12 @@ def _cap(seqs: list, cfg: EvalConfig) -> list:
         known = {s.name for s in seqs}
         missing = [n for n in cfg.sequences if n not in known]
         if missing:
-            raise ValueError(f"unknown sequence(s) {', '.join(missing)}; available: {', '.join(sorted(known))}")
+            raise UserError(f"unknown sequence(s) {', '.join(missing)}; available: {', '.join(sorted(known))}")
         seqs = [s for s in seqs if s.name in cfg.sequences]
     if cfg.max_sequences is not None:
         seqs = seqs[: cfg.max_sequences]
     if not seqs:
-        raise ValueError(f"no sequences found under {cfg.root}")
+        raise UserError(f"no sequences found under {cfg.root}")
     return seqs
 
 
@@ -277,7 +278,7 @@ def _load_depth_sequences(cfg: EvalConfig, dataset: str, num_frames: int) -> lis
     elif dataset == "kitti":
         seqs = DS.load_kitti(cfg.root, num_frames=num_frames)
     else:
-        raise ValueError(f"no video-depth benchmark {dataset!r}; expected one of {', '.join(DEPTH_DATASETS)}")
+        raise UserError(f"no video-depth benchmark {dataset!r}; expected one of {', '.join(DEPTH_DATASETS)}")
     return _cap(seqs, cfg)
 
 
@@ -305,7 +306,7 @@ def _score_depth(pred_depth: np.ndarray, gt: np.ndarray, proto: P.DepthProtocol,
 def run_video_depth(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
     """Video depth (Sintel / Bonn / KITTI): one alignment per sequence, pixel-weighted average over sequences."""
     if cfg.align not in ALIGN_MODES:
-        raise ValueError(f"unknown alignment {cfg.align!r}; expected one of {', '.join(ALIGN_MODES)}")
+        raise UserError(f"unknown alignment {cfg.align!r}; expected one of {', '.join(ALIGN_MODES)}")
     proto = _depth_protocol(cfg.dataset)
     seqs = sequences if sequences is not None else _load_depth_sequences(cfg, cfg.dataset, proto.frames.num_frames or 110)
     model = model if model is not None else load_model_cached(cfg.checkpoint)
@@ -317,7 +318,7 @@ def run_video_depth(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
         images = load_frames(seq.image_paths, cfg.size, cfg.progress, desc=seq.name)
         gt = DS.read_depth_sequence(cfg.dataset, seq.depth_paths)
         if len(gt) != len(images):
-            raise ValueError(f"{seq.name}: {len(images)} images but {len(gt)} GT depth maps")
+            raise UserError(f"{seq.name}: {len(images)} images but {len(gt)} GT depth maps")
         preds = predict(model, images, cfg.settings, ["depth"], timer, cfg.sweep)
         for i, (s, p) in enumerate(zip(cfg.settings, preds)):
             m = _score_depth(p["depth"], gt, proto, cfg.align)
@@ -347,7 +348,7 @@ def _load_pose_sequences(cfg: EvalConfig, dataset: str, num_frames: int) -> list
     elif dataset == "scannet":
         seqs = DS.load_scannet(cfg.root, num_frames=num_frames)
     else:
-        raise ValueError(f"no pose benchmark {dataset!r}; expected one of {', '.join(POSE_DATASETS)}")
+        raise UserError(f"no pose benchmark {dataset!r}; expected one of {', '.join(POSE_DATASETS)}")
     return _cap(seqs, cfg)
 
 
@@ -369,9 +370,9 @@ def _pose_protocol_record(cfg: EvalConfig, proto: P.PoseProtocol) -> dict:
 
 def _check_pose_gt(seq: DS.EvalSequence, n: int):
     if seq.c2w is None:
-        raise ValueError(f"{seq.name}: no ground-truth poses")
+        raise UserError(f"{seq.name}: no ground-truth poses")
     if len(seq.c2w) != n:
-        raise ValueError(f"{seq.name}: {n} images but {len(seq.c2w)} ground-truth poses")
+        raise UserError(f"{seq.name}: {n} images but {len(seq.c2w)} ground-truth poses")
 
 
 def _score_pose(pred_c2w: np.ndarray, gt_c2w: np.ndarray):
@@ -432,9 +433,9 @@ def _recon_protocol(cfg: EvalConfig) -> P.ReconProtocol:
         if cfg.recon_protocol == "ttt3r":
             base = dataclasses.replace(base, kf_every=2, max_frames=200)
     else:
-        raise ValueError(f"no reconstruction benchmark {cfg.dataset!r}; expected one of {', '.join(RECON_DATASETS)}")
+        raise UserError(f"no reconstruction benchmark {cfg.dataset!r}; expected one of {', '.join(RECON_DATASETS)}")
     if cfg.recon_protocol not in ("cut3r", "ttt3r"):
-        raise ValueError(f"recon protocol must be 'cut3r' or 'ttt3r', got {cfg.recon_protocol!r}")
+        raise UserError(f"recon protocol must be 'cut3r' or 'ttt3r', got {cfg.recon_protocol!r}")
     changes: dict[str, Any] = {}
     if cfg.kf_every is not None:
         changes["kf_every"] = cfg.kf_every
@@ -522,7 +523,7 @@ def run_recon(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
             try:
                 pred, gt = official_prealign(p["pts3d_in_other_view"], gt_pts, valid, seq.c2w[0], crop=proto.crop)
             except ValueError as e:
-                raise ValueError(f"{seq.name}: {e}") from None
+                raise type(e)(f"{seq.name}: {e}") from None
             m = recon_metrics(pred, gt, icp_threshold=proto.icp_threshold, backend=backend)
             m = {key: m[key] for key in RECON_KEYS}
             by_setting[i].append(m)
@@ -570,16 +571,16 @@ def _long_settings(cfg: EvalConfig) -> list[Setting]:
 def run_long(cfg: EvalConfig, model=None) -> EvalResult:
     """Long sequences (TTT3R): the same clips at increasing lengths, plus a reset baseline; error vs length."""
     if cfg.dataset not in LONG_DATASETS:
-        raise ValueError(f"no long-sequence benchmark {cfg.dataset!r}; expected one of {', '.join(LONG_DATASETS)}")
+        raise UserError(f"no long-sequence benchmark {cfg.dataset!r}; expected one of {', '.join(LONG_DATASETS)}")
     if cfg.long_source not in ("prefix", "folders"):
-        raise ValueError(f"long source must be 'prefix' or 'folders', got {cfg.long_source!r}")
+        raise UserError(f"long source must be 'prefix' or 'folders', got {cfg.long_source!r}")
     kind = LONG_DATASETS[cfg.dataset]
     lengths = sorted(set(cfg.lengths or LONG_LENGTHS[cfg.dataset]))
     if not lengths or lengths[0] < 2:
-        raise ValueError(f"long lengths must be integers >= 2, got {lengths}")
+        raise UserError(f"long lengths must be integers >= 2, got {lengths}")
     settings = _long_settings(cfg)
     if kind == "depth" and cfg.align not in ALIGN_MODES:
-        raise ValueError(f"unknown alignment {cfg.align!r}; expected one of {', '.join(ALIGN_MODES)}")
+        raise UserError(f"unknown alignment {cfg.align!r}; expected one of {', '.join(ALIGN_MODES)}")
 
     def load(length):
         if kind == "depth":
@@ -617,7 +618,7 @@ def run_long(cfg: EvalConfig, model=None) -> EvalResult:
             else:
                 gt_full = DS.read_depth_sequence(cfg.dataset, seq.depth_paths)
                 if len(gt_full) != len(images):
-                    raise ValueError(f"{seq.name}: {len(images)} images but {len(gt_full)} GT depth maps")
+                    raise UserError(f"{seq.name}: {len(images)} images but {len(gt_full)} GT depth maps")
             preds = predict(model, images, settings, [key], timer, cfg.sweep)
             for length in (lengths if cfg.long_source == "prefix" else [src_len]):
                 score(seq, preds, gt_full, len(images), length)
@@ -676,9 +677,9 @@ def preload(cfg: EvalConfig):
 def run(cfg: EvalConfig, model=None) -> EvalResult:
     """Dispatch to the task's driver after validating the task/dataset pair and loading the data lists."""
     if cfg.task not in TASKS:
-        raise ValueError(f"unknown task {cfg.task!r}; expected one of {', '.join(TASKS)}")
+        raise UserError(f"unknown task {cfg.task!r}; expected one of {', '.join(TASKS)}")
     if cfg.dataset not in TASK_DATASETS[cfg.task]:
-        raise ValueError(f"dataset {cfg.dataset!r} is not a {cfg.task} benchmark; "
+        raise UserError(f"dataset {cfg.dataset!r} is not a {cfg.task} benchmark; "
                          f"expected one of {', '.join(TASK_DATASETS[cfg.task])}")
     if cfg.task == "long":
         return run_long(cfg, model)
