@@ -37,6 +37,11 @@ from .run_job import (DEPTH_PNG_SCALE, RUN_INFO_NAME, FrameStats, RunOptions, Ru
                       _write_png_rgb, check_output_dir)
 from .video import FrameSource
 
+try:  # the library's marker for errors in the caller's input (one-line CLI errors)
+    from ..errors import UserError
+except ImportError:  # pragma: no cover - older tree
+    UserError = ValueError
+
 __all__ = ["GA_MAX_FRAMES", "GA_NITER", "run_ga_job", "plot_loss"]
 
 #: most frames --global-align accepts: pairs grow as n^2 (16 frames -> 120 pairs; at 512x384 their point maps
@@ -91,26 +96,26 @@ def run_ga_job(input_path, checkpoint, out, options: Optional[RunOptions] = None
                niter: int = GA_NITER) -> RunResult:
     """Global alignment of ``input_path`` (video, image folder or glob) into directory ``out``.
 
-    Refuses (ValueError, before any model work or output) more than ``GA_MAX_FRAMES`` frames, fewer than 2, and
-    ``reset_every`` (each pair sequence starts from a fresh state already).
+    Refuses (UserError, a ValueError; before any model work or output) more than ``GA_MAX_FRAMES`` frames,
+    fewer than 2, and ``reset_every`` (each pair sequence starts from a fresh state already).
     """
     opts = (options or RunOptions()).validate()
     if opts.reset_every is not None:
-        raise ValueError("--reset-every does not apply to --global-align (every pair sequence starts from a "
+        raise UserError("--reset-every does not apply to --global-align (every pair sequence starts from a "
                          "fresh state)")
     out = check_output_dir(out, opts.overwrite, protected=(input_path, checkpoint))
     source = FrameSource(input_path, size=opts.size, frame_interval=opts.frame_interval,
                          max_frames=opts.max_frames)
     try:
         if source.num_frames is not None and source.num_frames > GA_MAX_FRAMES:
-            raise ValueError(_too_many(source.num_frames))
+            raise UserError(_too_many(source.num_frames))
         frames = []
         for frame in source.frames():
             frames.append(frame)
             if len(frames) > GA_MAX_FRAMES:
-                raise ValueError(_too_many(f"more than {GA_MAX_FRAMES}"))
+                raise UserError(_too_many(f"more than {GA_MAX_FRAMES}"))
         if len(frames) < 2:
-            raise ValueError(f"--global-align needs at least 2 frames, {source.path} gives {len(frames)}")
+            raise UserError(f"--global-align needs at least 2 frames, {source.path} gives {len(frames)}")
         if model is None:
             model = load_model_cached(checkpoint)
         staging = _Staging(out)
@@ -149,6 +154,9 @@ def _run(source, frames, model, checkpoint, out: Path, tmp: Path, opts: RunOptio
                        pairs["pred2_pts3d_in_other_view"], pairs["pred2_conf"], niter=niter, lr=GA_LR,
                        schedule=GA_SCHEDULE, progress=opts.progress)
     align_s = time.perf_counter() - t0
+    if not np.isfinite(res["final_loss"]) or not np.isfinite(res["final"]["c2w"]).all():
+        raise UserError("global alignment diverged (non-finite loss or poses; e.g. a Weiszfeld focal of 0 from "
+                         "an untrained model, as the official code gives at some sizes); nothing was written")
     fin = res["final"]
     c2w = fin["c2w"].astype(np.float64)
     focal = fin["focals"].astype(np.float32)

@@ -19,7 +19,7 @@ import numpy as np
 from . import clean as _clean
 from . import init as _init
 from . import optimize as _opt
-from .pairs import num_pairs, pair_edges, pair_predictions, view_sequences
+from .pairs import check_inputs, num_pairs, pair_edges, pair_predictions, view_sequences
 
 __all__ = ["pair_predictions", "global_align", "view_sequences", "pair_edges", "num_pairs", "scene_state",
            "INITS"]
@@ -72,7 +72,7 @@ def global_align(edges, pts_i, conf_i, pts_j, conf_j, *, niter: int = 300, lr: f
     if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
         raise ValueError(f"lr must be a positive number, got {lr!r}")
     lrs = _opt.learning_rates(int(niter), float(lr), schedule, lr_min)
-    edges, pts_i, conf_i, pts_j, conf_j = pairs_check(edges, pts_i, conf_i, pts_j, conf_j)
+    edges, pts_i, conf_i, pts_j, conf_j = check_inputs(edges, pts_i, conf_i, pts_j, conf_j)
     n = int(edges.max()) + 1
     h, w = pts_i.shape[1:3]
 
@@ -100,8 +100,3 @@ def global_align(edges, pts_i, conf_i, pts_j, conf_j, *, niter: int = 300, lr: f
         "mst": {k: state[k] for k in ("edge_score", "msp_edges", "mst_pts3d_world", "mst_im_focals_raw",
                                       "mst_im_poses_raw", "log")},
     }
-
-
-def pairs_check(*args):
-    from .pairs import check_inputs
-    return check_inputs(*args)
