@@ -267,3 +267,7 @@ def test_headless_chromium_screenshot(view, tmp_path):
     assert img.shape == (640, 1024, 3)
     # the page rendered something: the viewer's GUI panel and the scene, not a blank page
     assert img.std() > 5.0 and len(np.unique(img.reshape(-1, 3), axis=0)) > 50
+    # the 3D scene itself drew points and frusta: the canvas between the notice (top left), the GUI panel (right)
+    # and the axes gizmo (bottom left) is not all background (an empty scene gives 0 there, this one ~1-3 %)
+    canvas = img[160:-80, 80:-360].astype(int)
+    assert (np.abs(canvas - 255).sum(-1) > 30).mean() > 0.003
