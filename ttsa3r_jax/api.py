@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import gates as gates_lib
+from .errors import UserError
 from .loading import Model, load_model, with_dtype  # noqa: F401  (re-exported)
 from .model.config import ModelConfig
 from .predictions import OUTPUTS, STATE_OUTPUTS, Predictions, add_camera_geometry, derive, heads_for  # noqa: F401
@@ -103,9 +104,9 @@ def _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, r
     if batched:
         lengths = np.asarray(lengths)
         if lengths.ndim != 1 or lengths.shape[0] != imgs.shape[0]:
-            raise ValueError(f"lengths must list one length per video ({imgs.shape[0]}), got {lengths.tolist()}")
+            raise UserError(f"lengths must list one length per video ({imgs.shape[0]}), got {lengths.tolist()}")
         if (lengths < 1).any() or (lengths > t).any():
-            raise ValueError(f"every length must be in [1, {t}] (frames in the batch), got {lengths.tolist()}")
+            raise UserError(f"every length must be in [1, {t}] (frames in the batch), got {lengths.tolist()}")
     if mesh is not None:  # batch padded to a multiple of the mesh's devices (ttsa3r_jax.sharding)
         from . import sharding
         imgs, lengths, n_videos = sharding.pad_batch(mesh, imgs, lengths)

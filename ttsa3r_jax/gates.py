@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import UserError
+
 RULES = ("cut3r", "ttt3r", "ttsa3r", "taum", "scum")
 FUSIONS = ("mul", "avg", "max", "min")
 DEFAULT_TAU = 1.5  # official TTSA3R temporal threshold
@@ -50,7 +52,7 @@ class GateInputs:
 
 def _index_of(name, valid: tuple[str, ...], what: str) -> int:
     if not isinstance(name, str) or name not in valid:
-        raise ValueError(f"unknown {what} {name!r}; valid names: {', '.join(valid)}")
+        raise UserError(f"unknown {what} {name!r}; valid names: {', '.join(valid)}")
     return valid.index(name)
 
 
@@ -60,15 +62,15 @@ def check_tau(tau) -> float:
     is_real = np.ndim(tau) == 0 and np.issubdtype(np.asarray(tau).dtype, np.number) \
         and not np.issubdtype(np.asarray(tau).dtype, np.complexfloating)
     if isinstance(tau, bool) or not is_real:
-        raise ValueError(f"tau must be a finite real number > 0, got {tau!r}")
+        raise UserError(f"tau must be a finite real number > 0, got {tau!r}")
     if not (math.isfinite(float(tau)) and float(tau) > 0):
-        raise ValueError(f"tau must be a finite number > 0, got {tau!r}")
+        raise UserError(f"tau must be a finite number > 0, got {tau!r}")
     return float(tau)
 
 
 def _check_bool(flag) -> bool:
     if not isinstance(flag, (bool, np.bool_)):
-        raise ValueError(f"abs_after_mean must be a bool, got {flag!r}")
+        raise UserError(f"abs_after_mean must be a bool, got {flag!r}")
     return bool(flag)
 
 
@@ -95,7 +97,7 @@ def _as_list(value) -> list:
     else:
         return [value]
     if not items:
-        raise ValueError("gate sweep lists must not be empty")
+        raise UserError("gate sweep lists must not be empty")
     return items
 
 
@@ -109,7 +111,7 @@ def stack_gate_configs(update: str | Sequence[str] = "ttsa3r", tau: float | Sequ
     k = max(lengths.values())
     bad = {name: n for name, n in lengths.items() if n not in (1, k)}
     if bad:
-        raise ValueError(f"gate sweep lists must have length 1 or a common length; got lengths {lengths}")
+        raise UserError(f"gate sweep lists must have length 1 or a common length; got lengths {lengths}")
     columns = {name: col * k if len(col) == 1 else col for name, col in columns.items()}
     rules = [_index_of(u, RULES, "update rule") for u in columns["update"]]  # validate everything first
     fusions = [_index_of(f, FUSIONS, "fusion") for f in columns["fusion"]]
@@ -135,7 +137,7 @@ def _safe_l2(x: jax.Array) -> jax.Array:
 def cross_attention_summary(logits: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(L, H, S, 1+N) pre-softmax logits -> (mean over L and H, mean over L and H of |logits|), each (S, 1+N)."""
     if logits.ndim != 4:
-        raise ValueError(f"expected logits of shape (L, H, S, 1+N), got {logits.shape}")
+        raise UserError(f"expected logits of shape (L, H, S, 1+N), got {logits.shape}")
     return jnp.mean(logits, axis=(0, 1)), jnp.mean(jnp.abs(logits), axis=(0, 1))
 
 
@@ -179,19 +181,19 @@ def temporal_signal(change: jax.Array, tau) -> jax.Array:
 def _check_inputs(gate: GateConfig, x: GateInputs) -> None:
     for name in ("rule", "fusion", "tau", "abs_after_mean"):
         if jnp.ndim(getattr(gate, name)) != 0:
-            raise ValueError(f"GateConfig.{name} must be a scalar (got shape {jnp.shape(getattr(gate, name))}); "
+            raise UserError(f"GateConfig.{name} must be a scalar (got shape {jnp.shape(getattr(gate, name))}); "
                              "vmap update_rate over stacked configs")
     s, d = x.cand.shape
     n, c = x.feat.shape
     if x.prev_cand.shape != (s, d):
-        raise ValueError(f"prev_cand shape {x.prev_cand.shape} != cand shape {(s, d)}")
+        raise UserError(f"prev_cand shape {x.prev_cand.shape} != cand shape {(s, d)}")
     if x.prev_feat.shape != (n, c):
-        raise ValueError(f"prev_feat shape {x.prev_feat.shape} != feat shape {(n, c)}")
+        raise UserError(f"prev_feat shape {x.prev_feat.shape} != feat shape {(n, c)}")
     for name in ("logit_mean", "abs_logit_mean"):
         if getattr(x, name).shape != (s, n + 1):
-            raise ValueError(f"{name} shape {getattr(x, name).shape} != (S, 1+N) = {(s, n + 1)}")
+            raise UserError(f"{name} shape {getattr(x, name).shape} != (S, 1+N) = {(s, n + 1)}")
     if jnp.shape(x.first) != ():
-        raise ValueError(f"first must be a scalar, got shape {jnp.shape(x.first)}")
+        raise UserError(f"first must be a scalar, got shape {jnp.shape(x.first)}")
 
 
 def update_rate(gate: GateConfig, x: GateInputs) -> dict[str, jax.Array]:
@@ -237,6 +239,6 @@ def apply_update(rate: jax.Array, cand: jax.Array, old: jax.Array) -> jax.Array:
     Evaluated op by op this is bit-identical to the official update; inside jit XLA may fuse it into an FMA (1 ulp).
     """
     if rate.shape != cand.shape[:1] or cand.shape != old.shape:
-        raise ValueError(f"apply_update shapes: rate {rate.shape}, cand {cand.shape}, old {old.shape}")
+        raise UserError(f"apply_update shapes: rate {rate.shape}, cand {cand.shape}, old {old.shape}")
     r = rate[:, None]
     return cand * r + old * (1.0 - r)

@@ -10,6 +10,7 @@ from typing import Any, Optional
 import jax
 import numpy as np
 
+from .errors import UserError
 from .model.config import COMPUTE_DTYPES, ModelConfig
 
 
@@ -31,7 +32,7 @@ def load_model(path: str | os.PathLike, encoder_fp16_rope: Optional[bool] = None
     from convert.converter import load_converted, read_official, state_dict_to_params
 
     if dtype not in COMPUTE_DTYPES:
-        raise ValueError(f"dtype must be one of {', '.join(COMPUTE_DTYPES)}, got {dtype!r}")
+        raise UserError(f"dtype must be one of {', '.join(COMPUTE_DTYPES)}, got {dtype!r}")
     p = Path(path)
     if p.is_dir():
         cfg, params = load_converted(p)

@@ -23,6 +23,7 @@ import numpy as np
 
 from . import gates as gates_lib
 from . import geometry
+from .errors import UserError
 from .loading import Model
 from .model.config import ModelConfig, config_to_string
 from .predictions import Predictions, add_camera_geometry, heads_for
@@ -147,7 +148,7 @@ class Reconstructor:
             self.frame_size = hw
             self.state = initial_carry(self.model.params, self.model.cfg, self._num_tokens(hw))
         elif hw != self.frame_size:
-            raise ValueError(f"frame size {hw[0]}x{hw[1]} differs from the stream's {self.frame_size[0]}x"
+            raise UserError(f"frame size {hw[0]}x{hw[1]} differs from the stream's {self.frame_size[0]}x"
                              f"{self.frame_size[1]} (HxW); start a new Reconstructor")
         frames_idx, resets, dups = view_schedule(imgs.shape[0], self.reset_every, start=self.frames_seen)
         n_views, n_frames = len(frames_idx), imgs.shape[0]
@@ -176,7 +177,7 @@ class Reconstructor:
         import orbax.checkpoint as ocp
 
         if self.state is None:
-            raise ValueError("nothing to save: no frame has been pushed yet")
+            raise UserError("nothing to save: no frame has been pushed yet")
         path = Path(path).resolve()
         if path.exists():
             raise FileExistsError(f"{path} already exists")
@@ -199,9 +200,9 @@ class Reconstructor:
         saved = meta.get("settings", {})
         differ = [f"{k}={saved.get(k)!r} (now {v!r})" for k, v in self.settings.items() if saved.get(k) != v]
         if differ:
-            raise ValueError(f"the saved stream {path} used other settings: {'; '.join(differ)}")
+            raise UserError(f"the saved stream {path} used other settings: {'; '.join(differ)}")
         if meta.get("weights_digest") != self._weights_digest():
-            raise ValueError(f"the saved stream {path} was made with other weights (digest "
+            raise UserError(f"the saved stream {path} was made with other weights (digest "
                              f"{meta.get('weights_digest')}, this model {self._weights_digest()})")
         hw = tuple(meta["frame_size"])
         abstract = jax.tree_util.tree_map(np.asarray, {

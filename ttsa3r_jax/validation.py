@@ -11,6 +11,7 @@ from typing import Optional
 import jax
 import numpy as np
 
+from .errors import UserError
 from .predictions import OUTPUTS, STATE_OUTPUTS
 
 POSE_CHAININGS = ("anchored", "ttt3r_demo")
@@ -22,21 +23,21 @@ def check_images(images, patch: int, batched: bool) -> np.ndarray:
     shape = tuple(np.shape(images))
     want = "(B, T, H, W, 3)" if batched else "(T, H, W, 3)"
     if len(shape) != (5 if batched else 4):
-        raise ValueError(f"images must have shape {want} in [-1, 1], got {shape}")
+        raise UserError(f"images must have shape {want} in [-1, 1], got {shape}")
     if shape[-1] != 3:
         if shape[-3] == 3:
-            raise ValueError(f"images have shape {shape}, which looks like official (T, 3, H, W) tensors; "
+            raise UserError(f"images have shape {shape}, which looks like official (T, 3, H, W) tensors; "
                              f"pass channels-last {want} arrays (e.g. images.transpose(0, 2, 3, 1))")
-        raise ValueError(f"images must have 3 colour channels last, got shape {shape}")
+        raise UserError(f"images must have 3 colour channels last, got shape {shape}")
     if shape[-4] == 0:
-        raise ValueError("images hold no frames (T = 0)")
+        raise UserError("images hold no frames (T = 0)")
     h, w = shape[-3], shape[-2]
     if h % patch or w % patch or h == 0 or w == 0:
-        raise ValueError(f"image size {h}x{w} (HxW) must be a positive multiple of the patch size {patch}; "
+        raise UserError(f"image size {h}x{w} (HxW) must be a positive multiple of the patch size {patch}; "
                          "load_images crops to such sizes")
     dtype = np.asarray(images).dtype if not isinstance(images, jax.Array) else images.dtype
     if not np.issubdtype(dtype, np.floating):
-        raise ValueError(f"images must be float in [-1, 1] (as load_images returns), got dtype {dtype}")
+        raise UserError(f"images must be float in [-1, 1] (as load_images returns), got dtype {dtype}")
     arr = np.asarray(images, np.float32)
     check_image_values(arr)
     return arr
@@ -45,12 +46,12 @@ def check_images(images, patch: int, batched: bool) -> np.ndarray:
 def check_image_values(arr: np.ndarray) -> None:
     """Refuse non-finite pixels and values outside [-1, 1] beyond rounding (host-side, no compile)."""
     if not np.isfinite(arr).all():
-        raise ValueError(f"images hold {int(np.size(arr) - np.isfinite(arr).sum())} non-finite values (NaN or inf); "
+        raise UserError(f"images hold {int(np.size(arr) - np.isfinite(arr).sum())} non-finite values (NaN or inf); "
                          "pass images in [-1, 1] as ttsa3r_jax.load_images returns them")
     lo, hi = float(arr.min()), float(arr.max())
     if lo < -1.0 - IMAGE_RANGE_SLACK or hi > 1.0 + IMAGE_RANGE_SLACK:
         hint = " (these look like 0..255 pixel values)" if hi > 2.0 else ""
-        raise ValueError(f"images must lie in [-1, 1], got values in [{lo:.4g}, {hi:.4g}]{hint}; "
+        raise UserError(f"images must lie in [-1, 1], got values in [{lo:.4g}, {hi:.4g}]{hint}; "
                          "ttsa3r_jax.load_images (or images.preprocess_frame) normalises them")
 
 
@@ -61,7 +62,7 @@ def check_reset_every(reset_every) -> Optional[int]:
     if reset_every is None:
         return None
     if isinstance(reset_every, bool) or not isinstance(reset_every, (int, np.integer)) or reset_every < 1:
-        raise ValueError(f"reset_every must be an integer >= 1 or None, got {reset_every!r}")
+        raise UserError(f"reset_every must be an integer >= 1 or None, got {reset_every!r}")
     return int(reset_every)
 
 
@@ -70,7 +71,7 @@ def reset_pose_param(reset_pose: Optional[str]) -> Optional[bool]:
     if reset_pose is None:
         return None
     if reset_pose not in ("token", "inquire"):
-        raise ValueError(f"reset_pose must be 'token', 'inquire' or None, got {reset_pose!r}")
+        raise UserError(f"reset_pose must be 'token', 'inquire' or None, got {reset_pose!r}")
     return reset_pose == "token"
 
 
@@ -84,14 +85,14 @@ def check_outputs(outputs, return_states: bool) -> Optional[tuple[str, ...]]:
     allowed = tuple(OUTPUTS) + (STATE_OUTPUTS if return_states else ())
     bad = [o for o in outputs if o not in allowed]
     if bad or not outputs:
-        raise ValueError(f"unknown output(s) {', '.join(bad) or '(none requested)'}; choose from "
+        raise UserError(f"unknown output(s) {', '.join(bad) or '(none requested)'}; choose from "
                          f"{', '.join(allowed)}")
     return outputs
 
 
 def check_pose_chaining(pose_chaining: str) -> str:
     if pose_chaining not in POSE_CHAININGS:
-        raise ValueError(f"pose_chaining must be one of {', '.join(POSE_CHAININGS)}, got {pose_chaining!r}")
+        raise UserError(f"pose_chaining must be one of {', '.join(POSE_CHAININGS)}, got {pose_chaining!r}")
     return pose_chaining
 
 

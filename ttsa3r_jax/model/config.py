@@ -12,6 +12,12 @@ import dataclasses
 import math
 from typing import Any
 
+from ..errors import UserError
+
+
+class ConfigError(UserError):
+    """A model configuration the architecture cannot mean (names the field and its allowed range)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
@@ -100,7 +106,7 @@ class ModelConfig:
         if not (isinstance(self.mlp_ratio, (int, float)) and 0 < self.mlp_ratio <= 16):
             problems.append(f"mlp_ratio={self.mlp_ratio!r} (expected a number in (0, 16])")
         if problems:  # the checks below assume sane sizes
-            raise ValueError("unsupported model configuration: " + "; ".join(problems))
+            raise ConfigError("unsupported model configuration: " + "; ".join(problems))
         if self.compute_dtype not in COMPUTE_DTYPES:
             problems.append(f"compute_dtype={self.compute_dtype!r} (expected one of {', '.join(COMPUTE_DTYPES)})")
         if not str(self.pos_embed).startswith("RoPE"):
@@ -127,7 +133,7 @@ class ModelConfig:
             if len(mode) == 3 and (mode[1] != -math.inf or mode[2] != math.inf):
                 problems.append(f"{name}={mode!r} (official code asserts unbounded modes)")
         if problems:
-            raise ValueError("unsupported model configuration: " + "; ".join(problems))
+            raise ConfigError("unsupported model configuration: " + "; ".join(problems))
 
     def replace(self, **changes) -> "ModelConfig":
         return dataclasses.replace(self, **changes)
@@ -196,7 +202,7 @@ def _literal(node: ast.AST) -> Any:
         value = _literal(node.args[0])
         if isinstance(value, str):
             return float(value)
-    raise ValueError(f"unsupported expression in model config: {ast.unparse(node)!r}")
+    raise ConfigError(f"unsupported expression in model config: {ast.unparse(node)!r}")
 
 
 def parse_config_string(text: str) -> ModelConfig:
@@ -204,21 +210,21 @@ def parse_config_string(text: str) -> ModelConfig:
     try:
         tree = ast.parse(text.strip(), mode="eval")
     except SyntaxError as err:
-        raise ValueError(f"model config string is not valid syntax: {err.msg}") from None
+        raise ConfigError(f"model config string is not valid syntax: {err.msg}") from None
     call = tree.body
     if isinstance(call, ast.Call) and isinstance(call.func, ast.Name) and call.func.id == "ARCroco3DStereo" \
             and len(call.args) == 1 and not call.keywords:
         call = call.args[0]
     if not (isinstance(call, ast.Call) and isinstance(call.func, ast.Name)
             and call.func.id == "ARCroco3DStereoConfig" and not call.args):
-        raise ValueError("model config string must look like "
+        raise ConfigError("model config string must look like "
                          "'ARCroco3DStereo(ARCroco3DStereoConfig(name=value, ...))'")
     kwargs = {kw.arg: _literal(kw.value) for kw in call.keywords}
     unknown = sorted(k for k in kwargs if k not in FIELD_NAMES)
     if unknown:
-        raise ValueError(f"unknown model config field(s): {', '.join(unknown)}")
+        raise ConfigError(f"unknown model config field(s): {', '.join(unknown)}")
     if kwargs.get("norm_im2_in_dec", True) is not True:
-        raise ValueError("norm_im2_in_dec=False is not supported")
+        raise ConfigError("norm_im2_in_dec=False is not supported")
     cfg = ModelConfig(**kwargs)
     cfg.validate()
     return cfg
