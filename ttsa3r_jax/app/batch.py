@@ -33,6 +33,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from ..errors import UserError
+
 __all__ = ["read_manifest", "output_names", "process_share", "BatchResult", "run_batch", "SUMMARY_NAME",
            "SUMMARY_FIELDS"]
 
@@ -54,14 +56,14 @@ def read_manifest(spec) -> list[str]:
         try:
             text = Path(spec).read_text(encoding="utf-8")
         except UnicodeDecodeError:
-            raise ValueError(f"manifest {spec} is not a UTF-8 text file (one input per line; to process one video "
+            raise UserError(f"manifest {spec} is not a UTF-8 text file (one input per line; to process one video "
                              "use 'ttsa3r run')") from None
         base = os.path.dirname(spec)
         entries = [line.strip() for line in text.splitlines()]
         entries = [os.path.normpath(os.path.join(base, e)) for e in entries if e and not e.startswith("#")]
         where = f"manifest {spec}"
     elif os.path.isdir(spec):
-        raise ValueError(f"{spec} is a directory; pass a manifest file or a quoted glob such as '{spec}/*'")
+        raise UserError(f"{spec} is a directory; pass a manifest file or a quoted glob such as '{spec}/*'")
     elif glob.has_magic(spec):
         entries = sorted(glob.glob(spec))
         where = f"glob {spec!r}"
@@ -69,7 +71,7 @@ def read_manifest(spec) -> list[str]:
         raise FileNotFoundError(f"manifest not found: {spec} (expected a text file of inputs or a glob)")
     inputs = list(dict.fromkeys(entries))
     if not inputs:
-        raise ValueError(f"{where} lists no inputs")
+        raise UserError(f"{where} lists no inputs")
     return inputs
 
 
@@ -95,7 +97,7 @@ def output_names(inputs: list[str]) -> list[str]:
 def process_share(n_inputs: int, num_processes: int, process_id: int) -> list[int]:
     """Manifest indices handled by process ``process_id`` of ``num_processes`` (disjoint, together all)."""
     if not 0 <= process_id < num_processes:
-        raise ValueError(f"process id {process_id} is not in [0, {num_processes})")
+        raise UserError(f"process id {process_id} is not in [0, {num_processes})")
     return list(range(process_id, n_inputs, num_processes))
 
 
@@ -198,7 +200,7 @@ def _load_frames(path: str, opts):
     finally:
         source.close()
     if not chunks:
-        raise ValueError(f"{path}: no frames to process")
+        raise UserError(f"{path}: no frames to process")
     return _LoadedSource(source, chunks)
 
 
@@ -214,7 +216,7 @@ def _probe(path: str, opts) -> tuple[tuple[int, int], int]:
     finally:
         source.close()
     if first is None:
-        raise ValueError(f"{path}: no frames to process")
+        raise UserError(f"{path}: no frames to process")
     return tuple(first.image.shape[:2]), int(source.num_frames or 0)
 
 
@@ -268,14 +270,14 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
         raise FileNotFoundError(f"checkpoint not found: {checkpoint}")
     if any(out_dir == Path(p).expanduser().resolve() or out_dir in Path(p).expanduser().resolve().parents
            for p in [checkpoint] + [inputs[i] for i in share]):
-        raise ValueError(f"output directory {out_dir} must not be or contain the checkpoint or an input")
+        raise UserError(f"output directory {out_dir} must not be or contain the checkpoint or an input")
     out_dir.mkdir(parents=True, exist_ok=True)
     model = load_model_cached(checkpoint)
     mesh = sharding.make_mesh() if mesh is None else sharding.check_mesh(mesh)
     if batch_size is None:
         batch_size = sharding.mesh_size(mesh)
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"--batch-size must be an integer >= 1, got {batch_size!r}")
+        raise UserError(f"--batch-size must be an integer >= 1, got {batch_size!r}")
 
     rows = {i: Row(index=i, input=inputs[i], output=names[i]) for i in share}
     part = (out_dir / _PARTS_DIR / f"process-{process_id:05d}-of-{num_processes:05d}.csv"
@@ -463,7 +465,7 @@ def cmd_batch(args) -> int:
     from .distributed import initialize, setup_from_args
 
     if args.overwrite:
-        raise ValueError("ttsa3r batch resumes and never overwrites: delete DIR/<name> to redo an input")
+        raise UserError("ttsa3r batch resumes and never overwrites: delete DIR/<name> to redo an input")
     setup = setup_from_args(args)
     process_id, num_processes, barrier = initialize(setup)
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))

@@ -13,6 +13,8 @@ import dataclasses
 import os
 from typing import Callable, Optional
 
+from ..errors import UserError
+
 __all__ = ["add_distributed_arguments", "DistributedSetup", "setup_from_args", "initialize"]
 
 ENV_COORDINATOR = "JAX_COORDINATOR_ADDRESS"
@@ -52,7 +54,7 @@ def _env_int(name: str) -> Optional[int]:
     try:
         return int(text)
     except ValueError:
-        raise ValueError(f"environment variable {name} must be an integer, got {text!r}") from None
+        raise UserError(f"environment variable {name} must be an integer, got {text!r}") from None
 
 
 def setup_from_args(args) -> DistributedSetup:
@@ -66,17 +68,17 @@ def setup_from_args(args) -> DistributedSetup:
     if coord is not None:
         host, _, port = coord.rpartition(":")
         if not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise ValueError(f"--coordinator must be HOST:PORT, got {coord!r}")
+            raise UserError(f"--coordinator must be HOST:PORT, got {coord!r}")
         if n is None or i is None:
-            raise ValueError("--coordinator needs --num-processes and --process-id (or JAX_NUM_PROCESSES and "
+            raise UserError("--coordinator needs --num-processes and --process-id (or JAX_NUM_PROCESSES and "
                              "JAX_PROCESS_ID)")
     elif (n is not None and n > 1) and not auto:
-        raise ValueError("--num-processes > 1 needs --coordinator HOST:PORT (or --distributed on a cluster JAX "
+        raise UserError("--num-processes > 1 needs --coordinator HOST:PORT (or --distributed on a cluster JAX "
                          "detects)")
     if n is not None and n < 1:
-        raise ValueError(f"--num-processes must be >= 1, got {n}")
+        raise UserError(f"--num-processes must be >= 1, got {n}")
     if i is not None and not 0 <= i < (n if n is not None else 1 << 30):
-        raise ValueError(f"--process-id must be in [0, {n}), got {i}")
+        raise UserError(f"--process-id must be in [0, {n}), got {i}")
     return DistributedSetup(coord, n, i, auto)
 
 
