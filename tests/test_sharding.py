@@ -1,0 +1,142 @@
+"""``reconstruct(..., mesh=...)`` / ``reconstruct_sweep(..., mesh=...)`` on 4 virtual CPU devices vs one device.
+
+The device count of a JAX process is fixed when JAX starts, and this test process already runs on one CPU device,
+so the 4-device checks run in a subprocess started with ``XLA_FLAGS=--xla_force_host_platform_device_count=4``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ttsa3r_jax import sharding
+from ttsa3r_jax.errors import UserError
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# Sharded vs one device, max abs error / max |reference| per prediction (every one but the focal, which
+# conftest.max_rel_predictions explains is ill-conditioned with random weights; intrinsics carry the focal too).
+# Measured here (4 CPU devices): 1.8e-6 worst (cam_to_world), like one device against itself at another batch size.
+SHARD_BAR = 1e-5
+
+
+def test_pad_and_unpad_batch():
+    mesh = sharding.make_mesh()
+    n = sharding.mesh_size(mesh)
+    imgs = np.ones((3, 2, 16, 16, 3), np.float32)
+    padded, lengths, real = sharding.pad_batch(mesh, imgs, [2, 1, 2])
+    assert real == 3 and padded.shape[0] % n == 0 and padded.shape[0] - 3 < n
+    assert lengths.tolist()[:3] == [2, 1, 2] and all(v == 1 for v in lengths.tolist()[3:])
+    assert not padded[3:].any()
+    pred = {"a": np.arange(padded.shape[0] * 2).reshape(padded.shape[0], 2)}
+    assert sharding.unpad_batch(pred, 3, sweep=False)["a"].shape == (3, 2)
+    assert sharding.unpad_batch({"a": np.zeros((5, padded.shape[0], 2))}, 3, sweep=True)["a"].shape == (5, 3, 2)
+
+
+def test_mesh_errors(tiny_dpt):
+    from ttsa3r_jax import reconstruct
+
+    mesh = sharding.make_mesh()
+    with pytest.raises(UserError, match="lengths"):
+        reconstruct(tiny_dpt, np.zeros((2, 16, 16, 3), np.float32), mesh=mesh)
+    with pytest.raises(TypeError, match="jax.sharding.Mesh"):
+        reconstruct(tiny_dpt, np.zeros((1, 2, 16, 16, 3), np.float32), lengths=[2], mesh="gpu")
+    with pytest.raises(UserError, match="at least one device"):
+        sharding.make_mesh([])
+
+
+_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax
+    import numpy as np
+    jax.config.update("jax_default_matmul_precision", "highest")
+    import ttsa3r_jax
+    from ttsa3r_jax import reconstruct, reconstruct_sweep, sharding
+
+    assert jax.device_count() == 4, jax.devices()
+    model = ttsa3r_jax.load_model(sys.argv[1])
+    rng = np.random.default_rng(0)
+    videos = rng.uniform(-1, 1, (3, 2, 32, 32, 3)).astype(np.float32)
+    lengths = [2, 1, 2]
+    mesh = sharding.make_mesh()
+    one = sharding.make_mesh(jax.devices()[:1])
+
+    def rel(a, b):
+        out = {}
+        for k in b:
+            if k == "focal":
+                continue
+            assert a[k].shape == b[k].shape, (k, a[k].shape, b[k].shape)
+            d = np.abs(a[k].astype(np.float64) - b[k].astype(np.float64))
+            out[k] = float(d.max() / max(np.abs(b[k]).max(), 1e-30))
+        return out
+
+    def stack(parts, axis):
+        return {k: np.concatenate([p[k] for p in parts], axis=axis) for k in parts[0]}
+
+    got = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh)
+    # one device, the per-device batch of the 4-device run (1 video): the plain program, and the same shard_map
+    # program on a one-device mesh
+    plain = stack([reconstruct(model, videos[i:i + 1], "ttsa3r", lengths=lengths[i:i + 1]) for i in range(3)], 0)
+    mapped = stack([reconstruct(model, videos[i:i + 1], "ttsa3r", lengths=lengths[i:i + 1], mesh=one)
+                    for i in range(3)], 0)
+    sweep = dict(update=["ttsa3r", "cut3r"], tau=[1.5, 2.0])
+    got_sweep = reconstruct_sweep(model, videos, lengths=lengths, mesh=mesh, **sweep)
+    plain_sweep = stack([reconstruct_sweep(model, videos[i:i + 1], lengths=lengths[i:i + 1], **sweep)
+                         for i in range(3)], 1)
+
+    # the batch really is split: each device holds one video of the padded batch of 4
+    from ttsa3r_jax.gates import gate_config
+    placed = sharding.place_arguments(mesh, model.params, gate_config("ttsa3r"),
+                                      np.zeros((4, 2, 32, 32, 3), np.float32), np.arange(2), np.zeros(2, bool),
+                                      np.ones((4, 2), bool), np.arange(2, dtype=np.int32), np.ones((4, 2), bool))
+    shards = sorted((s.device.id, s.data.shape[0]) for s in placed[2].addressable_shards)
+
+    print("RESULT " + json.dumps({
+        "vs_plain": rel(got, plain), "vs_mapped_one_device": rel(got, mapped),
+        "sweep_vs_plain": rel(got_sweep, plain_sweep), "shards": shards,
+        "shapes": {k: list(v.shape) for k, v in got.items()},
+        "sweep_shapes": {k: list(v.shape) for k, v in got_sweep.items()}}))
+""")
+
+
+@pytest.fixture(scope="module")
+def four_devices(tmp_path_factory):
+    script = tmp_path_factory.mktemp("shard") / "check.py"
+    script.write_text(_SCRIPT)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+               TTSA3R_COMPILE_CACHE="off")
+    proc = subprocess.run([sys.executable, str(script), str(ROOT / "tests" / "fixtures" / "tiny_dpt.pth")],
+                          env=env, cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT "):])
+
+
+@pytest.mark.slow
+def test_sharded_reconstruct_equals_one_device(four_devices):
+    res = four_devices
+    assert res["shards"] == [[0, 1], [1, 1], [2, 1], [3, 1]]
+    assert res["shapes"]["depth"] == [3, 2, 32, 32] and res["shapes"]["cam_to_world"] == [3, 2, 4, 4]
+    worst = max(res["vs_plain"].values())
+    assert worst <= SHARD_BAR, res["vs_plain"]
+    worst_mapped = max(res["vs_mapped_one_device"].values())
+    assert worst_mapped <= SHARD_BAR, res["vs_mapped_one_device"]
+    print(f"sharded vs one device: max rel {worst:.3g} (plain program), {worst_mapped:.3g} (same shard_map "
+          "program on one device)")
+
+
+@pytest.mark.slow
+def test_sharded_sweep_equals_one_device(four_devices):
+    res = four_devices
+    assert res["sweep_shapes"]["depth"] == [2, 3, 2, 32, 32]
+    worst = max(res["sweep_vs_plain"].values())
+    assert worst <= SHARD_BAR, res["sweep_vs_plain"]
+    print(f"sharded sweep vs one device: max rel {worst:.3g}")
