@@ -20,7 +20,7 @@ PAIR_OUTPUTS = ("pts3d_in_self_view", "conf_self", "pts3d_in_other_view", "conf"
 
 
 def view_sequences(n: int, interval: int = DEFAULT_INTERVAL) -> list[list[int]]:
-    """The official sequence list: ``[0..n-1]``, then for i = 1..n-1 ``i, i+s, ...`` (< n) and ``i, i-s, ...`` (>= 0)."""
+    """The official sequence list: [0..n-1], then for i = 1..n-1: i, i+s, ... (< n) and i, i-s, ... (>= 0)."""
     if n < 1 or interval < 1:
         raise ValueError(f"need n >= 1 images and interval >= 1, got n={n}, interval={interval}")
     seqs = [list(range(n))]
