@@ -73,3 +73,29 @@ def export(params, cfg, dst: Path = DEFAULT_DIR, meta: dict | None = None, overw
     if a.keys() != b.keys() or not all(np.array_equal(a[k], b[k]) for k in a):
         raise AssertionError("the .pth does not round-trip to the same parameters")
     return dict(n_keys=len(sd), n_parameters=int(sum(v.size for v in a.values())), unused=unused)
+
+
+def main(argv=None) -> int:
+    """``python -m ttsa3r_jax.training.default_model RUN_DIR``: bundle a run's latest checkpoint as the default."""
+    import argparse
+    import shutil
+
+    from .trainer import load_run
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("run_dir")
+    ap.add_argument("--step", type=int, default=None)
+    args = ap.parse_args(argv)
+    tc, cfg, params, step = load_run(args.run_dir, args.step)
+    meta = {"source": "ttsa3r_jax synthetic training", "recipe": json.loads(tc.to_json()), "steps": step}
+    info = export(params, cfg, DEFAULT_DIR, meta=meta)
+    here = Path(__file__).resolve().parent
+    for name in ("metrics.csv", "loss.png"):
+        if (Path(args.run_dir) / name).is_file():
+            shutil.copyfile(Path(args.run_dir) / name, here / name)
+    print(f"step {step}: {info['n_parameters']} parameters, {info['n_keys']} official keys -> {DEFAULT_DIR}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

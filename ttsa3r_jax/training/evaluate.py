@@ -49,6 +49,17 @@ def trajectory_errors(pred_c2w, gt_c2w):
     return dict(ate=float(res.ate), ate_pct=float(pct), extent=extent)
 
 
+def _lean_predict(model, images) -> dict:
+    import jax.numpy as jnp
+
+    from ..geometry import pose_encoding_to_c2w
+    from .trainer import _forward_jit
+
+    out = _forward_jit(model.params, model.cfg, jnp.asarray(images))
+    return dict(depth=np.asarray(out["pts3d_in_self_view"][..., 2]),
+                cam_to_world=np.asarray(pose_encoding_to_c2w(out["camera_pose"])))
+
+
 def evaluate_model(model, seeds: Iterable[int], num_frames: int = 16, size=(128, 128), update: str = "cut3r",
                    reset_every: Optional[int] = None, stride: int = 2, sequences=None) -> dict:
     """Run ``model`` (a :class:`ttsa3r_jax.Model`) on synthetic sequences and score them. ``sequences``: already
@@ -60,8 +71,11 @@ def evaluate_model(model, seeds: Iterable[int], num_frames: int = 16, size=(128,
     rows = []
     seqs = sequences if sequences is not None else [render_clip(s, num_frames, size, stride=stride) for s in seeds]
     for seq in seqs:
-        pred = ttsa3r_jax.reconstruct(model, seq["images"], update=update, reset_every=reset_every,
-                                      outputs=("depth", "cam_to_world"))
+        if update == "cut3r" and reset_every is None:  # the training forward (equal to the API's, tested)
+            pred = _lean_predict(model, seq["images"])
+        else:
+            pred = ttsa3r_jax.reconstruct(model, seq["images"], update=update, reset_every=reset_every,
+                                          outputs=("depth", "cam_to_world"))
         depth, per_frame = depth_errors(pred["depth"], seq["depth"])
         rows.append(dict(kind=seq.get("kind", ""), **depth, **trajectory_errors(pred["cam_to_world"],
                                                                                  seq["cam_to_world"]),

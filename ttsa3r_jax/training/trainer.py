@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..errors import UserError
 from ..geometry import pose_encoding_to_c2w
 from ..model.config import ModelConfig
 from ..model.network import CUT3RNet, random_params
@@ -51,7 +52,7 @@ def model_preset(name: str) -> ModelConfig:
                           dec_num_heads=8, state_dec_num_heads=8, state_size=64, local_mem_size=64,
                           ray_enc_depth=0, img_size=(128, 128))
     else:
-        raise ValueError(f"unknown training config {name!r}; expected one of {', '.join(TRAIN_PRESETS)}")
+        raise UserError(f"unknown training config {name!r}; expected one of {', '.join(TRAIN_PRESETS)}")
     cfg.validate()
     return cfg
 
@@ -87,9 +88,9 @@ class TrainConfig:
         for name in ("clip_len", "batch_size", "steps", "ckpt_every", "keep", "val_every", "max_stride",
                      "val_len", "log_every", "max_start"):
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise UserError(f"{name} must be >= 1, got {getattr(self, name)}")
         if any(s % 16 or s < 16 for s in self.size):
-            raise ValueError(f"image size must be multiples of 16, got {self.size}")
+            raise UserError(f"image size must be multiples of 16, got {self.size}")
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2)
@@ -109,7 +110,7 @@ TRAIN_PRESETS = {
 
 def train_config(name: str, **overrides) -> TrainConfig:
     if name not in TRAIN_PRESETS:
-        raise ValueError(f"unknown training config {name!r}; expected one of {', '.join(TRAIN_PRESETS)}")
+        raise UserError(f"unknown training config {name!r}; expected one of {', '.join(TRAIN_PRESETS)}")
     return dataclasses.replace(TRAIN_PRESETS[name], **overrides)
 
 
@@ -231,30 +232,14 @@ def next_key(state):
 # ---------------------------------------------------------------------------------------------------------------
 # evaluation
 
-def evaluate_sequence(params, cfg: ModelConfig, seq: dict) -> dict:
+def sequence_metrics(pred: dict, seq: dict) -> dict:
     """Depth Abs Rel and delta < 1.25 after one median scale per sequence, and ATE (Sim(3) Umeyama) in % of the
     trajectory's extent (largest distance between two ground-truth camera centres), of one sequence."""
-    from ..eval.pose_metrics import evaluate_poses
+    from .evaluate import depth_errors, trajectory_errors
 
-    pred = _forward_jit(params, cfg, jnp.asarray(seq["images"]))
-    depth = np.asarray(pred["pts3d_in_self_view"][..., 2], np.float64)
-    gt = np.asarray(seq["depth"], np.float64)
-    mask = gt > 0
-    scale = np.median(gt[mask]) / max(np.median(depth[mask]), 1e-8)
-    p = np.maximum(depth * scale, 1e-5)[mask]
-    g = gt[mask]
-    abs_rel = float(np.mean(np.abs(p - g) / g))
-    delta = float(np.mean(np.maximum(p / g, g / p) < 1.25))
-    c2w = np.asarray(pose_encoding_to_c2w(pred["camera_pose"]), np.float64)
-    gt_c2w = np.asarray(seq["cam_to_world"], np.float64)
-    rel_gt = np.linalg.inv(gt_c2w[0]) @ gt_c2w
-    centres = rel_gt[:, :3, 3]
-    extent = float(np.max(np.linalg.norm(centres[:, None] - centres[None], axis=-1)))
-    res = evaluate_poses(c2w, rel_gt)
-    ate_pct = float(100.0 * res.ate / extent) if extent > 0 and np.isfinite(res.ate) else float("nan")
-    return dict(abs_rel=abs_rel, delta=delta, ate=float(res.ate), ate_pct=ate_pct, extent=extent,
-                per_frame_abs_rel=[float(np.mean(np.abs(np.maximum(depth[t] * scale, 1e-5)[mask[t]] - gt[t][mask[t]])
-                                                  / gt[t][mask[t]])) for t in range(len(gt))])
+    depth, _ = depth_errors(np.asarray(pred["pts3d_in_self_view"][..., 2]), seq["depth"])
+    traj = trajectory_errors(np.asarray(pose_encoding_to_c2w(pred["camera_pose"])), seq["cam_to_world"])
+    return dict(abs_rel=depth["abs_rel"], delta=depth["delta"], ate=traj["ate"], ate_pct=traj["ate_pct"])
 
 
 def validation_sequences(tc: TrainConfig):
@@ -262,16 +247,17 @@ def validation_sequences(tc: TrainConfig):
 
 
 _forward_jit = jax.jit(forward_clip, static_argnums=1)
-_loss_jit = jax.jit(batch_loss, static_argnums=(1, 3))
+_seq_loss_jit = jax.jit(losses.cut3r_loss, static_argnums=2)
 
 
 def validate(params, cfg, tc: TrainConfig, seqs) -> dict:
-    loss_fn = _loss_jit
+    """Loss and metrics on held-out sequences (one forward each; the loss is computed from its predictions)."""
     totals, metrics = [], []
     for s in seqs:
-        batch = {k: jnp.asarray(s[k])[None] for k in ("images", "depth", "cam_to_world", "intrinsics")}
-        totals.append(float(loss_fn(params, cfg, batch, tc.metric)[0]))
-        metrics.append(evaluate_sequence(params, cfg, s))
+        pred = _forward_jit(params, cfg, jnp.asarray(s["images"]))
+        gt = {k: jnp.asarray(s[k]) for k in ("images", "depth", "cam_to_world", "intrinsics")}
+        totals.append(float(_seq_loss_jit(pred, gt, tc.metric)[0]))
+        metrics.append(sequence_metrics(pred, s))
     return dict(val_loss=float(np.mean(totals)), val_abs_rel=float(np.mean([m["abs_rel"] for m in metrics])),
                 val_delta=float(np.mean([m["delta"] for m in metrics])),
                 val_ate_pct=float(np.nanmean([m["ate_pct"] for m in metrics])))
@@ -450,3 +436,17 @@ def plot_losses(rows: list, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def load_run(run_dir: os.PathLike, step: Optional[int] = None):
+    """``(train config, model config, params, step)`` of a run's latest (or given) checkpoint."""
+    run_dir = Path(run_dir)
+    tc = TrainConfig.from_json((run_dir / "train_config.json").read_text())
+    mgr = _manager(run_dir / "checkpoints", tc)
+    try:
+        if mgr.latest_step() is None:
+            raise FileNotFoundError(f"{run_dir} has no checkpoint yet")
+        state = _restore(mgr, init_state(tc), step)
+    finally:
+        mgr.close()
+    return tc, model_preset(tc.model), state["params"], int(state["step"])
