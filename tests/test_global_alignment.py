@@ -411,6 +411,9 @@ def test_argument_errors(goldens):
         ga.global_align(e, bad, ci, pj, cj)
     with pytest.raises(ValueError, match="at least 2"):
         ga.pair_predictions(None, np.zeros((1, 16, 16, 3), np.float32))
+    two = [0, 5]  # (0, 1) and (2, 4) renumbered (0, 1), (2, 3): two components, no spanning tree
+    with pytest.raises(ValueError, match="do not connect all 4 images"):
+        ga.global_align(np.array([[0, 1], [2, 3]]), pi[two], ci[two], pj[two], cj[two], niter=0)
 
 
 def test_progress_bar_loop_equals_scan(goldens, capsys):

@@ -188,7 +188,11 @@ def mst_init(edges: np.ndarray, pts_i: np.ndarray, conf_i: np.ndarray, pts_j: np
     poses[i] = np.eye(4, dtype=F32)
     focals[i] = focal_of(cur)
     msp = [(i, j)]
+    stalled = 0  # edges put back in a row: a full round without progress means a disconnected graph
     while todo:
+        if stalled > len(todo):
+            raise ValueError(f"the edges do not connect all {n} images (no edge path reaches "
+                             f"{sorted(set(range(n)) - done)}): global alignment needs a connected pair graph")
         score, i, j = todo.pop()
         if focals[i] is None:
             focals[i] = focal_of(cur)  # stale on purpose: the last attached edge, not (i, j)
@@ -205,8 +209,10 @@ def mst_init(edges: np.ndarray, pts_i: np.ndarray, conf_i: np.ndarray, pts_j: np
             msp.append((i, j))
             if poses[i] is None:
                 poses[i] = srt_to_4x4(1.0, rot, t)
+            stalled = 0
         else:
             todo.insert(0, (score, i, j))
+            stalled += 1
 
     # complete the focals from each image's best edge where it comes first, then the poses by PnP
     for e in np.argsort(-scores, kind="stable"):
