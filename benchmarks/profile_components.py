@@ -6,6 +6,12 @@
 Each part is jitted alone with its own parameter subtree as an argument, on inputs of the shapes the real step
 feeds it; the time is the best of ``--repeats`` calls after the first. Prints a markdown table (part, ms/frame,
 GFLOP, GFLOP/s) and the sum of the parts next to the whole step.
+
+With ``--official-repo PATH --checkpoint PTH`` the official modules are timed in a subprocess in the same run
+(``profile_official.py``; ``--official-pythonpath DIR`` for transformers/accelerate/einops) and a torch ms column is
+added: encoder, the two decoders, pose memory read/write, all heads. The official model loads ``PTH``; for the
+released size build it with ``benchmarks/random_checkpoint.py`` from ``tests/fixtures/full_512_dpt_manifest.json``
+(then pass ``--model from-checkpoint`` so ours uses the same weights).
 """
 
 from __future__ import annotations
@@ -48,7 +54,11 @@ def timed(fn, *args, repeats: int):
     return best, float(cost.get("flops", 0.0)) / 1e9
 
 
-def build(name):
+def build(name, checkpoint=None):
+    if name == "from-checkpoint":
+        import ttsa3r_jax
+        m = ttsa3r_jax.load_model(checkpoint)
+        return m.cfg, m.params
     if name in ("tiny_dpt", "tiny_linear"):
         import ttsa3r_jax
         m = ttsa3r_jax.load_model(ROOT / "tests" / "fixtures" / f"{name}.pth")
@@ -57,15 +67,47 @@ def build(name):
     return cfg, random_params(cfg)
 
 
+# our part -> the official module timed by profile_official.py
+TORCH_PART = {"encoder (patch embed + blocks + norm)": "encoder", "state + image decoders": "decoders",
+              "pose memory read (inquire)": "pose memory read", "pose memory write (update)": "pose memory write",
+              "all heads in one program (as in the step)": "all heads"}
+
+
+def official_times(args, h: int, w: int) -> dict:
+    """ms per official module, from ``profile_official.py`` in its own process (torch never enters this one)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    if not args.checkpoint:
+        raise SystemExit("--official-repo needs --checkpoint (an official-layout .pth)")
+    env = dict(os.environ)
+    if args.official_pythonpath:
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (args.official_pythonpath, env.get("PYTHONPATH")) if p)
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "profile_official.py"), "--official-repo", args.official_repo,
+           "--checkpoint", args.checkpoint, "--hw", f"{h}x{w}", "--repeats", str(args.repeats)]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if out.returncode:
+        raise SystemExit(f"official profile failed:\n{out.stderr[-3000:]}")
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    print(f"# official: {result['repo']}, torch {result['torch']}, {result['threads']} threads")
+    return result["ms"]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", default="tiny_dpt", choices=["tiny_dpt", "tiny_linear", *PRESETS])
+    p.add_argument("--model", default="tiny_dpt", choices=["tiny_dpt", "tiny_linear", "from-checkpoint", *PRESETS])
     p.add_argument("--hw", default="144x512", help="HxW of the frame")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--official-repo", help="an official clone: add the torch module times (same run)")
+    p.add_argument("--checkpoint", help="official-layout .pth for the official side (and for --model from-checkpoint)")
+    p.add_argument("--official-pythonpath", default="", help="folder prepended to the official worker's PYTHONPATH")
     args = p.parse_args()
     jax.config.update("jax_default_matmul_precision", "highest")
     h, w = (int(v) for v in args.hw.split("x"))
-    cfg, params = build(args.model)
+    cfg, params = build(args.model, args.checkpoint)
+    torch_ms = official_times(args, h, w) if args.official_repo else {}
     if cfg.head_type != "dpt":
         raise SystemExit("the per-head rows are written for the DPT head; use a dpt model")
     net = CUT3RNet(cfg)
@@ -135,8 +177,9 @@ def main() -> None:
     }
     print(f"# {args.model}, one frame {h}x{w} ({n} tokens), {platform.machine()} {platform.processor()}, "
           f"{jax.devices()}, jax {jax.__version__}; best of {args.repeats}")
-    print("| part | ms/frame | GFLOP | GFLOP/s |")
-    print("|---|---|---|---|")
+    torch_col = bool(torch_ms)
+    print("| part | ms/frame | GFLOP | GFLOP/s |" + (" torch ms/frame |" if torch_col else ""))
+    print("|---|---|---|---|" + ("---|" if torch_col else ""))
     total_t = total_f = 0.0
     for name, (fn, *a) in parts.items():
         t, f = timed(fn, *a, repeats=args.repeats)
@@ -145,8 +188,12 @@ def main() -> None:
         else:
             total_t += t
             total_f += f
-        print(f"| {name} | {t * 1e3:.1f} | {f:.1f} | {f / t if t else 0:.0f} |", flush=True)
-    print(f"| sum of parts (heads counted once) | {total_t * 1e3:.1f} | {total_f:.1f} | {total_f / total_t:.0f} |")
+        ref = torch_ms.get(TORCH_PART.get(name.strip().split(" (alone")[0], ""))
+        extra = (f" {ref:.1f} |" if ref is not None else " |") if torch_col else ""
+        print(f"| {name} | {t * 1e3:.1f} | {f:.1f} | {f / t if t else 0:.0f} |{extra}", flush=True)
+    extra = f" {sum(torch_ms.values()):.1f} |" if torch_col else ""
+    print(f"| sum of parts (heads counted once) | {total_t * 1e3:.1f} | {total_f:.1f} | {total_f / total_t:.0f} |"
+          f"{extra}")
 
 
 if __name__ == "__main__":
