@@ -69,7 +69,7 @@ def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
             progress(done, len(sd))
         original = alias_target(key)
         if original is not None:
-            if original not in sd or not np.array_equal(sd[original], value):
+            if original not in sd or not _same_tensor(sd[original], value, original, target):
                 problems["aliases that differ from their target"].append(key)
             else:
                 unused[key] = f"same tensor as {original} (DPT scratch.layer_rn alias)"
@@ -87,7 +87,11 @@ def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
             continue
         value = np.asarray(value)
         want = target[path]
-        if flax_shape(kind, value.shape) != tuple(want.shape):
+        try:
+            shape = flax_shape(kind, value.shape)
+        except ValueError:  # a rank the layout change cannot apply to
+            shape = None
+        if shape != tuple(want.shape):
             problems["shape mismatches"].append(f"{key} {tuple(value.shape)} -> {'/'.join(path)} "
                                                 f"expects {tuple(want.shape)} (torch layout {kind})")
             continue
@@ -140,6 +144,24 @@ def official_key(path: tuple[str, ...]) -> str:
     raise KeyError(f"no official key maps to the parameter {'/'.join(path)}")
 
 
+def _fits(key: str, shape, target) -> bool:
+    """Whether a tensor of torch ``shape`` fits the model leaf that ``key`` maps to (no data touched)."""
+    try:
+        path, kind = classify(key)
+        return path in target and flax_shape(kind, shape) == tuple(target[path].shape)
+    except (KeyError, ValueError):
+        return False
+
+
+def _same_tensor(a, b, key: str, target) -> bool:
+    """Whether an alias equals its target: the same view of the same bytes, or equal values. Values are compared
+    only for a tensor of the model's size (a hostile view of a huge declared size is never read in full)."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape != b.shape or a.dtype != b.dtype or not _fits(key, a.shape, target):
+        return False
+    return a.__array_interface__ == b.__array_interface__ or bool(np.array_equal(a, b))
+
+
 def params_to_state_dict(params, key_order: Iterable[str] | None = None) -> dict[str, np.ndarray]:
     """Inverse map (official layout, official key names); aliases are not re-created.
 
@@ -159,6 +181,25 @@ def params_to_state_dict(params, key_order: Iterable[str] | None = None) -> dict
     return out
 
 
+def _check_nesting(path, text: str, limit: int = 16) -> None:
+    """Refuse constructor strings nested deeper than any real one (``---...1``, ``((((...``) before Python's
+    parser, which fails on those with a MemoryError or RecursionError rather than a syntax error."""
+    depth = run = worst = 0
+    for ch in text:
+        if ch in "([{":
+            depth += 1
+            worst = max(worst, depth)
+        elif ch in ")]}":
+            depth -= 1
+        if ch in "+-~":
+            run += 1
+            worst = max(worst, run)
+        elif not ch.isspace():
+            run = 0
+    if worst > limit:
+        raise CheckpointError(f"{path}: model configuration string is nested {worst} deep (at most {limit})")
+
+
 def read_official(path: str | os.PathLike):
     """Read an official checkpoint: ``(cfg, state_dict, checkpoint)``."""
     ckpt = read_checkpoint(path)
@@ -169,6 +210,7 @@ def read_official(path: str | os.PathLike):
     if len(text) > _MAX_CONFIG_CHARS:
         raise CheckpointError(f"{path}: model configuration string is {len(text)} characters long "
                               f"(at most {_MAX_CONFIG_CHARS})")
+    _check_nesting(path, text)
     try:
         cfg = parse_config_string(text)
     except ValueError:

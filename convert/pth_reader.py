@@ -63,13 +63,14 @@ _DENIED_MODULES = {"builtins", "os", "posix", "nt", "subprocess", "sys", "shutil
 MAX_PICKLED_ITEMS = 1 << 20
 # The pickle record (``data.pkl``) of a released checkpoint is ~150 KB; a larger one than this is refused unread.
 MAX_PICKLE_BYTES = 64 << 20
-# Total of what the pickle may build: ~2 MB for a released checkpoint. Also bounds the time spent replaying it.
-MAX_PICKLE_ALLOCATION = 256 << 20
+# Total of what the pickle may build: ~2.5 MB for a released checkpoint. Also bounds the time spent replaying it
+# (at most ~1M opcodes are looked at).
+MAX_PICKLE_ALLOCATION = 128 << 20
 # Charge per opcode besides its argument: at most one new small object plus a stack, memo or container slot
 # (an empty set is 216 bytes, a dict or set slot up to ~100 with the table's slack).
 _OPCODE_COST = 128
 _ITEM_COST = 64  # per element of a container a callable builds (a slot of a list, dict or set)
-_TYPE_COST = 4096  # a new inert record class (one per distinct global the pickle names)
+_TYPE_COST = 16384  # a new inert record class (one per distinct global the pickle names; a checkpoint names ~10)
 _MAX_NDIM = 32
 _MAX_CONFIG_CHARS = 1 << 16
 _PUT_OPS = {"PUT", "BINPUT", "LONG_BINPUT"}
@@ -347,10 +348,9 @@ class _Namespace(argparse.Namespace):
             raise CheckpointError(f"Namespace state is not a dict: {_describe(state)}")
         if self._budget is not None:
             self._budget.charge(_ITEM_COST * len(state), "argparse.Namespace state")
-        for key, value in state.items():
-            if not isinstance(key, str):
-                raise CheckpointError(f"Namespace attribute name {_describe(key)} is not a string")
-            setattr(self, key, value)
+        if not all(type(key) is str for key in state):
+            raise CheckpointError("Namespace attribute names are not all strings")
+        self.__dict__.update(state)
 
 
 class _OrderedDict(collections.OrderedDict):
@@ -372,6 +372,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
         self._zf, self._prefix, self._swap, self._mm = zf, prefix, swap, mm
         self._budget = budget or _Budget()
         self._raw: dict[str, object] = {}
+        self._storages: dict[tuple, _Storage] = {}  # one object per (record, dtype, numel): a swapped copy is made once
         self._extents: list[tuple[int, int, str]] = []  # (start, end, key) of the records mapped so far, sorted
         self._globals: dict[tuple[str, str], object] = {}
         self._namespace = type("Namespace", (_Namespace,), {"_budget": self._budget})
@@ -491,7 +492,10 @@ class _RestrictedUnpickler(pickle.Unpickler):
         raw = self._raw[key]
         if len(raw) < need:
             raise CheckpointError(f"storage record {key!r} has {len(raw)} bytes, expected {need}")
-        return _Storage(raw, stype.dtype, numel, self._swap)
+        ident = (key, stype.dtype.str, numel)
+        if ident not in self._storages:
+            self._storages[ident] = _Storage(raw, stype.dtype, numel, self._swap)
+        return self._storages[ident]
 
     def _claim_extent(self, start: int, end: int, key: str) -> None:
         """Refuse a record whose bytes overlap another record's (zip bombs reuse one region for many entries)."""
@@ -527,8 +531,11 @@ class _RestrictedUnpickler(pickle.Unpickler):
                                           f"on disk but {info.file_size} declared")
                 _check_crc(self._mm, start, info.file_size, info.CRC, key)
                 return np.frombuffer(self._mm, np.uint8, count=need, offset=start)
+        if info.file_size != need:  # torch writes a storage's exact bytes; a longer stream is never inflated
+            raise CheckpointError(f"compressed storage record {key!r} declares {info.file_size} bytes but its "
+                                  f"storage holds {need}")
         with self._zf.open(info) as f:
-            data = f.read(need)
+            data = f.read(need)  # zipfile checks the CRC once the declared size is read
         if len(data) < need:
             raise CheckpointError(f"storage record {key!r} inflates to {len(data)} bytes, expected {need}")
         return data

@@ -470,7 +470,7 @@ def test_total_pickle_allocation_is_capped(tmp_path, case):
     elif case == "memo_bomb":
         data = _memo_bomb()
     elif case == "dup_bomb":
-        data = _dup_bomb(3_000_000)
+        data = _dup_bomb(MAX_PICKLE_ALLOCATION // 128 + 1000)  # one more DUP than the budget's opcodes
     else:  # str() of a list of 2**19 references to a 2**19-character string would be 2**38 characters
         big = "x" * 2 ** 19
         body = pickle.dumps([big] * 2 ** 19, protocol=2)[2:-1]  # the list, memoised string referenced by BINGET
@@ -486,7 +486,8 @@ def test_total_pickle_allocation_is_capped(tmp_path, case):
     if case == "str_of_list":
         assert "refusing to load: the pickle builds str() of a list" in msg
     else:
-        assert "refusing to load: the pickle allocates more than 256 MiB (MAX_PICKLE_ALLOCATION" in msg, msg
+        assert f"refusing to load: the pickle allocates more than {MAX_PICKLE_ALLOCATION >> 20} MiB " \
+               "(MAX_PICKLE_ALLOCATION" in msg, msg
     assert "MemoryError" not in msg and not isinstance(err.value.__cause__, MemoryError)
     assert elapsed < 15.0, elapsed
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 400 * 1024  # < 400 MiB more (KiB units)
