@@ -522,3 +522,9 @@ def test_cli_global_align_exports(tmp_path, tiny_pairs, goldens):
     import cv2
     img = cv2.imread(str(out / "ga_loss.png"))
     assert img is not None and img.shape[0] > 100 and img.std() > 0
+    # the viewer / Rerun reader accepts the output like a plain run's
+    from ttsa3r_jax.app.viewer import RunOutput
+    run = RunOutput.open(out)
+    assert run.num_frames == 4 and (run.height, run.width) == (64, 128)
+    np.testing.assert_allclose(run.world_points(3), pred["pts3d_in_other_view"][3], rtol=1e-4, atol=1e-3 * np.abs(
+        pred["pts3d_in_other_view"][3]).max())

@@ -30,17 +30,13 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from ..errors import UserError
 from . import exports
 from .provenance import checkpoint_sha256, device_info, load_model_cached, software_versions
 from .run_job import (DEPTH_PNG_SCALE, RUN_INFO_NAME, FrameStats, RunOptions, RunResult, _GENERATOR, _Staging,
                       _export_intrinsics, _frame_name, _masked_depth, _model_config_string, _thumbnail,
                       _write_png_rgb, check_output_dir)
 from .video import FrameSource
-
-try:  # the library's marker for errors in the caller's input (one-line CLI errors)
-    from ..errors import UserError
-except ImportError:  # pragma: no cover - older tree
-    UserError = ValueError
 
 __all__ = ["GA_MAX_FRAMES", "GA_NITER", "run_ga_job", "plot_loss"]
 
