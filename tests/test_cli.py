@@ -14,7 +14,8 @@ import pytest
 
 from ttsa3r_jax import load_images, load_model, reconstruct
 from ttsa3r_jax.app.cli import main
-from ttsa3r_jax.app.exports import opencv_to_nerfstudio_c2w, quaternion_wxyz_to_rotation, read_depth_png16
+from ttsa3r_jax.app.exports import opencv_to_nerfstudio_c2w, read_depth_png16
+from ttsa3r_jax.geometry import quaternion_to_rotation as quaternion_wxyz_to_rotation
 from ttsa3r_jax.images import preprocess_frame
 from ttsa3r_jax.app.run_job import DEPTH_PNG_SCALE
 from ttsa3r_jax.app.video import to_uint8

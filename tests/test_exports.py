@@ -11,7 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
+from ttsa3r_jax import geometry
 from ttsa3r_jax.app import exports as ex
+from ttsa3r_jax.app.colormaps import colorize
 from ttsa3r_jax.app.summary_plot import plot_summary, strip_frame_indices
 
 T, H, W = 3, 8, 12
@@ -267,14 +269,14 @@ def test_quaternion_conversion_all_branches():
     mats = [np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])]
     mats += list(rotation.random(200, random_state=3).as_matrix())
     mats = np.array(mats)
-    q = ex.rotation_to_quaternion_wxyz(mats)
+    q = geometry.rotation_to_quaternion(mats)
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
     assert np.all(q[:, 0] >= 0)
     ref = rotation.from_matrix(mats).as_quat()  # x y z w
     ref = np.concatenate([ref[:, 3:], ref[:, :3]], 1)
     dots = np.abs(np.sum(ref * q, axis=1))
     assert np.max(np.abs(dots - 1.0)) < 1e-12
-    assert np.max(np.abs(ex.quaternion_wxyz_to_rotation(q) - mats)) < 1e-12
+    assert np.max(np.abs(geometry.quaternion_to_rotation(q) - mats)) < 1e-12
 
 
 def parse_tum_strict(path):
@@ -486,7 +488,7 @@ def test_colorize_and_preview(tmp_path):
     turbo = matplotlib.colormaps["turbo"]
     v = np.linspace(0, 1, H * W).reshape(H, W)
     v[0, 0] = np.nan
-    rgb = ex.colorize(v, vmin=0.0, vmax=1.0)
+    rgb = colorize(v, vmin=0.0, vmax=1.0)
     assert rgb.shape == (H, W, 3) and rgb.dtype == np.uint8
     np.testing.assert_array_equal(rgb[0, 0], [0, 0, 0])
     np.testing.assert_array_equal(rgb[-1, -1], np.rint(np.array(turbo(1.0)[:3]) * 255))
@@ -495,13 +497,13 @@ def test_colorize_and_preview(tmp_path):
     w = np.linspace(0, 1, 1000).reshape(20, 50)
     w[0, 0] = 1e6
     lo, hi = np.percentile(w, [2, 98])
-    mid = ex.colorize(w)[10, 25]
+    mid = colorize(w)[10, 25]
     np.testing.assert_array_equal(mid, np.rint(np.array(turbo((w[10, 25] - lo) / (hi - lo))[:3]) * 255))
     ex.write_preview_png(tmp_path / "p.png", v, vmin=0.0, vmax=1.0)
     back = cv2.imread(str(tmp_path / "p.png"), cv2.IMREAD_COLOR)[..., ::-1]
     np.testing.assert_array_equal(back, rgb)
     with pytest.raises(ValueError, match="colormap"):
-        ex.colorize(v, cmap="no_such_map")
+        colorize(v, cmap="no_such_map")
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -623,7 +625,7 @@ def test_atomic_write_failure_keeps_old_file(tmp_path, monkeypatch):
     def broken_replace(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(ex.os, "replace", broken_replace)
+    monkeypatch.setattr(os, "replace", broken_replace)
     pts, col = random_cloud(4)
     with pytest.raises(OSError, match="disk full"):
         ex.write_ply(target, pts, col)
@@ -631,3 +633,37 @@ def test_atomic_write_failure_keeps_old_file(tmp_path, monkeypatch):
     monkeypatch.undo()
     ex.write_ply(target, pts, col)
     assert target.read_bytes().startswith(b"ply\n") and os.listdir(tmp_path) == ["out.ply"]
+
+
+def _points3d_by_loop(pts, col):
+    """points3D.txt as the earlier per-point loop wrote it (the reference for the vectorised writer)."""
+    lines = [
+        "# 3D point list with one line of data per point:",
+        "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+        f"# Number of points: {len(pts)}, mean track length: 0",
+    ]
+    for i in range(len(pts)):
+        x, y, z = pts[i]
+        r, g, b = col[i]
+        lines.append(f"{i + 1} {float(x):.9g} {float(y):.9g} {float(z):.9g} {r} {g} {b} 0")
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def test_colmap_points3d_byte_identical_to_the_loop(tmp_path):
+    rng = np.random.default_rng(11)
+    special = np.array([0.0, -0.0, 1.0, -1.0, 1e-4, 9.99999e-5, 1e-5, 0.5, 123456789.0, 1234567890.0, 999999999.5,
+                        1e9, 1e8, 1e16, 3.4e38, -3.4e38, 2.0**-149, 1.17549435e-38, 99999.9999, 0.1, 1 / 3,
+                        np.nan, np.inf, -np.inf], np.float64)
+    with np.errstate(over="ignore"):
+        wide = 10.0 ** rng.uniform(-44, 38, 3000) * rng.choice([-1.0, 1.0], 3000)
+    vals = np.concatenate([special, rng.normal(0, 20, 6000), rng.normal(0, 1e-3, 3000), wide])
+    vals = vals[: (len(vals) // 3) * 3].astype(np.float32)
+    pts = vals.reshape(-1, 3)
+    col = rng.integers(0, 256, pts.shape).astype(np.uint8)
+    col[:4] = [[0, 0, 0], [255, 255, 255], [9, 10, 99], [100, 0, 7]]
+    c2w = np.tile(np.eye(4), (2, 1, 1))
+    k = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    ex.write_colmap_text(tmp_path / "m", c2w, k, (48, 64), ["a.png", "b.png"], points=pts, colors=col)
+    assert (tmp_path / "m" / "points3D.txt").read_bytes() == _points3d_by_loop(pts, col)
+    ex.write_colmap_text(tmp_path / "e", c2w, k, (48, 64), ["a.png", "b.png"])  # no points: the header only
+    assert (tmp_path / "e" / "points3D.txt").read_bytes() == _points3d_by_loop(pts[:0], col[:0])

@@ -1,7 +1,9 @@
 """Camera geometry for CUT3R-style outputs: pose encodings, point transforms, focal estimation, pose chaining.
 
 All functions are written in ``jax.numpy`` and jitted (shape/size arguments static; nest freely in other jits), and
-accept arbitrary leading batch dimensions; ``ttt3r_demo_kept_views`` is the one host-side (numpy) helper.
+accept arbitrary leading batch dimensions; the two quaternion conversions also run on the host in numpy for numpy
+input (one definition for the model, the exporters and the evaluation); ``ttt3r_demo_kept_views`` and
+``fov_focal`` are host-side helpers.
 Conventions follow the official code: a pose encoding is ``[tx, ty, tz, qw, qx, qy, qz]`` (real part first)
 describing camera-to-world; matrices are 4x4 with ``c2w @ [p_cam, 1] = [p_world, 1]``.
 """
@@ -28,6 +30,7 @@ __all__ = [
     "estimate_focal_weiszfeld",
     "estimate_focal_median",
     "intrinsics_from_focal",
+    "fov_focal",
     "chain_reset_poses",
     "ttt3r_demo_kept_views",
     "chain_reset_poses_ttt3r_demo",
@@ -45,51 +48,73 @@ def _matmul(a, b):
 # Quaternions and pose encodings
 
 
-@jax.jit
-def quaternion_to_rotation(q):
-    """(..., 4) quaternion (w, x, y, z) -> (..., 3, 3) rotation; q need not be unit (scaled by 2/|q|^2)."""
-    q = jnp.asarray(q)
+def _quaternion_to_rotation(q, xp):
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    s = 2.0 / jnp.sum(q * q, axis=-1)
+    s = 2.0 / xp.sum(q * q, axis=-1)
     rows = (
         (1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)),
         (s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)),
         (s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)),
     )
-    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+    return xp.stack([xp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
-@jax.jit
+def _rotation_to_quaternion(m, xp):
+    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    four_sq = xp.stack(
+        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1
+    )
+    pivot = xp.sqrt(xp.maximum(four_sq, 0.0))  # 2|w|, 2|x|, 2|y|, 2|z|
+    # candidate k is 2*q*q_k (so dividing by 2*q_k gives q), rows k = pivot on w, x, y, z
+    cand = xp.stack(
+        [
+            xp.stack([four_sq[..., 0], m21 - m12, m02 - m20, m10 - m01], axis=-1),
+            xp.stack([m21 - m12, four_sq[..., 1], m10 + m01, m02 + m20], axis=-1),
+            xp.stack([m02 - m20, m10 + m01, four_sq[..., 2], m12 + m21], axis=-1),
+            xp.stack([m10 - m01, m02 + m20, m12 + m21, four_sq[..., 3]], axis=-1),
+        ],
+        axis=-2,
+    )
+    best = xp.argmax(pivot, axis=-1)
+    chosen = xp.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
+    denom = 2.0 * xp.take_along_axis(pivot, best[..., None], axis=-1)
+    quat = chosen / xp.maximum(denom, 1e-12)  # denom >= 2 for a true rotation
+    quat = quat / xp.maximum(xp.linalg.norm(quat, axis=-1, keepdims=True), 1e-12)
+    return xp.where(quat[..., :1] < 0, -quat, quat)
+
+
+_quaternion_to_rotation_jit = jax.jit(functools.partial(_quaternion_to_rotation, xp=jnp))
+_rotation_to_quaternion_jit = jax.jit(functools.partial(_rotation_to_quaternion, xp=jnp))
+
+
+def _host_float(x) -> np.ndarray:
+    x = np.asarray(x)
+    return x if x.dtype in (np.float32, np.float64) else x.astype(np.float64)
+
+
+def quaternion_to_rotation(q):
+    """(..., 4) quaternion (w, x, y, z) -> (..., 3, 3) rotation; q need not be unit (scaled by 2/|q|^2).
+
+    The one definition of this conversion: a numpy array in gives numpy out, on the host, in its float dtype
+    (float64 for the exporters and the evaluation); anything else (jax arrays, tracers) runs jitted.
+    """
+    if isinstance(q, (np.ndarray, np.generic)):
+        return _quaternion_to_rotation(_host_float(q), np)
+    return _quaternion_to_rotation_jit(jnp.asarray(q))
+
+
 def rotation_to_quaternion(rot):
     """(..., 3, 3) rotation -> unit quaternion (w, x, y, z) with w >= 0.
 
     Numerically stable: four candidate quaternions are formed, each from one of 1+-m00+-m11+-m22 (which equal
-    4w^2, 4x^2, 4y^2, 4z^2), and the candidate whose pivot component is largest is kept.
+    4w^2, 4x^2, 4y^2, 4z^2), and the candidate whose pivot component is largest is kept. numpy in -> numpy out
+    (host, same float dtype); jax arrays and tracers run jitted.
     """
-    m = jnp.asarray(rot)
-    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
-    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    four_sq = jnp.stack(
-        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1
-    )
-    pivot = jnp.sqrt(jnp.maximum(four_sq, 0.0))  # 2|w|, 2|x|, 2|y|, 2|z|
-    # candidate k is 2*q*q_k (so dividing by 2*q_k gives q), rows k = pivot on w, x, y, z
-    cand = jnp.stack(
-        [
-            jnp.stack([four_sq[..., 0], m21 - m12, m02 - m20, m10 - m01], axis=-1),
-            jnp.stack([m21 - m12, four_sq[..., 1], m10 + m01, m02 + m20], axis=-1),
-            jnp.stack([m02 - m20, m10 + m01, four_sq[..., 2], m12 + m21], axis=-1),
-            jnp.stack([m10 - m01, m02 + m20, m12 + m21, four_sq[..., 3]], axis=-1),
-        ],
-        axis=-2,
-    )
-    best = jnp.argmax(pivot, axis=-1)
-    chosen = jnp.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
-    denom = 2.0 * jnp.take_along_axis(pivot, best[..., None], axis=-1)
-    quat = chosen / jnp.maximum(denom, 1e-12)  # denom >= 2 for a true rotation
-    quat = quat / jnp.maximum(jnp.linalg.norm(quat, axis=-1, keepdims=True), 1e-12)
-    return jnp.where(quat[..., :1] < 0, -quat, quat)
+    if isinstance(rot, (np.ndarray, np.generic)):
+        return _rotation_to_quaternion(_host_float(rot), np)
+    return _rotation_to_quaternion_jit(jnp.asarray(rot))
 
 
 @jax.jit
@@ -183,9 +208,18 @@ def _centred_pixels(pts3d, pp):
     return pix, pts3d.reshape(batch + (H * W, 3)), H, W
 
 
+def fov_focal(H: int, W: int, fov_degrees: float = 60.0) -> float:
+    """Focal (pixels) of a `fov_degrees` field of view over the longer image side max(H, W).
+
+    The 60-degree value is the official unit of the focal clip and the exports' fallback where the model's
+    focal is unusable.
+    """
+    return max(H, W) / (2.0 * math.tan(math.radians(fov_degrees) / 2.0))
+
+
 def _clip_focal(focal, H, W, min_focal, max_focal):
-    """Clip to [min_focal, max_focal] in units of the focal of a 60 deg field of view over max(H, W)."""
-    base = max(H, W) / (2.0 * math.tan(math.radians(60.0) / 2.0))
+    """Clip to [min_focal, max_focal] in units of the 60-degree focal (:func:`fov_focal`)."""
+    base = fov_focal(H, W)
     return jnp.clip(focal, min_focal * base, max_focal * base)
 
 

@@ -49,6 +49,7 @@ from . import exports
 from .provenance import checkpoint_sha256, device_info, load_model_cached, software_versions
 from .video import FrameSource
 from ..errors import UserError
+from ..geometry import fov_focal
 
 __all__ = ["RunOptions", "RunResult", "FrameStats", "run_job", "check_output_dir", "DEPTH_PNG_SCALE",
            "RUN_INFO_NAME", "is_run_output"]
@@ -275,15 +276,10 @@ class _PointSample:
 # helpers
 # ---------------------------------------------------------------------------------------------------------------------
 
-def _default_focal(h: int, w: int) -> float:
-    """Focal of a 60 degree field of view over the longer image side (used where the model's focal is unusable)."""
-    return max(h, w) / (2.0 * math.tan(math.radians(30.0)))
-
-
 def _export_intrinsics(focal: np.ndarray, intrinsics: np.ndarray, h: int, w: int):
     """Intrinsics for the exports; frames whose estimated focal is non-finite or outside [0.01, 100] x the
     60-degree focal (e.g. untrained weights) get the 60-degree focal. Returns ``(K (n,3,3), replaced (n,))``."""
-    base = _default_focal(h, w)
+    base = fov_focal(h, w)  # the 60-degree focal
     f = np.asarray(focal, np.float64)
     bad = ~np.isfinite(f) | (f < 0.01 * base) | (f > 100.0 * base)
     k = np.array(intrinsics, np.float64)

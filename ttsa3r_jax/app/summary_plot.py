@@ -9,7 +9,7 @@ import io
 
 import numpy as np
 
-from .exports import _check_array, _check_len, _shape_str, atomic_write_bytes, colors_to_uint8
+from .exports.common import atomic_write_bytes, check_array, check_len, colors_to_uint8, shape_str
 
 __all__ = ["plot_summary", "strip_frame_indices"]
 
@@ -75,23 +75,23 @@ def plot_summary(path, cam_to_world, images_uint8, depth, update_rate=None, titl
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    c2w = _check_array(cam_to_world, "cam_to_world", 3, (4, 4), "(T,4,4)").astype(np.float64)
+    c2w = check_array(cam_to_world, "cam_to_world", 3, (4, 4), "(T,4,4)").astype(np.float64)
     n = c2w.shape[0]
     if n == 0:
         raise ValueError("cam_to_world must hold at least one camera, got shape (0,4,4)")
     if not np.all(np.isfinite(c2w)):
         raise ValueError("cam_to_world contains non-finite values")
-    imgs = _check_array(images_uint8, "images_uint8", 4, (3,), "(T,H,W,3)")
-    _check_len(imgs, n, "images_uint8", "(T,H,W,3)")
+    imgs = check_array(images_uint8, "images_uint8", 4, (3,), "(T,H,W,3)")
+    check_len(imgs, n, "images_uint8", "(T,H,W,3)")
     imgs = colors_to_uint8(imgs)
-    dep = _check_array(depth, "depth", 3, (), "(T,H,W)").astype(np.float32)
-    _check_len(dep, n, "depth", "(T,H,W)")
+    dep = check_array(depth, "depth", 3, (), "(T,H,W)").astype(np.float32)
+    check_len(dep, n, "depth", "(T,H,W)")
     rate, rate_note = None, "no update-rate data given"
     if update_rate is not None:
-        rate = _check_array(update_rate, "update_rate", 2, (), "(T,S)").astype(np.float64)
-        _check_len(rate, n, "update_rate", "(T,S)")
+        rate = check_array(update_rate, "update_rate", 2, (), "(T,S)").astype(np.float64)
+        check_len(rate, n, "update_rate", "(T,S)")
         if rate.shape[1] == 0:
-            raise ValueError(f"update_rate must have shape (T,S) with S >= 1, got {_shape_str(rate.shape)}")
+            raise ValueError(f"update_rate must have shape (T,S) with S >= 1, got {shape_str(rate.shape)}")
         if np.allclose(rate, 1.0):
             # a constant full update (plain CUT3R) carries no information worth a plot
             rate, rate_note = None, "update rate is 1 for every state token and frame\n(full state update, as in CUT3R)"

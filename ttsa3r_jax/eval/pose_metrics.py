@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+from ..geometry import quaternion_to_rotation, rotation_to_quaternion
 
 
 class DegenerateAlignmentError(ValueError):
@@ -63,8 +64,7 @@ def umeyama_alignment(src: np.ndarray, dst: np.ndarray, with_scale: bool = True)
 def c2w_to_tum(c2w: np.ndarray) -> np.ndarray:
     """(N,4,4) camera-to-world -> (N,7) [x, y, z, qw, qx, qy, qz] (the official TUM layout)."""
     c2w = np.asarray(c2w, dtype=np.float64)
-    xyzw = Rotation.from_matrix(c2w[:, :3, :3]).as_quat()
-    return np.concatenate([c2w[:, :3, 3], xyzw[:, 3:], xyzw[:, :3]], axis=1)
+    return np.concatenate([c2w[:, :3, 3], rotation_to_quaternion(c2w[:, :3, :3])], axis=1)  # q: w first, w >= 0
 
 
 def tum_to_c2w(tum: np.ndarray) -> np.ndarray:
@@ -74,7 +74,7 @@ def tum_to_c2w(tum: np.ndarray) -> np.ndarray:
         raise ValueError(f"expected (N,7) TUM poses, got {tum.shape}")
     q = tum[:, 3:]
     out = np.tile(np.eye(4), (len(tum), 1, 1))
-    out[:, :3, :3] = Rotation.from_quat(np.concatenate([q[:, 1:], q[:, :1]], axis=1)).as_matrix()
+    out[:, :3, :3] = quaternion_to_rotation(q)  # scales by 2/|q|^2: the rotation of the normalised q
     out[:, :3, 3] = tum[:, :3]
     return out
 
@@ -107,7 +107,8 @@ def _rpe(ref_pos, ref_rot, est_pos, est_rot, delta: int = 1):
     e_rot = qr_inv @ pr
     e_trans = np.einsum("nab,nb->na", qr_inv, pt - qt)
     trans_err = np.linalg.norm(e_trans, axis=1)
-    rot_err = np.rad2deg(np.linalg.norm(Rotation.from_matrix(e_rot).as_rotvec(), axis=1))
+    q = rotation_to_quaternion(e_rot)  # w >= 0: the angle is 2 atan2(|v|, w), in [0, 180] degrees
+    rot_err = np.rad2deg(2.0 * np.arctan2(np.linalg.norm(q[:, 1:], axis=1), q[:, 0]))
     return trans_err, rot_err
 
 
