@@ -276,6 +276,44 @@ def test_mst_initialisation(goldens, case):
     assert abs(loss0 - g["init_loss"]) <= 1e-5 * g["init_loss"]
 
 
+def test_three_images_focal_from_pnp(goldens):
+    """n = 3: the official pair set is (0,1) (0,2) (2,0), so image 1 is never the first of an edge: it has no
+    Weiszfeld focal and PnP tries 21 focals from max(H,W)/2 to 3 max(H,W), keeping the one with most inliers
+    (official fast_pnp with focal None). On the synthetic scene (f = 60) that is the candidate next to 60."""
+    g = goldens["synpnp"]
+    rows = [0, 1, 6]
+    assert g["edges"][rows].tolist() == ga.pair_edges(3).tolist() == [[0, 1], [0, 2], [2, 0]]
+    e, pi, ci, pj, cj = aligner_inputs(g)
+    st = ga_init.mst_init(e[rows], pi[rows], ci[rows], pj[rows], cj[rows], 3)
+    calls = {c["image"]: c for c in st["log"]["pnp_calls"]}
+    assert calls[1]["ok"] and calls[1]["focal_in"] is None
+    candidates = np.geomspace(32, 192, 21)
+    assert calls[1]["focal_out"] in candidates.tolist()
+    # the kept focal has the most RANSAC inliers (the first such candidate); with 5 px tolerance and 1 % point
+    # noise that is near, not necessarily nearest to, 60
+    import cv2
+    mask = st["im_conf"][1] > 3
+    pix = np.stack(np.meshgrid(np.arange(64, dtype=np.float32), np.arange(48, dtype=np.float32)), -1)[mask]
+    counts = []
+    for f in candidates:
+        k = np.array([(f, 0, 32), (0, f, 24), (0, 0, 1)], np.float32)
+        ok, _, _, inl = cv2.solvePnPRansac(st["mst_pts3d_world"][1][mask], pix, k, None, iterationsCount=10,
+                                           reprojectionError=5, flags=cv2.SOLVEPNP_SQPNP)
+        counts.append(len(inl) if ok and inl is not None else 0)
+    assert calls[1]["focal_out"] == candidates[int(np.argmax(counts))]
+    assert abs(np.log(calls[1]["focal_out"] / 60)) <= 2 * np.log(6) / 20  # within two steps of the grid
+    assert st["log"]["default_focal_images"] == []
+    assert st["mst_im_focals_raw"][1] == calls[1]["focal_out"]
+    r = ga.global_align(e[rows], pi[rows], ci[rows], pj[rows], cj[rows], niter=0)
+    np.testing.assert_allclose(r["init"]["focals"][1], calls[1]["focal_out"], rtol=1e-6)
+    # without PnP pixels (all confidences <= 3) image 1 keeps the aligner's initial focal max(H, W) = 64
+    low = [np.minimum(c, 2.9).astype(np.float32) for c in (ci[rows], cj[rows])]
+    st = ga_init.mst_init(e[rows], pi[rows], low[0], pj[rows], low[1], 3)
+    assert st["log"]["default_focal_images"] == [1]
+    np.testing.assert_allclose(np.exp(st["raw"]["im_focals"][1] / 20), 64, rtol=1e-6)
+    np.testing.assert_array_equal(st["mst_im_poses_raw"][1], np.eye(4))
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # clean_pointcloud on the official final state
 

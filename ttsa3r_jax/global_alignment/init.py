@@ -118,26 +118,37 @@ def weiszfeld_focal(pts: np.ndarray) -> float:
     return float(np.asarray(geometry.estimate_focal_weiszfeld(pts.astype(F32), pp)))
 
 
-def fast_pnp(pts3d: np.ndarray, focal: float, mask: np.ndarray, niter: int = NITER_PNP) -> Optional[np.ndarray]:
-    """Camera-to-world 4x4 (float32) from RANSAC PnP on the masked world points with a known focal; None when
-    fewer than 4 pixels are masked or OpenCV finds nothing."""
+def fast_pnp(pts3d: np.ndarray, focal: Optional[float], mask: np.ndarray,
+             niter: int = NITER_PNP) -> Optional[tuple[float, np.ndarray]]:
+    """(focal, camera-to-world 4x4 float32) from RANSAC PnP (SQPnP) on the masked world points; None when fewer
+    than 4 pixels are masked or OpenCV finds nothing. With ``focal`` None, 21 focals from max(H, W)/2 to
+    3 max(H, W) (geometric) are tried and the one with most inliers kept (first on ties), as the official code."""
     import cv2
 
     if int(mask.sum()) < 4:
         return None
     h, w = pts3d.shape[:2]
     pixels = np.stack(np.meshgrid(np.arange(w, dtype=F32), np.arange(h, dtype=F32), indexing="xy"), axis=-1)
-    k = np.array([(focal, 0, w / 2), (0, focal, h / 2), (0, 0, 1)], F32)
-    try:
-        ok, rvec, tvec, inliers = cv2.solvePnPRansac(pts3d[mask].astype(F32), pixels[mask], k, None,
-                                                     iterationsCount=niter, reprojectionError=5,
-                                                     flags=cv2.SOLVEPNP_SQPNP)
-    except cv2.error:
+    obj, img = pts3d[mask].astype(F32), pixels[mask]
+    size = max(w, h)
+    candidates = [focal] if focal is not None else np.geomspace(size / 2, size * 3, 21).tolist()
+    best = None
+    for f in candidates:
+        k = np.array([(f, 0, w / 2), (0, f, h / 2), (0, 0, 1)], F32)
+        try:
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, k, None, iterationsCount=niter,
+                                                         reprojectionError=5, flags=cv2.SOLVEPNP_SQPNP)
+        except cv2.error:
+            continue
+        if not ok or inliers is None or len(inliers) == 0:
+            continue
+        if best is None or len(inliers) > best[0]:
+            best = (len(inliers), rvec, tvec, f)
+    if best is None:
         return None
-    if not ok or inliers is None or len(inliers) == 0:
-        return None
+    _, rvec, tvec, f = best
     w2c = srt_to_4x4(1.0, cv2.Rodrigues(rvec)[0], tvec)
-    return np.linalg.inv(w2c).astype(F32)
+    return float(f), np.linalg.inv(w2c).astype(F32)
 
 
 def spanning_tree(n: int, edges: np.ndarray, scores: np.ndarray) -> list[tuple[float, int, int]]:
@@ -222,9 +233,20 @@ def mst_init(edges: np.ndarray, pts_i: np.ndarray, conf_i: np.ndarray, pts_j: np
     for i in range(n):
         if poses[i] is None:
             mask = im_conf[i] > min_conf_thr
-            pose = fast_pnp(pts3d[i], focals[i], mask, niter_pnp)
-            log["pnp_calls"].append({"image": i, "n_mask": int(mask.sum()), "ok": pose is not None})
-            poses[i] = pose if pose is not None else np.eye(4, dtype=F32)
+            res = fast_pnp(pts3d[i], focals[i], mask, niter_pnp)
+            log["pnp_calls"].append({"image": i, "n_mask": int(mask.sum()), "ok": res is not None,
+                                     "focal_in": focals[i], "focal_out": None if res is None else res[0]})
+            if res is not None:
+                focals[i], poses[i] = res
+            else:
+                poses[i] = np.eye(4, dtype=F32)
+    h, w = pts_i.shape[1:3]
+    # an image that is never the first of an edge and that PnP could not place keeps the aligner's initial
+    # focal parameter, phi = 20 ln max(H, W) (happens for n <= 3 official pair sets)
+    no_focal = [i for i in range(n) if focals[i] is None]
+    for i in no_focal:
+        focals[i] = float(np.exp(np.float64(F32(FOCAL_BREAK * np.log(max(h, w)))) / FOCAL_BREAK))
+    log["default_focal_images"] = no_focal
     mst_pts = np.stack(pts3d).astype(F32)
     mst_poses = np.stack(poses).astype(F32)
     mst_focals = np.asarray(focals, np.float64)
@@ -241,7 +263,6 @@ def mst_init(edges: np.ndarray, pts_i: np.ndarray, conf_i: np.ndarray, pts_j: np
     cam2world = mst_poses.copy()
     cam2world[:, :3, 3] *= s_factor
     world = (mst_pts * s_factor).astype(F32)
-    h, w = pts_i.shape[1:3]
     depth_raw = np.zeros((n, h * w), F32)
     im_poses = np.zeros((n, 7), F32)
     phi = np.zeros(n, F32)
@@ -251,7 +272,10 @@ def mst_init(edges: np.ndarray, pts_i: np.ndarray, conf_i: np.ndarray, pts_j: np
             depth_raw[i] = np.nan_to_num(np.log(depth), nan=0.0, neginf=0.0).reshape(-1)
             im_poses[i, :4] = rotmat_to_quat_xyzw(cam2world[i, :3, :3])
             im_poses[i, 4:] = signed_log1p(cam2world[i, :3, 3])
-            phi[i] = FOCAL_BREAK * np.log(mst_focals[i]) if mst_focals[i] > 0 else -np.inf
+            if i in no_focal:
+                phi[i] = FOCAL_BREAK * np.log(max(h, w))
+            else:
+                phi[i] = FOCAL_BREAK * np.log(mst_focals[i]) if mst_focals[i] > 0 else -np.inf
     return {
         "raw": {"pw_poses": pw, "im_poses": im_poses, "im_focals": phi, "im_depthmaps": depth_raw},
         "im_conf": im_conf,
