@@ -323,8 +323,9 @@ def train(tc: TrainConfig, out: os.PathLike, resume: bool = False, stop_at: Opti
         if not cfg_path.is_file():
             raise FileNotFoundError(f"--resume: no run to resume in {out} (train_config.json missing)")
         saved = TrainConfig.from_json(cfg_path.read_text())
-        if dataclasses.replace(saved, steps=tc.steps) != tc:
-            tc = dataclasses.replace(saved, steps=tc.steps)  # the saved recipe wins; --steps may extend it
+        tc = dataclasses.replace(saved, steps=tc.steps)  # the saved recipe wins; --steps may extend it
+        if tc != saved:  # a longer run: the cosine decay is stretched from here on (warm-up steps unchanged)
+            cfg_path.write_text(tc.to_json())
     else:
         if out.exists() and any(out.iterdir()):
             raise FileExistsError(f"{out} already exists and is not empty (use --resume to continue a run)")
