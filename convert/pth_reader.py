@@ -39,8 +39,8 @@ import numpy as np
 
 from convert.errors import CheckpointError
 
-__all__ = ["Checkpoint", "CheckpointError", "MAX_PICKLE_ALLOCATION", "MAX_PICKLE_BYTES", "MAX_PICKLED_ITEMS",
-           "PickledObject", "read_checkpoint", "release_pages"]
+__all__ = ["Checkpoint", "CheckpointError", "MAX_DIRECTORY_BYTES", "MAX_PICKLE_ALLOCATION", "MAX_PICKLE_BYTES",
+           "MAX_PICKLED_ITEMS", "MAX_RECORDS", "PickledObject", "read_checkpoint", "release_pages"]
 
 # torch storage class name -> element dtype of its raw record.
 _STORAGE_DTYPES = {
@@ -68,6 +68,10 @@ MAX_PICKLE_BYTES = 64 << 20
 MAX_PICKLE_ALLOCATION = 128 << 20
 # Charge per opcode besides its argument: at most one new small object plus a stack, memo or container slot
 # (an empty set is 216 bytes, a dict or set slot up to ~100 with the table's slack).
+# The zip central directory is parsed whole by ``zipfile`` (~0.5 KB per record): a released checkpoint has ~1250
+# records in ~120 KB of directory; more than this is refused before parsing.
+MAX_RECORDS = 1 << 17
+MAX_DIRECTORY_BYTES = 16 << 20
 _OPCODE_COST = 128
 _ITEM_COST = 64  # per element of a container a callable builds (a slot of a list, dict or set)
 _TYPE_COST = 16384  # a new inert record class (one per distinct global the pickle names; a checkpoint names ~10)
@@ -541,6 +545,30 @@ class _RestrictedUnpickler(pickle.Unpickler):
         return data
 
 
+def _check_directory(path: str) -> None:
+    """Refuse a zip whose central directory declares more records or bytes than any checkpoint has, from the
+    end-of-directory records alone (``zipfile`` would build an object for every entry first)."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        f.seek(max(0, size - (1 << 16) - 22))
+        tail = f.read()
+        at = tail.rfind(b"PK\x05\x06")
+        if at < 0 or len(tail) < at + 22:
+            return  # zipfile reports it
+        count, cd_size = struct.unpack("<HI", tail[at + 10: at + 16])
+        locator = tail.rfind(b"PK\x06\x07", 0, at)
+        if locator >= 0 and len(tail) >= locator + 20:  # zip64: the real numbers are in the zip64 end record
+            (offset,) = struct.unpack("<Q", tail[locator + 8: locator + 16])
+            if offset + 56 <= size:
+                f.seek(offset)
+                rec = f.read(56)
+                if rec[:4] == b"PK\x06\x06":
+                    count, cd_size = struct.unpack("<QQ", rec[32:48])
+    if count > MAX_RECORDS or cd_size > MAX_DIRECTORY_BYTES:
+        raise CheckpointError(f"zip directory declares {count} records in {cd_size} bytes (at most {MAX_RECORDS} "
+                              f"records, {MAX_DIRECTORY_BYTES >> 20} MiB): not a checkpoint")
+
+
 def _read_bounded(zf: zipfile.ZipFile, name: str, limit: int) -> bytes:
     """A small record (the pickle, the byte order), refused past ``limit`` bytes and never inflated further."""
     info = zf.getinfo(name)
@@ -639,6 +667,7 @@ def read_checkpoint(path) -> Checkpoint:
             raise CheckpointError(f"{path}: truncated or corrupt zip archive (no central directory)")
         raise CheckpointError(f"{path}: not a zip archive, so not a PyTorch (>= 1.6) checkpoint")
     try:
+        _check_directory(path)
         with open(path, "rb") as f:
             mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
         with zipfile.ZipFile(path) as zf:

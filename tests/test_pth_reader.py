@@ -537,3 +537,41 @@ def test_extras_tensors_are_views_not_copies(torch, tmp_path):
     m = ckpt.extras["optimizer"]["m"]
     assert m.shape == (4096, 4096) and not m.flags.writeable and not m.flags.owndata
     assert m[3, 4] == 7.0 and m[4095, 4095] == 8190.0
+
+
+def test_zip_directory_bomb_is_refused_before_parsing(tmp_path, monkeypatch):
+    """A directory of more records than any checkpoint has (zipfile would build an object for each) is refused from
+    its end record; here with the limit lowered to 1000 so the archive is quick to write."""
+    import convert.pth_reader as reader
+
+    path = tmp_path / "dirbomb.pth"
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("x/data.pkl", pickle.dumps({"model": {}}, protocol=2))
+        for i in range(1010):
+            zf.writestr(f"x/data/{i}", b"")
+    assert read_checkpoint(path).state_dict == {}
+    monkeypatch.setattr(reader, "MAX_RECORDS", 1000)
+    with pytest.raises(CheckpointError, match=r"dirbomb.pth: zip directory declares 1011 records"):
+        read_checkpoint(path)
+    data = bytearray(path.read_bytes())  # a directory size beyond MAX_DIRECTORY_BYTES in the end record
+    data[-10:-6] = struct.pack("<I", reader.MAX_DIRECTORY_BYTES + 1)
+    path.write_bytes(bytes(data))
+    monkeypatch.setattr(reader, "MAX_RECORDS", 1 << 17)
+    with pytest.raises(CheckpointError, match=r"records in 16777217 bytes"):
+        read_checkpoint(path)
+
+
+def test_compressed_record_must_declare_its_storage_size(torch, tmp_path):
+    storage = np.arange(4, dtype="<f4").tobytes()
+    pkl = _crafted_tensor_pickle(torch, (2, 2), (1, 2))
+    ok, bad = tmp_path / "deflated_ok.pth", tmp_path / "deflated_bad.pth"
+    with zipfile.ZipFile(ok, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("x/data.pkl", pkl)
+        zf.writestr("x/data/0", storage)
+    assert np.array_equal(read_checkpoint(ok).state_dict["t"], np.array([[0, 2], [1, 3]], np.float32))
+    with zipfile.ZipFile(bad, "w", zipfile.ZIP_DEFLATED) as zf:  # inflates to 1 MiB for a 16-byte storage
+        zf.writestr("x/data.pkl", pkl)
+        zf.writestr("x/data/0", storage + bytes(1 << 20))
+    with pytest.raises(CheckpointError, match="compressed storage record '0' declares 1048592 bytes but its "
+                                              "storage holds 16"):
+        read_checkpoint(bad)
