@@ -167,6 +167,23 @@ def test_scene_getters_and_loss_from_stored_state(goldens, case):
         assert abs(loss - g[f"{stage}_loss"]) <= 2e-6 * g[f"{stage}_loss"], stage
 
 
+def test_zero_focal_gives_nan_loss_like_the_official(goldens):
+    """A Weiszfeld focal of exactly 0 (phi = -inf; README: the official model case at size 96) makes the official
+    loss NaN from iteration 0; ours too (no NaN silently turned into 0 by the distance's safe gradient), while a
+    pixel whose residual is exactly 0 contributes 0 with gradient 0."""
+    g = goldens["synpnp"]
+    n, h, w = g["init_depthmaps"].shape
+    data = ga_opt.loss_data(*aligner_inputs(g))
+    params = _raw(g, "init_raw")
+    params["im_focals"] = params["im_focals"].at[2].set(-jnp.inf)
+    assert np.isnan(float(ga_opt.loss_jit(params, data, h=h, w=w)))
+    x = jnp.array([[0.0, 0.0, 0.0], [3.0, 4.0, 0.0], [jnp.nan, 0.0, 0.0]])
+    np.testing.assert_array_equal(np.asarray(ga_opt._norm(x))[:2], [0.0, 5.0])
+    assert np.isnan(np.asarray(ga_opt._norm(x))[2])
+    np.testing.assert_array_equal(np.asarray(jax.grad(lambda v: ga_opt._norm(v).sum())(x[:2])),
+                                  np.float32([[0, 0, 0], [0.6, 0.8, 0]]))
+
+
 def test_learning_rate_schedule(goldens):
     lrs = ga_opt.learning_rates(300, 0.01, "linear")
     np.testing.assert_allclose(lrs, goldens["synpnp"]["lr_history"], rtol=1e-12, atol=0)

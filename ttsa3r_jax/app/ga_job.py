@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -98,7 +97,7 @@ def run_ga_job(input_path, checkpoint, out, options: Optional[RunOptions] = None
     opts = (options or RunOptions()).validate()
     if opts.reset_every is not None:
         raise UserError("--reset-every does not apply to --global-align (every pair sequence starts from a "
-                         "fresh state)")
+                        "fresh state)")
     out = check_output_dir(out, opts.overwrite, protected=(input_path, checkpoint))
     source = FrameSource(input_path, size=opts.size, frame_interval=opts.frame_interval,
                          max_frames=opts.max_frames)
@@ -151,8 +150,10 @@ def _run(source, frames, model, checkpoint, out: Path, tmp: Path, opts: RunOptio
                        schedule=GA_SCHEDULE, progress=opts.progress)
     align_s = time.perf_counter() - t0
     if not np.isfinite(res["final_loss"]) or not np.isfinite(res["final"]["c2w"]).all():
-        raise UserError("global alignment diverged (non-finite loss or poses; e.g. a Weiszfeld focal of 0 from "
-                         "an untrained model, as the official code gives at some sizes); nothing was written")
+        zero = [int(i) for i in np.flatnonzero(~(res["init"]["focals"] > 0))]
+        why = (f"the initial Weiszfeld focal of image(s) {zero} is 0, as the official code gives for points that "
+               "are not a pinhole image (e.g. untrained weights)" if zero else "non-finite loss or poses")
+        raise UserError(f"global alignment diverged ({why}); nothing was written")
     fin = res["final"]
     c2w = fin["c2w"].astype(np.float64)
     focal = fin["focals"].astype(np.float32)

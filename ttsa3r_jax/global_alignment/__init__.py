@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Optional
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -69,7 +67,8 @@ def global_align(edges, pts_i, conf_i, pts_j, conf_j, *, niter: int = 300, lr: f
         raise ValueError(f"init must be one of {', '.join(INITS)}, got {init!r}")
     if isinstance(niter, bool) or not isinstance(niter, (int, np.integer)) or niter < 0:
         raise ValueError(f"niter must be an integer >= 0, got {niter!r}")
-    if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
+    if isinstance(lr, bool) or not (isinstance(lr, (int, float, np.integer, np.floating)) and math.isfinite(lr)
+                                    and lr > 0):
         raise ValueError(f"lr must be a positive number, got {lr!r}")
     lrs = _opt.learning_rates(int(niter), float(lr), schedule, lr_min)
     edges, pts_i, conf_i, pts_j, conf_j = check_inputs(edges, pts_i, conf_i, pts_j, conf_j)

@@ -11,7 +11,6 @@ official is float32 (means, covariances, transforms); scalars that the official 
 
 from __future__ import annotations
 
-import math
 from typing import Optional
 
 import numpy as np

@@ -92,10 +92,10 @@ def world_points(params, h: int, w: int):
 
 
 def _norm(x):
-    """Euclidean norm over the last axis whose gradient at 0 is 0 (as torch's), not NaN."""
+    """Euclidean norm over the last axis whose gradient at 0 is 0 (as torch's), not NaN; NaN stays NaN."""
     sq = jnp.sum(x * x, axis=-1)
     pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), sq)
 
 
 def loss_data(edges, pts_i, conf_i, pts_j, conf_j) -> dict:

@@ -8,7 +8,7 @@ per-sequence lengths); single-frame sequences give no edge and are not run.
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from typing import Sequence
 
 import numpy as np
 
