@@ -78,3 +78,25 @@ def tiny_dpt():
 def tiny_linear():
     import ttsa3r_jax
     return ttsa3r_jax.load_model(FIXTURES / "tiny_linear.pth")
+
+
+def _needs_torch(item) -> bool:
+    """A test needs PyTorch when its module imports it at the top (``torch = pytest.importorskip("torch")``), it
+    asks for a ``torch`` fixture, or its body calls ``pytest.importorskip("torch")``."""
+    import inspect
+
+    if inspect.ismodule(getattr(getattr(item, "module", None), "torch", None)):
+        return True
+    if "torch" in getattr(item, "fixturenames", ()):
+        return True
+    try:
+        return 'importorskip("torch")' in inspect.getsource(item.function)
+    except (AttributeError, OSError, TypeError):
+        return False
+
+
+def pytest_collection_modifyitems(config, items):
+    # The `torch` marker (pyproject): `pytest -m "not torch"` runs what needs no PyTorch.
+    for item in items:
+        if _needs_torch(item):
+            item.add_marker(pytest.mark.torch)

@@ -65,6 +65,7 @@ def predictions(example_run):
 # the main run: every output exists and parses
 # ---------------------------------------------------------------------------------------------------------------------
 
+@pytest.mark.slow  # uses the module's CLI run / reference reconstruction (compiles the tiny model)
 def test_predictions_npz_keys_and_shapes(predictions):
     p = predictions
     for key in OFFICIAL_KEYS:
@@ -78,6 +79,7 @@ def test_predictions_npz_keys_and_shapes(predictions):
     assert all(v.shape[0] == T for v in p.values())
 
 
+@pytest.mark.slow  # uses the module's CLI run / reference reconstruction (compiles the tiny model)
 def test_chunked_run_equals_one_reconstruct_call(predictions, reference):
     worst = {}
     for key, value in reference.items():
@@ -88,6 +90,7 @@ def test_chunked_run_equals_one_reconstruct_call(predictions, reference):
     assert max(worst.values()) <= 1e-4, worst
 
 
+@pytest.mark.slow  # uses the module's CLI run / reference reconstruction (compiles the tiny model)
 def test_depth_png16_round_trip(example_run, predictions):
     for i in range(T):
         png = read_depth_png16(example_run / "depth" / f"frame_{i:05d}.png", scale=DEPTH_PNG_SCALE)
@@ -99,6 +102,7 @@ def test_depth_png16_round_trip(example_run, predictions):
         assert np.all(png[d <= 0] == 0)
 
 
+@pytest.mark.slow  # uses the module's CLI run / reference reconstruction (compiles the tiny model)
 def test_frames_previews_and_cameras(example_run, predictions):
     for i, src in enumerate(sorted(EXAMPLES.glob("frame_*.jpg"))):
         img = cv2.imread(str(example_run / "images" / f"frame_{i:05d}.png"), cv2.IMREAD_UNCHANGED)
@@ -112,6 +116,7 @@ def test_frames_previews_and_cameras(example_run, predictions):
     assert (example_run / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow  # uses the module's CLI run / reference reconstruction (compiles the tiny model)
 def test_run_info(example_run):
     info = json.loads((example_run / "run_info.json").read_text())
     assert info["generator"] == "ttsa3r_jax run" and info["frames"] == T
@@ -132,6 +137,7 @@ def _ply_points(path):
     return np.stack([v["x"], v["y"], v["z"]], 1), np.stack([v["red"], v["green"], v["blue"]], 1)
 
 
+@pytest.mark.slow  # uses the module's CLI run / reference reconstruction (compiles the tiny model)
 def test_point_cloud_ply_and_glb(example_run, predictions):
     trimesh = pytest.importorskip("trimesh")
     pts, col = _ply_points(example_run / "pointcloud.ply")
@@ -167,6 +173,7 @@ def _strict_tum(path):
     return rows
 
 
+@pytest.mark.slow  # uses the module's CLI run / reference reconstruction (compiles the tiny model)
 def test_tum_trajectory(example_run, predictions):
     rows = _strict_tum(example_run / "trajectory_tum.txt")
     c2w = predictions["cam_to_world"].astype(np.float64)
@@ -179,6 +186,7 @@ def test_tum_trajectory(example_run, predictions):
     np.testing.assert_allclose(traj.positions_xyz, c2w[:, :3, 3], atol=1e-6)
 
 
+@pytest.mark.slow  # uses the module's CLI run / reference reconstruction (compiles the tiny model)
 def test_colmap_text(example_run, predictions):
     colmap = example_run / "colmap"
     cams = [l.split() for l in (colmap / "cameras.txt").read_text().splitlines() if not l.startswith("#")]
@@ -208,6 +216,7 @@ def test_colmap_text(example_run, predictions):
     np.testing.assert_allclose(xyz, ply_pts, atol=1e-6)
 
 
+@pytest.mark.slow  # uses the module's CLI run / reference reconstruction (compiles the tiny model)
 def test_transforms_json(example_run, predictions):
     meta = json.loads((example_run / "transforms.json").read_text())
     assert meta["camera_model"] == "OPENCV" and (meta["w"], meta["h"]) == (W, H)
@@ -275,6 +284,7 @@ def test_image_folder_frame_selection(tmp_path):
         np.testing.assert_array_equal(z["update_rate"], 1.0)  # cut3r: full update
 
 
+@pytest.mark.slow  # uses the module's CLI run / reference reconstruction (compiles the tiny model)
 def test_convert_then_run_from_directory(tmp_path, reference, capsys):
     dst = tmp_path / "converted"
     assert run_cli("convert", TINY, dst, "--quiet") == 0
@@ -289,6 +299,7 @@ def test_convert_then_run_from_directory(tmp_path, reference, capsys):
     assert run_cli("convert", TINY, dst, "--quiet", "--overwrite") == 0
 
 
+@pytest.mark.slow  # three demo runs
 def test_demo_runs_and_reruns_over_its_own_output(tmp_path, capsys):
     out = tmp_path / "demo_output"
     assert run_cli("demo", "--out", out, "--size", SIZE, "--chunk-size", "3") == 0
@@ -328,7 +339,7 @@ def _not_cut3r_checkpoint(tmp_path):
     ("broken_video", "cannot open video"),
     ("missing_checkpoint", "no checkpoint"),
     ("text_checkpoint", "not a zip archive"),
-    ("not_cut3r", "no model configuration"),
+    pytest.param("not_cut3r", "no model configuration", marks=pytest.mark.torch),
     ("mixed_sizes", "all frames need one size"),
     ("bad_size", "--size"),
     ("bad_update", "--update"),
@@ -391,6 +402,7 @@ def test_eval_stub_when_the_eval_module_is_missing(monkeypatch, capsys):
     assert len(err) == 1 and err[0].startswith("ttsa3r: error: the eval command is not available")
 
 
+@pytest.mark.torch
 def test_convert_rejects_a_non_cut3r_checkpoint(tmp_path, capsys):
     out = tmp_path / "conv"
     assert run_cli("convert", _not_cut3r_checkpoint(tmp_path), out) == 2

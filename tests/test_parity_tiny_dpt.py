@@ -102,6 +102,7 @@ def test_every_decoder_layer_teacher_forced(tiny_dpt, inputs, ref):
         assert_rel(dec[-1][0], ref["pose_out"][t], STATE_BAR, f"pose_out frame {t}")
 
 
+@pytest.mark.slow  # every head, every frame, teacher forced
 def test_heads_teacher_forced(tiny_dpt, inputs, ref):
     hw = tuple(int(v) for v in inputs["true_shape"][0])
     hooks = tiny_dpt.cfg.head_hooks
@@ -120,6 +121,7 @@ def free_run(tiny_dpt, images):
     return ttsa3r_jax.reconstruct(tiny_dpt, images, update="cut3r", return_states=True)
 
 
+@pytest.mark.slow  # uses the module's free-running reconstruct with every state returned
 @pytest.mark.parametrize("key,bar", [("state_in", STATE_BAR), ("state_cand", STATE_BAR), ("state_out", STATE_BAR),
                                      ("mem_in", STATE_BAR), ("mem_out", STATE_BAR), ("pose_in", POSE_FREE_BAR),
                                      ("pose_out", POSE_FREE_BAR), ("update_rate", 0.0)]
@@ -129,6 +131,7 @@ def test_free_running_every_frame(free_run, ref, key, bar):
         assert_rel(free_run[key][t], ref[key][t], bar, f"{key} frame {t}")
 
 
+@pytest.mark.slow  # uses the module's free-running reconstruct with every state returned
 def test_free_running_derived_geometry(free_run, ref, inputs):
     assert_rel(free_run.cam_to_world, ref["demo_c2w"], HEAD_BAR, "cam_to_world vs demo_c2w")
     np.testing.assert_array_equal(np.asarray(free_run.depth), np.asarray(free_run.pts3d_in_self_view)[..., 2])
@@ -144,6 +147,7 @@ def test_free_running_derived_geometry(free_run, ref, inputs):
     assert ((ref["demo_focal"] == 0) <= (focal <= 1e-3)).all()
 
 
+@pytest.mark.slow  # uses the module's free-running reconstruct with every state returned
 def test_output_shapes_and_layout(free_run, images):
     t, h, w, _ = images.shape
     s = 36
