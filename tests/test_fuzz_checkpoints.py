@@ -90,6 +90,8 @@ def test_fuzz_cases_end_in_one_clear_error(fuzz_run):
                 problems.append(f"{where}: loaded, but a clear error was expected")
             elif not r["well_formed"]:
                 problems.append(f"{where}: loaded an incomplete or misshaped parameter tree")
+            elif case.expect == "ok" and not r["identical"]:
+                problems.append(f"{where}: a harmless rewrite loaded different weights or config")
         elif r["outcome"] in CLEAR:
             if case.expect == "ok":
                 problems.append(f"{where}: a harmless rewrite was refused")
@@ -104,7 +106,9 @@ def test_fuzz_cases_end_in_one_clear_error(fuzz_run):
         if r["peak_over_start"] is not None and r["peak_over_start"] > CASE_PEAK:
             problems.append(f"{where}: peak RSS {r['peak_over_start'] / 2**20:.0f} MiB above its start")
     summary = {cls: dict(c) for cls, c in tally.items()}
-    print(f"\nfuzz: {len(cases)} cases in {fuzz_run['elapsed']:.1f} s; outcomes by class: {json.dumps(summary)}")
+    loads = [results[c.name] for c in cases if results[c.name]["outcome"] == "ok"]
+    print(f"\nfuzz: {len(cases)} cases in {fuzz_run['elapsed']:.1f} s; {len(loads)} loaded (all well-formed, "
+          f"{sum(r['identical'] for r in loads)} bit-identical to the fixture); outcomes by class: {json.dumps(summary)}")
     assert not problems, "\n".join(problems[:30])
     loaded = sum(c["ok"] for c in tally.values())
     assert loaded == sum(1 for c in cases if results[c.name]["outcome"] == "ok")
