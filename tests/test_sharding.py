@@ -140,3 +140,28 @@ def test_sharded_sweep_equals_one_device(four_devices):
     worst = max(res["sweep_vs_plain"].values())
     assert worst <= SHARD_BAR, res["sweep_vs_plain"]
     print(f"sharded sweep vs one device: max rel {worst:.3g}")
+
+
+@pytest.mark.slow
+def test_eval_runner_batches_sequences(tmp_path):
+    """The pose evaluation with both TUM sequences in one sharded batched call equals one call per sequence."""
+    import math
+
+    from test_eval_runner import CKPT, _rows, make_tum
+    from ttsa3r_jax.eval import runner
+
+    root = make_tum(tmp_path / "tum")
+    results = {}
+    for n in (1, 2):
+        cfg = runner.EvalConfig(task="pose", dataset="tum", root=str(root), checkpoint=str(CKPT), size=64,
+                                settings=runner.expand_settings(["ttsa3r"], [1.0, 2.0]), batch_sequences=n,
+                                progress=False)
+        results[n] = runner.run(cfg)
+    assert "2 sequences per call" in results[2].protocol["execution"]
+    one = {(r["setting"], r["sequence"]): r for r in results[1].per_sequence}
+    two = {(r["setting"], r["sequence"]): r for r in results[2].per_sequence}
+    assert one.keys() == two.keys() and len(one) == 4
+    for key, r in one.items():
+        for k in ("ate", "rpe_trans", "rpe_rot"):
+            a, b = float(r[k]), float(two[key][k])
+            assert math.isfinite(a) and abs(a - b) <= 1e-5 * max(1.0, abs(a)), (key, k, a, b)

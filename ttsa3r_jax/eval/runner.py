@@ -88,6 +88,9 @@ class EvalConfig:
     sequences: list[str] | None = None
     max_frames: int | None = None  # user cap on frames per clip (a deviation from the protocol when set)
     sweep: bool = True  # False: one plain `reconstruct` per setting (same numbers, K times the encoder work)
+    # > 1: video_depth / pose run that many clips per reconstruct call, the batch split over this process's
+    # devices (ttsa3r_jax.sharding; what `ttsa3r batch` does); metrics equal to float32 rounding
+    batch_sequences: int = 1
     # recon
     recon_protocol: str = "cut3r"  # cut3r (kf_every 200 / NRGBD 500) or ttt3r (kf_every 2, max_frames 200)
     kf_every: int | None = None
@@ -202,6 +205,66 @@ def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequen
     return out  # type: ignore[return-value]
 
 
+def predict_many(model, clips: Sequence[np.ndarray], settings: Sequence[Setting], keys: Sequence[str],
+                 timer: Timer, sweep: bool = True, mesh=None) -> list[list[dict]]:
+    """`predict` for several clips at once: clips of one frame size go through one batched call per setting
+    group (padded to the longest, ``lengths`` per clip), the batch split over ``mesh`` (default: every device of
+    this process). Returns, per clip, one {key: array} per setting."""
+    from .. import sharding
+    from ..api import reconstruct, reconstruct_sweep
+    from ..gates import DEFAULT_TAU
+
+    mesh = sharding.make_mesh() if mesh is None else mesh
+    out: list = [None] * len(clips)
+    by_shape: dict = {}
+    for c, images in enumerate(clips):
+        by_shape.setdefault(tuple(images.shape[1:]), []).append(c)
+    for members in by_shape.values():
+        lengths = [int(clips[c].shape[0]) for c in members]
+        batch = np.zeros((len(members), max(lengths)) + clips[members[0]].shape[1:], np.float32)
+        for b, c in enumerate(members):
+            batch[b, :lengths[b]] = clips[c]
+        per_clip: list[list] = [[None] * len(settings) for _ in members]
+        groups: dict = {}
+        for i, s in enumerate(settings):
+            groups.setdefault(s.reset_every, []).append(i)
+        for reset_every, idx in groups.items():
+            for chunk in ([idx] if sweep else [[i] for i in idx]):
+                rules = [settings[i].update for i in chunk]
+                taus = [DEFAULT_TAU if settings[i].tau is None else settings[i].tau for i in chunk]
+                start = time.perf_counter()
+                if len(chunk) > 1:
+                    pred = reconstruct_sweep(model, batch, update=rules, tau=taus, reset_every=reset_every,
+                                             outputs=keys, lengths=lengths, mesh=mesh)
+                    arrays = {k: np.asarray(pred[k]) for k in keys}  # (K, B, T, ...)
+                else:
+                    pred = reconstruct(model, batch, update=rules[0], tau=taus[0], reset_every=reset_every,
+                                       outputs=keys, lengths=lengths, mesh=mesh)
+                    arrays = {k: np.asarray(pred[k])[None] for k in keys}
+                timer.add(time.perf_counter() - start, sum(lengths), len(chunk))
+                del pred
+                for j, i in enumerate(chunk):
+                    for b in range(len(members)):
+                        per_clip[b][i] = {k: v[j, b, :lengths[b]] for k, v in arrays.items()}
+        for b, c in enumerate(members):
+            out[c] = per_clip[b]
+    return out
+
+
+def _sequence_batches(seqs: list, cfg: "EvalConfig") -> list:
+    """The sequences in consecutive groups of ``cfg.batch_sequences`` (one per group by default)."""
+    n = cfg.batch_sequences
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise UserError(f"batch_sequences must be an integer >= 1, got {n!r}")
+    return [seqs[i:i + n] for i in range(0, len(seqs), n)]
+
+
+def _predict_group(model, images: list, cfg: "EvalConfig", keys, timer) -> list:
+    if cfg.batch_sequences == 1:
+        return [predict(model, im, cfg.settings, keys, timer, cfg.sweep) for im in images]
+    return predict_many(model, images, cfg.settings, keys, timer, cfg.sweep)
+
+
 def _setting_cols(s: Setting) -> dict:
     return {"setting": s.label, "update": s.update, "tau": "" if s.tau is None else s.tau,
             "reset_every": "" if s.reset_every is None else s.reset_every}
@@ -255,8 +318,10 @@ def _base_protocol(cfg: EvalConfig) -> dict:
     return {
         "task": cfg.task, "dataset": cfg.dataset, "root": str(cfg.root), "image_size": cfg.size,
         "settings": [s.label for s in cfg.settings],
-        "execution": "reconstruct_sweep (encoder shared by all settings)" if cfg.sweep
-        else "one reconstruct call per setting",
+        "execution": ("reconstruct_sweep (encoder shared by all settings)" if cfg.sweep
+                      else "one reconstruct call per setting")
+        + (f"; {cfg.batch_sequences} sequences per call (video_depth/pose), batch split over the devices"
+           if cfg.batch_sequences > 1 else ""),
         "reset_every": resets[0] if len(resets) == 1 else (resets or None),
         "reset_pose_after_reset": ("each rule's official path (cut3r/ttt3r: pose_token parameter; "
                                    "ttsa3r/taum/scum: read from the reset memory)") if resets else "n/a (no resets)",
@@ -313,17 +378,19 @@ def run_video_depth(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
     timer = Timer()
     per_seq: list[dict] = []
     by_setting: list[list[dict]] = [[] for _ in cfg.settings]
-    for seq in _progress(seqs, cfg.progress, desc=f"{cfg.dataset} sequences", unit="seq"):
-        seq = _clip(seq, proto.frames.num_frames, cfg)
-        images = load_frames(seq.image_paths, cfg.size, cfg.progress, desc=seq.name)
-        gt = DS.read_depth_sequence(cfg.dataset, seq.depth_paths)
-        if len(gt) != len(images):
-            raise UserError(f"{seq.name}: {len(images)} images but {len(gt)} GT depth maps")
-        preds = predict(model, images, cfg.settings, ["depth"], timer, cfg.sweep)
-        for i, (s, p) in enumerate(zip(cfg.settings, preds)):
-            m = _score_depth(p["depth"], gt, proto, cfg.align)
-            by_setting[i].append(m)
-            per_seq.append({**_setting_cols(s), "sequence": seq.name, "frames": len(images), **m})
+    for group in _progress(_sequence_batches(seqs, cfg), cfg.progress, desc=f"{cfg.dataset} sequences",
+                           unit="seq" if cfg.batch_sequences == 1 else "batch"):
+        group = [_clip(seq, proto.frames.num_frames, cfg) for seq in group]
+        clips = [load_frames(seq.image_paths, cfg.size, cfg.progress, desc=seq.name) for seq in group]
+        gts = [DS.read_depth_sequence(cfg.dataset, seq.depth_paths) for seq in group]
+        for seq, images, gt in zip(group, clips, gts):
+            if len(gt) != len(images):
+                raise UserError(f"{seq.name}: {len(images)} images but {len(gt)} GT depth maps")
+        for seq, images, gt, preds in zip(group, clips, gts, _predict_group(model, clips, cfg, ["depth"], timer)):
+            for i, (s, p) in enumerate(zip(cfg.settings, preds)):
+                m = _score_depth(p["depth"], gt, proto, cfg.align)
+                by_setting[i].append(m)
+                per_seq.append({**_setting_cols(s), "sequence": seq.name, "frames": len(images), **m})
     rows = [{**_setting_cols(s), **_depth_summary(ms)} for s, ms in zip(cfg.settings, by_setting)]
     record = {**_base_protocol(cfg), **_depth_protocol_record(cfg, proto), "num_sequences": len(seqs)}
     return EvalResult("video_depth", cfg.dataset, list(DEPTH_KEYS), rows, per_seq, record, timer.summary())
@@ -410,15 +477,17 @@ def run_pose(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
     timer = Timer()
     per_seq: list[dict] = []
     by_setting: list[dict] = [{} for _ in cfg.settings]
-    for seq in _progress(seqs, cfg.progress, desc=f"{cfg.dataset} sequences", unit="seq"):
-        seq = _clip(seq, proto.frames.num_frames, cfg)
-        images = load_frames(seq.image_paths, cfg.size, cfg.progress, desc=seq.name)
-        _check_pose_gt(seq, len(images))
-        preds = predict(model, images, cfg.settings, ["cam_to_world"], timer, cfg.sweep)
-        for i, (s, p) in enumerate(zip(cfg.settings, preds)):
-            r = _score_pose(p["cam_to_world"], seq.c2w)
-            by_setting[i][seq.name] = r
-            per_seq.append({**_setting_cols(s), "sequence": seq.name, "frames": len(images), **_pose_row(r)})
+    for group in _progress(_sequence_batches(seqs, cfg), cfg.progress, desc=f"{cfg.dataset} sequences",
+                           unit="seq" if cfg.batch_sequences == 1 else "batch"):
+        group = [_clip(seq, proto.frames.num_frames, cfg) for seq in group]
+        clips = [load_frames(seq.image_paths, cfg.size, cfg.progress, desc=seq.name) for seq in group]
+        for seq, images in zip(group, clips):
+            _check_pose_gt(seq, len(images))
+        for seq, images, preds in zip(group, clips, _predict_group(model, clips, cfg, ["cam_to_world"], timer)):
+            for i, (s, p) in enumerate(zip(cfg.settings, preds)):
+                r = _score_pose(p["cam_to_world"], seq.c2w)
+                by_setting[i][seq.name] = r
+                per_seq.append({**_setting_cols(s), "sequence": seq.name, "frames": len(images), **_pose_row(r)})
     rows = [{**_setting_cols(s), **_pose_summary(r, cfg.pose_decimals)} for s, r in zip(cfg.settings, by_setting)]
     record = {**_base_protocol(cfg), **_pose_protocol_record(cfg, proto), "num_sequences": len(seqs)}
     return EvalResult("pose", cfg.dataset, list(POSE_KEYS), rows, per_seq, record, timer.summary())
