@@ -82,8 +82,8 @@ _PUT_OPS = {"PUT", "BINPUT", "LONG_BINPUT"}
 
 def _describe(obj, depth: int = 2) -> str:
     """A short repr that never formats more than a few items (a hostile object's full repr can be terabytes)."""
-    if isinstance(obj, (str, bytes, bytearray)):
-        return repr(obj[:48]) + (f"...({len(obj)} long)" if len(obj) > 48 else "")
+    if isinstance(obj, (str, bytes, bytearray)):  # long enough for any state-dict key
+        return repr(obj[:160]) + (f"...({len(obj)} long)" if len(obj) > 160 else "")
     if obj is None or isinstance(obj, (bool, float, complex)):
         return repr(obj)
     if isinstance(obj, int):
