@@ -147,7 +147,7 @@ def test_eval_runner_batches_sequences(tmp_path):
     """The pose evaluation with both TUM sequences in one sharded batched call equals one call per sequence."""
     import math
 
-    from test_eval_runner import CKPT, _rows, make_tum
+    from test_eval_runner import CKPT, make_tum
     from ttsa3r_jax.eval import runner
 
     root = make_tum(tmp_path / "tum")
