@@ -185,6 +185,7 @@ def test_manifest_names_and_shares(tmp_path):
     names = output_names(got)
     assert names[1] == "b" and names[3] == "clip"
     assert names[0].startswith("a-") and names[2].startswith("a-") and names[0] != names[2]
+    assert output_names(["x/frames/*.jpg", "y/my clip.mp4"]) == ["frames", "my_clip"]
     assert sorted(read_manifest(str(tmp_path / "*"))) == sorted(str(p) for p in tmp_path.iterdir())
     shares = [process_share(7, 3, i) for i in range(3)]
     assert sorted(sum(shares, [])) == list(range(7)) and shares[1] == [1, 4]

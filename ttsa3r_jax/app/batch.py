@@ -80,6 +80,8 @@ def output_names(inputs: list[str]) -> list[str]:
     letters, digits, '.', '-', '_' replaced by '_'); names shared by several inputs get ``-<8 hex of the path>``."""
     def stem(path: str) -> str:
         p = Path(path.rstrip("/\\") or path)
+        while glob.has_magic(str(p)) and p.parent != p:  # a glob of images: named after its folder
+            p = p.parent
         name = p.name if p.is_dir() or not p.suffix else p.stem
         name = re.sub(r"[^A-Za-z0-9._-]", "_", name).lstrip(".") or "input"
         return name
