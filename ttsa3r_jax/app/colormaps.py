@@ -1,10 +1,8 @@
-"""Colour maps for previews and plots (matplotlib's, imported lazily)."""
+"""Colour maps for previews and plots (matplotlib's, imported lazily). A leaf module: numpy only at import."""
 
 from __future__ import annotations
 
 import numpy as np
-
-from .exports.common import check_array
 
 __all__ = ["colorize"]
 
@@ -16,7 +14,12 @@ def colorize(values, vmin: float | None = None, vmax: float | None = None, cmap:
     """
     import matplotlib
 
-    v = check_array(values, "values", 2, (), "(H,W)").astype(np.float64)
+    v = np.asarray(values)
+    if v.ndim != 2:
+        raise ValueError(f"values must have shape (H,W), got ({','.join(str(n) for n in v.shape)})")
+    if v.dtype == object or not (np.issubdtype(v.dtype, np.number) or v.dtype == bool):
+        raise ValueError(f"values must be a numeric array, got dtype {v.dtype}")
+    v = v.astype(np.float64)
     try:
         cm = matplotlib.colormaps[cmap]
     except KeyError:
