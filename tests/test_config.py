@@ -87,3 +87,12 @@ def test_hostile_config_in_a_checkpoint_is_one_cli_line(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith("ttsa3r: error:") and err.count("\n") == 1 and "enc_depth=1000000" in err
         assert not (tmp_path / "out").exists() and not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("value", [5, "exp", ("exp", 0.0), None])
+def test_malformed_head_modes_are_config_errors(value):
+    """A mode that is not an ('exp', vmin, vmax) tuple is a ConfigError naming the field, never a raw TypeError."""
+    from ttsa3r_jax.model.config import ConfigError
+
+    with pytest.raises(ConfigError, match="depth_mode="):
+        cut3r_512_dpt().replace(depth_mode=value).validate()

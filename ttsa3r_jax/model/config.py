@@ -65,7 +65,8 @@ class ModelConfig:
     def __post_init__(self):
         object.__setattr__(self, "img_size", _pair(self.img_size))
         for name in ("depth_mode", "conf_mode", "pose_mode"):
-            object.__setattr__(self, name, tuple(getattr(self, name)))
+            if isinstance(getattr(self, name), list):  # anything else that is not a tuple is refused by validate()
+                object.__setattr__(self, name, tuple(getattr(self, name)))
 
     @property
     def dtype(self):
@@ -126,11 +127,11 @@ class ModelConfig:
                 problems.append(f"{name}: dim {dim} / {heads} heads must give a head dim divisible by 4 (2D RoPE)")
         for name in ("depth_mode", "conf_mode", "pose_mode"):
             mode = getattr(self, name)
-            if len(mode) != 3 or mode[0] != "exp":
+            if not isinstance(mode, tuple) or len(mode) != 3 or mode[0] != "exp":
                 problems.append(f"{name}={mode!r} (only ('exp', vmin, vmax) is supported)")
         for name in ("depth_mode", "pose_mode"):
             mode = getattr(self, name)
-            if len(mode) == 3 and (mode[1] != -math.inf or mode[2] != math.inf):
+            if isinstance(mode, tuple) and len(mode) == 3 and (mode[1] != -math.inf or mode[2] != math.inf):
                 problems.append(f"{name}={mode!r} (official code asserts unbounded modes)")
         if problems:
             raise ConfigError("unsupported model configuration: " + "; ".join(problems))
