@@ -18,6 +18,7 @@ import jax
 import numpy as np
 from flax.traverse_util import flatten_dict, unflatten_dict
 
+from ttsa3r_jax.errors import UserError
 from ttsa3r_jax.model.config import ModelConfig, config_to_string, parse_config_string
 from ttsa3r_jax.model.network import abstract_params
 
@@ -32,7 +33,7 @@ _DATA_FILE_BYTES = 64 << 20
 _MAX_CONFIG_CHARS = 1 << 16
 
 
-class ConversionError(ValueError):
+class ConversionError(UserError):
     """The checkpoint does not fit the model: lists every problem at once."""
 
 

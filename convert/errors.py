@@ -1,5 +1,7 @@
-"""Error types raised by the checkpoint conversion tools."""
+"""Error types raised by the checkpoint conversion tools (user errors: the CLI prints them as one line)."""
+
+from ttsa3r_jax.errors import UserError
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError):
     """A checkpoint file is missing, malformed, or asks for something the reader refuses to do."""

@@ -446,15 +446,9 @@ def _expected_errors() -> tuple:
     """User errors: printed as one line, exit 2. A plain ValueError is not among them (it may be a bug)."""
     from ..errors import UserError
 
-    errors = [UserError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError,
-              PermissionError, _Failure]
-    try:
-        from convert.errors import CheckpointError
-        from convert.converter import ConversionError
-        errors += [CheckpointError, ConversionError]
-    except ImportError:
-        pass
-    return tuple(errors)
+    # CheckpointError, ConversionError and ConfigError are UserErrors
+    return (UserError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError,
+            _Failure)
 
 
 def compile_cache_dir() -> Optional[Path]:
