@@ -23,7 +23,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # Sharded vs one device, max abs error / max |reference| per prediction (every one but the focal, which
 # conftest.max_rel_predictions explains is ill-conditioned with random weights; intrinsics carry the focal too).
-# Measured here (4 CPU devices): 1.8e-6 worst (cam_to_world), like one device against itself at another batch size.
+# Measured here (4 CPU devices): 1.8e-6 worst (cam_to_world; sweep 2.0e-6); one device against itself, the same 3
+# videos as one batch of 3 vs three batches of 1: 9.7e-6.
 SHARD_BAR = 1e-5
 
 
