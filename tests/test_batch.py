@@ -340,3 +340,39 @@ def test_two_processes_equal_one(inputs, batch_run, tmp_path):
         assert got[name]["status"] == want[name]["status"] and got[name]["frames"] == want[name]["frames"]
     for name in ("clipA", "folderB", "square"):  # the same programs ran: equal to float32 rounding
         assert_same_run_output(out / name, ref / name, bar=1e-6)
+
+
+def test_distributed_setup_from_flags_and_env(monkeypatch):
+    import argparse
+
+    from ttsa3r_jax.app.distributed import setup_from_args
+    from ttsa3r_jax.errors import UserError
+
+    def ns(**kw):
+        base = dict(coordinator=None, num_processes=None, process_id=None, distributed=False)
+        return argparse.Namespace(**{**base, **kw})
+
+    for var in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
+        monkeypatch.delenv(var, raising=False)
+    assert not setup_from_args(ns()).enabled  # one process: nothing initialised
+    s = setup_from_args(ns(coordinator="127.0.0.1:1234", num_processes=2, process_id=1))
+    assert s.enabled and (s.coordinator, s.num_processes, s.process_id) == ("127.0.0.1:1234", 2, 1)
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "10.0.0.1:999")
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "4")
+    monkeypatch.setenv("JAX_PROCESS_ID", "3")
+    s = setup_from_args(ns())
+    assert (s.coordinator, s.num_processes, s.process_id) == ("10.0.0.1:999", 4, 3)
+    s = setup_from_args(ns(process_id=0))  # flags win over the environment
+    assert s.process_id == 0 and s.num_processes == 4
+    assert setup_from_args(ns(distributed=True, coordinator=None)).auto
+    for kw, msg in ((dict(process_id=4), "process-id"), (dict(coordinator="nohost"), "HOST:PORT"),
+                    (dict(num_processes=0), "num-processes")):
+        with pytest.raises(UserError, match=msg):
+            setup_from_args(ns(**kw))
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "two")
+    with pytest.raises(UserError, match="JAX_NUM_PROCESSES"):
+        setup_from_args(ns())
+    monkeypatch.delenv("JAX_COORDINATOR_ADDRESS")
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "2")
+    with pytest.raises(UserError, match="needs --coordinator"):
+        setup_from_args(ns())
