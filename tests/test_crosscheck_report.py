@@ -10,7 +10,7 @@ import pytest
 
 import ttsa3r_jax
 from ttsa3r_jax import gates
-from ttsa3r_jax.recurrent import StepOptions, encode, scan_views, view_schedule
+from ttsa3r_jax.recurrent import StepOptions, encode, initial_carry, scan_views, view_schedule
 
 from conftest import FIXTURES, golden, rel_err
 
@@ -22,21 +22,33 @@ def images():
     return golden("tiny_dpt_inputs.npz")["img"].transpose(0, 2, 3, 1)
 
 
+@pytest.mark.slow  # compiles reconstruct with every state returned (~60 s on a loaded 2-core box)
 @pytest.mark.parametrize("mode", ["cut3r", "ttt3r", "ttsa3r"])
 def test_recurrence_identities(tiny_dpt, images, mode):
-    assert all(v is True or v == 0.0 for v in REPORT["identities"][mode].values())
+    """Each identity the report records for the official code, measured on ours, has the reported value."""
     p = ttsa3r_jax.reconstruct(tiny_dpt, images, update=mode, return_states=True)
     s_in, s_out = np.asarray(p.state_in), np.asarray(p.state_out)
-    np.testing.assert_array_equal(s_in[1:], s_out[:-1])                       # state_in_t == state_out_{t-1}
-    np.testing.assert_array_equal(np.asarray(p.mem_in)[1:], np.asarray(p.mem_out)[:-1])
-    np.testing.assert_array_equal(np.asarray(p.mem_out), np.asarray(p.mem_cand))  # memory never gated
-    np.testing.assert_array_equal(np.asarray(p.pose_in[0]), np.asarray(tiny_dpt.params["pose_token"][0, 0]))
-    np.testing.assert_array_equal(np.asarray(p.mem_in[0]), np.asarray(tiny_dpt.params["pose_retriever"]["mem"][0]))
+    mem_in, mem_out = np.asarray(p.mem_in), np.asarray(p.mem_out)
+    init = initial_carry(tiny_dpt.params, tiny_dpt.cfg, 1)
+    ours = {
+        "state_in_t_eq_state_out_t-1": np.array_equal(s_in[1:], s_out[:-1]),
+        "mem_out_eq_mem_cand": np.array_equal(mem_out, np.asarray(p.mem_cand)),  # memory never gated
+        "state_in0_eq_state_init": np.array_equal(s_in[0], np.asarray(init.state)),
+        "pose_in0_eq_pose_token_param": np.array_equal(np.asarray(p.pose_in[0]),
+                                                       np.asarray(tiny_dpt.params["pose_token"][0, 0])),
+        "mem_in0_eq_mem_param": np.array_equal(mem_in[0], np.asarray(tiny_dpt.params["pose_retriever"]["mem"][0])),
+        "all_finite": all(np.isfinite(np.asarray(v)).all() for v in p.values()),
+    }
+    reported = REPORT["identities"][mode]
+    assert {k: reported[k] for k in ours} == ours
+    assert np.array_equal(np.asarray(p.depth), np.asarray(p.pts3d_in_self_view)[..., 2]) == \
+        REPORT["demo_depth_equals_pts3d_self_z"]
+    # not in the report, implied by the recurrence: memory chains like the state, the first view is ungated
+    np.testing.assert_array_equal(mem_in[1:], mem_out[:-1])
     np.testing.assert_array_equal(np.asarray(p.update_rate[0]), 1.0)
-    np.testing.assert_array_equal(np.asarray(p.depth), np.asarray(p.pts3d_in_self_view)[..., 2])
-    assert all(np.isfinite(np.asarray(v)).all() for v in p.values())
 
 
+@pytest.mark.slow  # three rules, three compiles
 def test_frame0_is_identical_across_rules(tiny_dpt, images):
     runs = [ttsa3r_jax.reconstruct(tiny_dpt, images[:2], update=m) for m in ("cut3r", "ttt3r", "ttsa3r")]
     for other in runs[1:]:
@@ -44,22 +56,24 @@ def test_frame0_is_identical_across_rules(tiny_dpt, images):
             np.testing.assert_array_equal(np.asarray(other[key][0]), np.asarray(runs[0][key][0]))
 
 
-@pytest.mark.parametrize("mode,param_after_reset", [("cut3r", True), ("ttt3r", True), ("ttsa3r", False)])
-def test_reset_paths(tiny_dpt, images, mode, param_after_reset):
-    """After a reset the state is the initial one; the duplicate view's pose token is the pose_token parameter on
-    the TTT3R path and is read from the reset memory on the TTSA3R path (``pose_in_after_reset_equals_frame0``)."""
-    expected = REPORT["pose_in_after_reset_equals_frame0_pose_in"][f"{mode}_reset3"]
-    assert all(v == param_after_reset for v in expected)
-    assert REPORT["reset_state_equals_init"][f"{mode}_reset3"] == [0.0, 0.0]
+@pytest.mark.slow  # a scan_views compile per rule
+@pytest.mark.parametrize("mode", ["cut3r", "ttt3r", "ttsa3r"])
+def test_reset_paths(tiny_dpt, images, mode):
+    """After a reset the state is the initial one; whether the view after it takes the ``pose_token`` parameter
+    (TTT3R path) or reads the reset memory (TTSA3R path) is our default per rule, compared with what the report
+    measured on the official code (``pose_in_after_reset_equals_frame0_pose_in``, ``reset_state_equals_init``)."""
     frames, resets, dups = view_schedule(images.shape[0], 3)
-    opts = StepOptions(pose_param_after_reset=param_after_reset, return_states=True)
+    opts = StepOptions(return_states=True)  # pose_param_after_reset=None: each rule's official path, our choice
     _, out = scan_views(tiny_dpt.params, tiny_dpt.cfg, gates.gate_config(mode), jnp.asarray(images), frames, resets,
                         np.ones(frames.shape, bool), opts)
     token = np.asarray(tiny_dpt.params["pose_token"][0, 0])
     init = np.asarray(out["state_in"][0])
-    for v in np.flatnonzero(dups):
-        np.testing.assert_array_equal(np.asarray(out["state_in"][v]), init)
-        assert np.array_equal(np.asarray(out["pose_in"][v]), token) == param_after_reset
+    after = np.flatnonzero(dups)
+    assert [np.array_equal(np.asarray(out["pose_in"][v]), token) for v in after] == \
+        REPORT["pose_in_after_reset_equals_frame0_pose_in"][f"{mode}_reset3"]
+    assert [float(np.max(np.abs(np.asarray(out["state_in"][v]) - init))) for v in after] == \
+        REPORT["reset_state_equals_init"][f"{mode}_reset3"]
+    for v in after:
         np.testing.assert_array_equal(np.asarray(out["update_rate"][v]), 1.0)
 
 

@@ -49,6 +49,7 @@ def test_linear_head_teacher_forced(tiny_linear, inputs):
         assert (np.asarray(out["pts3d_in_self_view"])[..., 2] >= 0).all()  # pos_z on the self view
 
 
+@pytest.mark.slow  # free-running reconstruct per rule
 @pytest.mark.parametrize("mode", ["cut3r", "ttsa3r"])
 def test_free_running(tiny_linear, images, mode):
     ref = golden(f"tiny_linear_{mode}.npz")

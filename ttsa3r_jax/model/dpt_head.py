@@ -13,8 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from .config import ModelConfig
-from .layers import ConditionModulationBlock
-from .pose_head import PoseDecoder
+from .pose_head import pose_conditioned, pose_prologue
 from .postprocess import HEADS, pts_conf, rgb_sigmoid
 
 FEATURE_DIM = 256
@@ -148,8 +147,8 @@ class DPTHead(nn.Module):
     def __call__(self, head_in, pos, hw, heads=HEADS):
         cfg = self.cfg
         p = cfg.patch_size
-        pose_token, tokens = head_in[3][0], head_in[3][1:]
-        out = dict(camera_pose=PoseDecoder(cfg.dec_embed_dim, cfg.dtype, name="pose_head")(pose_token))
+        pose_token, tokens, camera_pose = pose_prologue(cfg, head_in[3])
+        out = dict(camera_pose=camera_pose)
         plain = [head_in[0], head_in[1], head_in[2], tokens]
         if "self" in heads:
             raw = DPTAdapter(4, p, cfg.dtype, name="dpt_self")(plain, hw)
@@ -157,10 +156,7 @@ class DPTHead(nn.Module):
         if cfg.rgb_head and "rgb" in heads:
             out["rgb"] = rgb_sigmoid(DPTAdapter(3, p, cfg.dtype, name="dpt_rgb")(plain, hw))
         if "cross" in heads:
-            cross = tokens
-            for i in range(2):
-                cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq, cfg.dtype,
-                                                 name=f"final_transform_{i}")(cross, pose_token, pos)
+            cross = pose_conditioned(cfg, tokens, pose_token, pos)
             raw = DPTAdapter(4, p, cfg.dtype, name="dpt_cross")([head_in[0], head_in[1], head_in[2], cross], hw)
             out["pts3d_in_other_view"], out["conf"] = pts_conf(raw, cfg.conf_mode)
         return out

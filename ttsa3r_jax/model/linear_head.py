@@ -7,8 +7,8 @@ import jax
 import jax.numpy as jnp
 
 from .config import ModelConfig
-from .layers import ConditionModulationBlock, Mlp
-from .pose_head import PoseDecoder
+from .layers import Mlp
+from .pose_head import pose_conditioned, pose_prologue
 from .postprocess import HEADS, pts_conf, rgb_sigmoid
 
 
@@ -29,8 +29,8 @@ class LinearHead(nn.Module):
         cfg = self.cfg
         d, p = cfg.dec_embed_dim, cfg.patch_size
         hp, wp = hw[0] // p, hw[1] // p
-        pose_token, tokens = head_in[-1][0], head_in[-1][1:]
-        out = dict(camera_pose=PoseDecoder(d, cfg.dtype, name="pose_head")(pose_token))
+        pose_token, tokens, camera_pose = pose_prologue(cfg, head_in[-1])
+        out = dict(camera_pose=camera_pose)
         hidden = int(4.0 * d)
 
         def pixels(name, channels, x):  # per-token MLP in the compute dtype -> float32 pixel map
@@ -43,9 +43,6 @@ class LinearHead(nn.Module):
         if cfg.rgb_head and "rgb" in heads:
             out["rgb"] = rgb_sigmoid(pixels("rgb_proj", 3, tokens))
         if "cross" in heads:
-            cross = tokens
-            for i in range(2):
-                cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq, cfg.dtype,
-                                                 name=f"final_transform_{i}")(cross, pose_token, pos)
+            cross = pose_conditioned(cfg, tokens, pose_token, pos)
             out["pts3d_in_other_view"], out["conf"] = pts_conf(pixels("cross_proj", 4, cross), cfg.conf_mode)
         return out
