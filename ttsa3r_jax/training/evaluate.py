@@ -96,6 +96,7 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--update", default="cut3r")
     ap.add_argument("--random-baseline", action="store_true", help="also score the same architecture, random weights")
+    ap.add_argument("--per-frame", action="store_true", help="print per-frame depth metrics too")
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args(argv)
     model = ttsa3r_jax.load_model(args.model)
@@ -113,6 +114,9 @@ def main(argv=None) -> int:
         for i, r in enumerate(res["sequences"]):
             print(f"  seq {i} ({r['kind']}): Abs Rel {r['abs_rel']:.4f} delta {r['delta']:.4f} "
                   f"ATE {r['ate_pct']:.2f} %")
+            if args.per_frame:
+                print("    per frame Abs Rel: " + " ".join(f"{f['abs_rel']:.3f}" for f in r["per_frame"]))
+                print("    per frame delta:   " + " ".join(f"{f['delta']:.3f}" for f in r["per_frame"]))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=1)
