@@ -1,8 +1,8 @@
 """Vectorised text formatting for large exports (COLMAP points3D.txt): byte-identical to Python's formatting.
 
 Each column of a text table is a block of uint8 characters plus a keep mask, stored transposed -- (character
-position, row) -- so that every step writes contiguous memory; `join_columns` scatters each character position
-to its place in the output bytes. No Python-level loop over rows.
+position, row) -- so that every step writes contiguous memory; `join_columns` transposes them chunk by chunk into
+rows and keeps the kept characters. No Python-level loop over rows.
 """
 
 from __future__ import annotations
@@ -22,10 +22,9 @@ def format_int_column(values) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError("format_int_column handles non-negative integers only")
     width = max(1, len(str(int(v.max())))) if v.size else 1
     chars = np.empty((width, v.size), np.uint8)
-    m = v.copy()
+    m = v
     for k in range(width - 1, -1, -1):
-        chars[k] = m % 10
-        m //= 10
+        m, chars[k] = np.divmod(m, 10)
     # keep from the first non-zero digit on; the last digit always (so 0 prints as "0")
     keep = np.logical_or.accumulate(chars != 0, axis=0)
     keep[-1] = True
@@ -60,13 +59,11 @@ def format_g9_column(values) -> tuple[np.ndarray, np.ndarray]:
     exp10 = np.where(nz, exp10, 0)
 
     digits = np.empty((_P, n), np.uint8)  # most significant first
-    m = mant.copy()
+    m = mant
     for k in range(_P - 1, -1, -1):
-        digits[k] = m % 10
-        m //= 10
-    last = np.full(n, -1, np.int64)  # index of the last non-zero digit (-1 for zero)
-    for k in range(_P):
-        last[digits[k] != 0] = k
+        m, digits[k] = np.divmod(m, 10)
+    # index of the last non-zero digit (-1 for zero)
+    last = np.where(mant > 0, (_P - 1) - np.argmax(digits[::-1] != 0, axis=0), -1)
     use_exp = nz & ((exp10 < -4) | (exp10 >= _P))
     s = np.where(use_exp, 0, exp10)  # the decimal point follows digit s; s < 0: "0." and -s-1 zeros first
 
@@ -123,34 +120,31 @@ def _scale(a: np.ndarray, shift: np.ndarray) -> np.ndarray:
     return out
 
 
-def join_columns(parts) -> bytes:
+def join_columns(parts, chunk: int = 1 << 14) -> bytes:
     """Concatenate per-row pieces -- (chars, keep) pairs or constant bytes -- into text, row after row.
 
-    Each character position is scattered straight to its place in the output: the row's offset (from the
-    row lengths) plus the number of characters the row has kept before it.
+    Rows are handled `chunk` at a time: each piece's slice is transposed into a small row-major buffer (it stays
+    in cache), whose kept characters, read row by row, are that chunk's text.
     """
     n = next(p[0].shape[1] for p in parts if isinstance(p, tuple))
-    rows = []  # (chars (n,) or a constant byte, keep (n,) or None for all)
-    for p in parts:
-        if isinstance(p, tuple):
-            chars, keep = _used_columns(p)
-            rows += [(chars[j], None if keep[j].all() else keep[j]) for j in range(chars.shape[0])]
-        else:
-            rows += [(c, None) for c in p]
-    length = np.zeros(n, np.int64)
-    for _, keep in rows:
-        length += 1 if keep is None else keep
-    offset = np.cumsum(length) - length
-    out = np.empty(int(length.sum()), np.uint8)
-    for chars, keep in rows:  # `offset` advances to each row's next free byte
-        if keep is None:
-            out[offset] = chars
-            offset += 1
-        else:
-            idx = np.flatnonzero(keep)
-            out[offset[idx]] = chars[idx]
-            offset[idx] += 1
-    return out.tobytes()
+    parts = [_used_columns(p) if isinstance(p, tuple) else p for p in parts]
+    widths = [p[0].shape[0] if isinstance(p, tuple) else len(p) for p in parts]
+    starts = np.cumsum([0] + widths)
+    chars = np.empty((min(chunk, n), int(starts[-1])), np.uint8)
+    keep = np.empty(chars.shape, bool)
+    for p, a, b in zip(parts, starts[:-1], starts[1:]):
+        if not isinstance(p, tuple):  # constant text: the same in every row
+            chars[:, a:b] = np.frombuffer(p, np.uint8)
+            keep[:, a:b] = True
+    out = []
+    for r0 in range(0, n, chunk):
+        m = min(chunk, n - r0)
+        for p, a, b in zip(parts, starts[:-1], starts[1:]):
+            if isinstance(p, tuple):
+                chars[:m, a:b] = p[0][:, r0:r0 + m].T
+                keep[:m, a:b] = p[1][:, r0:r0 + m].T
+        out.append(chars[:m][keep[:m]].tobytes())
+    return b"".join(out)
 
 
 def _used_columns(piece):
