@@ -89,6 +89,7 @@ def test_committed_notebook_is_clean(name):
     assert not dirty, f"{name}: code cells {dirty} have saved outputs; clear them before committing"
 
 
+@pytest.mark.slow  # each notebook runs top to bottom in a fresh kernel (1-3 min on a loaded 2-core box)
 @pytest.mark.parametrize("name", ["quickstart.ipynb", "gates.ipynb"])
 def test_notebook_executes(name, kernel_env, tmp_path, monkeypatch):
     monkeypatch.setenv("TMPDIR", str(tmp_path))  # the quickstart's PLY lands in pytest's temporary folder
