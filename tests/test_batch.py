@@ -275,6 +275,11 @@ def _env(**extra) -> dict:
     return env
 
 
+def _finished_folders(out: Path) -> list:
+    """Committed input folders (a hidden .NAME.partial-* staging folder may hold run_info.json too)."""
+    return [p.parent for p in out.glob("*/run_info.json") if not p.parent.name.startswith(".")]
+
+
 @pytest.mark.slow
 def test_killed_run_resumes_without_redoing(inputs, batch_run, tmp_path):
     """SIGKILL a batch process once its first input is finished; the rerun skips that input, does the rest."""
@@ -286,7 +291,7 @@ def test_killed_run_resumes_without_redoing(inputs, batch_run, tmp_path):
         deadline = time.time() + 600
         done = []
         while time.time() < deadline and proc.poll() is None:
-            done = [p.parent for p in out.glob("*/run_info.json")]
+            done = _finished_folders(out)
             if done:
                 break
             time.sleep(0.05)
@@ -297,7 +302,7 @@ def test_killed_run_resumes_without_redoing(inputs, batch_run, tmp_path):
         proc.wait()
     first = done[0]
     stamp = (first / "run_info.json").stat().st_mtime_ns
-    finished = {p.parent.name for p in out.glob("*/run_info.json")}
+    finished = {p.name for p in _finished_folders(out)}
     assert len(finished) < 3, "the kill came too late to leave work undone"
     rc = main(["batch", str(manifest), "--out", str(out)] + COMMON)
     assert rc == 1
