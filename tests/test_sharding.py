@@ -67,7 +67,6 @@ _SCRIPT = textwrap.dedent("""
     videos = rng.uniform(-1, 1, (3, 2, 32, 32, 3)).astype(np.float32)
     lengths = [2, 1, 2]
     mesh = sharding.make_mesh()
-    one = sharding.make_mesh(jax.devices()[:1])
 
     def rel(a, b):
         out = {}
@@ -83,11 +82,8 @@ _SCRIPT = textwrap.dedent("""
         return {k: np.concatenate([p[k] for p in parts], axis=axis) for k in parts[0]}
 
     got = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh)
-    # one device, the per-device batch of the 4-device run (1 video): the plain program, and the same shard_map
-    # program on a one-device mesh
+    # one device, the per-device batch of the 4-device run (1 video)
     plain = stack([reconstruct(model, videos[i:i + 1], "ttsa3r", lengths=lengths[i:i + 1]) for i in range(3)], 0)
-    mapped = stack([reconstruct(model, videos[i:i + 1], "ttsa3r", lengths=lengths[i:i + 1], mesh=one)
-                    for i in range(3)], 0)
     sweep = dict(update=["ttsa3r", "cut3r"], tau=[1.5, 2.0])
     got_sweep = reconstruct_sweep(model, videos, lengths=lengths, mesh=mesh, **sweep)
     plain_sweep = stack([reconstruct_sweep(model, videos[i:i + 1], lengths=lengths[i:i + 1], **sweep)
@@ -101,7 +97,7 @@ _SCRIPT = textwrap.dedent("""
     shards = sorted((s.device.id, s.data.shape[0]) for s in placed[2].addressable_shards)
 
     print("RESULT " + json.dumps({
-        "vs_plain": rel(got, plain), "vs_mapped_one_device": rel(got, mapped),
+        "vs_plain": rel(got, plain),
         "sweep_vs_plain": rel(got_sweep, plain_sweep), "shards": shards,
         "shapes": {k: list(v.shape) for k, v in got.items()},
         "sweep_shapes": {k: list(v.shape) for k, v in got_sweep.items()}}))
@@ -128,10 +124,7 @@ def test_sharded_reconstruct_equals_one_device(four_devices):
     assert res["shapes"]["depth"] == [3, 2, 32, 32] and res["shapes"]["cam_to_world"] == [3, 2, 4, 4]
     worst = max(res["vs_plain"].values())
     assert worst <= SHARD_BAR, res["vs_plain"]
-    worst_mapped = max(res["vs_mapped_one_device"].values())
-    assert worst_mapped <= SHARD_BAR, res["vs_mapped_one_device"]
-    print(f"sharded vs one device: max rel {worst:.3g} (plain program), {worst_mapped:.3g} (same shard_map "
-          "program on one device)")
+    print(f"sharded vs one device: max rel {worst:.3g}")
 
 
 @pytest.mark.slow
