@@ -51,3 +51,26 @@ def test_a_converted_directory_loads_onto_the_device(tmp_path):
     model = ttsa3r_jax.load_model(tmp_path / "model")
     leaves = jax.tree_util.tree_leaves(model.params)
     assert leaves and all(isinstance(x, jax.Array) for x in leaves)
+
+
+def test_freed_heap_is_trimmed_after_large_compiles_inside_our_calls_only(monkeypatch):
+    """A large compile inside ``trim_after_compile`` is followed by a trim (before its program runs) and one more
+    at the end of the block; compiles elsewhere (the user's own programs) and small ones are left alone."""
+    import jax
+
+    from ttsa3r_jax import memory
+
+    calls = []
+    monkeypatch.setattr(memory, "return_freed_memory", lambda collect=True: calls.append(collect))
+    event = memory._BACKEND_COMPILE
+    jax.monitoring.record_event_duration_secs(event, 5.0)
+    assert calls == []
+    with memory.trim_after_compile():
+        jax.monitoring.record_event_duration_secs(event, 0.1)
+        assert calls == []
+        jax.monitoring.record_event_duration_secs(event, 5.0)
+        assert calls == [False]
+    assert calls == [False, False]
+    with memory.trim_after_compile():
+        pass
+    assert calls == [False, False]

@@ -16,6 +16,7 @@ import numpy as np
 from . import gates as gates_lib
 from .errors import UserError
 from .loading import Model, load_model, with_dtype  # noqa: F401  (re-exported)
+from .memory import trim_after_compile
 from .model.config import ModelConfig
 from .predictions import OUTPUTS, STATE_OUTPUTS, Predictions, add_camera_geometry, derive, heads_for  # noqa: F401
 from .recurrent import StepOptions, bucket_size, scan_views, view_schedule
@@ -128,7 +129,8 @@ def _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, r
     imgs = pad_axis(imgs, t_pad, axis=-4)
     fn = _compiled(cfg, options, sweep, batched, pose_chaining, outputs)
     args = (model.params, gate, imgs, frames, resets, valid, kept, keep_t)
-    pred = jax.device_get(fn(*args) if mesh is None else sharding.call(mesh, fn, sweep, *args))
+    with trim_after_compile():
+        pred = jax.device_get(fn(*args) if mesh is None else sharding.call(mesh, fn, sweep, *args))
     if mesh is not None:
         pred = sharding.unpad_batch(pred, n_videos, sweep)
     time_axis = int(batched) + int(sweep)

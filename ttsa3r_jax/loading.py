@@ -11,6 +11,7 @@ import jax
 import numpy as np
 
 from .errors import UserError
+from .memory import return_freed_memory
 from .model.config import COMPUTE_DTYPES, ModelConfig
 
 
@@ -46,21 +47,8 @@ def load_model(path: str | os.PathLike, encoder_fp16_rope: Optional[bool] = None
     if encoder_fp16_rope is not None:
         cfg = cfg.replace(encoder_fp16_rope=encoder_fp16_rope)
     model = with_dtype(Model(cfg, params), dtype)
-    _return_freed_memory()
+    return_freed_memory()  # the heap conversion freed: 0.2 GiB less RSS after loading the released model
     return model
-
-
-def _return_freed_memory() -> None:
-    """Hand the heap that conversion freed back to the OS (glibc keeps it otherwise): measured 0.2 GiB less RSS
-    after loading the released model, and a 0.1 GiB lower peak for the first reconstruct at 512x384."""
-    import gc
-
-    gc.collect()
-    try:
-        import ctypes
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass  # not glibc: nothing to do
 
 
 def with_dtype(model: Model, dtype: str) -> Model:

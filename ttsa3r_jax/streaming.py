@@ -25,6 +25,7 @@ from . import gates as gates_lib
 from . import geometry
 from .errors import UserError
 from .loading import Model
+from .memory import trim_after_compile
 from .model.config import ModelConfig, config_to_string
 from .predictions import Predictions, add_camera_geometry, heads_for
 from .recurrent import RecurrentState, StepOptions, bucket_size, initial_carry, scan_views, view_schedule
@@ -156,11 +157,13 @@ class Reconstructor:
         valid = pad_axis(np.ones(n_views, bool), v_pad)
         kept = pad_axis(np.flatnonzero(~dups).astype(np.int32), t_pad)
         fn = _chunk_fn(self.model.cfg, self.options, self.outputs, self.pose_chaining)
-        self.state, self.chain, out = fn(self.model.params, self.gate, self.state, self.chain, pad_axis(imgs, t_pad),
-                                         pad_axis(frames_idx, v_pad), pad_axis(resets, v_pad), valid, kept,
-                                         np.int32(n_views))
+        with trim_after_compile():
+            self.state, self.chain, out = fn(self.model.params, self.gate, self.state, self.chain,
+                                             pad_axis(imgs, t_pad), pad_axis(frames_idx, v_pad),
+                                             pad_axis(resets, v_pad), valid, kept, np.int32(n_views))
+            out = jax.device_get(out)
         self.frames_seen += n_frames
-        return Predictions({k: v[:n_frames] for k, v in jax.device_get(out).items()})
+        return Predictions({k: v[:n_frames] for k, v in out.items()})
 
     def _num_tokens(self, hw) -> int:
         patch = self.model.cfg.patch_size
