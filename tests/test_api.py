@@ -17,6 +17,7 @@ def images():
     return golden("tiny_dpt_inputs.npz")["img"].transpose(0, 2, 3, 1)
 
 
+@pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_sweep_slices_equal_their_own_runs(tiny_dpt, images):
     taus = [0.5, 1.0, 1.5]
     sweep = ttsa3r_jax.reconstruct_sweep(tiny_dpt, images, update="ttsa3r", tau=taus)
@@ -29,6 +30,7 @@ def test_sweep_slices_equal_their_own_runs(tiny_dpt, images):
     assert np.abs(np.asarray(sweep.update_rate[0] - sweep.update_rate[2])).max() > 1e-2
 
 
+@pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_fusion_and_rule_ablation_in_one_sweep(tiny_dpt, images):
     sweep = ttsa3r_jax.reconstruct_sweep(tiny_dpt, images[:3], update=["ttsa3r", "ttsa3r", "taum", "scum", "ttt3r"],
                                          fusion=["mul", "min", "mul", "mul", "mul"])
@@ -41,6 +43,7 @@ def test_fusion_and_rule_ablation_in_one_sweep(tiny_dpt, images):
     np.testing.assert_allclose(rate[4], 1 / (1 + np.exp(-np.asarray(sweep.ttt3r_logit_mean)[4, 1:])), rtol=1e-5)
 
 
+@pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_batch_of_videos_with_lengths(tiny_dpt, images):
     batch = np.stack([images, np.concatenate([images[3:], images[:3]]), images])
     lengths = [6, 4, 2]
@@ -53,6 +56,7 @@ def test_batch_of_videos_with_lengths(tiny_dpt, images):
         assert np.all(np.asarray(pred.update_rate[b, n:]) == 0)
 
 
+@pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_sweep_over_a_batch(tiny_dpt, images):
     batch = np.stack([images[:3], images[3:]])
     pred = ttsa3r_jax.reconstruct_sweep(tiny_dpt, batch, tau=[1.0, 2.0], lengths=[3, 2])
@@ -61,6 +65,7 @@ def test_sweep_over_a_batch(tiny_dpt, images):
     assert max_rel_predictions({k: v[1, 1, :2] for k, v in pred.items()}, own) < 1e-4
 
 
+@pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_one_program_serves_every_gate_setting(tiny_dpt, images, monkeypatch):
     """Rule, tau and fusion are traced: changing them reuses the compiled program."""
     api._compiled.cache_clear()
@@ -112,6 +117,7 @@ def test_bad_images(tiny_dpt, images, monkeypatch):
         ttsa3r_jax.reconstruct_sweep(tiny_dpt, images, tau=[1.0, 2.0], fusion=["mul", "avg", "min"])
 
 
+@pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_memory_does_not_grow_with_frames(tiny_dpt, images):
     """The compiled scan's temporary buffers are the same for 6 and 24 frames (only the stacked outputs grow)."""
     from ttsa3r_jax import gates
@@ -132,6 +138,7 @@ def test_memory_does_not_grow_with_frames(tiny_dpt, images):
     assert temps[1] <= temps[0] * 1.05 + 65536, temps
 
 
+@pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_mixed_sweep_with_resets_follows_each_rules_reset_path(tiny_dpt, images):
     """One program for a sweep over ttt3r and ttsa3r with resets; each slice keeps its own official reset path
     (pose_token parameter after a reset for ttt3r, memory read for ttsa3r) and equals its own run."""
@@ -143,6 +150,7 @@ def test_mixed_sweep_with_resets_follows_each_rules_reset_path(tiny_dpt, images)
     assert np.abs(np.asarray(forced.camera_pose[3:]) - np.asarray(sweep.camera_pose[1, 3:])).max() > 1e-4
 
 
+@pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_predictions_are_a_pytree_with_a_shape_contract(tiny_dpt, images):
     """``Predictions`` flattens to one leaf per output (so block_until_ready / tree_map work) and keeps its
     class through tree_map; every output has the documented leading time axis and float32 dtype."""

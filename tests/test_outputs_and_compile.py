@@ -63,6 +63,7 @@ def test_requested_outputs_are_bit_identical_to_a_full_run(tiny_dpt, images, ful
     assert not set(absent) & set(pred)
 
 
+@pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_outputs_skip_the_heads_they_do_not_need(tiny_dpt, images):
     """XLA's cost analysis of the program shrinks when heads are left out (they are not computed at all)."""
     t = images.shape[0]
@@ -163,6 +164,7 @@ def test_rounding_past_one_is_accepted(tiny_dpt, images):
     assert ttsa3r_jax.reconstruct(tiny_dpt, x[:2], outputs=("cam_to_world",))["cam_to_world"].shape == (2, 4, 4)
 
 
+@pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_cli_outputs_and_compile_cache(tmp_path):
     """``ttsa3r run --outputs camera_pose`` keeps the export outputs plus camera_pose (no world-frame or colour
     head); a second run of the same shapes reads its programs from the persistent cache."""

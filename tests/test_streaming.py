@@ -25,6 +25,7 @@ def _assert_same(stream: dict, ref, bar=1e-5):
     assert max_rel_predictions(stream, ref, check_focal=False) <= bar
 
 
+@pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 @pytest.mark.parametrize("pose_chaining", ["anchored", "ttt3r_demo"])
 def test_push_equals_reconstruct_with_resets(tiny_dpt, images, pose_chaining):
     ref = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", reset_every=3, pose_chaining=pose_chaining)
@@ -79,6 +80,7 @@ def test_stream_rejects_other_frame_sizes_and_bad_options(tiny_dpt, images):
         Reconstructor(tiny_dpt, "cut3r").save("/tmp/never")
 
 
+@pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_pose_chain_stays_on_device_and_matches_geometry(tiny_dpt, images):
     """The chaining carry is a device pytree (no host round trip per push) and one chunk of the whole video gives
     the same world poses as the one-shot reconstruct, which chains with ``geometry.chain_reset_poses``."""
