@@ -137,7 +137,7 @@ def _safe_l2(x: jax.Array) -> jax.Array:
 def cross_attention_summary(logits: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(L, H, S, 1+N) pre-softmax logits -> (mean over L and H, mean over L and H of |logits|), each (S, 1+N)."""
     if logits.ndim != 4:
-        raise UserError(f"expected logits of shape (L, H, S, 1+N), got {logits.shape}")
+        raise ValueError(f"expected logits of shape (L, H, S, 1+N), got {logits.shape}")
     return jnp.mean(logits, axis=(0, 1)), jnp.mean(jnp.abs(logits), axis=(0, 1))
 
 
@@ -181,19 +181,19 @@ def temporal_signal(change: jax.Array, tau) -> jax.Array:
 def _check_inputs(gate: GateConfig, x: GateInputs) -> None:
     for name in ("rule", "fusion", "tau", "abs_after_mean"):
         if jnp.ndim(getattr(gate, name)) != 0:
-            raise UserError(f"GateConfig.{name} must be a scalar (got shape {jnp.shape(getattr(gate, name))}); "
+            raise ValueError(f"GateConfig.{name} must be a scalar (got shape {jnp.shape(getattr(gate, name))}); "
                              "vmap update_rate over stacked configs")
     s, d = x.cand.shape
     n, c = x.feat.shape
     if x.prev_cand.shape != (s, d):
-        raise UserError(f"prev_cand shape {x.prev_cand.shape} != cand shape {(s, d)}")
+        raise ValueError(f"prev_cand shape {x.prev_cand.shape} != cand shape {(s, d)}")
     if x.prev_feat.shape != (n, c):
-        raise UserError(f"prev_feat shape {x.prev_feat.shape} != feat shape {(n, c)}")
+        raise ValueError(f"prev_feat shape {x.prev_feat.shape} != feat shape {(n, c)}")
     for name in ("logit_mean", "abs_logit_mean"):
         if getattr(x, name).shape != (s, n + 1):
-            raise UserError(f"{name} shape {getattr(x, name).shape} != (S, 1+N) = {(s, n + 1)}")
+            raise ValueError(f"{name} shape {getattr(x, name).shape} != (S, 1+N) = {(s, n + 1)}")
     if jnp.shape(x.first) != ():
-        raise UserError(f"first must be a scalar, got shape {jnp.shape(x.first)}")
+        raise ValueError(f"first must be a scalar, got shape {jnp.shape(x.first)}")
 
 
 def update_rate(gate: GateConfig, x: GateInputs) -> dict[str, jax.Array]:
@@ -239,6 +239,6 @@ def apply_update(rate: jax.Array, cand: jax.Array, old: jax.Array) -> jax.Array:
     Evaluated op by op this is bit-identical to the official update; inside jit XLA may fuse it into an FMA (1 ulp).
     """
     if rate.shape != cand.shape[:1] or cand.shape != old.shape:
-        raise UserError(f"apply_update shapes: rate {rate.shape}, cand {cand.shape}, old {old.shape}")
+        raise ValueError(f"apply_update shapes: rate {rate.shape}, cand {cand.shape}, old {old.shape}")
     r = rate[:, None]
     return cand * r + old * (1.0 - r)

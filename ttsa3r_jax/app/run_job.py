@@ -348,10 +348,11 @@ def run_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *
 
 def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: RunOptions, log,
          rec=None) -> RunResult:
+    """Stream ``source`` through the model into the staging folder ``tmp``: per-frame files as chunks arrive
+    (:func:`_add_chunk`), then the whole-sequence exports (:func:`_write_exports`) and ``run_info.json``."""
     from tqdm import tqdm
 
     from ..streaming import Reconstructor
-    from .summary_plot import plot_summary
 
     started = time.time()
     outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
@@ -364,77 +365,115 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
         (tmp / name).mkdir()
     arrays = _NpzStream(tmp / ".arrays")
     cloud = _PointSample(opts.max_points, opts.seed)
-    thumbs_rgb, thumbs_depth, c2w_all, k_all, stats, names, timestamps = [], [], [], [], [], [], []
-    replaced_frames: list[int] = []
-    compute_s = 0.0
-    n_done = 0
-    hw = None
+    got = _Collected()
     bar = tqdm(total=source.num_frames, unit="frame", desc="reconstructing", disable=not opts.progress,
                dynamic_ncols=True, file=sys.stderr)
     try:
         for chunk in source.chunks(opts.chunk_size):
             t0 = time.perf_counter()
             pred = {k: np.asarray(v) for k, v in rec.push_chunk(chunk.images).items()}
-            compute_s += time.perf_counter() - t0
-            n, h, w = pred["depth"].shape
-            conf = pred.get("conf", pred["conf_self"])  # world-frame confidence unless --outputs left it out
-            hw = (h, w)
-            k_exp, replaced = _export_intrinsics(pred["focal"], pred["intrinsics"], h, w)
-            c2w = pred["cam_to_world"].astype(np.float64)
-            for key, value in pred.items():
-                arrays.append(key, value)
-            arrays.append("source_index", chunk.indices)
-            arrays.append("timestamp", chunk.timestamps)
-            arrays.append("focal_replaced", replaced)
-            # fused cloud: self-view points moved to the world by the chained pose, filtered by conf_self
-            # (the official demo's use_pose path; consistent across resets)
-            world = np.einsum("tij,thwj->thwi", c2w[:, :3, :3], pred["pts3d_in_self_view"]) + c2w[:, None, None, :3, 3]
-            pts, col = exports.fuse_point_cloud(world.astype(np.float32), chunk.rgb, pred["conf_self"],
-                                                conf_threshold=opts.conf_threshold, stride=opts.stride,
-                                                voxel_size=opts.voxel_size)
-            cloud.add(pts, col)
-            for j in range(n):
-                i = n_done + j
-                stem = _frame_name(i)
-                exports.write_depth_png16(tmp / "depth" / f"{stem}.png", pred["depth"][j], scale=DEPTH_PNG_SCALE)
-                _write_png_rgb(tmp / "images" / f"{stem}.png", chunk.rgb[j])
-                if opts.previews:
-                    exports.write_preview_png(tmp / "depth_preview" / f"{stem}.png", _masked_depth(pred["depth"][j]))
-                    exports.write_preview_png(tmp / "conf_preview" / f"{stem}.png", conf[j], cmap="viridis")
-                if opts.save_cameras:
-                    buf_path = tmp / "cameras" / f"{stem}.npz"
-                    with open(buf_path, "wb") as f:
-                        np.savez(f, cam_to_world=c2w[j], intrinsics=k_exp[j], focal=pred["focal"][j],
-                                 source_index=chunk.indices[j])
-                d = _masked_depth(pred["depth"][j])
-                finite = np.isfinite(d)
-                stats.append(FrameStats(
-                    frame=i, source_index=int(chunk.indices[j]),
-                    depth_min=float(np.min(d[finite])) if finite.any() else float("nan"),
-                    depth_max=float(np.max(d[finite])) if finite.any() else float("nan"),
-                    mean_conf=float(np.mean(conf[j])), position=tuple(float(v) for v in c2w[j, :3, 3]),
-                    mean_update_rate=float(np.mean(pred["update_rate"][j]))))
-                thumbs_rgb.append(_thumbnail(chunk.rgb[j]))
-                thumbs_depth.append(_thumbnail(_masked_depth(pred["depth"][j]).astype(np.float32)))  # z <= 0: invalid
-                if replaced[j]:
-                    replaced_frames.append(i)
-            c2w_all.append(c2w)
-            k_all.append(k_exp)
-            names.extend(chunk.names)
-            timestamps.append(chunk.timestamps)
-            n_done += n
+            got.compute_s += time.perf_counter() - t0
+            n = _add_chunk(tmp, opts, chunk, pred, arrays, cloud, got)
             bar.update(n)
     finally:
         bar.close()
-    if n_done == 0:
+    if got.n_done == 0:
         raise UserError(f"{source.path}: no frames to process")
 
-    log(f"writing exports for {n_done} frames to {out}")
-    c2w = np.concatenate(c2w_all)
-    k_exp = np.concatenate(k_all)
-    ts = np.concatenate(timestamps)
-    h, w = hw
-    image_names = [f"{_frame_name(i)}.png" for i in range(n_done)]
+    log(f"writing exports for {got.n_done} frames to {out}")
+    points = _write_exports(tmp, opts, source, arrays, cloud, got)
+    seconds = time.time() - started
+    fps = got.n_done / got.compute_s if got.compute_s > 0 else float("nan")
+    info = _run_info(source, model, checkpoint, opts, got, cloud, len(points), seconds, fps)
+    exports.atomic_write_bytes(tmp / RUN_INFO_NAME, (json.dumps(info, indent=2) + "\n").encode())
+    return RunResult(out_dir=out, num_frames=got.n_done, frame_size=got.hw, num_points=int(len(points)),
+                     seconds=seconds, fps=fps, frames=got.stats, focal_replaced=got.replaced)
+
+
+@dataclasses.dataclass
+class _Collected:
+    """What the chunk loop keeps for the whole-sequence exports (small: poses, thumbnails, statistics)."""
+    stats: list = dataclasses.field(default_factory=list)
+    thumbs_rgb: list = dataclasses.field(default_factory=list)
+    thumbs_depth: list = dataclasses.field(default_factory=list)
+    c2w: list = dataclasses.field(default_factory=list)
+    intrinsics: list = dataclasses.field(default_factory=list)
+    names: list = dataclasses.field(default_factory=list)
+    timestamps: list = dataclasses.field(default_factory=list)
+    replaced: list = dataclasses.field(default_factory=list)
+    n_done: int = 0
+    hw: Optional[tuple] = None
+    compute_s: float = 0.0
+
+
+def _add_chunk(tmp: Path, opts: RunOptions, chunk, pred: dict, arrays: "_NpzStream", cloud: "_PointSample",
+               got: _Collected) -> int:
+    """Write one chunk's per-frame files and arrays, add its points to the cloud sample; returns its frames."""
+    n, h, w = pred["depth"].shape
+    conf = pred.get("conf", pred["conf_self"])  # world-frame confidence unless --outputs left it out
+    got.hw = (h, w)
+    k_exp, replaced = _export_intrinsics(pred["focal"], pred["intrinsics"], h, w)
+    c2w = pred["cam_to_world"].astype(np.float64)
+    for key, value in pred.items():
+        arrays.append(key, value)
+    arrays.append("source_index", chunk.indices)
+    arrays.append("timestamp", chunk.timestamps)
+    arrays.append("focal_replaced", replaced)
+    # fused cloud: self-view points moved to the world by the chained pose, filtered by conf_self
+    # (the official demo's use_pose path; consistent across resets)
+    world = np.einsum("tij,thwj->thwi", c2w[:, :3, :3], pred["pts3d_in_self_view"]) + c2w[:, None, None, :3, 3]
+    pts, col = exports.fuse_point_cloud(world.astype(np.float32), chunk.rgb, pred["conf_self"],
+                                        conf_threshold=opts.conf_threshold, stride=opts.stride,
+                                        voxel_size=opts.voxel_size)
+    cloud.add(pts, col)
+    for j in range(n):
+        _write_frame(tmp, opts, got.n_done + j, chunk, j, pred, conf, c2w, k_exp, got)
+        if replaced[j]:
+            got.replaced.append(got.n_done + j)
+    got.c2w.append(c2w)
+    got.intrinsics.append(k_exp)
+    got.names.extend(chunk.names)
+    got.timestamps.append(chunk.timestamps)
+    got.n_done += n
+    return n
+
+
+def _write_frame(tmp: Path, opts: RunOptions, i: int, chunk, j: int, pred: dict, conf, c2w, k_exp,
+                 got: _Collected) -> None:
+    """Frame ``i`` (row ``j`` of its chunk): depth PNG, image, previews, camera file, statistics, thumbnails."""
+    stem = _frame_name(i)
+    depth = _masked_depth(pred["depth"][j])  # z <= 0: invalid
+    exports.write_depth_png16(tmp / "depth" / f"{stem}.png", pred["depth"][j], scale=DEPTH_PNG_SCALE)
+    _write_png_rgb(tmp / "images" / f"{stem}.png", chunk.rgb[j])
+    if opts.previews:
+        exports.write_preview_png(tmp / "depth_preview" / f"{stem}.png", depth)
+        exports.write_preview_png(tmp / "conf_preview" / f"{stem}.png", conf[j], cmap="viridis")
+    if opts.save_cameras:
+        with open(tmp / "cameras" / f"{stem}.npz", "wb") as f:
+            np.savez(f, cam_to_world=c2w[j], intrinsics=k_exp[j], focal=pred["focal"][j],
+                     source_index=chunk.indices[j])
+    finite = np.isfinite(depth)
+    got.stats.append(FrameStats(
+        frame=i, source_index=int(chunk.indices[j]),
+        depth_min=float(np.min(depth[finite])) if finite.any() else float("nan"),
+        depth_max=float(np.max(depth[finite])) if finite.any() else float("nan"),
+        mean_conf=float(np.mean(conf[j])), position=tuple(float(v) for v in c2w[j, :3, 3]),
+        mean_update_rate=float(np.mean(pred["update_rate"][j]))))
+    got.thumbs_rgb.append(_thumbnail(chunk.rgb[j]))
+    got.thumbs_depth.append(_thumbnail(depth.astype(np.float32)))
+
+
+def _write_exports(tmp: Path, opts: RunOptions, source, arrays: "_NpzStream", cloud: "_PointSample",
+                   got: _Collected) -> np.ndarray:
+    """The whole-sequence exports: predictions.npz, trajectory, COLMAP, transforms.json, point cloud, GLB and the
+    summary plot. Returns the exported points."""
+    from .summary_plot import plot_summary
+
+    c2w = np.concatenate(got.c2w)
+    k_exp = np.concatenate(got.intrinsics)
+    ts = np.concatenate(got.timestamps)
+    h, w = got.hw
+    image_names = [f"{_frame_name(i)}.png" for i in range(got.n_done)]
     points, colors = cloud.result()
     if opts.voxel_size is not None and len(points):  # merge cells shared by points of different chunks
         n_pts = len(points)
@@ -452,11 +491,15 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
     exports.write_ply(tmp / "pointcloud.ply", points, colors)
     if opts.glb:
         exports.write_glb(tmp / "scene.glb", points, colors, c2w, k_exp, (h, w))
-    plot_summary(tmp / "summary.png", c2w, np.stack(thumbs_rgb), np.stack(thumbs_depth), update_rate=update_rate,
-                 title=f"{Path(source.path).name}: {opts.update}, {n_done} frames")
-    seconds = time.time() - started
-    fps = n_done / compute_s if compute_s > 0 else float("nan")
-    info = {
+    plot_summary(tmp / "summary.png", c2w, np.stack(got.thumbs_rgb), np.stack(got.thumbs_depth),
+                 update_rate=update_rate, title=f"{Path(source.path).name}: {opts.update}, {got.n_done} frames")
+    return points
+
+
+def _run_info(source, model, checkpoint, opts: RunOptions, got: _Collected, cloud: "_PointSample", n_points: int,
+              seconds: float, fps: float) -> dict:
+    """``run_info.json``: what was run on what, with which settings, and how long it took."""
+    return {
         "generator": _GENERATOR,
         "command": "run",
         "input": os.path.abspath(source.path),
@@ -467,27 +510,24 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
         "checkpoint_sha256": checkpoint_sha256(checkpoint),
         "model_config": _model_config_string(model),
         "options": dataclasses.asdict(opts),
-        "frames": n_done,
-        "frame_size_hw": [h, w],
-        "source_frames": names,
+        "frames": got.n_done,
+        "frame_size_hw": list(got.hw),
+        "source_frames": got.names,
         "depth_png_scale": DEPTH_PNG_SCALE,
         "depth_png_note": "depth/*.png store round(depth * depth_png_scale) as uint16; 0 = invalid (depth <= 0 "
                           "or not finite); depth is in the model's (scale-free) units",
-        "pointcloud": {"points": int(len(points)), "points_before_sampling": int(cloud.seen),
+        "pointcloud": {"points": int(n_points), "points_before_sampling": int(cloud.seen),
                        "source": "cam_to_world @ pts3d_in_self_view, conf_self >= conf_threshold",
                        "max_points": opts.max_points},
-        "focal_replaced_frames": replaced_frames,
+        "focal_replaced_frames": got.replaced,
         "focal_note": "exports use a 60-degree focal for frames whose estimated focal is unusable; predictions.npz "
                       "keeps the model's focal/intrinsics and marks those frames in focal_replaced",
-        "timing": {"total_seconds": round(seconds, 3), "model_seconds": round(compute_s, 3),
+        "timing": {"total_seconds": round(seconds, 3), "model_seconds": round(got.compute_s, 3),
                    "model_fps": round(fps, 4), "note": "model time includes JIT compilation"},
         "device": device_info(),
         "versions": software_versions(),
         "created_unix": time.time(),
     }
-    exports.atomic_write_bytes(tmp / RUN_INFO_NAME, (json.dumps(info, indent=2) + "\n").encode())
-    return RunResult(out_dir=out, num_frames=n_done, frame_size=(h, w), num_points=int(len(points)),
-                     seconds=seconds, fps=fps, frames=stats, focal_replaced=replaced_frames)
 
 
 def _model_config_string(model) -> str:
