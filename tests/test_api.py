@@ -25,7 +25,9 @@ def test_sweep_slices_equal_their_own_runs(tiny_dpt, images):
     assert sweep.pts3d_in_self_view.shape == (3,) + images.shape
     for i, tau in enumerate(taus):
         single = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", tau=tau)
-        assert max_rel_predictions({k: v[i] for k, v in sweep.items()}, single) < 1e-4, tau
+        # a vmapped sweep is another compiled program than a single run (other fusions, so other float32
+        # roundings from frame 0 on): measured 1.8e-6 to 2.0e-6 per slice; 1e-6 is not reachable
+        assert max_rel_predictions({k: v[i] for k, v in sweep.items()}, single) < 5e-6, tau
     # the settings really differ
     assert np.abs(np.asarray(sweep.update_rate[0] - sweep.update_rate[2])).max() > 1e-2
 
@@ -145,7 +147,7 @@ def test_mixed_sweep_with_resets_follows_each_rules_reset_path(tiny_dpt, images)
     sweep = ttsa3r_jax.reconstruct_sweep(tiny_dpt, images, update=["ttt3r", "ttsa3r"], reset_every=3)
     for i, update in enumerate(["ttt3r", "ttsa3r"]):
         own = ttsa3r_jax.reconstruct(tiny_dpt, images, update=update, reset_every=3)
-        assert max_rel_predictions({k: v[i] for k, v in sweep.items()}, own) < 1e-4, update
+        assert max_rel_predictions({k: v[i] for k, v in sweep.items()}, own) < 5e-6, update  # measured <= 2.5e-6
     forced = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", reset_every=3, reset_pose="token")
     assert np.abs(np.asarray(forced.camera_pose[3:]) - np.asarray(sweep.camera_pose[1, 3:])).max() > 1e-4
 
