@@ -316,3 +316,10 @@ def test_atomic_write_replaces_earlier_report(tmp_path):
     report.write_report(res, out, info)
     assert _rows(out / "results.csv")[0]["ate"] == "2.0"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
+
+
+def test_batch_sequences_flag_reaches_the_config(tmp_path):
+    """``ttsa3r eval --batch-sequences N`` runs N sequences per batched (device-sharded) call; 1 by default."""
+    base = ["eval", "pose", "--dataset", "tum", "--root", str(tmp_path), "--checkpoint", CKPT]
+    assert cli.config_from_args(_parser().parse_args(base)).batch_sequences == 1
+    assert cli.config_from_args(_parser().parse_args(base + ["--batch-sequences", "3"])).batch_sequences == 3

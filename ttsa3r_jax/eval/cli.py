@@ -59,6 +59,9 @@ def add_eval_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--align", choices=ALIGN_MODES, default="scale", help="video-depth alignment (default scale)")
     p.add_argument("--no-sweep", action="store_true",
                    help="run each setting with its own reconstruct call instead of one shared-encoder sweep")
+    p.add_argument("--batch-sequences", type=int, default=1, metavar="N",
+                   help="video_depth/pose: N sequences per batched reconstruct call, split over the devices "
+                        "(ttsa3r_jax.sharding; default 1: one call per sequence)")
     p.add_argument("--pose-decimals", type=int, default=6,
                    help="round per-sequence pose metrics before averaging (official 6; -1: full precision)")
     g = p.add_argument_group("3D reconstruction")
@@ -118,6 +121,7 @@ def config_from_args(args):
         icp_backend=args.icp_backend, pose_decimals=None if args.pose_decimals < 0 else args.pose_decimals,
         lengths=lengths, reset_baseline=args.reset_baseline or None,
         reset_baseline_update=args.reset_baseline_update, long_source=args.long_source, progress=not args.quiet,
+        batch_sequences=args.batch_sequences,
     )
 
 
