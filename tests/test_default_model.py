@@ -1,0 +1,41 @@
+"""The bundled synthetic-trained default: both layouts load to the same weights; it beats random weights."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+import ttsa3r_jax
+from ttsa3r_jax.training.default_model import DEFAULT_DIR, PTH_NAME
+
+
+def test_default_model_both_layouts_identical():
+    model = ttsa3r_jax.load_default_model()
+    assert model.cfg.head_type == "linear" and model.cfg.img_size == (128, 128)
+    from_pth = ttsa3r_jax.load_model(DEFAULT_DIR / PTH_NAME)
+    la = jax.tree_util.tree_leaves_with_path(model.params)
+    lb = dict(jax.tree_util.tree_leaves_with_path(from_pth.params))
+    assert len(la) == len(lb)
+    for path, leaf in la:
+        np.testing.assert_array_equal(np.asarray(leaf), np.asarray(lb[path]), err_msg=str(path))
+    meta = json.loads((DEFAULT_DIR / "config.json").read_text())
+    assert meta["steps"] > 0 and meta["recipe"]["model"] == "small"
+    size = sum(p.stat().st_size for p in DEFAULT_DIR.rglob("*") if p.is_file())
+    assert size <= 30 * 2 ** 20, f"default model is {size / 2 ** 20:.1f} MiB"
+
+
+@pytest.mark.slow
+def test_default_model_beats_random_weights_on_held_out_sequence():
+    from ttsa3r_jax.model.network import random_params
+    from ttsa3r_jax.training.evaluate import TEST_SEED_BASE, evaluate_model
+
+    model = ttsa3r_jax.load_default_model()
+    rnd = ttsa3r_jax.Model(model.cfg, random_params(model.cfg, seed=0, hw=(128, 128)))
+    seeds = [TEST_SEED_BASE + 1]
+    trained = evaluate_model(model, seeds, num_frames=8)["summary"]
+    baseline = evaluate_model(rnd, seeds, num_frames=8)["summary"]
+    assert trained["abs_rel"] < baseline["abs_rel"], (trained, baseline)
+    assert trained["delta"] > baseline["delta"], (trained, baseline)
