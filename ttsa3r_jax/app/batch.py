@@ -356,7 +356,7 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
 
 def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opts, mesh, bar_in, bar_fr):
     from ..api import reconstruct
-    from .run_job import EXPORT_OUTPUTS, _run, _Staging
+    from .run_job import EXPORT_OUTPUTS, _run, write_staged
 
     loaded = {}
     for i in members:
@@ -395,15 +395,10 @@ def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opt
         folder = out_dir / names[i]
         try:
             _clean_partials(out_dir, names[i])
-            staging = _Staging(folder)
-            try:
-                result = _run(loaded[i], model, checkpoint, folder, staging.path, opts, lambda msg: None,
-                              rec=_Replay({k: v[b, :n] for k, v in pred.items()}))
-                _stamp_batch_timing(staging.path, share_s, n, len(order), mesh)
-                staging.commit()
-            except BaseException:
-                staging.discard()
-                raise
+            replay = _Replay({k: v[b, :n] for k, v in pred.items()})
+            result = write_staged(
+                folder, lambda tmp: _run(loaded[i], model, checkpoint, folder, tmp, opts, lambda msg: None, rec=replay),
+                lambda tmp: _stamp_batch_timing(tmp, share_s, n, len(order), mesh))
             row.status, row.frames, row.fps, row.error = "ok", result.num_frames, n / share_s, ""
         except Exception as err:
             row.status, row.error = "failed", _one_line(err)

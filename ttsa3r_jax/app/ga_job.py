@@ -32,9 +32,9 @@ import numpy as np
 from ..errors import UserError
 from . import exports
 from .provenance import checkpoint_sha256, device_info, load_model_cached, software_versions
-from .run_job import (DEPTH_PNG_SCALE, RUN_INFO_NAME, FrameStats, RunOptions, RunResult, _GENERATOR, _Staging,
+from .run_job import (DEPTH_PNG_SCALE, RUN_INFO_NAME, FrameStats, RunOptions, RunResult, _GENERATOR,
                       _export_intrinsics, _frame_name, _masked_depth, _model_config_string, _thumbnail,
-                      _write_png_rgb, check_output_dir)
+                      _write_png_rgb, check_output_dir, write_staged)
 from .video import FrameSource
 
 __all__ = ["GA_MAX_FRAMES", "GA_NITER", "run_ga_job", "plot_loss"]
@@ -113,18 +113,10 @@ def run_ga_job(input_path, checkpoint, out, options: Optional[RunOptions] = None
             raise UserError(f"--global-align needs at least 2 frames, {source.path} gives {len(frames)}")
         if model is None:
             model = load_model_cached(checkpoint)
-        staging = _Staging(out)
-        try:
-            result = _run(source, frames, model, checkpoint, out, staging.path, opts, log, niter)
-            if finalize is not None:
-                finalize(staging.path)
-            staging.commit()
-        except BaseException:
-            staging.discard()
-            raise
+        return write_staged(out, lambda tmp: _run(source, frames, model, checkpoint, out, tmp, opts, log, niter),
+                            finalize)
     finally:
         source.close()
-    return result
 
 
 def _too_many(count) -> str:

@@ -332,17 +332,23 @@ def run_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *
     try:
         if model is None:
             model = load_model_cached(checkpoint)
-        staging = _Staging(out)
-        try:
-            result = _run(source, model, checkpoint, out, staging.path, opts, log)
-            if finalize is not None:
-                finalize(staging.path)
-            staging.commit()
-        except BaseException:
-            staging.discard()
-            raise
+        return write_staged(out, lambda tmp: _run(source, model, checkpoint, out, tmp, opts, log), finalize)
     finally:
         source.close()
+
+
+def write_staged(out: Path, write: Callable[[Path], "RunResult"], finalize=None) -> "RunResult":
+    """``write(tmp)`` into a staging folder beside ``out``, then ``finalize(tmp)``, then one rename into place;
+    on any failure the staging folder is removed (nothing half-written)."""
+    staging = _Staging(out)
+    try:
+        result = write(staging.path)
+        if finalize is not None:
+            finalize(staging.path)
+        staging.commit()
+    except BaseException:
+        staging.discard()
+        raise
     return result
 
 
