@@ -5,17 +5,8 @@ from __future__ import annotations
 import argparse
 
 
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
 def add_train_parser(sub) -> argparse.ArgumentParser:
+    from .cli import _positive_int as _positive  # the CLI's one check of counts
     from ..training.trainer import TRAIN_PRESETS
 
     p = sub.add_parser(
