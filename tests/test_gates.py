@@ -1,5 +1,6 @@
 """Parity and property tests of the state-update rules in ttsa3r_jax.gates against the official golden data."""
 
+import argparse
 from pathlib import Path
 
 import jax
@@ -434,3 +435,23 @@ def test_update_rate_rejects_bad_shapes():
         update_rate(gate_config(), x.replace(prev_cand=x.prev_cand[1:]))
     with pytest.raises(ValueError, match="vmap update_rate over stacked configs"):
         update_rate(stack_gate_configs(tau=[1.0, 2.0])[0], x)
+
+
+def test_tau_has_one_check_for_api_cli_and_eval():
+    """tau: finite and >= 0, the same rule in gate_config, sweeps, the run options and the CLI flag."""
+    from ttsa3r_jax.app.cli import _tau
+    from ttsa3r_jax.app.run_job import RunOptions
+    from ttsa3r_jax.eval.runner import expand_settings
+
+    gate_config("ttsa3r", tau=0.0)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="tau must be"):
+            gate_config("ttsa3r", tau=bad)
+        with pytest.raises(ValueError, match="tau must be"):
+            stack_gate_configs(tau=[1.0, bad])
+        with pytest.raises(ValueError, match="tau must be"):
+            RunOptions(tau=bad).validate()
+        with pytest.raises(ValueError, match="tau must be"):
+            expand_settings(["ttsa3r"], [bad])
+        with pytest.raises(argparse.ArgumentTypeError, match="tau must be"):
+            _tau(str(bad))

@@ -57,14 +57,17 @@ def _index_of(name, valid: tuple[str, ...], what: str) -> int:
 
 
 def check_tau(tau) -> float:
-    """The one check of tau (API, sweeps, CLI, evaluation): a finite real number > 0. TAUM compares the
-    non-negative ratio delta / mean(delta) with tau, so tau <= 0 would open every token's gate past one half."""
+    """The one check of tau (API, sweeps, CLI, evaluation): a finite real number >= 0. TAUM compares the
+    non-negative ratio delta / mean(delta) with tau; 0 (every gate at least half open) is the ablation's end point,
+    a negative threshold lies below anything the ratio can be."""
     is_real = np.ndim(tau) == 0 and np.issubdtype(np.asarray(tau).dtype, np.number) \
         and not np.issubdtype(np.asarray(tau).dtype, np.complexfloating)
     if isinstance(tau, bool) or not is_real:
-        raise UserError(f"tau must be a finite real number > 0, got {tau!r}")
-    if not (math.isfinite(float(tau)) and float(tau) > 0):
-        raise UserError(f"tau must be a finite number > 0, got {tau!r}")
+        raise UserError(f"tau must be a finite real number >= 0, got {tau!r}")
+    if not math.isfinite(float(tau)):
+        raise UserError(f"tau must be finite, got {tau!r}")
+    if float(tau) < 0:
+        raise UserError(f"tau must be >= 0, got {tau!r}")
     return float(tau)
 
 
