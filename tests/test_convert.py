@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import textwrap
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -15,10 +17,12 @@ import ttsa3r_jax
 from convert import (CheckpointError, ConversionError, convert_checkpoint, load_converted, params_to_state_dict,
                      read_checkpoint, read_official, state_dict_to_params)
 from convert.key_table import alias_target, classify, flax_shape
-from ttsa3r_jax.model.config import cut3r_224_linear, cut3r_512_dpt, parse_config_string
+from ttsa3r_jax.model.config import config_to_string, cut3r_224_linear, cut3r_512_dpt, parse_config_string
 from ttsa3r_jax.model.network import abstract_params
 
 from conftest import FIXTURES
+
+ROOT = Path(__file__).resolve().parent.parent
 
 CHECKPOINTS = ["tiny_dpt.pth", "tiny_linear.pth"]
 
@@ -227,3 +231,49 @@ def test_a_hostile_view_is_a_shape_mismatch_not_a_copy():
     with pytest.raises(ConversionError, match=r"decoder_embed.weight \(32768, 32768\)"):
         state_dict_to_params(sd, cfg)
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 256 * 1024  # KiB: 4 GiB if materialised
+
+
+def test_pth_writer_round_trips_through_our_reader_and_torch_load(tmp_path):
+    """``convert.pth_writer`` writes the torch.save zip layout without torch: our reader and the official
+    ``torch.load(weights_only=True)`` both give back every tensor bit for bit, the config string and the epoch."""
+    import argparse
+
+    import torch
+
+    from convert.pth_writer import write_checkpoint
+
+    cfg, sd, _ = read_official(FIXTURES / "tiny_dpt.pth")
+    sd = {k: np.array(v) for k, v in sd.items()}
+    sd["extra.int64"] = np.arange(-3, 3, dtype=np.int64).reshape(2, 3)
+    sd["extra.empty"] = np.zeros((0, 4), np.float32)
+    out = tmp_path / "written.pth"
+    write_checkpoint(out, sd, config_to_string(cfg), epoch=7)
+    ckpt = read_checkpoint(out)
+    assert ckpt.model_config == config_to_string(cfg) and list(ckpt.state_dict) == list(sd)
+    for k, v in sd.items():
+        got = np.asarray(ckpt.state_dict[k])
+        assert got.dtype == v.dtype and got.shape == v.shape and np.array_equal(got, v), k
+    torch.serialization.add_safe_globals([argparse.Namespace])
+    obj = torch.load(out, weights_only=True)
+    assert obj["epoch"] == 7 and obj["args"].model == config_to_string(cfg)
+    for k, v in sd.items():
+        assert np.array_equal(obj["model"][k].numpy(), v), k
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_runtime_and_converter_never_import_torch():
+    """Every module of ttsa3r_jax and convert imports without torch (torch belongs to the tests only)."""
+    code = textwrap.dedent("""
+        import importlib, pkgutil, sys
+        import convert, ttsa3r_jax
+        for pkg in (ttsa3r_jax, convert):
+            for info in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
+                if not info.name.endswith("__main__"):  # running them would start the CLI
+                    importlib.import_module(info.name)
+        assert "torch" not in sys.modules, "torch imported"
+    """)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert res.returncode == 0, res.stderr[-3000:]
+    for path in [*(ROOT / "ttsa3r_jax").rglob("*.py"), *(ROOT / "convert").rglob("*.py")]:
+        for line in path.read_text().splitlines():
+            assert not line.strip().startswith(("import torch", "from torch")), f"{path}: {line.strip()}"

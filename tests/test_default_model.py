@@ -39,3 +39,16 @@ def test_default_model_beats_random_weights_on_held_out_sequence():
     baseline = evaluate_model(rnd, seeds, num_frames=8)["summary"]
     assert trained["abs_rel"] < baseline["abs_rel"], (trained, baseline)
     assert trained["delta"] > baseline["delta"], (trained, baseline)
+
+
+def test_export_writes_both_layouts_without_torch(tmp_path):
+    """``export`` (how the default is bundled) writes the converted directory and the official-layout .pth through
+    the torch-free writer; it checks the round trip itself, and the .pth loads to the same weights."""
+    from ttsa3r_jax.training.default_model import export
+
+    model = ttsa3r_jax.load_default_model()
+    info = export(model.params, model.cfg, tmp_path / "bundle", meta={"steps": 1})
+    assert info["n_parameters"] == sum(np.size(x) for x in jax.tree_util.tree_leaves(model.params))
+    back = ttsa3r_jax.load_model(tmp_path / "bundle" / PTH_NAME)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(model.params), jax.tree_util.tree_leaves(back.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=str(path))

@@ -3,7 +3,8 @@
 ``ttsa3r_jax/examples/default_model/`` holds it twice: as our converted directory (``config.json`` + orbax
 ``params/``, what :func:`load_default_model` reads) and as ``cut3r_small_synthetic.pth`` in the official CUT3R
 checkpoint layout (``{"model": state_dict, "args": Namespace(model=<constructor string>)}``), written through the
-round-trip converter (``convert.converter.params_to_state_dict``), so the official PyTorch code can load it.
+round-trip converter (``convert.converter.params_to_state_dict``) and the torch-free ``convert.pth_writer``,
+so the official PyTorch code can load it.
 """
 
 from __future__ import annotations
@@ -49,14 +50,13 @@ def official_key_order(params, manifest: Path = KEY_MANIFEST) -> list[str]:
 
 
 def export(params, cfg, dst: Path = DEFAULT_DIR, meta: dict | None = None, overwrite: bool = True) -> dict:
-    """Write ``dst`` (converted directory) and ``dst/PTH_NAME`` (official layout; needs torch), then read the
-    .pth back through the converter and check that it gives the same parameters bit for bit."""
-    import argparse
-
+    """Write ``dst`` (converted directory) and ``dst/PTH_NAME`` (official layout, written without torch by
+    :mod:`convert.pth_writer`), then read the .pth back through the converter and check that it gives the same
+    parameters bit for bit."""
     import jax
-    import torch
 
     from convert.converter import params_to_state_dict, read_official, save_converted, state_dict_to_params
+    from convert.pth_writer import write_checkpoint
     from flax.traverse_util import flatten_dict
 
     from ..model.config import config_to_string
@@ -64,9 +64,8 @@ def export(params, cfg, dst: Path = DEFAULT_DIR, meta: dict | None = None, overw
     dst = Path(dst)
     save_converted(dst, params, cfg, extra_meta=meta or {}, overwrite=overwrite)
     sd = params_to_state_dict(jax.tree_util.tree_map(np.asarray, params), official_key_order(params))
-    torch_sd = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sd.items()}
-    args = argparse.Namespace(model=config_to_string(cfg), exp_name="ttsa3r_jax synthetic default", seed=0)
-    torch.save({"model": torch_sd, "args": args, "epoch": int((meta or {}).get("steps", 0))}, dst / PTH_NAME)
+    write_checkpoint(dst / PTH_NAME, sd, config_to_string(cfg), exp_name="ttsa3r_jax synthetic default",
+                     epoch=int((meta or {}).get("steps", 0)))
     cfg2, sd2, _ = read_official(dst / PTH_NAME)
     back, unused = state_dict_to_params(sd2, cfg2)
     a, b = flatten_dict(jax.tree_util.tree_map(np.asarray, params)), flatten_dict(back)
