@@ -172,7 +172,6 @@ def test_unknown_config_field_is_named(tmp_path):
 
 
 def test_conversion_failure_leaves_nothing(tmp_path, monkeypatch):
-    import convert.converter as conv
 
     def boom(*a, **k):
         raise RuntimeError("disk on fire")

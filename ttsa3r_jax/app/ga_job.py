@@ -20,9 +20,7 @@ is capped at ``GA_MAX_FRAMES``; subsample with ``--frame-interval`` / ``--max-fr
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -31,10 +29,10 @@ import numpy as np
 
 from ..errors import UserError
 from . import exports
-from .provenance import checkpoint_sha256, device_info, load_model_cached, software_versions
-from .run_job import (DEPTH_PNG_SCALE, RUN_INFO_NAME, FrameStats, RunOptions, RunResult, _GENERATOR,
-                      _export_intrinsics, _frame_name, _masked_depth, _model_config_string, _thumbnail,
-                      _write_png_rgb, check_output_dir, write_staged)
+from .provenance import device_info, load_model_cached, software_versions
+from .run_job import (DEPTH_PNG_SCALE, RUN_INFO_NAME, FrameStats, RunOptions, RunResult, _export_intrinsics,
+                      _frame_name, _masked_depth, _thumbnail, _write_png_rgb, check_output_dir, run_provenance,
+                      write_staged)
 from .video import FrameSource
 
 __all__ = ["GA_MAX_FRAMES", "GA_NITER", "run_ga_job", "plot_loss"]
@@ -216,22 +214,13 @@ def _run(source, frames, model, checkpoint, out: Path, tmp: Path, opts: RunOptio
               title=f"global alignment: {len(res['edges'])} pairs, final loss {res['final_loss']:.4g}")
     seconds = time.time() - started
     info = {
-        "generator": _GENERATOR,
-        "command": "run",
+        **run_provenance(source, model, checkpoint, opts),
         "global_align": {"niter": niter, "lr": GA_LR, "schedule": GA_SCHEDULE, "init": "mst",
                          "pairs": int(len(res["edges"])), "final_loss": float(res["final_loss"]),
                          "initial_loss": float(res["loss_history"][0]) if len(res["loss_history"]) else None,
                          "max_frames": GA_MAX_FRAMES,
                          "note": "official demo_ga.py pipeline: forward/backward pair sequences, MST init, Adam, "
                                  "clean_pointcloud; conf = per-image max confidence after cleaning (0 = removed)"},
-        "input": os.path.abspath(source.path),
-        "input_kind": source.kind,
-        "input_description": source.describe(),
-        "source_fps": source.source_fps,
-        "checkpoint": os.path.abspath(os.fspath(checkpoint)),
-        "checkpoint_sha256": checkpoint_sha256(checkpoint),
-        "model_config": _model_config_string(model),
-        "options": dataclasses.asdict(opts),
         "frames": n,
         "frame_size_hw": [h, w],
         "source_frames": [f.name for f in frames],

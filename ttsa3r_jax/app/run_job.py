@@ -502,9 +502,8 @@ def _write_exports(tmp: Path, opts: RunOptions, source, arrays: "_NpzStream", cl
     return points
 
 
-def _run_info(source, model, checkpoint, opts: RunOptions, got: _Collected, cloud: "_PointSample", n_points: int,
-              seconds: float, fps: float) -> dict:
-    """``run_info.json``: what was run on what, with which settings, and how long it took."""
+def run_provenance(source, model, checkpoint, opts: RunOptions) -> dict:
+    """The fields of ``run_info.json`` every run command writes: generator, input, checkpoint, model, options."""
     return {
         "generator": _GENERATOR,
         "command": "run",
@@ -516,6 +515,14 @@ def _run_info(source, model, checkpoint, opts: RunOptions, got: _Collected, clou
         "checkpoint_sha256": checkpoint_sha256(checkpoint),
         "model_config": _model_config_string(model),
         "options": dataclasses.asdict(opts),
+    }
+
+
+def _run_info(source, model, checkpoint, opts: RunOptions, got: _Collected, cloud: "_PointSample", n_points: int,
+              seconds: float, fps: float) -> dict:
+    """``run_info.json``: what was run on what, with which settings, and how long it took."""
+    return {
+        **run_provenance(source, model, checkpoint, opts),
         "frames": got.n_done,
         "frame_size_hw": list(got.hw),
         "source_frames": got.names,
