@@ -32,7 +32,7 @@ from . import exports
 from .provenance import device_info, load_model_cached, software_versions
 from .run_job import (DEPTH_PNG_SCALE, RUN_INFO_NAME, FrameStats, RunOptions, RunResult, _export_intrinsics,
                       _frame_name, _masked_depth, _thumbnail, _write_png_rgb, check_output_dir, run_provenance,
-                      write_staged)
+                      write_scene_exports, write_staged)
 from .video import FrameSource
 
 __all__ = ["GA_MAX_FRAMES", "GA_NITER", "run_ga_job", "plot_loss"]
@@ -199,14 +199,7 @@ def _run(source, frames, model, checkpoint, out: Path, tmp: Path, opts: RunOptio
     if len(points) > opts.max_points:
         keep = np.sort(np.random.default_rng(opts.seed).choice(len(points), opts.max_points, replace=False))
         points, colors = points[keep], colors[keep]
-    image_names = [f"{_frame_name(i)}.png" for i in range(n)]
-    exports.write_tum(tmp / "trajectory_tum.txt", c2w, timestamps=stamps)
-    exports.write_colmap_text(tmp / "colmap", c2w, k_exp, (h, w), image_names, points=points, colors=colors)
-    exports.write_transforms_json(tmp / "transforms.json", c2w, k_exp, (h, w),
-                                  [f"images/{name}" for name in image_names])
-    exports.write_ply(tmp / "pointcloud.ply", points, colors)
-    if opts.glb:
-        exports.write_glb(tmp / "scene.glb", points, colors, c2w, k_exp, (h, w))
+    write_scene_exports(tmp, c2w, k_exp, (h, w), stamps, points, colors, glb=opts.glb)
     plot_summary(tmp / "summary.png", c2w, np.stack([_thumbnail(x) for x in rgb]),
                  np.stack([_thumbnail(_masked_depth(x).astype(np.float32)) for x in depth]),
                  title=f"{Path(source.path).name}: global alignment, {n} frames")

@@ -469,6 +469,17 @@ def _write_frame(tmp: Path, opts: RunOptions, i: int, chunk, j: int, pred: dict,
     got.thumbs_depth.append(_thumbnail(depth.astype(np.float32)))
 
 
+def write_scene_exports(tmp: Path, c2w, k_exp, hw, timestamps, points, colors, glb: bool) -> None:
+    """The camera and scene files of a run folder: TUM trajectory, COLMAP text, transforms.json, PLY, GLB."""
+    image_names = [f"{_frame_name(i)}.png" for i in range(len(c2w))]
+    exports.write_tum(tmp / "trajectory_tum.txt", c2w, timestamps=timestamps)
+    exports.write_colmap_text(tmp / "colmap", c2w, k_exp, hw, image_names, points=points, colors=colors)
+    exports.write_transforms_json(tmp / "transforms.json", c2w, k_exp, hw, [f"images/{name}" for name in image_names])
+    exports.write_ply(tmp / "pointcloud.ply", points, colors)
+    if glb:
+        exports.write_glb(tmp / "scene.glb", points, colors, c2w, k_exp, hw)
+
+
 def _write_exports(tmp: Path, opts: RunOptions, source, arrays: "_NpzStream", cloud: "_PointSample",
                    got: _Collected) -> np.ndarray:
     """The whole-sequence exports: predictions.npz, trajectory, COLMAP, transforms.json, point cloud, GLB and the
@@ -479,7 +490,6 @@ def _write_exports(tmp: Path, opts: RunOptions, source, arrays: "_NpzStream", cl
     k_exp = np.concatenate(got.intrinsics)
     ts = np.concatenate(got.timestamps)
     h, w = got.hw
-    image_names = [f"{_frame_name(i)}.png" for i in range(got.n_done)]
     points, colors = cloud.result()
     if opts.voxel_size is not None and len(points):  # merge cells shared by points of different chunks
         n_pts = len(points)
@@ -490,13 +500,7 @@ def _write_exports(tmp: Path, opts: RunOptions, source, arrays: "_NpzStream", cl
     arrays.write(tmp / "predictions.npz")
     update_rate = np.array(arrays.memmap("update_rate"))  # (T, S): small
     arrays.remove()
-    exports.write_tum(tmp / "trajectory_tum.txt", c2w, timestamps=ts)
-    exports.write_colmap_text(tmp / "colmap", c2w, k_exp, (h, w), image_names, points=points, colors=colors)
-    exports.write_transforms_json(tmp / "transforms.json", c2w, k_exp, (h, w),
-                                  [f"images/{name}" for name in image_names])
-    exports.write_ply(tmp / "pointcloud.ply", points, colors)
-    if opts.glb:
-        exports.write_glb(tmp / "scene.glb", points, colors, c2w, k_exp, (h, w))
+    write_scene_exports(tmp, c2w, k_exp, (h, w), ts, points, colors, glb=opts.glb)
     plot_summary(tmp / "summary.png", c2w, np.stack(got.thumbs_rgb), np.stack(got.thumbs_depth),
                  update_rate=update_rate, title=f"{Path(source.path).name}: {opts.update}, {got.n_done} frames")
     return points
