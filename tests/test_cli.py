@@ -1,4 +1,5 @@
-"""End-to-end tests of the ``ttsa3r`` command line (convert, run, demo) with the tiny random-weight model.
+"""End-to-end tests of the ``ttsa3r`` command line (convert, run) with the tiny random-weight model (demo:
+``tests/test_demo.py``).
 
 Runs use --size 64 (frames 64x32) and chunks of 3 frames everywhere, so that only two programs are compiled for
 the whole file (the 3-view streaming chunk and the 6-view reconstruct reference); compiling dominates the run time.
@@ -230,7 +231,7 @@ def test_transforms_json(example_run, predictions):
 
 
 # ---------------------------------------------------------------------------------------------------------------------
-# inputs: video, frame selection, convert, demo
+# inputs: video, frame selection, convert
 # ---------------------------------------------------------------------------------------------------------------------
 
 def _write_video(path, n=10):
@@ -299,19 +300,7 @@ def test_convert_then_run_from_directory(tmp_path, reference, capsys):
     assert run_cli("convert", TINY, dst, "--quiet", "--overwrite") == 0
 
 
-@pytest.mark.slow  # three demo runs
-def test_demo_runs_and_reruns_over_its_own_output(tmp_path, capsys):
-    out = tmp_path / "demo_output"
-    assert run_cli("demo", "--out", out, "--size", SIZE, "--chunk-size", "3") == 0
-    text = capsys.readouterr().out
-    assert "mean conf" in text and str(out) in text and len(text.splitlines()) >= T + 1
-    assert (out / "predictions.npz").is_file() and (out / "run_info.json").is_file()
-    assert run_cli("demo", "--out", out, "--size", SIZE, "--chunk-size", "3", "--quiet") == 0  # replaces its own earlier output
-    other = tmp_path / "someone_elses"
-    other.mkdir()
-    (other / "keep.txt").write_text("x")
-    assert run_cli("demo", "--out", other, "--size", SIZE, "--quiet") == 2
-    assert [p.name for p in other.iterdir()] == ["keep.txt"]
+# ttsa3r demo (the default model on the bundled synthetic sequence, and --photos): tests/test_demo.py
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -417,7 +406,8 @@ def test_help_texts(capsys):
     assert run_cli("run", "--help") == 0
     text = capsys.readouterr().out
     for flag in ("--checkpoint", "--out", "--update", "--tau", "--fusion", "--reset-every", "--size",
-                 "--frame-interval", "--max-frames", "--chunk-size", "--conf-threshold", "--voxel-size", "--stride",
+                 "--frame-interval", "--max-frames", "--square-ok", "--chunk-size", "--conf-threshold", "--voxel-size",
+                 "--stride",
                  "--no-glb", "--overwrite"):
         assert flag in text
     assert run_cli() == 2  # no command: a usage error

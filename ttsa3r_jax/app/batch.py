@@ -196,7 +196,8 @@ class _Replay:
 def _load_frames(path: str, opts):
     from .video import FrameSource
 
-    source = FrameSource(path, size=opts.size, frame_interval=opts.frame_interval, max_frames=opts.max_frames)
+    source = FrameSource(path, size=opts.size, frame_interval=opts.frame_interval, max_frames=opts.max_frames,
+                         square_ok=opts.square_ok)
     try:
         chunks = list(source.chunks(opts.chunk_size))
     finally:
@@ -210,7 +211,8 @@ def _probe(path: str, opts) -> tuple[tuple[int, int], int]:
     """(model-resolution frame size (H, W), estimated number of frames) from the input's first frame."""
     from .video import FrameSource
 
-    source = FrameSource(path, size=opts.size, frame_interval=opts.frame_interval, max_frames=opts.max_frames)
+    source = FrameSource(path, size=opts.size, frame_interval=opts.frame_interval, max_frames=opts.max_frames,
+                         square_ok=opts.square_ok)
     try:
         frames = source.frames()
         first = next(frames, None)

@@ -15,12 +15,15 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-__all__ = ["main", "build_parser", "EXAMPLES_DIR", "DEMO_CHECKPOINT"]
+__all__ = ["main", "build_parser", "EXAMPLES_DIR", "DEMO_CHECKPOINT", "DEMO_SEQUENCE"]
 
 EXAMPLES_DIR = Path(__file__).resolve().parent.parent / "examples"
-DEMO_CHECKPOINT = EXAMPLES_DIR / "tiny_dpt.pth"
-#: demo resolution: the long side of the frames; 512 takes over a minute on a 2-core CPU, 320 about 20 s
-DEMO_SIZE = 320
+#: the demo's model: the bundled default model in the official checkpoint layout (converted by the demo)
+DEMO_CHECKPOINT = EXAMPLES_DIR / "default_model" / "cut3r_small_synthetic.pth"
+#: the demo's default input: a held-out synthetic sequence with ground truth (frame_*.png + ground_truth.npz)
+DEMO_SEQUENCE = EXAMPLES_DIR / "synthetic_room"
+#: demo resolution: the default model's training resolution (128x128 frames stay 128x128)
+DEMO_SIZE = 128
 from ..gates import FUSIONS, RULES, check_tau
 
 
@@ -115,6 +118,9 @@ def _add_output_options(p: argparse.ArgumentParser) -> None:
                    help="use every K-th source frame (default: every frame)")
     g.add_argument("--max-frames", type=_positive_int, default=None, metavar="N",
                    help="stop after N used frames (default: all)")
+    g.add_argument("--square-ok", action="store_true",
+                   help="keep square frames square (the official loader crops them to 4:3 at sizes other than "
+                        "224); for models trained on square inputs, e.g. the bundled default model at --size 128")
     g.add_argument("--chunk-size", type=_positive_int, default=16, metavar="N",
                    help="frames per jitted step; the recurrent state carries across chunks, so this only trades "
                         "memory for speed (default: %(default)s)")
@@ -192,19 +198,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(_ttsa3r_handler=_cmd_run)
 
     p = sub.add_parser(
-        "demo", help="run the bundled example (tiny random-weight model, 6 frames) end to end",
-        description="Run the bundled example end to end: a tiny CUT3R-format model with random weights on the "
-                    "6 example frames. It checks the installation and shows every output; the geometry itself "
-                    "is meaningless (untrained weights).")
+        "demo", help="reconstruct the bundled synthetic sequence with the bundled trained model and score it",
+        description="Run the bundled example end to end as a user would: convert the bundled default model "
+                    "(a small CUT3R trained here on synthetic rooms, official .pth layout) and reconstruct the "
+                    "bundled held-out synthetic sequence (16 frames, 128x128) with 'ttsa3r run', then print "
+                    "depth Abs Rel and delta<1.25 (one median scale for the sequence) and the camera "
+                    "trajectory error (ATE after Sim(3) alignment) against the ground truth, per frame and "
+                    "overall, beside random weights of the same architecture; they are written to "
+                    "DIR/metrics.json too. --photos instead runs the trained model on the 6 example photos "
+                    "(out of its domain: no ground truth, no metrics).")
     p.add_argument("--out", default="demo_output", metavar="DIR",
                    help="output directory (default: %(default)s); replaced if it holds an earlier run's output")
+    p.add_argument("--photos", action="store_true",
+                   help="reconstruct the 6 example photos instead (real photos are out of the synthetic-trained "
+                        "model's domain; no ground truth)")
     p.add_argument("--size", type=_image_size, default=DEMO_SIZE, metavar="N",
-                   help=f"long side of the frames (default: {DEMO_SIZE}, which keeps the CPU demo under a minute; "
-                        "512 is the real models' size)")
+                   help=f"long side of the frames (default: {DEMO_SIZE}, the default model's training resolution; "
+                        "square frames stay square; predicted depth is resized to the 128x128 ground truth for "
+                        "the metrics when N differs)")
     p.add_argument("--update", choices=RULES, default="ttsa3r", help="state update rule (default: ttsa3r)")
     p.add_argument("--chunk-size", type=_positive_int, default=16, metavar="N",
                    help="frames per jitted step (default: %(default)s)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar and no per-frame table")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no messages and no per-frame table")
     p.set_defaults(_ttsa3r_handler=_cmd_demo)
 
     _add_view(sub)
@@ -291,9 +306,10 @@ def _cmd_convert(args) -> int:
 def _run_options(args, **overrides):
     from .run_job import RunOptions
 
-    fields = {f: getattr(args, f) for f in ("update", "tau", "fusion", "reset_every", "size", "frame_interval",
-                                             "max_frames", "chunk_size", "conf_threshold", "voxel_size", "stride",
-                                             "max_points", "overwrite", "outputs") if hasattr(args, f)}
+    fields = {f: getattr(args, f) for f in ("update", "tau", "fusion", "reset_every", "size", "square_ok",
+                                             "frame_interval", "max_frames", "chunk_size", "conf_threshold",
+                                             "voxel_size", "stride", "max_points", "overwrite", "outputs")
+              if hasattr(args, f)}
     fields.update(glb=not getattr(args, "no_glb", False), previews=not getattr(args, "no_previews", False),
                   save_cameras=getattr(args, "save_cameras", False), progress=not args.quiet)
     fields.update(overrides)
@@ -402,40 +418,10 @@ def _viewer_hooks(args, log):
 
 
 def _cmd_demo(args) -> int:
-    from .run_job import check_output_dir, is_run_output, run_job
+    from .demo import run_demo
 
-    if not DEMO_CHECKPOINT.is_file():
-        raise FileNotFoundError(f"bundled demo checkpoint missing: {DEMO_CHECKPOINT} (broken installation)")
-    out = Path(args.out).expanduser().resolve()
-    overwrite = out.is_dir() and any(out.iterdir()) and is_run_output(out)
-    check_output_dir(out, overwrite)  # refuses a non-empty directory that is not an earlier run's output
-    opts = _run_options(argparse.Namespace(update=args.update, size=args.size, chunk_size=args.chunk_size,
-                                           quiet=args.quiet), overwrite=overwrite)
-    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    if not args.quiet:
-        print(f"demo: tiny random-weight model {DEMO_CHECKPOINT.name}, frames from {EXAMPLES_DIR}, "
-              f"size {args.size}, update {args.update}", file=sys.stderr)
-    import tempfile
-
-    from convert.converter import convert_checkpoint
-
-    # The main job as a user runs it: convert the official-format checkpoint, then reconstruct from the result.
-    with tempfile.TemporaryDirectory(prefix="ttsa3r-demo-") as tmp:
-        summary = convert_checkpoint(DEMO_CHECKPOINT, Path(tmp) / "model")
-        log(f"demo: converted {DEMO_CHECKPOINT.name} ({summary['n_checkpoint_keys']} tensors, "
-            f"{summary['n_parameters']:,} parameters, {len(summary['unused_keys'])} alias keys skipped)")
-        result = run_job(EXAMPLES_DIR, Path(tmp) / "model", out, opts, log=log)
-    if not args.quiet:
-        print(f"{'frame':>5}  {'depth min':>9}  {'depth max':>9}  {'mean conf':>9}  "
-              f"{'camera position (x, y, z)':>28}  {'update rate':>11}")
-        for s in result.frames:
-            pos = "(" + ", ".join(f"{v:+.3f}" for v in s.position) + ")"
-            print(f"{s.frame:>5}  {s.depth_min:>9.3f}  {s.depth_max:>9.3f}  {s.mean_conf:>9.3f}  "
-                  f"{pos:>28}  {s.mean_update_rate:>11.3f}")
-        print(f"outputs in {result.out_dir}: predictions.npz, pointcloud.ply ({result.num_points} points), "
-              "scene.glb, trajectory_tum.txt, colmap/, transforms.json, depth/, summary.png, run_info.json")
-        print("(random weights: the numbers show the pipeline works, not a real reconstruction)")
-    return 0
+    return run_demo(out=args.out, photos=args.photos, size=args.size, update=args.update,
+                    chunk_size=args.chunk_size, quiet=args.quiet)
 
 
 # ---------------------------------------------------------------------------------------------------------------------

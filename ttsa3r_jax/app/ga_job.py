@@ -98,7 +98,7 @@ def run_ga_job(input_path, checkpoint, out, options: Optional[RunOptions] = None
                         "fresh state)")
     out = check_output_dir(out, opts.overwrite, protected=(input_path, checkpoint))
     source = FrameSource(input_path, size=opts.size, frame_interval=opts.frame_interval,
-                         max_frames=opts.max_frames)
+                         max_frames=opts.max_frames, square_ok=opts.square_ok)
     try:
         if source.num_frames is not None and source.num_frames > GA_MAX_FRAMES:
             raise UserError(_too_many(source.num_frames))

@@ -73,6 +73,7 @@ class RunOptions:
     fusion: str = "mul"
     reset_every: Optional[int] = None
     size: int = 512
+    square_ok: bool = False  # square frames stay square (official loader: cropped to 4:3 unless square_ok)
     frame_interval: int = 1
     max_frames: Optional[int] = None
     chunk_size: int = 16
@@ -328,7 +329,7 @@ def run_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *
     opts = (options or RunOptions()).validate()
     out = check_output_dir(out, opts.overwrite, protected=(input_path, checkpoint))
     source = FrameSource(input_path, size=opts.size, frame_interval=opts.frame_interval,
-                         max_frames=opts.max_frames)
+                         max_frames=opts.max_frames, square_ok=opts.square_ok)
     try:
         if model is None:
             model = load_model_cached(checkpoint)

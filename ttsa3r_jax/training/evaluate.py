@@ -6,12 +6,18 @@ alignment (``ttsa3r_jax.eval.pose_metrics``), also in percent of the trajectory'
 between two ground-truth camera centres).
 
     python -m ttsa3r_jax.training.evaluate [--model DIR] [--frames 16] [--sequences 8] [--update cut3r ...]
+
+The bundled demo sequence ``ttsa3r_jax/examples/synthetic_room/`` (PNG frames + ``ground_truth.npz``, what
+``ttsa3r demo`` scores) is one held-out sequence rendered by :func:`write_demo_sequence`:
+
+    python -m ttsa3r_jax.training.evaluate --write-demo-sequence [DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 from typing import Iterable, Optional
 
 import numpy as np
@@ -47,6 +53,84 @@ def trajectory_errors(pred_c2w, gt_c2w):
     res = evaluate_poses(np.asarray(pred_c2w, np.float64), gt)
     pct = 100.0 * res.ate / extent if extent > 0 and np.isfinite(res.ate) else float("nan")
     return dict(ate=float(res.ate), ate_pct=float(pct), extent=extent)
+
+
+def aligned_position_errors(pred_c2w, gt_c2w) -> np.ndarray:
+    """Per-frame camera-centre error (metres) after the Sim(3) Umeyama alignment of the predicted centres onto the
+    ground truth's (first camera as world frame, as :func:`trajectory_errors`); its RMS is the ATE."""
+    from ..eval.pose_metrics import umeyama_alignment
+
+    gt = np.asarray(gt_c2w, np.float64)
+    gt = np.linalg.inv(gt[0]) @ gt
+    est = np.asarray(pred_c2w, np.float64)[:, :3, 3]
+    r, t, s = umeyama_alignment(est, gt[:, :3, 3], with_scale=True)
+    return np.linalg.norm(gt[:, :3, 3] - ((s * est) @ r.T + t), axis=1)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the bundled demo sequence (examples/synthetic_room): one held-out sequence with its ground truth
+
+#: how ``examples/synthetic_room`` is rendered: ``render_clip(seed, num_frames, size, stride, trajectory=...)``
+DEMO_SEQUENCE = dict(seed=TEST_SEED_BASE + 1001, num_frames=16, size=(128, 128), stride=2, trajectory="walk")
+DEMO_SEQUENCE_DIR = Path(__file__).resolve().parent.parent / "examples" / "synthetic_room"
+GROUND_TRUTH_NAME = "ground_truth.npz"
+
+
+def _frame_file(i: int) -> str:
+    return f"frame_{i:03d}.png"
+
+
+def render_demo_sequence() -> dict:
+    """The demo sequence rendered afresh: ``images`` (T,H,W,3) float32 in [-1, 1], ``frames`` (T,H,W,3) uint8
+    (what the PNGs hold: ``round((image + 1) * 127.5)``), ``depth``, ``cam_to_world``, ``intrinsics`` (float32),
+    ``seed``, ``trajectory``, ``stride``."""
+    from .trainer import render_clip
+
+    d = DEMO_SEQUENCE
+    seq = render_clip(d["seed"], d["num_frames"], d["size"], stride=d["stride"], trajectory=d["trajectory"])
+    frames = np.clip(np.rint((seq["images"].astype(np.float64) + 1.0) * 127.5), 0, 255).astype(np.uint8)
+    return dict(seq, frames=frames, seed=d["seed"], trajectory=d["trajectory"], stride=d["stride"])
+
+
+def write_demo_sequence(dst=DEMO_SEQUENCE_DIR) -> Path:
+    """Write the demo sequence into ``dst``: ``frame_000.png`` ... (RGB, 8 bit) and ``ground_truth.npz``
+    (compressed: ``depth`` (T,H,W) metres along the camera z, ``cam_to_world`` (T,4,4) OpenCV axes,
+    ``intrinsics`` (T,3,3), ``seed``, ``trajectory``, ``stride``). Other files in ``dst`` (its README) are kept;
+    stale frames are removed. Deterministic: the same seed gives the same pixels and arrays."""
+    from PIL import Image
+
+    dst = Path(dst)
+    dst.mkdir(parents=True, exist_ok=True)
+    seq = render_demo_sequence()
+    for old in dst.glob("frame_*.png"):
+        old.unlink()
+    for i, frame in enumerate(seq["frames"]):
+        Image.fromarray(frame).save(dst / _frame_file(i), optimize=True)
+    np.savez_compressed(dst / GROUND_TRUTH_NAME, depth=seq["depth"], cam_to_world=seq["cam_to_world"],
+                        intrinsics=seq["intrinsics"], seed=np.int64(seq["seed"]),
+                        trajectory=np.array(seq["trajectory"]), stride=np.int64(seq["stride"]))
+    return dst
+
+
+def load_demo_sequence(src=DEMO_SEQUENCE_DIR) -> dict:
+    """The bundled demo sequence: ``frames`` (T,H,W,3) uint8 from the PNGs, ``images`` in [-1, 1] (the model
+    input, ``(u8 / 255 - 0.5) / 0.5``), ``frame_files`` and the arrays of ``ground_truth.npz``."""
+    from PIL import Image
+
+    src = Path(src)
+    files = sorted(src.glob("frame_*.png"))
+    if not files or not (src / GROUND_TRUTH_NAME).is_file():
+        raise FileNotFoundError(f"no demo sequence in {src} (expected frame_*.png and {GROUND_TRUTH_NAME})")
+    frames = np.stack([np.asarray(Image.open(f).convert("RGB")) for f in files])
+    with np.load(src / GROUND_TRUTH_NAME) as z:
+        gt = {k: z[k] for k in z.files}
+    out = dict(frames=frames, images=(frames.astype(np.float32) / np.float32(255.0) - np.float32(0.5))
+               / np.float32(0.5), frame_files=files, depth=gt["depth"], cam_to_world=gt["cam_to_world"],
+               intrinsics=gt["intrinsics"], seed=int(gt["seed"]), trajectory=str(gt["trajectory"]),
+               stride=int(gt["stride"]))
+    if out["depth"].shape != frames.shape[:3]:
+        raise ValueError(f"{src}: depth {out['depth'].shape} does not match the frames {frames.shape[:3]}")
+    return out
 
 
 def _lean_predict(model, images) -> dict:
@@ -98,7 +182,13 @@ def main(argv=None) -> int:
     ap.add_argument("--random-baseline", action="store_true", help="also score the same architecture, random weights")
     ap.add_argument("--per-frame", action="store_true", help="print per-frame depth metrics too")
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--write-demo-sequence", nargs="?", const=str(DEMO_SEQUENCE_DIR), default=None, metavar="DIR",
+                    help="only (re)write the bundled demo sequence (default DIR: examples/synthetic_room) and exit")
     args = ap.parse_args(argv)
+    if args.write_demo_sequence is not None:
+        dst = write_demo_sequence(args.write_demo_sequence)
+        print(f"wrote {DEMO_SEQUENCE['num_frames']} frames and {GROUND_TRUTH_NAME} to {dst} ({DEMO_SEQUENCE})")
+        return 0
     model = ttsa3r_jax.load_model(args.model)
     seeds = [TEST_SEED_BASE + i for i in range(args.sequences)]
     from .trainer import render_clip
