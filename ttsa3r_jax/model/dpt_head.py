@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from .config import ModelConfig
+from .layers import PatchConv, PatchConvTranspose
 from .pose_head import pose_conditioned, pose_prologue
 from .postprocess import HEADS, pts_conf, rgb_sigmoid
 
@@ -52,7 +53,7 @@ def conv3x3(features: int, bias: bool = True, strides: int = 1, name=None, dtype
 
 
 def conv1x1(features: int, name=None, dtype=None):
-    return nn.Conv(features, (1, 1), padding="VALID", dtype=dtype, name=name)
+    return PatchConv(features, 1, dtype=dtype, name=name)
 
 
 class ResidualConvUnit(nn.Module):
@@ -119,11 +120,9 @@ class DPTAdapter(nn.Module):
         maps = [t.reshape(hp, wp, t.shape[-1]) for t in tokens]
         d, dt = LAYER_DIMS, self.dtype
         l1 = conv1x1(d[0], name="act_postprocess_0_0", dtype=dt)(maps[0])
-        l1 = nn.ConvTranspose(d[0], (4, 4), strides=(4, 4), padding="VALID", dtype=dt,
-                              name="act_postprocess_0_1")(l1)
+        l1 = PatchConvTranspose(d[0], 4, dtype=dt, name="act_postprocess_0_1")(l1)
         l2 = conv1x1(d[1], name="act_postprocess_1_0", dtype=dt)(maps[1])
-        l2 = nn.ConvTranspose(d[1], (2, 2), strides=(2, 2), padding="VALID", dtype=dt,
-                              name="act_postprocess_1_1")(l2)
+        l2 = PatchConvTranspose(d[1], 2, dtype=dt, name="act_postprocess_1_1")(l2)
         l3 = conv1x1(d[2], name="act_postprocess_2_0", dtype=dt)(maps[2])
         l4 = conv1x1(d[3], name="act_postprocess_3_0", dtype=dt)(maps[3])
         l4 = conv3x3(d[3], strides=2, name="act_postprocess_3_1", dtype=dt)(l4)

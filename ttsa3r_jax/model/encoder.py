@@ -10,7 +10,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from .config import ModelConfig
-from .layers import EncoderBlock, layer_norm
+from .layers import EncoderBlock, PatchConv, layer_norm
 
 
 def patch_positions(hp: int, wp: int) -> jnp.ndarray:
@@ -20,7 +20,8 @@ def patch_positions(hp: int, wp: int) -> jnp.ndarray:
 
 
 class PatchEmbed(nn.Module):
-    """Conv(k=p, stride=p) then flatten row-major; no additive position embedding (RoPE carries positions)."""
+    """Conv(k=p, stride=p) (as a product over patches) then flatten row-major; no additive position embedding
+    (RoPE carries positions)."""
     dim: int
     patch: int
     dtype: object = None
@@ -28,8 +29,7 @@ class PatchEmbed(nn.Module):
     @nn.compact
     def __call__(self, image):
         h, w, _ = image.shape
-        x = nn.Conv(self.dim, (self.patch, self.patch), strides=(self.patch, self.patch), padding="VALID",
-                    dtype=self.dtype, name="proj")(image)
+        x = PatchConv(self.dim, self.patch, dtype=self.dtype, name="proj")(image)
         return x.reshape(-1, self.dim).astype(jnp.float32), patch_positions(h // self.patch, w // self.patch)
 
 

@@ -63,6 +63,54 @@ def apply_rope(x: Array, pos: Optional[Array], base: Optional[float], fp16: bool
 Dtype = Optional[Any]  # compute dtype of the matmuls and convolutions: None = float32 (the parity path)
 
 
+class PatchConv(nn.Module):
+    """``nn.Conv(features, (k, k), strides=k, padding="VALID")`` written as one matrix product over patches.
+
+    Same parameters (``kernel (k, k, C_in, C_out)``, ``bias``, same initialisers) and the same values up to float32
+    summation order (bit for bit at the model's shapes, measured on CPU); XLA's CPU convolution is slower for these
+    shapes (a 1x1 convolution to 4 channels at 512x144: 33 ms as a convolution, 2.8 ms as a product). ``k = 1`` is
+    the pointwise convolution of the heads, ``k = patch`` the patch embedding. Input ``(H, W, C_in)``, output
+    ``(H // k, W // k, C_out)``.
+    """
+    features: int
+    size: int = 1
+    use_bias: bool = True
+    dtype: Dtype = None
+
+    @nn.compact
+    def __call__(self, x):
+        k = self.size
+        h, w, c = x.shape
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32) if self.use_bias \
+            else None
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        if k > 1:  # (H, W, C) -> (H/k, W/k, k*k*C) in the kernel's (ky, kx, c) order
+            x = x.reshape(h // k, k, w // k, k, c).transpose(0, 2, 1, 3, 4).reshape(h // k, w // k, k * k * c)
+        y = jnp.dot(x, kernel.reshape(k * k * c, self.features))
+        return y if bias is None else y + bias
+
+
+class PatchConvTranspose(nn.Module):
+    """``nn.ConvTranspose(features, (k, k), strides=k, padding="VALID")`` (stride equal to the kernel, so output
+    blocks do not overlap) as one product: every input pixel writes a ``k x k`` block. flax correlates a dilated
+    input, so block offset ``(a, b)`` takes the kernel's ``(k-1-a, k-1-b)`` tap. Same parameters and the same
+    values (bit for bit at the model's shapes on CPU) as the flax module."""
+    features: int
+    size: int
+    dtype: Dtype = None
+
+    @nn.compact
+    def __call__(self, x):
+        k = self.size
+        h, w, c = x.shape
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        y = jnp.einsum("hwc,abco->hawbo", x, kernel[::-1, ::-1]) + bias
+        return y.reshape(h * k, w * k, self.features)
+
+
 def _cast(x: Array, dtype: Dtype) -> Array:
     return x if dtype is None else x.astype(dtype)
 
