@@ -23,11 +23,14 @@ def test_sweep_slices_equal_their_own_runs(tiny_dpt, images):
     sweep = ttsa3r_jax.reconstruct_sweep(tiny_dpt, images, update="ttsa3r", tau=taus)
     assert sweep.update_rate.shape == (3,) + (images.shape[0], 36)
     assert sweep.pts3d_in_self_view.shape == (3,) + images.shape
+    vmapped = ttsa3r_jax.reconstruct_sweep(tiny_dpt, images, update="ttsa3r", tau=taus, stacking="vmap")
     for i, tau in enumerate(taus):
         single = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", tau=tau)
-        # a vmapped sweep is another compiled program than a single run (other fusions, so other float32
-        # roundings from frame 0 on): measured 1.8e-6 to 2.0e-6 per slice; 1e-6 is not reachable
-        assert max_rel_predictions({k: v[i] for k, v in sweep.items()}, single) < 5e-6, tau
+        # CPU default stacking="map": each slice runs its single run's computation (measured: identical)
+        assert max_rel_predictions({k: v[i] for k, v in sweep.items()}, single) <= 1e-6, tau
+        # stacking="vmap" (the accelerators' default) batches the arithmetic, so other fusions and float32
+        # roundings from frame 0 on: measured 1.8e-6 to 2.0e-6 per slice
+        assert max_rel_predictions({k: v[i] for k, v in vmapped.items()}, single) < 5e-6, tau
     # the settings really differ
     assert np.abs(np.asarray(sweep.update_rate[0] - sweep.update_rate[2])).max() > 1e-2
 
@@ -53,7 +56,7 @@ def test_batch_of_videos_with_lengths(tiny_dpt, images):
     assert pred.camera_pose.shape == (3, 6, 7)
     for b, n in enumerate(lengths):
         own = ttsa3r_jax.reconstruct(tiny_dpt, batch[b, :n], update="ttsa3r", reset_every=3)
-        assert max_rel_predictions({k: v[b, :n] for k, v in pred.items()}, own) < 1e-4, b
+        assert max_rel_predictions({k: v[b, :n] for k, v in pred.items()}, own) <= 1e-6, b  # map: identical
         # padded frames are zeroed and never influence anything
         assert np.all(np.asarray(pred.update_rate[b, n:]) == 0)
 
@@ -64,7 +67,7 @@ def test_sweep_over_a_batch(tiny_dpt, images):
     pred = ttsa3r_jax.reconstruct_sweep(tiny_dpt, batch, tau=[1.0, 2.0], lengths=[3, 2])
     assert pred.update_rate.shape == (2, 2, 3, 36)
     own = ttsa3r_jax.reconstruct(tiny_dpt, images[3:5], update="ttsa3r", tau=2.0)
-    assert max_rel_predictions({k: v[1, 1, :2] for k, v in pred.items()}, own) < 1e-4
+    assert max_rel_predictions({k: v[1, 1, :2] for k, v in pred.items()}, own) <= 1e-6
 
 
 @pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
@@ -147,7 +150,7 @@ def test_mixed_sweep_with_resets_follows_each_rules_reset_path(tiny_dpt, images)
     sweep = ttsa3r_jax.reconstruct_sweep(tiny_dpt, images, update=["ttt3r", "ttsa3r"], reset_every=3)
     for i, update in enumerate(["ttt3r", "ttsa3r"]):
         own = ttsa3r_jax.reconstruct(tiny_dpt, images, update=update, reset_every=3)
-        assert max_rel_predictions({k: v[i] for k, v in sweep.items()}, own) < 5e-6, update  # measured <= 2.5e-6
+        assert max_rel_predictions({k: v[i] for k, v in sweep.items()}, own) <= 1e-6, update  # measured 0
     forced = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", reset_every=3, reset_pose="token")
     assert np.abs(np.asarray(forced.camera_pose[3:]) - np.asarray(sweep.camera_pose[1, 3:])).max() > 1e-4
 

@@ -23,9 +23,16 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # Sharded vs one device, max abs error / max |reference| per prediction (every one but the focal, which
 # conftest.max_rel_predictions explains is ill-conditioned with random weights; intrinsics carry the focal too).
-# Measured here (4 CPU devices): 1.8e-6 worst (cam_to_world; sweep 2.0e-6); one device against itself, the same 3
-# videos as one batch of 3 vs three batches of 1: 9.7e-6.
+# Measured here (4 CPU devices), CPU default stacking="map" (videos one after the other): 2.1e-6 worst
+# (cam_to_world; the same for the sweep and with single-threaded Eigen, so it is the shard_map program's own
+# float32 roundings, not threading), sharded vs one device's single runs and vs its batch of 3.
 SHARD_BAR = 1e-5
+# On one device, with "map" a batch of 3 equals the three single runs exactly (measured 0.0; it was 9.7e-6 when
+# batches were always vmapped).
+SAME_BAR = 1e-6
+# stacking="vmap" (batched arithmetic, the accelerator default) on the same mesh: measured 8.2e-6 against one
+# device's vmapped batch of 3 and 8.8e-6 against the mapped run (depth), 0.0 with single-threaded Eigen.
+VMAP_BAR = 2e-5
 
 
 def test_pad_and_unpad_batch():
@@ -82,6 +89,9 @@ _SCRIPT = textwrap.dedent("""
         return {k: np.concatenate([p[k] for p in parts], axis=axis) for k in parts[0]}
 
     got = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh)
+    one_batch = reconstruct(model, videos, "ttsa3r", lengths=lengths)  # one device, the whole batch
+    got_vmap = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh, stacking="vmap")
+    one_batch_vmap = reconstruct(model, videos, "ttsa3r", lengths=lengths, stacking="vmap")
     # one device, the per-device batch of the 4-device run (1 video)
     plain = stack([reconstruct(model, videos[i:i + 1], "ttsa3r", lengths=lengths[i:i + 1]) for i in range(3)], 0)
     sweep = dict(update=["ttsa3r", "cut3r"], tau=[1.5, 2.0])
@@ -97,7 +107,8 @@ _SCRIPT = textwrap.dedent("""
     shards = sorted((s.device.id, s.data.shape[0]) for s in placed[2].addressable_shards)
 
     print("RESULT " + json.dumps({
-        "vs_plain": rel(got, plain),
+        "vs_plain": rel(got, plain), "vs_one_batch": rel(got, one_batch), "batch_vs_singles": rel(one_batch, plain),
+        "vmap_vs_one_batch": rel(got_vmap, one_batch_vmap), "vmap_vs_map": rel(got_vmap, got),
         "sweep_vs_plain": rel(got_sweep, plain_sweep), "shards": shards,
         "shapes": {k: list(v.shape) for k, v in got.items()},
         "sweep_shapes": {k: list(v.shape) for k, v in got_sweep.items()}}))
@@ -124,7 +135,17 @@ def test_sharded_reconstruct_equals_one_device(four_devices):
     assert res["shapes"]["depth"] == [3, 2, 32, 32] and res["shapes"]["cam_to_world"] == [3, 2, 4, 4]
     worst = max(res["vs_plain"].values())
     assert worst <= SHARD_BAR, res["vs_plain"]
+    assert max(res["vs_one_batch"].values()) <= SHARD_BAR, res["vs_one_batch"]
+    assert max(res["batch_vs_singles"].values()) <= SAME_BAR, res["batch_vs_singles"]
     print(f"sharded vs one device: max rel {worst:.3g}")
+
+
+@pytest.mark.slow
+def test_sharded_vmap_stacking_equals_one_device(four_devices):
+    """The accelerators' default (batched arithmetic) on the same mesh: equal up to float32 summation order."""
+    res = four_devices
+    assert max(res["vmap_vs_one_batch"].values()) <= VMAP_BAR, res["vmap_vs_one_batch"]
+    assert max(res["vmap_vs_map"].values()) <= VMAP_BAR, res["vmap_vs_map"]
 
 
 @pytest.mark.slow

@@ -19,14 +19,14 @@ from .loading import Model, load_model, with_dtype  # noqa: F401  (re-exported)
 from .memory import trim_after_compile
 from .model.config import ModelConfig
 from .predictions import OUTPUTS, STATE_OUTPUTS, Predictions, add_camera_geometry, derive, heads_for  # noqa: F401
-from .recurrent import StepOptions, bucket_size, scan_views, view_schedule
+from .recurrent import StepOptions, bucket_size, check_stacking, scan_views, view_schedule
 from .validation import (POSE_CHAININGS, check_image_values, check_images, check_outputs,  # noqa: F401
                          check_pose_chaining, check_reset_every, pad_axis, reset_pose_param)
 
 
 @functools.lru_cache(maxsize=32)
 def _compiled(cfg: ModelConfig, options: StepOptions, sweep: bool, batched: bool, pose_chaining: str = "anchored",
-              outputs: Optional[tuple[str, ...]] = None):
+              outputs: Optional[tuple[str, ...]] = None, stacking: str = "vmap"):
     """One jitted program: scan, axis layout, derived outputs, batch masking, selection of ``outputs``.
 
     Arguments ``(params, gate, images, frames, resets, valid, kept, keep_t)``: images padded to a bucket of frames,
@@ -34,7 +34,8 @@ def _compiled(cfg: ModelConfig, options: StepOptions, sweep: bool, batched: bool
     ``keep_t`` ``([B], T)`` which frames are real. Output axes ``([K], [B], T, ...)``.
     """
     def run(params, gate, images, frames, resets, valid, kept, keep_t):
-        raw = scan_views(params, cfg, gate, images, frames, resets, valid, options, sweep, batched=batched)[1]
+        raw = scan_views(params, cfg, gate, images, frames, resets, valid, options, sweep, batched=batched,
+                         stacking=stacking)[1]
         # (V, [B], [K], ...) -> ([K], [B], V, ...)
         lead = int(batched) + int(sweep)
         raw = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, lead), raw)
@@ -56,7 +57,7 @@ def reconstruct(model: Model, images, update: str = "cut3r", *, tau: float = gat
                 fusion: str = "mul", abs_after_mean: bool = True, reset_every: Optional[int] = None,
                 reset_pose: Optional[str] = None, pose_chaining: str = "anchored",
                 lengths: Optional[Sequence[int]] = None, return_states: bool = False,
-                outputs: Optional[Sequence[str]] = None, mesh=None) -> Predictions:
+                outputs: Optional[Sequence[str]] = None, mesh=None, stacking: Optional[str] = None) -> Predictions:
     """Reconstruct a video ``(T, H, W, 3)`` (or a batch ``(B, T, H, W, 3)`` with ``lengths``) in one jitted scan.
 
     ``update``: cut3r | ttt3r | ttsa3r | taum | scum. ``reset_every=N`` resets state and memory after every N-th
@@ -73,26 +74,32 @@ def reconstruct(model: Model, images, update: str = "cut3r", *, tau: float = gat
     compiled program serves every length of a bucket. Arrays come back as numpy arrays on the host.
     ``mesh``: a ``jax.sharding.Mesh`` (``ttsa3r_jax.sharding.make_mesh()``) to split a batch over its devices
     (:mod:`ttsa3r_jax.sharding`); the result equals one device's.
+    ``stacking``: how the videos of a batch share the program: ``"map"`` (one after the other: each video's result
+    equals its own single run bit for bit, whatever the batch size or the device count) or ``"vmap"`` (batched
+    arithmetic: equal up to float32 summation order); None: ``"map"`` on CPU, ``"vmap"`` on accelerators
+    (:func:`ttsa3r_jax.recurrent.default_stacking`).
     """
     gate = gates_lib.gate_config(update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
     return _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, return_states,
-                sweep=False, outputs=outputs, mesh=mesh)
+                sweep=False, outputs=outputs, mesh=mesh, stacking=stacking)
 
 
 def reconstruct_sweep(model: Model, images, update="ttsa3r", *, tau=gates_lib.DEFAULT_TAU, fusion="mul",
                       abs_after_mean=True, reset_every: Optional[int] = None, reset_pose: Optional[str] = None,
                       pose_chaining: str = "anchored", lengths: Optional[Sequence[int]] = None,
                       return_states: bool = False, outputs: Optional[Sequence[str]] = None,
-                      mesh=None) -> Predictions:
-    """Run K gate settings at once: any of ``update``, ``tau``, ``fusion``, ``abs_after_mean`` may be a list (lists
-    broadcast). The encoder runs once per frame; only the recurrence is vmapped. Arrays gain a leading K axis."""
+                      mesh=None, stacking: Optional[str] = None) -> Predictions:
+    """Run K gate settings in one program: any of ``update``, ``tau``, ``fusion``, ``abs_after_mean`` may be a list
+    (lists broadcast). The encoder runs once per frame for all settings; only the recurrence runs per setting,
+    as ``stacking`` says (see :func:`reconstruct`; on CPU by default one setting after the other, so each slice
+    equals the single run with that setting bit for bit). Arrays gain a leading K axis."""
     gate, _ = gates_lib.stack_gate_configs(update=update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
     return _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, return_states,
-                sweep=True, outputs=outputs, mesh=mesh)
+                sweep=True, outputs=outputs, mesh=mesh, stacking=stacking)
 
 
 def _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, return_states, sweep,
-         outputs=None, mesh=None):
+         outputs=None, mesh=None, stacking=None):
     if not isinstance(model, Model):
         raise TypeError(f"model must be a ttsa3r_jax.Model (from load_model), got {type(model).__name__}")
     check_pose_chaining(pose_chaining)
@@ -127,7 +134,8 @@ def _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, r
     valid = pad_axis(valid, v_pad, axis=-1)
     frames, resets = pad_axis(frames, v_pad), pad_axis(resets, v_pad)
     imgs = pad_axis(imgs, t_pad, axis=-4)
-    fn = _compiled(cfg, options, sweep, batched, pose_chaining, outputs)
+    fn = _compiled(cfg, options, sweep, batched, pose_chaining, outputs,
+                   check_stacking(stacking) if (sweep or batched) else "vmap")
     args = (model.params, gate, imgs, frames, resets, valid, kept, keep_t)
     with trim_after_compile():
         pred = jax.device_get(fn(*args) if mesh is None else sharding.call(mesh, fn, sweep, *args))

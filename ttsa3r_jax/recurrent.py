@@ -131,11 +131,54 @@ def bucket_size(n: int, minimum: int = 4) -> int:
     return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
 
 
+STACKINGS = ("map", "vmap")
+
+
+def default_stacking() -> str:
+    """How a sweep's settings and a batch's videos share one program: ``"map"`` (a loop, one setting / video at a
+    time: every slice runs exactly the computation of its own single run, so it equals that run bit for bit) on
+    CPU, where batching gains little (measured at the released size: B = 4 videos ran at 1.07x the frames/s of one);
+    ``"vmap"`` (batched arithmetic, equal to single runs up to float32 summation order) on accelerators, where
+    batching is the point."""
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+def check_stacking(stacking: Optional[str]) -> str:
+    from .errors import UserError
+
+    if stacking is None:
+        return default_stacking()
+    if stacking not in STACKINGS:
+        raise UserError(f"stacking must be one of {', '.join(STACKINGS)} (or None for the backend's default), "
+                        f"got {stacking!r}")
+    return stacking
+
+
+def _over_leading(fn, in_axes, stacking: str):
+    """``fn`` over the leading axis of the arguments whose ``in_axes`` entry is 0 (others passed whole): ``vmap``,
+    or ``lax.map`` (sequential) for ``"map"``."""
+    if stacking == "vmap":
+        return jax.vmap(fn, in_axes=in_axes)
+    mapped_at = [i for i, a in enumerate(in_axes) if a == 0]
+
+    def looped(*args):
+        def one(xs):
+            full = list(args)
+            for i, x in zip(mapped_at, xs):
+                full[i] = x
+            return fn(*full)
+
+        return jax.lax.map(one, tuple(args[i] for i in mapped_at))
+
+    return looped
+
+
 def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, view_frames, view_resets,
                view_valid, options: StepOptions, sweep: bool = False, carry: Optional[RecurrentState] = None,
-               batched: bool = False):
-    """Scan over views: encode each view's frame once, then run the recurrent step (vmapped over a stacked
-    ``gate`` when ``sweep``, and over videos when ``batched``).
+               batched: bool = False, stacking: str = "vmap"):
+    """Scan over views: encode each view's frame once, then run the recurrent step (over a stacked ``gate`` when
+    ``sweep``, and over videos when ``batched``; ``stacking`` says how: ``"vmap"`` or ``"map"``, see
+    :func:`default_stacking`).
 
     ``images (T, H, W, 3)`` (``(B, T, H, W, 3)`` when batched); ``view_frames`` / ``view_resets`` ``(V,)`` (indices
     into the frame axis; shared by the videos of a batch); ``view_valid`` ``(V,)`` (``(B, V)`` when batched).
@@ -163,7 +206,7 @@ def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, vie
 
     def run(c, frame, reset_after, valid):
         if batched:
-            feat, pos = jax.vmap(lambda im: encode(params, cfg, im))(images[:, frame])
+            feat, pos = _over_leading(lambda im: encode(params, cfg, im), (0,), stacking)(images[:, frame])
             pos = pos[0]
         else:
             feat, pos = encode(params, cfg, images[frame])
@@ -172,9 +215,9 @@ def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, vie
             return step(params, cfg, g, c1, f, pos, hw, reset_after, v, options, initial, need_abs)
 
         if sweep:
-            rec = jax.vmap(rec, in_axes=(0, 0, None, None))
+            rec = _over_leading(rec, (0, 0, None, None), stacking)
         if batched:
-            rec = jax.vmap(rec, in_axes=(0, None, 0, 0))
+            rec = _over_leading(rec, (0, None, 0, 0), stacking)
         return rec(c, gate, feat, valid)
 
     out_shape = jax.eval_shape(run, carry, view_frames[0], view_resets[0], valid_xs[0])[1]
