@@ -52,3 +52,22 @@ def test_export_writes_both_layouts_without_torch(tmp_path):
     back = ttsa3r_jax.load_model(tmp_path / "bundle" / PTH_NAME)
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(model.params), jax.tree_util.tree_leaves(back.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=str(path))
+
+
+def test_official_key_order_needs_no_test_fixture():
+    """The export's key list comes from the key table alone (the runtime reads nothing under tests/); it holds
+    exactly the keys of the released linear checkpoint's list that this smaller config has, and the bundled
+    .pth was written with them."""
+    from pathlib import Path
+
+    from ttsa3r_jax.training.default_model import official_key_order
+    from convert.converter import read_official
+
+    model = ttsa3r_jax.load_default_model()
+    own = official_key_order(model.params)
+    manifest = Path(__file__).resolve().parent / "fixtures" / "full_224_linear_manifest.json"
+    released = official_key_order(model.params, manifest)
+    assert len(own) == len(set(own)) == len(jax.tree_util.tree_leaves(model.params))
+    assert set(own) == set(released)
+    _, sd, _ = read_official(DEFAULT_DIR / PTH_NAME)
+    assert set(sd) == set(own)

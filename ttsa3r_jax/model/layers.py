@@ -63,6 +63,14 @@ def apply_rope(x: Array, pos: Optional[Array], base: Optional[float], fp16: bool
 Dtype = Optional[Any]  # compute dtype of the matmuls and convolutions: None = float32 (the parity path)
 
 
+def _conv_parameters(module: nn.Module, x: Array, size: int, features: int, use_bias: bool):
+    """The parameters ``nn.Conv`` / ``nn.ConvTranspose`` declare (same names, shapes, initialisers, so the same
+    values from the same key), promoted with ``x`` to the module's compute dtype: ``(x, kernel, bias or None)``."""
+    kernel = module.param("kernel", nn.initializers.lecun_normal(), (size, size, x.shape[-1], features), jnp.float32)
+    bias = module.param("bias", nn.initializers.zeros_init(), (features,), jnp.float32) if use_bias else None
+    return nn.dtypes.promote_dtype(x, kernel, bias, dtype=module.dtype)
+
+
 class PatchConv(nn.Module):
     """``nn.Conv(features, (k, k), strides=k, padding="VALID")`` written as one matrix product over patches.
 
@@ -81,10 +89,7 @@ class PatchConv(nn.Module):
     def __call__(self, x):
         k = self.size
         h, w, c = x.shape
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features), jnp.float32)
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32) if self.use_bias \
-            else None
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        x, kernel, bias = _conv_parameters(self, x, k, self.features, self.use_bias)
         if k > 1:  # (H, W, C) -> (H/k, W/k, k*k*C) in the kernel's (ky, kx, c) order
             x = x.reshape(h // k, k, w // k, k, c).transpose(0, 2, 1, 3, 4).reshape(h // k, w // k, k * k * c)
         y = jnp.dot(x, kernel.reshape(k * k * c, self.features))
@@ -104,9 +109,7 @@ class PatchConvTranspose(nn.Module):
     def __call__(self, x):
         k = self.size
         h, w, c = x.shape
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features), jnp.float32)
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        x, kernel, bias = _conv_parameters(self, x, k, self.features, True)
         y = jnp.einsum("hwc,abco->hawbo", x, kernel[::-1, ::-1]) + bias
         return y.reshape(h * k, w * k, self.features)
 

@@ -16,8 +16,6 @@ import numpy as np
 
 DEFAULT_DIR = Path(__file__).resolve().parent.parent / "examples" / "default_model"
 PTH_NAME = "cut3r_small_synthetic.pth"
-# The official key list of the linear-head architecture (every key our smaller config has is among them).
-KEY_MANIFEST = Path(__file__).resolve().parents[2] / "tests" / "fixtures" / "full_224_linear_manifest.json"
 
 
 def load_default_model(dtype: str = "float32"):
@@ -29,12 +27,18 @@ def load_default_model(dtype: str = "float32"):
     return load_model(DEFAULT_DIR, dtype=dtype)
 
 
-def official_key_order(params, manifest: Path = KEY_MANIFEST) -> list[str]:
-    """Official state-dict keys of ``params`` (in the official order), taken from the released model's key list."""
+def official_key_order(params, manifest: Path | None = None) -> list[str]:
+    """Official state-dict keys of ``params``: by default each leaf's :func:`convert.converter.official_key` in the
+    params tree's order (module order, as ``state_dict()`` lists them); with ``manifest`` (a key list of a released
+    checkpoint, e.g. ``tests/fixtures/full_224_linear_manifest.json``) in that checkpoint's order. Either way every
+    parameter must have a key."""
     from flax.traverse_util import flatten_dict
+    from convert.converter import official_key
     from convert.key_table import alias_target, classify
 
     flat = flatten_dict(params)
+    if manifest is None:
+        return [official_key(path) for path in flat]
     keys = []
     for key in json.loads(Path(manifest).read_text())["keys"]:
         if alias_target(key) is not None:
