@@ -96,3 +96,25 @@ def test_malformed_head_modes_are_config_errors(value):
 
     with pytest.raises(ConfigError, match="depth_mode="):
         cut3r_512_dpt().replace(depth_mode=value).validate()
+
+
+def test_config_string_loads_in_every_official_repository():
+    """CUT3R's and TTSA3R's ARCroco3DStereoConfig refuse TTT3R's ``model_update_type`` (measured: the official
+    TTSA3R code failed on our .pth with "unexpected keyword argument 'model_update_type'"): it is written only when
+    it is not the default, and the string still round-trips either way."""
+    import dataclasses
+
+    text = config_to_string(cut3r_224_linear())
+    assert "model_update_type" not in text and parse_config_string(text) == cut3r_224_linear()
+    ttt3r = dataclasses.replace(cut3r_224_linear(), model_update_type="ttt3r")
+    assert "model_update_type='ttt3r'" in config_to_string(ttt3r)
+    assert parse_config_string(config_to_string(ttt3r)) == ttt3r
+
+
+def test_bundled_default_pth_has_a_portable_config_string():
+    from convert.pth_reader import read_checkpoint
+    from ttsa3r_jax.training.default_model import DEFAULT_DIR, PTH_NAME
+
+    ckpt = read_checkpoint(DEFAULT_DIR / PTH_NAME)
+    assert ckpt.model_config.startswith("ARCroco3DStereo(ARCroco3DStereoConfig(")
+    assert "model_update_type" not in ckpt.model_config

@@ -231,13 +231,20 @@ def parse_config_string(text: str) -> ModelConfig:
     return cfg
 
 
+# Fields that only some official repositories know: written only when they differ from their default, so the
+# string loads in all three (CUT3R's and TTSA3R's ARCroco3DStereoConfig refuse TTT3R's model_update_type).
+OPTIONAL_FIELDS = {"model_update_type": "cut3r"}
+
+
 def config_to_string(cfg: ModelConfig) -> str:
-    """Inverse of :func:`parse_config_string` (all official fields written out)."""
+    """Inverse of :func:`parse_config_string` (every official field written out, but the fields of
+    ``OPTIONAL_FIELDS`` at their default)."""
     parts = []
     for f in dataclasses.fields(cfg):
-        if f.name not in FIELD_NAMES:
+        value = getattr(cfg, f.name)
+        if f.name not in FIELD_NAMES or OPTIONAL_FIELDS.get(f.name, object()) == value:
             continue
-        parts.append(f"{f.name}={_format(getattr(cfg, f.name))}")
+        parts.append(f"{f.name}={_format(value)}")
     return "ARCroco3DStereo(ARCroco3DStereoConfig(" + ", ".join(parts) + "))"
 
 
