@@ -89,6 +89,11 @@ def pair_predictions(model, images, *, update: str = DEFAULT_UPDATE, interval: i
         batch[b, :len(seqs[s])] = imgs[seqs[s]]
         batch[b, len(seqs[s]):] = imgs[seqs[s][0]]  # padding frames (masked out; any valid image)
         lengths[b] = len(seqs[s])
+    # The batch stays vmapped unless asked otherwise (the path the aligner's tests were validated on): the
+    # pair predictions of stacking="map" differ from it by ~2e-5 (both within the model parity bar of the
+    # official outputs), and on the tiny random-weight test model the aligner amplifies that into a 0.44 change of
+    # its loss, as the official aligner does under changes of this size (README "Sensitivity").
+    reconstruct_kw.setdefault("stacking", "vmap")
     pred = api.reconstruct(model, batch, update, lengths=lengths, outputs=PAIR_OUTPUTS, **reconstruct_kw)
     src = source[order]
     b_idx = np.asarray([slot[s] for s in src[:, 0]], np.int64)
