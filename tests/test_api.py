@@ -92,6 +92,7 @@ def test_one_program_serves_every_gate_setting(tiny_dpt, images, monkeypatch):
     (dict(reset_every=2.5), "reset_every"),
     (dict(pose_chaining="magic"), "pose_chaining"),
     (dict(reset_pose="maybe", reset_every=2), "reset_pose"),
+    (dict(stacking="pmap"), "stacking"),
 ])
 def test_bad_options_fail_before_compiling(tiny_dpt, images, kwargs, needle, monkeypatch):
     monkeypatch.setattr(api, "_compiled", lambda *a, **k: pytest.fail("compiled before validating"))

@@ -55,16 +55,16 @@ def test_export_writes_both_layouts_without_torch(tmp_path):
 
 
 def test_official_key_order_needs_no_test_fixture():
-    """The export's key list comes from the key table alone (the runtime reads nothing under tests/); it holds
-    exactly the keys of the released linear checkpoint's list that this smaller config has, and the bundled
-    .pth was written with them."""
+    """The export's keys come from the key table alone (``params_to_state_dict``; the runtime reads nothing under
+    tests/); they are exactly the keys of the released linear checkpoint's list that this smaller config has, and
+    the bundled .pth was written with them."""
     from pathlib import Path
 
     from ttsa3r_jax.training.default_model import official_key_order
-    from convert.converter import read_official
+    from convert.converter import params_to_state_dict, read_official
 
     model = ttsa3r_jax.load_default_model()
-    own = official_key_order(model.params)
+    own = list(params_to_state_dict(jax.tree_util.tree_map(np.asarray, model.params)))
     manifest = Path(__file__).resolve().parent / "fixtures" / "full_224_linear_manifest.json"
     released = official_key_order(model.params, manifest)
     assert len(own) == len(set(own)) == len(jax.tree_util.tree_leaves(model.params))

@@ -11,7 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from ttsa3r_jax.app.cli import DEMO_SEQUENCE, main
+from ttsa3r_jax.app.cli import main
+from ttsa3r_jax.training.evaluate import DEMO_SEQUENCE_DIR as DEMO_SEQUENCE
 from ttsa3r_jax.training import evaluate
 
 T, H, W = 16, 128, 128

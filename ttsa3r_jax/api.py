@@ -19,9 +19,9 @@ from .loading import Model, load_model, with_dtype  # noqa: F401  (re-exported)
 from .memory import trim_after_compile
 from .model.config import ModelConfig
 from .predictions import OUTPUTS, STATE_OUTPUTS, Predictions, add_camera_geometry, derive, heads_for  # noqa: F401
-from .recurrent import StepOptions, bucket_size, check_stacking, scan_views, view_schedule
+from .recurrent import StepOptions, bucket_size, scan_views, view_schedule
 from .validation import (POSE_CHAININGS, check_image_values, check_images, check_outputs,  # noqa: F401
-                         check_pose_chaining, check_reset_every, pad_axis, reset_pose_param)
+                         check_pose_chaining, check_reset_every, check_stacking, pad_axis, reset_pose_param)
 
 
 @functools.lru_cache(maxsize=32)
@@ -77,7 +77,7 @@ def reconstruct(model: Model, images, update: str = "cut3r", *, tau: float = gat
     ``stacking``: how the videos of a batch share the program: ``"map"`` (one after the other: each video's result
     equals its own single run bit for bit, whatever the batch size or the device count) or ``"vmap"`` (batched
     arithmetic: equal up to float32 summation order); None: ``"map"`` on CPU, ``"vmap"`` on accelerators
-    (:func:`ttsa3r_jax.recurrent.default_stacking`).
+    (:func:`ttsa3r_jax.validation.default_stacking`).
     """
     gate = gates_lib.gate_config(update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
     return _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, return_states,
@@ -108,6 +108,7 @@ def _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, r
     imgs = check_images(images, cfg.patch_size, batched)
     reset_every = check_reset_every(reset_every)
     outputs = check_outputs(outputs, return_states)
+    stacking = check_stacking(stacking)
     t = imgs.shape[-4]
     if batched:
         lengths = np.asarray(lengths)
@@ -134,8 +135,8 @@ def _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, r
     valid = pad_axis(valid, v_pad, axis=-1)
     frames, resets = pad_axis(frames, v_pad), pad_axis(resets, v_pad)
     imgs = pad_axis(imgs, t_pad, axis=-4)
-    fn = _compiled(cfg, options, sweep, batched, pose_chaining, outputs,
-                   check_stacking(stacking) if (sweep or batched) else "vmap")
+    # a single run has nothing to stack: one program whatever ``stacking`` says
+    fn = _compiled(cfg, options, sweep, batched, pose_chaining, outputs, stacking if (sweep or batched) else "vmap")
     args = (model.params, gate, imgs, frames, resets, valid, kept, keep_t)
     with trim_after_compile():
         pred = jax.device_get(fn(*args) if mesh is None else sharding.call(mesh, fn, sweep, *args))

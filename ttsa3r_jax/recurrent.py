@@ -131,29 +131,6 @@ def bucket_size(n: int, minimum: int = 4) -> int:
     return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
 
 
-STACKINGS = ("map", "vmap")
-
-
-def default_stacking() -> str:
-    """How a sweep's settings and a batch's videos share one program: ``"map"`` (a loop, one setting / video at a
-    time: every slice runs exactly the computation of its own single run, so it equals that run bit for bit) on
-    CPU, where batching gains little (measured at the released size: B = 4 videos ran at 1.07x the frames/s of one);
-    ``"vmap"`` (batched arithmetic, equal to single runs up to float32 summation order) on accelerators, where
-    batching is the point."""
-    return "map" if jax.default_backend() == "cpu" else "vmap"
-
-
-def check_stacking(stacking: Optional[str]) -> str:
-    from .errors import UserError
-
-    if stacking is None:
-        return default_stacking()
-    if stacking not in STACKINGS:
-        raise UserError(f"stacking must be one of {', '.join(STACKINGS)} (or None for the backend's default), "
-                        f"got {stacking!r}")
-    return stacking
-
-
 def _over_leading(fn, in_axes, stacking: str):
     """``fn`` over the leading axis of the arguments whose ``in_axes`` entry is 0 (others passed whole): ``vmap``,
     or ``lax.map`` (sequential) for ``"map"``."""
@@ -178,7 +155,7 @@ def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, vie
                batched: bool = False, stacking: str = "vmap"):
     """Scan over views: encode each view's frame once, then run the recurrent step (over a stacked ``gate`` when
     ``sweep``, and over videos when ``batched``; ``stacking`` says how: ``"vmap"`` or ``"map"``, see
-    :func:`default_stacking`).
+    :func:`ttsa3r_jax.validation.default_stacking`).
 
     ``images (T, H, W, 3)`` (``(B, T, H, W, 3)`` when batched); ``view_frames`` / ``view_resets`` ``(V,)`` (indices
     into the frame axis; shared by the videos of a batch); ``view_valid`` ``(V,)`` (``(B, V)`` when batched).

@@ -100,3 +100,24 @@ def pad_axis(x: np.ndarray, size: int, axis: int = 0) -> np.ndarray:
     pad = [(0, 0)] * x.ndim
     pad[axis] = (0, size - x.shape[axis])
     return np.pad(x, pad)
+
+
+STACKINGS = ("map", "vmap")
+
+
+def default_stacking() -> str:
+    """How a sweep's settings and a batch's videos share one program: ``"map"`` (a loop, one setting / video at a
+    time: every slice runs exactly the computation of its own single run, so it equals that run bit for bit) on
+    CPU, where batching gains little (measured at the released size: B = 4 videos ran at 1.07x the frames/s of one);
+    ``"vmap"`` (batched arithmetic, equal to single runs up to float32 summation order) on accelerators, where
+    batching is the point."""
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+def check_stacking(stacking: Optional[str]) -> str:
+    if stacking is None:
+        return default_stacking()
+    if stacking not in STACKINGS:
+        raise UserError(f"stacking must be one of {', '.join(STACKINGS)} (or None for the backend's default), "
+                        f"got {stacking!r}")
+    return stacking

@@ -15,13 +15,14 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-__all__ = ["main", "build_parser", "EXAMPLES_DIR", "DEMO_CHECKPOINT", "DEMO_SEQUENCE"]
+__all__ = ["main", "build_parser", "EXAMPLES_DIR", "DEMO_CHECKPOINT"]
+
+from ..training.default_model import DEFAULT_DIR, PTH_NAME
 
 EXAMPLES_DIR = Path(__file__).resolve().parent.parent / "examples"
-#: the demo's model: the bundled default model in the official checkpoint layout (converted by the demo)
-DEMO_CHECKPOINT = EXAMPLES_DIR / "default_model" / "cut3r_small_synthetic.pth"
-#: the demo's default input: a held-out synthetic sequence with ground truth (frame_*.png + ground_truth.npz)
-DEMO_SEQUENCE = EXAMPLES_DIR / "synthetic_room"
+#: the demo's model: the bundled default model in the official checkpoint layout (converted by the demo); its
+#: default input is ``training.evaluate.DEMO_SEQUENCE_DIR``, a held-out synthetic sequence with ground truth
+DEMO_CHECKPOINT = DEFAULT_DIR / PTH_NAME
 #: demo resolution: the default model's training resolution (128x128 frames stay 128x128)
 DEMO_SIZE = 128
 from ..gates import FUSIONS, RULES, check_tau

@@ -30,7 +30,8 @@ def run_demo(out="demo_output", photos: bool = False, size: int = 128, update: s
              chunk_size: int = 16, quiet: bool = False) -> int:
     from convert.converter import convert_checkpoint
 
-    from .cli import DEMO_CHECKPOINT, DEMO_SEQUENCE, EXAMPLES_DIR, _run_options
+    from ..training.evaluate import DEMO_SEQUENCE_DIR as DEMO_SEQUENCE
+    from .cli import DEMO_CHECKPOINT, EXAMPLES_DIR, _run_options
     from .provenance import load_model_cached
     from .run_job import check_output_dir, is_run_output, run_job
 
@@ -130,10 +131,9 @@ def score_run(run_dir: Path, model, opts, log=lambda msg: None) -> dict:
     import ttsa3r_jax
 
     from ..images import load_images
-    from ..training.evaluate import load_demo_sequence
-    from .cli import DEMO_SEQUENCE
+    from ..training.evaluate import DEMO_SEQUENCE_DIR, load_demo_sequence
 
-    gt = load_demo_sequence(DEMO_SEQUENCE)
+    gt = load_demo_sequence(DEMO_SEQUENCE_DIR)
     T, H, W = gt["depth"].shape
     with np.load(run_dir / "predictions.npz") as z:
         depth, c2w = z["depth"], z["cam_to_world"]
@@ -152,7 +152,7 @@ def score_run(run_dir: Path, model, opts, log=lambda msg: None) -> dict:
     random_depth, _ = _depth_at(np.asarray(rp["depth"], np.float32), (H, W))
     trained = score(trained_depth, c2w, gt)
     return dict(
-        sequence=dict(path=str(DEMO_SEQUENCE), frames=T, height=H, width=W, seed=gt["seed"],
+        sequence=dict(path=str(DEMO_SEQUENCE_DIR), frames=T, height=H, width=W, seed=gt["seed"],
                       trajectory=gt["trajectory"], stride=gt["stride"]),
         update=opts.update, size=opts.size, model_input_hw=list(depth.shape[1:]),
         depth_resized_to_ground_truth=resized,

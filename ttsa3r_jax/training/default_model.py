@@ -27,18 +27,14 @@ def load_default_model(dtype: str = "float32"):
     return load_model(DEFAULT_DIR, dtype=dtype)
 
 
-def official_key_order(params, manifest: Path | None = None) -> list[str]:
-    """Official state-dict keys of ``params``: by default each leaf's :func:`convert.converter.official_key` in the
-    params tree's order (module order, as ``state_dict()`` lists them); with ``manifest`` (a key list of a released
-    checkpoint, e.g. ``tests/fixtures/full_224_linear_manifest.json``) in that checkpoint's order. Either way every
-    parameter must have a key."""
+def official_key_order(params, manifest: Path) -> list[str]:
+    """Official state-dict keys of ``params`` in the order of ``manifest``, a released checkpoint's key list (e.g.
+    ``tests/fixtures/full_224_linear_manifest.json``); every parameter must have a key. (The export needs no
+    manifest: :func:`convert.converter.params_to_state_dict` names each leaf in the params tree's order.)"""
     from flax.traverse_util import flatten_dict
-    from convert.converter import official_key
     from convert.key_table import alias_target, classify
 
     flat = flatten_dict(params)
-    if manifest is None:
-        return [official_key(path) for path in flat]
     keys = []
     for key in json.loads(Path(manifest).read_text())["keys"]:
         if alias_target(key) is not None:
@@ -67,7 +63,7 @@ def export(params, cfg, dst: Path = DEFAULT_DIR, meta: dict | None = None, overw
 
     dst = Path(dst)
     save_converted(dst, params, cfg, extra_meta=meta or {}, overwrite=overwrite)
-    sd = params_to_state_dict(jax.tree_util.tree_map(np.asarray, params), official_key_order(params))
+    sd = params_to_state_dict(jax.tree_util.tree_map(np.asarray, params))
     write_checkpoint(dst / PTH_NAME, sd, config_to_string(cfg), exp_name="ttsa3r_jax synthetic default",
                      epoch=int((meta or {}).get("steps", 0)))
     cfg2, sd2, _ = read_official(dst / PTH_NAME)

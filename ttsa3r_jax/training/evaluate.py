@@ -43,11 +43,16 @@ def depth_errors(pred_depth, gt_depth):
     return dict(metrics(p[mask], gt[mask]), scale=float(scale)), per_frame
 
 
+def _in_first_camera(c2w) -> np.ndarray:
+    """Camera-to-world poses re-expressed in the first camera's frame (the model's world frame), float64."""
+    c2w = np.asarray(c2w, np.float64)
+    return np.linalg.inv(c2w[0]) @ c2w
+
+
 def trajectory_errors(pred_c2w, gt_c2w):
     from ..eval.pose_metrics import evaluate_poses
 
-    gt = np.asarray(gt_c2w, np.float64)
-    gt = np.linalg.inv(gt[0]) @ gt  # the model's world frame is the first camera
+    gt = _in_first_camera(gt_c2w)
     centres = gt[:, :3, 3]
     extent = float(np.max(np.linalg.norm(centres[:, None] - centres[None], axis=-1)))
     res = evaluate_poses(np.asarray(pred_c2w, np.float64), gt)
@@ -60,8 +65,7 @@ def aligned_position_errors(pred_c2w, gt_c2w) -> np.ndarray:
     ground truth's (first camera as world frame, as :func:`trajectory_errors`); its RMS is the ATE."""
     from ..eval.pose_metrics import umeyama_alignment
 
-    gt = np.asarray(gt_c2w, np.float64)
-    gt = np.linalg.inv(gt[0]) @ gt
+    gt = _in_first_camera(gt_c2w)
     est = np.asarray(pred_c2w, np.float64)[:, :3, 3]
     r, t, s = umeyama_alignment(est, gt[:, :3, 3], with_scale=True)
     return np.linalg.norm(gt[:, :3, 3] - ((s * est) @ r.T + t), axis=1)
