@@ -23,15 +23,18 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # Sharded vs one device, max abs error / max |reference| per prediction (every one but the focal, which
 # conftest.max_rel_predictions explains is ill-conditioned with random weights; intrinsics carry the focal too).
-# Measured here (4 CPU devices), CPU default stacking="map" (videos one after the other): 2.1e-6 worst
-# (cam_to_world; the same for the sweep and with single-threaded Eigen, so it is the shard_map program's own
-# float32 roundings, not threading), sharded vs one device's single runs and vs its batch of 3.
-SHARD_BAR = 1e-5
+# The default mesh_program="per_device" runs the one-device program on every device: measured 0.0 (4 CPU devices,
+# CPU default stacking="map"), sharded vs one device's single runs, vs its batch of 3 and for the sweep.
+SHARD_BAR = 1e-6
 # On one device, with "map" a batch of 3 equals the three single runs exactly (measured 0.0; it was 9.7e-6 when
 # batches were always vmapped).
 SAME_BAR = 1e-6
-# stacking="vmap" (batched arithmetic, the accelerator default) on the same mesh: measured 8.2e-6 against one
-# device's vmapped batch of 3 and 8.8e-6 against the mapped run (depth), 0.0 with single-threaded Eigen.
+# mesh_program="spmd" (one shard_map program over the mesh): XLA compiles the partitioned program with other float32
+# roundings, measured 2.1e-6 (cam_to_world; the same with single-threaded Eigen).
+SPMD_BAR = 1e-5
+# stacking="vmap" (batched arithmetic, the accelerator default): per device it equals one device's vmapped run of the
+# same per-device batch (SHARD_BAR); against one device's vmapped batch of 3 and against the mapped run it differs
+# by float32 summation order: measured 8.2e-6 and 8.8e-6 (depth), 0.0 with single-threaded Eigen.
 VMAP_BAR = 2e-5
 
 
@@ -52,6 +55,8 @@ def test_mesh_errors(tiny_dpt):
     from ttsa3r_jax import reconstruct
 
     mesh = sharding.make_mesh()
+    with pytest.raises(UserError, match="mesh_program"):
+        reconstruct(tiny_dpt, np.zeros((1, 2, 16, 16, 3), np.float32), lengths=[2], mesh=mesh, mesh_program="pmap")
     with pytest.raises(UserError, match="lengths"):
         reconstruct(tiny_dpt, np.zeros((2, 16, 16, 3), np.float32), mesh=mesh)
     with pytest.raises(TypeError, match="jax.sharding.Mesh"):
@@ -90,27 +95,35 @@ _SCRIPT = textwrap.dedent("""
 
     got = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh)
     one_batch = reconstruct(model, videos, "ttsa3r", lengths=lengths)  # one device, the whole batch
+    got_spmd = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh, mesh_program="spmd")
     got_vmap = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh, stacking="vmap")
     one_batch_vmap = reconstruct(model, videos, "ttsa3r", lengths=lengths, stacking="vmap")
     # one device, the per-device batch of the 4-device run (1 video)
     plain = stack([reconstruct(model, videos[i:i + 1], "ttsa3r", lengths=lengths[i:i + 1]) for i in range(3)], 0)
+    plain_vmap = stack([reconstruct(model, videos[i:i + 1], "ttsa3r", lengths=lengths[i:i + 1], stacking="vmap")
+                        for i in range(3)], 0)
     sweep = dict(update=["ttsa3r", "cut3r"], tau=[1.5, 2.0])
     got_sweep = reconstruct_sweep(model, videos, lengths=lengths, mesh=mesh, **sweep)
     plain_sweep = stack([reconstruct_sweep(model, videos[i:i + 1], lengths=lengths[i:i + 1], **sweep)
                          for i in range(3)], 1)
 
-    # the batch really is split: each device holds one video of the padded batch of 4
+    # the batch really is split: each device gets one video of the padded batch of 4, committed to it
     from ttsa3r_jax.gates import gate_config
-    placed = sharding.place_arguments(mesh, model.params, gate_config("ttsa3r"),
-                                      np.zeros((4, 2, 32, 32, 3), np.float32), np.arange(2), np.zeros(2, bool),
-                                      np.ones((4, 2), bool), np.arange(2, dtype=np.int32), np.ones((4, 2), bool))
-    shards = sorted((s.device.id, s.data.shape[0]) for s in placed[2].addressable_shards)
+    args = (model.params, gate_config("ttsa3r"), np.zeros((4, 2, 32, 32, 3), np.float32), np.arange(2),
+            np.zeros(2, bool), np.ones((4, 2), bool), np.arange(2, dtype=np.int32), np.ones((4, 2), bool))
+    parts = sharding.split_arguments(mesh, *args)
+    shards = [sorted({d.id for x in jax.tree_util.tree_leaves(p) for d in x.devices()}) + [p[2].shape[0]]
+              for p in parts]
+    placed = sharding.place_arguments(mesh, *args)[2]
+    spmd_shards = sorted((s.device.id, s.data.shape[0]) for s in placed.addressable_shards)
 
     print("RESULT " + json.dumps({
         "vs_plain": rel(got, plain), "vs_one_batch": rel(got, one_batch), "batch_vs_singles": rel(one_batch, plain),
+        "spmd_vs_plain": rel(got_spmd, plain), "vmap_vs_plain_vmap": rel(got_vmap, plain_vmap),
         "vmap_vs_one_batch": rel(got_vmap, one_batch_vmap), "vmap_vs_map": rel(got_vmap, got),
-        "sweep_vs_plain": rel(got_sweep, plain_sweep), "shards": shards,
+        "sweep_vs_plain": rel(got_sweep, plain_sweep), "shards": shards, "spmd_shards": spmd_shards,
         "shapes": {k: list(v.shape) for k, v in got.items()},
+        "spmd_shapes": {k: list(v.shape) for k, v in got_spmd.items()},
         "sweep_shapes": {k: list(v.shape) for k, v in got_sweep.items()}}))
 """)
 
@@ -141,9 +154,20 @@ def test_sharded_reconstruct_equals_one_device(four_devices):
 
 
 @pytest.mark.slow
-def test_sharded_vmap_stacking_equals_one_device(four_devices):
-    """The accelerators' default (batched arithmetic) on the same mesh: equal up to float32 summation order."""
+def test_spmd_program_equals_one_device(four_devices):
+    """mesh_program="spmd": one shard_map program, NamedSharding placement, equal up to its own float32 roundings."""
     res = four_devices
+    assert res["spmd_shards"] == [[0, 1], [1, 1], [2, 1], [3, 1]]
+    assert res["spmd_shapes"] == res["shapes"]
+    assert max(res["spmd_vs_plain"].values()) <= SPMD_BAR, res["spmd_vs_plain"]
+
+
+@pytest.mark.slow
+def test_sharded_vmap_stacking_equals_one_device(four_devices):
+    """The accelerators' default (batched arithmetic) on the same mesh: each device's share equals one device's
+    vmapped run of it; against other batch sizes equal up to float32 summation order."""
+    res = four_devices
+    assert max(res["vmap_vs_plain_vmap"].values()) <= SHARD_BAR, res["vmap_vs_plain_vmap"]
     assert max(res["vmap_vs_one_batch"].values()) <= VMAP_BAR, res["vmap_vs_one_batch"]
     assert max(res["vmap_vs_map"].values()) <= VMAP_BAR, res["vmap_vs_map"]
 

@@ -271,3 +271,32 @@ def test_headless_chromium_screenshot(view, tmp_path):
     # and the axes gizmo (bottom left) is not all background (an empty scene gives 0 there, this one ~1-3 %)
     canvas = img[160:-80, 80:-360].astype(int)
     assert (np.abs(canvas - 255).sum(-1) > 30).mean() > 0.003
+
+
+def test_screenshot_takes_a_blank_page_again_waiting_longer(tmp_path):
+    """A page not painted yet (one colour) is shot again with twice the wait; a painted one is kept at once."""
+    import sys
+
+    log = tmp_path / "calls.txt"
+    fake = tmp_path / "fake-chromium"
+    # writes a white PNG for its first `blank` calls, then a noisy one; logs the virtual-time budget of each call
+    fake.write_text(f"""#!{sys.executable}
+import sys, numpy as np
+from PIL import Image
+args = sys.argv[1:]
+budget = [a for a in args if a.startswith("--virtual-time-budget=")][0].split("=")[1]
+out = [a for a in args if a.startswith("--screenshot=")][0].split("=", 1)[1]
+with open({str(log)!r}, "a") as f:
+    f.write(budget + "\\n")
+n = len(open({str(log)!r}).read().split())
+blank = int(open({str(tmp_path / 'blank.txt')!r}).read())
+img = np.full((8, 8, 3), 255, np.uint8) if n <= blank else np.random.default_rng(n).integers(0, 255, (8, 8, 3), np.uint8)
+Image.fromarray(img).save(out)
+""")
+    fake.chmod(0o755)
+    for blank, expect in ((0, ["100"]), (1, ["100", "200"]), (5, ["100", "200", "400"])):
+        log.write_text("")
+        (tmp_path / "blank.txt").write_text(str(blank))
+        path = screenshot("http://127.0.0.1:1/", tmp_path / f"shot{blank}.png", wait_ms=100, browser=str(fake))
+        assert log.read_text().split() == expect
+        assert path.is_file()

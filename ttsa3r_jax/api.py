@@ -57,7 +57,8 @@ def reconstruct(model: Model, images, update: str = "cut3r", *, tau: float = gat
                 fusion: str = "mul", abs_after_mean: bool = True, reset_every: Optional[int] = None,
                 reset_pose: Optional[str] = None, pose_chaining: str = "anchored",
                 lengths: Optional[Sequence[int]] = None, return_states: bool = False,
-                outputs: Optional[Sequence[str]] = None, mesh=None, stacking: Optional[str] = None) -> Predictions:
+                outputs: Optional[Sequence[str]] = None, mesh=None, stacking: Optional[str] = None,
+                mesh_program: str = "per_device") -> Predictions:
     """Reconstruct a video ``(T, H, W, 3)`` (or a batch ``(B, T, H, W, 3)`` with ``lengths``) in one jitted scan.
 
     ``update``: cut3r | ttt3r | ttsa3r | taum | scum. ``reset_every=N`` resets state and memory after every N-th
@@ -73,7 +74,9 @@ def reconstruct(model: Model, images, update: str = "cut3r", *, tau: float = gat
     Sequences are padded to a power-of-two number of frames and views (padding views are skipped), so one
     compiled program serves every length of a bucket. Arrays come back as numpy arrays on the host.
     ``mesh``: a ``jax.sharding.Mesh`` (``ttsa3r_jax.sharding.make_mesh()``) to split a batch over its devices
-    (:mod:`ttsa3r_jax.sharding`); the result equals one device's.
+    (:mod:`ttsa3r_jax.sharding`). ``mesh_program``: ``"per_device"`` (default: each device runs the one-device
+    program on its share, so the result equals one device's bit for bit; compiled once per device) or ``"spmd"``
+    (one ``shard_map`` program compiled once; float32 roundings differ from one device's, ~2e-6 on CPU).
     ``stacking``: how the videos of a batch share the program: ``"map"`` (one after the other: each video's result
     equals its own single run bit for bit, whatever the batch size or the device count) or ``"vmap"`` (batched
     arithmetic: equal up to float32 summation order); None: ``"map"`` on CPU, ``"vmap"`` on accelerators
@@ -81,25 +84,25 @@ def reconstruct(model: Model, images, update: str = "cut3r", *, tau: float = gat
     """
     gate = gates_lib.gate_config(update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
     return _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, return_states,
-                sweep=False, outputs=outputs, mesh=mesh, stacking=stacking)
+                sweep=False, outputs=outputs, mesh=mesh, stacking=stacking, mesh_program=mesh_program)
 
 
 def reconstruct_sweep(model: Model, images, update="ttsa3r", *, tau=gates_lib.DEFAULT_TAU, fusion="mul",
                       abs_after_mean=True, reset_every: Optional[int] = None, reset_pose: Optional[str] = None,
                       pose_chaining: str = "anchored", lengths: Optional[Sequence[int]] = None,
                       return_states: bool = False, outputs: Optional[Sequence[str]] = None,
-                      mesh=None, stacking: Optional[str] = None) -> Predictions:
+                      mesh=None, stacking: Optional[str] = None, mesh_program: str = "per_device") -> Predictions:
     """Run K gate settings in one program: any of ``update``, ``tau``, ``fusion``, ``abs_after_mean`` may be a list
     (lists broadcast). The encoder runs once per frame for all settings; only the recurrence runs per setting,
     as ``stacking`` says (see :func:`reconstruct`; on CPU by default one setting after the other, so each slice
     equals the single run with that setting bit for bit). Arrays gain a leading K axis."""
     gate, _ = gates_lib.stack_gate_configs(update=update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
     return _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, return_states,
-                sweep=True, outputs=outputs, mesh=mesh, stacking=stacking)
+                sweep=True, outputs=outputs, mesh=mesh, stacking=stacking, mesh_program=mesh_program)
 
 
 def _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, return_states, sweep,
-         outputs=None, mesh=None, stacking=None):
+         outputs=None, mesh=None, stacking=None, mesh_program="per_device"):
     if not isinstance(model, Model):
         raise TypeError(f"model must be a ttsa3r_jax.Model (from load_model), got {type(model).__name__}")
     check_pose_chaining(pose_chaining)
@@ -118,6 +121,7 @@ def _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, r
             raise UserError(f"every length must be in [1, {t}] (frames in the batch), got {lengths.tolist()}")
     if mesh is not None:  # batch padded to a multiple of the mesh's devices (ttsa3r_jax.sharding)
         from . import sharding
+        sharding.check_mesh_program(mesh_program)
         imgs, lengths, n_videos = sharding.pad_batch(mesh, imgs, lengths)
     options = StepOptions(pose_param_after_reset=reset_pose_param(reset_pose),
                           return_states=return_states, heads=heads_for(outputs))
@@ -139,7 +143,8 @@ def _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, r
     fn = _compiled(cfg, options, sweep, batched, pose_chaining, outputs, stacking if (sweep or batched) else "vmap")
     args = (model.params, gate, imgs, frames, resets, valid, kept, keep_t)
     with trim_after_compile():
-        pred = jax.device_get(fn(*args) if mesh is None else sharding.call(mesh, fn, sweep, *args))
+        pred = fn(*args) if mesh is None else sharding.call(mesh, fn, sweep, *args, program=mesh_program)
+        pred = jax.device_get(pred)
     if mesh is not None:
         pred = sharding.unpad_batch(pred, n_videos, sweep)
     time_axis = int(batched) + int(sweep)

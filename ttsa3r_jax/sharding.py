@@ -1,10 +1,17 @@
 """Data parallelism over a device mesh: the batch axis of :func:`ttsa3r_jax.reconstruct` on several devices.
 
-``reconstruct(model, videos, lengths=..., mesh=make_mesh())`` (and ``reconstruct_sweep``) place their inputs with
-``jax.sharding.NamedSharding``: the videos' batch axis split over every axis of the mesh, the parameters, the gate
-settings and the view schedule replicated. One jitted ``jax.shard_map`` runs the single-device program on every
-device's slice of the batch (the videos are independent, so no device talks to another). The batch is padded to a
-multiple of the device count with blank one-frame videos, which are dropped from the result.
+``reconstruct(model, videos, lengths=..., mesh=make_mesh())`` (and ``reconstruct_sweep``) split the videos' batch
+axis over the mesh's devices; the parameters, the gate settings and the view schedule are replicated. The batch is
+padded to a multiple of the device count with blank one-frame videos, which are dropped from the result. The videos
+are independent, so no device talks to another. Two ways to run it (``mesh_program``):
+
+- ``"per_device"`` (default): every device runs the one-device program on its slice of the batch, dispatched
+  concurrently from threads of this process. Each video's result equals a one-device run bit for bit. The program
+  is compiled once per device (concurrently; on GPUs XLA's persistent cache, which ignores the device number there,
+  turns the later ones into cache loads).
+- ``"spmd"``: one jitted ``jax.shard_map`` over the mesh (inputs placed with ``NamedSharding``), compiled once for
+  all devices. XLA compiles that partitioned program differently: on CPU its float32 results differ from one
+  device's by ~2e-6 of an output's magnitude (measured on the tiny model).
 
 Every device of the mesh must belong to this process (``jax.local_devices()``). Across processes or hosts, give
 each process its own share of the videos (``ttsa3r batch`` does) and a mesh of its local devices.
@@ -13,6 +20,7 @@ each process its own share of the videos (``ttsa3r batch`` does) and a mesh of i
 from __future__ import annotations
 
 import functools
+from concurrent.futures import ThreadPoolExecutor
 from typing import Optional, Sequence
 
 import jax
@@ -21,10 +29,11 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .errors import UserError
 
-__all__ = ["BATCH_AXIS", "make_mesh", "check_mesh", "mesh_size", "pad_batch", "place_arguments", "replicate",
-           "call", "unpad_batch"]
+__all__ = ["BATCH_AXIS", "MESH_PROGRAMS", "make_mesh", "check_mesh", "check_mesh_program", "mesh_size", "pad_batch",
+           "place_arguments", "split_arguments", "replicate", "call", "unpad_batch"]
 
 BATCH_AXIS = "batch"
+MESH_PROGRAMS = ("per_device", "spmd")
 
 
 def make_mesh(devices: Optional[Sequence[jax.Device]] = None, axis_name: str = BATCH_AXIS) -> Mesh:
@@ -48,6 +57,13 @@ def check_mesh(mesh) -> Mesh:
         raise UserError(f"mesh holds {len(foreign)} device(s) of other processes (e.g. {foreign[0]}); use a mesh of "
                          "this process's devices (make_mesh()) and give each process its own share of the videos")
     return mesh
+
+
+def check_mesh_program(program) -> str:
+    """``mesh_program`` is one of :data:`MESH_PROGRAMS`."""
+    if program not in MESH_PROGRAMS:
+        raise UserError(f"mesh_program must be one of {', '.join(MESH_PROGRAMS)}, got {program!r}")
+    return program
 
 
 def mesh_size(mesh: Mesh) -> int:
@@ -98,18 +114,48 @@ def replicate(params, mesh: Mesh):
 
 
 def place_arguments(mesh: Mesh, params, gate, images, frames, resets, valid, kept, keep_t) -> tuple:
-    """The arguments of ``api._compiled``'s batched program, placed for ``mesh``: ``images (B, T, ...)``,
-    ``valid (B, V)`` and ``keep_t (B, T)`` split along B; params, gate and the view schedule replicated."""
+    """The arguments of ``api._compiled``'s batched program placed for the ``"spmd"`` program: ``images (B, T, ...)``,
+    ``valid (B, V)`` and ``keep_t (B, T)`` split along B with ``NamedSharding``; params, gate and the view schedule
+    replicated."""
     batch, rep = _batch_spec(mesh), _replicated(mesh)
     return (replicate(params, mesh), jax.device_put(gate, rep), jax.device_put(images, batch),
             jax.device_put(frames, rep), jax.device_put(resets, rep), jax.device_put(valid, batch),
             jax.device_put(kept, rep), jax.device_put(keep_t, batch))
 
 
+def split_arguments(mesh: Mesh, params, gate, images, frames, resets, valid, kept, keep_t) -> list[tuple]:
+    """The arguments of ``api._compiled``'s batched program for the ``"per_device"`` program: one tuple per device
+    of ``mesh`` (in ``mesh.devices.flat`` order), committed to that device, holding its contiguous slice of the
+    batch (``images``, ``valid``, ``keep_t``) and its copy of everything else (the parameters' copies are
+    :func:`replicate`'s shards, so they are made once)."""
+    devices = list(mesh.devices.flat)
+    per = images.shape[0] // len(devices)
+    if per * len(devices) != images.shape[0]:
+        raise ValueError(f"batch of {images.shape[0]} is not a multiple of the mesh's {len(devices)} devices "
+                         "(pad_batch pads it)")
+    replicas = _replica_of_device(replicate(params, mesh))
+    out = []
+    for i, device in enumerate(devices):
+        part = slice(i * per, (i + 1) * per)
+        rest = jax.device_put((gate, images[part], frames, resets, valid[part], kept, keep_t[part]), device)
+        out.append((replicas[device],) + tuple(rest))
+    return out
+
+
+def _replica_of_device(placed) -> dict:
+    """A replicated pytree's per-device copies: ``{device: pytree of single-device arrays}`` (no copies made)."""
+    leaves, treedef = jax.tree_util.tree_flatten(placed)
+    by_device: dict = {}
+    for leaf in leaves:
+        for shard in leaf.addressable_shards:
+            by_device.setdefault(shard.device, []).append(shard.data)
+    return {d: jax.tree_util.tree_unflatten(treedef, v) for d, v in by_device.items()}
+
+
 @functools.lru_cache(maxsize=16)
-def _per_device(fn, mesh: Mesh, sweep: bool):
+def _spmd(fn, mesh: Mesh, sweep: bool):
     """``fn`` (an ``api._compiled`` program) as one jitted ``shard_map``: every device runs ``fn`` on its slice of
-    the batch, exactly the program one device runs for a batch of that size; no communication between devices."""
+    the batch; no communication between devices."""
     names = tuple(mesh.axis_names)
     axis = names if len(names) > 1 else names[0]
     batch, rep = PartitionSpec(axis), PartitionSpec()
@@ -118,11 +164,23 @@ def _per_device(fn, mesh: Mesh, sweep: bool):
                                  out_specs=out, check_vma=False))
 
 
-def call(mesh: Mesh, fn, sweep: bool, *args):
+def call(mesh: Mesh, fn, sweep: bool, *args, program: str = "per_device"):
     """Run ``api._compiled``'s batched program ``fn(params, gate, images, frames, resets, valid, kept, keep_t)``
-    over ``mesh``: the arguments placed by :func:`place_arguments`, each device computing its slice of the batch
-    (outputs' batch axis: 0, or 1 for a sweep). Returns device arrays split over the mesh."""
-    return _per_device(fn, mesh, bool(sweep))(*place_arguments(mesh, *args))
+    over ``mesh`` as ``program`` says (see the module's text), the batch already padded to a multiple of the device
+    count. Returns the outputs with the whole batch (batch axis 0, or 1 for a sweep): host arrays for
+    ``"per_device"``, device arrays split over the mesh for ``"spmd"``."""
+    check_mesh_program(program)
+    if program == "spmd":
+        return _spmd(fn, mesh, bool(sweep))(*place_arguments(mesh, *args))
+    parts = split_arguments(mesh, *args)
+    if len(parts) == 1:
+        return fn(*parts[0])
+    # one thread per device: the first call compiles every device's program at once, later ones only dispatch
+    with ThreadPoolExecutor(max_workers=len(parts), thread_name_prefix="ttsa3r-device") as pool:
+        outs = list(pool.map(lambda a: fn(*a), parts))
+    outs = jax.device_get(outs)
+    axis = int(bool(sweep))
+    return {k: np.concatenate([o[k] for o in outs], axis=axis) for k in outs[0]}
 
 
 def unpad_batch(pred: dict, n: int, sweep: bool) -> dict:

@@ -459,26 +459,36 @@ def find_chromium() -> Optional[str]:
 
 
 def screenshot(url: str, path, *, size: tuple[int, int] = (1280, 800), wait_ms: int = 8000,
-               browser: Optional[str] = None, timeout: float = 120.0) -> Path:
+               browser: Optional[str] = None, timeout: float = 120.0, blank_retries: int = 2) -> Path:
     """Open ``url`` in headless Chromium (software WebGL, no network beyond ``url``, a fresh profile) and save a
-    PNG screenshot of ``size`` (width, height) to ``path`` after ``wait_ms`` of (virtual) time. RuntimeError when
-    no browser is found or it writes no image."""
+    PNG screenshot of ``size`` (width, height) to ``path`` after ``wait_ms`` of (virtual) time. A page that has not
+    painted yet (every pixel the same colour: a busy machine can take longer than ``wait_ms`` to load the viewer's
+    scripts) is taken again, up to ``blank_retries`` times, each time waiting twice as long; the last image is kept
+    whatever it shows. RuntimeError when no browser is found or it writes no image."""
     import subprocess
     import tempfile
+
+    from PIL import Image
 
     browser = browser or find_chromium()
     if browser is None:
         raise RuntimeError("no Chromium executable found (Debian: apt-get install chromium)")
     path = Path(path).resolve()
     path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix="ttsa3r-chromium-") as profile:
-        cmd = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
-               "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update",
-               "--disable-sync", "--hide-scrollbars", f"--user-data-dir={profile}",
-               f"--window-size={int(size[0])},{int(size[1])}", f"--virtual-time-budget={int(wait_ms)}",
-               f"--screenshot={path}", url]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
-    if proc.returncode != 0 or not path.is_file() or path.stat().st_size == 0:
-        tail = " ".join(proc.stderr.strip().splitlines()[-3:])
-        raise RuntimeError(f"{browser} wrote no screenshot (exit {proc.returncode}): {tail}")
+    for attempt in range(int(blank_retries) + 1):
+        wait = int(wait_ms) * 2 ** attempt
+        with tempfile.TemporaryDirectory(prefix="ttsa3r-chromium-") as profile:
+            cmd = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
+                   "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update",
+                   "--disable-sync", "--hide-scrollbars", f"--user-data-dir={profile}",
+                   f"--window-size={int(size[0])},{int(size[1])}", f"--virtual-time-budget={wait}",
+                   f"--screenshot={path}", url]
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout + wait / 1000.0)
+        if proc.returncode != 0 or not path.is_file() or path.stat().st_size == 0:
+            tail = " ".join(proc.stderr.strip().splitlines()[-3:])
+            raise RuntimeError(f"{browser} wrote no screenshot (exit {proc.returncode}): {tail}")
+        with Image.open(path) as img:
+            blank = all(lo == hi for lo, hi in img.convert("RGB").getextrema())
+        if not blank:
+            break
     return path
