@@ -197,12 +197,20 @@ def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, vie
             rec = _over_leading(rec, (0, None, 0, 0), stacking)
         return rec(c, gate, feat, valid)
 
-    out_shape = jax.eval_shape(run, carry, view_frames[0], view_resets[0], valid_xs[0])[1]
-    outs = jax.tree_util.tree_map(lambda s: jnp.zeros((n_views,) + s.shape, s.dtype), out_shape)
+    # Trace the step once: its jaxpr gives the output shapes for the buffers and is replayed as the loop body
+    # (tracing the Flax network is most of a compile's Python time; a second trace would double it).
+    args = (carry, view_frames[0], view_resets[0], valid_xs[0])
+    traced, shapes = jax.make_jaxpr(run, return_shape=True)(*args)
+    out_tree = jax.tree_util.tree_structure(shapes)
+    outs = jax.tree_util.tree_map(lambda s: jnp.zeros((n_views,) + s.shape, s.dtype), shapes[1])
+
+    def run_traced(*a):
+        flat = jax.core.eval_jaxpr(traced.jaxpr, traced.consts, *jax.tree_util.tree_leaves(a))
+        return jax.tree_util.tree_unflatten(out_tree, flat)
 
     def body(i, state):
         c, buffers = state
-        c, out = run(c, view_frames[i], view_resets[i], valid_xs[i])
+        c, out = run_traced(c, view_frames[i], view_resets[i], valid_xs[i])
         buffers = jax.tree_util.tree_map(lambda b, o: jax.lax.dynamic_update_index_in_dim(b, o, i, 0), buffers, out)
         return c, buffers
 
