@@ -125,19 +125,39 @@ def _use_fused_attention() -> bool:
 
 
 FUSED_ATTENTION = "auto"  # "auto" (accelerators only), "always", "never"
+# CPU: attentions of >= 2 * tile queries and keys run over equal query tiles of <= tile (lax.map), so one tile's
+# (H, tile, Nk) logits stay in cache. The same arithmetic per query (bit-identical outputs, measured on the whole
+# released-size step at 512x144 and 512x384), 1.08-1.09x faster per frame there (benchmarks/RESULTS.md). 0: off.
+ATTENTION_QUERY_TILE = 256
+
+
+def _query_tiles(n: int, n_keys: int, tile: int) -> int:
+    """Into how many equal parts of ``tile / 2`` to ``tile`` queries to split an attention of ``n`` queries over
+    ``n_keys`` keys: the fewest, when both are at least ``2 * tile`` and such parts exist; else 1 (no tiling)."""
+    if not tile or n < 2 * tile or n_keys < 2 * tile:
+        return 1
+    return next((d for d in range(2, n + 1) if n % d == 0 and tile // 2 <= n // d <= tile), 1)
 
 
 def attention(q: Array, k: Array, v: Array, scale: float, need_logits: bool = True,
               dtype: Dtype = None) -> tuple[Array, Optional[Array]]:
     """Softmax attention. ``q (Nq,H,Dh)``, ``k/v (Nk,H,Dh)`` -> output (Nq, H*Dh), logits (H, Nq, Nk) or None.
 
-    float32 (``dtype`` None): explicit products and softmax, as the official code. With a compute ``dtype``
+    float32 (``dtype`` None): explicit products and softmax, as the official code; on CPU, long attentions one
+    query tile after the other (``ATTENTION_QUERY_TILE``). With a compute ``dtype``
     (bfloat16) the products take that dtype with float32 accumulation and the softmax runs in float32.
     Without ``need_logits`` on an accelerator, :func:`jax.nn.dot_product_attention` (fused kernels).
     """
     if not need_logits and _use_fused_attention():
         out = jax.nn.dot_product_attention(_cast(q, dtype), _cast(k, dtype), _cast(v, dtype), scale=scale)
         return out.reshape(out.shape[0], -1), None
+    n_tiles = _query_tiles(q.shape[0], k.shape[0], ATTENTION_QUERY_TILE) if jax.default_backend() == "cpu" else 1
+    if dtype is None and not need_logits and n_tiles > 1:
+        def one_tile(qt):
+            probs = jax.nn.softmax(jnp.einsum("qhd,khd->hqk", qt, k) * scale, axis=-1)
+            return jnp.einsum("hqk,khd->qhd", probs, v)
+        out = jax.lax.map(one_tile, q.reshape((n_tiles, -1) + q.shape[1:]))
+        return out.reshape(q.shape[0], -1), None
     if dtype is None:
         logits = jnp.einsum("qhd,khd->hqk", q, k) * scale
         probs = jax.nn.softmax(logits, axis=-1)
