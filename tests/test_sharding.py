@@ -33,8 +33,8 @@ SAME_BAR = 1e-6
 # roundings, measured 2.1e-6 (cam_to_world; the same with single-threaded Eigen).
 SPMD_BAR = 1e-5
 # stacking="vmap" (batched arithmetic, the accelerator default): per device it equals one device's vmapped run of the
-# same per-device batch (SHARD_BAR); against one device's vmapped batch of 3 and against the mapped run it differs
-# by float32 summation order: measured 8.2e-6 and 8.8e-6 (depth), 0.0 with single-threaded Eigen.
+# same per-device batch (SHARD_BAR); against the mapped run it differs by float32 summation order: measured 8.8e-6
+# (depth; 8.2e-6 against one device's vmapped batch of 3), 0.0 with single-threaded Eigen.
 VMAP_BAR = 2e-5
 
 
@@ -96,14 +96,16 @@ _SCRIPT = textwrap.dedent("""
     got = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh)
     one_batch = reconstruct(model, videos, "ttsa3r", lengths=lengths)  # one device, the whole batch
     got_spmd = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh, mesh_program="spmd")
-    got_vmap = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh, stacking="vmap")
-    one_batch_vmap = reconstruct(model, videos, "ttsa3r", lengths=lengths, stacking="vmap")
+    # stacking="vmap" on a mesh of 2 devices (2 videos each); device 0's share against one device's vmapped batch
+    # of the same 2 videos (the same program)
+    mesh2 = sharding.make_mesh(jax.devices()[:2])
+    got_vmap = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh2, stacking="vmap")
+    first_two_vmap = reconstruct(model, videos[:2], "ttsa3r", lengths=lengths[:2], stacking="vmap")
     # one device, the per-device batch of the 4-device run (1 video)
     plain = stack([reconstruct(model, videos[i:i + 1], "ttsa3r", lengths=lengths[i:i + 1]) for i in range(3)], 0)
-    plain_vmap = stack([reconstruct(model, videos[i:i + 1], "ttsa3r", lengths=lengths[i:i + 1], stacking="vmap")
-                        for i in range(3)], 0)
     sweep = dict(update=["ttsa3r", "cut3r"], tau=[1.5, 2.0])
-    got_sweep = reconstruct_sweep(model, videos, lengths=lengths, mesh=mesh, **sweep)
+    # the sweep on a mesh of 2 devices: each holds 2 videos of the padded batch of 4 (one after the other)
+    got_sweep = reconstruct_sweep(model, videos, lengths=lengths, mesh=mesh2, **sweep)
     plain_sweep = stack([reconstruct_sweep(model, videos[i:i + 1], lengths=lengths[i:i + 1], **sweep)
                          for i in range(3)], 1)
 
@@ -119,8 +121,9 @@ _SCRIPT = textwrap.dedent("""
 
     print("RESULT " + json.dumps({
         "vs_plain": rel(got, plain), "vs_one_batch": rel(got, one_batch), "batch_vs_singles": rel(one_batch, plain),
-        "spmd_vs_plain": rel(got_spmd, plain), "vmap_vs_plain_vmap": rel(got_vmap, plain_vmap),
-        "vmap_vs_one_batch": rel(got_vmap, one_batch_vmap), "vmap_vs_map": rel(got_vmap, got),
+        "spmd_vs_plain": rel(got_spmd, plain),
+        "vmap_first_two": rel({k: v[:2] for k, v in got_vmap.items()}, first_two_vmap),
+        "vmap_vs_map": rel(got_vmap, got),
         "sweep_vs_plain": rel(got_sweep, plain_sweep), "shards": shards, "spmd_shards": spmd_shards,
         "shapes": {k: list(v.shape) for k, v in got.items()},
         "spmd_shapes": {k: list(v.shape) for k, v in got_spmd.items()},
@@ -164,11 +167,11 @@ def test_spmd_program_equals_one_device(four_devices):
 
 @pytest.mark.slow
 def test_sharded_vmap_stacking_equals_one_device(four_devices):
-    """The accelerators' default (batched arithmetic) on the same mesh: each device's share equals one device's
-    vmapped run of it; against other batch sizes equal up to float32 summation order."""
+    """The accelerators' default (batched arithmetic), on 2 devices: a device's share equals one device's vmapped
+    run of it, and the mapped run up to float32 summation order (vmapped batches of other sizes against each other:
+    tests/test_api.py)."""
     res = four_devices
-    assert max(res["vmap_vs_plain_vmap"].values()) <= SHARD_BAR, res["vmap_vs_plain_vmap"]
-    assert max(res["vmap_vs_one_batch"].values()) <= VMAP_BAR, res["vmap_vs_one_batch"]
+    assert max(res["vmap_first_two"].values()) <= SHARD_BAR, res["vmap_first_two"]
     assert max(res["vmap_vs_map"].values()) <= VMAP_BAR, res["vmap_vs_map"]
 
 
