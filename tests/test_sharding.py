@@ -1,7 +1,9 @@
-"""``reconstruct(..., mesh=...)`` / ``reconstruct_sweep(..., mesh=...)`` on 4 virtual CPU devices vs one device.
+"""``reconstruct(..., mesh=...)`` / ``reconstruct_sweep(..., mesh=...)`` on 2 virtual CPU devices vs one device.
 
 The device count of a JAX process is fixed when JAX starts, and this test process already runs on one CPU device,
-so the 4-device checks run in a subprocess started with ``XLA_FLAGS=--xla_force_host_platform_device_count=4``.
+so the 2-device checks run in a subprocess started with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``.
+A batch of 3 videos is padded to 4, so each device runs 2 videos (the per-device program compiles once per device
+on CPU, which is why the mesh is 2 devices and not more: the suite's time is mostly compiles).
 """
 
 from __future__ import annotations
@@ -23,18 +25,16 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # Sharded vs one device, max abs error / max |reference| per prediction (every one but the focal, which
 # conftest.max_rel_predictions explains is ill-conditioned with random weights; intrinsics carry the focal too).
-# The default mesh_program="per_device" runs the one-device program on every device: measured 0.0 (4 CPU devices,
-# CPU default stacking="map"), sharded vs one device's single runs, vs its batch of 3 and for the sweep.
+# The default mesh_program="per_device" runs the one-device program on every device: measured 0.0 (CPU default
+# stacking="map"), sharded vs one device's single runs and for the sweep (a batch equals its single runs on one
+# device: tests/test_api.py).
 SHARD_BAR = 1e-6
-# On one device, with "map" a batch of 3 equals the three single runs exactly (measured 0.0; it was 9.7e-6 when
-# batches were always vmapped).
-SAME_BAR = 1e-6
 # mesh_program="spmd" (one shard_map program over the mesh): XLA compiles the partitioned program with other float32
 # roundings, measured 2.1e-6 (cam_to_world; the same with single-threaded Eigen).
 SPMD_BAR = 1e-5
 # stacking="vmap" (batched arithmetic, the accelerator default): per device it equals one device's vmapped run of the
 # same per-device batch (SHARD_BAR); against the mapped run it differs by float32 summation order: measured 8.8e-6
-# (depth; 8.2e-6 against one device's vmapped batch of 3), 0.0 with single-threaded Eigen.
+# (depth, 4-device mesh of an earlier version of this test), 0.0 with single-threaded Eigen.
 VMAP_BAR = 2e-5
 
 
@@ -73,7 +73,7 @@ _SCRIPT = textwrap.dedent("""
     import ttsa3r_jax
     from ttsa3r_jax import reconstruct, reconstruct_sweep, sharding
 
-    assert jax.device_count() == 4, jax.devices()
+    assert jax.device_count() == 2, jax.devices()
     model = ttsa3r_jax.load_model(sys.argv[1])
     rng = np.random.default_rng(0)
     videos = rng.uniform(-1, 1, (3, 2, 32, 32, 3)).astype(np.float32)
@@ -94,22 +94,20 @@ _SCRIPT = textwrap.dedent("""
         return {k: np.concatenate([p[k] for p in parts], axis=axis) for k in parts[0]}
 
     got = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh)
-    one_batch = reconstruct(model, videos, "ttsa3r", lengths=lengths)  # one device, the whole batch
     got_spmd = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh, mesh_program="spmd")
-    # stacking="vmap" on a mesh of 2 devices (2 videos each); device 0's share against one device's vmapped batch
-    # of the same 2 videos (the same program)
-    mesh2 = sharding.make_mesh(jax.devices()[:2])
-    got_vmap = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh2, stacking="vmap")
+    # stacking="vmap" (2 videos per device); device 0's share against one device's vmapped batch of the same 2
+    # videos (the same program)
+    got_vmap = reconstruct(model, videos, "ttsa3r", lengths=lengths, mesh=mesh, stacking="vmap")
     first_two_vmap = reconstruct(model, videos[:2], "ttsa3r", lengths=lengths[:2], stacking="vmap")
-    # one device, the per-device batch of the 4-device run (1 video)
+    # one device, one video at a time
     plain = stack([reconstruct(model, videos[i:i + 1], "ttsa3r", lengths=lengths[i:i + 1]) for i in range(3)], 0)
     sweep = dict(update=["ttsa3r", "cut3r"], tau=[1.5, 2.0])
-    # the sweep on a mesh of 2 devices: each holds 2 videos of the padded batch of 4 (one after the other)
-    got_sweep = reconstruct_sweep(model, videos, lengths=lengths, mesh=mesh2, **sweep)
+    # the sweep: each device holds 2 videos of the padded batch of 4 (one after the other)
+    got_sweep = reconstruct_sweep(model, videos, lengths=lengths, mesh=mesh, **sweep)
     plain_sweep = stack([reconstruct_sweep(model, videos[i:i + 1], lengths=lengths[i:i + 1], **sweep)
                          for i in range(3)], 1)
 
-    # the batch really is split: each device gets one video of the padded batch of 4, committed to it
+    # the batch really is split: each device gets 2 videos of the padded batch of 4, committed to it
     from ttsa3r_jax.gates import gate_config
     args = (model.params, gate_config("ttsa3r"), np.zeros((4, 2, 32, 32, 3), np.float32), np.arange(2),
             np.zeros(2, bool), np.ones((4, 2), bool), np.arange(2, dtype=np.int32), np.ones((4, 2), bool))
@@ -120,7 +118,7 @@ _SCRIPT = textwrap.dedent("""
     spmd_shards = sorted((s.device.id, s.data.shape[0]) for s in placed.addressable_shards)
 
     print("RESULT " + json.dumps({
-        "vs_plain": rel(got, plain), "vs_one_batch": rel(got, one_batch), "batch_vs_singles": rel(one_batch, plain),
+        "vs_plain": rel(got, plain),
         "spmd_vs_plain": rel(got_spmd, plain),
         "vmap_first_two": rel({k: v[:2] for k, v in got_vmap.items()}, first_two_vmap),
         "vmap_vs_map": rel(got_vmap, got),
@@ -132,10 +130,10 @@ _SCRIPT = textwrap.dedent("""
 
 
 @pytest.fixture(scope="module")
-def four_devices(tmp_path_factory):
+def two_devices(tmp_path_factory):
     script = tmp_path_factory.mktemp("shard") / "check.py"
     script.write_text(_SCRIPT)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
                TTSA3R_COMPILE_CACHE="off")
     proc = subprocess.run([sys.executable, str(script), str(ROOT / "tests" / "fixtures" / "tiny_dpt.pth")],
                           env=env, cwd=ROOT, capture_output=True, text=True, timeout=1800)
@@ -145,39 +143,37 @@ def four_devices(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_sharded_reconstruct_equals_one_device(four_devices):
-    res = four_devices
-    assert res["shards"] == [[0, 1], [1, 1], [2, 1], [3, 1]]
+def test_sharded_reconstruct_equals_one_device(two_devices):
+    res = two_devices
+    assert res["shards"] == [[0, 2], [1, 2]]
     assert res["shapes"]["depth"] == [3, 2, 32, 32] and res["shapes"]["cam_to_world"] == [3, 2, 4, 4]
     worst = max(res["vs_plain"].values())
     assert worst <= SHARD_BAR, res["vs_plain"]
-    assert max(res["vs_one_batch"].values()) <= SHARD_BAR, res["vs_one_batch"]
-    assert max(res["batch_vs_singles"].values()) <= SAME_BAR, res["batch_vs_singles"]
     print(f"sharded vs one device: max rel {worst:.3g}")
 
 
 @pytest.mark.slow
-def test_spmd_program_equals_one_device(four_devices):
+def test_spmd_program_equals_one_device(two_devices):
     """mesh_program="spmd": one shard_map program, NamedSharding placement, equal up to its own float32 roundings."""
-    res = four_devices
-    assert res["spmd_shards"] == [[0, 1], [1, 1], [2, 1], [3, 1]]
+    res = two_devices
+    assert res["spmd_shards"] == [[0, 2], [1, 2]]
     assert res["spmd_shapes"] == res["shapes"]
     assert max(res["spmd_vs_plain"].values()) <= SPMD_BAR, res["spmd_vs_plain"]
 
 
 @pytest.mark.slow
-def test_sharded_vmap_stacking_equals_one_device(four_devices):
-    """The accelerators' default (batched arithmetic), on 2 devices: a device's share equals one device's vmapped
+def test_sharded_vmap_stacking_equals_one_device(two_devices):
+    """The accelerators' default (batched arithmetic): a device's share equals one device's vmapped
     run of it, and the mapped run up to float32 summation order (vmapped batches of other sizes against each other:
     tests/test_api.py)."""
-    res = four_devices
+    res = two_devices
     assert max(res["vmap_first_two"].values()) <= SHARD_BAR, res["vmap_first_two"]
     assert max(res["vmap_vs_map"].values()) <= VMAP_BAR, res["vmap_vs_map"]
 
 
 @pytest.mark.slow
-def test_sharded_sweep_equals_one_device(four_devices):
-    res = four_devices
+def test_sharded_sweep_equals_one_device(two_devices):
+    res = two_devices
     assert res["sweep_shapes"]["depth"] == [2, 3, 2, 32, 32]
     worst = max(res["sweep_vs_plain"].values())
     assert worst <= SHARD_BAR, res["sweep_vs_plain"]

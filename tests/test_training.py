@@ -14,7 +14,9 @@ from ttsa3r_jax.synthetic import render_sequence
 from ttsa3r_jax.training import trainer as T
 
 # A short recipe for the tests: the tiny architecture, no validation unless asked.
-QUICK = T.train_config("tiny", steps=4, warmup=2, ckpt_every=2, keep=2, val_sequences=0)
+# The tiny recipe with checkpoints every 2 steps and no validation: its training step is the one the 200-step run
+# below compiles (make_train_step caches on the fields the step depends on), so the suite compiles it once.
+QUICK = T.train_config("tiny", ckpt_every=2, keep=2, val_sequences=0)
 
 
 def test_batch_plan_is_a_function_of_key_and_position():
@@ -53,7 +55,7 @@ def test_lean_forward_equals_inference_step():
     cfg = T.model_preset("tiny")
     params = T.init_state(QUICK)["params"]
     images = jnp.asarray(T.render_clip(3, 3, (32, 32))["images"])
-    ours = jax.jit(T.forward_clip, static_argnums=1)(params, cfg, images)
+    ours = T._forward_jit(params, cfg, images)  # the validation's forward (shared compile with the run below)
     ref = ttsa3r_jax.reconstruct(Model(cfg, params), np.asarray(images), update="cut3r")
     for key in T.HEAD_KEYS:
         a, b = np.asarray(ours[key]), np.asarray(ref[key])
@@ -69,10 +71,11 @@ def _params_equal(a, b):
 def test_resume_is_bit_exact(tmp_path):
     """4 steps in one go == 2 steps, stop, resume from the checkpoint, 2 more (params, optimizer state, key,
     data position and the logged losses all identical, bit for bit)."""
-    full = T.train(QUICK, tmp_path / "full", progress=False)
+    assert T.make_train_step(QUICK) is T.make_train_step(T.train_config("tiny", val_every=100, val_sequences=1))
+    full = T.train(QUICK, tmp_path / "full", stop_at=4, progress=False)
     part = T.train(QUICK, tmp_path / "part", stop_at=2, progress=False)
     assert int(part["state"]["step"]) == 2
-    resumed = T.train(QUICK, tmp_path / "part", resume=True, progress=False)
+    resumed = T.train(QUICK, tmp_path / "part", resume=True, stop_at=4, progress=False)
     assert int(resumed["state"]["step"]) == 4 == int(full["state"]["step"])
     for key in ("params", "opt_state", "key", "data_index"):
         assert _params_equal(full["state"][key], resumed["state"][key]), key

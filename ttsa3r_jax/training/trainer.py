@@ -203,9 +203,20 @@ def init_state(tc: TrainConfig) -> dict:
                 data_index=jnp.zeros((), jnp.int64 if jax.config.jax_enable_x64 else jnp.int32))
 
 
-@functools.lru_cache(maxsize=8)
+# The fields of a recipe that enter the compiled training step (the rest, e.g. checkpoint and validation settings,
+# the seed or the data ranges, do not; shapes come in with the batch).
+_STEP_FIELDS = ("model", "batch_size", "steps", "lr", "min_lr", "warmup", "weight_decay", "clip_norm", "b2", "metric")
+
+
 def make_train_step(tc: TrainConfig):
-    """The jitted step of a recipe (cached: runs of one recipe in a process share one compiled program)."""
+    """The jitted step of a recipe (cached on the fields it depends on: runs whose recipes differ only in checkpoint,
+    validation or data settings share one compiled program in a process)."""
+    return _train_step(tuple((name, getattr(tc, name)) for name in _STEP_FIELDS))
+
+
+@functools.lru_cache(maxsize=8)
+def _train_step(fields: tuple):
+    tc = TrainConfig(**dict(fields))
     cfg = model_preset(tc.model)
     opt = make_optimizer(tc)
     schedule = make_schedule(tc)
