@@ -100,3 +100,39 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if _needs_torch(item):
             item.add_marker(pytest.mark.torch)
+
+
+# Where the suite's time goes (it is mostly XLA compiles): backend compile seconds per test, reported at the end
+# (with the size of the API's program cache, whose evictions would mean compiling a program twice).
+_COMPILE = {"total": 0.0, "count": 0, "per_test": {}}
+
+
+def _on_duration(event, duration, **_):
+    if event == "/jax/core/compile/backend_compile_duration":
+        _COMPILE["total"] += duration
+        _COMPILE["count"] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
+
+
+@pytest.fixture(autouse=True)
+def _compile_seconds(request):
+    before = _COMPILE["total"]
+    yield
+    spent = _COMPILE["total"] - before
+    if spent > 0:
+        _COMPILE["per_test"][request.node.nodeid] = spent
+
+
+def pytest_terminal_summary(terminalreporter):
+    if not _COMPILE["count"]:
+        return
+    from ttsa3r_jax import api
+
+    rep = terminalreporter
+    rep.write_sep("-", f"XLA compiles in this process: {_COMPILE['count']}, {_COMPILE['total']:.0f} s "
+                       f"(subprocesses not counted); API program cache {api._compiled.cache_info()}")
+    top = sorted(_COMPILE["per_test"].items(), key=lambda kv: -kv[1])[:15]
+    for node, secs in top:
+        rep.write_line(f"{secs:7.1f} s  {node}")

@@ -269,8 +269,15 @@ def _cli(*args) -> list:
     return [sys.executable, "-m", "ttsa3r_jax", "batch", *map(str, args)]
 
 
-def _env(**extra) -> dict:
-    env = dict(os.environ, TTSA3R_COMPILE_CACHE="off", JAX_PLATFORMS="cpu", **extra)
+@pytest.fixture(scope="module")
+def xla_cache(tmp_path_factory):
+    """One persistent compilation cache for this module's ``ttsa3r batch`` subprocesses (fresh per test session),
+    as the CLI has by default: a later process loads the programs an earlier one compiled."""
+    return tmp_path_factory.mktemp("xla_cache")
+
+
+def _env(cache, **extra) -> dict:
+    env = dict(os.environ, TTSA3R_COMPILE_CACHE=str(cache), JAX_PLATFORMS="cpu", **extra)
     env.pop("XLA_FLAGS", None)
     return env
 
@@ -281,11 +288,11 @@ def _finished_folders(out: Path) -> list:
 
 
 @pytest.mark.slow
-def test_killed_run_resumes_without_redoing(inputs, batch_run, tmp_path):
+def test_killed_run_resumes_without_redoing(inputs, batch_run, tmp_path, xla_cache):
     """SIGKILL a batch process once its first input is finished; the rerun skips that input, does the rest."""
     root, manifest = inputs
     out = tmp_path / "out"
-    proc = subprocess.Popen(_cli(manifest, "--out", out, *COMMON), env=_env(), cwd=ROOT,
+    proc = subprocess.Popen(_cli(manifest, "--out", out, *COMMON), env=_env(xla_cache), cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.time() + 600
@@ -323,7 +330,7 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
-def test_two_processes_equal_one(inputs, batch_run, tmp_path):
+def test_two_processes_equal_one(inputs, batch_run, tmp_path, xla_cache):
     """Two local processes (jax.distributed, coordinator on 127.0.0.1) split the manifest; outputs and summary
     equal the one-process run's."""
     root, manifest = inputs
@@ -331,7 +338,7 @@ def test_two_processes_equal_one(inputs, batch_run, tmp_path):
     port = _free_port()
     procs = [subprocess.Popen(_cli(manifest, "--out", out, *COMMON, "--coordinator", f"127.0.0.1:{port}",
                                    "--num-processes", 2, "--process-id", i),
-                              env=_env(), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                              env=_env(xla_cache), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
               for i in range(2)]
     results = [p.communicate(timeout=900) for p in procs]
     codes = [p.returncode for p in procs]
