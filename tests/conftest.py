@@ -116,13 +116,13 @@ def _on_duration(event, duration, **_):
 jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
-@pytest.fixture(autouse=True)
-def _compile_seconds(request):
-    before = _COMPILE["total"]
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    before = _COMPILE["total"]  # setup (module fixtures included), call and teardown
     yield
     spent = _COMPILE["total"] - before
     if spent > 0:
-        _COMPILE["per_test"][request.node.nodeid] = spent
+        _COMPILE["per_test"][item.nodeid] = spent
 
 
 def pytest_terminal_summary(terminalreporter):
