@@ -72,14 +72,14 @@ def test_sweep_over_a_batch(tiny_dpt, images):
 
 @pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_one_program_serves_every_gate_setting(tiny_dpt, images, monkeypatch):
-    """Rule, tau and fusion are traced: changing them reuses the compiled program."""
-    api._compiled.cache_clear()
+    """Rule, tau and fusion are traced: changing them reuses the compiled program. (Frames of a width no other test
+    uses, so the first call traces without clearing the program cache that the rest of the suite shares.)"""
     traced = []
     real = api.scan_views
     monkeypatch.setattr(api, "scan_views", lambda *a, **k: traced.append(1) or real(*a, **k))
     for update, tau, fusion in [("cut3r", 1.5, "mul"), ("ttt3r", 1.5, "mul"), ("ttsa3r", 0.7, "avg"),
                                 ("taum", 2.0, "max")]:
-        ttsa3r_jax.reconstruct(tiny_dpt, images[:2], update=update, tau=tau, fusion=fusion)
+        ttsa3r_jax.reconstruct(tiny_dpt, images[:2, :, :80], update=update, tau=tau, fusion=fusion)
     assert len(traced) == 1
 
 

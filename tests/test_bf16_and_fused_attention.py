@@ -56,14 +56,22 @@ def test_bad_dtype():
 
 
 def test_fused_attention_matches_the_explicit_softmax(tiny_dpt, images, f32, monkeypatch):
-    monkeypatch.setattr(layers, "FUSED_ATTENTION", "always")
-    api._compiled.cache_clear()
-    try:
-        pred = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", return_states=True)
-    finally:
-        api._compiled.cache_clear()
+    monkeypatch.setattr(layers, "FUSED_ATTENTION", "always")  # part of the program cache's key: a program of its own
+    pred = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", return_states=True)
     for key in KEYS + ("state_out",):
         assert rel_err(pred[key], f32[key])[1] < 2e-5, key
+
+
+def test_attention_settings_key_the_program_cache(monkeypatch):
+    """Flipping an attention setting gets its own compiled program (no stale program, no cache clearing)."""
+    before = api._trace_settings()
+    monkeypatch.setattr(layers, "FUSED_ATTENTION", "always")
+    assert api._trace_settings() != before
+    monkeypatch.setattr(layers, "FUSED_ATTENTION", before[0])
+    monkeypatch.setattr(layers, "ATTENTION_QUERY_TILE", 0)
+    assert api._trace_settings() != before
+    monkeypatch.setattr(layers, "ATTENTION_QUERY_TILE", before[1])
+    assert api._trace_settings() == before
 
 
 def test_fused_attention_only_where_logits_are_not_needed(monkeypatch):
