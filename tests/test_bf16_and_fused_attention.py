@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 import ttsa3r_jax
-from ttsa3r_jax import api
 from ttsa3r_jax.model import layers
 
 from conftest import FIXTURES, golden, rel_err
@@ -64,14 +63,14 @@ def test_fused_attention_matches_the_explicit_softmax(tiny_dpt, images, f32, mon
 
 def test_attention_settings_key_the_program_cache(monkeypatch):
     """Flipping an attention setting gets its own compiled program (no stale program, no cache clearing)."""
-    before = api._trace_settings()
+    before = layers.trace_settings()
     monkeypatch.setattr(layers, "FUSED_ATTENTION", "always")
-    assert api._trace_settings() != before
+    assert layers.trace_settings() != before
     monkeypatch.setattr(layers, "FUSED_ATTENTION", before[0])
     monkeypatch.setattr(layers, "ATTENTION_QUERY_TILE", 0)
-    assert api._trace_settings() != before
+    assert layers.trace_settings() != before
     monkeypatch.setattr(layers, "ATTENTION_QUERY_TILE", before[1])
-    assert api._trace_settings() == before
+    assert layers.trace_settings() == before
 
 
 def test_fused_attention_only_where_logits_are_not_needed(monkeypatch):

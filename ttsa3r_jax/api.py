@@ -17,6 +17,7 @@ from . import gates as gates_lib
 from .errors import UserError
 from .loading import Model, load_model, with_dtype  # noqa: F401  (re-exported)
 from .memory import trim_after_compile
+from .model import layers
 from .model.config import ModelConfig
 from .predictions import OUTPUTS, STATE_OUTPUTS, Predictions, add_camera_geometry, derive, heads_for  # noqa: F401
 from .recurrent import StepOptions, bucket_size, scan_views, view_schedule
@@ -24,19 +25,11 @@ from .validation import (POSE_CHAININGS, check_image_values, check_images, check
                          check_pose_chaining, check_reset_every, check_stacking, pad_axis, reset_pose_param)
 
 
-def _trace_settings() -> tuple:
-    """The module settings read while tracing (they choose how attention is computed): part of the program cache's
-    key, so changing one (e.g. ``layers.FUSED_ATTENTION``) gets its own program instead of a stale one."""
-    from .model import layers
-
-    return layers.FUSED_ATTENTION, layers.ATTENTION_QUERY_TILE, jax.default_backend()
-
-
 @functools.lru_cache(maxsize=32)
 def _compiled(cfg: ModelConfig, options: StepOptions, sweep: bool, batched: bool, pose_chaining: str = "anchored",
               outputs: Optional[tuple[str, ...]] = None, stacking: str = "vmap", trace_settings: tuple = ()):
     """One jitted program: scan, axis layout, derived outputs, batch masking, selection of ``outputs``
-    (``trace_settings``: :func:`_trace_settings`, only a cache key).
+    (``trace_settings``: :func:`ttsa3r_jax.model.layers.trace_settings`, only a cache key).
 
     Arguments ``(params, gate, images, frames, resets, valid, kept, keep_t)``: images padded to a bucket of frames,
     view arrays padded to a bucket of views (padding invalid), ``kept`` the kept view of each frame (padded),
@@ -150,7 +143,7 @@ def _run(model, images, gate, reset_every, reset_pose, pose_chaining, lengths, r
     imgs = pad_axis(imgs, t_pad, axis=-4)
     # a single run has nothing to stack: one program whatever ``stacking`` says
     fn = _compiled(cfg, options, sweep, batched, pose_chaining, outputs, stacking if (sweep or batched) else "vmap",
-                   _trace_settings())
+                   layers.trace_settings())
     args = (model.params, gate, imgs, frames, resets, valid, kept, keep_t)
     with trim_after_compile():
         pred = fn(*args) if mesh is None else sharding.call(mesh, fn, sweep, *args, program=mesh_program)

@@ -26,6 +26,7 @@ from . import geometry
 from .errors import UserError
 from .loading import Model
 from .memory import trim_after_compile
+from .model import layers
 from .model.config import ModelConfig, config_to_string
 from .predictions import Predictions, add_camera_geometry, heads_for
 from .recurrent import RecurrentState, StepOptions, bucket_size, initial_carry, scan_views, view_schedule
@@ -74,9 +75,11 @@ def chain_chunk(chain: PoseChain, local, resets, n_views, pose_chaining: str):
 
 
 @functools.lru_cache(maxsize=16)
-def _chunk_fn(cfg: ModelConfig, options: StepOptions, outputs: Optional[tuple[str, ...]], pose_chaining: str):
+def _chunk_fn(cfg: ModelConfig, options: StepOptions, outputs: Optional[tuple[str, ...]], pose_chaining: str,
+              trace_settings: tuple = ()):
     """One jitted chunk: scan (views padded to a bucket, padding invalid), pose chaining, kept views, camera
-    geometry and the requested ``outputs`` (None: all)."""
+    geometry and the requested ``outputs`` (None: all). ``trace_settings``: :func:`layers.trace_settings`, only a
+    cache key."""
     def run(params, gate, carry, chain, images, frames, resets, valid, kept, n_views):
         carry, raw = scan_views(params, cfg, gate, images, frames, resets, valid, options, carry=carry)
         local = geometry.pose_encoding_to_c2w(raw["camera_pose"])
@@ -156,7 +159,7 @@ class Reconstructor:
         v_pad, t_pad = bucket_size(n_views), bucket_size(n_frames)
         valid = pad_axis(np.ones(n_views, bool), v_pad)
         kept = pad_axis(np.flatnonzero(~dups).astype(np.int32), t_pad)
-        fn = _chunk_fn(self.model.cfg, self.options, self.outputs, self.pose_chaining)
+        fn = _chunk_fn(self.model.cfg, self.options, self.outputs, self.pose_chaining, layers.trace_settings())
         with trim_after_compile():
             self.state, self.chain, out = fn(self.model.params, self.gate, self.state, self.chain,
                                              pad_axis(imgs, t_pad), pad_axis(frames_idx, v_pad),

@@ -146,8 +146,7 @@ def score_run(run_dir: Path, model, opts, log=lambda msg: None) -> dict:
     assert images.shape[1:3] == depth.shape[1:], (images.shape, depth.shape)
     log("demo: random weights of the same architecture on the same frames")
     rnd = ttsa3r_jax.Model(model.cfg, random_weights(model.cfg, images.shape[1:3]))
-    rp = ttsa3r_jax.reconstruct(rnd, images, update=opts.update, tau=opts.tau, fusion=opts.fusion,
-                                outputs=("depth", "cam_to_world"))
+    rp = stream_like_the_run(rnd, images, opts)
     trained_depth, resized = _depth_at(np.asarray(depth, np.float32), (H, W))
     random_depth, _ = _depth_at(np.asarray(rp["depth"], np.float32), (H, W))
     trained = score(trained_depth, c2w, gt)
@@ -167,6 +166,20 @@ def score_run(run_dir: Path, model, opts, log=lambda msg: None) -> dict:
         random=dict(model="random weights of the same architecture (random_params seed 0, jitted)",
                     **score(random_depth, rp["cam_to_world"], gt)),
     )
+
+
+def stream_like_the_run(model, images: np.ndarray, opts) -> dict:
+    """``depth`` and ``cam_to_world`` of ``model`` on ``images``, through the streaming :class:`Reconstructor`
+    with the run's options and chunks, so the run's compiled chunk programs serve it (the weights are
+    arguments); equal to ``reconstruct`` with the same options (tests/test_streaming.py)."""
+    from ..streaming import Reconstructor
+    from .run_job import EXPORT_OUTPUTS
+
+    outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
+    rec = Reconstructor(model, opts.update, tau=opts.tau, fusion=opts.fusion, reset_every=opts.reset_every,
+                        outputs=outputs)
+    parts = [rec.push_chunk(images[i:i + opts.chunk_size]) for i in range(0, len(images), opts.chunk_size)]
+    return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in ("depth", "cam_to_world")}
 
 
 def random_weights(cfg, hw, seed: int = 0):

@@ -131,6 +131,12 @@ FUSED_ATTENTION = "auto"  # "auto" (accelerators only), "always", "never"
 ATTENTION_QUERY_TILE = 256
 
 
+def trace_settings() -> tuple:
+    """This module's settings that tracing reads (how attention is computed), with the backend: the program caches
+    (``api._compiled``, ``streaming._chunk_fn``) key on it, so flipping a setting gets its own program."""
+    return FUSED_ATTENTION, ATTENTION_QUERY_TILE, jax.default_backend()
+
+
 def _query_tiles(n: int, n_keys: int, tile: int) -> int:
     """Into how many equal parts of ``tile / 2`` to ``tile`` queries to split an attention of ``n`` queries over
     ``n_keys`` keys: the fewest, when both are at least ``2 * tile`` and such parts exist; else 1 (no tiling)."""
