@@ -6,8 +6,8 @@ cut3r_small_synthetic.pth``) into a temporary model directory, then ``run_job`` 
 From the ``predictions.npz`` the run wrote it scores depth (Abs Rel, delta < 1.25 after one median scale for the
 sequence) and the camera trajectory (per-frame camera-centre error after a Sim(3) alignment, ATE = their RMS,
 also in % of the ground-truth trajectory's extent), the conventions of ``training/evaluate.py``, and does the same
-for random weights of the same architecture (``random_params(cfg, seed=0)``, jitted, through ``reconstruct``
-in memory).
+for random weights of the same architecture (``random_params(cfg, seed=0)``, jitted, streamed in memory through
+the run's own chunk programs: :func:`stream_like_the_run`).
 The numbers go to stdout and to ``DIR/metrics.json`` (written into the run's staging folder, so the output folder
 appears complete or not at all). ``--photos`` runs the same model on the 6 example photos instead.
 """
