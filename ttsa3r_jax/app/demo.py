@@ -172,12 +172,9 @@ def stream_like_the_run(model, images: np.ndarray, opts) -> dict:
     """``depth`` and ``cam_to_world`` of ``model`` on ``images``, through the streaming :class:`Reconstructor`
     with the run's options and chunks, so the run's compiled chunk programs serve it (the weights are
     arguments); equal to ``reconstruct`` with the same options (tests/test_streaming.py)."""
-    from ..streaming import Reconstructor
-    from .run_job import EXPORT_OUTPUTS
+    from .run_job import reconstructor_for
 
-    outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
-    rec = Reconstructor(model, opts.update, tau=opts.tau, fusion=opts.fusion, reset_every=opts.reset_every,
-                        outputs=outputs)
+    rec = reconstructor_for(model, opts)
     parts = [rec.push_chunk(images[i:i + opts.chunk_size]) for i in range(0, len(images), opts.chunk_size)]
     return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in ("depth", "cam_to_world")}
 

@@ -353,19 +353,25 @@ def write_staged(out: Path, write: Callable[[Path], "RunResult"], finalize=None)
     return result
 
 
+def reconstructor_for(model, opts: RunOptions):
+    """The streaming :class:`~ttsa3r_jax.streaming.Reconstructor` of a run: its rule and gate options, and the
+    outputs it asked for plus those the exports need (None: all)."""
+    from ..streaming import Reconstructor
+
+    outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
+    return Reconstructor(model, opts.update, tau=opts.tau, fusion=opts.fusion, reset_every=opts.reset_every,
+                         outputs=outputs)
+
+
 def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: RunOptions, log,
          rec=None) -> RunResult:
     """Stream ``source`` through the model into the staging folder ``tmp``: per-frame files as chunks arrive
     (:func:`_add_chunk`), then the whole-sequence exports (:func:`_write_exports`) and ``run_info.json``."""
     from tqdm import tqdm
 
-    from ..streaming import Reconstructor
-
     started = time.time()
-    outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
     if rec is None:  # ttsa3r batch passes a stand-in that replays predictions computed for a whole batch
-        rec = Reconstructor(model, opts.update, tau=opts.tau, fusion=opts.fusion, reset_every=opts.reset_every,
-                            outputs=outputs)
+        rec = reconstructor_for(model, opts)
     folders = ["depth", "images"] + (["depth_preview", "conf_preview"] if opts.previews else []) + \
         (["cameras"] if opts.save_cameras else [])
     for name in folders:
