@@ -203,20 +203,21 @@ def init_state(tc: TrainConfig) -> dict:
                 data_index=jnp.zeros((), jnp.int64 if jax.config.jax_enable_x64 else jnp.int32))
 
 
-# The fields of a recipe that enter the compiled training step (the rest, e.g. checkpoint and validation settings,
-# the seed or the data ranges, do not; shapes come in with the batch).
-_STEP_FIELDS = ("model", "batch_size", "steps", "lr", "min_lr", "warmup", "weight_decay", "clip_norm", "b2", "metric")
+# Recipe fields the compiled training step never reads (data sampling, checkpoints, validation, logging; image size
+# and clip length reach it as the batch's shapes). Every other field, including any added later, keys the cache.
+_NOT_IN_STEP = ("size", "clip_len", "seed", "max_stride", "max_start", "ckpt_every", "keep", "val_every",
+                "val_sequences", "val_len", "log_every")
 
 
 def make_train_step(tc: TrainConfig):
-    """The jitted step of a recipe (cached on the fields it depends on: runs whose recipes differ only in checkpoint,
+    """The jitted step of a recipe (cached on the fields it reads: runs whose recipes differ only in checkpoint,
     validation or data settings share one compiled program in a process)."""
-    return _train_step(tuple((name, getattr(tc, name)) for name in _STEP_FIELDS))
+    defaults = TrainConfig()
+    return _train_step(dataclasses.replace(tc, **{name: getattr(defaults, name) for name in _NOT_IN_STEP}))
 
 
 @functools.lru_cache(maxsize=8)
-def _train_step(fields: tuple):
-    tc = TrainConfig(**dict(fields))
+def _train_step(tc: TrainConfig):
     cfg = model_preset(tc.model)
     opt = make_optimizer(tc)
     schedule = make_schedule(tc)
