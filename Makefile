@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python tests/run_suite.py
 
 demo: $(STAMP)
 	$(BIN)/ttsa3r demo --out demo_output

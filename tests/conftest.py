@@ -100,6 +100,7 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if _needs_torch(item):
             item.add_marker(pytest.mark.torch)
+    _keep_shard(config, items)
 
 
 # Where the suite's time goes (it is mostly XLA compiles): backend compile seconds per test, reported at the end
@@ -136,3 +137,55 @@ def pytest_terminal_summary(terminalreporter):
     top = sorted(_COMPILE["per_test"].items(), key=lambda kv: -kv[1])[:15]
     for node, secs in top:
         rep.write_line(f"{secs:7.1f} s  {node}")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Suite shards (tests/run_suite.py, `make test`): TTSA3R_TEST_SHARD="i/n" keeps the test modules of shard i of n.
+# Whole modules go to one shard (their module fixtures compile once), spread largest first onto the lightest
+# shard by the seconds below (measured on the 2-core machine; a module not listed counts _DEFAULT_SECONDS). The
+# weights only balance the shards: a stale figure makes one shard finish later, never a test go missing (every
+# module lands in exactly one shard; tests/test_run_suite.py checks the split).
+MODULE_SECONDS = {  # 2026-12-17, the two-process run of `make test` (each process beside the other)
+    "test_api.py": 418, "test_outputs_and_compile.py": 253, "test_batch.py": 207, "test_sharding.py": 206,
+    "test_training.py": 154, "test_demo.py": 128, "test_crosscheck_report.py": 106,
+    "test_bf16_and_fused_attention.py": 98, "test_streaming.py": 93, "test_global_alignment.py": 90,
+    "test_eval_runner.py": 76, "test_fuzz_checkpoints.py": 75, "test_parity_gated.py": 72,
+    "test_default_model.py": 71, "test_convert.py": 70, "test_layers_as_products.py": 68, "test_cli.py": 60,
+    "test_notebooks.py": 46, "test_parity_tiny_dpt.py": 36, "test_gates.py": 34, "test_parity_tiny_linear.py": 31,
+    "test_modules_vs_torch.py": 26, "test_geometry.py": 17, "test_memory.py": 17, "test_viewer.py": 11,
+}
+_DEFAULT_SECONDS = 5
+
+
+def shard_of_modules(modules, n: int) -> dict:
+    """``{module file name: shard index}``: largest first onto the shard with the least seconds so far."""
+    load = [0.0] * n
+    out = {}
+    for name in sorted(modules, key=lambda m: (-MODULE_SECONDS.get(m, _DEFAULT_SECONDS), m)):
+        i = min(range(n), key=lambda j: (load[j], j))
+        out[name] = i
+        load[i] += MODULE_SECONDS.get(name, _DEFAULT_SECONDS)
+    return out
+
+
+def parse_shard(value: str) -> tuple[int, int]:
+    try:
+        i, n = (int(v) for v in value.split("/"))
+    except ValueError:
+        raise pytest.UsageError(f"TTSA3R_TEST_SHARD must be 'i/n' (e.g. 0/2), got {value!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise pytest.UsageError(f"TTSA3R_TEST_SHARD {value!r}: need 0 <= i < n")
+    return i, n
+
+
+def _keep_shard(config, items):
+    value = os.environ.get("TTSA3R_TEST_SHARD")
+    if not value:
+        return
+    i, n = parse_shard(value)
+    owner = shard_of_modules({Path(str(item.fspath)).name for item in items}, n)
+    keep = [item for item in items if owner[Path(str(item.fspath)).name] == i]
+    drop = [item for item in items if owner[Path(str(item.fspath)).name] != i]
+    if drop:
+        config.hook.pytest_deselected(items=drop)
+        items[:] = keep

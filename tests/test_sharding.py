@@ -3,7 +3,9 @@
 The device count of a JAX process is fixed when JAX starts, and this test process already runs on one CPU device,
 so the 2-device checks run in a subprocess started with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``.
 A batch of 3 videos is padded to 4, so each device runs 2 videos (the per-device program compiles once per device
-on CPU, which is why the mesh is 2 devices and not more: the suite's time is mostly compiles).
+on CPU, which is why the mesh is 2 devices and not more: the suite's time is mostly compiles). The model is
+``tiny_linear``: what is sharded (the batch, the per-device program) does not depend on the head, and its programs
+compile in 0.7x the time of ``tiny_dpt``'s (the subprocess: 153 vs 219 s, measured on the 2-core machine).
 """
 
 from __future__ import annotations
@@ -135,7 +137,7 @@ def two_devices(tmp_path_factory):
     script.write_text(_SCRIPT)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
                TTSA3R_COMPILE_CACHE="off")
-    proc = subprocess.run([sys.executable, str(script), str(ROOT / "tests" / "fixtures" / "tiny_dpt.pth")],
+    proc = subprocess.run([sys.executable, str(script), str(ROOT / "tests" / "fixtures" / "tiny_linear.pth")],
                           env=env, cwd=ROOT, capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]

@@ -1,0 +1,90 @@
+"""Run the whole test suite as parallel pytest processes (``make test``): the suite is mostly XLA compiles, which
+use about one core each, so on the 2-core CI machine two processes finish in less wall time than one.
+
+    python tests/run_suite.py [pytest arguments]      # e.g. -m "not slow", -x, -k sweep
+
+Each process runs whole test modules (``conftest.shard_of_modules``: module fixtures compile once) with its own
+``--basetemp``; its output is printed when it ends, then one line per shard. The exit status is pytest's: 0 when
+every shard passed. ``TTSA3R_TEST_JOBS=N`` sets the number of processes (default: 2, or 1 on a 1-core machine);
+1 runs plain ``pytest``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+NO_TESTS = 5  # pytest's exit status when a shard collected nothing (e.g. every test of its modules deselected)
+
+
+def jobs() -> int:
+    value = os.environ.get("TTSA3R_TEST_JOBS")
+    if value:
+        if not value.isdigit() or int(value) < 1:
+            raise SystemExit(f"TTSA3R_TEST_JOBS must be a positive integer, got {value!r}")
+        return int(value)
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def combined_status(codes) -> int:
+    """One exit status for the shards: the first failure's, else 0 when any shard ran tests, else NO_TESTS."""
+    codes = list(codes)
+    bad = [c for c in codes if c not in (0, NO_TESTS)]
+    if bad:
+        return bad[0]
+    return 0 if 0 in codes else NO_TESTS
+
+
+def main(argv) -> int:
+    n = jobs()
+    base = [sys.executable, "-m", "pytest", "-q", *argv]
+    if n == 1:
+        return subprocess.call(base, cwd=ROOT)
+    with tempfile.TemporaryDirectory(prefix="ttsa3r_suite_") as tmp:
+        procs = []
+        t0 = time.monotonic()
+        for i in range(n):
+            log = open(Path(tmp) / f"shard{i}.log", "w+")
+            env = dict(os.environ, TTSA3R_TEST_SHARD=f"{i}/{n}")
+            cmd = base + [f"--basetemp={Path(tmp) / f'tmp{i}'}"]
+            procs.append((i, subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT), log))
+        print(f"test suite: {n} pytest processes (TTSA3R_TEST_JOBS), whole modules each; output follows as each "
+              f"ends", flush=True)
+        codes, summary = {}, []
+        try:
+            pending = list(procs)
+            while pending:
+                for entry in list(pending):
+                    i, proc, log = entry
+                    if proc.poll() is None:
+                        continue
+                    pending.remove(entry)
+                    minutes = (time.monotonic() - t0) / 60
+                    log.seek(0)
+                    print(f"\n========== shard {i}/{n}: exit {proc.returncode} after {minutes:.1f} min ==========",
+                          flush=True)
+                    sys.stdout.write(log.read())
+                    sys.stdout.flush()
+                    log.close()
+                    codes[i] = proc.returncode
+                    summary.append(f"shard {i}/{n}: exit {proc.returncode}, {minutes:.1f} min")
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            for _, proc, _ in procs:
+                proc.terminate()
+            for _, proc, _ in procs:
+                proc.wait()
+            print("\ntest suite: interrupted", flush=True)
+            return 130
+    status = combined_status(codes[i] for i in sorted(codes))
+    print("\n" + "; ".join(summary) + f" -> exit {status}", flush=True)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
