@@ -104,6 +104,31 @@ def test_tiny_run_loss_falls(tmp_path):
     assert [int(r["step"]) for r in val] == [100, 200]
     assert (tmp_path / "run" / "loss.png").stat().st_size > 0
     assert result["metrics"]["step"] == 200
+    # the diagnostics run on it (same frame count and size as the validation: no new compile)
+    from ttsa3r_jax.training.diagnose import diagnose
+    d = diagnose(tmp_path / "run", sequences=2, frames=3, prior_sequences=2)
+    assert d["step"] == 200 and set(d["weight_change"]) == {"encoder", "decoders", "pose retriever", "heads"}
+    assert all(0 < v < 10 for v in d["weight_change"].values()), d["weight_change"]
+    assert d["spread_gt"] > 0 and all(np.isfinite(d[k]) for k in ("spread_pred", "corr_first_view",
+                                                                  "model_abs_rel", "prior_abs_rel"))
+
+
+def test_diagnostics_on_known_cases():
+    from ttsa3r_jax.training.diagnose import image_dependence, weight_change
+
+    params = {"enc_blocks_0": {"w": np.ones((2, 2))}, "downstream_head": {"w": np.full((3,), 2.0)},
+              "patch_embed_ray_map": {"w": np.ones(2)}}
+    moved = {"enc_blocks_0": {"w": 1.1 * np.ones((2, 2))}, "downstream_head": {"w": np.full((3,), 2.0)},
+             "patch_embed_ray_map": {"w": 5 * np.ones(2)}}  # the unused ray-map encoder is left out
+    change = weight_change(moved, params)
+    assert change == pytest.approx({"encoder": 0.1, "heads": 0.0})
+    rng = np.random.default_rng(0)
+    gt = np.exp(rng.normal(0, 0.3, (3, 4, 8, 8)))
+    same = image_dependence(gt * 2.0, gt)  # a global scale changes nothing after the median normalisation
+    assert same["corr_first_view"] == pytest.approx(1.0) and same["corr_later_views"] == pytest.approx(1.0)
+    assert same["spread_pred"] == pytest.approx(same["spread_gt"])
+    fixed = image_dependence(np.broadcast_to(gt[0, 0], gt.shape), gt)  # one image for every view
+    assert fixed["spread_pred"] == pytest.approx(0.0, abs=1e-12) and fixed["corr_all"] == 0.0
 
 
 def test_cli_errors(tmp_path, capsys):
