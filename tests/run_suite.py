@@ -4,14 +4,15 @@ use about one core each, so on the 2-core CI machine two processes finish in les
     python tests/run_suite.py [pytest arguments]      # e.g. -m "not slow", -x, -k sweep
 
 Each process runs whole test modules (``conftest.shard_of_modules``: module fixtures compile once) with its own
-``--basetemp``; its output is printed when it ends, then one line per shard. The exit status is pytest's: 0 when
-every shard passed. ``TTSA3R_TEST_JOBS=N`` sets the number of processes (default: 2, or 1 on a 1-core machine);
+``--basetemp``; its output is printed when it ends (meanwhile a progress line every 2 minutes), then one line
+per shard. The exit status is pytest's: 0 when every shard passed. ``TTSA3R_TEST_JOBS=N`` sets the number of processes (default: 2, or 1 on a 1-core machine);
 1 runs plain ``pytest``.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -19,6 +20,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+HEARTBEAT_S = 120  # a line about the running shards this often
 NO_TESTS = 5  # pytest's exit status when a shard collected nothing (e.g. every test of its modules deselected)
 
 
@@ -40,6 +42,13 @@ def combined_status(codes) -> int:
     return 0 if 0 in codes else NO_TESTS
 
 
+def progress(log_path: Path) -> str:
+    """The last ``[ NN%]`` marker of a shard's pytest output so far (``-q`` prints one per line of dots)."""
+    text = log_path.read_text(errors="replace") if log_path.exists() else ""
+    marks = re.findall(r"\[\s*(\d+)%\]", text)
+    return f"{marks[-1]}%" if marks else "starting"
+
+
 def main(argv) -> int:
     n = jobs()
     base = [sys.executable, "-m", "pytest", "-q", *argv]
@@ -56,9 +65,14 @@ def main(argv) -> int:
         print(f"test suite: {n} pytest processes (TTSA3R_TEST_JOBS), whole modules each; output follows as each "
               f"ends", flush=True)
         codes, summary = {}, []
+        last_beat = time.monotonic()
         try:
             pending = list(procs)
             while pending:
+                if time.monotonic() - last_beat >= HEARTBEAT_S:  # so a quiet CI log shows the run is alive
+                    last_beat = time.monotonic()
+                    done = ", ".join(f"shard {i}: {progress(Path(log.name))}" for i, _, log in pending)
+                    print(f"[{(last_beat - t0) / 60:.0f} min] running: {done}", flush=True)
                 for entry in list(pending):
                     i, proc, log = entry
                     if proc.poll() is None:

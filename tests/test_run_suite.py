@@ -44,3 +44,10 @@ def test_jobs_from_the_environment(monkeypatch):
     monkeypatch.setenv("TTSA3R_TEST_JOBS", "zero")
     with pytest.raises(SystemExit, match="TTSA3R_TEST_JOBS"):
         run_suite.jobs()
+
+
+def test_progress_reads_the_last_percentage(tmp_path):
+    log = tmp_path / "shard0.log"
+    assert run_suite.progress(log) == "starting"
+    log.write_text("....... [ 13%]\n....... [ 26%]\n...")
+    assert run_suite.progress(log) == "26%"
