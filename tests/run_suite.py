@@ -43,10 +43,13 @@ def combined_status(codes) -> int:
 
 
 def progress(log_path: Path) -> str:
-    """The last ``[ NN%]`` marker of a shard's pytest output so far (``-q`` prints one per line of dots)."""
+    """How far a shard is: the tests done so far (one character each on pytest ``-q``'s progress lines: ``.``,
+    ``s``, ``F``, ``E``, ``x``, ``X``) and the last ``[ NN%]`` marker (printed at the end of each full line)."""
     text = log_path.read_text(errors="replace") if log_path.exists() else ""
+    done = sum(len(re.sub(r"\s*\[\s*\d+%\]\s*$", "", line)) for line in text.splitlines()
+               if re.fullmatch(r"[.sFExX]+(\s*\[\s*\d+%\])?\s*", line))
     marks = re.findall(r"\[\s*(\d+)%\]", text)
-    return f"{marks[-1]}%" if marks else "starting"
+    return f"{done} tests done" + (f" ({marks[-1]}%)" if marks else "")
 
 
 def main(argv) -> int:

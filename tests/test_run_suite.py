@@ -48,6 +48,6 @@ def test_jobs_from_the_environment(monkeypatch):
 
 def test_progress_reads_the_last_percentage(tmp_path):
     log = tmp_path / "shard0.log"
-    assert run_suite.progress(log) == "starting"
-    log.write_text("....... [ 13%]\n....... [ 26%]\n...")
-    assert run_suite.progress(log) == "26%"
+    assert run_suite.progress(log) == "0 tests done"
+    log.write_text("..s.... [ 13%]\n....F.. [ 26%]\nsynthetic render 128x128: 2191 frames/min\n...")
+    assert run_suite.progress(log) == "17 tests done (26%)"
