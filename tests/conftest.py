@@ -183,9 +183,9 @@ def _keep_shard(config, items):
     if not value:
         return
     i, n = parse_shard(value)
-    owner = shard_of_modules({Path(str(item.fspath)).name for item in items}, n)
-    keep = [item for item in items if owner[Path(str(item.fspath)).name] == i]
-    drop = [item for item in items if owner[Path(str(item.fspath)).name] != i]
+    owner = shard_of_modules({item.path.name for item in items}, n)
+    keep = [item for item in items if owner[item.path.name] == i]
+    drop = [item for item in items if owner[item.path.name] != i]
     if drop:
         config.hook.pytest_deselected(items=drop)
         items[:] = keep
