@@ -5,8 +5,8 @@ use about one core each, so on the 2-core CI machine two processes finish in les
 
 Each process runs whole test modules (``conftest.shard_of_modules``: module fixtures compile once) with its own
 ``--basetemp``; its output is printed when it ends (meanwhile a progress line every 2 minutes), then one line
-per shard. The exit status is pytest's: 0 when every shard passed. ``TTSA3R_TEST_JOBS=N`` sets the number of processes (default: 2, or 1 on a 1-core machine);
-1 runs plain ``pytest``.
+per shard. The exit status is pytest's: 0 when every shard passed. ``TTSA3R_TEST_JOBS=N`` sets the number of
+processes (default: 2, or 1 on a 1-core machine); 1 runs plain ``pytest``.
 """
 
 from __future__ import annotations
