@@ -131,6 +131,28 @@ def test_diagnostics_on_known_cases():
     assert fixed["spread_pred"] == pytest.approx(0.0, abs=1e-12) and fixed["corr_all"] == 0.0
 
 
+def test_training_programs_compile_without_ynnpack_on_cpu(monkeypatch):
+    """The training programs take :mod:`xla_options` (CPU: no YNNPACK fusions); other backends get no options, and
+    a changed setting builds a new program."""
+    from ttsa3r_jax.training import xla_options
+
+    f = lambda a, b: jax.nn.gelu(a @ b)
+    a, b = jnp.ones((128, 64)), jnp.ones((64, 256))
+    assert "ynn_fusion" in jax.jit(f).lower(a, b).compile().as_text()  # XLA's default hands this product to YNNPACK
+    assert "ynn_fusion" not in xla_options.jit(f).lower(a, b).compile().as_text()
+    assert xla_options.compiler_options("cpu") == {"xla_cpu_experimental_ynn_fusion_type": ""}
+    assert xla_options.compiler_options("gpu") is None and xla_options.compiler_options("tpu") is None
+    step = T.make_train_step(QUICK)
+    built = []
+    monkeypatch.setattr(xla_options, "jit", lambda fn, **kw: built.append(kw) or jax.jit(fn, **kw))
+    g = xla_options.lazy_jit(lambda x: x + 1)
+    assert float(g(1.0)) == 2.0 and float(g(2.0)) == 3.0 and len(built) == 1
+    monkeypatch.setattr(xla_options, "TRAINING_CPU_YNN_FUSION", None)
+    assert xla_options.compiler_options("cpu") is None
+    assert float(g(1.0)) == 2.0 and len(built) == 2
+    assert T.make_train_step(QUICK) is not step and T.make_train_step(QUICK) is T.make_train_step(QUICK)
+
+
 def test_cli_errors(tmp_path, capsys):
     from ttsa3r_jax.app.cli import main
 

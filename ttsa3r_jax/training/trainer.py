@@ -29,7 +29,7 @@ from ..geometry import pose_encoding_to_c2w
 from ..model.config import ModelConfig
 from ..model.network import CUT3RNet, random_params
 from ..synthetic.render import make_sequence, render_views
-from . import losses
+from . import losses, xla_options
 
 VAL_SEED_BASE = 1_000_000  # training sequences use seeds below this; held-out ones start here
 
@@ -213,16 +213,18 @@ def make_train_step(tc: TrainConfig):
     """The jitted step of a recipe (cached on the fields it reads: runs whose recipes differ only in checkpoint,
     validation or data settings share one compiled program in a process)."""
     defaults = TrainConfig()
-    return _train_step(dataclasses.replace(tc, **{name: getattr(defaults, name) for name in _NOT_IN_STEP}))
+    return _train_step(dataclasses.replace(tc, **{name: getattr(defaults, name) for name in _NOT_IN_STEP}),
+                       xla_options.settings())
 
 
 @functools.lru_cache(maxsize=8)
-def _train_step(tc: TrainConfig):
+def _train_step(tc: TrainConfig, compile_settings: tuple = ()):
+    """``compile_settings``: :func:`xla_options.settings`, only a cache key."""
     cfg = model_preset(tc.model)
     opt = make_optimizer(tc)
     schedule = make_schedule(tc)
 
-    @jax.jit
+    @xla_options.jit
     def train_step(state, batch):
         (loss, parts), grads = jax.value_and_grad(batch_loss, has_aux=True)(state["params"], cfg, batch, tc.metric)
         updates, opt_state = opt.update(grads, state["opt_state"], state["params"])
@@ -258,8 +260,8 @@ def validation_sequences(tc: TrainConfig):
     return [render_clip(VAL_SEED_BASE + i, tc.val_len, tc.size, stride=2) for i in range(tc.val_sequences)]
 
 
-_forward_jit = jax.jit(forward_clip, static_argnums=1)
-_seq_loss_jit = jax.jit(losses.cut3r_loss, static_argnums=2)
+_forward_jit = xla_options.lazy_jit(forward_clip, static_argnums=1)
+_seq_loss_jit = xla_options.lazy_jit(losses.cut3r_loss, static_argnums=2)
 
 
 def validate(params, cfg, tc: TrainConfig, seqs) -> dict:
