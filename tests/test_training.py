@@ -142,6 +142,11 @@ def test_training_programs_compile_without_ynnpack_on_cpu(monkeypatch):
     assert "ynn_fusion" not in xla_options.jit(f).lower(a, b).compile().as_text()
     assert xla_options.compiler_options("cpu") == {"xla_cpu_experimental_ynn_fusion_type": ""}
     assert xla_options.compiler_options("gpu") is None and xla_options.compiler_options("tpu") is None
+    assert not xla_options._accepted((("xla_cpu_no_such_option", ""),))
+    with monkeypatch.context() as m:  # a jaxlib without the option: no options, and the programs still compile
+        m.setattr(xla_options, "_accepted", lambda options: False)
+        assert xla_options.compiler_options("cpu") is None
+        assert "ynn_fusion" in xla_options.jit(f).lower(a, b).compile().as_text()
     step = T.make_train_step(QUICK)
     built = []
     monkeypatch.setattr(xla_options, "jit", lambda fn, **kw: built.append(kw) or jax.jit(fn, **kw))

@@ -22,11 +22,23 @@ TRAINING_CPU_YNN_FUSION: Optional[str] = ""
 
 
 def compiler_options(backend: Optional[str] = None) -> Optional[dict]:
-    """The options of a training program compiled for ``backend`` (default: JAX's default backend); None: none."""
+    """The options of a training program compiled for ``backend`` (default: JAX's default backend); None: none
+    (also where this jax / jaxlib does not know the option: older ones have no YNNPACK)."""
     backend = backend or jax.default_backend()
     if backend != "cpu" or TRAINING_CPU_YNN_FUSION is None:
         return None
-    return {"xla_cpu_experimental_ynn_fusion_type": TRAINING_CPU_YNN_FUSION}
+    options = {"xla_cpu_experimental_ynn_fusion_type": TRAINING_CPU_YNN_FUSION}
+    return options if _accepted(tuple(options.items())) else None
+
+
+@functools.lru_cache(maxsize=None)
+def _accepted(options: tuple) -> bool:
+    """Whether this jax / jaxlib compiles a trivial program with ``options`` (once per process and setting)."""
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(1.0).compile()
+    except Exception:  # noqa: BLE001 - an unknown option, or a jax.jit without compiler_options
+        return False
+    return True
 
 
 def settings() -> tuple:
@@ -36,7 +48,8 @@ def settings() -> tuple:
 
 def jit(fn, **kwargs):
     """``jax.jit(fn, **kwargs)`` with :func:`compiler_options`."""
-    return jax.jit(fn, compiler_options=compiler_options(), **kwargs)
+    options = compiler_options()
+    return jax.jit(fn, **kwargs) if options is None else jax.jit(fn, compiler_options=options, **kwargs)
 
 
 def lazy_jit(fn, **kwargs):
