@@ -90,6 +90,36 @@ def test_resume_is_bit_exact(tmp_path):
 
 
 @pytest.mark.slow
+def test_warm_start_from_another_run(tmp_path):
+    """``init_from`` starts a new run from another run's parameters (latest or a given step) with a fresh
+    optimizer, step and data position; a bad source fails before anything is written."""
+    T.train(QUICK, tmp_path / "src", stop_at=4, progress=False)
+    _, _, src2, _ = T.load_run(tmp_path / "src", 2)
+    _, _, src4, _ = T.load_run(tmp_path / "src")
+    random = T.init_state(QUICK)["params"]
+    assert not _params_equal(src2, src4) and not _params_equal(src4, random)
+    warm = dataclasses.replace(QUICK, init_from=f"{tmp_path / 'src'}@2")
+    state = T.init_state(warm)
+    assert _params_equal(state["params"], src2) and int(state["step"]) == 0 and int(state["data_index"]) == 0
+    assert _params_equal(state["opt_state"], T.init_state(QUICK)["opt_state"])
+    assert _params_equal(T.init_state(dataclasses.replace(QUICK, init_from=str(tmp_path / "src")))["params"], src4)
+    assert T.make_train_step(warm) is T.make_train_step(QUICK)  # the same compiled step
+    run = T.train(warm, tmp_path / "warm", stop_at=1, progress=False)
+    assert int(run["state"]["step"]) == 1
+    # resuming the warm run restores its own checkpoint (the source is not read again)
+    (tmp_path / "src").rename(tmp_path / "moved")
+    resumed = T.train(warm, tmp_path / "warm", resume=True, stop_at=1, progress=False)
+    assert _params_equal(resumed["state"]["params"], run["state"]["params"])
+    (tmp_path / "moved").rename(tmp_path / "src")
+    for spec, match in ((str(tmp_path / "nothing"), "holds no training run"), (f"{tmp_path / 'src'}@x", "DIR@STEP")):
+        with pytest.raises(ValueError, match=match):
+            T.train(dataclasses.replace(QUICK, init_from=spec), tmp_path / "bad", progress=False)
+        assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="trained model 'tiny'"):
+        T.warm_start_params(str(tmp_path / "src"), "small", random)
+
+
+@pytest.mark.slow
 def test_tiny_run_loss_falls(tmp_path):
     """200 steps of the tiny recipe with validation: the loss falls and every artefact is written."""
     tc = T.train_config("tiny", val_every=100, val_sequences=1, val_len=3)
@@ -169,4 +199,11 @@ def test_cli_errors(tmp_path, capsys):
     assert main(["train", "--config", "tiny", "--out", str(tmp_path / "busy"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not empty" in err[0]
+    assert main(["train", "--config", "tiny", "--out", str(tmp_path / "w"), "--init-from", str(tmp_path / "none"),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds no training run" in err[0] and not (tmp_path / "w").exists()
+    assert main(["train", "--config", "tiny", "--out", str(tmp_path / "busy"), "--resume", "--init-from",
+                 str(tmp_path / "none")]) == 2
+    assert "cannot be combined with --resume" in capsys.readouterr().err
     assert main(["train", "--config", "nope", "--out", str(tmp_path / "z")]) == 2

@@ -1,4 +1,4 @@
-"""``ttsa3r train --config NAME --out DIR [--steps N] [--resume]``: train CUT3R on synthetic scenes."""
+"""``ttsa3r train --config NAME --out DIR [--steps N] [--resume] [--init-from RUN[@STEP]]``: train CUT3R on synthetic scenes."""
 
 from __future__ import annotations
 
@@ -22,6 +22,9 @@ def add_train_parser(sub) -> argparse.ArgumentParser:
                    help="total optimisation steps (default: the recipe's; on --resume it may extend the run, "
                         "which stretches the cosine schedule)")
     p.add_argument("--resume", action="store_true", help="continue the run in DIR from its latest checkpoint")
+    p.add_argument("--init-from", default=None, metavar="RUN[@STEP]",
+                   help="start from the parameters of another run of the same model (its latest checkpoint, or "
+                        "STEP); the optimizer, schedule and data start afresh")
     p.add_argument("--batch-size", type=_positive, default=None, metavar="B", help="override the recipe's batch")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(_ttsa3r_handler=run_train)
@@ -31,6 +34,7 @@ def add_train_parser(sub) -> argparse.ArgumentParser:
 def run_train(args) -> int:
     from pathlib import Path
 
+    from ..errors import UserError
     from ..training.trainer import TrainConfig, train, train_config
 
     overrides = {}
@@ -38,6 +42,10 @@ def run_train(args) -> int:
         overrides["steps"] = args.steps
     if args.batch_size is not None:
         overrides["batch_size"] = args.batch_size
+    if args.init_from is not None:
+        if args.resume:
+            raise UserError("--init-from starts a new run; it cannot be combined with --resume")
+        overrides["init_from"] = args.init_from
     out = Path(args.out)
     if args.resume:
         cfg_path = out / "train_config.json"

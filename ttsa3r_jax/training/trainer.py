@@ -82,6 +82,7 @@ class TrainConfig:
     val_sequences: int = 4       # 0: no validation
     val_len: int = 8
     log_every: int = 1
+    init_from: str = ""          # warm start: a run directory (its latest checkpoint) or "DIR@STEP"; "" = random
 
     def __post_init__(self):
         object.__setattr__(self, "size", tuple(int(v) for v in self.size))
@@ -193,20 +194,43 @@ def make_optimizer(tc: TrainConfig):
                                    mask=decay_mask))
 
 
-def init_state(tc: TrainConfig) -> dict:
+def init_state(tc: TrainConfig, warm_start: bool = True) -> dict:
+    """The state at step 0: random parameters, or with ``tc.init_from`` (and ``warm_start``) the parameters of
+    another run's checkpoint; the optimizer state, key and data position are always fresh."""
     cfg = model_preset(tc.model)
     key = jax.random.PRNGKey(tc.seed)
     key, init_key = jax.random.split(key)
     params = random_params(cfg, seed=int(jax.random.randint(init_key, (), 0, 2 ** 31 - 1)), hw=tc.size)
+    if tc.init_from and warm_start:
+        params = warm_start_params(tc.init_from, tc.model, params)
     opt_state = make_optimizer(tc).init(params)
     return dict(params=params, opt_state=opt_state, key=key, step=jnp.zeros((), jnp.int32),
                 data_index=jnp.zeros((), jnp.int64 if jax.config.jax_enable_x64 else jnp.int32))
 
 
+def warm_start_params(spec: str, model: str, template):
+    """Parameters of the run ``spec`` ("DIR" for its latest checkpoint, "DIR@STEP"), checked against ``template``
+    (same model preset, same tree and shapes)."""
+    run_dir, _, step = spec.rpartition("@") if "@" in spec else (spec, "", "")
+    if step and not step.isdigit():
+        raise UserError(f"init_from: expected DIR or DIR@STEP, got {spec!r}")
+    if not (Path(run_dir) / "train_config.json").is_file():
+        raise UserError(f"init_from: {run_dir} holds no training run (train_config.json missing)")
+    src = TrainConfig.from_json((Path(run_dir) / "train_config.json").read_text())
+    if src.model != model:
+        raise UserError(f"init_from: {run_dir} trained model {src.model!r}, this recipe trains {model!r}")
+    _, _, params, _ = load_run(run_dir, int(step) if step else None)
+    shapes = lambda tree: jax.tree_util.tree_map(np.shape, tree)
+    if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(template) or \
+            shapes(params) != shapes(template):
+        raise UserError(f"init_from: the parameters in {run_dir} do not fit model {model!r}")
+    return params
+
+
 # Recipe fields the compiled training step never reads (data sampling, checkpoints, validation, logging; image size
 # and clip length reach it as the batch's shapes). Every other field, including any added later, keys the cache.
 _NOT_IN_STEP = ("size", "clip_len", "seed", "max_stride", "max_start", "ckpt_every", "keep", "val_every",
-                "val_sequences", "val_len", "log_every")
+                "val_sequences", "val_len", "log_every", "init_from")
 
 
 def make_train_step(tc: TrainConfig):
@@ -343,13 +367,16 @@ def train(tc: TrainConfig, out: os.PathLike, resume: bool = False, stop_at: Opti
     else:
         if out.exists() and any(out.iterdir()):
             raise FileExistsError(f"{out} already exists and is not empty (use --resume to continue a run)")
+        state = init_state(tc)  # before writing anything: a bad init_from leaves no half-made run
         out.mkdir(parents=True, exist_ok=True)
         cfg_path.write_text(tc.to_json())
     cfg = model_preset(tc.model)
     mgr = _manager(out / "checkpoints", tc)
-    state = init_state(tc)
-    if resume and mgr.latest_step() is not None:
-        state = _restore(mgr, state)
+    if resume:
+        restoring = mgr.latest_step() is not None
+        state = init_state(tc, warm_start=not restoring)
+        if restoring:
+            state = _restore(mgr, state)
     start = int(state["step"])
     rows = _read_metrics(out / "metrics.csv", upto=start)
     _write_metrics(out / "metrics.csv", rows)
@@ -461,7 +488,7 @@ def load_run(run_dir: os.PathLike, step: Optional[int] = None):
     try:
         if mgr.latest_step() is None:
             raise FileNotFoundError(f"{run_dir} has no checkpoint yet")
-        state = _restore(mgr, init_state(tc), step)
+        state = _restore(mgr, init_state(tc, warm_start=False), step)
     finally:
         mgr.close()
     return tc, model_preset(tc.model), state["params"], int(state["step"])
