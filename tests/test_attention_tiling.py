@@ -29,6 +29,7 @@ def test_tiled_attention_equals_the_whole(n, n_keys, heads, monkeypatch):
     k = jax.random.normal(keys[1], (n_keys, heads, 64))
     v = jax.random.normal(keys[2], (n_keys, heads, 64))
     run = lambda: jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.125, need_logits=False))(q, k, v)
+    monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", "never")  # XLA's attention (the kernel's own tests: elsewhere)
     monkeypatch.setattr(layers, "ATTENTION_QUERY_TILE", 256)
     assert layers._query_tiles(n, n_keys, 256) > 1
     tiled, none = run()

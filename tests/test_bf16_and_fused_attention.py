@@ -70,6 +70,9 @@ def test_attention_settings_key_the_program_cache(monkeypatch):
     monkeypatch.setattr(layers, "ATTENTION_QUERY_TILE", 0)
     assert layers.trace_settings() != before
     monkeypatch.setattr(layers, "ATTENTION_QUERY_TILE", before[1])
+    monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", "never")
+    assert layers.trace_settings() != before
+    monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", before[2])
     assert layers.trace_settings() == before
 
 

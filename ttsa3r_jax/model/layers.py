@@ -6,6 +6,7 @@ so the converter is a table of renames. Shapes are written per sample: ``(N, C)`
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Optional
 
 import flax.linen as nn
@@ -131,10 +132,45 @@ FUSED_ATTENTION = "auto"  # "auto" (accelerators only), "always", "never"
 ATTENTION_QUERY_TILE = 256
 
 
+# CPU: float32 attentions whose logits are not needed go through the fused kernel of
+# ``ttsa3r_jax.kernels.attention`` (built with the system's C++ compiler on first use; XLA's attention where it
+# cannot be built). "auto" or "never".
+CPU_ATTENTION_KERNEL = "auto"
+
+
 def trace_settings() -> tuple:
     """This module's settings that tracing reads (how attention is computed), with the backend: the program caches
     (``api._compiled``, ``streaming._chunk_fn``) key on it, so flipping a setting gets its own program."""
-    return FUSED_ATTENTION, ATTENTION_QUERY_TILE, jax.default_backend()
+    return FUSED_ATTENTION, ATTENTION_QUERY_TILE, CPU_ATTENTION_KERNEL, jax.default_backend()
+
+
+def _use_cpu_kernel(q: Array, k: Array, dtype: Dtype) -> bool:
+    if CPU_ATTENTION_KERNEL != "auto" or dtype is not None or jax.default_backend() != "cpu":
+        return False
+    from ..kernels import attention as kernel
+    return kernel.supports(q.shape, k.shape, q.dtype) and kernel.available()
+
+
+def _explicit_attention(q: Array, k: Array, v: Array, scale: float) -> Array:
+    """The float32 attention as XLA's products and softmax, ``(Nq, H, Dh)``."""
+    return jnp.einsum("hqk,khd->qhd", jax.nn.softmax(jnp.einsum("qhd,khd->hqk", q, k) * scale, axis=-1), v)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _kernel_attention(q: Array, k: Array, v: Array, scale: float) -> Array:
+    from ..kernels import attention as kernel
+    return kernel.attention(q, k, v, scale)
+
+
+def _kernel_attention_fwd(q, k, v, scale):
+    return _kernel_attention(q, k, v, scale), (q, k, v)
+
+
+def _kernel_attention_bwd(scale, residuals, cotangent):  # the gradient of the same function, through XLA
+    return jax.vjp(lambda q, k, v: _explicit_attention(q, k, v, scale), *residuals)[1](cotangent)
+
+
+_kernel_attention.defvjp(_kernel_attention_fwd, _kernel_attention_bwd)
 
 
 def _query_tiles(n: int, n_keys: int, tile: int) -> int:
@@ -149,20 +185,20 @@ def attention(q: Array, k: Array, v: Array, scale: float, need_logits: bool = Tr
               dtype: Dtype = None) -> tuple[Array, Optional[Array]]:
     """Softmax attention. ``q (Nq,H,Dh)``, ``k/v (Nk,H,Dh)`` -> output (Nq, H*Dh), logits (H, Nq, Nk) or None.
 
-    float32 (``dtype`` None): explicit products and softmax, as the official code; on CPU, long attentions one
-    query tile after the other (``ATTENTION_QUERY_TILE``). With a compute ``dtype``
+    float32 (``dtype`` None): explicit products and softmax, as the official code; on CPU, without ``need_logits``,
+    the fused kernel (``CPU_ATTENTION_KERNEL``) where it is built, else long attentions one query tile after the
+    other (``ATTENTION_QUERY_TILE``). With a compute ``dtype``
     (bfloat16) the products take that dtype with float32 accumulation and the softmax runs in float32.
     Without ``need_logits`` on an accelerator, :func:`jax.nn.dot_product_attention` (fused kernels).
     """
     if not need_logits and _use_fused_attention():
         out = jax.nn.dot_product_attention(_cast(q, dtype), _cast(k, dtype), _cast(v, dtype), scale=scale)
         return out.reshape(out.shape[0], -1), None
+    if not need_logits and _use_cpu_kernel(q, k, dtype):
+        return _kernel_attention(q, k, v, scale).reshape(q.shape[0], -1), None
     n_tiles = _query_tiles(q.shape[0], k.shape[0], ATTENTION_QUERY_TILE) if jax.default_backend() == "cpu" else 1
     if dtype is None and not need_logits and n_tiles > 1:
-        def one_tile(qt):
-            probs = jax.nn.softmax(jnp.einsum("qhd,khd->hqk", qt, k) * scale, axis=-1)
-            return jnp.einsum("hqk,khd->qhd", probs, v)
-        out = jax.lax.map(one_tile, q.reshape((n_tiles, -1) + q.shape[1:]))
+        out = jax.lax.map(lambda qt: _explicit_attention(qt, k, v, scale), q.reshape((n_tiles, -1) + q.shape[1:]))
         return out.reshape(q.shape[0], -1), None
     if dtype is None:
         logits = jnp.einsum("qhd,khd->hqk", q, k) * scale

@@ -1,0 +1,129 @@
+"""The fused CPU attention kernel (``ttsa3r_jax.kernels.attention``): as accurate as XLA's explicit softmax
+attention against a float64 reference, at every shape the models use and at awkward ones; batched under ``vmap``;
+its gradient is the explicit attention's; it is what the model runs on CPU where it is built, and a machine that
+cannot build it keeps XLA's attention with nothing half-written."""
+
+import stat
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ttsa3r_jax.kernels import attention as kernel
+from ttsa3r_jax.model import layers
+
+pytestmark = pytest.mark.skipif(not kernel.available(), reason=f"kernel not built: {kernel.unavailable_reason()}")
+
+
+def _reference(q, k, v, scale):
+    q, k, v = (np.asarray(a, np.float64) for a in (q, k, v))
+    logits = np.einsum("...qhd,...khd->...hqk", q, k) * scale
+    p = np.exp(logits - logits.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    return np.einsum("...hqk,...khd->...qhd", p, v)
+
+
+def _inputs(shape_q, shape_k, seed=0, spread=1.0):
+    rng = np.random.default_rng(seed)
+    q = (spread * rng.normal(size=shape_q)).astype(np.float32)
+    k = rng.normal(size=shape_k).astype(np.float32)
+    v = rng.normal(size=shape_k).astype(np.float32)
+    return jnp.asarray(q), jnp.asarray(k), jnp.asarray(v)
+
+
+@pytest.mark.parametrize("nq, nk, heads, dh", [
+    (768, 768, 16, 64),   # the released encoder at 512x384
+    (288, 768, 12, 64),   # image tokens reading the released state
+    (768, 289, 12, 64),   # state reading the image tokens and the pose token
+    (37, 50, 3, 16),      # nothing a multiple of the blocks
+    (1, 1, 1, 8),         # one query, one key
+    (7, 17, 2, 24),       # 24 channels: two 8-wide tails
+    (64, 64, 4, 32),      # the small default model's encoder
+])
+def test_kernel_as_accurate_as_xlas_attention(nq, nk, heads, dh):
+    q, k, v = _inputs((nq, heads, dh), (nk, heads, dh), seed=nq + nk)
+    scale = dh ** -0.5
+    ours = np.asarray(jax.jit(lambda q, k, v: kernel.attention(q, k, v, scale))(q, k, v))
+    xla = np.asarray(jax.jit(lambda q, k, v: layers._explicit_attention(q, k, v, scale))(q, k, v))
+    truth = _reference(q, k, v, scale)
+    assert ours.shape == (nq, heads, dh) and np.all(np.isfinite(ours))
+    err_ours, err_xla = np.abs(ours - truth).max(), np.abs(xla - truth).max()
+    assert err_ours <= max(2 * err_xla, 1e-6), (err_ours, err_xla)
+    assert np.abs(ours - xla).max() <= 2e-6 * max(1.0, np.abs(truth).max())
+
+
+def test_saturated_and_flat_softmax():
+    """Logits of +-thousands (one key takes all the weight; the others underflow to 0) and all-equal logits."""
+    q, k, v = _inputs((20, 2, 16), (33, 2, 16), seed=3, spread=300.0)
+    ours = np.asarray(kernel.attention(q, k, v, 1.0))
+    xla = np.asarray(layers._explicit_attention(q, k, v, 1.0))
+    truth = _reference(q, k, v, 1.0)  # float32 logits of ~1e3 carry ~1e-4 of rounding: compare with XLA's error
+    assert np.all(np.isfinite(ours)) and np.abs(ours - truth).max() <= 2 * np.abs(xla - truth).max() + 1e-6
+    flat = np.asarray(kernel.attention(jnp.zeros_like(q), k, v, 1.0))
+    np.testing.assert_allclose(flat, np.broadcast_to(np.asarray(v, np.float64).mean(0), flat.shape), atol=1e-6)
+
+
+def test_batch_dims_and_vmap():
+    q, k, v = _inputs((3, 2, 40, 4, 16), (3, 2, 24, 4, 16), seed=5)
+    whole = np.asarray(kernel.attention(q, k, v, 0.25))
+    one = np.asarray(kernel.attention(q[1, 0], k[1, 0], v[1, 0], 0.25))
+    np.testing.assert_array_equal(whole[1, 0], one)  # batch items are computed exactly as alone
+    mapped = np.asarray(jax.jit(jax.vmap(jax.vmap(lambda q, k, v: kernel.attention(q, k, v, 0.25))))(q, k, v))
+    np.testing.assert_array_equal(mapped, whole)
+    # vmap over the queries only (shared keys): broadcast, same numbers
+    shared = np.asarray(jax.vmap(lambda q: kernel.attention(q, k[0, 0], v[0, 0], 0.25))(q[0]))
+    np.testing.assert_array_equal(shared[0], np.asarray(kernel.attention(q[0, 0], k[0, 0], v[0, 0], 0.25)))
+    assert np.abs(whole - _reference(q, k, v, 0.25)).max() <= 1e-6
+
+
+def test_deterministic():
+    q, k, v = _inputs((300, 8, 64), (300, 8, 64), seed=9)
+    f = jax.jit(lambda q, k, v: kernel.attention(q, k, v, 0.125))
+    np.testing.assert_array_equal(np.asarray(f(q, k, v)), np.asarray(f(q, k, v)))
+
+
+def test_gradient_is_the_explicit_attentions(monkeypatch):
+    monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", "auto")
+    q, k, v = _inputs((12, 2, 8), (10, 2, 8), seed=11)
+    loss = lambda f: (lambda q, k, v: jnp.sum(jnp.sin(f(q, k, v))))
+    fused = jax.grad(loss(lambda q, k, v: layers._kernel_attention(q, k, v, 0.3)), argnums=(0, 1, 2))(q, k, v)
+    plain = jax.grad(loss(lambda q, k, v: layers._explicit_attention(q, k, v, 0.3)), argnums=(0, 1, 2))(q, k, v)
+    for a, b in zip(fused, plain):
+        assert np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-5 * max(1.0, np.abs(np.asarray(b)).max())
+
+
+def test_the_model_uses_it_on_cpu_unless_switched_off(monkeypatch):
+    q, k, v = _inputs((20, 2, 8), (20, 2, 8))
+    hlo = lambda: jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.3, need_logits=False)[0]).lower(
+        q, k, v).as_text()
+    monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", "auto")
+    assert kernel.TARGET in hlo()
+    # the logits' path (what the gates read) and the bfloat16 path stay XLA's
+    assert kernel.TARGET not in jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.3)[0]).lower(q, k, v).as_text()
+    assert kernel.TARGET not in jax.jit(lambda q, k, v: layers.attention(
+        q, k, v, 0.3, need_logits=False, dtype=jnp.bfloat16)[0]).lower(q, k, v).as_text()
+    before = layers.trace_settings()
+    monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", "never")
+    assert layers.trace_settings() != before  # the program caches key on it
+    assert kernel.TARGET not in hlo()
+
+
+def test_a_machine_that_cannot_build_it(tmp_path, monkeypatch):
+    """A compiler that fails leaves no library in the cache; the switch-off variable is honoured."""
+    fake = tmp_path / "bad-c++"
+    fake.write_text("#!/bin/sh\nif [ \"$1\" = --version ]; then echo fake 1.0; exit 0; fi\necho broken >&2\nexit 1\n")
+    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    monkeypatch.setenv("TTSA3R_KERNEL_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(RuntimeError, match="broken"):
+        kernel._build(str(fake))
+    assert not any(p.is_file() for p in (tmp_path / "cache").rglob("*"))
+    monkeypatch.setenv("TTSA3R_CPU_ATTENTION", "0")
+    assert kernel._register.__wrapped__() is False and "TTSA3R_CPU_ATTENTION=0" in kernel._reason
+    monkeypatch.delenv("TTSA3R_CPU_ATTENTION")
+    monkeypatch.setattr(kernel, "_reason", None)
+    # a good build is cached under a key: the second build is the same file, not rebuilt
+    compiler = kernel._compiler()
+    first = kernel._build(compiler)
+    mtime = first.stat().st_mtime_ns
+    assert kernel._build(compiler) == first and first.stat().st_mtime_ns == mtime

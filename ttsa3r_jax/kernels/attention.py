@@ -1,0 +1,115 @@
+"""A fused float32 softmax attention for XLA's CPU backend (``attention_cpu.cc``, an XLA FFI custom call).
+
+XLA has no fused attention on CPU: its explicit softmax attention runs the two batched products with a 64-wide
+side at a third of its GEMM rate (``benchmarks/RESULTS.md``). This kernel does the same arithmetic (logits times
+the scale, ``exp(l - max) / sum``, probabilities times values) per (batch, head) pair with the logits of six
+queries at a time in L1, on XLA's intra-op thread pool.
+
+It is compiled once per machine, on first use, with the system's C++ compiler (``$CXX`` or ``c++``, ``-O3
+-march=native``) into ``$TTSA3R_KERNEL_CACHE`` (default ``~/.cache/ttsa3r_jax/kernels``), keyed on the source, the
+compiler, its flags and the CPU. :func:`available` is False (and the model keeps XLA's attention) when there is no
+compiler, the build fails, jaxlib has no FFI, or ``TTSA3R_CPU_ATTENTION=0``; the reason is in
+:func:`unavailable_reason`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Optional
+
+import jax
+import numpy as np
+
+TARGET = "ttsa3r_attention_f32"
+SOURCE = Path(__file__).with_name("attention_cpu.cc")
+FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno")
+
+_reason: Optional[str] = None
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("TTSA3R_KERNEL_CACHE", Path.home() / ".cache" / "ttsa3r_jax" / "kernels"))
+
+
+def _cpu_signature() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+        first = text.split("\n\n")[0]
+        return "\n".join(line for line in first.splitlines() if line.startswith(("model name", "flags")))
+    except OSError:
+        return platform.processor() or platform.machine()
+
+
+def _build(compiler: str) -> Path:
+    include = jax.ffi.include_dir()
+    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=True).stdout
+    key = hashlib.sha256("\0".join([SOURCE.read_text(), compiler, version, " ".join(FLAGS), include,
+                                    _cpu_signature()]).encode()).hexdigest()[:16]
+    lib = cache_dir() / f"attention_cpu_{key}.so"
+    if lib.is_file():
+        return lib
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:  # built aside, then moved: no half-written library
+        out = Path(tmp) / lib.name
+        proc = subprocess.run([compiler, *FLAGS, f"-I{include}", str(SOURCE), "-o", str(out)],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{compiler} failed: {proc.stderr.strip()[-800:]}")
+        os.replace(out, lib)
+    return lib
+
+
+def _compiler() -> Optional[str]:
+    return os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+
+
+@functools.lru_cache(maxsize=None)
+def _register() -> bool:
+    global _reason
+    if os.environ.get("TTSA3R_CPU_ATTENTION", "1") == "0":
+        _reason = "switched off by TTSA3R_CPU_ATTENTION=0"
+        return False
+    if not hasattr(jax, "ffi") or not hasattr(jax.ffi, "include_dir"):
+        _reason = "this jax has no jax.ffi"
+        return False
+    compiler = _compiler()
+    if not compiler:
+        _reason = "no C++ compiler found (set $CXX)"
+        return False
+    try:
+        lib = ctypes.cdll.LoadLibrary(str(_build(compiler)))
+        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.Ttsa3rAttentionF32), platform="cpu")
+    except Exception as err:  # a failed build or load leaves XLA's attention in place
+        _reason = f"{type(err).__name__}: {err}"
+        return False
+    return True
+
+
+def available() -> bool:
+    """Whether the kernel is built and registered (builds it on the first call)."""
+    return _register()
+
+
+def unavailable_reason() -> Optional[str]:
+    _register()
+    return _reason
+
+
+def supports(q_shape, k_shape, dtype) -> bool:
+    """Shapes and dtype the kernel takes: float32, ``D`` a multiple of 8, at least one key."""
+    return np.dtype(dtype) == np.float32 and q_shape[-1] % 8 == 0 and k_shape[-3] >= 1
+
+
+def attention(q, k, v, scale: float):
+    """``q (..., Nq, H, D)``, ``k/v (..., Nk, H, D)`` float32 -> ``(..., Nq, H, D)``. Call only where
+    :func:`available` and :func:`supports` hold, on the CPU backend; no gradient (inference only)."""
+    call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(q.shape, q.dtype), vmap_method="broadcast_all")
+    return call(q, k, v, scale=np.float32(scale))
