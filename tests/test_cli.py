@@ -125,6 +125,7 @@ def test_run_info(example_run):
     assert info["options"]["update"] == "ttsa3r" and info["options"]["chunk_size"] == 3
     assert info["options"]["tau"] == 1.5 and info["frame_size_hw"] == [H, W]
     assert {"jax", "numpy", "python"} <= set(info["versions"]) and info["device"]["platform"]
+    assert info["device"]["platform"] != "cpu" or info["device"]["attention"]  # which attention made the numbers
     assert info["depth_png_scale"] == DEPTH_PNG_SCALE and info["timing"]["model_fps"] > 0
     assert len(info["source_frames"]) == T
     assert not list(example_run.parent.glob(".out.*")), "temporary directories left behind"

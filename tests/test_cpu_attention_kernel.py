@@ -103,6 +103,9 @@ def test_the_model_uses_it_on_cpu_unless_switched_off(monkeypatch):
     assert kernel.TARGET not in jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.3)[0]).lower(q, k, v).as_text()
     assert kernel.TARGET not in jax.jit(lambda q, k, v: layers.attention(
         q, k, v, 0.3, need_logits=False, dtype=jnp.bfloat16)[0]).lower(q, k, v).as_text()
+    q4 = q[..., :4]  # 4 channels per head: not a multiple of 8, XLA's attention
+    assert kernel.TARGET not in jax.jit(lambda q: layers.attention(q, q, q, 0.3, need_logits=False)[0]).lower(
+        q4).as_text()
     before = layers.trace_settings()
     monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", "never")
     assert layers.trace_settings() != before  # the program caches key on it

@@ -70,5 +70,11 @@ def device_info() -> dict:
     import jax
 
     d = jax.devices()[0]
-    return {"platform": d.platform, "kind": getattr(d, "device_kind", ""), "count": jax.device_count(),
+    info = {"platform": d.platform, "kind": getattr(d, "device_kind", ""), "count": jax.device_count(),
             "devices": [f"{x} ({x.platform}, {getattr(x, 'device_kind', 'unknown')})" for x in jax.devices()]}
+    if d.platform == "cpu":  # which float32 attention computed the numbers (same arithmetic, other roundings)
+        from ..kernels import attention as kernel
+        from ..model import layers
+        info["attention"] = ("ttsa3r_jax CPU kernel" if layers.CPU_ATTENTION_KERNEL == "auto" and kernel.available()
+                             else f"XLA ({kernel.unavailable_reason() or 'kernel switched off'})")
+    return info
