@@ -1,4 +1,5 @@
-"""``ttsa3r train --config NAME --out DIR [--steps N] [--resume] [--init-from RUN[@STEP]]``: train CUT3R on synthetic scenes."""
+"""``ttsa3r train --config NAME --out DIR [--steps N] [--resume] [--init-from RUN[@STEP]]``: train CUT3R on
+synthetic scenes."""
 
 from __future__ import annotations
 
