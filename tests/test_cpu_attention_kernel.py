@@ -13,7 +13,7 @@ import pytest
 from ttsa3r_jax.kernels import attention as kernel
 from ttsa3r_jax.model import layers
 
-pytestmark = pytest.mark.skipif(not kernel.available(), reason=f"kernel not built: {kernel.unavailable_reason()}")
+needs_kernel = pytest.mark.skipif(not kernel.available(), reason=f"kernel not built: {kernel.unavailable_reason()}")
 
 
 def _reference(q, k, v, scale):
@@ -32,6 +32,7 @@ def _inputs(shape_q, shape_k, seed=0, spread=1.0):
     return jnp.asarray(q), jnp.asarray(k), jnp.asarray(v)
 
 
+@needs_kernel
 @pytest.mark.parametrize("nq, nk, heads, dh", [
     (768, 768, 16, 64),   # the released encoder at 512x384
     (288, 768, 12, 64),   # image tokens reading the released state
@@ -53,6 +54,7 @@ def test_kernel_as_accurate_as_xlas_attention(nq, nk, heads, dh):
     assert np.abs(ours - xla).max() <= 2e-6 * max(1.0, np.abs(truth).max())
 
 
+@needs_kernel
 def test_saturated_and_flat_softmax():
     """Logits of +-thousands (one key takes all the weight; the others underflow to 0) and all-equal logits."""
     q, k, v = _inputs((20, 2, 16), (33, 2, 16), seed=3, spread=300.0)
@@ -64,6 +66,7 @@ def test_saturated_and_flat_softmax():
     np.testing.assert_allclose(flat, np.broadcast_to(np.asarray(v, np.float64).mean(0), flat.shape), atol=1e-6)
 
 
+@needs_kernel
 def test_batch_dims_and_vmap():
     q, k, v = _inputs((3, 2, 40, 4, 16), (3, 2, 24, 4, 16), seed=5)
     whole = np.asarray(kernel.attention(q, k, v, 0.25))
@@ -77,12 +80,14 @@ def test_batch_dims_and_vmap():
     assert np.abs(whole - _reference(q, k, v, 0.25)).max() <= 1e-6
 
 
+@needs_kernel
 def test_deterministic():
     q, k, v = _inputs((300, 8, 64), (300, 8, 64), seed=9)
     f = jax.jit(lambda q, k, v: kernel.attention(q, k, v, 0.125))
     np.testing.assert_array_equal(np.asarray(f(q, k, v)), np.asarray(f(q, k, v)))
 
 
+@needs_kernel
 def test_gradient_is_the_explicit_attentions(monkeypatch):
     monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", "auto")
     q, k, v = _inputs((12, 2, 8), (10, 2, 8), seed=11)
@@ -93,6 +98,7 @@ def test_gradient_is_the_explicit_attentions(monkeypatch):
         assert np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-5 * max(1.0, np.abs(np.asarray(b)).max())
 
 
+@needs_kernel
 def test_the_model_uses_it_on_cpu_unless_switched_off(monkeypatch):
     q, k, v = _inputs((20, 2, 8), (20, 2, 8))
     hlo = lambda: jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.3, need_logits=False)[0]).lower(
@@ -125,8 +131,18 @@ def test_a_machine_that_cannot_build_it(tmp_path, monkeypatch):
     assert kernel._register.__wrapped__() is False and "TTSA3R_CPU_ATTENTION=0" in kernel._reason
     monkeypatch.delenv("TTSA3R_CPU_ATTENTION")
     monkeypatch.setattr(kernel, "_reason", None)
+    # where it is unavailable the model's attention is XLA's (what the other attention tests then check)
+    with monkeypatch.context() as m:
+        m.setattr(kernel, "available", lambda: False)
+        m.setattr(layers, "CPU_ATTENTION_KERNEL", "auto")
+        q, k, v = _inputs((20, 2, 8), (20, 2, 8))
+        f = lambda q, k, v: layers.attention(q, k, v, 0.3, need_logits=False)[0]
+        assert kernel.TARGET not in jax.jit(f).lower(q, k, v).as_text()
+        np.testing.assert_allclose(np.asarray(f(q, k, v)).reshape(20, 2, 8), _reference(q, k, v, 0.3), atol=1e-6)
     # a good build is cached under a key: the second build is the same file, not rebuilt
     compiler = kernel._compiler()
+    if compiler is None:
+        return
     first = kernel._build(compiler)
     mtime = first.stat().st_mtime_ns
     assert kernel._build(compiler) == first and first.stat().st_mtime_ns == mtime
