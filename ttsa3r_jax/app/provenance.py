@@ -75,6 +75,6 @@ def device_info() -> dict:
     if d.platform == "cpu":  # which float32 attention computed the numbers (same arithmetic, other roundings)
         from ..kernels import attention as kernel
         from ..model import layers
-        info["attention"] = ("ttsa3r_jax CPU kernel" if layers.CPU_ATTENTION_KERNEL == "auto" and kernel.available()
+        info["attention"] = ("ttsa3r_jax CPU kernel" if layers.cpu_kernel_enabled()
                              else f"XLA ({kernel.unavailable_reason() or 'kernel switched off'})")
     return info

@@ -110,6 +110,7 @@ def supports(q_shape, k_shape, dtype) -> bool:
 
 def attention(q, k, v, scale: float):
     """``q (..., Nq, H, D)``, ``k/v (..., Nk, H, D)`` float32 -> ``(..., Nq, H, D)``. Call only where
-    :func:`available` and :func:`supports` hold, on the CPU backend; no gradient (inference only)."""
+    :func:`available` and :func:`supports` hold, on the CPU backend. No gradient of its own (``layers.attention``
+    gives it XLA's explicit attention's)."""
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(q.shape, q.dtype), vmap_method="broadcast_all")
     return call(q, k, v, scale=np.float32(scale))

@@ -144,11 +144,18 @@ def trace_settings() -> tuple:
     return FUSED_ATTENTION, ATTENTION_QUERY_TILE, CPU_ATTENTION_KERNEL, jax.default_backend()
 
 
-def _use_cpu_kernel(q: Array, k: Array, dtype: Dtype) -> bool:
-    if CPU_ATTENTION_KERNEL != "auto" or dtype is not None or jax.default_backend() != "cpu":
+def cpu_kernel_enabled() -> bool:
+    """Whether float32 attentions on CPU go through the kernel: the setting is on, the backend is the CPU and the
+    kernel is built on this machine (built on the first call)."""
+    if CPU_ATTENTION_KERNEL != "auto" or jax.default_backend() != "cpu":
         return False
     from ..kernels import attention as kernel
-    return kernel.supports(q.shape, k.shape, q.dtype) and kernel.available()
+    return kernel.available()
+
+
+def _use_cpu_kernel(q: Array, k: Array, dtype: Dtype) -> bool:
+    from ..kernels import attention as kernel
+    return dtype is None and kernel.supports(q.shape, k.shape, q.dtype) and cpu_kernel_enabled()
 
 
 def _explicit_attention(q: Array, k: Array, v: Array, scale: float) -> Array:

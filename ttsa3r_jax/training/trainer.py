@@ -216,10 +216,9 @@ def warm_start_params(spec: str, model: str, template):
         raise UserError(f"init_from: expected DIR or DIR@STEP, got {spec!r}")
     if not (Path(run_dir) / "train_config.json").is_file():
         raise UserError(f"init_from: {run_dir} holds no training run (train_config.json missing)")
-    src = TrainConfig.from_json((Path(run_dir) / "train_config.json").read_text())
+    src, _, params, _ = load_run(run_dir, int(step) if step else None)
     if src.model != model:
         raise UserError(f"init_from: {run_dir} trained model {src.model!r}, this recipe trains {model!r}")
-    _, _, params, _ = load_run(run_dir, int(step) if step else None)
     shapes = lambda tree: jax.tree_util.tree_map(np.shape, tree)
     if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(template) or \
             shapes(params) != shapes(template):
