@@ -161,6 +161,33 @@ def test_diagnostics_on_known_cases():
     assert fixed["spread_pred"] == pytest.approx(0.0, abs=1e-12) and fixed["corr_all"] == 0.0
 
 
+def test_pose_diagnostics_on_known_cases():
+    """Exact poses score 0; a camera standing still scores the baselines; the first view's frame does not matter."""
+    from ttsa3r_jax.training.diagnose import pose_dependence
+
+    def yaw(deg, centre):
+        a = np.radians(deg)
+        m = np.eye(4)
+        m[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        m[:3, 3] = centre
+        return m
+
+    gt = np.stack([[yaw(10.0 * t, [0.3 * t, 0.0, 0.1 * t * t]) for t in range(6)]])  # (1, 6, 4, 4)
+    exact = pose_dependence(gt, gt)
+    assert exact["rot_err_deg"] == pytest.approx(0.0, abs=1e-5) and exact["ate_pct"] == pytest.approx(0.0, abs=1e-9)
+    assert exact["rot_err_static_deg"] == pytest.approx(np.mean([10.0 * t for t in range(1, 6)]))
+    shifted = pose_dependence(np.stack([[yaw(30.0, [1, 2, 3]) @ p for p in gt[0]]]), gt)  # another world frame
+    assert shifted["rot_err_deg"] == pytest.approx(0.0, abs=1e-5) and shifted["ate_pct"] == pytest.approx(0.0, abs=1e-6)
+    centres = gt[0, :, :3, 3] - gt[0, 0, :3, 3]
+    extent = max(np.linalg.norm(a - b) for a in centres for b in centres)
+    rms = np.sqrt(np.mean(np.sum((centres - centres.mean(0)) ** 2, -1)))
+    still = np.tile(np.eye(4), (1, 6, 1, 1))
+    still[..., :3, 3] += np.random.default_rng(0).normal(0, 1e-7, (1, 6, 3))  # (equal centres: no Sim(3))
+    r = pose_dependence(still, gt)
+    assert r["rot_err_deg"] == pytest.approx(r["rot_err_static_deg"])
+    assert r["ate_static_pct"] == pytest.approx(100 * rms / extent)
+
+
 def test_training_programs_compile_without_ynnpack_on_cpu(monkeypatch):
     """The training programs take :mod:`xla_options` (CPU: no YNNPACK fusions); other backends get no options, and
     a changed setting builds a new program."""

@@ -11,7 +11,11 @@ Prints, for the run's checkpoint (latest or ``--step``):
 * the correlation of the per-view deviation from the mean depth image with the ground truth's, on the first view
   of each sequence (monocular cues only: the state has seen nothing yet) and on the later views (the state has);
 * the fixed-prior baseline: one depth image for every frame (the mean median-normalised log depth of training
-  sequences), scored like the model (Abs Rel, delta < 1.25 after one median scale per sequence), beside the model.
+  sequences), scored like the model (Abs Rel, delta < 1.25 after one median scale per sequence), beside the model;
+* the camera poses against the "no motion" baseline: the mean angle between the predicted and the true rotation
+  of each later view relative to the first (a model that predicts no rotation scores the true rotations' mean
+  angle), and the ATE in % of the extent against that of a trajectory standing still (which Sim(3) can only
+  place at the true centres' mean).
 """
 
 from __future__ import annotations
@@ -68,6 +72,35 @@ def image_dependence(pred_depth, gt_depth) -> dict:
                 corr_later_views=_corr(dp[:, 1:], dg[:, 1:]) if p.shape[1] > 1 else float("nan"))
 
 
+def _relative(c2w) -> np.ndarray:
+    c2w = np.asarray(c2w, np.float64)
+    return np.linalg.inv(c2w[..., :1, :, :]) @ c2w
+
+
+def _angle_deg(ra, rb) -> np.ndarray:
+    """Angle of ``ra^T rb`` for stacks of rotations ``(..., 3, 3)``, in degrees."""
+    cos = (np.trace(np.swapaxes(ra, -1, -2) @ rb, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def pose_dependence(pred_c2w, gt_c2w) -> dict:
+    """``pred_c2w, gt_c2w (S, T, 4, 4)``: rotation error of the later views relative to the first (degrees) and
+    ATE (% of the extent), each beside the baseline of a camera that does not move."""
+    from .evaluate import trajectory_errors
+
+    pr, gt = _relative(pred_c2w), _relative(gt_c2w)
+    rot = _angle_deg(pr[:, 1:, :3, :3], gt[:, 1:, :3, :3])
+    rot_static = _angle_deg(np.broadcast_to(np.eye(3), gt[:, 1:, :3, :3].shape), gt[:, 1:, :3, :3])
+    ate, ate_static = [], []
+    for p, g in zip(pr, gt):
+        e = trajectory_errors(p, g)
+        ate.append(e["ate_pct"])
+        centres = g[:, :3, 3]  # best Sim(3) of one point: the centres' mean
+        ate_static.append(100.0 * np.sqrt(np.mean(np.sum((centres - centres.mean(0)) ** 2, -1))) / e["extent"])
+    return dict(rot_err_deg=float(rot.mean()), rot_err_static_deg=float(rot_static.mean()),
+                ate_pct=float(np.nanmean(ate)), ate_static_pct=float(np.mean(ate_static)))
+
+
 def prior_image(num_sequences: int, size=SIZE_DEFAULT, frames: int = 8):
     """The mean median-normalised log depth of training sequences 0.. (seeds the training uses first), as depth."""
     from .trainer import render_clip
@@ -87,9 +120,12 @@ def diagnose(run_dir, step: Optional[int] = None, sequences: int = 6, frames: in
     out = dict(step=step, weight_change=weight_change(params, T.init_state(tc)["params"]))
     model = ttsa3r_jax.Model(cfg, params)
     seqs = [T.render_clip(TEST_SEED_BASE + s, frames, tc.size, stride=2) for s in range(sequences)]
-    preds = np.stack([np.asarray(_lean_predict(model, s["images"])["depth"]) for s in seqs])
+    lean = [_lean_predict(model, s["images"]) for s in seqs]
+    preds = np.stack([np.asarray(p["depth"]) for p in lean])
     gts = np.stack([s["depth"] for s in seqs])
     out.update(image_dependence(preds, gts))
+    out.update(pose_dependence(np.stack([p["cam_to_world"] for p in lean]),
+                               np.stack([s["cam_to_world"] for s in seqs])))
     prior = prior_image(prior_sequences, tc.size)
     model_err = [depth_errors(p, g)[0] for p, g in zip(preds, gts)]
     prior_err = [depth_errors(np.broadcast_to(prior, g.shape), g)[0] for g in gts]
@@ -115,6 +151,9 @@ def main(argv=None) -> int:
           f"{r['corr_later_views']:.3f}, all {r['corr_all']:.3f}")
     print(f"  depth on these sequences: model Abs Rel {r['model_abs_rel']:.3f} / delta {r['model_delta']:.3f}; "
           f"fixed prior image {r['prior_abs_rel']:.3f} / {r['prior_delta']:.3f}")
+    print(f"  camera rotation error (later views vs the first): {r['rot_err_deg']:.1f} deg; a camera that does not "
+          f"turn {r['rot_err_static_deg']:.1f} deg")
+    print(f"  ATE: {r['ate_pct']:.1f} % of the extent; a camera that does not move {r['ate_static_pct']:.1f} %")
     return 0
 
 
