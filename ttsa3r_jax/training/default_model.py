@@ -74,25 +74,56 @@ def export(params, cfg, dst: Path = DEFAULT_DIR, meta: dict | None = None, overw
     return dict(n_keys=len(sd), n_parameters=int(sum(v.size for v in a.values())), unused=unused)
 
 
+def run_lineage(run_dir, step=None) -> list:
+    """The run and, for a warm start (``init_from``), the runs it started from: ``[(run_dir, recipe, step)]``, the
+    given run first (its checkpoint ``step``, default the latest), then each source at the step it was taken."""
+    from .trainer import load_run
+
+    lineage, seen = [], set()
+    while True:
+        tc, _, _, got = load_run(run_dir, step)
+        lineage.append((Path(run_dir), tc, got))
+        if not tc.init_from:
+            return lineage
+        run_dir, _, at = tc.init_from.rpartition("@") if "@" in tc.init_from else (tc.init_from, "", "")
+        step = int(at) if at else None
+        if Path(run_dir).resolve() in seen or len(lineage) > 16:
+            raise ValueError(f"warm starts loop through {run_dir}")
+        seen.add(Path(run_dir).resolve())
+
+
 def main(argv=None) -> int:
-    """``python -m ttsa3r_jax.training.default_model RUN_DIR``: bundle a run's latest checkpoint as the default."""
+    """``python -m ttsa3r_jax.training.default_model RUN_DIR``: bundle a run's latest checkpoint as the default.
+
+    A warm-started run brings its sources along: ``config.json`` records each stage's recipe and step
+    (``stages``, the first stage first), and each earlier stage's ``metrics.csv`` / ``loss.png`` is copied beside
+    the run's own as ``metrics_stage1.csv`` / ``loss_stage1.png``, ...
+    """
     import argparse
     import shutil
 
     from .trainer import load_run
 
-    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap = argparse.ArgumentParser(description=main.__doc__.splitlines()[0])
     ap.add_argument("run_dir")
     ap.add_argument("--step", type=int, default=None)
     args = ap.parse_args(argv)
     tc, cfg, params, step = load_run(args.run_dir, args.step)
+    stages = run_lineage(args.run_dir, step)[::-1]
     meta = {"source": "ttsa3r_jax synthetic training", "recipe": json.loads(tc.to_json()), "steps": step}
+    if len(stages) > 1:
+        meta["stages"] = [{"recipe": json.loads(t.to_json()), "steps": k} for _, t, k in stages]
     info = export(params, cfg, DEFAULT_DIR, meta=meta)
     here = Path(__file__).resolve().parent
-    for name in ("metrics.csv", "loss.png"):
-        if (Path(args.run_dir) / name).is_file():
-            shutil.copyfile(Path(args.run_dir) / name, here / name)
-    print(f"step {step}: {info['n_parameters']} parameters, {info['n_keys']} official keys -> {DEFAULT_DIR}")
+    copies = [(Path(args.run_dir) / name, here / name) for name in ("metrics.csv", "loss.png")]
+    for i, (src_dir, _, _) in enumerate(stages[:-1], start=1):
+        copies += [(src_dir / "metrics.csv", here / f"metrics_stage{i}.csv"),
+                   (src_dir / "loss.png", here / f"loss_stage{i}.png")]
+    for src, dst in copies:
+        if src.is_file():
+            shutil.copyfile(src, dst)
+    print(f"step {step}: {info['n_parameters']} parameters, {info['n_keys']} official keys -> {DEFAULT_DIR}"
+          + (f" ({len(stages)} stages)" if len(stages) > 1 else ""))
     return 0
 
 
