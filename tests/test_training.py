@@ -62,6 +62,33 @@ def test_lean_forward_equals_inference_step():
         assert np.max(np.abs(a - b)) <= 1e-5 * max(1.0, np.max(np.abs(b))), key
 
 
+def test_pose_gauge_keeps_the_pose_and_rescales_the_quaternion():
+    """``regauge_pose_quaternion`` changes no output (the quaternion is normalised) but scales the raw norm; a
+    training step with ``pose_gauge`` brings a blown-up norm (x50) back to about 1."""
+    cfg = T.model_preset("tiny")
+    params = T.init_state(QUICK)["params"]
+    images = jnp.asarray(T.render_clip(3, 3, (32, 32))["images"])
+    ref = T._forward_jit(params, cfg, images)
+    big = T.regauge_pose_quaternion(params, 50.0)
+    out = T._forward_jit(big, cfg, images)
+    np.testing.assert_allclose(np.asarray(out["pose_quat_norm"]), 50.0 * np.asarray(ref["pose_quat_norm"]),
+                               rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(out["camera_pose"]), np.asarray(ref["camera_pose"]), rtol=0, atol=1e-6)
+    for key in T.HEAD_KEYS:
+        if key != "camera_pose":
+            np.testing.assert_array_equal(np.asarray(out[key]), np.asarray(ref[key]), err_msg=key)
+    with pytest.raises(ValueError, match="no pose head"):
+        T.regauge_pose_quaternion({"enc": {"w": jnp.ones(3)}}, 2.0)
+
+    tc = dataclasses.replace(QUICK, pose_gauge=True)
+    state = dict(T.init_state(tc), params=big)
+    batch = {k: jnp.asarray(v) for k, v in T.make_batch(tc, T.batch_plan(tc, state["key"], 0)).items()}
+    new, parts = T.make_train_step(tc)(state, batch)
+    assert float(parts["quat_norm"]) > 10.0  # measured before the step
+    after = float(np.mean(T._forward_jit(new["params"], cfg, batch["images"][0])["pose_quat_norm"]))
+    assert 0.7 < after < 1.4, after
+
+
 def _params_equal(a, b):
     la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
     return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))

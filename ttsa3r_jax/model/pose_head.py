@@ -16,8 +16,14 @@ class PoseDecoder(nn.Module):
 
     @nn.compact
     def __call__(self, pose_token):
-        """``(D,)`` -> official ``[tx, ty, tz, qw, qx, qy, qz]``."""
-        return pose_exp(Mlp(4 * self.dim, 7, self.dtype, name="mlp")(pose_token).astype(jnp.float32))
+        """``(D,)`` -> official ``[tx, ty, tz, qw, qx, qy, qz]``.
+
+        Also sows ``intermediates/quat_norm``, the norm of the quaternion before its normalisation (the training
+        keeps it near 1, ``trainer.TrainConfig.pose_gauge``); a no-op unless ``apply`` is given that collection
+        as mutable."""
+        raw = Mlp(4 * self.dim, 7, self.dtype, name="mlp")(pose_token).astype(jnp.float32)
+        self.sow("intermediates", "quat_norm", jnp.linalg.norm(raw[..., 3:7], axis=-1))
+        return pose_exp(raw)
 
 
 def pose_prologue(cfg, last_block):

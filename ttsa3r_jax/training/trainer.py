@@ -83,6 +83,7 @@ class TrainConfig:
     val_len: int = 8
     log_every: int = 1
     init_from: str = ""          # warm start: a run directory (its latest checkpoint) or "DIR@STEP"; "" = random
+    pose_gauge: bool = False     # keep the pose head's raw quaternion norm near 1 (see regauge_pose_quaternion)
 
     def __post_init__(self):
         object.__setattr__(self, "size", tuple(int(v) for v in self.size))
@@ -154,7 +155,7 @@ def forward_clip(params, cfg: ModelConfig, images):
     update (the state is replaced by the candidate, the pose memory by its update; the first view reads the
     ``pose_token`` parameter). Equal to :func:`ttsa3r_jax.recurrent.step` with ``update="cut3r"`` (tested), but
     without the gate signals, which the loss does not need and which would triple the compile time of the
-    backward pass."""
+    backward pass. Also returns ``pose_quat_norm (T,)``, the pose head's quaternion norm before normalisation."""
     net = CUT3RNet(cfg)
     hw = images.shape[1:3]
     state0, mem0 = net.apply({"params": params}, method=CUT3RNet.initial_state)
@@ -162,9 +163,11 @@ def forward_clip(params, cfg: ModelConfig, images):
     def body(carry, image):
         state, mem, first = carry
         feat, pos = net.apply({"params": params}, image, method=CUT3RNet.encode)
-        d = net.apply({"params": params}, state, mem, feat, pos, first, hw, ("self", "cross", "rgb"),
-                      jnp.asarray(False), method=CUT3RNet.decode)
-        return (d["cand"], d["mem"], jnp.zeros_like(first)), {k: d["heads"][k] for k in HEAD_KEYS if k in d["heads"]}
+        d, sown = net.apply({"params": params}, state, mem, feat, pos, first, hw, ("self", "cross", "rgb"),
+                            jnp.asarray(False), method=CUT3RNet.decode, mutable=["intermediates"])
+        out = {k: d["heads"][k] for k in HEAD_KEYS if k in d["heads"]}
+        (out["pose_quat_norm"],) = jax.tree_util.tree_leaves(sown["intermediates"])
+        return (d["cand"], d["mem"], jnp.zeros_like(first)), out
 
     _, outs = jax.lax.scan(body, (state0, mem0, jnp.ones((), jnp.bool_)), images)
     return outs
@@ -173,10 +176,32 @@ def forward_clip(params, cfg: ModelConfig, images):
 def batch_loss(params, cfg: ModelConfig, batch: dict, metric: bool):
     def one(images, depth, c2w, K):
         pred = forward_clip(params, cfg, images)
-        return losses.cut3r_loss(pred, dict(images=images, depth=depth, cam_to_world=c2w, intrinsics=K),
-                                 metric=metric)
+        total, parts = losses.cut3r_loss(pred, dict(images=images, depth=depth, cam_to_world=c2w, intrinsics=K),
+                                         metric=metric)
+        return total, dict(parts, quat_norm=jax.lax.stop_gradient(jnp.mean(pred["pose_quat_norm"])))
     total, parts = jax.vmap(one)(batch["images"], batch["depth"], batch["cam_to_world"], batch["intrinsics"])
     return jnp.mean(total), jax.tree_util.tree_map(jnp.mean, parts)
+
+
+def regauge_pose_quaternion(params, scale):
+    """Multiply the pose head's quaternion outputs (the last layer's columns 3:7 and their bias) by ``scale > 0``.
+
+    The camera pose is unchanged (the quaternion is normalised), but its gradient is not: it flows through the
+    normalisation scaled by 1 / |raw quaternion|. Trained as CUT3R is, the first view's pose is always the
+    identity, which pushes the raw real part up without bound (measured: |q| 56-160 after 5,000-12,000 steps),
+    and the rotation of the later views then learns 50-160x slower. ``TrainConfig.pose_gauge`` applies this
+    after every step with ``scale = 1 / (the batch's mean |raw q|)``."""
+    from flax.traverse_util import flatten_dict, unflatten_dict
+
+    flat = flatten_dict(params)
+    hits = 0
+    for path in list(flat):
+        if path[-4:-1] == ("pose_head", "mlp", "fc2") and path[-1] in ("kernel", "bias"):
+            flat[path] = flat[path].at[..., 3:7].multiply(jnp.asarray(scale, flat[path].dtype))
+            hits += 1
+    if not hits:
+        raise ValueError("no pose head in these parameters")
+    return unflatten_dict(flat)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -252,6 +277,8 @@ def _train_step(tc: TrainConfig, compile_settings: tuple = ()):
         (loss, parts), grads = jax.value_and_grad(batch_loss, has_aux=True)(state["params"], cfg, batch, tc.metric)
         updates, opt_state = opt.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
+        if tc.pose_gauge:
+            params = regauge_pose_quaternion(params, 1.0 / jnp.maximum(parts["quat_norm"], 1e-6))
         parts = dict(parts, grad_norm=optax.tree.norm(grads), lr=schedule(state["step"]))
         new = dict(state, params=params, opt_state=opt_state, step=state["step"] + 1,
                    data_index=state["data_index"] + tc.batch_size)
@@ -329,7 +356,7 @@ def _restore(mgr, template, step=None):
 # the run
 
 METRIC_FIELDS = ("step", "loss", "conf", "pose", "rgb", "regr_self", "regr_cross", "grad_norm", "lr", "seconds",
-                 "val_loss", "val_abs_rel", "val_delta", "val_ate_pct")
+                 "val_loss", "val_abs_rel", "val_delta", "val_ate_pct", "pose_rot", "quat_norm")
 
 
 def _prefetch(fn, items):
@@ -401,7 +428,8 @@ def train(tc: TrainConfig, out: os.PathLike, resume: bool = False, stop_at: Opti
             key, _ = next_key(state)
             state, parts = train_step(dict(state, key=key), {k: jnp.asarray(v) for k, v in batch.items()})
             step = int(state["step"])
-            row = {k: float(parts[k]) for k in ("conf", "pose", "rgb", "regr_self", "regr_cross", "grad_norm", "lr")}
+            row = {k: float(parts[k]) for k in ("conf", "pose", "pose_rot", "rgb", "regr_self", "regr_cross",
+                                                "grad_norm", "lr", "quat_norm")}
             row.update(step=step, loss=float(parts["total"]), seconds=round(time.perf_counter() - t0, 3))
             if val_seqs and (step % tc.val_every == 0 or step == end):
                 row.update(validate(state["params"], cfg, tc, val_seqs))
