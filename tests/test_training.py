@@ -44,6 +44,9 @@ def test_recipe_checks():
         T.train_config("huge")
     tc = T.train_config("small", steps=7)
     assert T.TrainConfig.from_json(tc.to_json()) == tc
+    stages = [T.train_config(n) for n in ("small-mono", "small-clips", "small-clips-gauge")]  # the default's
+    assert all(t.model == "small" and not t.metric for t in stages) and [t.clip_len for t in stages] == [1, 4, 4]
+    assert [t.pose_gauge for t in stages] == [False, False, True]
 
 
 @pytest.mark.slow
@@ -264,4 +267,8 @@ def test_cli_errors(tmp_path, capsys):
     assert main(["train", "--config", "tiny", "--out", str(tmp_path / "busy"), "--resume", "--init-from",
                  str(tmp_path / "none")]) == 2
     assert "cannot be combined with --resume" in capsys.readouterr().err
+    assert main(["train", "--config", "tiny", "--out", str(tmp_path / "s"), "--stop-at", "0"]) == 2
+    assert "--stop-at" in capsys.readouterr().err and not (tmp_path / "s").exists()
+    assert main(["train", "--config", "tiny", "--out", str(tmp_path / "s"), "--stop-at", "2", "--quiet"]) == 0
+    assert "step 2:" in capsys.readouterr().out and T.load_run(tmp_path / "s")[3] == 2
     assert main(["train", "--config", "nope", "--out", str(tmp_path / "z")]) == 2

@@ -1,5 +1,5 @@
-"""``ttsa3r train --config NAME --out DIR [--steps N] [--resume] [--init-from RUN[@STEP]]``: train CUT3R on
-synthetic scenes."""
+"""``ttsa3r train --config NAME --out DIR [--steps N] [--stop-at K] [--resume] [--init-from RUN[@STEP]]``:
+train CUT3R on synthetic scenes."""
 
 from __future__ import annotations
 
@@ -22,6 +22,9 @@ def add_train_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--steps", type=_positive, default=None, metavar="N",
                    help="total optimisation steps (default: the recipe's; on --resume it may extend the run, "
                         "which stretches the cosine schedule)")
+    p.add_argument("--stop-at", type=_positive, default=None, metavar="K",
+                   help="stop after step K, as if interrupted (checkpoint written; the schedule still spans the "
+                        "recipe's steps, and --resume continues it)")
     p.add_argument("--resume", action="store_true", help="continue the run in DIR from its latest checkpoint")
     p.add_argument("--init-from", default=None, metavar="RUN[@STEP]",
                    help="start from the parameters of another run of the same model (its latest checkpoint, or "
@@ -57,7 +60,7 @@ def run_train(args) -> int:
             tc = TrainConfig(**{**tc.__dict__, "steps": args.steps})
     else:
         tc = train_config(args.config, **overrides)
-    result = train(tc, out, resume=args.resume, progress=not args.quiet)
+    result = train(tc, out, resume=args.resume, stop_at=args.stop_at, progress=not args.quiet)
     m = result["metrics"]
     if m:
         extra = "".join(f", {k} {m[k]:.4g}" for k in ("val_loss", "val_abs_rel", "val_delta", "val_ate_pct") if k in m)
