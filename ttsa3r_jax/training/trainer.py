@@ -195,9 +195,10 @@ def regauge_pose_quaternion(params, scale):
 
     The camera pose is unchanged (the quaternion is normalised), but its gradient is not: it flows through the
     normalisation scaled by 1 / |raw quaternion|. Trained as CUT3R is, the first view's pose is always the
-    identity, which pushes the raw real part up without bound (measured: |q| 56-160 after 5,000-12,000 steps),
-    and the rotation of the later views then learns 50-160x slower. ``TrainConfig.pose_gauge`` applies this
-    after every step with ``scale = 1 / (the batch's mean |raw q|)``."""
+    identity, which pushes the raw real part up without bound (measured here: |q| 56-160 after 5,000-13,000
+    steps), and the rotation of the later views then hardly moves (two fixed clips: 84 -> 36 degrees of error in
+    400 steps at that norm, 84 -> 1 degree in 100 steps after rescaling it to 1; training/README.md).
+    ``TrainConfig.pose_gauge`` applies this after every step with ``scale = 1 / (the batch's mean |raw q|)``."""
     from flax.traverse_util import flatten_dict, unflatten_dict
 
     flat = flatten_dict(params)
