@@ -106,8 +106,9 @@ TRAIN_PRESETS = {
     "tiny": TrainConfig(model="tiny", size=(32, 32), clip_len=3, batch_size=1, steps=200, lr=1e-3, warmup=10,
                         ckpt_every=20, val_every=50, val_sequences=2, val_len=3, max_start=16),
     "small": TrainConfig(model="small"),
-    # the bundled default's three stages (training/README.md): single views, then clips, then clips with the pose
-    # head's quaternion kept in gauge; each stage warm-starts (--init-from) from the one before
+    # the bundled default's two stages (training/README.md): single views (stopped at step 5200), then clips
+    # warm-started from them (--init-from); and a third-stage probe with the pose quaternion kept in gauge (not
+    # in the bundle)
     "small-mono": TrainConfig(model="small", clip_len=1, batch_size=8, lr=1e-3, steps=6000, metric=False,
                               val_every=200),
     "small-clips": TrainConfig(model="small", lr=5e-4, steps=12000, metric=False, val_every=200),
