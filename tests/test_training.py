@@ -142,7 +142,8 @@ def test_warm_start_from_another_run(tmp_path):
     assert _params_equal(resumed["state"]["params"], run["state"]["params"])
     (tmp_path / "moved").rename(tmp_path / "src")
     from ttsa3r_jax.training.default_model import run_lineage  # what bundling records of the stages
-    lineage = run_lineage(tmp_path / "warm")
+    warm_recipe, _, _, warm_step = T.load_run(tmp_path / "warm")
+    lineage = run_lineage(tmp_path / "warm", warm_recipe, warm_step)
     assert [(d, t.init_from, k) for d, t, k in lineage] == [(tmp_path / "warm", warm.init_from, 1),
                                                             (tmp_path / "src", "", 2)]
     for spec, match in ((str(tmp_path / "nothing"), "holds no training run"), (f"{tmp_path / 'src'}@x", "DIR@STEP")):

@@ -74,22 +74,20 @@ def export(params, cfg, dst: Path = DEFAULT_DIR, meta: dict | None = None, overw
     return dict(n_keys=len(sd), n_parameters=int(sum(v.size for v in a.values())), unused=unused)
 
 
-def run_lineage(run_dir, step=None) -> list:
-    """The run and, for a warm start (``init_from``), the runs it started from: ``[(run_dir, recipe, step)]``, the
-    given run first (its checkpoint ``step``, default the latest), then each source at the step it was taken."""
+def run_lineage(run_dir, recipe, step: int) -> list:
+    """A run and, for a warm start (``init_from``), the runs it started from: ``[(run_dir, recipe, step)]``, the
+    given run first (its ``recipe`` and checkpoint ``step``, already loaded), then each source at the step taken."""
     from .trainer import load_run
 
-    lineage, seen = [], set()
-    while True:
-        tc, _, _, got = load_run(run_dir, step)
-        lineage.append((Path(run_dir), tc, got))
-        if not tc.init_from:
-            return lineage
-        run_dir, _, at = tc.init_from.rpartition("@") if "@" in tc.init_from else (tc.init_from, "", "")
-        step = int(at) if at else None
-        if Path(run_dir).resolve() in seen or len(lineage) > 16:
-            raise ValueError(f"warm starts loop through {run_dir}")
-        seen.add(Path(run_dir).resolve())
+    lineage, seen = [(Path(run_dir), recipe, step)], {Path(run_dir).resolve()}
+    while recipe.init_from:
+        src, _, at = recipe.init_from.rpartition("@") if "@" in recipe.init_from else (recipe.init_from, "", "")
+        if Path(src).resolve() in seen:
+            raise ValueError(f"warm starts loop through {src}")
+        seen.add(Path(src).resolve())
+        recipe, _, _, step = load_run(src, int(at) if at else None)
+        lineage.append((Path(src), recipe, step))
+    return lineage
 
 
 def main(argv=None) -> int:
@@ -109,7 +107,7 @@ def main(argv=None) -> int:
     ap.add_argument("--step", type=int, default=None)
     args = ap.parse_args(argv)
     tc, cfg, params, step = load_run(args.run_dir, args.step)
-    stages = run_lineage(args.run_dir, step)[::-1]
+    stages = run_lineage(args.run_dir, tc, step)[::-1]
     meta = {"source": "ttsa3r_jax synthetic training", "recipe": json.loads(tc.to_json()), "steps": step}
     if len(stages) > 1:
         meta["stages"] = [{"recipe": json.loads(t.to_json()), "steps": k} for _, t, k in stages]
