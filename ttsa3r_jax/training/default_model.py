@@ -77,15 +77,15 @@ def export(params, cfg, dst: Path = DEFAULT_DIR, meta: dict | None = None, overw
 def run_lineage(run_dir, recipe, step: int) -> list:
     """A run and, for a warm start (``init_from``), the runs it started from: ``[(run_dir, recipe, step)]``, the
     given run first (its ``recipe`` and checkpoint ``step``, already loaded), then each source at the step taken."""
-    from .trainer import load_run
+    from .trainer import load_run, parse_init_from
 
     lineage, seen = [(Path(run_dir), recipe, step)], {Path(run_dir).resolve()}
     while recipe.init_from:
-        src, _, at = recipe.init_from.rpartition("@") if "@" in recipe.init_from else (recipe.init_from, "", "")
+        src, at = parse_init_from(recipe.init_from)
         if Path(src).resolve() in seen:
             raise ValueError(f"warm starts loop through {src}")
         seen.add(Path(src).resolve())
-        recipe, _, _, step = load_run(src, int(at) if at else None)
+        recipe, _, _, step = load_run(src, at)
         lineage.append((Path(src), recipe, step))
     return lineage
 

@@ -242,15 +242,21 @@ def init_state(tc: TrainConfig, warm_start: bool = True) -> dict:
                 data_index=jnp.zeros((), jnp.int64 if jax.config.jax_enable_x64 else jnp.int32))
 
 
-def warm_start_params(spec: str, model: str, template):
-    """Parameters of the run ``spec`` ("DIR" for its latest checkpoint, "DIR@STEP"), checked against ``template``
-    (same model preset, same tree and shapes)."""
+def parse_init_from(spec: str):
+    """``"DIR"`` -> ``(DIR, None)`` (the latest checkpoint), ``"DIR@STEP"`` -> ``(DIR, STEP)``."""
     run_dir, _, step = spec.rpartition("@") if "@" in spec else (spec, "", "")
     if step and not step.isdigit():
         raise UserError(f"init_from: expected DIR or DIR@STEP, got {spec!r}")
+    return run_dir, int(step) if step else None
+
+
+def warm_start_params(spec: str, model: str, template):
+    """Parameters of the run ``spec`` ("DIR" for its latest checkpoint, "DIR@STEP"), checked against ``template``
+    (same model preset, same tree and shapes)."""
+    run_dir, step = parse_init_from(spec)
     if not (Path(run_dir) / "train_config.json").is_file():
         raise UserError(f"init_from: {run_dir} holds no training run (train_config.json missing)")
-    src, _, params, _ = load_run(run_dir, int(step) if step else None)
+    src, _, params, _ = load_run(run_dir, step)
     if src.model != model:
         raise UserError(f"init_from: {run_dir} trained model {src.model!r}, this recipe trains {model!r}")
     shapes = lambda tree: jax.tree_util.tree_map(np.shape, tree)
