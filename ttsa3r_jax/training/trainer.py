@@ -443,8 +443,7 @@ def train(tc: TrainConfig, out: os.PathLike, resume: bool = False, stop_at: Opti
             key, _ = next_key(state)
             state, parts = train_step(dict(state, key=key), {k: jnp.asarray(v) for k, v in batch.items()})
             step = int(state["step"])
-            row = {k: float(parts[k]) for k in ("conf", "pose", "pose_rot", "rgb", "regr_self", "regr_cross",
-                                                "grad_norm", "lr", "quat_norm")}
+            row = {k: float(parts[k]) for k in METRIC_FIELDS if k in parts}  # the step's own columns
             row.update(step=step, loss=float(parts["total"]), seconds=round(time.perf_counter() - t0, 3))
             if val_seqs and (step % tc.val_every == 0 or step == end):
                 row.update(validate(state["params"], cfg, tc, val_seqs))
