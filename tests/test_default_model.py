@@ -34,11 +34,15 @@ def test_default_model_beats_random_weights_on_held_out_sequence():
 
     model = ttsa3r_jax.load_default_model()
     rnd = ttsa3r_jax.Model(model.cfg, random_params(model.cfg, seed=0, hw=(128, 128)))
-    seeds = [TEST_SEED_BASE + 1]
-    trained = evaluate_model(model, seeds, num_frames=8)["summary"]
-    baseline = evaluate_model(rnd, seeds, num_frames=8)["summary"]
+    seeds = [TEST_SEED_BASE + 1, TEST_SEED_BASE + 3]
+    res = evaluate_model(model, seeds, num_frames=8)
+    trained, baseline = res["summary"], evaluate_model(rnd, seeds, num_frames=8)["summary"]
     assert trained["abs_rel"] < baseline["abs_rel"], (trained, baseline)
     assert trained["delta"] > baseline["delta"], (trained, baseline)
+    # the summary is the mean over the sequences with its standard error
+    per_seq = np.array([r["abs_rel"] for r in res["sequences"]])
+    assert trained["abs_rel"] == pytest.approx(per_seq.mean(), rel=1e-12)
+    assert trained["abs_rel_se"] == pytest.approx(abs(per_seq[0] - per_seq[1]) / 2, rel=1e-9)
 
 
 def test_export_writes_both_layouts_without_torch(tmp_path):

@@ -4,8 +4,9 @@ Metrics per sequence: depth Abs Rel and delta < 1.25 after ONE median scale for 
 depth is z of ``pts3d_in_self_view``), per frame and overall, and the trajectory ATE after a Sim(3) Umeyama
 alignment (``ttsa3r_jax.eval.pose_metrics``), also in percent of the trajectory's extent (the largest distance
 between two ground-truth camera centres).
+The summary is the mean over the sequences, each with its standard error (``*_se``).
 
-    python -m ttsa3r_jax.training.evaluate [--model DIR] [--frames 16] [--sequences 8] [--update cut3r ...]
+    python -m ttsa3r_jax.training.evaluate [--model DIR] [--frames 16] [--sequences 32] [--update cut3r ...]
 
 The bundled demo sequence ``ttsa3r_jax/examples/synthetic_room/`` (PNG frames + ``ground_truth.npz``, what
 ``ttsa3r demo`` scores) is one held-out sequence rendered by :func:`write_demo_sequence`:
@@ -168,7 +169,13 @@ def evaluate_model(model, seeds: Iterable[int], num_frames: int = 16, size=(128,
         rows.append(dict(kind=seq.get("kind", ""), **depth, **trajectory_errors(pred["cam_to_world"],
                                                                                  seq["cam_to_world"]),
                          per_frame=per_frame))
-    summary = {k: float(np.nanmean([r[k] for r in rows])) for k in ("abs_rel", "delta", "ate", "ate_pct")}
+    summary = {}
+    for k in ("abs_rel", "delta", "ate", "ate_pct"):
+        values = np.array([r[k] for r in rows], np.float64)
+        values = values[np.isfinite(values)]
+        summary[k] = float(np.mean(values)) if values.size else float("nan")
+        # the standard error of that mean over the sequences (how far another set of seeds may land)
+        summary[k + "_se"] = float(np.std(values, ddof=1) / np.sqrt(values.size)) if values.size > 1 else float("nan")
     return dict(summary=summary, sequences=rows)
 
 
@@ -180,7 +187,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=str(DEFAULT_DIR))
     ap.add_argument("--frames", type=int, default=16)
-    ap.add_argument("--sequences", type=int, default=8)
+    ap.add_argument("--sequences", type=int, default=32,
+                    help="held-out sequences (seeds from TEST_SEED_BASE; the first 8 were the table's until 2026-12-18)")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--update", default="cut3r")
     ap.add_argument("--random-baseline", action="store_true", help="also score the same architecture, random weights")
@@ -203,8 +211,9 @@ def main(argv=None) -> int:
         results["random"] = evaluate_model(rnd, seeds, args.frames, update=args.update, sequences=seqs)
     for name, res in results.items():
         s = res["summary"]
-        print(f"{name:8s} depth Abs Rel {s['abs_rel']:.4f}  delta<1.25 {s['delta']:.4f}  "
-              f"ATE {s['ate']:.4f} m ({s['ate_pct']:.2f} % of extent)")
+        print(f"{name:8s} depth Abs Rel {s['abs_rel']:.4f} +- {s['abs_rel_se']:.4f}  delta<1.25 {s['delta']:.4f} "
+              f"+- {s['delta_se']:.4f}  ATE {s['ate']:.4f} m ({s['ate_pct']:.2f} +- {s['ate_pct_se']:.2f} % of "
+              f"extent)  [mean +- standard error over {len(res['sequences'])} sequences]")
         for i, r in enumerate(res["sequences"]):
             print(f"  seq {i} ({r['kind']}): Abs Rel {r['abs_rel']:.4f} delta {r['delta']:.4f} "
                   f"ATE {r['ate_pct']:.2f} %")
