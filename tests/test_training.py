@@ -47,6 +47,8 @@ def test_recipe_checks():
     stages = [T.train_config(n) for n in ("small-mono", "small-clips", "small-clips-gauge")]  # the default's
     assert all(t.model == "small" and not t.metric for t in stages) and [t.clip_len for t in stages] == [1, 4, 4]
     assert [t.pose_gauge for t in stages] == [False, False, True]
+    probe = T.train_config("small-consecutive-gauge")  # session 11's probe: consecutive frames, gauge on
+    assert probe.max_stride == 1 and probe.pose_gauge and probe.model == "small" and not probe.metric
 
 
 @pytest.mark.slow
@@ -152,6 +154,30 @@ def test_warm_start_from_another_run(tmp_path):
         assert not (tmp_path / "bad").exists()
     with pytest.raises(ValueError, match="trained model 'tiny'"):
         T.warm_start_params(str(tmp_path / "src"), "small", random)
+
+
+def test_warm_start_from_a_model_directory(tmp_path):
+    """``init_from`` also takes a converted model directory (e.g. the bundled default): its parameters, checked
+    against the recipe's architecture; such a run cannot be bundled with its lineage (no runs behind it)."""
+    import ttsa3r_jax
+    from ttsa3r_jax.training.default_model import DEFAULT_DIR, export, run_lineage
+
+    src = T.init_state(dataclasses.replace(QUICK, seed=3))["params"]
+    export(src, T.model_preset("tiny"), tmp_path / "model", meta={"steps": 7})
+    assert T.is_model_dir(tmp_path / "model") and not T.is_model_dir(tmp_path)
+    warm = dataclasses.replace(QUICK, init_from=str(tmp_path / "model"))
+    state = T.init_state(warm)
+    assert _params_equal(state["params"], src) and not _params_equal(src, T.init_state(QUICK)["params"])
+    assert int(state["step"]) == 0 and _params_equal(state["opt_state"], T.init_state(QUICK)["opt_state"])
+    with pytest.raises(ValueError, match="has no steps"):
+        T.init_state(dataclasses.replace(QUICK, init_from=f"{tmp_path / 'model'}@5"))
+    with pytest.raises(ValueError, match="not the 'tiny' architecture"):
+        T.init_state(dataclasses.replace(QUICK, init_from=str(DEFAULT_DIR)))
+    assert ttsa3r_jax.load_default_model().cfg == T.model_preset("small")  # so the default can start a 'small' run
+    with pytest.raises(ValueError, match="no training run .* and no model"):
+        T.init_state(dataclasses.replace(QUICK, init_from=str(tmp_path / "nothing")))
+    with pytest.raises(ValueError, match="cannot be bundled"):
+        run_lineage(tmp_path / "run", warm, 1)
 
 
 @pytest.mark.slow

@@ -28,7 +28,8 @@ def add_train_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in DIR from its latest checkpoint")
     p.add_argument("--init-from", default=None, metavar="RUN[@STEP]",
                    help="start from the parameters of another run of the same model (its latest checkpoint, or "
-                        "STEP); the optimizer, schedule and data start afresh")
+                        "STEP) or of a model directory of that architecture (e.g. ttsa3r_jax/examples/"
+                        "default_model); the optimizer, schedule and data start afresh")
     p.add_argument("--batch-size", type=_positive, default=None, metavar="B", help="override the recipe's batch")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(_ttsa3r_handler=run_train)

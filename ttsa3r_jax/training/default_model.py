@@ -77,11 +77,16 @@ def export(params, cfg, dst: Path = DEFAULT_DIR, meta: dict | None = None, overw
 def run_lineage(run_dir, recipe, step: int) -> list:
     """A run and, for a warm start (``init_from``), the runs it started from: ``[(run_dir, recipe, step)]``, the
     given run first (its ``recipe`` and checkpoint ``step``, already loaded), then each source at the step taken."""
-    from .trainer import load_run, parse_init_from
+    from ..errors import UserError
+    from .trainer import is_model_dir, load_run, parse_init_from
 
     lineage, seen = [(Path(run_dir), recipe, step)], {Path(run_dir).resolve()}
     while recipe.init_from:
         src, at = parse_init_from(recipe.init_from)
+        if is_model_dir(src):
+            raise UserError(f"{lineage[-1][0]} was warm-started from the model directory {src}, not from a run: "
+                            "the recipes and curves of the stages before it are not runs here, so it cannot be "
+                            "bundled with its lineage (bundle a run whose stages are all runs)")
         if Path(src).resolve() in seen:
             raise ValueError(f"warm starts loop through {src}")
         seen.add(Path(src).resolve())

@@ -114,6 +114,10 @@ TRAIN_PRESETS = {
     "small-clips": TrainConfig(model="small", lr=5e-4, steps=12000, metric=False, val_every=200),
     "small-clips-gauge": TrainConfig(model="small", lr=5e-4, steps=10000, metric=False, val_every=200,
                                      pose_gauge=True),
+    # session 11's probe from the bundled default (--init-from ttsa3r_jax/examples/default_model): consecutive
+    # frames only, the quaternion in gauge (training/README.md; not bundled)
+    "small-consecutive-gauge": TrainConfig(model="small", lr=3e-4, steps=9000, metric=False, val_every=500,
+                                           ckpt_every=500, keep=20, max_stride=1, pose_gauge=True),
     "base": TrainConfig(model="base", lr=2e-4),
 }
 
@@ -251,19 +255,35 @@ def parse_init_from(spec: str):
 
 
 def warm_start_params(spec: str, model: str, template):
-    """Parameters of the run ``spec`` ("DIR" for its latest checkpoint, "DIR@STEP"), checked against ``template``
-    (same model preset, same tree and shapes)."""
+    """Parameters of the run ``spec`` ("DIR" for its latest checkpoint, "DIR@STEP"), or of a converted model
+    directory ("DIR" holding ``config.json``, e.g. the bundled default ``ttsa3r_jax/examples/default_model``),
+    checked against ``template`` (same model preset, same tree and shapes)."""
     run_dir, step = parse_init_from(spec)
-    if not (Path(run_dir) / "train_config.json").is_file():
-        raise UserError(f"init_from: {run_dir} holds no training run (train_config.json missing)")
-    src, _, params, _ = load_run(run_dir, step)
-    if src.model != model:
-        raise UserError(f"init_from: {run_dir} trained model {src.model!r}, this recipe trains {model!r}")
+    if is_model_dir(run_dir):
+        from ..loading import load_model
+        if step is not None:
+            raise UserError(f"init_from: {run_dir} is a model directory, which has no steps (drop '@{step}')")
+        loaded = load_model(run_dir)
+        if loaded.cfg != model_preset(model):
+            raise UserError(f"init_from: the model in {run_dir} is not the {model!r} architecture")
+        params = jax.tree_util.tree_map(jnp.asarray, loaded.params)
+    elif not (Path(run_dir) / "train_config.json").is_file():
+        raise UserError(f"init_from: {run_dir} holds no training run (train_config.json missing) and no model "
+                        "(config.json missing)")
+    else:
+        src, _, params, _ = load_run(run_dir, step)
+        if src.model != model:
+            raise UserError(f"init_from: {run_dir} trained model {src.model!r}, this recipe trains {model!r}")
     shapes = lambda tree: jax.tree_util.tree_map(np.shape, tree)
     if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(template) or \
             shapes(params) != shapes(template):
         raise UserError(f"init_from: the parameters in {run_dir} do not fit model {model!r}")
     return params
+
+
+def is_model_dir(path) -> bool:
+    """A converted model directory (``config.json``, as :func:`ttsa3r_jax.load_model` reads) and not a run."""
+    return (Path(path) / "config.json").is_file() and not (Path(path) / "train_config.json").is_file()
 
 
 # Recipe fields the compiled training step never reads (data sampling, checkpoints, validation, logging; image size
