@@ -156,6 +156,7 @@ def test_warm_start_from_another_run(tmp_path):
         T.warm_start_params(str(tmp_path / "src"), "small", random)
 
 
+@pytest.mark.slow
 def test_warm_start_from_a_model_directory(tmp_path):
     """``init_from`` also takes a converted model directory (e.g. the bundled default): its parameters, checked
     against the recipe's architecture; such a run cannot be bundled with its lineage (no runs behind it)."""
