@@ -300,3 +300,98 @@ Image.fromarray(img).save(out)
         path = screenshot("http://127.0.0.1:1/", tmp_path / f"shot{blank}.png", wait_ms=100, browser=str(fake))
         assert log.read_text().split() == expect
         assert path.is_file()
+
+
+def _fake_browser(tmp_path, body: str) -> str:
+    """An executable standing in for Chromium: ``body`` runs with ``out`` (the --screenshot path) and ``pids`` (a
+    file it may log process ids to) defined."""
+    import sys
+
+    fake = tmp_path / "fake-chromium"
+    fake.write_text(f"""#!{sys.executable}
+import os, subprocess, sys, time
+out = [a for a in sys.argv[1:] if a.startswith("--screenshot=")][0].split("=", 1)[1]
+pids = {str(tmp_path / 'pids.txt')!r}
+{body}
+""")
+    fake.chmod(0o755)
+    return str(fake)
+
+
+def _alive(pid: int) -> bool:
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie still answers kill(0); it has exited all the same
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_screenshot_stops_a_browser_that_wrote_its_image_but_never_exits(tmp_path):
+    """Chromium on a page with an open websocket can write the PNG and then hang: the image is taken
+    ``settle_s`` after it is whole, and the browser and the helper process it started are killed."""
+    import time
+
+    from PIL import Image
+
+    fake = _fake_browser(tmp_path, """
+import numpy as np
+from PIL import Image
+helper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+open(pids, "w").write(f"{os.getpid()} {helper.pid}")
+Image.fromarray(np.random.default_rng(0).integers(0, 255, (8, 8, 3), np.uint8)).save(out)
+time.sleep(600)
+""")
+    start = time.monotonic()
+    path = screenshot("http://127.0.0.1:1/", tmp_path / "hung.png", wait_ms=100, browser=fake, timeout=120.0,
+                      settle_s=0.5)
+    assert time.monotonic() - start < 30.0  # not the 120 s deadline
+    img = np.asarray(Image.open(path).convert("RGB"))
+    assert img.shape == (8, 8, 3) and img.std() > 5.0
+    pids = [int(p) for p in (tmp_path / "pids.txt").read_text().split()]
+    assert len(pids) == 2 and not any(_alive(p) for p in pids)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fake-chromium", "hung.png", "pids.txt"]
+
+
+def test_screenshot_kills_a_silent_browser_and_says_so(tmp_path):
+    """A browser that writes nothing is killed after ``timeout`` (plus the wait), every attempt; the error names
+    each attempt, an existing file at the path is left as it was and no attempt's file stays behind."""
+    import time
+
+    fake = _fake_browser(tmp_path, """
+with open(pids, "a") as f:
+    f.write(f"{os.getpid()} ")
+time.sleep(600)
+""")
+    target = tmp_path / "old.png"
+    target.write_bytes(b"an earlier screenshot")
+    start = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"wrote no screenshot.*attempt 1: no image after 1 s, killed.*attempt 2"):
+        screenshot("http://127.0.0.1:1/", target, wait_ms=100, browser=fake, timeout=1.0, blank_retries=1)
+    assert time.monotonic() - start < 30.0
+    assert target.read_bytes() == b"an earlier screenshot"
+    pids = [int(p) for p in (tmp_path / "pids.txt").read_text().split()]
+    assert len(pids) == 2 and not any(_alive(p) for p in pids)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fake-chromium", "old.png", "pids.txt"]
+
+
+def test_screenshot_rejects_a_truncated_image(tmp_path):
+    """A browser that exits after writing part of a PNG has taken no screenshot."""
+    fake = _fake_browser(tmp_path, """
+import io
+import numpy as np
+from PIL import Image
+buf = io.BytesIO()
+Image.fromarray(np.random.default_rng(0).integers(0, 255, (64, 64, 3), np.uint8)).save(buf, format="PNG")
+open(out, "wb").write(buf.getvalue()[: len(buf.getvalue()) // 2])
+sys.stderr.write("half written\\n")
+""")
+    with pytest.raises(RuntimeError, match=r"attempt 1: exit 0: half written"):
+        screenshot("http://127.0.0.1:1/", tmp_path / "half.png", wait_ms=100, browser=fake, blank_retries=0)
+    assert not (tmp_path / "half.png").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fake-chromium"]
