@@ -517,8 +517,8 @@ def screenshot(url: str, path, *, size: tuple[int, int] = (1280, 800), wait_ms: 
     the last image is kept whatever it shows. A browser that writes its image but does not exit is stopped
     ``settle_s`` after the image is whole; one that writes nothing within ``timeout`` seconds (plus the wait) is
     killed and tried again, on the same budget of attempts (Chromium 156 on the live viewer: 1 of 65 runs here hung
-    without an image, the retry took 3 s; a normal shot takes 2.5-11 s). RuntimeError when no browser is found or no attempt
-    wrote an image (``path`` is then left as it was)."""
+    without an image, the retry took 3 s; a normal shot takes 2.5-11 s). RuntimeError when no browser is found or
+    no attempt wrote an image (``path`` is then left as it was)."""
     import tempfile
 
     from PIL import Image
