@@ -152,7 +152,8 @@ MODULE_SECONDS = {  # 2026-12-17, the two-process run of `make test` (each proce
     "test_eval_runner.py": 76, "test_fuzz_checkpoints.py": 75, "test_parity_gated.py": 72,
     "test_default_model.py": 71, "test_convert.py": 70, "test_layers_as_products.py": 68, "test_cli.py": 60,
     "test_notebooks.py": 46, "test_parity_tiny_dpt.py": 36, "test_gates.py": 34, "test_parity_tiny_linear.py": 31,
-    "test_modules_vs_torch.py": 26, "test_geometry.py": 17, "test_memory.py": 17, "test_viewer.py": 11,
+    "test_modules_vs_torch.py": 26, "test_geometry.py": 17, "test_memory.py": 17, "test_viewer.py": 40,
+    "test_run_suite.py": 20,  # 2026-12-18: the viewer with Chromium installed (as in CI), the suite-limit tests
 }
 _DEFAULT_SECONDS = 5
 
