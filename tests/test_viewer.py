@@ -273,35 +273,6 @@ def test_headless_chromium_screenshot(view, tmp_path):
     assert (np.abs(canvas - 255).sum(-1) > 30).mean() > 0.003
 
 
-def test_screenshot_takes_a_blank_page_again_waiting_longer(tmp_path):
-    """A page not painted yet (one colour) is shot again with twice the wait; a painted one is kept at once."""
-    import sys
-
-    log = tmp_path / "calls.txt"
-    fake = tmp_path / "fake-chromium"
-    # writes a white PNG for its first `blank` calls, then a noisy one; logs the virtual-time budget of each call
-    fake.write_text(f"""#!{sys.executable}
-import sys, numpy as np
-from PIL import Image
-args = sys.argv[1:]
-budget = [a for a in args if a.startswith("--virtual-time-budget=")][0].split("=")[1]
-out = [a for a in args if a.startswith("--screenshot=")][0].split("=", 1)[1]
-with open({str(log)!r}, "a") as f:
-    f.write(budget + "\\n")
-n = len(open({str(log)!r}).read().split())
-blank = int(open({str(tmp_path / 'blank.txt')!r}).read())
-img = np.full((8, 8, 3), 255, np.uint8) if n <= blank else np.random.default_rng(n).integers(0, 255, (8, 8, 3), np.uint8)
-Image.fromarray(img).save(out)
-""")
-    fake.chmod(0o755)
-    for blank, expect in ((0, ["100"]), (1, ["100", "200"]), (5, ["100", "200", "400"])):
-        log.write_text("")
-        (tmp_path / "blank.txt").write_text(str(blank))
-        path = screenshot("http://127.0.0.1:1/", tmp_path / f"shot{blank}.png", wait_ms=100, browser=str(fake))
-        assert log.read_text().split() == expect
-        assert path.is_file()
-
-
 def _fake_browser(tmp_path, body: str) -> str:
     """An executable standing in for Chromium: ``body`` runs with ``out`` (the --screenshot path) and ``pids`` (a
     file it may log process ids to) defined."""
@@ -316,6 +287,29 @@ pids = {str(tmp_path / 'pids.txt')!r}
 """)
     fake.chmod(0o755)
     return str(fake)
+
+
+def test_screenshot_takes_a_blank_page_again_waiting_longer(tmp_path):
+    """A page not painted yet (one colour) is shot again with twice the wait; a painted one is kept at once."""
+    log = tmp_path / "calls.txt"
+    # writes a white PNG for its first `blank` calls, then a noisy one; logs the virtual-time budget of each call
+    fake = _fake_browser(tmp_path, f"""
+import numpy as np
+from PIL import Image
+budget = [a for a in sys.argv[1:] if a.startswith("--virtual-time-budget=")][0].split("=")[1]
+with open({str(log)!r}, "a") as f:
+    f.write(budget + "\\n")
+n = len(open({str(log)!r}).read().split())
+blank = int(open({str(tmp_path / 'blank.txt')!r}).read())
+img = np.full((8, 8, 3), 255, np.uint8) if n <= blank else np.random.default_rng(n).integers(0, 255, (8, 8, 3), np.uint8)
+Image.fromarray(img).save(out)
+""")
+    for blank, expect in ((0, ["100"]), (1, ["100", "200"]), (5, ["100", "200", "400"])):
+        log.write_text("")
+        (tmp_path / "blank.txt").write_text(str(blank))
+        path = screenshot("http://127.0.0.1:1/", tmp_path / f"shot{blank}.png", wait_ms=100, browser=fake)
+        assert log.read_text().split() == expect
+        assert path.is_file()
 
 
 def _alive(pid: int) -> bool:
