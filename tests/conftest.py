@@ -100,12 +100,12 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if _needs_torch(item):
             item.add_marker(pytest.mark.torch)
-    _keep_shard(config, items)
 
 
 # Where the suite's time goes (it is mostly XLA compiles): backend compile seconds per test, reported at the end
-# (with the size of the API's program cache, whose evictions would mean compiling a program twice).
-_COMPILE = {"total": 0.0, "count": 0, "per_test": {}}
+# (with the size of the API's program cache, whose evictions would mean compiling a program twice). Under
+# pytest-xdist (make test) each worker counts its own and sends the figures to the controller, which reports them.
+_COMPILE = {"total": 0.0, "count": 0, "per_test": {}, "caches": []}
 
 
 def _on_duration(event, duration, **_):
@@ -126,67 +126,39 @@ def pytest_runtest_protocol(item, nextitem):
         _COMPILE["per_test"][item.nodeid] = spent
 
 
+def _program_cache() -> str:
+    import sys
+
+    api = sys.modules.get("ttsa3r_jax.api")  # not imported: no program was cached
+    return str(api._compiled.cache_info()) if api is not None else "not used"
+
+
+def pytest_sessionfinish(session):
+    workeroutput = getattr(session.config, "workeroutput", None)  # set on an xdist worker only
+    if workeroutput is not None:
+        workeroutput["ttsa3r_compile"] = dict(total=_COMPILE["total"], count=_COMPILE["count"],
+                                              per_test=_COMPILE["per_test"], cache=_program_cache())
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    """xdist controller: add up a finished worker's compile figures."""
+    got = getattr(node, "workeroutput", {}).get("ttsa3r_compile")
+    if got:
+        _COMPILE["total"] += got["total"]
+        _COMPILE["count"] += got["count"]
+        _COMPILE["per_test"].update(got["per_test"])
+        _COMPILE["caches"].append(f"{node.gateway.id}: {got['cache']}")
+
+
 def pytest_terminal_summary(terminalreporter):
     if not _COMPILE["count"]:
         return
-    from ttsa3r_jax import api
-
+    caches = "; ".join(_COMPILE["caches"]) or _program_cache()
+    where = f"{len(_COMPILE['caches'])} workers" if _COMPILE["caches"] else "this process"
     rep = terminalreporter
-    rep.write_sep("-", f"XLA compiles in this process: {_COMPILE['count']}, {_COMPILE['total']:.0f} s "
-                       f"(subprocesses not counted); API program cache {api._compiled.cache_info()}")
+    rep.write_sep("-", f"XLA compiles in {where}: {_COMPILE['count']}, {_COMPILE['total']:.0f} s "
+                       f"(subprocesses not counted); API program cache {caches}")
     top = sorted(_COMPILE["per_test"].items(), key=lambda kv: -kv[1])[:15]
     for node, secs in top:
         rep.write_line(f"{secs:7.1f} s  {node}")
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Suite shards (tests/run_suite.py, `make test`): TTSA3R_TEST_SHARD="i/n" keeps the test modules of shard i of n.
-# Whole modules go to one shard (their module fixtures compile once), spread largest first onto the lightest
-# shard by the seconds below (measured on the 2-core machine; a module not listed counts _DEFAULT_SECONDS). The
-# weights only balance the shards: a stale figure makes one shard finish later, never a test go missing (every
-# module lands in exactly one shard; tests/test_run_suite.py checks the split).
-MODULE_SECONDS = {  # 2026-12-17, the two-process run of `make test` (each process beside the other)
-    "test_api.py": 418, "test_outputs_and_compile.py": 253, "test_batch.py": 207, "test_sharding.py": 206,
-    "test_training.py": 154, "test_demo.py": 128, "test_crosscheck_report.py": 106,
-    "test_bf16_and_fused_attention.py": 98, "test_streaming.py": 93, "test_global_alignment.py": 90,
-    "test_eval_runner.py": 76, "test_fuzz_checkpoints.py": 75, "test_parity_gated.py": 72,
-    "test_default_model.py": 71, "test_convert.py": 70, "test_layers_as_products.py": 68, "test_cli.py": 60,
-    "test_notebooks.py": 46, "test_parity_tiny_dpt.py": 36, "test_gates.py": 34, "test_parity_tiny_linear.py": 31,
-    "test_modules_vs_torch.py": 26, "test_geometry.py": 17, "test_memory.py": 17, "test_viewer.py": 40,
-    "test_run_suite.py": 20,  # 2026-12-18: the viewer with Chromium installed (as in CI), the suite-limit tests
-}
-_DEFAULT_SECONDS = 5
-
-
-def shard_of_modules(modules, n: int) -> dict:
-    """``{module file name: shard index}``: largest first onto the shard with the least seconds so far."""
-    load = [0.0] * n
-    out = {}
-    for name in sorted(modules, key=lambda m: (-MODULE_SECONDS.get(m, _DEFAULT_SECONDS), m)):
-        i = min(range(n), key=lambda j: (load[j], j))
-        out[name] = i
-        load[i] += MODULE_SECONDS.get(name, _DEFAULT_SECONDS)
-    return out
-
-
-def parse_shard(value: str) -> tuple[int, int]:
-    try:
-        i, n = (int(v) for v in value.split("/"))
-    except ValueError:
-        raise pytest.UsageError(f"TTSA3R_TEST_SHARD must be 'i/n' (e.g. 0/2), got {value!r}") from None
-    if not (n >= 1 and 0 <= i < n):
-        raise pytest.UsageError(f"TTSA3R_TEST_SHARD {value!r}: need 0 <= i < n")
-    return i, n
-
-
-def _keep_shard(config, items):
-    value = os.environ.get("TTSA3R_TEST_SHARD")
-    if not value:
-        return
-    i, n = parse_shard(value)
-    owner = shard_of_modules({item.path.name for item in items}, n)
-    keep = [item for item in items if owner[item.path.name] == i]
-    drop = [item for item in items if owner[item.path.name] != i]
-    if drop:
-        config.hook.pytest_deselected(items=drop)
-        items[:] = keep
