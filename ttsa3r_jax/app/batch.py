@@ -258,7 +258,7 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
     from tqdm import tqdm
 
     from .. import sharding
-    from .provenance import load_model_cached
+    from ..provenance import load_model_cached
     from .run_job import RunOptions
 
     opts = dataclasses.replace(options or RunOptions(), progress=False, overwrite=False).validate()

@@ -32,7 +32,7 @@ def run_demo(out="demo_output", photos: bool = False, size: int = 128, update: s
 
     from ..training.evaluate import DEMO_SEQUENCE_DIR as DEMO_SEQUENCE
     from .cli import DEMO_CHECKPOINT, EXAMPLES_DIR, _run_options
-    from .provenance import load_model_cached
+    from ..provenance import load_model_cached
     from .run_job import check_output_dir, is_run_output, run_job
 
     if not DEMO_CHECKPOINT.is_file():

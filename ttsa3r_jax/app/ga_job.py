@@ -29,7 +29,7 @@ import numpy as np
 
 from ..errors import UserError
 from . import exports
-from .provenance import device_info, load_model_cached, software_versions
+from ..provenance import device_info, load_model_cached, software_versions
 from .run_job import (DEPTH_PNG_SCALE, RUN_INFO_NAME, FrameStats, RunOptions, RunResult, _export_intrinsics,
                       _frame_name, _masked_depth, _thumbnail, _write_png_rgb, check_output_dir, run_provenance,
                       write_scene_exports, write_staged)

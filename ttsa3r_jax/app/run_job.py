@@ -46,7 +46,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import exports
-from .provenance import checkpoint_sha256, device_info, load_model_cached, software_versions
+from ..provenance import checkpoint_sha256, device_info, load_model_cached, software_versions
 from .video import FrameSource
 from ..errors import UserError
 from ..geometry import fov_focal

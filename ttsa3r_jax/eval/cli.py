@@ -145,7 +145,7 @@ def _user_errors() -> tuple:
 
 def run_eval(args) -> int:
     """Run the evaluation described by parsed `eval` arguments; 0 on success, 2 on bad input or missing data."""
-    from ..app import provenance
+    from .. import provenance
     from . import report
     from . import runner
 

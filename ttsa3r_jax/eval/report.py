@@ -22,7 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..app import provenance
+from .. import provenance
 from .runner import EvalResult
 
 # Which way is better, for the arrows of the markdown header.

@@ -15,7 +15,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ..app.provenance import load_model_cached  # shared with ttsa3r run
+from ..provenance import load_model_cached  # shared with ttsa3r run
 from . import datasets as DS
 from . import protocols as P
 from .depth_metrics import ALIGN_MODES, METRIC_KEYS, average_sequences, depth_metrics

@@ -1,6 +1,7 @@
 """What a result depends on: the checkpoint's digest, software versions, the device; and a one-model load cache.
 
-Shared by ``ttsa3r run`` (run_info.json) and ``ttsa3r eval`` (results header), so both record the same facts.
+Shared by ``ttsa3r run`` (run_info.json) and ``ttsa3r eval`` (results header), so both record the same facts;
+it sits below both ``app/`` and ``eval/``.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ def _file_key(path) -> tuple:
 def load_model_cached(path):
     """``load_model``, remembering the last model (keyed by real path, size, mtime) so repeated runs in one process
     (the demo, tests, notebooks, several benchmarks) do not re-read the checkpoint. Holds at most one model."""
-    from ..loading import load_model
+    from .loading import load_model
 
     if not Path(path).expanduser().exists():
         return load_model(path)  # raises the usual FileNotFoundError
@@ -73,8 +74,8 @@ def device_info() -> dict:
     info = {"platform": d.platform, "kind": getattr(d, "device_kind", ""), "count": jax.device_count(),
             "devices": [f"{x} ({x.platform}, {getattr(x, 'device_kind', 'unknown')})" for x in jax.devices()]}
     if d.platform == "cpu":  # which float32 attention computed the numbers (same arithmetic, other roundings)
-        from ..kernels import attention as kernel
-        from ..model import layers
+        from .kernels import attention as kernel
+        from .model import layers
         info["attention"] = ("ttsa3r_jax CPU kernel" if layers.cpu_kernel_enabled()
                              else f"XLA ({kernel.unavailable_reason() or 'kernel switched off'})")
     return info
