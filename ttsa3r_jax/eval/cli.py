@@ -1,12 +1,14 @@
 """The `ttsa3r eval` subcommand: argument parser and entry point (`add_eval_parser`, `run_eval`).
 
 Example: ``ttsa3r eval video_depth --dataset bonn --root data/bonn --checkpoint cut3r_512_dpt_4_64.pth
---update cut3r,ttt3r,ttsa3r --tau 1.0 --tau 1.5 --out eval_results/bonn``.
+--update cut3r,ttt3r,ttsa3r --tau 1.0 --tau 1.5 --out eval_results/bonn``; single images:
+``ttsa3r eval monodepth --dataset nyu --root data/nyu-v2 ...``. Options and output files: ``eval/README.md``.
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 from pathlib import Path
 
@@ -64,6 +66,20 @@ def add_eval_parser(subparsers) -> argparse.ArgumentParser:
                         "(ttsa3r_jax.sharding; default 1: one call per sequence)")
     p.add_argument("--pose-decimals", type=int, default=6,
                    help="round per-sequence pose metrics before averaging (official 6; -1: full precision)")
+    p.add_argument("--solve-pose", action="store_true",
+                   help="pose: replace the pose head's camera by the weighted Procrustes fit of the self-view "
+                        "points onto the world points (official relpose --solve_pose)")
+    p.add_argument("--pose-eval-stride", type=int, default=1, metavar="K",
+                   help="pose: evaluate every K-th prepared frame and GT pose (official --pose_eval_stride; "
+                        "default 1)")
+    p.add_argument("--revisit", type=int, default=1, metavar="R",
+                   help="feed every clip R times and score the last pass (official --revisit; default 1)")
+    p.add_argument("--freeze", action="store_true",
+                   help="with --revisit > 1: no state update after the first pass (official --freeze_state)")
+    p.add_argument("--dump", action="store_true",
+                   help="also write the per-sequence prediction files of the official eval scripts "
+                        "(pred_traj.txt, pred_focal.txt, pred_intrinsics.txt, depth .npy) under "
+                        "<out>/predictions/<setting>/ (layout: ttsa3r_jax/eval/README.md)")
     g = p.add_argument_group("3D reconstruction")
     g.add_argument("--recon-protocol", choices=("cut3r", "ttt3r"), default="cut3r",
                    help="cut3r/ttsa3r launch (kf_every 200, NRGBD 500) or ttt3r (kf_every 2, max_frames 200)")
@@ -96,6 +112,14 @@ def config_from_args(args):
         v = getattr(args, name)
         if v is not None and v < 1:
             raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+    if args.pose_eval_stride < 1:
+        raise UserError(f"--pose-eval-stride must be >= 1, got {args.pose_eval_stride}")
+    if args.revisit < 1:
+        raise UserError(f"--revisit must be >= 1, got {args.revisit}")
+    if args.freeze and args.revisit == 1:
+        raise UserError("--freeze needs --revisit > 1 (it stops state updates after the first pass)")
+    if args.task != "pose" and (args.solve_pose or args.pose_eval_stride != 1):
+        raise UserError(f"--solve-pose and --pose-eval-stride apply to 'pose' only, not to '{args.task}'")
     if args.reset_baseline < 0:
         raise UserError(f"--reset-baseline must be >= 0, got {args.reset_baseline}")
     only = {"recon": ("recon_protocol", "kf_every", "crop", "icp_threshold"), "long": ("lengths",)}
@@ -121,7 +145,8 @@ def config_from_args(args):
         icp_backend=args.icp_backend, pose_decimals=None if args.pose_decimals < 0 else args.pose_decimals,
         lengths=lengths, reset_baseline=args.reset_baseline or None,
         reset_baseline_update=args.reset_baseline_update, long_source=args.long_source, progress=not args.quiet,
-        batch_sequences=args.batch_sequences,
+        batch_sequences=args.batch_sequences, solve_pose=args.solve_pose,
+        pose_eval_stride=args.pose_eval_stride, revisit=args.revisit, freeze=args.freeze,
     )
 
 
@@ -156,9 +181,15 @@ def run_eval(args) -> int:
         if not Path(cfg.checkpoint).exists():
             raise FileNotFoundError(f"no checkpoint at {cfg.checkpoint} (expected an official .pth file or a "
                                     "converted directory)")
-        result = runner.run(cfg)  # loads the sequence lists first: a missing folder fails before the model loads
-        info = report.build_run_info(result, cfg.checkpoint, provenance.checkpoint_sha256(cfg.checkpoint))
-        report.write_report(result, out, info)
+        dump = report.dump_staging(out) if getattr(args, "dump", False) else None
+        try:
+            cfg.dump_dir = None if dump is None else str(dump)
+            result = runner.run(cfg)  # loads the sequence lists first: a missing folder fails before the model loads
+            info = report.build_run_info(result, cfg.checkpoint, provenance.checkpoint_sha256(cfg.checkpoint))
+            report.write_report(result, out, info, extra={runner.DUMP_FOLDER: dump} if dump is not None else None)
+        finally:
+            if dump is not None:
+                shutil.rmtree(dump, ignore_errors=True)
     except _user_errors() as e:  # anything else propagates: the main CLI reports it as a bug
         return _fail(e)
     if not args.quiet:

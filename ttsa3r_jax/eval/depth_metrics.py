@@ -305,3 +305,81 @@ def average_sequences(results: Iterable[Mapping]) -> dict:
     out["valid_pixels"] = int(weights.sum())
     out["num_sequences"] = len(results)
     return out
+
+
+# ------------------------------------------------------------------------------------ single image
+# Per-dataset caps of the single-image protocol (eval/monodepth/eval_metrics.py): (max_depth, post_clip_max).
+MONODEPTH_CAPS = {"nyu": (None, None), "sintel": (70.0, 70.0), "bonn": (70.0, None), "kitti": (None, None)}
+MONODEPTH_DATASETS = tuple(MONODEPTH_CAPS)
+
+
+def _mean(x: np.ndarray):
+    """Mean in the array's dtype, accumulated in float64 and rounded once (stand-in for torch's cascade sum)."""
+    return (np.sum(x, dtype=np.float64) / x.size).astype(x.dtype) if x.dtype == np.float32 else np.mean(x)
+
+
+def _monodepth_metrics_on(p: np.ndarray, g: np.ndarray) -> dict:
+    """The official metric block on valid pixels, dtype for dtype: terms in the promoted dtype of (p, g),
+    the delta ratios' booleans averaged as float32 (torch's ``.float().mean()``)."""
+    diff = p - g
+    out = {"Abs Rel": _mean(np.abs(diff) / g), "Sq Rel": _mean(diff ** 2 / g)}
+    out["RMSE"] = np.sqrt(_mean(diff ** 2))
+    pc = np.maximum(p, p.dtype.type(1e-5))
+    out["Log RMSE"] = np.sqrt(_mean((np.log(pc) - np.log(g)) ** 2))
+    ratio = np.maximum(pc / g, g / pc)
+    for key, thr in zip(METRIC_KEYS[4:], (1.0, 1.25, 1.25 ** 2, 1.25 ** 3)):
+        out[key] = np.float32(np.count_nonzero(ratio < thr)) / np.float32(ratio.size)
+    return {k: float(v) for k, v in out.items()}
+
+
+def monodepth_metrics(pred, gt, dataset: str) -> dict:
+    """Official single-image depth metrics of one frame (CUT3R ``eval/monodepth``, default branch).
+
+    ``pred`` (h, w) at the model's resolution is resized to the GT size (H, W) with OpenCV bicubic; valid
+    pixels are ``gt > 0`` (and ``gt < 70`` for sintel and bonn); the prediction is scaled by
+    ``median(gt) / median(pred)`` over them (torch's lower median, the ratio in the promoted dtype, applied in
+    the prediction dtype); sintel then clips it at 70. ``gt`` keeps its reader's dtype (float32 for Sintel
+    and NYU, float64 for the Bonn/KITTI PNG readers): the arithmetic follows it. Returns the official keys
+    (``METRIC_KEYS``), ``valid_pixels`` and ``scale``; a frame without valid pixels gives zeros (weight 0).
+    """
+    if dataset not in MONODEPTH_CAPS:
+        raise UserError(f"unknown monodepth dataset {dataset!r}; expected one of {', '.join(MONODEPTH_DATASETS)}")
+    max_depth, clip = MONODEPTH_CAPS[dataset]
+    pred = np.asarray(pred)
+    gt = np.asarray(gt)
+    if pred.ndim != 2 or gt.ndim != 2:
+        raise ValueError(f"expected (h, w) prediction and (H, W) GT, got {pred.shape} and {gt.shape}")
+    if gt.dtype.kind != "f":
+        gt = gt.astype(np.float64)
+    pred = resize_to_gt(pred[None], gt.shape[0], gt.shape[1])[0]
+    mask = gt > 0
+    if max_depth is not None:
+        mask &= gt < max_depth
+    n_valid = int(mask.sum())
+    if n_valid == 0:  # the official code zeroes every metric of such a frame
+        return {**{k: 0.0 for k in METRIC_KEYS}, "valid_pixels": 0, "scale": float("nan")}
+    p, g = pred[mask], gt[mask]
+    # A 0-dim ratio of the two medians: float32 / float32 stays float32, float64 / float32 is float64.
+    scale = np.divide(lower_median(g), lower_median(p), dtype=np.result_type(g.dtype, p.dtype))
+    p = p * p.dtype.type(scale)  # torch's in-place multiply keeps the prediction dtype
+    if clip is not None:
+        p = np.minimum(p, p.dtype.type(clip))
+    out = _monodepth_metrics_on(p, g)
+    out.update(valid_pixels=n_valid, scale=float(scale))
+    return out
+
+
+def average_frames(results: Iterable[Mapping]) -> dict:
+    """Dataset average of per-frame `monodepth_metrics`: each official metric weighted by the frame's
+    ``valid_pixels`` (np.average, as the official ``eval_metrics.py``); adds the total ``valid_pixels`` and
+    ``num_frames``."""
+    results = list(results)
+    if not results:
+        raise ValueError("no frame results to average")
+    weights = np.array([r["valid_pixels"] for r in results], dtype=np.float64)
+    if weights.sum() <= 0:
+        raise ValueError("all frames have zero valid pixels")
+    out = {k: float(np.average([r[k] for r in results], weights=weights)) for k in METRIC_KEYS}
+    out["valid_pixels"] = int(weights.sum())
+    out["num_frames"] = len(results)
+    return out

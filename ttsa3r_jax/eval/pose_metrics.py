@@ -160,3 +160,41 @@ def mean_over_sequences(results: Mapping[str, PoseResult], decimals: int | None 
             vals = [float(f"{v:.{decimals}f}") for v in vals]
         out[key] = float(np.mean(vals)) if vals else float("nan")
     return out
+
+
+def weighted_procrustes(src, dst, weights) -> np.ndarray:
+    """Rigid (R, t) minimising sum_i w_i |R src_i + t - dst_i|^2, as a (4,4) matrix (no scale).
+
+    The official relpose ``--solve_pose`` fit (``weighted_procrustes(..., use_weights=True)``): weights
+    normalised by sum |w| (+1e-16), weighted centroids, SVD of the weighted cross-covariance, and a sign
+    flip of the last axis when the SVD's product is a reflection. Computed in float64.
+    """
+    a = np.asarray(src, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(dst, dtype=np.float64).reshape(-1, 3)
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if a.shape != b.shape or w.shape[0] != a.shape[0]:
+        raise ValueError(f"procrustes: {a.shape} source, {b.shape} target and {w.shape} weights")
+    w = w / (np.abs(w).sum() + 1e-16)
+    a_mean, b_mean = w @ a, w @ b
+    h = (a - a_mean).T @ (w[:, None] * (b - b_mean))  # sum_i w_i a_i b_i^T
+    u, _, vt = np.linalg.svd(h)
+    z = np.eye(3)
+    z[2, 2] = np.sign(np.linalg.det(u @ vt))
+    r = vt.T @ z @ u.T
+    out = np.eye(4)
+    out[:3, :3] = r
+    out[:3, 3] = b_mean - r @ a_mean
+    return out
+
+
+def solve_pose(pts_self, pts_world, conf_self, conf_world) -> np.ndarray:
+    """Camera-to-world per frame (T,4,4) from the points: the official relpose ``--solve_pose``.
+
+    Each frame's self-view points (T,H,W,3) are fitted rigidly onto its world points, weighted by
+    log(conf_self) * log(conf) (the confidences are >= 1, so the weights are >= 0).
+    """
+    ps, pw = np.asarray(pts_self), np.asarray(pts_world)
+    ws = np.log(np.asarray(conf_self, dtype=np.float64)) * np.log(np.asarray(conf_world, dtype=np.float64))
+    if ps.shape != pw.shape or ps.shape[:-1] != ws.shape or ps.shape[-1] != 3:
+        raise ValueError(f"solve_pose: points {ps.shape} / {pw.shape} and confidences {ws.shape} disagree")
+    return np.stack([weighted_procrustes(ps[i], pw[i], ws[i]) for i in range(len(ps))])

@@ -29,7 +29,7 @@ from .runner import EvalResult
 LOWER_IS_BETTER = {"Abs Rel", "Sq Rel", "RMSE", "Log RMSE", "ate", "rpe_trans", "rpe_rot",
                    "acc", "acc_med", "comp", "comp_med"}
 SETTING_COLS = ("setting", "update", "tau", "reset_every")
-TITLES = {"video_depth": "Video depth", "pose": "Camera pose", "recon": "3D reconstruction",
+TITLES = {"video_depth": "Video depth", "monodepth": "Single-image depth", "pose": "Camera pose", "recon": "3D reconstruction",
           "long": "Long sequences"}
 
 
@@ -127,7 +127,7 @@ def markdown_table(header: list[str], body: list[list[str]]) -> str:
 def results_tables(result: EvalResult) -> str:
     """The paper-style table(s): one row per setting, metric columns; `long`: one table per primary metric."""
     if result.task != "long":
-        extra = [c for c in ("num_sequences", "skipped") if any(c in r for r in result.rows)]
+        extra = [c for c in ("num_sequences", "num_frames", "skipped") if any(c in r for r in result.rows)]
         header = ["Method"] + [_header_name(k) for k in result.metric_keys] + extra
         body = [[r["setting"]] + [_fmt(r.get(k)) for k in result.metric_keys] + [_fmt(r.get(c)) for c in extra]
                 for r in result.rows]
@@ -211,13 +211,26 @@ def check_out_dir(out_dir) -> None:
                               "choose another --out")
 
 
-def write_report(result: EvalResult, out_dir, info: dict) -> Path:
-    """Write every report file into `out_dir` atomically (temp sibling folder, then rename); returns out_dir."""
+def dump_staging(out_dir) -> Path:
+    """A hidden sibling folder of ``out_dir`` for the prediction dumps, moved into the report by `write_report`."""
+    out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{out.name}.dump-", dir=out.parent))
+
+
+def write_report(result: EvalResult, out_dir, info: dict, extra: dict | None = None) -> Path:
+    """Write every report file into `out_dir` atomically (temp sibling folder, then rename); returns out_dir.
+
+    ``extra``: {sub-folder name: existing folder} moved into the report (the prediction dumps) before the rename.
+    """
     out = Path(out_dir)
     check_out_dir(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
+        for name, folder in (extra or {}).items():
+            os.replace(folder, tmp / name)
+            os.chmod(tmp / name, 0o755)
         write_csv(tmp / "results.csv", result.rows)
         write_csv(tmp / "per_sequence.csv", result.per_sequence)
         (tmp / "results.md").write_text(markdown_report(result, info), encoding="utf-8")

@@ -18,23 +18,26 @@ import numpy as np
 from ..provenance import load_model_cached  # shared with ttsa3r run
 from . import datasets as DS
 from . import protocols as P
+from . import dumps
 from .depth_metrics import ALIGN_MODES, METRIC_KEYS, average_sequences, depth_metrics
 from .pose_metrics import evaluate_poses, mean_over_sequences
 from .recon_metrics import RECON_KEYS, has_open3d, mean_over_scenes, official_prealign, recon_metrics
 from ..errors import UserError
 
-TASKS = ("video_depth", "pose", "recon", "long")
+TASKS = ("video_depth", "monodepth", "pose", "recon", "long")
 DEPTH_DATASETS = ("sintel", "bonn", "kitti")
 POSE_DATASETS = ("sintel", "tum", "scannet")
 RECON_DATASETS = ("7scenes", "nrgbd")
 LONG_DATASETS = {"bonn": "depth", "kitti": "depth", "tum": "pose", "scannet": "pose"}
-TASK_DATASETS = {"video_depth": DEPTH_DATASETS, "pose": POSE_DATASETS, "recon": RECON_DATASETS,
-                 "long": tuple(LONG_DATASETS)}
+MONODEPTH_DATASETS = ("nyu", "sintel", "bonn", "kitti")
+TASK_DATASETS = {"video_depth": DEPTH_DATASETS, "monodepth": MONODEPTH_DATASETS, "pose": POSE_DATASETS,
+                 "recon": RECON_DATASETS, "long": tuple(LONG_DATASETS)}
 LONG_LENGTHS = {"bonn": P.BONN_LONG_LENGTHS, "kitti": P.KITTI_LONG_LENGTHS, "tum": P.TUM_LONG_LENGTHS,
                 "scannet": P.SCANNET_LONG_LENGTHS}
 TAU_RULES = ("ttsa3r", "taum")  # rules whose rate depends on tau; the others get one row whatever --tau is
 POSE_KEYS = ("ate", "rpe_trans", "rpe_rot")
 DEPTH_KEYS = tuple(METRIC_KEYS)
+DUMP_FOLDER = "predictions"  # report sub-folder of the per-sequence dumps (--dump)
 
 
 # ----------------------------------------------------------------------------------------------- settings
@@ -99,6 +102,14 @@ class EvalConfig:
     icp_backend: str = "auto"
     # pose
     pose_decimals: int | None = 6
+    solve_pose: bool = False  # official relpose --solve_pose: weighted Procrustes of self-view onto world points
+    pose_eval_stride: int = 1  # official relpose --pose_eval_stride: every k-th prepared frame and GT pose
+    # every protocol: each clip is fed `revisit` times, only the last pass scored; freeze: no state update after
+    # the first pass (official --revisit / --freeze_state); needs reconstruct(revisit=, freeze=)
+    revisit: int = 1
+    freeze: bool = False
+    # per-sequence prediction files in the official scripts' layout (eval/dumps.py), one folder per setting
+    dump_dir: str | None = None
     # long
     lengths: list[int] | None = None
     reset_baseline: int | None = P.RESET_EVERY
@@ -154,13 +165,23 @@ def _progress(iterable, enabled: bool, **kw):
     return tqdm(iterable, **kw)
 
 
-def load_frames(paths: Sequence[str], size: int, progress: bool = False, desc: str = "frames") -> np.ndarray:
-    """Preprocess a clip frame by frame (same result as `load_images`), with an optional frame progress bar."""
+def load_frames(paths: Sequence[str], size: int, progress: bool = False, desc: str = "frames",
+                crop: bool = True) -> np.ndarray:
+    """Preprocess a clip frame by frame (same result as `load_images`), with an optional frame progress bar.
+
+    ``crop=False``: resized to the crop box's size instead of cropped, as the official ``load_images_for_eval(...,
+    crop=False)`` that the video-depth and single-image launches use (``monodepth.preprocess_no_crop``)."""
     from ..images import load_images, preprocess_frame
 
-    if not progress:
+    if not crop:
+        from .monodepth import preprocess_no_crop
+
+        prep = preprocess_no_crop
+    elif not progress:
         return load_images(list(paths), size=size)
-    frames = [preprocess_frame(p, size=size) for p in _progress(paths, True, desc=desc, leave=False, unit="frame")]
+    else:
+        prep = preprocess_frame
+    frames = [prep(p, size=size) for p in _progress(paths, progress, desc=desc, leave=False, unit="frame")]
     shapes = {f.shape for f in frames}
     if len(shapes) != 1:
         raise UserError(f"{desc}: frames preprocess to different sizes {sorted(shapes)}")
@@ -168,7 +189,7 @@ def load_frames(paths: Sequence[str], size: int, progress: bool = False, desc: s
 
 
 def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequence[str], timer: Timer,
-            sweep: bool = True) -> list[dict]:
+            sweep: bool = True, **extra) -> list[dict]:
     """Run every setting on one clip; returns one {key: numpy array} per setting, in `settings` order.
 
     Settings sharing a reset interval go through one `reconstruct_sweep` (encoder once, recurrence vmapped);
@@ -191,12 +212,12 @@ def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequen
             start = time.perf_counter()
             if len(chunk) > 1:
                 pred = reconstruct_sweep(model, images, update=rules, tau=taus, reset_every=reset_every,
-                                         outputs=keys)
+                                         outputs=keys, **extra)
                 arrays = {k: np.asarray(pred[k]) for k in keys}
                 per = [{k: v[j] for k, v in arrays.items()} for j in range(len(chunk))]
             else:
                 pred = reconstruct(model, images, update=rules[0], tau=taus[0], reset_every=reset_every,
-                                  outputs=keys)
+                                  outputs=keys, **extra)
                 per = [{k: np.asarray(pred[k]) for k in keys}]
             timer.add(time.perf_counter() - start, t, len(chunk))
             del pred
@@ -206,7 +227,7 @@ def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequen
 
 
 def predict_many(model, clips: Sequence[np.ndarray], settings: Sequence[Setting], keys: Sequence[str],
-                 timer: Timer, sweep: bool = True, mesh=None) -> list[list[dict]]:
+                 timer: Timer, sweep: bool = True, mesh=None, **extra) -> list[list[dict]]:
     """`predict` for several clips at once: clips of one frame size go through one batched call per setting
     group (padded to the longest, ``lengths`` per clip), the batch split over ``mesh`` (default: every device of
     this process). Returns, per clip, one {key: array} per setting."""
@@ -235,11 +256,11 @@ def predict_many(model, clips: Sequence[np.ndarray], settings: Sequence[Setting]
                 start = time.perf_counter()
                 if len(chunk) > 1:
                     pred = reconstruct_sweep(model, batch, update=rules, tau=taus, reset_every=reset_every,
-                                             outputs=keys, lengths=lengths, mesh=mesh)
+                                             outputs=keys, lengths=lengths, mesh=mesh, **extra)
                     arrays = {k: np.asarray(pred[k]) for k in keys}  # (K, B, T, ...)
                 else:
                     pred = reconstruct(model, batch, update=rules[0], tau=taus[0], reset_every=reset_every,
-                                       outputs=keys, lengths=lengths, mesh=mesh)
+                                       outputs=keys, lengths=lengths, mesh=mesh, **extra)
                     arrays = {k: np.asarray(pred[k])[None] for k in keys}
                 timer.add(time.perf_counter() - start, sum(lengths), len(chunk))
                 del pred
@@ -259,10 +280,37 @@ def _sequence_batches(seqs: list, cfg: "EvalConfig") -> list:
     return [seqs[i:i + n] for i in range(0, len(seqs), n)]
 
 
-def _predict_group(model, images: list, cfg: "EvalConfig", keys, timer) -> list:
+def _revisit_kw(cfg: "EvalConfig") -> dict:
+    """The ``reconstruct`` arguments of --revisit/--freeze (none at their defaults, so any API version works)."""
+    revisit, freeze = int(cfg.revisit), bool(cfg.freeze)
+    if revisit < 1:
+        raise UserError(f"--revisit must be >= 1, got {cfg.revisit}")
+    if freeze and revisit == 1:
+        raise UserError("--freeze needs --revisit > 1 (it stops state updates after the first pass)")
+    if revisit == 1:
+        return {}
+    import inspect
+
+    from ..api import reconstruct
+
+    if "revisit" not in inspect.signature(reconstruct).parameters:
+        raise UserError("--revisit/--freeze need ttsa3r_jax.api.reconstruct(revisit=, freeze=), which this "
+                        "version does not have yet")
+    return {"revisit": revisit, "freeze": freeze}
+
+
+def _predict_group(model, images: list, cfg: "EvalConfig", keys, timer, **extra) -> list:
+    extra = extra or _revisit_kw(cfg)
     if cfg.batch_sequences == 1:
-        return [predict(model, im, cfg.settings, keys, timer, cfg.sweep) for im in images]
-    return predict_many(model, images, cfg.settings, keys, timer, cfg.sweep)
+        return [predict(model, im, cfg.settings, keys, timer, cfg.sweep, **extra) for im in images]
+    return predict_many(model, images, cfg.settings, keys, timer, cfg.sweep, **extra)
+
+
+def _dump_folder(cfg: "EvalConfig", s: Setting):
+    """The official ``--output_dir`` of one setting inside the dump folder."""
+    from pathlib import Path
+
+    return Path(cfg.dump_dir) / dumps.setting_slug(s.label)
 
 
 def _setting_cols(s: Setting) -> dict:
@@ -327,6 +375,10 @@ def _base_protocol(cfg: EvalConfig) -> dict:
                                    "ttsa3r/taum/scum: read from the reset memory)") if resets else "n/a (no resets)",
         "max_sequences": cfg.max_sequences, "sequences_requested": cfg.sequences,
         "max_frames_cap": cfg.max_frames,
+        "revisit": (f"each clip fed {cfg.revisit} times, the last pass scored"
+                    + ("; state frozen after the first pass" if cfg.freeze else "")) if cfg.revisit > 1 else 1,
+        "prediction_dumps": (f"{DUMP_FOLDER}/<setting>/ in the official scripts' layout (eval/README.md)"
+                             if cfg.dump_dir is not None else None),
     }
 
 
@@ -361,6 +413,8 @@ def _depth_protocol_record(cfg: EvalConfig, proto: P.DepthProtocol) -> dict:
                   "(the runner caps the prepared clip at that length)",
         "sequence_average": "weighted by valid pixel count",
         "prediction": "depth = z of pts3d_in_self_view",
+        "input": "long side resized to the input size, then resized (LANCZOS) to multiples of 16 instead of "
+                 "cropped (official video_depth launch: no_crop=True, load_images_for_eval(crop=False))",
     }
 
 
@@ -381,7 +435,7 @@ def run_video_depth(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
     for group in _progress(_sequence_batches(seqs, cfg), cfg.progress, desc=f"{cfg.dataset} sequences",
                            unit="seq" if cfg.batch_sequences == 1 else "batch"):
         group = [_clip(seq, proto.frames.num_frames, cfg) for seq in group]
-        clips = [load_frames(seq.image_paths, cfg.size, cfg.progress, desc=seq.name) for seq in group]
+        clips = [load_frames(seq.image_paths, cfg.size, cfg.progress, desc=seq.name, crop=False) for seq in group]
         gts = [DS.read_depth_sequence(cfg.dataset, seq.depth_paths) for seq in group]
         for seq, images, gt in zip(group, clips, gts):
             if len(gt) != len(images):
@@ -391,6 +445,8 @@ def run_video_depth(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
                 m = _score_depth(p["depth"], gt, proto, cfg.align)
                 by_setting[i].append(m)
                 per_seq.append({**_setting_cols(s), "sequence": seq.name, "frames": len(images), **m})
+                if cfg.dump_dir is not None:
+                    dumps.write_video_depth_sequence(_dump_folder(cfg, s) / seq.name, p["depth"])
     rows = [{**_setting_cols(s), **_depth_summary(ms)} for s, ms in zip(cfg.settings, by_setting)]
     record = {**_base_protocol(cfg), **_depth_protocol_record(cfg, proto), "num_sequences": len(seqs)}
     return EvalResult("video_depth", cfg.dataset, list(DEPTH_KEYS), rows, per_seq, record, timer.summary())
@@ -469,27 +525,66 @@ def _pose_summary(results: dict, decimals) -> dict:
     return out
 
 
+SOLVE_POSE_KEYS = ("pts3d_in_self_view", "pts3d_in_other_view", "conf_self", "conf")
+
+
+def _stride(seq: DS.EvalSequence, k: int) -> DS.EvalSequence:
+    """Every k-th frame and GT pose of a prepared clip (official --pose_eval_stride: filelist[::k], traj[::k])."""
+    if k == 1:
+        return seq
+
+    def cut(x):
+        return None if x is None else x[::k]
+
+    return dataclasses.replace(seq, image_paths=seq.image_paths[::k], depth_paths=cut(seq.depth_paths),
+                               c2w=cut(seq.c2w), timestamps=cut(seq.timestamps), pose_valid=cut(seq.pose_valid),
+                               intrinsics=seq.intrinsics if seq.intrinsics is None or seq.intrinsics.ndim == 2
+                               else seq.intrinsics[::k])
+
+
+def _predicted_c2w(p: dict, solve: bool) -> np.ndarray:
+    """The pose head's camera-to-world, or with ``solve`` the official --solve_pose Procrustes fit."""
+    if not solve:
+        return p["cam_to_world"]
+    from .pose_metrics import solve_pose
+
+    return solve_pose(p["pts3d_in_self_view"], p["pts3d_in_other_view"], p["conf_self"], p["conf"])
+
+
 def run_pose(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
     """Camera pose (Sintel / TUM / ScanNet): ATE, RPE-trans, RPE-rot per sequence, plain mean over sequences."""
     proto = P.POSE_PROTOCOLS[cfg.dataset]
+    stride = cfg.pose_eval_stride
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise UserError(f"--pose-eval-stride must be an integer >= 1, got {stride!r}")
     seqs = sequences if sequences is not None else _load_pose_sequences(cfg, cfg.dataset, proto.frames.num_frames or 90)
     model = model if model is not None else load_model_cached(cfg.checkpoint)
+    keys = ["cam_to_world"] + (list(SOLVE_POSE_KEYS) if cfg.solve_pose else []) \
+        + (["focal"] if cfg.dump_dir is not None else [])
     timer = Timer()
     per_seq: list[dict] = []
     by_setting: list[dict] = [{} for _ in cfg.settings]
     for group in _progress(_sequence_batches(seqs, cfg), cfg.progress, desc=f"{cfg.dataset} sequences",
                            unit="seq" if cfg.batch_sequences == 1 else "batch"):
-        group = [_clip(seq, proto.frames.num_frames, cfg) for seq in group]
+        group = [_stride(_clip(seq, proto.frames.num_frames, cfg), stride) for seq in group]
         clips = [load_frames(seq.image_paths, cfg.size, cfg.progress, desc=seq.name) for seq in group]
         for seq, images in zip(group, clips):
             _check_pose_gt(seq, len(images))
-        for seq, images, preds in zip(group, clips, _predict_group(model, clips, cfg, ["cam_to_world"], timer)):
+        for seq, images, preds in zip(group, clips, _predict_group(model, clips, cfg, keys, timer)):
             for i, (s, p) in enumerate(zip(cfg.settings, preds)):
-                r = _score_pose(p["cam_to_world"], seq.c2w)
+                c2w = _predicted_c2w(p, cfg.solve_pose)
+                r = _score_pose(c2w, seq.c2w)
                 by_setting[i][seq.name] = r
                 per_seq.append({**_setting_cols(s), "sequence": seq.name, "frames": len(images), **_pose_row(r)})
+                if cfg.dump_dir is not None:
+                    dumps.write_pose_sequence(_dump_folder(cfg, s) / seq.name, c2w, p["focal"],
+                                              images.shape[1], images.shape[2])
     rows = [{**_setting_cols(s), **_pose_summary(r, cfg.pose_decimals)} for s, r in zip(cfg.settings, by_setting)]
     record = {**_base_protocol(cfg), **_pose_protocol_record(cfg, proto), "num_sequences": len(seqs)}
+    record["pose_eval_stride"] = stride
+    record["prediction"] = ("solve_pose: per frame, the rigid weighted Procrustes fit of pts3d_in_self_view onto "
+                            "pts3d_in_other_view, weights log(conf_self) * log(conf) (official --solve_pose)"
+                            if cfg.solve_pose else "cam_to_world (pose head)")
     return EvalResult("pose", cfg.dataset, list(POSE_KEYS), rows, per_seq, record, timer.summary())
 
 
@@ -587,7 +682,7 @@ def run_recon(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
         if gt_pts.shape[1:3] != images.shape[1:3]:
             raise ValueError(f"{seq.name}: GT resampled to {gt_pts.shape[1:3]} but the model input is "
                              f"{images.shape[1:3]}")
-        preds = predict(model, images, cfg.settings, ["pts3d_in_other_view"], timer, cfg.sweep)
+        preds = predict(model, images, cfg.settings, ["pts3d_in_other_view"], timer, cfg.sweep, **_revisit_kw(cfg))
         for i, (s, p) in enumerate(zip(cfg.settings, preds)):
             try:
                 pred, gt = official_prealign(p["pts3d_in_other_view"], gt_pts, valid, seq.c2w[0], crop=proto.crop)
@@ -680,7 +775,7 @@ def run_long(cfg: EvalConfig, model=None) -> EvalResult:
     for src_len, seqs in sources.items():
         for seq in _progress(seqs, cfg.progress, desc=f"{cfg.dataset} L={src_len} sequences", unit="seq"):
             seq = _clip(seq, src_len, cfg)
-            images = load_frames(seq.image_paths, cfg.size, cfg.progress, desc=seq.name)
+            images = load_frames(seq.image_paths, cfg.size, cfg.progress, desc=seq.name, crop=kind != "depth")
             gt_full = None
             if kind == "pose":
                 _check_pose_gt(seq, len(images))
@@ -688,7 +783,7 @@ def run_long(cfg: EvalConfig, model=None) -> EvalResult:
                 gt_full = DS.read_depth_sequence(cfg.dataset, seq.depth_paths)
                 if len(gt_full) != len(images):
                     raise UserError(f"{seq.name}: {len(images)} images but {len(gt_full)} GT depth maps")
-            preds = predict(model, images, settings, [key], timer, cfg.sweep)
+            preds = predict(model, images, settings, [key], timer, cfg.sweep, **_revisit_kw(cfg))
             for length in (lengths if cfg.long_source == "prefix" else [src_len]):
                 score(seq, preds, gt_full, len(images), length)
 
@@ -726,8 +821,16 @@ def run_long(cfg: EvalConfig, model=None) -> EvalResult:
     return EvalResult("long", cfg.dataset, metric_keys, rows, per_seq, record, timer.summary(), primary, lengths)
 
 
+def run_monodepth(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
+    """Single-image depth (NYU / Sintel / Bonn / KITTI); see `monodepth.run_monodepth`."""
+    from .monodepth import run_monodepth as run
+
+    return run(cfg, model, sequences)
+
+
 RUNNERS: dict[str, Callable[..., EvalResult]] = {
-    "video_depth": run_video_depth, "pose": run_pose, "recon": run_recon, "long": run_long,
+    "video_depth": run_video_depth, "monodepth": run_monodepth, "pose": run_pose, "recon": run_recon,
+    "long": run_long,
 }
 
 
@@ -740,6 +843,10 @@ def preload(cfg: EvalConfig):
         return _load_pose_sequences(cfg, cfg.dataset, P.POSE_PROTOCOLS[cfg.dataset].frames.num_frames or 90)
     if cfg.task == "recon":
         return _load_recon_sequences(cfg, _recon_protocol(cfg))
+    if cfg.task == "monodepth":
+        from .monodepth import load_monodepth
+
+        return _cap(load_monodepth(cfg.dataset, cfg.root, cfg.sequences), cfg)
     return None  # long loads per length inside run_long, before any model work
 
 

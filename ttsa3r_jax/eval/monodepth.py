@@ -1,0 +1,182 @@
+"""Single-image depth benchmark (CUT3R ``eval/monodepth``): NYU-v2, Sintel, Bonn, KITTI.
+
+Every image is run alone (a clip of one frame; with ``batch_sequences > 1`` several such clips share one
+batched call through ``lengths``). The official launch loads images with ``load_images_for_eval(size=512,
+crop=False)``: the long side is resized to 512 and the image is then *resized* (LANCZOS) to the largest
+multiples of 16 instead of centre-cropped (``preprocess_no_crop``). The depth (z of ``pts3d_in_self_view``)
+is scored per frame by :func:`~ttsa3r_jax.eval.depth_metrics.monodepth_metrics` and averaged over all frames
+with the valid-pixel counts as weights (:func:`~ttsa3r_jax.eval.depth_metrics.average_frames`).
+
+Layouts (the official ``data/`` folders; ``--root`` points at the dataset's own folder):
+
+* nyu: ``<root>/val/nyu_images/*.png`` and ``<root>/val/nyu_depths/*.npy`` (paired in sorted order);
+* sintel: ``<root>/training/final/<seq>/*.png`` and ``<root>/training/depth/<seq>/*.dpt``, every sequence
+  folder (the official launch sets ``full_seq`` for Sintel, and ``eval_metrics.py`` then takes every ``.dpt``);
+* bonn: ``<root>/rgbd_bonn_dataset/rgbd_bonn_<seq>/{rgb_110,depth_110}/*.png`` of the 5 official sequences;
+* kitti: ``<root>/depth_selection/val_selection_cropped/{image_gathered,groundtruth_depth_gathered}/<drive>/*.png``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from . import datasets as DS
+from . import protocols as P
+from .depth_metrics import MONODEPTH_CAPS, METRIC_KEYS, average_frames, monodepth_metrics
+from ..errors import UserError
+
+NYU_LAYOUT = "<root>/val/{nyu_images/*.png,nyu_depths/*.npy}"
+SINTEL_LAYOUT = "<root>/training/{final/<seq>/*.png,depth/<seq>/*.dpt}"
+BONN_LAYOUT = "<root>/rgbd_bonn_dataset/rgbd_bonn_<seq>/{rgb_110,depth_110}/*.png"
+KITTI_LAYOUT = "<root>/depth_selection/val_selection_cropped/{image_gathered,groundtruth_depth_gathered}/<drive>/*.png"
+OFFICIAL_SIZE = 512  # eval/monodepth/launch.py: load_img_size = 512
+
+
+def _pair(name: str, images: list[str], depths: list[str]) -> DS.EvalSequence:
+    if len(images) != len(depths):
+        raise UserError(f"{name}: {len(images)} images but {len(depths)} GT depth maps")
+    return DS.EvalSequence(name, images, depths)
+
+
+def load_monodepth(dataset: str, root, sequences=None) -> list[DS.EvalSequence]:
+    """The benchmark's folders as EvalSequences of (image, GT depth) pairs, sorted by file name."""
+    root = Path(root)
+    if dataset == "nyu":
+        img = DS._need_dir(root / "val" / "nyu_images", NYU_LAYOUT)
+        dep = DS._need_dir(root / "val" / "nyu_depths", NYU_LAYOUT)
+        return [_pair("nyu", DS._list(img, (".png",)), DS._list(dep, (".npy",)))]
+    if dataset == "sintel":
+        final = DS._need_dir(root / "training" / "final", SINTEL_LAYOUT)
+        names = list(sequences) if sequences else DS._subdirs(final)
+        return [_pair(s, DS._list(DS._need_dir(final / s, SINTEL_LAYOUT), (".png",)),
+                      DS._list(DS._need_dir(root / "training" / "depth" / s, SINTEL_LAYOUT), (".dpt",)))
+                for s in names]
+    if dataset == "bonn":
+        out = []
+        for s in (list(sequences) if sequences else P.BONN_SEQUENCES):
+            base = DS._need_dir(root / "rgbd_bonn_dataset" / f"rgbd_bonn_{s}", BONN_LAYOUT)
+            out.append(_pair(s, DS._list(DS._need_dir(base / "rgb_110", BONN_LAYOUT), (".png",)),
+                             DS._list(DS._need_dir(base / "depth_110", BONN_LAYOUT), (".png",))))
+        return out
+    if dataset == "kitti":
+        base = DS._need_dir(root / "depth_selection" / "val_selection_cropped", KITTI_LAYOUT)
+        img_root = DS._need_dir(base / "image_gathered", KITTI_LAYOUT)
+        gt_root = DS._need_dir(base / "groundtruth_depth_gathered", KITTI_LAYOUT)
+        names = list(sequences) if sequences else DS._subdirs(img_root)
+        return [_pair(d, DS._list(DS._need_dir(img_root / d, KITTI_LAYOUT), (".png",)),
+                      DS._list(DS._need_dir(gt_root / d, KITTI_LAYOUT), (".png",))) for d in names]
+    raise UserError(f"no monodepth benchmark {dataset!r}; expected one of {', '.join(MONODEPTH_CAPS)}")
+
+
+def read_gt(dataset: str, path) -> np.ndarray:
+    """GT depth with the official reader: NYU ``np.load`` (dtype as stored), the others as video depth."""
+    if dataset == "nyu":
+        return np.load(path)
+    return DS.DEPTH_READERS[dataset](path)
+
+
+def preprocess_no_crop(image, size: int = OFFICIAL_SIZE, square_ok: bool = False) -> np.ndarray:
+    """One frame as ``load_images_for_eval(..., crop=False)`` prepares it: the official resize of the long
+    side, then a LANCZOS resize (not a crop) to the crop box's size. (H, W, 3) float32 in [-1, 1]."""
+    import PIL.Image
+
+    from ..images import _check_size, _resize_long_side, _to_rgb_pil, normalize_uint8
+
+    size = _check_size(size)
+    img = _to_rgb_pil(image, "frame")
+    w0, h0 = img.size
+    img = _resize_long_side(img, round(size * max(w0 / h0, h0 / w0)) if size == 224 else size)
+    w, h = img.size
+    cx, cy = w // 2, h // 2
+    if size == 224:
+        half_w = half_h = min(cx, cy)
+    else:
+        half_w, half_h = ((2 * cx) // 16) * 8, ((2 * cy) // 16) * 8
+        if not square_ok and w == h:
+            half_h = 3 * half_w / 4
+    target = (int(round(2 * half_w)), int(round(2 * half_h)))
+    if min(target) < 1:
+        raise UserError(f"image {w0}x{h0} is too small for size={size}")
+    if target != img.size:  # Pillow returns a copy for an unchanged size, so the branches agree
+        img = img.resize(target, PIL.Image.LANCZOS)
+    return normalize_uint8(np.asarray(img))
+
+
+def load_frames_no_crop(paths, size: int) -> np.ndarray:
+    frames = [preprocess_no_crop(p, size) for p in paths]
+    shapes = {f.shape for f in frames}
+    if len(shapes) > 1:
+        raise UserError(f"frames preprocess to different sizes {sorted(shapes)}")
+    return np.stack(frames)
+
+
+def protocol_record(cfg, num_frames: int) -> dict:
+    max_depth, clip = MONODEPTH_CAPS[cfg.dataset]
+    record = {
+        "protocol": f"CUT3R eval/monodepth ({cfg.dataset})",
+        "input": "each image alone (a sequence of one); long side resized to the input size, then resized "
+                 "(LANCZOS) to multiples of 16 instead of cropped (official load_images_for_eval, crop=False)",
+        "alignment": "per frame: median(gt) / median(pred) over valid pixels (torch's lower median)",
+        "gt_valid_mask": "gt > 0" + (f" and gt < {max_depth:g}" if max_depth is not None else ""),
+        "pred_clip_after_alignment": clip,
+        "pred_resize_to_gt": "OpenCV INTER_CUBIC, always",
+        "gt_dtype": {"nyu": "as stored in the .npy (float32)", "sintel": "float32 (.dpt)",
+                     "bonn": "float64 (PNG / 5000)", "kitti": "float64 (PNG / 256)"}[cfg.dataset],
+        "frame_average": "every metric weighted by the frame's valid pixel count (np.average), over all frames",
+        "prediction": "depth = z of pts3d_in_self_view",
+        "update_rules": "a single view is decoded from the initial state, so every update rule gives the same "
+                        "depth unless --revisit > 1",
+        "num_frames": num_frames,
+    }
+    if cfg.dataset == "sintel":
+        record["sequences"] = ("every folder under training/final (the official launch sets full_seq for Sintel; "
+                               "eval_metrics.py then scores every .dpt)")
+    if cfg.size != OFFICIAL_SIZE:
+        record["deviation_size"] = f"input size {cfg.size} instead of the official {OFFICIAL_SIZE}"
+    return record
+
+
+def run_monodepth(cfg, model=None, sequences=None):
+    """Single-image depth: per-frame median scaling, pixel-weighted average over every frame of the benchmark."""
+    from . import runner as R
+
+    seqs = sequences if sequences is not None else R._cap(
+        load_monodepth(cfg.dataset, cfg.root, cfg.sequences), cfg)
+    if cfg.max_frames is not None:
+        seqs = [R.dataclasses.replace(s, image_paths=s.image_paths[:cfg.max_frames],
+                                      depth_paths=s.depth_paths[:cfg.max_frames]) for s in seqs]
+    model = model if model is not None else R.load_model_cached(cfg.checkpoint)
+    timer = R.Timer()
+    per_frame: list[dict] = []
+    by_setting: list[list[dict]] = [[] for _ in cfg.settings]
+    n_batch = max(1, cfg.batch_sequences)
+    for seq in R._progress(seqs, cfg.progress, desc=f"{cfg.dataset} folders", unit="folder"):
+        for start in range(0, len(seq.image_paths), n_batch):
+            paths = seq.image_paths[start:start + n_batch]
+            clips = [load_frames_no_crop([p], cfg.size) for p in paths]
+            gts = [read_gt(cfg.dataset, d) for d in seq.depth_paths[start:start + n_batch]]
+            preds = R._predict_group(model, clips, cfg, ["depth"], timer)
+            for path, gt, per_setting in zip(paths, gts, preds):
+                for i, (s, p) in enumerate(zip(cfg.settings, per_setting)):
+                    depth = np.asarray(p["depth"])[0]
+                    m = monodepth_metrics(depth, gt, cfg.dataset)
+                    by_setting[i].append(m)
+                    per_frame.append({**R._setting_cols(s), "sequence": seq.name, "frame": Path(path).name, **m})
+                    if cfg.dump_dir is not None:
+                        from .dumps import setting_slug, write_monodepth_frame
+
+                        folder = Path(cfg.dump_dir) / setting_slug(s.label)
+                        write_monodepth_frame(folder if cfg.dataset == "nyu" else folder / seq.name, path, depth)
+    rows = []
+    for s, ms in zip(cfg.settings, by_setting):
+        try:
+            avg = average_frames(ms)
+        except ValueError as e:
+            avg = {**{k: float("nan") for k in METRIC_KEYS}, "num_frames": len(ms), "note": str(e)}
+        rows.append({**R._setting_cols(s), **avg})
+    n_frames = sum(len(s.image_paths) for s in seqs)
+    record = {**R._base_protocol(cfg), **protocol_record(cfg, n_frames), "num_sequences": len(seqs)}
+    return R.EvalResult("monodepth", cfg.dataset, list(METRIC_KEYS), rows, per_frame, record, timer.summary())
