@@ -130,7 +130,7 @@ def _program_cache() -> str:
     import sys
 
     api = sys.modules.get("ttsa3r_jax.api")  # not imported: no program was cached
-    return str(api._compiled.cache_info()) if api is not None else "not used"
+    return str(api.chunk_program.cache_info()) if api is not None else "not used"
 
 
 def pytest_sessionfinish(session):

@@ -1,6 +1,8 @@
 """TTSA3R / TTT3R / CUT3R streaming 3D reconstruction in JAX/Flax, numerically matching the official PyTorch code."""
 
-from .api import reconstruct, reconstruct_sweep
+from .api import query, reconstruct, reconstruct_sweep
+from .forward import StreamState, forward
+from .geometry import ray_map
 from .loading import Model, load_model, with_dtype
 from .predictions import Predictions
 from .model.config import ModelConfig, cut3r_224_linear, cut3r_512_dpt, parse_config_string
@@ -8,7 +10,8 @@ from .gates import GateConfig, gate_config
 from .images import load_images
 from .training.default_model import load_default_model  # the bundled synthetic-trained model
 
-__all__ = ["Model", "Predictions", "load_model", "reconstruct", "reconstruct_sweep", "with_dtype", "ModelConfig",
+__all__ = ["Model", "Predictions", "load_model", "reconstruct", "reconstruct_sweep", "forward", "query", "ray_map",
+           "StreamState", "with_dtype", "ModelConfig",
            "cut3r_224_linear", "cut3r_512_dpt", "parse_config_string", "GateConfig", "gate_config", "load_images",
            "load_default_model"]
 __version__ = "0.1.0"

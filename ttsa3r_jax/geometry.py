@@ -363,3 +363,31 @@ def chain_reset_poses_ttt3r_demo(c2w, is_reset_view):
     shifted = jnp.concatenate([jnp.broadcast_to(eye, factors[..., :1, :, :].shape), factors[..., :-1, :, :]], axis=-3)
     bases = _cumulative_matmul(shifted, axis)
     return _matmul(bases, c2w)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Cameras as ray maps
+
+
+def ray_map(cam_to_world, intrinsics, height: int, width: int):
+    """CUT3R's ray map of a camera: ``(..., H, W, 6)`` = (origin xyz, direction xyz) per pixel.
+
+    ``cam_to_world (..., 4, 4)`` (relative to the first camera of the sequence, which is the identity, as in
+    CUT3R's training data) and ``intrinsics (..., 3, 3)`` at the model's resolution. CUT3R's own construction
+    (``get_ray_map`` of its dataset base class): the integer pixel grid ``(u, v)`` (no half-pixel offset),
+    ``d = K^-1 [u, v, 1]``, direction ``normalize((c2w @ [d; 1])[:3])`` (the camera's translation IS added before
+    normalising, as the model was trained; it is not a pure rotation of ``d``), origin = the camera centre.
+    """
+    c2w = jnp.asarray(cam_to_world, jnp.float32)
+    k = jnp.asarray(intrinsics, jnp.float32)
+    if c2w.shape[-2:] != (4, 4) or k.shape[-2:] != (3, 3):
+        raise ValueError(f"need cam_to_world (..., 4, 4) and intrinsics (..., 3, 3), got {c2w.shape}, {k.shape}")
+    u, v = jnp.meshgrid(jnp.arange(width, dtype=jnp.float32), jnp.arange(height, dtype=jnp.float32), indexing="xy")
+    grid = jnp.stack([u, v, jnp.ones_like(u)], axis=-1)  # (H, W, 3)
+    k_inv = jnp.linalg.inv(k)
+    d = jnp.einsum("...ij,hwj->...hwi", k_inv, grid, precision=_HIGHEST)
+    d_h = jnp.concatenate([d, jnp.ones(d.shape[:-1] + (1,), d.dtype)], axis=-1)
+    world = jnp.einsum("...ij,...hwj->...hwi", c2w, d_h, precision=_HIGHEST)[..., :3]
+    direction = world / jnp.linalg.norm(world, axis=-1, keepdims=True)
+    origin = jnp.broadcast_to(c2w[..., None, None, :3, 3], direction.shape)
+    return jnp.concatenate([origin, direction], axis=-1)

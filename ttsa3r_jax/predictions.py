@@ -1,5 +1,5 @@
 """What a reconstruction returns: the output names, the head branch each needs, and the outputs derived inside
-the jit (kept views, chained poses, depth, focal, intrinsics); ``Predictions``, a dict that is also a pytree."""
+the jit (depth, focal, intrinsics); ``Predictions``, a dict that is also a pytree."""
 
 from __future__ import annotations
 
@@ -50,22 +50,6 @@ def heads_for(outputs: Optional[Sequence[str]]) -> tuple[str, ...]:
         return HEADS
     need = {OUTPUTS.get(o) for o in outputs}
     return tuple(h for h in HEADS if h in need)
-
-
-def derive(raw: dict, view_resets, kept, time_axis: int, pose_chaining: str) -> dict:
-    """Inside the jit: keep the non-duplicate views, chain poses across resets, add cam_to_world, depth, focal
-    and intrinsics. ``view_resets (V,)`` bool and ``kept (T,)`` view indices are traced arrays."""
-    out = {k: jnp.take(v, kept, axis=time_axis) for k, v in raw.items()}
-    # chain along the view axis, moved next to the 4x4 axes: (..., V, 4, 4)
-    c2w_local = jnp.moveaxis(geometry.pose_encoding_to_c2w(raw["camera_pose"]), time_axis, -3)
-    if pose_chaining == "anchored":
-        resets = jnp.broadcast_to(view_resets, c2w_local.shape[:-2])
-        c2w = jnp.take(geometry.chain_reset_poses(c2w_local, resets), kept, axis=-3)
-    else:
-        resets = jnp.broadcast_to(jnp.take(view_resets, kept), c2w_local.shape[:-3] + kept.shape)
-        c2w = geometry.chain_reset_poses_ttt3r_demo(jnp.take(c2w_local, kept, axis=-3), resets)
-    out["cam_to_world"] = jnp.moveaxis(c2w, -3, time_axis)
-    return add_camera_geometry(out)
 
 
 def add_camera_geometry(out: dict) -> dict:

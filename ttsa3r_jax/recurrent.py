@@ -1,16 +1,22 @@
 """The recurrence: a pure per-view step ``(carry, view) -> (carry, outputs)`` and its ``lax.scan``.
 
-The carry (:class:`RecurrentState`) holds everything a step needs from the past, including the previous frame's
-candidate state and encoder tokens that the TTSA3R gate compares against. Nothing lives on the Python side.
+The carry (:class:`RecurrentState`) holds everything a step needs from the past, including the previous view's
+candidate state and tokens that the TTSA3R gate compares against. Nothing lives on the Python side.
+
+A view (CUT3R's view model) carries an image, a ray map (a camera as per-pixel origin and direction), or both,
+and a ``write`` flag (the official ``update``): a view that does not write is decoded from the state and leaves
+it as it was (``read_only="freeze"``), or does what each rule's official code does (``read_only="official"``:
+cut3r and ttt3r freeze; TTSA3R's official code still applies its gated update to the state, freezes only the
+pose memory and advances its previous-view signals). A view without an image never writes.
 
 Resets follow the official TTT3R path: a view after which the state is reset is processed, then state and memory
-return to their initial values and the SAME frame is decoded again as the first view of the next chunk (rate 1);
+return to their initial values and the SAME view is decoded again as the first view of the next chunk (rate 1);
 that duplicate's outputs are dropped. Views are laid out once, statically, by :func:`view_schedule`.
 """
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Sequence
 
 import flax
 import jax
@@ -18,9 +24,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import gates as gates_lib
+from .errors import UserError
 from .model.config import ModelConfig
 from .model.network import CUT3RNet
 from .model.postprocess import HEADS
+
+READ_ONLY_MODES = ("freeze", "official")
+GATE_OUTPUTS = ("update_rate", "temporal_mask", "spatial_mask", "state_change", "feat_dissimilarity",
+                "spatial_signal", "ttt3r_logit_mean")
 
 
 @flax.struct.dataclass
@@ -28,8 +39,8 @@ class RecurrentState:
     state: jax.Array      # (S, D) persistent state S_{t-1}
     mem: jax.Array        # (M, 2D) pose-retriever memory
     prev_cand: jax.Array  # (S, D) candidate state of the previously decoded view
-    prev_feat: jax.Array  # (N, C) encoder tokens of the previously decoded view
-    index: jax.Array      # int32 (): views decoded so far (0 -> the very first view)
+    prev_feat: jax.Array  # (N, C) tokens of the previously decoded view
+    index: jax.Array      # int32 (): views written so far (0 -> the very first view)
     first: jax.Array      # bool (): the next view starts a chunk (start of the sequence or right after a reset)
 
 
@@ -41,10 +52,43 @@ class StepOptions:
     rule's official code, per gate setting (traced, so a mixed sweep needs one program): cut3r/ttt3r use the
     ``pose_token`` parameter (TTT3R forward_recurrent_lighter), ttsa3r/taum/scum read the reset memory (TTSA3R
     forward_recurrent). True / False force one behaviour for every rule.
+    ``read_only``: what a view that does not write does to the carry (module docstring).
+    ``rays``: whether any view carries a ray map (False: the ray-map encoder is not part of the program).
+    ``static_rule``: the rule's name when every setting uses it (lets the program drop the other rules' signals);
+    None: the traced ``GateConfig.rule`` picks. ``gate_outputs``: compute the gate signals as outputs.
+    ``pose_quat_norm``: also return the pose head's quaternion norm before normalisation (training).
     """
     pose_param_after_reset: Optional[bool] = flax.struct.field(pytree_node=False, default=None)
     return_states: bool = flax.struct.field(pytree_node=False, default=False)
     heads: tuple = flax.struct.field(pytree_node=False, default=HEADS)  # head branches to run
+    read_only: str = flax.struct.field(pytree_node=False, default="freeze")
+    rays: bool = flax.struct.field(pytree_node=False, default=False)
+    static_rule: Optional[str] = flax.struct.field(pytree_node=False, default=None)
+    gate_outputs: bool = flax.struct.field(pytree_node=False, default=True)
+    pose_quat_norm: bool = flax.struct.field(pytree_node=False, default=False)
+
+
+@flax.struct.dataclass
+class ViewInputs:
+    """The views of a scan, leading axis V (then the videos of a batch, B, for ``image``, ``ray_map`` and
+    ``valid``).
+
+    ``image (V, [B], H, W, 3)``; ``ray_map (V, [B], H, W, 6)`` or None (no view has one); ``has_image``,
+    ``has_ray``, ``write``, ``reset_after`` ``(V,)`` bool; ``valid (V, [B])`` bool (False: padding, skipped).
+    """
+    image: jax.Array
+    ray_map: Optional[jax.Array]
+    has_image: jax.Array
+    has_ray: jax.Array
+    write: jax.Array
+    reset_after: jax.Array
+    valid: jax.Array
+
+
+def check_read_only(read_only: str) -> str:
+    if read_only not in READ_ONLY_MODES:
+        raise UserError(f"read_only must be one of {', '.join(READ_ONLY_MODES)}, got {read_only!r}")
+    return read_only
 
 
 def initial_carry(params, cfg: ModelConfig, num_tokens: int) -> RecurrentState:
@@ -60,12 +104,47 @@ def encode(params, cfg: ModelConfig, image):
     return CUT3RNet(cfg).apply({"params": params}, image, method=CUT3RNet.encode)
 
 
+def encode_ray_map(params, cfg: ModelConfig, ray_map):
+    """``ray_map (H, W, 6)`` -> ray-map encoder tokens ``(N, C)`` and patch positions ``(N, 2)``."""
+    return CUT3RNet(cfg).apply({"params": params}, ray_map, method=CUT3RNet.encode_ray_map)
+
+
+def encode_view(params, cfg: ModelConfig, image, ray_map, has_image, has_ray):
+    """A view's tokens as the official recurrent paths build them: the image tokens, the ray-map tokens, or their
+    sum (at the image's positions; both grids are the same); no masked tokens. ``ray_map`` None: image only.
+    Each encoder runs only where its input is present (``lax.cond``); an absent image may hold anything (NaN)."""
+    hw = image.shape[:2]
+    n = (hw[0] // cfg.patch_size) * (hw[1] // cfg.patch_size)
+    zeros = jnp.zeros((n, cfg.enc_embed_dim), jnp.float32)
+    if ray_map is None:
+        feat, pos = encode(params, cfg, image)
+        return feat, pos
+    from .model.encoder import patch_positions
+    pos = patch_positions(hw[0] // cfg.patch_size, hw[1] // cfg.patch_size)
+    has_image, has_ray = jnp.asarray(has_image, jnp.bool_), jnp.asarray(has_ray, jnp.bool_)
+    img = jax.lax.cond(has_image, lambda x: encode(params, cfg, x)[0], lambda x: zeros,
+                       jnp.where(has_image, image, 0.0))
+    ray = jax.lax.cond(has_ray, lambda x: encode_ray_map(params, cfg, x)[0], lambda x: zeros,
+                       jnp.where(has_ray, ray_map, 0.0))
+    feat = jnp.where(has_image & has_ray, img + ray, jnp.where(has_image, img, ray))
+    return feat, pos
+
+
+def _static_gate_rate(rule: str, d, carry, feat, gate):
+    """The cut3r rate without the other rules' signals (``StepOptions.static_rule == "cut3r"`` and no gate
+    outputs requested): 1 everywhere."""
+    return {"update_rate": jnp.ones(d["cand"].shape[:1], jnp.float32)}
+
+
 def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentState, feat, pos, hw,
-         reset_after=False, valid=True, options: StepOptions = StepOptions(), initial=None, need_abs=None):
+         reset_after=False, valid=True, options: StepOptions = StepOptions(), initial=None, need_abs=None,
+         write=True, has_image=True):
     """Decode one view with the update rule ``gate``; returns the next carry and the view's outputs.
 
     ``reset_after`` (bool): return state and memory to their initial values after this view.
     ``valid`` (bool): False for padding views of a batch; the carry then passes through unchanged.
+    ``write`` (bool, official ``update``) and ``has_image`` (bool): the view writes state and memory only where
+    both hold; otherwise ``options.read_only`` says what happens (module docstring).
     ``initial``: ``(state, memory)`` to reset to (computed from the params when None; pass it to avoid
     recomputing it every view). ``need_abs``: compute the mean of |logits| (default: where the gate reads it;
     a sweep passes one unbatched flag so that the choice stays a real branch under ``vmap``).
@@ -76,59 +155,81 @@ def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentS
     else:
         ttt3r_path = jnp.asarray(options.pose_param_after_reset)
     use_pose_param = (carry.index == 0) | (carry.first & ttt3r_path)
+    fast_cut3r = options.static_rule == "cut3r" and not options.gate_outputs
     if need_abs is None:
-        need_abs = ~jnp.asarray(gate.abs_after_mean)
-    d = net.apply({"params": params}, carry.state, carry.mem, feat, pos, use_pose_param, hw,
-                  options.heads, need_abs, method=CUT3RNet.decode)
-    g = gates_lib.update_rate(gate, gates_lib.GateInputs(
-        cand=d["cand"], prev_cand=carry.prev_cand, feat=feat, prev_feat=carry.prev_feat,
-        logit_mean=d["logit_mean"], abs_logit_mean=d["abs_logit_mean"], first=carry.first))
-    new_state = gates_lib.apply_update(g["update_rate"], d["cand"], carry.state)
-    new_mem = d["mem"]  # the pose memory is always replaced, as officially
+        need_abs = False if fast_cut3r else ~jnp.asarray(gate.abs_after_mean)
+    method = CUT3RNet.decode
+    if options.pose_quat_norm:
+        d, sown = net.apply({"params": params}, carry.state, carry.mem, feat, pos, use_pose_param, hw,
+                            options.heads, need_abs, method=method, mutable=["intermediates"])
+    else:
+        d = net.apply({"params": params}, carry.state, carry.mem, feat, pos, use_pose_param, hw,
+                      options.heads, need_abs, method=method)
+    if fast_cut3r:
+        g = _static_gate_rate("cut3r", d, carry, feat, gate)
+    else:
+        g = gates_lib.update_rate(gate, gates_lib.GateInputs(
+            cand=d["cand"], prev_cand=carry.prev_cand, feat=feat, prev_feat=carry.prev_feat,
+            logit_mean=d["logit_mean"], abs_logit_mean=d["abs_logit_mean"], first=carry.first))
+    writes = jnp.asarray(write, jnp.bool_) & jnp.asarray(has_image, jnp.bool_)
+    updated = gates_lib.apply_update(g["update_rate"], d["cand"], carry.state)
+    if options.read_only == "freeze":
+        # a view that does not write leaves the whole carry as it was
+        new_state = jnp.where(writes, updated, carry.state)
+        new_mem = jnp.where(writes, d["mem"], carry.mem)
+        new_prev_cand = jnp.where(writes, d["cand"], carry.prev_cand)
+        new_prev_feat = jnp.where(writes, feat, carry.prev_feat)
+        new_index = carry.index + writes.astype(jnp.int32)
+        new_first = jnp.where(writes, False, carry.first)
+    else:
+        # official: the memory is frozen; cut3r/ttt3r freeze the state, the TTSA3R family gates it on every view
+        # after a chunk's first; the previous-view signals advance on every view
+        ttsa_family = gate.rule >= gates_lib.RULES.index("ttsa3r")
+        state_writes = writes | (ttsa_family & ~carry.first)
+        new_state = jnp.where(state_writes, updated, carry.state)
+        new_mem = jnp.where(writes, d["mem"], carry.mem)
+        new_prev_cand, new_prev_feat = d["cand"], feat
+        new_index = carry.index + 1
+        new_first = jnp.zeros((), jnp.bool_)
     init_state, init_mem = initial if initial is not None else net.apply({"params": params},
                                                                          method=CUT3RNet.initial_state)
     reset_after = jnp.asarray(reset_after, jnp.bool_)
     new_state = jnp.where(reset_after, init_state, new_state)
     new_mem = jnp.where(reset_after, init_mem, new_mem)
-    nxt = RecurrentState(state=new_state, mem=new_mem, prev_cand=d["cand"], prev_feat=feat,
-                         index=carry.index + 1, first=reset_after)
+    nxt = RecurrentState(state=new_state, mem=new_mem, prev_cand=new_prev_cand, prev_feat=new_prev_feat,
+                         index=new_index, first=reset_after | new_first)
     valid = jnp.asarray(valid, jnp.bool_)
     nxt = jax.tree_util.tree_map(lambda n, o: jnp.where(valid, n, o), nxt, carry)
 
     out = dict(d["heads"])
-    for key in ("update_rate", "temporal_mask", "spatial_mask", "state_change", "feat_dissimilarity",
-                "spatial_signal", "ttt3r_logit_mean"):
-        out[key] = g[key]
+    if not fast_cut3r and options.gate_outputs:
+        for key in GATE_OUTPUTS:
+            out[key] = g[key]
+    if options.pose_quat_norm:
+        (out["pose_quat_norm"],) = jax.tree_util.tree_leaves(sown["intermediates"])
     if options.return_states:
         out.update(state_in=carry.state, state_cand=d["cand"], state_out=new_state, mem_in=carry.mem,
                    mem_cand=d["mem"], mem_out=new_mem, pose_in=d["pose_in"], pose_out=d["pose_out"])
     return nxt, out
 
 
-def view_schedule(num_frames: int, reset_every: Optional[int], start: int = 0):
+def view_schedule(num_frames: int, reset_every: Optional[int], start: int = 0, resets: Sequence[int] = ()):
     """Static view layout for a sequence: ``(frame_of_view, reset_after, is_duplicate)`` numpy arrays.
 
-    Without resets, views are the frames. With ``reset_every=N``, every frame whose (index + 1) is a multiple of N
-    (the last frame included) is followed by a reset and by a duplicate view of itself, exactly as TTT3R's
-    ``prepare_input(reset_interval=N)`` lays the views out. ``start`` offsets the frame numbering (for chunks of
-    a longer stream); returned frame indices are relative to the chunk.
+    Without resets, views are the frames. A frame after which the state resets (every frame whose index + 1 is a
+    multiple of ``reset_every``, the last frame included, and the frame indices in ``resets``) is followed by a
+    reset and by a duplicate view of itself, exactly as TTT3R's ``prepare_input(reset_interval=N)`` lays the views
+    out. ``start`` offsets the frame numbering (for chunks of a longer stream; ``resets`` are absolute indices);
+    returned frame indices are relative to the chunk.
     """
-    frames, resets, dups = [], [], []
+    reset_at = {int(r) for r in resets}
+    frames, flags, dups = [], [], []
     for t in range(num_frames):
-        is_reset = bool(reset_every) and (start + t + 1) % reset_every == 0
-        frames.append(t); resets.append(is_reset); dups.append(False)
+        is_reset = (bool(reset_every) and (start + t + 1) % reset_every == 0) or (start + t) in reset_at
+        frames.append(t); flags.append(is_reset); dups.append(False)
         if is_reset:
-            frames.append(t); resets.append(False); dups.append(True)
-    return np.array(frames, np.int32), np.array(resets, bool), np.array(dups, bool)
-
-
-def bucket_size(n: int, minimum: int = 4) -> int:
-    """Padded length of a view or frame axis: the next power of two >= ``n`` (at least ``minimum``).
-
-    Sequences are padded to these sizes (padding views are marked invalid and skipped), so one compiled program
-    serves every length in a bucket and a new length compiles at most once per power of two.
-    """
-    return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
+            frames.append(t); flags.append(False); dups.append(True)
+    return np.array(frames, np.int32), np.array(flags, bool), np.array(dups, bool)
 
 
 def _over_leading(fn, in_axes, stacking: str):
@@ -150,69 +251,63 @@ def _over_leading(fn, in_axes, stacking: str):
     return looped
 
 
-def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, images, view_frames, view_resets,
-               view_valid, options: StepOptions, sweep: bool = False, carry: Optional[RecurrentState] = None,
-               batched: bool = False, stacking: str = "vmap"):
-    """Scan over views: encode each view's frame once, then run the recurrent step (over a stacked ``gate`` when
-    ``sweep``, and over videos when ``batched``; ``stacking`` says how: ``"vmap"`` or ``"map"``, see
+def broadcast_carry(carry: RecurrentState, lead: tuple) -> RecurrentState:
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, lead + x.shape), carry)
+
+
+def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentState, views: ViewInputs,
+               options: StepOptions, sweep: bool = False, batched: bool = False, stacking: str = "vmap"):
+    """``lax.scan`` of :func:`step` over ``views`` (:class:`ViewInputs`), starting from ``carry``: each view is
+    encoded (:func:`encode_view`), then decoded by the recurrent step (over a stacked ``gate`` when ``sweep``, and
+    over videos when ``batched``; ``stacking`` says how: ``"vmap"`` or ``"map"``, see
     :func:`ttsa3r_jax.validation.default_stacking`).
 
-    ``images (T, H, W, 3)`` (``(B, T, H, W, 3)`` when batched); ``view_frames`` / ``view_resets`` ``(V,)`` (indices
-    into the frame axis; shared by the videos of a batch); ``view_valid`` ``(V,)`` (``(B, V)`` when batched).
-    Views that are invalid for every video (padding up to a bucket size) must come last: the loop runs only over
-    the views before them (a ``fori_loop`` with a traced trip count; their outputs stay zero and the carry is
-    untouched). In a batch, a view valid for some videos only is computed for all and the others keep their carry
-    (``step``'s ``valid``).
-    ``carry``: state to start from (a previous chunk's final carry); None starts a new sequence.
-    Returns ``(final carry, stacked outputs)`` with output axes ``(V, [B], [K], ...)`` (and the carry
-    ``([B], [K], ...)``).
+    A view that is invalid for every video (padding) is skipped by a ``lax.cond``: it costs nothing, its outputs
+    are zero and the carry passes through. In a batch, a view valid for some videos only is computed for all and
+    the others keep their carry (``step``'s ``valid``).
+    The carry has leading axes ``([B], [K])``. Returns ``(final carry, stacked outputs)`` with output axes
+    ``(V, [B], [K], ...)``. Reverse-differentiable.
     """
-    hw = images.shape[-3:-1]
+    hw = views.image.shape[-3:-1]
     initial = CUT3RNet(cfg).apply({"params": params}, method=CUT3RNet.initial_state)
-    if carry is None:
-        n_tokens = (hw[0] // cfg.patch_size) * (hw[1] // cfg.patch_size)
-        carry = initial_carry(params, cfg, n_tokens)
-        lead = ((images.shape[0],) if batched else ()) + ((gate.tau.shape[0],) if sweep else ())
-        carry = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, lead + x.shape), carry)
-    view_frames = jnp.asarray(view_frames)
-    view_resets = jnp.asarray(view_resets)
-    view_valid = jnp.asarray(view_valid, jnp.bool_)
-    valid_xs = view_valid.T if batched else view_valid  # (V, B) or (V,)
-    n_views = view_frames.shape[0]
-    need_abs = jnp.any(~jnp.asarray(gate.abs_after_mean))  # one flag for all settings of a sweep
+    need_abs = False if options.static_rule == "cut3r" and not options.gate_outputs \
+        else jnp.any(~jnp.asarray(gate.abs_after_mean))  # one flag for all settings of a sweep
 
-    def run(c, frame, reset_after, valid):
+    def run(params, gate, c, v):
+        ray_map = v.ray_map
+
+        def enc(im, rm):
+            return encode_view(params, cfg, im, rm, v.has_image, v.has_ray)
+
         if batched:
-            feat, pos = _over_leading(lambda im: encode(params, cfg, im), (0,), stacking)(images[:, frame])
+            if ray_map is None:
+                feat, pos = _over_leading(lambda im: enc(im, None), (0,), stacking)(v.image)
+            else:
+                feat, pos = _over_leading(enc, (0, 0), stacking)(v.image, ray_map)
             pos = pos[0]
         else:
-            feat, pos = encode(params, cfg, images[frame])
+            feat, pos = enc(v.image, ray_map)
 
-        def rec(c1, g, f, v):
-            return step(params, cfg, g, c1, f, pos, hw, reset_after, v, options, initial, need_abs)
+        def rec(c1, g, f, ok):
+            return step(params, cfg, g, c1, f, pos, hw, v.reset_after, ok, options, initial, need_abs,
+                        write=v.write, has_image=v.has_image)
 
         if sweep:
             rec = _over_leading(rec, (0, 0, None, None), stacking)
         if batched:
             rec = _over_leading(rec, (0, None, 0, 0), stacking)
-        return rec(c, gate, feat, valid)
+        return rec(c, gate, feat, v.valid)
 
-    # Trace the step once: its jaxpr gives the output shapes for the buffers and is replayed as the loop body
-    # (tracing the Flax network is most of a compile's Python time; a second trace would double it).
-    args = (carry, view_frames[0], view_resets[0], valid_xs[0])
-    traced, shapes = jax.make_jaxpr(run, return_shape=True)(*args)
-    out_tree = jax.tree_util.tree_structure(shapes)
-    outs = jax.tree_util.tree_map(lambda s: jnp.zeros((n_views,) + s.shape, s.dtype), shapes[1])
+    # one trace of the view's computation, shared by the shapes of the skipped branch and the scan body (jit's
+    # trace cache)
+    run = jax.jit(run)
+    first = jax.tree_util.tree_map(lambda x: x[0], views)
+    _, out_shapes = jax.eval_shape(run, params, gate, carry, first)
 
-    def run_traced(*a):
-        flat = jax.core.eval_jaxpr(traced.jaxpr, traced.consts, *jax.tree_util.tree_leaves(a))
-        return jax.tree_util.tree_unflatten(out_tree, flat)
+    def body(c, v):
+        def skip(params, gate, c, v):
+            return c, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shapes)
 
-    def body(i, state):
-        c, buffers = state
-        c, out = run_traced(c, view_frames[i], view_resets[i], valid_xs[i])
-        buffers = jax.tree_util.tree_map(lambda b, o: jax.lax.dynamic_update_index_in_dim(b, o, i, 0), buffers, out)
-        return c, buffers
+        return jax.lax.cond(jnp.any(v.valid), run, skip, params, gate, c, v)
 
-    n_run = jnp.sum(jnp.any(valid_xs, axis=-1) if batched else valid_xs).astype(jnp.int32)
-    return jax.lax.fori_loop(0, n_run, body, (carry, outs))
+    return jax.lax.scan(body, carry, views)

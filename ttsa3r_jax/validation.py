@@ -121,3 +121,58 @@ def check_stacking(stacking: Optional[str]) -> str:
         raise UserError(f"stacking must be one of {', '.join(STACKINGS)} (or None for the backend's default), "
                         f"got {stacking!r}")
     return stacking
+
+
+def _check_mask(mask, t: int, name: str) -> Optional[np.ndarray]:
+    if mask is None:
+        return None
+    arr = np.asarray(mask)
+    if arr.shape != (t,) or not (arr.dtype == bool or np.issubdtype(arr.dtype, np.integer)):
+        raise UserError(f"{name} must be a bool array of shape ({t},) (one flag per frame), got "
+                        f"{arr.dtype} {arr.shape}")
+    if np.issubdtype(arr.dtype, np.integer) and not np.isin(arr, (0, 1)).all():
+        raise UserError(f"{name} must hold booleans, got values {np.unique(arr).tolist()}")
+    return arr.astype(bool)
+
+
+def check_views(images, patch: int, batched: bool, ray_maps=None, image_mask=None, ray_mask=None,
+                write_mask=None) -> dict:
+    """Check a sequence's views (CUT3R's view model): images ``(T, H, W, 3)`` (``(B, T, ...)`` when batched),
+    ``ray_maps`` of the same frame size with 6 channels, per-frame masks ``(T,)``. Images may be NaN only where
+    ``image_mask`` is False (they are ignored there and replaced by zeros); every view needs an image or a ray
+    map. Returns the host arrays as a dict (``images``, ``ray_maps``, ``image_mask``, ``ray_mask``,
+    ``write_mask``; None where not given)."""
+    shape = tuple(np.shape(images))
+    t = shape[-4] if len(shape) == (5 if batched else 4) else None
+    img_mask = _check_mask(image_mask, t, "image_mask") if t is not None else None
+    if img_mask is not None and not img_mask.all():
+        arr = np.array(images, np.float32)
+        arr[..., ~img_mask, :, :, :] = 0.0
+        images = arr
+    imgs = check_images(images, patch, batched)
+    t = imgs.shape[-4]
+    rays = None
+    if ray_maps is not None:
+        rays = np.asarray(ray_maps, np.float32)
+        want = imgs.shape[:-1] + (6,)
+        if rays.shape != want:
+            raise UserError(f"ray_maps must have shape {want} (one (H, W, 6) ray map per frame, as "
+                            f"ttsa3r_jax.ray_map builds), got {rays.shape}")
+    r_mask = _check_mask(ray_mask, t, "ray_mask")
+    if r_mask is None:
+        r_mask = np.full(t, rays is not None)
+    if r_mask.any() and rays is None:
+        raise UserError("ray_mask selects views with a ray map, but no ray_maps were given")
+    if rays is not None:
+        sel = rays[..., r_mask, :, :, :]
+        if not np.isfinite(sel).all():
+            raise UserError(f"ray_maps hold {int(sel.size - np.isfinite(sel).sum())} non-finite values in views "
+                            "that use them")
+        rays = np.where(r_mask.reshape((t, 1, 1, 1)), rays, 0.0).astype(np.float32)
+    i_mask = np.ones(t, bool) if img_mask is None else img_mask
+    empty = np.flatnonzero(~i_mask & ~r_mask)
+    if len(empty):
+        raise UserError(f"view(s) {empty.tolist()} have neither an image (image_mask) nor a ray map (ray_mask)")
+    w_mask = _check_mask(write_mask, t, "write_mask")
+    return {"images": imgs, "ray_maps": rays, "image_mask": img_mask, "ray_mask": r_mask if rays is not None
+            else None, "write_mask": w_mask}

@@ -44,6 +44,10 @@ class CUT3RNet(nn.Module):
         """``(H, W, 3)`` -> ``F_t (N, C)``, positions ``(N, 2)``."""
         return self.encoder(image)
 
+    def encode_ray_map(self, ray_map):
+        """``(H, W, 6)`` ray map (origin xyz, direction xyz) -> tokens ``(N, C)``, positions ``(N, 2)``."""
+        return self.ray_map_encoder(ray_map)
+
     def initial_state(self):
         """``(state (S, D), memory (M, 2D))`` at the start of a sequence or after a reset."""
         state, _ = self.decoder.init_state()
