@@ -27,7 +27,8 @@ import numpy as np
 def setting_slug(label: str) -> str:
     """A folder name for a setting label: 'ttsa3r (tau=1.5) + reset@100' -> 'ttsa3r_tau1.5_reset100'."""
     text = label.replace("tau=", "tau").replace("reset@", "reset").replace(" + ", "_")
-    text = re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_")
+    text = re.sub(r"[^A-Za-z0-9._-]+", "_", text)
+    text = re.sub(r"_+", "_", text).strip("_")
     return text or "setting"
 
 
