@@ -145,6 +145,9 @@ def _add_output_options(p: argparse.ArgumentParser) -> None:
                    help="do not write the colour-mapped depth and confidence preview PNGs")
     g.add_argument("--save-cameras", action="store_true",
                    help="also write cameras/frame_XXXXX.npz (cam_to_world, intrinsics, focal) per frame")
+    g.add_argument("--layout", choices=("default", "official"), default="default",
+                   help="official: also write the CUT3R demo.py folders depth/%%06d.npy, conf/%%06d.npy, "
+                        "color/%%06d.png, camera/%%06d.npz (pose, intrinsics)")
     g.add_argument("--overwrite", action="store_true", help="replace DIR if it exists and is not empty")
     g.add_argument("--quiet", action="store_true", help="no progress bar and no messages")
 
@@ -312,7 +315,8 @@ def _run_options(args, **overrides):
                                              "voxel_size", "stride", "max_points", "overwrite", "outputs")
               if hasattr(args, f)}
     fields.update(glb=not getattr(args, "no_glb", False), previews=not getattr(args, "no_previews", False),
-                  save_cameras=getattr(args, "save_cameras", False), progress=not args.quiet)
+                  save_cameras=getattr(args, "save_cameras", False), layout=getattr(args, "layout", "default"),
+                  progress=not args.quiet)
     fields.update(overrides)
     return RunOptions(**fields)
 

@@ -25,6 +25,7 @@ Output layout (``DIR/``)::
     depth_preview/, conf_preview/  colour-mapped 8-bit previews (per-frame 2-98 percentile range)
     images/frame_XXXXX.png the model-resolution input frames (referenced by transforms.json and COLMAP)
     cameras/frame_XXXXX.npz (with save_cameras) cam_to_world, intrinsics, focal of that frame
+    depth/%06d.npy, conf/%06d.npy, color/%06d.png, camera/%06d.npz (with layout="official") the CUT3R demo.py layout
     pointcloud.ply, scene.glb, trajectory_tum.txt, transforms.json, colmap/{cameras,images,points3D}.txt,
     summary.png, run_info.json
 """
@@ -84,6 +85,7 @@ class RunOptions:
     glb: bool = True
     previews: bool = True
     save_cameras: bool = False
+    layout: str = "default"  # "official": also the CUT3R demo.py folders (exports/official_layout.py)
     overwrite: bool = False
     progress: bool = True
     seed: int = 0
@@ -101,6 +103,8 @@ class RunOptions:
             if getattr(self, name) is not None:
                 _positive_int(getattr(self, name), name)
         _positive_int(self.size, "size")
+        if self.layout not in ("default", "official"):
+            raise UserError(f"--layout must be 'default' or 'official', got {self.layout!r}")
         if self.size != 224 and (self.size % 16 or self.size < 32):
             raise UserError(f"--size must be 224 or a multiple of 16 that is >= 32 (512 for the 512 models), "
                              f"got {self.size}")
@@ -443,6 +447,9 @@ def _add_chunk(tmp: Path, opts: RunOptions, chunk, pred: dict, arrays: "_NpzStre
         _write_frame(tmp, opts, got.n_done + j, chunk, j, pred, conf, c2w, k_exp, got)
         if replaced[j]:
             got.replaced.append(got.n_done + j)
+    if opts.layout == "official":
+        exports.write_official_frames(tmp, got.n_done, chunk.images, pred["depth"], pred["conf_self"],
+                                      pred["cam_to_world"], pred["intrinsics"])
     got.c2w.append(c2w)
     got.intrinsics.append(k_exp)
     got.names.extend(chunk.names)

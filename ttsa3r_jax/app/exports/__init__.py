@@ -5,6 +5,7 @@
   * `cameras`: write_tum (TUM trajectory), write_colmap_text (COLMAP text model), write_transforms_json
     (nerfstudio), opencv_to_nerfstudio_c2w;
   * `depth_png`: write_depth_png16 / read_depth_png16 (16-bit depth PNGs), write_preview_png (colour-mapped);
+  * `official_layout`: write_official_frames (the official CUT3R demo.py folders depth/ conf/ color/ camera/);
   * `common`: atomic writes, argument checks, colour conversion, number format; `_text`: vectorised text tables.
 
 Rotation maths comes from `ttsa3r_jax.geometry` and colour maps from `ttsa3r_jax.app.colormaps`. Besides those,
@@ -23,6 +24,7 @@ from .cameras import opencv_to_nerfstudio_c2w, write_colmap_text, write_transfor
 from .common import atomic_write_bytes, colors_to_uint8
 from .depth_png import read_depth_png16, write_depth_png16, write_preview_png
 from .glb import OPENCV_TO_GLTF, frustum_corners_world, write_glb
+from .official_layout import official_colors, write_official_frames
 from .pointcloud import fuse_point_cloud, write_ply
 
 __all__ = [
@@ -37,6 +39,8 @@ __all__ = [
     "write_depth_png16",
     "read_depth_png16",
     "write_preview_png",
+    "write_official_frames",
+    "official_colors",
     "frustum_corners_world",
     "opencv_to_nerfstudio_c2w",
     "OPENCV_TO_GLTF",
