@@ -50,8 +50,8 @@ def verify(src, dst) -> int:
     import numpy as np
     from flax.traverse_util import flatten_dict
 
-    from convert.converter import load_converted, read_official
-    from convert.key_table import alias_target, classify, to_flax
+    from ttsa3r_convert.converter import load_converted, read_official
+    from ttsa3r_convert.key_table import alias_target, classify, to_flax
 
     cfg0, sd, _ = read_official(src)
     cfg, params = load_converted(dst)

@@ -12,7 +12,7 @@ constructor string under ``model`` or ``config`` (both fixture manifests in ``te
 
 which is what CUT3R's training code writes and what the official ``load_model`` (``torch.load`` then
 ``eval(ckpt["args"].model)`` and ``load_state_dict(ckpt["model"], strict=False)``), ``ttsa3r_jax.load_model`` and
-``convert.converter.read_official`` read. With torch >= 2.6 the official loader needs
+``ttsa3r_convert.converter.read_official`` read. With torch >= 2.6 the official loader needs
 ``torch.serialization.add_safe_globals([argparse.Namespace])`` first (``torch.load`` defaults to weights_only).
 
 Values (not the official initialisation, but of the same scale, so activations stay O(1) at any model size):

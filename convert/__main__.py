@@ -1,4 +1,4 @@
-"""``python -m convert SRC.pth DST_DIR [--overwrite]``: the same converter as ``ttsa3r convert``."""
+"""``python -m ttsa3r_convert SRC.pth DST_DIR [--overwrite]``: the same converter as ``ttsa3r convert``."""
 
 from __future__ import annotations
 

@@ -37,7 +37,7 @@ import zlib
 import ml_dtypes
 import numpy as np
 
-from convert.errors import CheckpointError
+from .errors import CheckpointError
 
 __all__ = ["Checkpoint", "CheckpointError", "MAX_DIRECTORY_BYTES", "MAX_PICKLE_ALLOCATION", "MAX_PICKLE_BYTES",
            "MAX_PICKLED_ITEMS", "MAX_RECORDS", "PickledObject", "read_checkpoint", "release_pages"]

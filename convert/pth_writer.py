@@ -5,7 +5,7 @@ tensors: ``<root>/data.pkl`` (pickle protocol 2; every tensor a ``torch._utils._
 persistent storage id ``("storage", torch.<Type>Storage, key, "cpu", numel)``), one stored record
 ``<root>/data/<key>`` per tensor (little-endian, C order), ``<root>/byteorder`` and ``<root>/version``. The official
 ``torch.load`` reads it (``weights_only`` needs ``argparse.Namespace`` among its safe globals, as for the released
-checkpoints), and so does :func:`convert.pth_reader.read_checkpoint`.
+checkpoints), and so does :func:`ttsa3r_convert.pth_reader.read_checkpoint`.
 """
 
 from __future__ import annotations

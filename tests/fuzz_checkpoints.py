@@ -575,8 +575,8 @@ class CaseTimeout(BaseException):  # not an Exception: the reader's catch-all mu
 
 
 def _classify(err: BaseException) -> str:
-    from convert.converter import ConversionError
-    from convert.errors import CheckpointError
+    from ttsa3r_convert.converter import ConversionError
+    from ttsa3r_convert.errors import CheckpointError
 
     if isinstance(err, CheckpointError):
         return "checkpoint_error"
@@ -610,7 +610,7 @@ def worker(spec_json: str, results_jsonl: str, address_space: int, case_timeout:
     import numpy as np
     from flax.traverse_util import flatten_dict
 
-    from convert.converter import read_official, state_dict_to_params
+    from ttsa3r_convert.converter import read_official, state_dict_to_params
     from ttsa3r_jax.app.cli import main as cli_main
 
     spec = json.loads(Path(spec_json).read_text())

@@ -5,7 +5,7 @@ The failures are injected into ``convert`` (the cheapest command: no model is bu
 
 import pytest
 
-import convert.converter
+import ttsa3r_convert.converter
 from ttsa3r_jax.app.cli import main
 from ttsa3r_jax.errors import UserError
 from ttsa3r_jax.eval import cli as eval_cli
@@ -26,7 +26,7 @@ def _raising(exc):
 
 
 def test_user_error_is_one_line_exit_2(monkeypatch, checkpoint, tmp_path, capsys):
-    monkeypatch.setattr(convert.converter, "convert_checkpoint", _raising(UserError("the input is wrong\n  here")))
+    monkeypatch.setattr(ttsa3r_convert.converter, "convert_checkpoint", _raising(UserError("the input is wrong\n  here")))
     assert main(["convert", str(checkpoint), str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["ttsa3r: error: the input is wrong here"]
@@ -36,7 +36,7 @@ def test_user_error_is_one_line_exit_2(monkeypatch, checkpoint, tmp_path, capsys
 @pytest.mark.parametrize("exc", [ValueError("shapes (3,) and (4,) differ"), KeyError("pose"),
                                  TypeError("unsupported operand")])
 def test_internal_error_shows_traceback_and_exit_1(monkeypatch, checkpoint, tmp_path, capsys, exc):
-    monkeypatch.setattr(convert.converter, "convert_checkpoint", _raising(exc))
+    monkeypatch.setattr(ttsa3r_convert.converter, "convert_checkpoint", _raising(exc))
     assert main(["convert", str(checkpoint), str(tmp_path / "out")]) == 1
     err = capsys.readouterr().err
     assert "Traceback (most recent call last)" in err

@@ -112,9 +112,9 @@ def test_config_string_loads_in_every_official_repository():
 
 
 def test_bundled_default_pth_has_a_portable_config_string():
-    from convert.pth_reader import read_checkpoint
-    from ttsa3r_jax.training.default_model import DEFAULT_DIR, PTH_NAME
+    from ttsa3r_convert.pth_reader import read_checkpoint
+    from ttsa3r_jax.assets import DEFAULT_MODEL
 
-    ckpt = read_checkpoint(DEFAULT_DIR / PTH_NAME)
+    ckpt = read_checkpoint(DEFAULT_MODEL)
     assert ckpt.model_config.startswith("ARCroco3DStereo(ARCroco3DStereoConfig(")
     assert "model_update_type" not in ckpt.model_config

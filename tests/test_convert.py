@@ -14,9 +14,9 @@ import pytest
 from flax.traverse_util import flatten_dict
 
 import ttsa3r_jax
-from convert import (CheckpointError, ConversionError, convert_checkpoint, load_converted, params_to_state_dict,
+from ttsa3r_convert import (CheckpointError, ConversionError, convert_checkpoint, load_converted, params_to_state_dict,
                      read_checkpoint, read_official, state_dict_to_params)
-from convert.key_table import alias_target, classify, flax_shape
+from ttsa3r_convert.key_table import alias_target, classify, flax_shape
 from ttsa3r_jax.model.config import config_to_string, cut3r_224_linear, cut3r_512_dpt, parse_config_string
 from ttsa3r_jax.model.network import abstract_params
 
@@ -95,19 +95,19 @@ def test_converted_directory_loads_and_reconstructs_identically(tmp_path):
 
 def test_command_line_converter(tmp_path):
     dst = tmp_path / "out"
-    res = subprocess.run([sys.executable, "-m", "convert", str(FIXTURES / "tiny_linear.pth"), str(dst)],
+    res = subprocess.run([sys.executable, "-m", "ttsa3r_convert", str(FIXTURES / "tiny_linear.pth"), str(dst)],
                          capture_output=True, text=True, check=False)
     assert res.returncode == 0, res.stderr
     assert (dst / "config.json").is_file() and (dst / "params").is_dir()
     assert "parameters" in res.stdout
-    res = subprocess.run([sys.executable, "-m", "convert", str(FIXTURES / "tiny_linear.pth"), str(dst)],
+    res = subprocess.run([sys.executable, "-m", "ttsa3r_convert", str(FIXTURES / "tiny_linear.pth"), str(dst)],
                          capture_output=True, text=True, check=False)
     assert res.returncode == 2 and "not empty" in res.stderr and len(res.stderr.strip().splitlines()) == 1
 
 
 def test_the_converter_never_imports_torch(tmp_path):
-    code = ("import sys, convert, ttsa3r_jax; "
-            f"convert.convert_checkpoint({str(FIXTURES / 'tiny_dpt.pth')!r}, {str(tmp_path / 'm')!r}); "
+    code = ("import sys, ttsa3r_convert, ttsa3r_jax; "
+            f"ttsa3r_convert.convert_checkpoint({str(FIXTURES / 'tiny_dpt.pth')!r}, {str(tmp_path / 'm')!r}); "
             "m = ttsa3r_jax.load_model(" + repr(str(tmp_path / 'm')) + "); "
             "assert 'torch' not in sys.modules, 'torch imported'")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -194,7 +194,7 @@ def test_not_a_cut3r_checkpoint(tmp_path):
 
 def test_params_to_state_dict_default_key_order():
     """Without a key list, every parameter comes back under its official key, in the params tree's order."""
-    from convert.converter import official_key
+    from ttsa3r_convert.converter import official_key
 
     cfg, sd, _ = read_official(FIXTURES / "tiny_dpt.pth")
     params, _ = state_dict_to_params(sd, cfg)
@@ -209,7 +209,7 @@ def test_params_to_state_dict_default_key_order():
 
 @pytest.mark.parametrize("manifest", ["full_512_dpt_manifest.json", "full_224_linear_manifest.json"])
 def test_official_key_inverts_the_table_for_released_models(manifest):
-    from convert.converter import official_key
+    from ttsa3r_convert.converter import official_key
 
     info = json.loads((FIXTURES / manifest).read_text())
     target = flatten_dict(abstract_params(parse_config_string(info["model"])))
@@ -233,13 +233,13 @@ def test_a_hostile_view_is_a_shape_mismatch_not_a_copy():
 
 
 def test_pth_writer_round_trips_through_our_reader_and_torch_load(tmp_path):
-    """``convert.pth_writer`` writes the torch.save zip layout without torch: our reader and the official
+    """``ttsa3r_convert.pth_writer`` writes the torch.save zip layout without torch: our reader and the official
     ``torch.load(weights_only=True)`` both give back every tensor bit for bit, the config string and the epoch."""
     import argparse
 
     import torch
 
-    from convert.pth_writer import write_checkpoint
+    from ttsa3r_convert.pth_writer import write_checkpoint
 
     cfg, sd, _ = read_official(FIXTURES / "tiny_dpt.pth")
     sd = {k: np.array(v) for k, v in sd.items()}
@@ -264,8 +264,8 @@ def test_runtime_and_converter_never_import_torch():
     """Every module of ttsa3r_jax and convert imports without torch (torch belongs to the tests only)."""
     code = textwrap.dedent("""
         import importlib, pkgutil, sys
-        import convert, ttsa3r_jax
-        for pkg in (ttsa3r_jax, convert):
+        import ttsa3r_convert, ttsa3r_jax
+        for pkg in (ttsa3r_jax, ttsa3r_convert):
             for info in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
                 if not info.name.endswith("__main__"):  # running them would start the CLI
                     importlib.import_module(info.name)

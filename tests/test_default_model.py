@@ -1,36 +1,45 @@
-"""The bundled synthetic-trained default: both layouts load to the same weights; it beats random weights."""
+"""The bundled synthetic-trained default: one layout in the package (the official .pth, with its model card); the
+converter writes the other (a converted directory) on demand with the same weights; it beats random weights."""
 
 from __future__ import annotations
 
 import json
 
+import chex
 import jax
 import numpy as np
 import pytest
 
 import ttsa3r_jax
-from ttsa3r_jax.training.default_model import DEFAULT_DIR, PTH_NAME
+from ttsa3r_jax.assets import DEFAULT_MODEL, DEFAULT_MODEL_CARD, DEFAULT_MODEL_DIR
 
 
-def test_default_model_both_layouts_identical():
+def _numpy(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def test_one_layout_bundled_and_the_other_written_on_demand(tmp_path):
+    from ttsa3r_convert import convert_checkpoint
+
+    assert sorted(p.name for p in DEFAULT_MODEL_DIR.iterdir()) == sorted([DEFAULT_MODEL.name, DEFAULT_MODEL_CARD.name])
     model = ttsa3r_jax.load_default_model()
     assert model.cfg.head_type == "linear" and model.cfg.img_size == (128, 128)
-    from_pth = ttsa3r_jax.load_model(DEFAULT_DIR / PTH_NAME)
-    la = jax.tree_util.tree_leaves_with_path(model.params)
-    lb = dict(jax.tree_util.tree_leaves_with_path(from_pth.params))
-    assert len(la) == len(lb)
-    for path, leaf in la:
-        np.testing.assert_array_equal(np.asarray(leaf), np.asarray(lb[path]), err_msg=str(path))
-    meta = json.loads((DEFAULT_DIR / "config.json").read_text())
-    assert meta["steps"] > 0 and meta["recipe"]["model"] == "small"
-    size = sum(p.stat().st_size for p in DEFAULT_DIR.rglob("*") if p.is_file())
-    assert size <= 30 * 2 ** 20, f"default model is {size / 2 ** 20:.1f} MiB"
+    card = json.loads(DEFAULT_MODEL_CARD.read_text())
+    assert card["steps"] > 0 and card["recipe"]["model"] == "small" and card["checkpoint"] == DEFAULT_MODEL.name
+    assert model.cfg.encoder_fp16_rope is card["encoder_fp16_rope"] is False  # as trained (the .pth cannot say)
+    convert_checkpoint(DEFAULT_MODEL, tmp_path / "converted")
+    converted = ttsa3r_jax.load_model(tmp_path / "converted", encoder_fp16_rope=False)
+    assert converted.cfg == model.cfg
+    chex.assert_trees_all_equal(_numpy(converted.params), _numpy(model.params))
+    size = DEFAULT_MODEL.stat().st_size
+    assert size <= 16 * 2 ** 20, f"default model is {size / 2 ** 20:.1f} MiB"
 
 
 @pytest.mark.slow
 def test_default_model_beats_random_weights_on_held_out_sequence():
     from ttsa3r_jax.model.network import random_params
-    from ttsa3r_jax.training.evaluate import TEST_SEED_BASE, evaluate_model
+    from ttsa3r_jax.synthetic.clips import TEST_SEED_BASE
+    from ttsa3r_jax.training.evaluate import evaluate_model
 
     model = ttsa3r_jax.load_default_model()
     rnd = ttsa3r_jax.Model(model.cfg, random_params(model.cfg, seed=0, hw=(128, 128)))
@@ -45,17 +54,22 @@ def test_default_model_beats_random_weights_on_held_out_sequence():
     assert trained["abs_rel_se"] == pytest.approx(abs(per_seq[0] - per_seq[1]) / 2, rel=1e-9)
 
 
-def test_export_writes_both_layouts_without_torch(tmp_path):
-    """``export`` (how the default is bundled) writes the converted directory and the official-layout .pth through
-    the torch-free writer; it checks the round trip itself, and the .pth loads to the same weights."""
+def test_export_writes_the_pth_and_its_card_without_torch(tmp_path):
+    """``export`` (how the default is bundled) writes the official-layout .pth through the torch-free writer and the
+    model card; it checks the round trip itself, and the .pth loads to the same weights."""
     from ttsa3r_jax.training.default_model import export
 
     model = ttsa3r_jax.load_default_model()
     info = export(model.params, model.cfg, tmp_path / "bundle", meta={"steps": 1})
     assert info["n_parameters"] == sum(np.size(x) for x in jax.tree_util.tree_leaves(model.params))
-    back = ttsa3r_jax.load_model(tmp_path / "bundle" / PTH_NAME)
-    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(model.params), jax.tree_util.tree_leaves(back.params)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=str(path))
+    assert sorted(p.name for p in (tmp_path / "bundle").iterdir()) == sorted([DEFAULT_MODEL.name,
+                                                                              DEFAULT_MODEL_CARD.name])
+    assert json.loads((tmp_path / "bundle" / DEFAULT_MODEL_CARD.name).read_text())["steps"] == 1
+    back = ttsa3r_jax.load_model(tmp_path / "bundle" / DEFAULT_MODEL.name, encoder_fp16_rope=False)
+    assert back.cfg == model.cfg
+    chex.assert_trees_all_equal(_numpy(back.params), _numpy(model.params))
+    with pytest.raises(FileExistsError):
+        export(model.params, model.cfg, tmp_path / "bundle", overwrite=False)
 
 
 def test_official_key_order_needs_no_test_fixture():
@@ -65,7 +79,7 @@ def test_official_key_order_needs_no_test_fixture():
     from pathlib import Path
 
     from ttsa3r_jax.training.default_model import official_key_order
-    from convert.converter import params_to_state_dict, read_official
+    from ttsa3r_convert.converter import params_to_state_dict, read_official
 
     model = ttsa3r_jax.load_default_model()
     own = list(params_to_state_dict(jax.tree_util.tree_map(np.asarray, model.params)))
@@ -73,5 +87,5 @@ def test_official_key_order_needs_no_test_fixture():
     released = official_key_order(model.params, manifest)
     assert len(own) == len(set(own)) == len(jax.tree_util.tree_leaves(model.params))
     assert set(own) == set(released)
-    _, sd, _ = read_official(DEFAULT_DIR / PTH_NAME)
+    _, sd, _ = read_official(DEFAULT_MODEL)
     assert set(sd) == set(own)

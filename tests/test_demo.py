@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from ttsa3r_jax.app.cli import main
-from ttsa3r_jax.training.evaluate import DEMO_SEQUENCE_DIR as DEMO_SEQUENCE
-from ttsa3r_jax.training import evaluate
+from ttsa3r_jax.assets import DEMO_SEQUENCE_DIR as DEMO_SEQUENCE
+from ttsa3r_jax.eval.sequence_metrics import depth_errors
+from ttsa3r_jax.synthetic import clips
 
 T, H, W = 16, 128, 128
 
@@ -23,10 +24,10 @@ def run_cli(*argv):
 
 
 def test_bundled_sequence_equals_a_fresh_render():
-    bundled = evaluate.load_demo_sequence(DEMO_SEQUENCE)
-    fresh = evaluate.render_demo_sequence()
-    assert fresh["seed"] >= evaluate.TEST_SEED_BASE  # held out: never a training or validation seed
-    assert bundled["seed"] == fresh["seed"] == evaluate.DEMO_SEQUENCE["seed"]
+    bundled = clips.load_demo_sequence(DEMO_SEQUENCE)
+    fresh = clips.render_demo_sequence()
+    assert fresh["seed"] >= clips.TEST_SEED_BASE  # held out: never a training or validation seed
+    assert bundled["seed"] == fresh["seed"] == clips.DEMO_SEQUENCE["seed"]
     assert bundled["trajectory"] == fresh["trajectory"] == fresh["kind"] and bundled["stride"] == fresh["stride"]
     assert [f.name for f in bundled["frame_files"]] == [f"frame_{i:03d}.png" for i in range(T)]
     assert bundled["frames"].shape == (T, H, W, 3) and bundled["frames"].dtype == np.uint8
@@ -41,9 +42,9 @@ def test_bundled_sequence_equals_a_fresh_render():
 
 
 def test_write_demo_sequence_is_deterministic(tmp_path):
-    evaluate.write_demo_sequence(tmp_path)
-    a = evaluate.load_demo_sequence(tmp_path)
-    b = evaluate.load_demo_sequence(DEMO_SEQUENCE)
+    clips.write_demo_sequence(tmp_path)
+    a = clips.load_demo_sequence(tmp_path)
+    b = clips.load_demo_sequence(DEMO_SEQUENCE)
     for key in ("frames", "depth", "cam_to_world", "intrinsics"):
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
@@ -92,8 +93,8 @@ def test_demo_scores_the_trained_model_against_ground_truth(tmp_path, capsys):
     with np.load(out / "predictions.npz") as z:
         depth = z["depth"]
         assert depth.shape == (T, H, W) and z["cam_to_world"].shape == (T, 4, 4)
-    gt = evaluate.load_demo_sequence(DEMO_SEQUENCE)
-    overall, per_frame = evaluate.depth_errors(depth, gt["depth"])
+    gt = clips.load_demo_sequence(DEMO_SEQUENCE)
+    overall, per_frame = depth_errors(depth, gt["depth"])
     assert overall["abs_rel"] == pytest.approx(tr["abs_rel"], rel=1e-12)
     assert [f["abs_rel"] for f in per_frame] == pytest.approx([f["abs_rel"] for f in tr["per_frame"]], rel=1e-12)
     info = json.loads((out / "run_info.json").read_text())

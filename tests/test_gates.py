@@ -439,8 +439,7 @@ def test_update_rate_rejects_bad_shapes():
 
 def test_tau_has_one_check_for_api_cli_and_eval():
     """tau: finite and >= 0, the same rule in gate_config, sweeps, the run options and the CLI flag."""
-    from ttsa3r_jax.app.cli import _tau
-    from ttsa3r_jax.app.run_job import RunOptions
+    from ttsa3r_jax.app.options import RunOptions, tau as tau_flag
     from ttsa3r_jax.eval.runner import expand_settings
 
     gate_config("ttsa3r", tau=0.0)
@@ -454,4 +453,4 @@ def test_tau_has_one_check_for_api_cli_and_eval():
         with pytest.raises(ValueError, match="tau must be"):
             expand_settings(["ttsa3r"], [bad])
         with pytest.raises(argparse.ArgumentTypeError, match="tau must be"):
-            _tau(str(bad))
+            tau_flag(str(bad))

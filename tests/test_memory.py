@@ -45,7 +45,7 @@ def test_a_converted_directory_loads_onto_the_device(tmp_path):
     import jax
 
     import ttsa3r_jax
-    from convert.converter import convert_checkpoint
+    from ttsa3r_convert.converter import convert_checkpoint
 
     convert_checkpoint(FIXTURES / "tiny_dpt.pth", tmp_path / "model")
     model = ttsa3r_jax.load_model(tmp_path / "model")

@@ -1,7 +1,7 @@
 """Module-by-module parity of the Flax building blocks against small torch re-statements written in this file.
 
 Every torch module here is written from the documented semantics (tests/fixtures/OFFICIAL_README.md), not copied from
-the official code; weights go torch -> flax through ``convert.key_table`` (``classify`` + ``to_flax``), so the layout
+the official code; weights go torch -> flax through ``ttsa3r_convert.key_table`` (``classify`` + ``to_flax``), so the layout
 rules are exercised too. Errors are max abs and max abs / max |torch| (never means), all in float32.
 """
 
@@ -20,7 +20,7 @@ torch = pytest.importorskip("torch")
 F = torch.nn.functional
 tnn = torch.nn
 
-from convert import key_table  # noqa: E402
+from ttsa3r_convert import key_table  # noqa: E402
 from ttsa3r_jax.model import dpt_head
 from ttsa3r_jax.model import layers
 from ttsa3r_jax.model import linear_head

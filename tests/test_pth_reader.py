@@ -1,4 +1,4 @@
-"""Tests for convert.pth_reader: torch-free checkpoint reading, bit-exact against torch.load, and refusal of bad files."""
+"""Tests for ttsa3r_convert.pth_reader: torch-free checkpoint reading, bit-exact against torch.load, and refusal of bad files."""
 import argparse
 import collections
 import json
@@ -16,7 +16,7 @@ import ml_dtypes
 import numpy as np
 import pytest
 
-from convert.pth_reader import Checkpoint, CheckpointError, PickledObject, read_checkpoint
+from ttsa3r_convert.pth_reader import Checkpoint, CheckpointError, PickledObject, read_checkpoint
 
 FIXTURES = Path(__file__).parent / "fixtures"
 ROOT = Path(__file__).resolve().parents[1]
@@ -383,7 +383,7 @@ def test_unknown_global_becomes_inert_record(tmp_path):
 
 
 def test_reader_never_imports_torch():
-    code = ("import sys; from convert.pth_reader import read_checkpoint; "
+    code = ("import sys; from ttsa3r_convert.pth_reader import read_checkpoint; "
             f"c = read_checkpoint({str(FIXTURES / 'tiny_linear.pth')!r}); "
             "assert len(c.state_dict) == 408; assert 'torch' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, timeout=120)
@@ -462,7 +462,7 @@ def test_total_pickle_allocation_is_capped(tmp_path, case):
     import resource
     import time
 
-    from convert.pth_reader import MAX_PICKLE_ALLOCATION, MAX_PICKLED_ITEMS
+    from ttsa3r_convert.pth_reader import MAX_PICKLE_ALLOCATION, MAX_PICKLED_ITEMS
 
     if case == "many_buffers":
         n = MAX_PICKLE_ALLOCATION // MAX_PICKLED_ITEMS + 8  # every single buffer is allowed, their sum is not
@@ -495,7 +495,7 @@ def test_total_pickle_allocation_is_capped(tmp_path, case):
 
 def test_pickle_allocation_of_a_released_checkpoint_is_small():
     """The budget is three orders of magnitude above what a real checkpoint's pickle costs."""
-    from convert.pth_reader import MAX_PICKLE_ALLOCATION, _Budget, _charge_opcodes
+    from ttsa3r_convert.pth_reader import MAX_PICKLE_ALLOCATION, _Budget, _charge_opcodes
 
     with zipfile.ZipFile(FIXTURES / "tiny_dpt.pth") as zf:
         data = zf.read("tiny_dpt/data.pkl")
@@ -505,7 +505,7 @@ def test_pickle_allocation_of_a_released_checkpoint_is_small():
 
 
 def test_oversized_or_inflating_pickle_record_is_refused_unread(tmp_path):
-    from convert.pth_reader import MAX_PICKLE_BYTES
+    from ttsa3r_convert.pth_reader import MAX_PICKLE_BYTES
 
     path = tmp_path / "deflated.pth"
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:  # inflates to 65 MiB from ~65 KB
@@ -542,7 +542,7 @@ def test_extras_tensors_are_views_not_copies(torch, tmp_path):
 def test_zip_directory_bomb_is_refused_before_parsing(tmp_path, monkeypatch):
     """A directory of more records than any checkpoint has (zipfile would build an object for each) is refused from
     its end record; here with the limit lowered to 1000 so the archive is quick to write."""
-    import convert.pth_reader as reader
+    import ttsa3r_convert.pth_reader as reader
 
     path = tmp_path / "dirbomb.pth"
     with zipfile.ZipFile(path, "w") as zf:

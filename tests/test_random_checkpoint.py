@@ -12,7 +12,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from convert.pth_reader import read_checkpoint  # noqa: E402
+from ttsa3r_convert.pth_reader import read_checkpoint  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 MANIFEST = ROOT / "tests" / "fixtures" / "tiny_dpt_weights_manifest.json"

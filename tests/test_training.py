@@ -60,7 +60,7 @@ def test_lean_forward_equals_inference_step():
     cfg = T.model_preset("tiny")
     params = T.init_state(QUICK)["params"]
     images = jnp.asarray(T.render_clip(3, 3, (32, 32))["images"])
-    ours = T._forward_jit(params, cfg, images)  # the validation's forward (shared compile with the run below)
+    ours = T.forward_jit(params, cfg, images)  # the validation's forward (shared compile with the run below)
     ref = ttsa3r_jax.reconstruct(Model(cfg, params), np.asarray(images), update="cut3r")
     for key in T.HEAD_KEYS:
         a, b = np.asarray(ours[key]), np.asarray(ref[key])
@@ -73,9 +73,9 @@ def test_pose_gauge_keeps_the_pose_and_rescales_the_quaternion():
     cfg = T.model_preset("tiny")
     params = T.init_state(QUICK)["params"]
     images = jnp.asarray(T.render_clip(3, 3, (32, 32))["images"])
-    ref = T._forward_jit(params, cfg, images)
+    ref = T.forward_jit(params, cfg, images)
     big = T.regauge_pose_quaternion(params, 50.0)
-    out = T._forward_jit(big, cfg, images)
+    out = T.forward_jit(big, cfg, images)
     np.testing.assert_allclose(np.asarray(out["pose_quat_norm"]), 50.0 * np.asarray(ref["pose_quat_norm"]),
                                rtol=1e-5)
     np.testing.assert_allclose(np.asarray(out["camera_pose"]), np.asarray(ref["camera_pose"]), rtol=0, atol=1e-6)
@@ -90,7 +90,7 @@ def test_pose_gauge_keeps_the_pose_and_rescales_the_quaternion():
     batch = {k: jnp.asarray(v) for k, v in T.make_batch(tc, T.batch_plan(tc, state["key"], 0)).items()}
     new, parts = T.make_train_step(tc)(state, batch)
     assert float(parts["quat_norm"]) > 10.0  # measured before the step
-    after = float(np.mean(T._forward_jit(new["params"], cfg, batch["images"][0])["pose_quat_norm"]))
+    after = float(np.mean(T.forward_jit(new["params"], cfg, batch["images"][0])["pose_quat_norm"]))
     assert 0.7 < after < 1.4, after
 
 
@@ -158,22 +158,25 @@ def test_warm_start_from_another_run(tmp_path):
 
 @pytest.mark.slow
 def test_warm_start_from_a_model_directory(tmp_path):
-    """``init_from`` also takes a converted model directory (e.g. the bundled default): its parameters, checked
-    against the recipe's architecture; such a run cannot be bundled with its lineage (no runs behind it)."""
+    """``init_from`` also takes a model (a .pth such as the bundled default, or a converted directory): its
+    weights, checked against the recipe's architecture; such a run cannot be bundled with its lineage (no runs
+    behind it)."""
     import ttsa3r_jax
-    from ttsa3r_jax.training.default_model import DEFAULT_DIR, export, run_lineage
+    from ttsa3r_jax.assets import DEFAULT_MODEL
+    from ttsa3r_jax.training.default_model import export, run_lineage
 
     src = T.init_state(dataclasses.replace(QUICK, seed=3))["params"]
-    export(src, T.model_preset("tiny"), tmp_path / "model", meta={"steps": 7})
-    assert T.is_model_dir(tmp_path / "model") and not T.is_model_dir(tmp_path)
-    warm = dataclasses.replace(QUICK, init_from=str(tmp_path / "model"))
+    export(src, T.model_preset("tiny"), tmp_path / "bundle", meta={"steps": 7})
+    model = tmp_path / "bundle" / DEFAULT_MODEL.name  # the one bundled layout: the official .pth
+    assert T.is_model_dir(model) and not T.is_model_dir(tmp_path)
+    warm = dataclasses.replace(QUICK, init_from=str(model))
     state = T.init_state(warm)
     assert _params_equal(state["params"], src) and not _params_equal(src, T.init_state(QUICK)["params"])
     assert int(state["step"]) == 0 and _params_equal(state["opt_state"], T.init_state(QUICK)["opt_state"])
     with pytest.raises(ValueError, match="has no steps"):
-        T.init_state(dataclasses.replace(QUICK, init_from=f"{tmp_path / 'model'}@5"))
+        T.init_state(dataclasses.replace(QUICK, init_from=f"{model}@5"))
     with pytest.raises(ValueError, match="not the 'tiny' architecture"):
-        T.init_state(dataclasses.replace(QUICK, init_from=str(DEFAULT_DIR)))
+        T.init_state(dataclasses.replace(QUICK, init_from=str(DEFAULT_MODEL)))
     assert ttsa3r_jax.load_default_model().cfg == T.model_preset("small")  # so the default can start a 'small' run
     with pytest.raises(ValueError, match="no training run .* and no model"):
         T.init_state(dataclasses.replace(QUICK, init_from=str(tmp_path / "nothing")))

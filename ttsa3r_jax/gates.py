@@ -20,6 +20,8 @@ from .errors import UserError
 RULES = ("cut3r", "ttt3r", "ttsa3r", "taum", "scum")
 FUSIONS = ("mul", "avg", "max", "min")
 DEFAULT_TAU = 1.5  # official TTSA3R temporal threshold
+DEFAULT_RULE = "ttsa3r"
+DEFAULT_FUSION = "mul"  # official TTSA3R fusion of its temporal and spatial rates
 
 
 @flax.struct.dataclass
@@ -77,7 +79,7 @@ def _check_bool(flag) -> bool:
     return bool(flag)
 
 
-def gate_config(update: str = "ttsa3r", tau: float = DEFAULT_TAU, fusion: str = "mul",
+def gate_config(update: str = DEFAULT_RULE, tau: float = DEFAULT_TAU, fusion: str = DEFAULT_FUSION,
                 abs_after_mean: bool = True) -> GateConfig:
     """Build a validated GateConfig from names; raises ValueError on an unknown rule/fusion or a bad tau."""
     rule_i = _index_of(update, RULES, "update rule")

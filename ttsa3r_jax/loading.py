@@ -30,7 +30,7 @@ def load_model(path: str | os.PathLike, encoder_fp16_rope: Optional[bool] = None
     "bfloat16" is an opt-in for accelerators (weight matrices stored in bfloat16, half the memory; LayerNorm,
     softmax, gates and output activations in float32; errors against float32 in benchmarks/RESULTS.md).
     """
-    from convert.converter import load_converted, read_official, state_dict_to_params
+    from ttsa3r_convert.converter import load_converted, read_official, state_dict_to_params
 
     if dtype not in COMPUTE_DTYPES:
         raise UserError(f"dtype must be one of {', '.join(COMPUTE_DTYPES)}, got {dtype!r}")

@@ -429,8 +429,8 @@ def _stamp_batch_timing(folder: Path, model_s: float, frames: int, batch: int, m
 
 def add_batch_parser(sub) -> None:
     """The ``ttsa3r batch`` subcommand: the ``run`` flags plus batching and distributed ones."""
-    from . import cli
     from .distributed import add_distributed_arguments
+    from .options import add_model_options, add_output_options, image_size, positive_int
 
     p = sub.add_parser(
         "batch", help="reconstruct many videos / image folders listed in a manifest, a device-sized batch at a time",
@@ -448,27 +448,27 @@ def add_batch_parser(sub) -> None:
     p.add_argument("--checkpoint", required=True, metavar="PATH",
                    help="official .pth checkpoint or a directory written by 'ttsa3r convert'")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created; reused to resume)")
-    p.add_argument("--size", type=cli._image_size, default=512, metavar="{512,224}",
+    p.add_argument("--size", type=image_size, default=512, metavar="{512,224}",
                    help="model resolution, as for 'ttsa3r run' (default: %(default)s)")
-    p.add_argument("--batch-size", type=cli._positive_int, default=None, metavar="B",
+    p.add_argument("--batch-size", type=positive_int, default=None, metavar="B",
                    help="inputs per reconstruct call (default: this process's device count); padded to a "
                         "multiple of the device count")
-    cli._add_model_options(p)
-    cli._add_output_options(p)
+    add_model_options(p)
+    add_output_options(p)
     add_distributed_arguments(p)
     p.set_defaults(_ttsa3r_handler=cmd_batch)
 
 
 def cmd_batch(args) -> int:
-    from . import cli
     from .distributed import initialize, setup_from_args
+    from .options import run_options
 
     if args.overwrite:
         raise UserError("ttsa3r batch resumes and never overwrites: delete DIR/<name> to redo an input")
     setup = setup_from_args(args)
     process_id, num_processes, barrier = initialize(setup)
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    opts = cli._run_options(args, overwrite=False)
+    opts = run_options(args, overwrite=False)
     result = run_batch(args.manifest, args.checkpoint, args.out, opts, batch_size=args.batch_size,
                        process_id=process_id, num_processes=num_processes, barrier=barrier, log=log)
     rows = result.rows

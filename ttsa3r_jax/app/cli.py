@@ -15,17 +15,11 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-__all__ = ["main", "build_parser", "EXAMPLES_DIR", "DEMO_CHECKPOINT"]
+__all__ = ["main", "build_parser"]
 
-from ..training.default_model import DEFAULT_DIR, PTH_NAME
-
-EXAMPLES_DIR = Path(__file__).resolve().parent.parent / "examples"
-#: the demo's model: the bundled default model in the official checkpoint layout (converted by the demo); its
-#: default input is ``training.evaluate.DEMO_SEQUENCE_DIR``, a held-out synthetic sequence with ground truth
-DEMO_CHECKPOINT = DEFAULT_DIR / PTH_NAME
-#: demo resolution: the default model's training resolution (128x128 frames stay 128x128)
-DEMO_SIZE = 128
-from ..gates import FUSIONS, RULES, check_tau
+from ..gates import RULES
+from .options import (DEMO_SIZE, add_model_options, add_output_options, image_size, port, positive_int,
+                      run_options)
 
 
 class _OneLineErrorParser(argparse.ArgumentParser):
@@ -39,118 +33,9 @@ class _UsageError(Exception):
     pass
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (value > 0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
-    return value
-
-
-def _tau(text: str) -> float:
-    try:
-        return check_tau(float(text))
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"{e} (got {text!r})") from None
-
-
-def _finite_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if value != value or value in (float("inf"), float("-inf")):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return value
-
-
-def _output_list(text: str) -> tuple:
-    from ..validation import check_outputs
-
-    try:
-        return check_outputs(text, False)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-
-
-def _image_size(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected 512, 224 or another multiple of 16, got {text!r}") from None
-    if value != 224 and (value < 32 or value % 16):
-        raise argparse.ArgumentTypeError(f"expected 512, 224 or a multiple of 16 that is >= 32, got {text!r}")
-    return value
-
-
 # ---------------------------------------------------------------------------------------------------------------------
 # parser
 # ---------------------------------------------------------------------------------------------------------------------
-
-def _add_model_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("state update")
-    g.add_argument("--update", choices=RULES, default="ttsa3r",
-                   help="state update rule: cut3r (full update), ttt3r (attention-based rate), ttsa3r (temporal x "
-                        "spatial gate, default), taum (temporal gate only), scum (spatial gate only)")
-    g.add_argument("--tau", type=_tau, default=1.5, metavar="T",
-                   help="temporal threshold of the ttsa3r/taum gate (default: %(default)s, the official value)")
-    g.add_argument("--fusion", choices=FUSIONS, default="mul",
-                   help="how ttsa3r fuses its temporal and spatial rates (default: %(default)s)")
-    g.add_argument("--reset-every", type=_positive_int, default=None, metavar="N",
-                   help="reset state and memory after every N-th frame (TTT3R's long-video mode); poses are "
-                        "chained into one world frame (default: never)")
-
-
-def _add_output_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("frames")
-    g.add_argument("--frame-interval", type=_positive_int, default=1, metavar="K",
-                   help="use every K-th source frame (default: every frame)")
-    g.add_argument("--max-frames", type=_positive_int, default=None, metavar="N",
-                   help="stop after N used frames (default: all)")
-    g.add_argument("--square-ok", action="store_true",
-                   help="keep square frames square (the official loader crops them to 4:3 at sizes other than "
-                        "224); for models trained on square inputs, e.g. the bundled default model at --size 128")
-    g.add_argument("--chunk-size", type=_positive_int, default=16, metavar="N",
-                   help="frames per jitted step; the recurrent state carries across chunks, so this only trades "
-                        "memory for speed (default: %(default)s)")
-    g = p.add_argument_group("point cloud")
-    g.add_argument("--conf-threshold", type=_finite_float, default=1.5, metavar="C",
-                   help="keep pixels whose confidence (conf_self, always >= 1) is >= C (default: %(default)s)")
-    g.add_argument("--stride", type=_positive_int, default=2, metavar="S",
-                   help="keep every S-th pixel row and column in the point cloud (default: %(default)s)")
-    g.add_argument("--voxel-size", type=_positive_float, default=None, metavar="V",
-                   help="average the points falling in each cell of a voxel grid of size V (model units; "
-                        "default: no voxel grid)")
-    g.add_argument("--max-points", type=_positive_int, default=2_000_000, metavar="N",
-                   help="keep a uniform random sample of at most N points (default: %(default)s)")
-    g = p.add_argument_group("outputs")
-    g.add_argument("--outputs", type=_output_list, default=None, metavar="LIST",
-                   help="comma-separated outputs to compute and keep in predictions.npz besides those the exports "
-                        "need (pts3d_in_self_view, conf_self, depth, focal, intrinsics, cam_to_world, update_rate); "
-                        "e.g. 'camera_pose' skips the world-frame and colour heads; default: all")
-    g.add_argument("--no-glb", action="store_true", help="do not write scene.glb")
-    g.add_argument("--no-previews", action="store_true",
-                   help="do not write the colour-mapped depth and confidence preview PNGs")
-    g.add_argument("--save-cameras", action="store_true",
-                   help="also write cameras/frame_XXXXX.npz (cam_to_world, intrinsics, focal) per frame")
-    g.add_argument("--layout", choices=("default", "official"), default="default",
-                   help="official: also write the CUT3R demo.py folders depth/%%06d.npy, conf/%%06d.npy, "
-                        "color/%%06d.png, camera/%%06d.npz (pose, intrinsics)")
-    g.add_argument("--overwrite", action="store_true", help="replace DIR if it exists and is not empty")
-    g.add_argument("--quiet", action="store_true", help="no progress bar and no messages")
-
 
 def build_parser() -> argparse.ArgumentParser:
     """The full ``ttsa3r`` argument parser (subcommands convert, run, demo, eval)."""
@@ -188,11 +73,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", required=True, metavar="PATH",
                    help="official .pth checkpoint or a directory written by 'ttsa3r convert'")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (must not exist or be empty)")
-    p.add_argument("--size", type=_image_size, default=512, metavar="{512,224}",
+    p.add_argument("--size", type=image_size, default=512, metavar="{512,224}",
                    help="model resolution: 512 (long side, for the 512 DPT models; default) or 224 (square "
                         "crop, for the 224 linear model); other multiples of 16 work for experiments")
-    _add_model_options(p)
-    _add_output_options(p)
+    add_model_options(p)
+    add_output_options(p)
     _add_viewer_options(p)
     p.add_argument("--global-align", action="store_true",
                    help="instead of one streaming pass, run the official demo_ga.py global alignment (pair "
@@ -216,12 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--photos", action="store_true",
                    help="reconstruct the 6 example photos instead (real photos are out of the synthetic-trained "
                         "model's domain; no ground truth)")
-    p.add_argument("--size", type=_image_size, default=DEMO_SIZE, metavar="N",
+    p.add_argument("--size", type=image_size, default=DEMO_SIZE, metavar="N",
                    help=f"long side of the frames (default: {DEMO_SIZE}, the default model's training resolution; "
                         "square frames stay square; predicted depth is resized to the 128x128 ground truth for "
                         "the metrics when N differs)")
     p.add_argument("--update", choices=RULES, default="ttsa3r", help="state update rule (default: ttsa3r)")
-    p.add_argument("--chunk-size", type=_positive_int, default=16, metavar="N",
+    p.add_argument("--chunk-size", type=positive_int, default=16, metavar="N",
                    help="frames per jitted step (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no messages and no per-frame table")
     p.set_defaults(_ttsa3r_handler=_cmd_demo)
@@ -274,7 +159,7 @@ def _fail(message: str) -> int:
 def _cmd_convert(args) -> int:
     from tqdm import tqdm
 
-    from convert.converter import convert_checkpoint
+    from ttsa3r_convert.converter import convert_checkpoint
     from .run_job import check_output_dir
 
     src = Path(args.src)
@@ -307,20 +192,6 @@ def _cmd_convert(args) -> int:
     return 0
 
 
-def _run_options(args, **overrides):
-    from .run_job import RunOptions
-
-    fields = {f: getattr(args, f) for f in ("update", "tau", "fusion", "reset_every", "size", "square_ok",
-                                             "frame_interval", "max_frames", "chunk_size", "conf_threshold",
-                                             "voxel_size", "stride", "max_points", "overwrite", "outputs")
-              if hasattr(args, f)}
-    fields.update(glb=not getattr(args, "no_glb", False), previews=not getattr(args, "no_previews", False),
-                  save_cameras=getattr(args, "save_cameras", False), layout=getattr(args, "layout", "default"),
-                  progress=not args.quiet)
-    fields.update(overrides)
-    return RunOptions(**fields)
-
-
 def _cmd_run(args) -> int:
     from .run_job import run_job
 
@@ -328,7 +199,7 @@ def _cmd_run(args) -> int:
     finalize, view = _viewer_hooks(args, log)  # extras and the .rrd path are checked before anything runs
     if getattr(args, "global_align", False):
         from .ga_job import run_ga_job as run_job  # same outputs, from the globally aligned result
-    result = run_job(args.input, args.checkpoint, args.out, _run_options(args), log=log, finalize=finalize)
+    result = run_job(args.input, args.checkpoint, args.out, run_options(args), log=log, finalize=finalize)
     if not args.quiet:
         print(f"{result.num_frames} frames at {result.frame_size[1]}x{result.frame_size[0]} (WxH), "
               f"{result.num_points} points, {result.seconds:.1f} s -> {result.out_dir}")
@@ -341,21 +212,11 @@ def _cmd_run(args) -> int:
 # viewer (viser) and Rerun recording: optional extras
 # ---------------------------------------------------------------------------------------------------------------------
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {text!r}")
-    return value
-
-
 def _add_viewer_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("viewer and recording (optional extras)")
     g.add_argument("--view", action="store_true",
                    help="open the interactive viewer (viser, extra 'viewer') on the output at the end")
-    g.add_argument("--port", type=_port, default=8080, metavar="P",
+    g.add_argument("--port", type=port, default=8080, metavar="P",
                    help="viewer port on localhost, with --view (default: %(default)s; 0 picks a free port)")
     g.add_argument("--rerun", default=None, metavar="FILE.rrd",
                    help="also write a Rerun recording (rerun-sdk, extra 'rerun'): per-frame image, depth, "
@@ -370,9 +231,9 @@ def _add_view(sub) -> None:
                     "frusta with their images, frame slider with playback, world-frame vs self-view points, "
                     "trajectory. Stop it with Ctrl-C.")
     p.add_argument("out_dir", metavar="OUT_DIR", help="a directory written by 'ttsa3r run'")
-    p.add_argument("--port", type=_port, default=8080, metavar="P",
+    p.add_argument("--port", type=port, default=8080, metavar="P",
                    help="port on localhost (default: %(default)s; 0 picks a free port)")
-    p.add_argument("--max-points", type=_positive_int, default=1_000_000, metavar="N",
+    p.add_argument("--max-points", type=positive_int, default=1_000_000, metavar="N",
                    help="most points drawn at once (default: %(default)s)")
     p.set_defaults(_ttsa3r_handler=_cmd_view)
 

@@ -2,10 +2,10 @@
 
 The demo does what a user does: convert the official-layout checkpoint (``examples/default_model/
 cut3r_small_synthetic.pth``) into a temporary model directory, then ``run_job`` (``ttsa3r run``) on the frames of
-``examples/synthetic_room`` (16 held-out frames, 128x128, rendered by ``training.evaluate.write_demo_sequence``).
+``examples/synthetic_room`` (16 held-out frames, 128x128, rendered by ``synthetic.clips.write_demo_sequence``).
 From the ``predictions.npz`` the run wrote it scores depth (Abs Rel, delta < 1.25 after one median scale for the
 sequence) and the camera trajectory (per-frame camera-centre error after a Sim(3) alignment, ATE = their RMS,
-also in % of the ground-truth trajectory's extent), the conventions of ``training/evaluate.py``, and does the same
+also in % of the ground-truth trajectory's extent: ``eval/sequence_metrics.py``), and does the same
 for random weights of the same architecture (``random_params(cfg, seed=0)``, jitted, streamed in memory through
 the run's own chunk programs: :func:`stream_like_the_run`).
 The numbers go to stdout and to ``DIR/metrics.json`` (written into the run's staging folder, so the output folder
@@ -14,7 +14,6 @@ appears complete or not at all). ``--photos`` runs the same model on the 6 examp
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
@@ -28,16 +27,16 @@ PHOTOS_NOTE = "a model trained only on synthetic rooms; real photos are out of i
 
 def run_demo(out="demo_output", photos: bool = False, size: int = 128, update: str = "ttsa3r",
              chunk_size: int = 16, quiet: bool = False) -> int:
-    from convert.converter import convert_checkpoint
+    from ttsa3r_convert.converter import convert_checkpoint
 
-    from ..training.evaluate import DEMO_SEQUENCE_DIR as DEMO_SEQUENCE
-    from .cli import DEMO_CHECKPOINT, EXAMPLES_DIR, _run_options
+    from ..assets import DEFAULT_MODEL as DEMO_CHECKPOINT, DEMO_SEQUENCE_DIR as DEMO_SEQUENCE, EXAMPLE_PHOTOS_DIR
+    from .options import RunOptions
     from ..provenance import load_model_cached
     from .run_job import check_output_dir, is_run_output, run_job
 
     if not DEMO_CHECKPOINT.is_file():
         raise FileNotFoundError(f"bundled demo checkpoint missing: {DEMO_CHECKPOINT} (broken installation)")
-    source = EXAMPLES_DIR if photos else DEMO_SEQUENCE
+    source = EXAMPLE_PHOTOS_DIR if photos else DEMO_SEQUENCE
     if not photos and not (DEMO_SEQUENCE / "ground_truth.npz").is_file():
         raise FileNotFoundError(f"bundled demo sequence missing: {DEMO_SEQUENCE} (broken installation)")
     out = Path(out).expanduser().resolve()
@@ -45,12 +44,12 @@ def run_demo(out="demo_output", photos: bool = False, size: int = 128, update: s
     check_output_dir(out, overwrite)  # refuses a non-empty directory that is not an earlier run's output
     # conf_threshold 1: every pixel in the point cloud (the default model's confidences are all close to 1, so
     # the usual threshold of 1.5 would keep no point)
-    opts = _run_options(argparse.Namespace(update=update, size=size, square_ok=not photos, chunk_size=chunk_size,
-                                           quiet=quiet), overwrite=overwrite, conf_threshold=1.0)
+    opts = RunOptions(update=update, size=size, square_ok=not photos, chunk_size=chunk_size, progress=not quiet,
+                      overwrite=overwrite, conf_threshold=1.0)
     log = (lambda msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr))
     if photos:
         log(f"demo --photos: the default model, {PHOTOS_NOTE}; converted from {DEMO_CHECKPOINT.name}; the 6 "
-            f"example photos from {EXAMPLES_DIR}, size {size}, update {update}")
+            f"example photos from {EXAMPLE_PHOTOS_DIR}, size {size}, update {update}")
     else:
         log(f"demo: the default model (trained on synthetic rooms), converted from {DEMO_CHECKPOINT.name}; "
             f"held-out sequence {DEMO_SEQUENCE}, size {size}, update {update}")
@@ -100,9 +99,9 @@ def _print_photo_table(result) -> None:
 # ---------------------------------------------------------------------------------------------------------------------
 
 def score(pred_depth, pred_c2w, gt) -> dict:
-    """Depth and trajectory metrics of one prediction against the ground truth (``training/evaluate.py``)."""
+    """Depth and trajectory metrics of one prediction against the ground truth (``eval/sequence_metrics.py``)."""
     from ..eval.pose_metrics import DegenerateAlignmentError
-    from ..training.evaluate import aligned_position_errors, depth_errors, trajectory_errors
+    from ..eval.sequence_metrics import aligned_position_errors, depth_errors, trajectory_errors
 
     depth, per_frame = depth_errors(pred_depth, gt["depth"])
     traj = trajectory_errors(pred_c2w, gt["cam_to_world"])
@@ -131,7 +130,8 @@ def score_run(run_dir: Path, model, opts, log=lambda msg: None) -> dict:
     import ttsa3r_jax
 
     from ..images import load_images
-    from ..training.evaluate import DEMO_SEQUENCE_DIR, load_demo_sequence
+    from ..assets import DEMO_SEQUENCE_DIR
+    from ..synthetic.clips import load_demo_sequence
 
     gt = load_demo_sequence(DEMO_SEQUENCE_DIR)
     T, H, W = gt["depth"].shape

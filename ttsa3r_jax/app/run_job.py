@@ -48,6 +48,7 @@ import numpy as np
 
 from . import exports
 from ..provenance import checkpoint_sha256, device_info, load_model_cached, software_versions
+from .options import RunOptions
 from .video import FrameSource
 from ..errors import UserError
 from ..geometry import fov_focal
@@ -64,63 +65,6 @@ _THUMB_SIDE = 192
 
 # What the exports need: always computed, whatever --outputs asks for (no world-frame or colour head among them).
 EXPORT_OUTPUTS = ("pts3d_in_self_view", "conf_self", "depth", "focal", "intrinsics", "cam_to_world", "update_rate")
-
-
-@dataclasses.dataclass
-class RunOptions:
-    """Every option of a run (the CLI flags, one to one)."""
-    update: str = "ttsa3r"
-    tau: float = 1.5
-    fusion: str = "mul"
-    reset_every: Optional[int] = None
-    size: int = 512
-    square_ok: bool = False  # square frames stay square (official loader: cropped to 4:3 unless square_ok)
-    frame_interval: int = 1
-    max_frames: Optional[int] = None
-    chunk_size: int = 16
-    conf_threshold: float = 1.5
-    voxel_size: Optional[float] = None
-    stride: int = 2
-    max_points: int = 2_000_000
-    glb: bool = True
-    previews: bool = True
-    save_cameras: bool = False
-    layout: str = "default"  # "official": also the CUT3R demo.py folders (exports/official_layout.py)
-    overwrite: bool = False
-    progress: bool = True
-    seed: int = 0
-    outputs: Optional[tuple] = None  # extra outputs for predictions.npz (None: all); EXPORT_OUTPUTS always
-
-
-    def validate(self) -> "RunOptions":
-        """Raise ValueError naming the first bad option."""
-        from ..gates import gate_config
-
-        gate_config(self.update, tau=self.tau, fusion=self.fusion)  # the one check of rule, fusion and tau
-        for name in ("frame_interval", "chunk_size", "stride", "max_points"):
-            _positive_int(getattr(self, name), name)
-        for name in ("reset_every", "max_frames"):
-            if getattr(self, name) is not None:
-                _positive_int(getattr(self, name), name)
-        _positive_int(self.size, "size")
-        if self.layout not in ("default", "official"):
-            raise UserError(f"--layout must be 'default' or 'official', got {self.layout!r}")
-        if self.size != 224 and (self.size % 16 or self.size < 32):
-            raise UserError(f"--size must be 224 or a multiple of 16 that is >= 32 (512 for the 512 models), "
-                             f"got {self.size}")
-        if not (isinstance(self.conf_threshold, (int, float)) and math.isfinite(self.conf_threshold)):
-            raise UserError(f"--conf-threshold must be a finite number, got {self.conf_threshold!r}")
-        if self.outputs is not None:
-            from ..validation import check_outputs
-            check_outputs(self.outputs, False)
-        if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
-            raise UserError(f"--voxel-size must be a positive number, got {self.voxel_size!r}")
-        return self
-
-
-def _positive_int(value, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise UserError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
 
 
 @dataclasses.dataclass

@@ -7,8 +7,8 @@ import argparse
 
 
 def add_train_parser(sub) -> argparse.ArgumentParser:
-    from .cli import _positive_int as _positive  # the CLI's one check of counts
     from ..training.trainer import TRAIN_PRESETS
+    from .options import positive_int as _positive  # the commands' one check of counts
 
     p = sub.add_parser(
         "train", help="train a small CUT3R on synthetic scenes (CPU-sized configs)",
@@ -28,8 +28,9 @@ def add_train_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in DIR from its latest checkpoint")
     p.add_argument("--init-from", default=None, metavar="RUN[@STEP]",
                    help="start from the parameters of another run of the same model (its latest checkpoint, or "
-                        "STEP) or of a model directory of that architecture (e.g. ttsa3r_jax/examples/"
-                        "default_model); the optimizer, schedule and data start afresh")
+                        "STEP) or of a model of that architecture (a .pth or converted directory, e.g. the "
+                        "bundled ttsa3r_jax/examples/default_model/cut3r_small_synthetic.pth); the optimizer, "
+                        "schedule and data start afresh")
     p.add_argument("--batch-size", type=_positive, default=None, metavar="B", help="override the recipe's batch")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(_ttsa3r_handler=run_train)

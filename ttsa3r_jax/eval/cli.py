@@ -159,8 +159,8 @@ def _user_errors() -> tuple:
     """Errors caused by the input (bad options, missing data, bad checkpoints, a missing optional package)."""
     errors = [UserError, FileNotFoundError, FileExistsError, NotADirectoryError, PermissionError, ImportError]
     try:
-        from convert.converter import ConversionError
-        from convert.errors import CheckpointError
+        from ttsa3r_convert.converter import ConversionError
+        from ttsa3r_convert.errors import CheckpointError
 
         errors += [CheckpointError, ConversionError]
     except ImportError:

@@ -1,10 +1,11 @@
 """The bundled default model: a small CUT3R trained here on synthetic scenes (see ``training/README.md``).
 
-``ttsa3r_jax/examples/default_model/`` holds it twice: as our converted directory (``config.json`` + orbax
-``params/``, what :func:`load_default_model` reads) and as ``cut3r_small_synthetic.pth`` in the official CUT3R
+``ttsa3r_jax/examples/default_model/`` holds it once, as ``cut3r_small_synthetic.pth`` in the official CUT3R
 checkpoint layout (``{"model": state_dict, "args": Namespace(model=<constructor string>)}``), written through the
-round-trip converter (``convert.converter.params_to_state_dict``) and the torch-free ``convert.pth_writer``,
-so the official PyTorch code can load it.
+round-trip converter (``ttsa3r_convert.converter.params_to_state_dict``) and the torch-free
+``ttsa3r_convert.pth_writer``: the official PyTorch code loads it, :func:`ttsa3r_jax.load_model` reads it directly,
+and ``ttsa3r convert`` writes our converted directory (``config.json`` + orbax ``params/``) from it on demand.
+``model_card.json`` beside it records how it was trained (recipe, steps, stages).
 """
 
 from __future__ import annotations
@@ -14,25 +15,25 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_DIR = Path(__file__).resolve().parent.parent / "examples" / "default_model"
-PTH_NAME = "cut3r_small_synthetic.pth"
+from ..assets import DEFAULT_MODEL, DEFAULT_MODEL_CARD, DEFAULT_MODEL_DIR
+from ..loading import load_model
 
 
 def load_default_model(dtype: str = "float32"):
     """The bundled synthetic-trained model (128x128 inputs, linear head) as a :class:`ttsa3r_jax.Model`."""
-    from .. import load_model
-
-    if not (DEFAULT_DIR / "config.json").is_file():
-        raise FileNotFoundError(f"the default model is missing from this installation ({DEFAULT_DIR})")
-    return load_model(DEFAULT_DIR, dtype=dtype)
+    if not DEFAULT_MODEL.is_file():
+        raise FileNotFoundError(f"the default model is missing from this installation ({DEFAULT_MODEL})")
+    # trained without the official float16 rounding of q/k around RoPE (model_card.json), which a .pth does not
+    # record (read_official assumes the official encoder)
+    return load_model(DEFAULT_MODEL, encoder_fp16_rope=False, dtype=dtype)
 
 
 def official_key_order(params, manifest: Path) -> list[str]:
     """Official state-dict keys of ``params`` in the order of ``manifest``, a released checkpoint's key list (e.g.
     ``tests/fixtures/full_224_linear_manifest.json``); every parameter must have a key. (The export needs no
-    manifest: :func:`convert.converter.params_to_state_dict` names each leaf in the params tree's order.)"""
+    manifest: :func:`ttsa3r_convert.converter.params_to_state_dict` names each leaf in the params tree's order.)"""
     from flax.traverse_util import flatten_dict
-    from convert.key_table import alias_target, classify
+    from ttsa3r_convert.key_table import alias_target, classify
 
     flat = flatten_dict(params)
     keys = []
@@ -49,24 +50,29 @@ def official_key_order(params, manifest: Path) -> list[str]:
     return keys
 
 
-def export(params, cfg, dst: Path = DEFAULT_DIR, meta: dict | None = None, overwrite: bool = True) -> dict:
-    """Write ``dst`` (converted directory) and ``dst/PTH_NAME`` (official layout, written without torch by
-    :mod:`convert.pth_writer`), then read the .pth back through the converter and check that it gives the same
-    parameters bit for bit."""
+def export(params, cfg, dst: Path = DEFAULT_MODEL_DIR, meta: dict | None = None, overwrite: bool = True) -> dict:
+    """Write ``dst/cut3r_small_synthetic.pth`` (official layout, written without torch by
+    :mod:`ttsa3r_convert.pth_writer`) and ``dst/model_card.json`` (``meta`` and the config string), then read the
+    .pth back through the converter and check that it gives the same parameters bit for bit."""
     import jax
 
-    from convert.converter import params_to_state_dict, read_official, save_converted, state_dict_to_params
-    from convert.pth_writer import write_checkpoint
     from flax.traverse_util import flatten_dict
+    from ttsa3r_convert.converter import params_to_state_dict, read_official, state_dict_to_params
+    from ttsa3r_convert.pth_writer import write_checkpoint
 
     from ..model.config import config_to_string
 
     dst = Path(dst)
-    save_converted(dst, params, cfg, extra_meta=meta or {}, overwrite=overwrite)
+    pth, card = dst / DEFAULT_MODEL.name, dst / DEFAULT_MODEL_CARD.name
+    if not overwrite and (pth.exists() or card.exists()):
+        raise FileExistsError(f"{dst} already holds a bundled model (pass overwrite=True)")
+    dst.mkdir(parents=True, exist_ok=True)
     sd = params_to_state_dict(jax.tree_util.tree_map(np.asarray, params))
-    write_checkpoint(dst / PTH_NAME, sd, config_to_string(cfg), exp_name="ttsa3r_jax synthetic default",
+    write_checkpoint(pth, sd, config_to_string(cfg), exp_name="ttsa3r_jax synthetic default",
                      epoch=int((meta or {}).get("steps", 0)))
-    cfg2, sd2, _ = read_official(dst / PTH_NAME)
+    card.write_text(json.dumps(dict(checkpoint=pth.name, model_config=config_to_string(cfg),
+                                    encoder_fp16_rope=cfg.encoder_fp16_rope, **(meta or {})), indent=2) + "\n")
+    cfg2, sd2, _ = read_official(pth)
     back, unused = state_dict_to_params(sd2, cfg2)
     a, b = flatten_dict(jax.tree_util.tree_map(np.asarray, params)), flatten_dict(back)
     if a.keys() != b.keys() or not all(np.array_equal(a[k], b[k]) for k in a):
@@ -116,7 +122,7 @@ def main(argv=None) -> int:
     meta = {"source": "ttsa3r_jax synthetic training", "recipe": json.loads(tc.to_json()), "steps": step}
     if len(stages) > 1:
         meta["stages"] = [{"recipe": json.loads(t.to_json()), "steps": k} for _, t, k in stages]
-    info = export(params, cfg, DEFAULT_DIR, meta=meta)
+    info = export(params, cfg, DEFAULT_MODEL_DIR, meta=meta)
     here = Path(__file__).resolve().parent
     copies = [(Path(args.run_dir) / name, here / name) for name in ("metrics.csv", "loss.png")]
     for i, (src_dir, _, _) in enumerate(stages[:-1], start=1):
@@ -125,7 +131,7 @@ def main(argv=None) -> int:
     for src, dst in copies:
         if src.is_file():
             shutil.copyfile(src, dst)
-    print(f"step {step}: {info['n_parameters']} parameters, {info['n_keys']} official keys -> {DEFAULT_DIR}"
+    print(f"step {step}: {info['n_parameters']} parameters, {info['n_keys']} official keys -> {DEFAULT_MODEL}"
           + (f" ({len(stages)} stages)" if len(stages) > 1 else ""))
     return 0
 

@@ -86,7 +86,7 @@ def _angle_deg(ra, rb) -> np.ndarray:
 def pose_dependence(pred_c2w, gt_c2w) -> dict:
     """``pred_c2w, gt_c2w (S, T, 4, 4)``: rotation error of the later views relative to the first (degrees) and
     ATE (% of the extent), each beside the baseline of a camera that does not move."""
-    from .evaluate import trajectory_errors
+    from ..eval.sequence_metrics import trajectory_errors
 
     pr, gt = _relative(pred_c2w), _relative(gt_c2w)
     rot = _angle_deg(pr[:, 1:, :3, :3], gt[:, 1:, :3, :3])
@@ -103,7 +103,7 @@ def pose_dependence(pred_c2w, gt_c2w) -> dict:
 
 def prior_image(num_sequences: int, size=SIZE_DEFAULT, frames: int = 8):
     """The mean median-normalised log depth of training sequences 0.. (seeds the training uses first), as depth."""
-    from .trainer import render_clip
+    from ..synthetic.clips import render_clip
 
     logs = [_log_normalised(render_clip(s, frames, size, stride=2)["depth"]) for s in range(num_sequences)]
     return np.exp(np.mean(logs, axis=(0, 1)))
@@ -111,16 +111,17 @@ def prior_image(num_sequences: int, size=SIZE_DEFAULT, frames: int = 8):
 
 def diagnose(run_dir, step: Optional[int] = None, sequences: int = 6, frames: int = 8,
              prior_sequences: int = 40) -> dict:
-    import ttsa3r_jax
-
+    from ..eval.sequence_metrics import depth_errors
+    from ..loading import Model
+    from ..synthetic.clips import TEST_SEED_BASE, render_clip
     from . import trainer as T
-    from .evaluate import TEST_SEED_BASE, _lean_predict, depth_errors
+    from .evaluate import lean_predict
 
     tc, cfg, params, step = T.load_run(run_dir, step)
     out = dict(step=step, weight_change=weight_change(params, T.init_state(tc)["params"]))
-    model = ttsa3r_jax.Model(cfg, params)
-    seqs = [T.render_clip(TEST_SEED_BASE + s, frames, tc.size, stride=2) for s in range(sequences)]
-    lean = [_lean_predict(model, s["images"]) for s in seqs]
+    model = Model(cfg, params)
+    seqs = [render_clip(TEST_SEED_BASE + s, frames, tc.size, stride=2) for s in range(sequences)]
+    lean = [lean_predict(model, s["images"]) for s in seqs]
     preds = np.stack([np.asarray(p["depth"]) for p in lean])
     gts = np.stack([s["depth"] for s in seqs])
     out.update(image_dependence(preds, gts))

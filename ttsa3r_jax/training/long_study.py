@@ -1,7 +1,7 @@
 """Long-sequence study: a model trained on short clips, run on long looping synthetic sequences with each state
 update rule (cut3r, ttt3r, ttsa3r, and cut3r with periodic resets); depth Abs Rel and ATE against length.
 
-    python -m ttsa3r_jax.training.long_study [--model DIR] [--lengths 32 64 128 256 512] [--out DIR]
+    python -m ttsa3r_jax.training.long_study [--model PATH] [--lengths 32 64 128 256 512] [--out DIR]
 
 Writes ``study.json``, ``study.md`` (a table) and ``study.png`` into ``--out``.
 """
@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluate import TEST_SEED_BASE, depth_errors, trajectory_errors
+from ..eval.sequence_metrics import depth_errors, trajectory_errors
+from ..synthetic.clips import TEST_SEED_BASE, render_clip
 
 RULES = ("cut3r", "ttt3r", "ttsa3r")
 
@@ -22,8 +23,6 @@ RULES = ("cut3r", "ttt3r", "ttsa3r")
 def run_study(model, lengths, size=(128, 128), reset_every: int = 16, seed: int = TEST_SEED_BASE + 100,
               trajectory: str = "loop", log=print) -> list:
     import ttsa3r_jax
-
-    from .trainer import render_clip
 
     rows = []
     for n in lengths:
@@ -80,15 +79,16 @@ def write_outputs(rows, out: Path) -> None:
 def main(argv=None) -> int:
     import ttsa3r_jax
 
-    from .default_model import DEFAULT_DIR
+    from .default_model import load_default_model
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default=str(DEFAULT_DIR))
+    ap.add_argument("--model", default=None, help="checkpoint or converted directory (default: the bundled default "
+                                                  "model)")
     ap.add_argument("--lengths", type=int, nargs="+", default=[32, 64, 128, 256, 512])
     ap.add_argument("--reset-every", type=int, default=16)
     ap.add_argument("--out", default="long_study")
     args = ap.parse_args(argv)
-    model = ttsa3r_jax.load_model(args.model)
+    model = load_default_model() if args.model is None else ttsa3r_jax.load_model(args.model)
     rows = []
     for n in args.lengths:  # write after every length, so a cut-short study keeps what it measured
         rows += run_study(model, [n], reset_every=args.reset_every)

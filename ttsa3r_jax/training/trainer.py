@@ -25,13 +25,12 @@ import numpy as np
 import optax
 
 from ..errors import UserError
+from ..eval.sequence_metrics import depth_errors, trajectory_errors
 from ..geometry import pose_encoding_to_c2w
 from ..model.config import ModelConfig
 from ..model.network import CUT3RNet, random_params
-from ..synthetic.render import make_sequence, render_views
+from ..synthetic.clips import VAL_SEED_BASE, render_clip
 from . import losses, xla_options
-
-VAL_SEED_BASE = 1_000_000  # training sequences use seeds below this; held-out ones start here
 
 
 def model_preset(name: str) -> ModelConfig:
@@ -130,18 +129,6 @@ def train_config(name: str, **overrides) -> TrainConfig:
 
 # ---------------------------------------------------------------------------------------------------------------
 # data
-
-def render_clip(seed: int, clip_len: int, size, stride: int = 1, start: int = 0, trajectory=None) -> dict:
-    """Views ``start, start + stride, ...`` of synthetic sequence ``seed`` (only those frames are rendered)."""
-    n = start + stride * (clip_len - 1) + 1
-    scene, c2w, fov, kind = make_sequence(seed, n, trajectory)
-    from ..synthetic.render import intrinsics_for
-    c2w = c2w[start::stride][:clip_len]
-    K = np.broadcast_to(intrinsics_for(fov, *size), (clip_len, 3, 3))
-    images, depth = render_views(scene, c2w, K, size)
-    return dict(images=(images * 2.0 - 1.0).astype(np.float32), depth=depth.astype(np.float32),
-                cam_to_world=c2w.astype(np.float32), intrinsics=np.array(K, np.float32), kind=kind)
-
 
 def batch_plan(tc: TrainConfig, key, data_index: int):
     """The clips of one batch: ``[(seed, stride, start)]`` from the step's key and the data position."""
@@ -263,7 +250,8 @@ def warm_start_params(spec: str, model: str, template):
         from ..loading import load_model
         if step is not None:
             raise UserError(f"init_from: {run_dir} is a model directory, which has no steps (drop '@{step}')")
-        loaded = load_model(run_dir)
+        # (a .pth records no encoder_fp16_rope: the recipe's)
+        loaded = load_model(run_dir, encoder_fp16_rope=model_preset(model).encoder_fp16_rope)
         if loaded.cfg != model_preset(model):
             raise UserError(f"init_from: the model in {run_dir} is not the {model!r} architecture")
         params = jax.tree_util.tree_map(jnp.asarray, loaded.params)
@@ -282,8 +270,10 @@ def warm_start_params(spec: str, model: str, template):
 
 
 def is_model_dir(path) -> bool:
-    """A converted model directory (``config.json``, as :func:`ttsa3r_jax.load_model` reads) and not a run."""
-    return (Path(path) / "config.json").is_file() and not (Path(path) / "train_config.json").is_file()
+    """A model to start from and not a run: an official checkpoint file (e.g. the bundled default model's .pth) or
+    a converted directory (``config.json``), as :func:`ttsa3r_jax.load_model` reads them."""
+    path = Path(path)
+    return path.is_file() or ((path / "config.json").is_file() and not (path / "train_config.json").is_file())
 
 
 # Recipe fields the compiled training step never reads (data sampling, checkpoints, validation, logging; image size
@@ -334,8 +324,6 @@ def next_key(state):
 def sequence_metrics(pred: dict, seq: dict) -> dict:
     """Depth Abs Rel and delta < 1.25 after one median scale per sequence, and ATE (Sim(3) Umeyama) in % of the
     trajectory's extent (largest distance between two ground-truth camera centres), of one sequence."""
-    from .evaluate import depth_errors, trajectory_errors
-
     depth, _ = depth_errors(np.asarray(pred["pts3d_in_self_view"][..., 2]), seq["depth"])
     traj = trajectory_errors(np.asarray(pose_encoding_to_c2w(pred["camera_pose"])), seq["cam_to_world"])
     return dict(abs_rel=depth["abs_rel"], delta=depth["delta"], ate=traj["ate"], ate_pct=traj["ate_pct"])
@@ -345,7 +333,7 @@ def validation_sequences(tc: TrainConfig):
     return [render_clip(VAL_SEED_BASE + i, tc.val_len, tc.size, stride=2) for i in range(tc.val_sequences)]
 
 
-_forward_jit = xla_options.lazy_jit(forward_clip, static_argnums=1)
+forward_jit = xla_options.lazy_jit(forward_clip, static_argnums=1)
 _seq_loss_jit = xla_options.lazy_jit(losses.cut3r_loss, static_argnums=2)
 
 
@@ -353,7 +341,7 @@ def validate(params, cfg, tc: TrainConfig, seqs) -> dict:
     """Loss and metrics on held-out sequences (one forward each; the loss is computed from its predictions)."""
     totals, metrics = [], []
     for s in seqs:
-        pred = _forward_jit(params, cfg, jnp.asarray(s["images"]))
+        pred = forward_jit(params, cfg, jnp.asarray(s["images"]))
         gt = {k: jnp.asarray(s[k]) for k in ("images", "depth", "cam_to_world", "intrinsics")}
         totals.append(float(_seq_loss_jit(pred, gt, tc.metric)[0]))
         metrics.append(sequence_metrics(pred, s))

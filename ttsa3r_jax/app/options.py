@@ -1,0 +1,226 @@
+"""The options of the commands: the argparse types, the option groups every command that runs the model shares
+(``run``, ``batch``), :class:`RunOptions` (every option of a run) and :func:`run_options` (flags -> RunOptions).
+
+The defaults live once, in :class:`RunOptions`, which takes the library's own where there is one (the update rule,
+tau and fusion of :mod:`ttsa3r_jax.gates`); the option groups read them from there. Light on purpose (no model,
+no OpenCV), so ``ttsa3r --help`` stays quick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from typing import Optional
+
+from ..errors import UserError
+from ..gates import DEFAULT_FUSION, DEFAULT_RULE, DEFAULT_TAU, FUSIONS, RULES, check_tau
+
+__all__ = ["RunOptions", "run_options", "add_model_options", "add_output_options", "positive_int",
+           "positive_float", "finite_float", "tau", "output_list", "image_size", "port", "DEMO_SIZE"]
+
+#: demo resolution: the default model's training resolution (128x128 frames stay 128x128)
+DEMO_SIZE = 128
+#: the layouts of a run's output folder: ours, or ours plus the CUT3R demo.py folders
+LAYOUTS = ("default", "official")
+
+
+@dataclasses.dataclass
+class RunOptions:
+    """Every option of a run (the CLI flags, one to one)."""
+    update: str = DEFAULT_RULE
+    tau: float = DEFAULT_TAU
+    fusion: str = DEFAULT_FUSION
+    reset_every: Optional[int] = None
+    size: int = 512
+    square_ok: bool = False  # square frames stay square (official loader: cropped to 4:3 unless square_ok)
+    frame_interval: int = 1
+    max_frames: Optional[int] = None
+    chunk_size: int = 16
+    conf_threshold: float = 1.5
+    voxel_size: Optional[float] = None
+    stride: int = 2
+    max_points: int = 2_000_000
+    glb: bool = True
+    previews: bool = True
+    save_cameras: bool = False
+    layout: str = "default"  # "official": also the CUT3R demo.py folders (exports/official_layout.py)
+    overwrite: bool = False
+    progress: bool = True
+    seed: int = 0
+    outputs: Optional[tuple] = None  # extra outputs for predictions.npz (None: all); EXPORT_OUTPUTS always
+
+    def validate(self) -> "RunOptions":
+        """Raise UserError naming the first bad option."""
+        from ..gates import gate_config
+
+        gate_config(self.update, tau=self.tau, fusion=self.fusion)  # the one check of rule, fusion and tau
+        for name in ("frame_interval", "chunk_size", "stride", "max_points"):
+            _check_count(getattr(self, name), name)
+        for name in ("reset_every", "max_frames"):
+            if getattr(self, name) is not None:
+                _check_count(getattr(self, name), name)
+        _check_count(self.size, "size")
+        if self.layout not in LAYOUTS:
+            raise UserError(f"--layout must be 'default' or 'official', got {self.layout!r}")
+        if self.size != 224 and (self.size % 16 or self.size < 32):
+            raise UserError(f"--size must be 224 or a multiple of 16 that is >= 32 (512 for the 512 models), "
+                            f"got {self.size}")
+        if not (isinstance(self.conf_threshold, (int, float)) and math.isfinite(self.conf_threshold)):
+            raise UserError(f"--conf-threshold must be a finite number, got {self.conf_threshold!r}")
+        if self.outputs is not None:
+            from ..validation import check_outputs
+            check_outputs(self.outputs, False)
+        if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
+            raise UserError(f"--voxel-size must be a positive number, got {self.voxel_size!r}")
+        return self
+
+
+_DEFAULTS = RunOptions()
+
+
+def _check_count(value, name: str) -> None:
+    import numpy as np
+
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise UserError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# argparse types: each gives argparse one line to print for a bad value
+# ---------------------------------------------------------------------------------------------------------------------
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return value
+
+
+def tau(text: str) -> float:
+    try:
+        return check_tau(float(text))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"{e} (got {text!r})") from None
+
+
+def finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def output_list(text: str) -> tuple:
+    from ..validation import check_outputs
+
+    try:
+        return check_outputs(text, False)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def image_size(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 512, 224 or another multiple of 16, got {text!r}") from None
+    if value != 224 and (value < 32 or value % 16):
+        raise argparse.ArgumentTypeError(f"expected 512, 224 or a multiple of 16 that is >= 32, got {text!r}")
+    return value
+
+
+def port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {text!r}")
+    return value
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# option groups
+# ---------------------------------------------------------------------------------------------------------------------
+
+def add_model_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("state update")
+    g.add_argument("--update", choices=RULES, default=_DEFAULTS.update,
+                   help="state update rule: cut3r (full update), ttt3r (attention-based rate), ttsa3r (temporal x "
+                        "spatial gate, default), taum (temporal gate only), scum (spatial gate only)")
+    g.add_argument("--tau", type=tau, default=_DEFAULTS.tau, metavar="T",
+                   help="temporal threshold of the ttsa3r/taum gate (default: %(default)s, the official value)")
+    g.add_argument("--fusion", choices=FUSIONS, default=_DEFAULTS.fusion,
+                   help="how ttsa3r fuses its temporal and spatial rates (default: %(default)s)")
+    g.add_argument("--reset-every", type=positive_int, default=_DEFAULTS.reset_every, metavar="N",
+                   help="reset state and memory after every N-th frame (TTT3R's long-video mode); poses are "
+                        "chained into one world frame (default: never)")
+
+
+def add_output_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("frames")
+    g.add_argument("--frame-interval", type=positive_int, default=_DEFAULTS.frame_interval, metavar="K",
+                   help="use every K-th source frame (default: every frame)")
+    g.add_argument("--max-frames", type=positive_int, default=_DEFAULTS.max_frames, metavar="N",
+                   help="stop after N used frames (default: all)")
+    g.add_argument("--square-ok", action="store_true",
+                   help="keep square frames square (the official loader crops them to 4:3 at sizes other than "
+                        "224); for models trained on square inputs, e.g. the bundled default model at --size 128")
+    g.add_argument("--chunk-size", type=positive_int, default=_DEFAULTS.chunk_size, metavar="N",
+                   help="frames per jitted step; the recurrent state carries across chunks, so this only trades "
+                        "memory for speed (default: %(default)s)")
+    g = p.add_argument_group("point cloud")
+    g.add_argument("--conf-threshold", type=finite_float, default=_DEFAULTS.conf_threshold, metavar="C",
+                   help="keep pixels whose confidence (conf_self, always >= 1) is >= C (default: %(default)s)")
+    g.add_argument("--stride", type=positive_int, default=_DEFAULTS.stride, metavar="S",
+                   help="keep every S-th pixel row and column in the point cloud (default: %(default)s)")
+    g.add_argument("--voxel-size", type=positive_float, default=_DEFAULTS.voxel_size, metavar="V",
+                   help="average the points falling in each cell of a voxel grid of size V (model units; "
+                        "default: no voxel grid)")
+    g.add_argument("--max-points", type=positive_int, default=_DEFAULTS.max_points, metavar="N",
+                   help="keep a uniform random sample of at most N points (default: %(default)s)")
+    g = p.add_argument_group("outputs")
+    g.add_argument("--outputs", type=output_list, default=_DEFAULTS.outputs, metavar="LIST",
+                   help="comma-separated outputs to compute and keep in predictions.npz besides those the exports "
+                        "need (pts3d_in_self_view, conf_self, depth, focal, intrinsics, cam_to_world, update_rate); "
+                        "e.g. 'camera_pose' skips the world-frame and colour heads; default: all")
+    g.add_argument("--no-glb", action="store_true", help="do not write scene.glb")
+    g.add_argument("--no-previews", action="store_true",
+                   help="do not write the colour-mapped depth and confidence preview PNGs")
+    g.add_argument("--save-cameras", action="store_true",
+                   help="also write cameras/frame_XXXXX.npz (cam_to_world, intrinsics, focal) per frame")
+    g.add_argument("--layout", choices=LAYOUTS, default=_DEFAULTS.layout,
+                   help="official: also write the CUT3R demo.py folders depth/%%06d.npy, conf/%%06d.npy, "
+                        "color/%%06d.png, camera/%%06d.npz (pose, intrinsics)")
+    g.add_argument("--overwrite", action="store_true", help="replace DIR if it exists and is not empty")
+    g.add_argument("--quiet", action="store_true", help="no progress bar and no messages")
+
+
+_FLAG_FIELDS = ("update", "tau", "fusion", "reset_every", "size", "square_ok", "frame_interval", "max_frames",
+                "chunk_size", "conf_threshold", "voxel_size", "stride", "max_points", "overwrite", "outputs", "layout")
+
+
+def run_options(args: argparse.Namespace, **overrides) -> RunOptions:
+    """The :class:`RunOptions` of parsed flags (those a command lacks keep their defaults), then ``overrides``."""
+    fields = {f: getattr(args, f) for f in _FLAG_FIELDS if hasattr(args, f)}
+    fields.update(glb=not getattr(args, "no_glb", False), previews=not getattr(args, "no_previews", False),
+                  save_cameras=getattr(args, "save_cameras", False), progress=not getattr(args, "quiet", False))
+    fields.update(overrides)
+    return RunOptions(**fields)
