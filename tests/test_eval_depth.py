@@ -254,3 +254,27 @@ def test_readers(tmp_path):
     Image.fromarray(np.full((2, 2), 200, np.uint8)).save(tmp_path / "e.png")
     with pytest.raises(ValueError, match="16-bit"):
         D.read_bonn_depth(tmp_path / "e.png")
+
+
+def _kitti_like_cases(seed=0, n=30000, count=3):
+    """Float32 predictions against float64 16-bit/256 GT with a Laplace residual, as in KITTI's video depth."""
+    rng = _rng(seed)
+    for _ in range(count):
+        p = rng.uniform(3, 30, n).astype(np.float32)
+        g = np.round((rng.uniform(0.5, 2) * p.astype(np.float64) + rng.uniform(-1, 1) + rng.laplace(0, 1.0, n))
+                     * 256) / 256
+        keep = g > 0
+        yield p[keep], g[keep]
+
+
+@pytest.mark.slow
+def test_scale_and_shift_aligned_prediction_rounds_twice_like_torch():
+    """The official `s * p + t` is two torch kernels, each rounded to float32. XLA's CPU backend contracts the
+    same expression into one FMA (1 ulp apart on ~28 % of the pixels), which moved the fitted (s, t) by up to
+    3.5e-6 relative from torch's after 1000 steps. With both roundings kept, the JAX fit is bit for bit torch's
+    on these cases (the one remaining source of difference is the order of torch's float32 gradient sum)."""
+    torch = pytest.importorskip("torch")
+    for p, g in _kitti_like_cases():
+        s_ref, t_ref, steps_ref, _ = _torch_lad_adam(torch, p, g, 1000)
+        _, s, t, info = D.align_depth(p, g, np.ones(p.size, bool), "scale&shift")
+        assert (info["steps"], s, t) == (steps_ref, s_ref, t_ref)

@@ -10,7 +10,9 @@ dtype, float64 for Bonn/KITTI GT; the jitted loop runs under `jax.enable_x64` fo
 loss stops as soon as two consecutive losses round to the same float32, which on near-flat steps
 happens hundreds of steps before the float64 loss stops: that moved the fitted shift by up to
 0.01 on a KITTI sequence.) The pooled pixels are padded to a power-of-two length with a False
-weight, so the fit compiles once per size bucket, not once per valid-pixel count.
+weight, so the fit compiles once per size bucket, not once per valid-pixel count. The aligned prediction ``s * p + t`` is rounded after
+the product and after the sum, as torch's two kernels are; XLA on CPU would otherwise contract it into one FMA,
+which moved the fitted (s, t) by up to 3.5e-6 relative after 1000 steps.
 """
 
 from __future__ import annotations
@@ -128,7 +130,7 @@ def _adam_l1_fitter(lr: float, max_iters: int, tol: float, param_dtype: str, los
     def fit(p, g, w, s0):
         # p: prediction (param dtype), g: GT, w: bool weight (False on padding), s0: start scale.
         def loss_and_grads(params):
-            aligned = params[0] * p + params[1]  # in the parameter dtype, as torch does
+            aligned = _mul_then_add(params[0], p, params[1])  # in the parameter dtype, two roundings
             r = aligned.astype(ldt) - g.astype(ldt)  # promoted: float64 for float64 GT
             # Terms in the loss dtype; the sum accumulated in float64 and rounded once (the
             # closest stand-in for torch's cascade summation).
@@ -138,6 +140,18 @@ def _adam_l1_fitter(lr: float, max_iters: int, tol: float, param_dtype: str, los
             gs = jnp.sum((sgn * p).astype(jnp.float64)).astype(pdt)
             gt_ = jnp.sum(sgn.astype(jnp.float64)).astype(pdt)
             return loss, jnp.stack([gs, gt_])
+
+        def _mul_then_add(a, b, c):
+            # torch's `s * p + t` is two kernels, each rounded to the parameter dtype. XLA's CPU backend
+            # contracts a*b + c into one FMA (one rounding: 28 % of float32 products land 1 ulp apart), so
+            # for float32 each operation runs in float64 and is rounded back: the float64 product of two
+            # float32 is exact and a float64 sum rounded to float32 is the float32 sum (double rounding is
+            # innocuous for 53 >= 2 * 24 + 2 bits), and the conversions stop the contraction.
+            if pdt != jnp.float32:
+                return jax.lax.optimization_barrier(a * b) + c
+            f64 = jnp.float64
+            prod = (a.astype(f64) * b.astype(f64)).astype(pdt)
+            return (prod.astype(f64) + c.astype(f64)).astype(pdt)
 
         def fused(a, b, c):
             # a*b + c rounded once (torch's vectorised CPU kernels use FMA): exact in float64 for
