@@ -2,7 +2,7 @@
 5 % of 8 frames).
 
     python benchmarks/streaming_memory.py                                    # tiny test model, 256x128, 8 and 64
-    python benchmarks/streaming_memory.py --checkpoint ttsa3r_jax/examples/default_model --size 128 --square
+    python benchmarks/streaming_memory.py --checkpoint ttsa3r_jax/examples/default_model/cut3r_small_synthetic.pth --size 128 --square
 
 Each run is a fresh process (``ttsa3r run`` on a folder of rendered synthetic frames, chunks of ``--chunk-size``,
 compile cache off, every export on) whose peak RSS (``VmHWM``) is read from ``/proc/self/status`` when it ends.
