@@ -4,7 +4,7 @@
     python benchmarks/attention_kernel.py --step 144x512 --outputs all   # + one in-process A/B of reconstruct
 
 Both variants run in this process, called alternately (best of --repeats), so the ratios hold on a noisy machine.
-The step A/B flips ``layers.CPU_ATTENTION_KERNEL`` ("never" / "auto"; each gets its own compiled program) on the
+The step A/B runs two configs, ``attention="xla"`` and ``"auto"`` (each its own compiled program), on the
 released 512-DPT architecture with random weights, ttsa3r, --frames random frames, and prints the largest output
 differences (float32 roundings of another summation order).
 """
@@ -51,11 +51,7 @@ def attentions_alone(repeats: int) -> None:
         scale = dh ** -0.5
 
         def xla(q, k, v):
-            layers.CPU_ATTENTION_KERNEL = "never"
-            try:
-                return layers.attention(q, k, v, scale, need_logits=False)[0]
-            finally:
-                layers.CPU_ATTENTION_KERNEL = "auto"
+            return layers.attention(q, k, v, scale, need_logits=False, impl="xla")[0]
 
         fns = {"xla": jax.jit(xla), "kernel": jax.jit(lambda q, k, v: kernel.attention(q, k, v, scale))}
         for fn in fns.values():
@@ -68,29 +64,27 @@ def attentions_alone(repeats: int) -> None:
 def whole_step(hw: str, outputs, frames: int, repeats: int) -> None:
     h, w = (int(v) for v in hw.split("x"))
     cfg = PRESETS["cut3r_512_dpt"]()
-    model = ttsa3r_jax.Model(cfg, random_params(cfg))
+    params = random_params(cfg)
+    models = {mode: ttsa3r_jax.Model(cfg.replace(attention=mode), params) for mode in ("xla", "auto")}
     images = np.random.default_rng(0).uniform(-1, 1, (frames, h, w, 3)).astype(np.float32)
     results, best = {}, {}
-    for mode in ("never", "auto"):  # first calls (compile)
-        layers.CPU_ATTENTION_KERNEL = mode
+    for mode in ("xla", "auto"):  # first calls (compile)
         t = time.perf_counter()
-        results[mode] = {k: np.asarray(v) for k, v in ttsa3r_jax.reconstruct(model, images, "ttsa3r",
+        results[mode] = {k: np.asarray(v) for k, v in ttsa3r_jax.reconstruct(models[mode], images, "ttsa3r",
                                                                               outputs=outputs).items()}
         print(f"{mode}: first call {time.perf_counter() - t:.1f} s", flush=True)
         best[mode] = float("inf")
     for _ in range(repeats):
         for mode in best:
-            layers.CPU_ATTENTION_KERNEL = mode
             t = time.perf_counter()
-            jax.block_until_ready(dict(ttsa3r_jax.reconstruct(model, images, "ttsa3r", outputs=outputs)))
+            jax.block_until_ready(dict(ttsa3r_jax.reconstruct(models[mode], images, "ttsa3r", outputs=outputs)))
             best[mode] = min(best[mode], (time.perf_counter() - t) / frames)
-    layers.CPU_ATTENTION_KERNEL = "auto"
-    for key, ref in results["never"].items():
+    for key, ref in results["xla"].items():
         if np.issubdtype(ref.dtype, np.floating):
             diff = np.abs(results["auto"][key] - ref).max()
             print(f"  {key}: max abs difference {diff:.2e} (max |value| {np.abs(ref).max():.2e})")
-    print(f"{hw}, {outputs or 'all outputs'}: XLA attention {best['never']:.3f} s/frame, kernel "
-          f"{best['auto']:.3f} s/frame, {best['never'] / best['auto']:.3f}x")
+    print(f"{hw}, {outputs or 'all outputs'}: XLA attention {best['xla']:.3f} s/frame, kernel "
+          f"{best['auto']:.3f} s/frame, {best['xla'] / best['auto']:.3f}x")
 
 
 def main() -> None:

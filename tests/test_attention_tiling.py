@@ -1,4 +1,4 @@
-"""Long attentions on CPU run one query tile after the other (``layers.ATTENTION_QUERY_TILE``): the same
+"""Long attentions on CPU run one query tile after the other (``query_tile``, ``ModelConfig.attention_query_tile``): the same
 arithmetic per query as the whole attention, so the same outputs (measured bit-identical on the released-size step).
 
 The tiny test models never reach the tile size, so this is where the tiled path is checked, at released-model
@@ -22,20 +22,19 @@ def test_query_tiles(n, n_keys, tile, expected):
 
 
 @pytest.mark.parametrize("n, n_keys, heads", [(768, 768, 16), (600, 520, 12)])
-def test_tiled_attention_equals_the_whole(n, n_keys, heads, monkeypatch):
+def test_tiled_attention_equals_the_whole(n, n_keys, heads):
     assert jax.default_backend() == "cpu"
     keys = jax.random.split(jax.random.PRNGKey(n), 3)
     q = jax.random.normal(keys[0], (n, heads, 64))
     k = jax.random.normal(keys[1], (n_keys, heads, 64))
     v = jax.random.normal(keys[2], (n_keys, heads, 64))
-    run = lambda: jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.125, need_logits=False))(q, k, v)
-    monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", "never")  # XLA's attention (the kernel's own tests: elsewhere)
-    monkeypatch.setattr(layers, "ATTENTION_QUERY_TILE", 256)
+    # XLA's attention (the kernel's own tests: elsewhere)
+    run = lambda tile: jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.125, need_logits=False, impl="xla",
+                                                                query_tile=tile))(q, k, v)
     assert layers._query_tiles(n, n_keys, 256) > 1
-    tiled, none = run()
+    tiled, none = run(256)
     assert none is None
-    monkeypatch.setattr(layers, "ATTENTION_QUERY_TILE", 0)
-    whole, _ = run()
+    whole, _ = run(0)
     # the logits' path (what the gates read) is never tiled: the whole attention with its logits, same output
     with_logits, logits = jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.125, need_logits=True))(q, k, v)
     assert tiled.shape == whole.shape == (n, heads * 64) and logits.shape == (heads, n, n_keys)

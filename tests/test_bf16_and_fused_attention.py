@@ -54,35 +54,33 @@ def test_bad_dtype():
         ttsa3r_jax.load_model(FIXTURES / "tiny_dpt.pth", dtype="float16")
 
 
-def test_fused_attention_matches_the_explicit_softmax(tiny_dpt, images, f32, monkeypatch):
-    monkeypatch.setattr(layers, "FUSED_ATTENTION", "always")  # part of the program cache's key: a program of its own
-    pred = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", return_states=True)
+def test_fused_attention_matches_the_explicit_softmax(tiny_dpt, images, f32):
+    fused = ttsa3r_jax.Model(cfg=tiny_dpt.cfg.replace(attention="fused"), params=tiny_dpt.params)
+    pred = ttsa3r_jax.reconstruct(fused, images, update="ttsa3r", return_states=True)
     for key in KEYS + ("state_out",):
         assert rel_err(pred[key], f32[key])[1] < 2e-5, key
 
 
-def test_attention_settings_key_the_program_cache(monkeypatch):
-    """Flipping an attention setting gets its own compiled program (no stale program, no cache clearing)."""
-    before = layers.trace_settings()
-    monkeypatch.setattr(layers, "FUSED_ATTENTION", "always")
-    assert layers.trace_settings() != before
-    monkeypatch.setattr(layers, "FUSED_ATTENTION", before[0])
-    monkeypatch.setattr(layers, "ATTENTION_QUERY_TILE", 0)
-    assert layers.trace_settings() != before
-    monkeypatch.setattr(layers, "ATTENTION_QUERY_TILE", before[1])
-    monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", "never")
-    assert layers.trace_settings() != before
-    monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", before[2])
-    assert layers.trace_settings() == before
+def test_attention_settings_key_the_program_cache(tiny_dpt, images):
+    """The attention settings are static fields of the model config: another setting gets its own compiled
+    program (no module global read while tracing, no stale program)."""
+    from ttsa3r_jax import api
+    from ttsa3r_jax.forward import step_options
+    opts = step_options("cut3r", None)
+    base = api.chunk_program(tiny_dpt.cfg, opts, False, False)
+    assert api.chunk_program(tiny_dpt.cfg, opts, False, False) is base
+    for change in ({"attention": "fused"}, {"attention": "xla"}, {"attention_query_tile": 0}):
+        assert api.chunk_program(tiny_dpt.cfg.replace(**change), opts, False, False) is not base
+    with pytest.raises(ValueError, match="attention"):
+        tiny_dpt.cfg.replace(attention="magic").validate()
 
 
-def test_fused_attention_only_where_logits_are_not_needed(monkeypatch):
-    monkeypatch.setattr(layers, "FUSED_ATTENTION", "always")
+def test_fused_attention_only_where_logits_are_not_needed():
     q = jnp.asarray(np.random.default_rng(0).normal(size=(5, 2, 8)), jnp.float32)
-    out, logits = layers.attention(q, q, q, 0.3, need_logits=False)
+    out, logits = layers.attention(q, q, q, 0.3, need_logits=False, impl="fused")
     assert logits is None and out.shape == (5, 16)
-    out2, logits2 = layers.attention(q, q, q, 0.3, need_logits=True)
+    out2, logits2 = layers.attention(q, q, q, 0.3, need_logits=True, impl="fused")
     assert logits2.shape == (2, 5, 5)
     np.testing.assert_allclose(out, out2, rtol=0, atol=1e-6)
-    monkeypatch.setattr(layers, "FUSED_ATTENTION", "auto")
-    assert layers._use_fused_attention() == (jax.default_backend() != "cpu")
+    assert layers._use_fused_attention("auto") == (jax.default_backend() != "cpu")
+    assert layers._use_fused_attention("fused") and not layers._use_fused_attention("xla")

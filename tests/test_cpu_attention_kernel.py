@@ -88,8 +88,7 @@ def test_deterministic():
 
 
 @needs_kernel
-def test_gradient_is_the_explicit_attentions(monkeypatch):
-    monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", "auto")
+def test_gradient_is_the_explicit_attentions():
     q, k, v = _inputs((12, 2, 8), (10, 2, 8), seed=11)
     loss = lambda f: (lambda q, k, v: jnp.sum(jnp.sin(f(q, k, v))))
     fused = jax.grad(loss(lambda q, k, v: layers._kernel_attention(q, k, v, 0.3)), argnums=(0, 1, 2))(q, k, v)
@@ -99,12 +98,11 @@ def test_gradient_is_the_explicit_attentions(monkeypatch):
 
 
 @needs_kernel
-def test_the_model_uses_it_on_cpu_unless_switched_off(monkeypatch):
+def test_the_model_uses_it_on_cpu_unless_switched_off(tiny_dpt):
     q, k, v = _inputs((20, 2, 8), (20, 2, 8))
-    hlo = lambda: jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.3, need_logits=False)[0]).lower(
-        q, k, v).as_text()
-    monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", "auto")
-    assert kernel.TARGET in hlo()
+    hlo = lambda impl: jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.3, need_logits=False, impl=impl)[0]
+                               ).lower(q, k, v).as_text()
+    assert kernel.TARGET in hlo("auto") and kernel.TARGET in hlo("cpu_kernel")
     # the logits' path (what the gates read) and the bfloat16 path stay XLA's
     assert kernel.TARGET not in jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.3)[0]).lower(q, k, v).as_text()
     assert kernel.TARGET not in jax.jit(lambda q, k, v: layers.attention(
@@ -112,10 +110,13 @@ def test_the_model_uses_it_on_cpu_unless_switched_off(monkeypatch):
     q4 = q[..., :4]  # 4 channels per head: not a multiple of 8, XLA's attention
     assert kernel.TARGET not in jax.jit(lambda q: layers.attention(q, q, q, 0.3, need_logits=False)[0]).lower(
         q4).as_text()
-    before = layers.trace_settings()
-    monkeypatch.setattr(layers, "CPU_ATTENTION_KERNEL", "never")
-    assert layers.trace_settings() != before  # the program caches key on it
-    assert kernel.TARGET not in hlo()
+    assert kernel.TARGET not in hlo("xla")
+    # the model's config chooses it: the whole recurrence program with and without
+    from ttsa3r_jax.forward import forward
+    img = np.zeros((1, 32, 32, 3), np.float32)
+    text = lambda cfg: jax.jit(lambda p: forward(p, cfg, img)[1]["depth"]).lower(tiny_dpt.params).as_text()
+    assert kernel.TARGET in text(tiny_dpt.cfg)
+    assert kernel.TARGET not in text(tiny_dpt.cfg.replace(attention="xla"))
 
 
 def test_a_machine_that_cannot_build_it(tmp_path, monkeypatch):
@@ -134,7 +135,6 @@ def test_a_machine_that_cannot_build_it(tmp_path, monkeypatch):
     # where it is unavailable the model's attention is XLA's (what the other attention tests then check)
     with monkeypatch.context() as m:
         m.setattr(kernel, "available", lambda: False)
-        m.setattr(layers, "CPU_ATTENTION_KERNEL", "auto")
         q, k, v = _inputs((20, 2, 8), (20, 2, 8))
         f = lambda q, k, v: layers.attention(q, k, v, 0.3, need_logits=False)[0]
         assert kernel.TARGET not in jax.jit(f).lower(q, k, v).as_text()

@@ -66,8 +66,8 @@ def software_versions() -> dict:
     return out
 
 
-def device_info() -> dict:
-    """The JAX devices the numbers were computed on."""
+def device_info(attention: str = "auto") -> dict:
+    """The JAX devices the numbers were computed on (``attention``: the model config's attention setting)."""
     import jax
 
     d = jax.devices()[0]
@@ -76,6 +76,6 @@ def device_info() -> dict:
     if d.platform == "cpu":  # which float32 attention computed the numbers (same arithmetic, other roundings)
         from .kernels import attention as kernel
         from .model import layers
-        info["attention"] = ("ttsa3r_jax CPU kernel" if layers.cpu_kernel_enabled()
+        info["attention"] = ("ttsa3r_jax CPU kernel" if layers.cpu_kernel_enabled(attention)
                              else f"XLA ({kernel.unavailable_reason() or 'kernel switched off'})")
     return info

@@ -61,6 +61,11 @@ class ModelConfig:
     # Compute dtype of matmuls and convolutions (not an official field): "float32" (default, the parity path) or
     # "bfloat16" (opt-in, for accelerators; LayerNorm, softmax, the gates and the output activations stay float32).
     compute_dtype: str = "float32"
+    # How attentions are computed (not official fields; static, part of every compiled program):
+    # ``attention`` one of layers.ATTENTION_IMPLS ("auto", "xla", "cpu_kernel", "fused"), ``attention_query_tile``
+    # the CPU query tile of XLA's attention (0: off). See ttsa3r_jax/model/layers.py.
+    attention: str = "auto"
+    attention_query_tile: int = 256
 
     def __post_init__(self):
         object.__setattr__(self, "img_size", _pair(self.img_size))
@@ -77,6 +82,11 @@ class ModelConfig:
         return jnp.dtype(self.compute_dtype)
 
     # Derived sizes -------------------------------------------------------------------------------
+    @property
+    def attention_kwargs(self) -> dict:
+        """The attention settings as the layers' keyword arguments."""
+        return {"attention": self.attention, "query_tile": self.attention_query_tile}
+
     @property
     def rope_freq(self) -> float:
         return float(self.pos_embed[len("RoPE"):])
@@ -110,6 +120,11 @@ class ModelConfig:
             raise ConfigError("unsupported model configuration: " + "; ".join(problems))
         if self.compute_dtype not in COMPUTE_DTYPES:
             problems.append(f"compute_dtype={self.compute_dtype!r} (expected one of {', '.join(COMPUTE_DTYPES)})")
+        if self.attention not in ATTENTION_IMPLS:
+            problems.append(f"attention={self.attention!r} (expected one of {', '.join(ATTENTION_IMPLS)})")
+        if isinstance(self.attention_query_tile, bool) or not isinstance(self.attention_query_tile, int) \
+                or self.attention_query_tile < 0:
+            problems.append(f"attention_query_tile={self.attention_query_tile!r} (expected an integer >= 0)")
         if not str(self.pos_embed).startswith("RoPE"):
             problems.append(f"pos_embed={self.pos_embed!r} (only RoPE<freq> is supported)")
         if self.output_mode != "pts3d+pose" or not self.pose_head:
@@ -157,8 +172,10 @@ def _pair(x) -> tuple[int, int]:
     return (int(x), int(x))
 
 
-FIELD_NAMES = frozenset(f.name for f in dataclasses.fields(ModelConfig)) - {"encoder_fp16_rope", "compute_dtype"}
+NUMERICS_FIELDS = ("encoder_fp16_rope", "compute_dtype", "attention", "attention_query_tile")  # not official
+FIELD_NAMES = frozenset(f.name for f in dataclasses.fields(ModelConfig)) - set(NUMERICS_FIELDS)
 COMPUTE_DTYPES = ("float32", "bfloat16")
+ATTENTION_IMPLS = ("auto", "xla", "cpu_kernel", "fused")  # = layers.ATTENTION_IMPLS (layers imports no config)
 
 
 def cut3r_512_dpt() -> ModelConfig:

@@ -42,7 +42,7 @@ class ImageEncoder(nn.Module):
         self.patch_embed = PatchEmbed(cfg.enc_embed_dim, cfg.patch_size, cfg.dtype)
         # croco Block: q and k rounded to float16 around RoPE (cfg.encoder_fp16_rope, official default).
         self.enc_blocks = [EncoderBlock(cfg.enc_num_heads, cfg.mlp_ratio, cfg.rope_freq, cfg.encoder_fp16_rope,
-                                        cfg.dtype)
+                                        cfg.dtype, **cfg.attention_kwargs)
                            for _ in range(cfg.enc_depth)]
         self.enc_norm = layer_norm()
 
@@ -64,7 +64,7 @@ class RayMapEncoder(nn.Module):
     def setup(self):
         cfg = self.cfg
         self.patch_embed_ray_map = PatchEmbed(cfg.enc_embed_dim, cfg.patch_size)
-        self.enc_blocks_ray_map = [EncoderBlock(cfg.ray_map_num_heads, cfg.mlp_ratio, cfg.rope_freq, False)
+        self.enc_blocks_ray_map = [EncoderBlock(cfg.ray_map_num_heads, cfg.mlp_ratio, cfg.rope_freq, False, **cfg.attention_kwargs)
                                    for _ in range(cfg.ray_enc_depth)]
         self.enc_norm_ray_map = layer_norm()
 

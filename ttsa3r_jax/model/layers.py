@@ -119,43 +119,38 @@ def _cast(x: Array, dtype: Dtype) -> Array:
     return x if dtype is None else x.astype(dtype)
 
 
-def _use_fused_attention() -> bool:
-    """``jax.nn.dot_product_attention`` (cuDNN / fused kernels) where the logits are not needed, on accelerators;
-    on CPU the explicit softmax stays (it is XLA's own lowering there anyway, and the parity path)."""
-    return FUSED_ATTENTION == "always" or (FUSED_ATTENTION == "auto" and jax.default_backend() != "cpu")
-
-
-FUSED_ATTENTION = "auto"  # "auto" (accelerators only), "always", "never"
+# How attentions are computed: a static setting of each attention module (``ModelConfig.attention`` and
+# ``ModelConfig.attention_query_tile``), so a program's numerics are fixed by the config it was traced with.
+#  "auto": on accelerators, jax.nn.dot_product_attention (fused kernels) where the logits are not needed; on CPU,
+#          the float32 kernel of ``ttsa3r_jax.kernels.attention`` where it is built, else XLA's attention.
+#  "xla": the explicit products and softmax everywhere (the parity path), query-tiled on CPU.
+#  "cpu_kernel": the CPU kernel wherever it applies (as "auto" on CPU).
+#  "fused": jax.nn.dot_product_attention wherever the logits are not needed, on every backend.
+ATTENTION_IMPLS = ("auto", "xla", "cpu_kernel", "fused")
 # CPU: attentions of >= 2 * tile queries and keys run over equal query tiles of <= tile (lax.map), so one tile's
 # (H, tile, Nk) logits stay in cache. The same arithmetic per query (bit-identical outputs, measured on the whole
 # released-size step at 512x144 and 512x384), 1.08-1.09x faster per frame there (benchmarks/RESULTS.md). 0: off.
-ATTENTION_QUERY_TILE = 256
+DEFAULT_QUERY_TILE = 256
 
 
-# CPU: float32 attentions whose logits are not needed go through the fused kernel of
-# ``ttsa3r_jax.kernels.attention`` (built with the system's C++ compiler on first use; XLA's attention where it
-# cannot be built). "auto" or "never".
-CPU_ATTENTION_KERNEL = "auto"
+def _use_fused_attention(impl: str = "auto") -> bool:
+    """``jax.nn.dot_product_attention`` (cuDNN / fused kernels) where the logits are not needed: ``impl`` "fused",
+    or "auto" on accelerators (on CPU the explicit softmax stays: XLA's own lowering there, and the parity path)."""
+    return impl == "fused" or (impl == "auto" and jax.default_backend() != "cpu")
 
 
-def trace_settings() -> tuple:
-    """This module's settings that tracing reads (how attention is computed), with the backend: the program caches
-    (``api._compiled``, ``streaming._chunk_fn``) key on it, so flipping a setting gets its own program."""
-    return FUSED_ATTENTION, ATTENTION_QUERY_TILE, CPU_ATTENTION_KERNEL, jax.default_backend()
-
-
-def cpu_kernel_enabled() -> bool:
-    """Whether float32 attentions on CPU go through the kernel: the setting is on, the backend is the CPU and the
-    kernel is built on this machine (built on the first call)."""
-    if CPU_ATTENTION_KERNEL != "auto" or jax.default_backend() != "cpu":
+def cpu_kernel_enabled(impl: str = "auto") -> bool:
+    """Whether float32 attentions go through the CPU kernel under ``impl``: "auto" or "cpu_kernel", the backend is
+    the CPU and the kernel is built on this machine (built on the first call)."""
+    if impl not in ("auto", "cpu_kernel") or jax.default_backend() != "cpu":
         return False
     from ..kernels import attention as kernel
     return kernel.available()
 
 
-def _use_cpu_kernel(q: Array, k: Array, dtype: Dtype) -> bool:
+def _use_cpu_kernel(q: Array, k: Array, dtype: Dtype, impl: str = "auto") -> bool:
     from ..kernels import attention as kernel
-    return dtype is None and kernel.supports(q.shape, k.shape, q.dtype) and cpu_kernel_enabled()
+    return dtype is None and kernel.supports(q.shape, k.shape, q.dtype) and cpu_kernel_enabled(impl)
 
 
 def _explicit_attention(q: Array, k: Array, v: Array, scale: float) -> Array:
@@ -189,21 +184,23 @@ def _query_tiles(n: int, n_keys: int, tile: int) -> int:
 
 
 def attention(q: Array, k: Array, v: Array, scale: float, need_logits: bool = True,
-              dtype: Dtype = None) -> tuple[Array, Optional[Array]]:
+              dtype: Dtype = None, impl: str = "auto",
+              query_tile: int = DEFAULT_QUERY_TILE) -> tuple[Array, Optional[Array]]:
     """Softmax attention. ``q (Nq,H,Dh)``, ``k/v (Nk,H,Dh)`` -> output (Nq, H*Dh), logits (H, Nq, Nk) or None.
 
     float32 (``dtype`` None): explicit products and softmax, as the official code; on CPU, without ``need_logits``,
-    the fused kernel (``CPU_ATTENTION_KERNEL``) where it is built, else long attentions one query tile after the
-    other (``ATTENTION_QUERY_TILE``). With a compute ``dtype``
+    the fused kernel where it is built and ``impl`` allows it, else long attentions one query tile after the
+    other (``query_tile``). ``impl``: one of :data:`ATTENTION_IMPLS`. With a compute ``dtype``
     (bfloat16) the products take that dtype with float32 accumulation and the softmax runs in float32.
-    Without ``need_logits`` on an accelerator, :func:`jax.nn.dot_product_attention` (fused kernels).
+    Without ``need_logits`` on an accelerator (``impl`` "auto") or with ``impl`` "fused",
+    :func:`jax.nn.dot_product_attention` (fused kernels).
     """
-    if not need_logits and _use_fused_attention():
+    if not need_logits and _use_fused_attention(impl):
         out = jax.nn.dot_product_attention(_cast(q, dtype), _cast(k, dtype), _cast(v, dtype), scale=scale)
         return out.reshape(out.shape[0], -1), None
-    if not need_logits and _use_cpu_kernel(q, k, dtype):
+    if not need_logits and _use_cpu_kernel(q, k, dtype, impl):
         return _kernel_attention(q, k, v, scale).reshape(q.shape[0], -1), None
-    n_tiles = _query_tiles(q.shape[0], k.shape[0], ATTENTION_QUERY_TILE) if jax.default_backend() == "cpu" else 1
+    n_tiles = _query_tiles(q.shape[0], k.shape[0], query_tile) if jax.default_backend() == "cpu" else 1
     if dtype is None and not need_logits and n_tiles > 1:
         out = jax.lax.map(lambda qt: _explicit_attention(qt, k, v, scale), q.reshape((n_tiles, -1) + q.shape[1:]))
         return out.reshape(q.shape[0], -1), None
@@ -237,6 +234,8 @@ class SelfAttention(nn.Module):
     rope_base: Optional[float] = None
     fp16_rope: bool = False
     dtype: Dtype = None
+    attention: str = "auto"  # ATTENTION_IMPLS
+    query_tile: int = DEFAULT_QUERY_TILE
 
     @nn.compact
     def __call__(self, x, pos):
@@ -246,7 +245,8 @@ class SelfAttention(nn.Module):
         q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]
         q = apply_rope(q, pos, self.rope_base, self.fp16_rope)
         k = apply_rope(k, pos, self.rope_base, self.fp16_rope)
-        out, _ = attention(q, k, v, dh ** -0.5, need_logits=False, dtype=self.dtype)
+        out, _ = attention(q, k, v, dh ** -0.5, need_logits=False, dtype=self.dtype, impl=self.attention,
+                           query_tile=self.query_tile)
         return nn.Dense(c, dtype=self.dtype, name="proj")(out)
 
 
@@ -283,6 +283,8 @@ class CrossAttention(nn.Module):
     rope_base: Optional[float] = None
     head_means: bool = False
     dtype: Dtype = None
+    attention: str = "auto"
+    query_tile: int = DEFAULT_QUERY_TILE
 
     @nn.compact
     def __call__(self, x, y, xpos, ypos, need_abs=True):
@@ -294,7 +296,8 @@ class CrossAttention(nn.Module):
         v = split(nn.Dense(c, dtype=self.dtype, name="projv")(y))
         q = apply_rope(q, xpos, self.rope_base, False)
         k = apply_rope(k, ypos, self.rope_base, False)
-        out, logits = attention(q, k, v, dh ** -0.5, need_logits=not self.head_means, dtype=self.dtype)
+        out, logits = attention(q, k, v, dh ** -0.5, need_logits=not self.head_means, dtype=self.dtype,
+                                impl=self.attention, query_tile=self.query_tile)
         proj = nn.Dense(c, dtype=self.dtype, name="proj")(out)
         if self.head_means:
             return proj, logit_head_means(q, k, dh ** -0.5, need_abs, self.dtype)
@@ -308,12 +311,14 @@ class EncoderBlock(nn.Module):
     rope_base: Optional[float] = None
     fp16_rope: bool = False
     dtype: Dtype = None
+    attention: str = "auto"
+    query_tile: int = DEFAULT_QUERY_TILE
 
     @nn.compact
     def __call__(self, x, pos):
         c = x.shape[-1]
-        x = x + SelfAttention(self.num_heads, self.rope_base, self.fp16_rope, self.dtype, name="attn")(
-            layer_norm("norm1")(x), pos)
+        x = x + SelfAttention(self.num_heads, self.rope_base, self.fp16_rope, self.dtype, self.attention,
+                              self.query_tile, name="attn")(layer_norm("norm1")(x), pos)
         return x + Mlp(int(c * self.mlp_ratio), c, self.dtype, name="mlp")(layer_norm("norm2")(x))
 
 
@@ -328,15 +333,19 @@ class DecoderBlock(nn.Module):
     mlp_ratio: float = 4.0
     rope_base: Optional[float] = None
     dtype: Dtype = None
+    attention: str = "auto"
+    query_tile: int = DEFAULT_QUERY_TILE
 
     @nn.compact
     def __call__(self, x, y, xpos, ypos, need_abs=True):
         c = x.shape[-1]
-        x = x + SelfAttention(self.num_heads, self.rope_base, dtype=self.dtype, name="attn")(
+        x = x + SelfAttention(self.num_heads, self.rope_base, dtype=self.dtype, attention=self.attention,
+                              query_tile=self.query_tile, name="attn")(
             layer_norm("norm1")(x), xpos)
         y_ = layer_norm("norm_y")(y)
         ca, (logit_mean, abs_logit_mean) = CrossAttention(self.num_heads, self.rope_base, head_means=True,
-                                                          dtype=self.dtype, name="cross_attn")(
+                                                          dtype=self.dtype, attention=self.attention,
+                                                          query_tile=self.query_tile, name="cross_attn")(
             layer_norm("norm2")(x), y_, xpos, ypos, need_abs)
         x = x + ca
         x = x + Mlp(int(c * self.mlp_ratio), c, self.dtype, name="mlp")(layer_norm("norm3")(x))
@@ -360,10 +369,13 @@ class ConditionModulationBlock(nn.Module):
     mlp_ratio: float = 4.0
     rope_base: Optional[float] = None
     dtype: Dtype = None
+    attention: str = "auto"
+    query_tile: int = DEFAULT_QUERY_TILE
 
     @nn.compact
     def __call__(self, x, mod, pos):
         c = x.shape[-1]
-        x = x + SelfAttention(self.num_heads, self.rope_base, dtype=self.dtype, name="attn")(
+        x = x + SelfAttention(self.num_heads, self.rope_base, dtype=self.dtype, attention=self.attention,
+                              query_tile=self.query_tile, name="attn")(
             ModLN(self.dtype, name="norm1")(x, mod), pos)
         return x + Mlp(int(c * self.mlp_ratio), c, self.dtype, name="mlp")(ModLN(self.dtype, name="norm2")(x, mod))

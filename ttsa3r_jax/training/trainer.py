@@ -25,10 +25,11 @@ import numpy as np
 import optax
 
 from ..errors import UserError
+from ..forward import forward
 from ..eval.sequence_metrics import depth_errors, trajectory_errors
 from ..geometry import pose_encoding_to_c2w
 from ..model.config import ModelConfig
-from ..model.network import CUT3RNet, random_params
+from ..model.network import random_params
 from ..synthetic.clips import VAL_SEED_BASE, render_clip
 from . import losses, xla_options
 
@@ -150,26 +151,12 @@ HEAD_KEYS = ("pts3d_in_self_view", "conf_self", "pts3d_in_other_view", "conf", "
 
 
 def forward_clip(params, cfg: ModelConfig, images):
-    """``images (T, H, W, 3)`` -> per-view head outputs stacked on T: a ``lax.scan`` over the views with CUT3R's
-    update (the state is replaced by the candidate, the pose memory by its update; the first view reads the
-    ``pose_token`` parameter). Equal to :func:`ttsa3r_jax.recurrent.step` with ``update="cut3r"`` (tested), but
-    without the gate signals, which the loss does not need and which would triple the compile time of the
-    backward pass. Also returns ``pose_quat_norm (T,)``, the pose head's quaternion norm before normalisation."""
-    net = CUT3RNet(cfg)
-    hw = images.shape[1:3]
-    state0, mem0 = net.apply({"params": params}, method=CUT3RNet.initial_state)
-
-    def body(carry, image):
-        state, mem, first = carry
-        feat, pos = net.apply({"params": params}, image, method=CUT3RNet.encode)
-        d, sown = net.apply({"params": params}, state, mem, feat, pos, first, hw, ("self", "cross", "rgb"),
-                            jnp.asarray(False), method=CUT3RNet.decode, mutable=["intermediates"])
-        out = {k: d["heads"][k] for k in HEAD_KEYS if k in d["heads"]}
-        (out["pose_quat_norm"],) = jax.tree_util.tree_leaves(sown["intermediates"])
-        return (d["cand"], d["mem"], jnp.zeros_like(first)), out
-
-    _, outs = jax.lax.scan(body, (state0, mem0, jnp.ones((), jnp.bool_)), images)
-    return outs
+    """``images (T, H, W, 3)`` -> per-view head outputs stacked on T: :func:`ttsa3r_jax.forward` with CUT3R's
+    update (differentiated through its ``lax.scan``), the head outputs of :data:`HEAD_KEYS` only (the program then
+    drops the gate signals and derived outputs the loss does not read), and ``pose_quat_norm (T,)``, the pose
+    head's quaternion norm before normalisation."""
+    _, out = forward(params, cfg, images, update="cut3r", outputs=HEAD_KEYS, pose_quat_norm=True)
+    return out
 
 
 def batch_loss(params, cfg: ModelConfig, batch: dict, metric: bool):
