@@ -344,3 +344,43 @@ def test_new_options_are_validated(tmp_path, capsys):
     text = _parser().format_help() + _parser()._subparsers._group_actions[0].choices["eval"].format_help()
     for flag in ("--solve-pose", "--pose-eval-stride", "--revisit", "--freeze", "--dump", "monodepth"):
         assert flag in text
+
+
+# ------------------------------------------------------------------------------------------ revisit
+@pytest.mark.slow
+def test_revisit_and_freeze_reach_reconstruct(tmp_path, monkeypatch):
+    """--revisit R --freeze: every protocol's model call gets reconstruct(revisit=R, freeze=...), and the scored
+    pass is reconstruct's last one."""
+    from ttsa3r_jax.api import reconstruct
+    from ttsa3r_jax.provenance import load_model_cached
+
+    model = load_model_cached(CKPT)
+    rng = np.random.default_rng(6)
+    images = rng.uniform(-1, 1, (2, 32, 64, 3)).astype(np.float32)
+    cfg = runner.EvalConfig("pose", "tum", str(tmp_path), CKPT, runner.expand_settings(["cut3r"], []),
+                            revisit=2, freeze=True)
+    (got,) = runner._predict_group(model, [images], cfg, ["depth"], runner.Timer())
+    ref = reconstruct(model, images, "cut3r", revisit=2, freeze=True, outputs=["depth"])
+    plain = reconstruct(model, images, "cut3r", outputs=["depth"])
+    assert np.array_equal(got[0]["depth"], np.asarray(ref["depth"]))
+    assert not np.array_equal(got[0]["depth"], np.asarray(plain["depth"]))
+    assert runner._revisit_kw(runner.EvalConfig("pose", "tum", "", CKPT, [])) == {}
+
+    seen = []
+    spied = runner.predict
+
+    def spy(*args, **kw):
+        seen.append({k: kw[k] for k in ("revisit", "freeze") if k in kw})
+        return spied(*args, **kw)
+
+    monkeypatch.setattr(runner, "predict", spy)
+    nyu = make_nyu(tmp_path / "nyu", n=1)
+    out = tmp_path / "out"
+    assert _eval("monodepth", "--dataset", "nyu", "--root", nyu, "--out", out, "--update", "cut3r,ttt3r",
+                 "--revisit", 2, "--freeze") == 0
+    assert seen == [{"revisit": 2, "freeze": True}]
+    rows = _rows(out / "results.csv")
+    # every rule writes its first view whole (rate 1): one image revisited reads the same state under each rule
+    assert rows[0]["Abs Rel"] == rows[1]["Abs Rel"]
+    info = json.loads((out / "run_info.json").read_text(encoding="utf-8"))
+    assert info["protocol"]["revisit"] == "each clip fed 2 times, the last pass scored; state frozen after the first pass"

@@ -110,9 +110,10 @@ def test_run_writes_the_official_layout(tmp_path):
 
 def test_cli_layout_flag():
     from ttsa3r_jax.app import cli
+    from ttsa3r_jax.app.options import run_options
 
     parser = cli.build_parser()
     args = parser.parse_args(["run", "in", "--checkpoint", "c.pth", "--out", "o", "--layout", "official"])
-    assert cli._run_options(args).layout == "official"
+    assert run_options(args).layout == "official"
     args = parser.parse_args(["run", "in", "--checkpoint", "c.pth", "--out", "o"])
-    assert cli._run_options(args).layout == "default"
+    assert run_options(args).layout == "default"

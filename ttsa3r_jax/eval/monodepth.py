@@ -127,8 +127,8 @@ def protocol_record(cfg, num_frames: int) -> dict:
                      "bonn": "float64 (PNG / 5000)", "kitti": "float64 (PNG / 256)"}[cfg.dataset],
         "frame_average": "every metric weighted by the frame's valid pixel count (np.average), over all frames",
         "prediction": "depth = z of pts3d_in_self_view",
-        "update_rules": "a single view is decoded from the initial state, so every update rule gives the same "
-                        "depth unless --revisit > 1",
+        "update_rules": "a single view is decoded from the initial state and every rule writes a first view "
+                        "whole (rate 1), so every update rule gives the same depth, with --revisit too",
         "num_frames": num_frames,
     }
     if cfg.dataset == "sintel":
