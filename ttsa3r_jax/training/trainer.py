@@ -114,8 +114,8 @@ TRAIN_PRESETS = {
     "small-clips": TrainConfig(model="small", lr=5e-4, steps=12000, metric=False, val_every=200),
     "small-clips-gauge": TrainConfig(model="small", lr=5e-4, steps=10000, metric=False, val_every=200,
                                      pose_gauge=True),
-    # session 11's probe from the bundled default (--init-from ttsa3r_jax/examples/default_model): consecutive
-    # frames only, the quaternion in gauge (training/README.md; not bundled)
+    # a probe from the bundled default (--init-from ttsa3r_jax/examples/default_model/cut3r_small_synthetic.pth):
+    # consecutive frames only, the quaternion in gauge (training/README.md; not bundled)
     "small-consecutive-gauge": TrainConfig(model="small", lr=3e-4, steps=9000, metric=False, val_every=500,
                                            ckpt_every=500, keep=20, max_stride=1, pose_gauge=True),
     "base": TrainConfig(model="base", lr=2e-4),
@@ -229,9 +229,10 @@ def parse_init_from(spec: str):
 
 
 def warm_start_params(spec: str, model: str, template):
-    """Parameters of the run ``spec`` ("DIR" for its latest checkpoint, "DIR@STEP"), or of a converted model
-    directory ("DIR" holding ``config.json``, e.g. the bundled default ``ttsa3r_jax/examples/default_model``),
-    checked against ``template`` (same model preset, same tree and shapes)."""
+    """Parameters of the run ``spec`` ("DIR" for its latest checkpoint, "DIR@STEP"), or of a model: an official
+    checkpoint file (e.g. the bundled default ``ttsa3r_jax/examples/default_model/cut3r_small_synthetic.pth``) or a
+    converted directory ("DIR" holding ``config.json``), checked against ``template`` (same model preset, same tree
+    and shapes)."""
     run_dir, step = parse_init_from(spec)
     if is_model_dir(run_dir):
         from ..loading import load_model
