@@ -384,3 +384,44 @@ def test_revisit_and_freeze_reach_reconstruct(tmp_path, monkeypatch):
     assert rows[0]["Abs Rel"] == rows[1]["Abs Rel"]
     info = json.loads((out / "run_info.json").read_text(encoding="utf-8"))
     assert info["protocol"]["revisit"] == "each clip fed 2 times, the last pass scored; state frozen after the first pass"
+
+
+def make_bonn(root, n=2):
+    rng = np.random.default_rng(7)
+    d = root / "rgbd_bonn_dataset" / "rgbd_bonn_balloon2"
+    for i in range(n):
+        _rgb(d / "rgb_110" / f"{1000 + i}.png", rng, 72, 40)
+        _png16(d / "depth_110" / f"{1000 + i}.png", np.round((1.0 + rng.random((30, 50))) * 5000))
+    (d / "groundtruth_110.txt").write_text(_tum_text(np.tile(np.eye(4), (n, 1, 1))))
+    return root
+
+
+@pytest.mark.slow
+def test_video_depth_resizes_inputs_and_dumps_frames(tmp_path, monkeypatch):
+    """video_depth loads its frames with crop=False (the official launch's no_crop) and --dump writes
+    <seq>/frame_%04d.npy that score to the reported numbers."""
+    crops = []
+    plain = runner.load_frames
+
+    def spy(paths, size, progress=False, desc="frames", crop=True):
+        crops.append(crop)
+        return plain(paths, size, progress, desc, crop)
+
+    monkeypatch.setattr(runner, "load_frames", spy)
+    root = make_bonn(tmp_path / "bonn")
+    out = tmp_path / "out"
+    assert _eval("video_depth", "--dataset", "bonn", "--root", root, "--out", out, "--update", "cut3r",
+                 "--sequences", "balloon2", "--dump") == 0
+    assert crops == [False]
+    frames = sorted((out / "predictions" / "cut3r" / "balloon2").glob("*.npy"))
+    assert [f.name for f in frames] == ["frame_0000.npy", "frame_0001.npy"]
+    pred = np.stack([np.load(f) for f in frames])
+    assert pred.dtype == np.float32 and pred.shape == (2, 32, 64)  # 72x40 -> 64x36 -> resized to 64x32
+    from ttsa3r_jax.eval import datasets as DS
+
+    gt = DS.read_depth_sequence("bonn", sorted(str(p) for p in (root / "rgbd_bonn_dataset" / "rgbd_bonn_balloon2"
+                                                                 / "depth_110").glob("*.png")))
+    ref = D.depth_metrics(pred, gt, "scale", max_depth=70)
+    (row,) = _rows(out / "results.csv")
+    assert all(float(row[k]) == ref[k] for k in D.METRIC_KEYS)
+    assert "no_crop=True" in json.loads((out / "run_info.json").read_text(encoding="utf-8"))["protocol"]["input"]
