@@ -120,7 +120,8 @@ def test_preprocess_no_crop_resizes_instead_of_cropping(tmp_path):
 
     assert not np.array_equal(ours, preprocess_frame(path, 512))  # the crop keeps rows 7..215 unscaled
     PIL.Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(tmp_path / "b.png")
-    assert np.array_equal(monodepth.preprocess_no_crop(tmp_path / "b.png", 64), preprocess_frame(tmp_path / "b.png", 64))
+    b = tmp_path / "b.png"
+    assert np.array_equal(monodepth.preprocess_no_crop(b, 64), preprocess_frame(b, 64))
 
 
 # ------------------------------------------------------------------------------------------ solve pose
@@ -383,7 +384,8 @@ def test_revisit_and_freeze_reach_reconstruct(tmp_path, monkeypatch):
     # every rule writes its first view whole (rate 1): one image revisited reads the same state under each rule
     assert rows[0]["Abs Rel"] == rows[1]["Abs Rel"]
     info = json.loads((out / "run_info.json").read_text(encoding="utf-8"))
-    assert info["protocol"]["revisit"] == "each clip fed 2 times, the last pass scored; state frozen after the first pass"
+    assert info["protocol"]["revisit"] == ("each clip fed 2 times, the last pass scored; "
+                                           "state frozen after the first pass")
 
 
 def make_bonn(root, n=2):

@@ -1,4 +1,6 @@
-"""Video-depth alignment and error metrics with the semantics of the official `eval/video_depth` code.
+"""Depth alignment and error metrics with the semantics of the official `eval/video_depth` code, and
+the single-image protocol of CUT3R's `eval/monodepth` (`monodepth_metrics`, `average_frames`: per-frame
+median scaling, dataset caps, valid-pixel-weighted averages).
 
 One alignment is fitted per sequence over all valid pixels of all frames pooled. The arithmetic runs
 in the promoted dtype of (prediction, GT), as the official torch code does: float32 for Sintel
@@ -10,9 +12,10 @@ dtype, float64 for Bonn/KITTI GT; the jitted loop runs under `jax.enable_x64` fo
 loss stops as soon as two consecutive losses round to the same float32, which on near-flat steps
 happens hundreds of steps before the float64 loss stops: that moved the fitted shift by up to
 0.01 on a KITTI sequence.) The pooled pixels are padded to a power-of-two length with a False
-weight, so the fit compiles once per size bucket, not once per valid-pixel count. The aligned prediction ``s * p + t`` is rounded after
-the product and after the sum, as torch's two kernels are; XLA on CPU would otherwise contract it into one FMA,
-which moved the fitted (s, t) by up to 3.5e-6 relative after 1000 steps.
+weight, so the fit compiles once per size bucket, not once per valid-pixel count. The aligned
+prediction ``s * p + t`` is rounded after the product and after the sum, as torch's two kernels
+are; XLA on CPU would otherwise contract it into one FMA, which moved the fitted (s, t) by up to
+3.5e-6 relative after 1000 steps.
 """
 
 from __future__ import annotations

@@ -29,8 +29,8 @@ from .runner import EvalResult
 LOWER_IS_BETTER = {"Abs Rel", "Sq Rel", "RMSE", "Log RMSE", "ate", "rpe_trans", "rpe_rot",
                    "acc", "acc_med", "comp", "comp_med"}
 SETTING_COLS = ("setting", "update", "tau", "reset_every")
-TITLES = {"video_depth": "Video depth", "monodepth": "Single-image depth", "pose": "Camera pose", "recon": "3D reconstruction",
-          "long": "Long sequences"}
+TITLES = {"video_depth": "Video depth", "monodepth": "Single-image depth", "pose": "Camera pose",
+          "recon": "3D reconstruction", "long": "Long sequences"}
 
 
 def device_info() -> list[str]:
