@@ -427,3 +427,11 @@ def test_video_depth_resizes_inputs_and_dumps_frames(tmp_path, monkeypatch):
     (row,) = _rows(out / "results.csv")
     assert all(float(row[k]) == ref[k] for k in D.METRIC_KEYS)
     assert "no_crop=True" in json.loads((out / "run_info.json").read_text(encoding="utf-8"))["protocol"]["input"]
+
+
+def test_dump_and_revisit_limits(tmp_path, capsys):
+    root = tmp_path / "none"
+    assert _eval("recon", "--dataset", "7scenes", "--root", root, "--dump") == 2
+    assert "--dump applies to video_depth, monodepth and pose" in capsys.readouterr().err
+    assert _eval("long", "--dataset", "tum", "--root", root, "--revisit", 2) == 2
+    assert "--long-source folders" in capsys.readouterr().err

@@ -120,6 +120,8 @@ def config_from_args(args):
         raise UserError("--freeze needs --revisit > 1 (it stops state updates after the first pass)")
     if args.task != "pose" and (args.solve_pose or args.pose_eval_stride != 1):
         raise UserError(f"--solve-pose and --pose-eval-stride apply to 'pose' only, not to '{args.task}'")
+    if args.dump and args.task not in ("video_depth", "monodepth", "pose"):
+        raise UserError(f"--dump applies to video_depth, monodepth and pose, not to '{args.task}'")
     if args.reset_baseline < 0:
         raise UserError(f"--reset-baseline must be >= 0, got {args.reset_baseline}")
     only = {"recon": ("recon_protocol", "kf_every", "crop", "icp_threshold"), "long": ("lengths",)}

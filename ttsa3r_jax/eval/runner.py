@@ -738,6 +738,9 @@ def run_long(cfg: EvalConfig, model=None) -> EvalResult:
         raise UserError(f"no long-sequence benchmark {cfg.dataset!r}; expected one of {', '.join(LONG_DATASETS)}")
     if cfg.long_source not in ("prefix", "folders"):
         raise UserError(f"long source must be 'prefix' or 'folders', got {cfg.long_source!r}")
+    if cfg.revisit > 1 and cfg.long_source == "prefix":
+        # a prefix of the second pass over the longest clip has seen the whole clip in the first pass
+        raise UserError("--revisit with 'long' needs --long-source folders (one run per length, as officially)")
     kind = LONG_DATASETS[cfg.dataset]
     lengths = sorted(set(cfg.lengths or LONG_LENGTHS[cfg.dataset]))
     if not lengths or lengths[0] < 2:
