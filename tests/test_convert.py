@@ -8,6 +8,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import chex
 import jax
 import numpy as np
 import pytest
@@ -84,8 +85,7 @@ def test_converted_directory_loads_and_reconstructs_identically(tmp_path):
     cfg0, sd, _ = read_official(FIXTURES / "tiny_dpt.pth")
     assert cfg == cfg0
     ref, _ = state_dict_to_params(sd, cfg0)
-    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(ref)):
-        np.testing.assert_array_equal(np.asarray(a), b)
+    chex.assert_trees_all_equal(jax.tree_util.tree_map(np.asarray, params), ref, strict=True)  # tree, dtypes, bits
     images = np.load(FIXTURES / "tiny_dpt_inputs.npz")["img"][:2].transpose(0, 2, 3, 1)
     p1 = ttsa3r_jax.reconstruct(ttsa3r_jax.load_model(tmp_path / "model"), images)
     p2 = ttsa3r_jax.reconstruct(ttsa3r_jax.load_model(FIXTURES / "tiny_dpt.pth"), images)

@@ -1,7 +1,8 @@
 """The import graph of ``ttsa3r_jax/`` and ``convert/`` (installed as ``ttsa3r_convert``), read with ``ast``: every
 import counts, at the top of a module and inside functions alike. No import circles; no private name
 (``from X import _name``) taken from another module; the protocols (``eval/``) and the trainer (``training/``)
-never reach up into the application shell (``app/``); ``import ttsa3r_jax`` loads no ``app/`` module."""
+never reach up into the application shell (``app/``); ``import ttsa3r_jax`` loads no ``app/`` module; the packages of
+the test extra only (chex, torch, pytest) are never imported by the runtime."""
 
 from __future__ import annotations
 
@@ -25,6 +26,8 @@ ALLOWED_PRIVATE = {
 }
 # import circles, as sorted module lists; eval/ work in progress (2026-12-19):
 ALLOWED_CYCLES = [["ttsa3r_jax.eval.monodepth", "ttsa3r_jax.eval.runner"]]
+# in pyproject's test extra, not in the runtime's dependencies
+TEST_ONLY = ("chex", "torch", "pytest")
 
 
 def _modules() -> dict:
@@ -184,3 +187,13 @@ def test_import_ttsa3r_jax_loads_no_application_module():
             seen.add(m)
             todo.extend(graph[m])
     assert not sorted(m for m in seen if m.startswith("ttsa3r_jax.app")), sorted(seen)
+
+
+def test_the_runtime_never_imports_test_only_packages():
+    bad = []
+    for module, (path, _) in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            bad += [f"{module}:{node.lineno} imports {n}" for n in names if n.split(".")[0] in TEST_ONLY]
+    assert not bad, "\n".join(bad)

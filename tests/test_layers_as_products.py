@@ -3,6 +3,9 @@ flax modules they replace: the same parameter trees from the same key, and the s
 order (bit for bit at the model's own shapes, measured on CPU; other shapes can differ by an ulp because XLA's
 convolution and its product accumulate the channels in different orders)."""
 
+import functools
+
+import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -13,11 +16,9 @@ from ttsa3r_jax.model.layers import PatchConv, PatchConvTranspose
 
 
 def _same_tree(a, b):
-    la, lb = jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves_with_path(b)
-    assert [p for p, _ in la] == [p for p, _ in lb]
-    for (_, x), (_, y) in zip(la, lb):
-        assert x.shape == y.shape and x.dtype == y.dtype
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    """Same paths, shapes, dtypes and values (chex, strict: no dtype promotion)."""
+    as_numpy = functools.partial(jax.tree_util.tree_map, np.asarray)
+    chex.assert_trees_all_equal(as_numpy(a), as_numpy(b), strict=True)
 
 
 @pytest.mark.parametrize("shape,features,size,use_bias", [
