@@ -435,3 +435,21 @@ def test_dump_and_revisit_limits(tmp_path, capsys):
     assert "--dump applies to video_depth, monodepth and pose" in capsys.readouterr().err
     assert _eval("long", "--dataset", "tum", "--root", root, "--revisit", 2) == 2
     assert "--long-source folders" in capsys.readouterr().err
+
+
+def test_pred_traj_equals_the_evo_trajectory_the_official_writer_prints():
+    """The official save_tum_poses builds an evo PoseTrajectory3D from (xyz of the float32 pose, scipy's quaternion
+    w first) with timestamps 0, 1, ... and prints its fields with str(); ours gives the same bytes."""
+    evo_traj = pytest.importorskip("evo.core.trajectory")
+    rng = np.random.default_rng(8)
+    c2w = np.tile(np.eye(4, dtype=np.float32), (5, 1, 1))
+    for i in range(5):
+        c2w[i, :3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+        c2w[i, :3, 3] = rng.normal(size=3)
+    quat = Rotation.from_matrix(c2w[:, :3, :3]).as_quat()
+    traj = evo_traj.PoseTrajectory3D(positions_xyz=c2w[:, :3, 3].astype(np.float64),
+                                     orientations_quat_wxyz=quat[:, [3, 0, 1, 2]],
+                                     timestamps=np.arange(5).astype(float))
+    ref = "".join(f"{traj.timestamps[i]} {' '.join(map(str, traj.positions_xyz[i]))} "
+                  f"{' '.join(map(str, traj.orientations_quat_wxyz[i]))}\n" for i in range(5))
+    assert dumps.tum_lines(c2w) == ref
