@@ -15,7 +15,11 @@ happens hundreds of steps before the float64 loss stops: that moved the fitted s
 weight, so the fit compiles once per size bucket, not once per valid-pixel count. The aligned
 prediction ``s * p + t`` is rounded after the product and after the sum, as torch's two kernels
 are; XLA on CPU would otherwise contract it into one FMA, which moved the fitted (s, t) by up to
-3.5e-6 relative after 1000 steps.
+3.5e-6 relative after 1000 steps. What is left is the order of the float32 sum of the scale
+gradient sum(sign(r) * p): ours is accumulated in float64 and rounded once, torch's CPU kernel is a
+float32 cascade (ATen's multi_row_sum over 8-lane vectors) whose full reductions are also split by
+thread count. With that one sum replaced by a float64 one, torch's loop gives our (s, t) bit for bit
+(2026-12-19, torch 2.13 CPU; a torch loop with an emulated float32 cascade gives torch's own).
 """
 
 from __future__ import annotations
