@@ -75,8 +75,9 @@ def test_one_program_serves_every_gate_setting(tiny_dpt, images, monkeypatch):
     """Rule, tau and fusion are traced: changing them reuses the compiled program. (Frames of a width no other test
     uses, so the first call traces without clearing the program cache that the rest of the suite shares.)"""
     traced = []
-    real = api.scan_views
-    monkeypatch.setattr(api, "scan_views", lambda *a, **k: traced.append(1) or real(*a, **k))
+    from ttsa3r_jax import forward
+    real = forward.scan_views
+    monkeypatch.setattr(forward, "scan_views", lambda *a, **k: traced.append(1) or real(*a, **k))
     for update, tau, fusion in [("cut3r", 1.5, "mul"), ("ttt3r", 1.5, "mul"), ("ttsa3r", 0.7, "avg"),
                                 ("taum", 2.0, "max")]:
         ttsa3r_jax.reconstruct(tiny_dpt, images[:2, :, :80], update=update, tau=tau, fusion=fusion)
@@ -95,13 +96,13 @@ def test_one_program_serves_every_gate_setting(tiny_dpt, images, monkeypatch):
     (dict(stacking="pmap"), "stacking"),
 ])
 def test_bad_options_fail_before_compiling(tiny_dpt, images, kwargs, needle, monkeypatch):
-    monkeypatch.setattr(api, "_compiled", lambda *a, **k: pytest.fail("compiled before validating"))
+    monkeypatch.setattr(api, "chunk_program", lambda *a, **k: pytest.fail("compiled before validating"))
     with pytest.raises(ValueError, match=needle):
         ttsa3r_jax.reconstruct(tiny_dpt, images, **kwargs)
 
 
 def test_bad_images(tiny_dpt, images, monkeypatch):
-    monkeypatch.setattr(api, "_compiled", lambda *a, **k: pytest.fail("compiled before validating"))
+    monkeypatch.setattr(api, "chunk_program", lambda *a, **k: pytest.fail("compiled before validating"))
     with pytest.raises(ValueError, match=r"\(T, 3, H, W\)"):
         ttsa3r_jax.reconstruct(tiny_dpt, images.transpose(0, 3, 1, 2))
     with pytest.raises(ValueError, match="no frames"):
@@ -126,17 +127,14 @@ def test_bad_images(tiny_dpt, images, monkeypatch):
 @pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_memory_does_not_grow_with_frames(tiny_dpt, images):
     """The compiled scan's temporary buffers are the same for 6 and 24 frames (only the stacked outputs grow)."""
-    from ttsa3r_jax import gates
-    from ttsa3r_jax.recurrent import StepOptions, scan_views, view_schedule
+    from ttsa3r_jax.forward import forward
 
     cfg = tiny_dpt.cfg
-    fn = jax.jit(lambda p, g, im, f, r, v: scan_views(p, cfg, g, im, f, r, v, StepOptions()))
-    gate = gates.gate_config("ttsa3r")
+    fn = jax.jit(lambda p, im: forward(p, cfg, im, update="ttsa3r"))
     temps = []
     for t in (6, 24):
         imgs = np.resize(images, (t,) + images.shape[1:])
-        frames, resets, _ = view_schedule(t, None)
-        compiled = fn.lower(tiny_dpt.params, gate, imgs, frames, resets, np.ones(t, bool)).compile()
+        compiled = fn.lower(tiny_dpt.params, imgs).compile()
         stats = compiled.memory_analysis()
         if stats is None:
             pytest.skip("backend gives no memory analysis")

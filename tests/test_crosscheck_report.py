@@ -10,7 +10,8 @@ import pytest
 
 import ttsa3r_jax
 from ttsa3r_jax import gates
-from ttsa3r_jax.recurrent import StepOptions, encode, initial_carry, scan_views, view_schedule
+from ttsa3r_jax.forward import gather_views, run_views, schedule, start_state
+from ttsa3r_jax.recurrent import StepOptions, encode, initial_carry
 
 from conftest import FIXTURES, golden, rel_err
 
@@ -56,16 +57,18 @@ def test_frame0_is_identical_across_rules(tiny_dpt, images):
             np.testing.assert_array_equal(np.asarray(other[key][0]), np.asarray(runs[0][key][0]))
 
 
-@pytest.mark.slow  # a scan_views compile per rule
+@pytest.mark.slow  # a scan compile per rule
 @pytest.mark.parametrize("mode", ["cut3r", "ttt3r", "ttsa3r"])
 def test_reset_paths(tiny_dpt, images, mode):
     """After a reset the state is the initial one; whether the view after it takes the ``pose_token`` parameter
     (TTT3R path) or reads the reset memory (TTSA3R path) is our default per rule, compared with what the report
     measured on the official code (``pose_in_after_reset_equals_frame0_pose_in``, ``reset_state_equals_init``)."""
-    frames, resets, dups = view_schedule(images.shape[0], 3)
+    sched = schedule(images.shape[0], 3)
+    dups = sched.duplicate
     opts = StepOptions(return_states=True)  # pose_param_after_reset=None: each rule's official path, our choice
-    _, out = scan_views(tiny_dpt.params, tiny_dpt.cfg, gates.gate_config(mode), jnp.asarray(images), frames, resets,
-                        np.ones(frames.shape, bool), opts)
+    state = start_state(tiny_dpt.params, tiny_dpt.cfg, images.shape[1:3])
+    _, out = run_views(tiny_dpt.params, tiny_dpt.cfg, gates.gate_config(mode), state,
+                       gather_views(jnp, sched, jnp.asarray(images)), opts)
     token = np.asarray(tiny_dpt.params["pose_token"][0, 0])
     init = np.asarray(out["state_in"][0])
     after = np.flatnonzero(dups)

@@ -15,7 +15,6 @@ import pytest
 
 import ttsa3r_jax
 from ttsa3r_jax import api, gates
-from ttsa3r_jax.recurrent import StepOptions, bucket_size, view_schedule
 from ttsa3r_jax.streaming import Reconstructor
 
 from conftest import EXAMPLES, FIXTURES, golden
@@ -66,16 +65,16 @@ def test_requested_outputs_are_bit_identical_to_a_full_run(tiny_dpt, images, ful
 @pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_outputs_skip_the_heads_they_do_not_need(tiny_dpt, images):
     """XLA's cost analysis of the program shrinks when heads are left out (they are not computed at all)."""
-    t = images.shape[0]
-    frames, resets, dups = view_schedule(t, None)
+    from ttsa3r_jax.forward import gather_views, schedule, start_state, step_options
+    sched = schedule(4)
     gate = gates.gate_config("ttsa3r")
-    args = (tiny_dpt.params, gate, images[:4], frames[:4], resets[:4], np.ones(4, bool), np.arange(4, dtype=np.int32),
-            np.ones(4, bool))
+    views = gather_views(np, sched, images[:4])
+    state = start_state(tiny_dpt.params, tiny_dpt.cfg, images.shape[1:3])
     flops = {}
     for name, outputs in [("all", None), ("depth+pose", ("depth", "cam_to_world")), ("pose", ("cam_to_world",))]:
-        opts = StepOptions(heads=api.heads_for(outputs))
-        cost = api._compiled(tiny_dpt.cfg, opts, False, False, "anchored", outputs).lower(*args).compile()
-        cost = cost.cost_analysis()
+        opts = step_options(None, outputs)
+        program = api.chunk_program(tiny_dpt.cfg, opts, False, False, "anchored", outputs)
+        cost = program.lower(tiny_dpt.params, gate, state, views).compile().cost_analysis()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
         flops[name] = cost["flops"]
     # three DPT heads dominate the tiny model: one head left is about a third, none is a small fraction
@@ -91,7 +90,7 @@ def test_heads_for_outputs():
 
 
 def test_bad_outputs_fail_before_compiling(tiny_dpt, images, monkeypatch):
-    monkeypatch.setattr(api, "_compiled", lambda *a, **k: pytest.fail("compiled before validating"))
+    monkeypatch.setattr(api, "chunk_program", lambda *a, **k: pytest.fail("compiled before validating"))
     with pytest.raises(ValueError, match="unknown output.*depthh"):
         ttsa3r_jax.reconstruct(tiny_dpt, images, outputs=("depthh",))
     with pytest.raises(ValueError, match="unknown output.*state_out"):
@@ -100,25 +99,46 @@ def test_bad_outputs_fail_before_compiling(tiny_dpt, images, monkeypatch):
         ttsa3r_jax.reconstruct(tiny_dpt, images, outputs=())
 
 
-def test_bucket_sizes():
-    assert [bucket_size(n) for n in (1, 2, 4, 5, 8, 9, 16, 17)] == [4, 4, 4, 8, 8, 16, 16, 32]
-
-
-def test_a_new_length_in_the_bucket_compiles_nothing(tiny_dpt, images, full):
-    ttsa3r_jax.reconstruct(tiny_dpt, images[:5], update="ttt3r")   # bucket 8: compiles
+def test_a_new_length_compiles_nothing(tiny_dpt, images, full):
+    """Every length runs through the one chunk program: after a 6-frame call, lengths 9, 4, 13 and 1 compile
+    nothing (backend compiles counted with jax.monitoring)."""
+    ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttt3r")
     before = COUNTER.count
     pred = {}
-    for t in (6, 7, 8, 5):
+    for t in (9, 4, 13, 1):
         pred[t] = ttsa3r_jax.reconstruct(tiny_dpt, np.resize(images, (t,) + images.shape[1:]), update="ttt3r")
         assert pred[t]["depth"].shape[0] == t
     assert COUNTER.count == before, f"{COUNTER.count - before} compilations for new lengths"
-    # padding changes nothing: the first frames of a longer run equal a run of those frames alone
+    # chunks change nothing: the first frames of a longer run equal a run of those frames alone
     for key in ("depth", "cam_to_world", "update_rate", "conf"):
-        assert np.array_equal(pred[6][key][:5], pred[5][key]), key
+        assert np.array_equal(pred[9][key][:4], pred[4][key]), key
+        assert np.array_equal(pred[13][key][:9], pred[9][key]), key
+
+
+def test_padding_views_are_skipped(tiny_dpt, images):
+    """A chunk's padding views take the lax.cond branch that computes nothing: their outputs are exactly zero
+    and the state after them is the state after the last real view."""
+    from ttsa3r_jax.forward import gather_views, schedule, start_state, step_options
+    from ttsa3r_jax.validation import pad_axis
+    sched = schedule(5)
+    views = gather_views(np, sched, images[:5])
+    padded = jax.tree_util.tree_map(lambda x: pad_axis(np.asarray(x), 8), views)
+    opts = step_options(None, None)
+    program = api.chunk_program(tiny_dpt.cfg, opts, False, False)
+    state0 = start_state(tiny_dpt.params, tiny_dpt.cfg, images.shape[1:3])
+    gate = gates.gate_config("ttsa3r")
+    state, out = program(tiny_dpt.params, gate, state0, padded)
+    state5, out5 = program(tiny_dpt.params, gate, state0, jax.tree_util.tree_map(
+        lambda x: pad_axis(np.asarray(x)[:5], 8), views))
+    assert np.all(np.asarray(out["pts3d_in_self_view"][5:]) == 0)
+    assert np.all(np.asarray(out["update_rate"][5:]) == 0)
+    assert np.abs(np.asarray(out["pts3d_in_self_view"][:5])).min() >= 0 and np.any(out["pts3d_in_self_view"][4])
+    for a, b in zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(state5)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_padded_run_equals_the_unpadded_frames(tiny_dpt, images, full):
-    """T = 6 runs in a bucket of 8 views; a run of the first 4 frames (bucket 4, no padding) agrees with it."""
+    """T = 6 runs in a chunk of 8 views; a run of the first 4 frames agrees with it."""
     four = ttsa3r_jax.reconstruct(tiny_dpt, images[:4], update="ttsa3r")
     for key in full:
         np.testing.assert_allclose(four[key], full[key][:4], rtol=0, atol=2e-6 * max(1.0, np.abs(full[key]).max()),
@@ -150,7 +170,7 @@ def test_streaming_outputs_equal_reconstruct(tiny_dpt, images, full):
     (lambda x: x * 1.1, r"\[-1, 1\]"),
 ])
 def test_image_values_are_checked_before_compiling(tiny_dpt, images, monkeypatch, bad, needle):
-    monkeypatch.setattr(api, "_compiled", lambda *a, **k: pytest.fail("compiled before validating"))
+    monkeypatch.setattr(api, "chunk_program", lambda *a, **k: pytest.fail("compiled before validating"))
     with pytest.raises(ValueError, match=needle):
         ttsa3r_jax.reconstruct(tiny_dpt, bad(images))
     with pytest.raises(ValueError, match="load_images"):

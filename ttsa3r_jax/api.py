@@ -187,7 +187,8 @@ def _run(model, images, gate, update, reset_every, resets, reset_pose, pose_chai
         if not batched:
             raise UserError("mesh= splits a batch of videos: pass lengths= (one video: a batch of one)")
         imgs, lengths, rays = sharding_lib.pad_batch(mesh, imgs, lengths, rays)
-    options = step_options(update, outputs, return_states, reset_pose, read_only, rays is not None)
+    # the rule stays traced (GateConfig.rule): one program serves every gate setting
+    options = step_options(None, outputs, return_states, reset_pose, read_only, rays is not None)
     sched = schedule(t, reset_every, resets, revisit, freeze)
     # a single run has nothing to stack: one program whatever ``stacking`` says
     state, out = run_schedule(model, gate, sched, imgs, rays, views_in["image_mask"], views_in["ray_mask"],

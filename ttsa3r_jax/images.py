@@ -26,6 +26,8 @@ __all__ = [
     "IMAGE_EXTENSIONS",
     "list_image_files",
     "resize_and_crop",
+    "crop_geometry",
+    "intrinsics_after_crop",
     "normalize_uint8",
     "preprocess_frame",
     "load_images",
@@ -54,17 +56,17 @@ def _resize_long_side(img: PIL.Image.Image, long_side: int) -> PIL.Image.Image:
     return img.resize(target, method)
 
 
-def resize_and_crop(img: PIL.Image.Image, size: int = 512, square_ok: bool = False) -> PIL.Image.Image:
-    """Resize and crop an RGB PIL image exactly like the official loader (see module docstring)."""
+def crop_geometry(width: int, height: int, size: int = 512, square_ok: bool = False):
+    """The official resize-and-crop of a ``width x height`` image as numbers: ``((resized_w, resized_h),
+    crop_box)``, the box ``(left, top, right, bottom)`` as Pillow receives it (floats where the official code
+    passes floats; Pillow rounds them)."""
     size = _check_size(size)
-    w0, h0 = img.size
+    w0, h0 = width, height
     if w0 <= 0 or h0 <= 0:
         raise UserError(f"image has an empty size {w0}x{h0}")
-    if size == 224:
-        img = _resize_long_side(img, round(size * max(w0 / h0, h0 / w0)))
-    else:
-        img = _resize_long_side(img, size)
-    w, h = img.size
+    long_side = round(size * max(w0 / h0, h0 / w0)) if size == 224 else size
+    longest = max(w0, h0)
+    w, h = (int(round(side * long_side / longest)) for side in (w0, h0))
     cx, cy = w // 2, h // 2
     if size == 224:
         half = min(cx, cy)
@@ -75,9 +77,39 @@ def resize_and_crop(img: PIL.Image.Image, size: int = 512, square_ok: bool = Fal
         if not square_ok and w == h:
             half_h = 3 * half_w / 4  # float on purpose: Pillow rounds the box, as in the official code
         box = (cx - half_w, cy - half_h, cx + half_w, cy + half_h)
+    return (w, h), box
+
+
+def resize_and_crop(img: PIL.Image.Image, size: int = 512, square_ok: bool = False) -> PIL.Image.Image:
+    """Resize and crop an RGB PIL image exactly like the official loader (see module docstring)."""
+    size = _check_size(size)
+    w0, h0 = img.size
+    (w, h), box = crop_geometry(w0, h0, size, square_ok)
+    longest = max(img.size)
+    method = PIL.Image.LANCZOS if longest > max(w, h) else PIL.Image.BICUBIC
+    img = img.resize((w, h), method)
     out = img.crop(box)
     if out.size[0] == 0 or out.size[1] == 0:
         raise UserError(f"image {w0}x{h0} is too small for size={size}: crop would be {out.size[0]}x{out.size[1]}")
+    return out
+
+
+def intrinsics_after_crop(intrinsics, width: int, height: int, size: int = 512, square_ok: bool = False):
+    """Camera intrinsics ``(..., 3, 3)`` of a ``width x height`` image mapped through the loader's resize and crop
+    (:func:`crop_geometry`) to the model's frames: pixel centres scale as ``(x + 0.5) * s - 0.5`` per axis, then
+    the crop's top-left corner (rounded as Pillow rounds it) is subtracted. Returns float64."""
+    k = np.array(intrinsics, np.float64)
+    if k.shape[-2:] != (3, 3):
+        raise UserError(f"intrinsics must be 3x3 matrices, got shape {k.shape}")
+    (w, h), box = crop_geometry(width, height, size, square_ok)
+    left, top = int(round(box[0])), int(round(box[1]))
+    sx, sy = w / width, h / height
+    out = k.copy()
+    out[..., 0, 0] = k[..., 0, 0] * sx
+    out[..., 0, 1] = k[..., 0, 1] * sx
+    out[..., 1, 1] = k[..., 1, 1] * sy
+    out[..., 0, 2] = (k[..., 0, 2] + 0.5) * sx - 0.5 - left
+    out[..., 1, 2] = (k[..., 1, 2] + 0.5) * sy - 0.5 - top
     return out
 
 

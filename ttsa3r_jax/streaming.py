@@ -116,7 +116,7 @@ class Reconstructor:
         n_frames = imgs.shape[0]
         local_resets = [r - self.frames_seen for r in self.resets if 0 <= r - self.frames_seen < n_frames]
         sched = schedule(n_frames, self.reset_every, local_resets, start=self.frames_seen)
-        options = step_options(self.update, self.outputs, self.return_states, self.reset_pose, self.read_only,
+        options = step_options(None, self.outputs, self.return_states, self.reset_pose, self.read_only,
                                views["ray_maps"] is not None)
         self.final_state, out = api.run_schedule(
             self.model, self.gate, sched, imgs, views["ray_maps"], views["image_mask"], views["ray_mask"],

@@ -382,7 +382,8 @@ def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opt
     t0 = time.perf_counter()
     try:
         pred = reconstruct(model, images, opts.update, tau=opts.tau, fusion=opts.fusion,
-                           reset_every=opts.reset_every, lengths=lengths, outputs=outputs, mesh=mesh)
+                           reset_every=opts.reset_every, resets=opts.reset_at, reset_pose=opts.reset_pose,
+                           pose_chaining=opts.pose_chaining, lengths=lengths, outputs=outputs, mesh=mesh)
     except Exception as err:
         for i in order:
             rows[i].status, rows[i].error = "failed", f"batch of {len(order)} failed: {_one_line(err)}"

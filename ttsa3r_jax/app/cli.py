@@ -18,7 +18,7 @@ from typing import Optional, Sequence
 __all__ = ["main", "build_parser"]
 
 from ..gates import RULES
-from .options import (DEMO_SIZE, add_model_options, add_output_options, image_size, port, positive_int,
+from .options import (DEMO_SIZE, add_model_options, add_output_options, add_view_options, image_size, port, positive_int,
                       run_options)
 
 
@@ -77,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="model resolution: 512 (long side, for the 512 DPT models; default) or 224 (square "
                         "crop, for the 224 linear model); other multiples of 16 work for experiments")
     add_model_options(p)
+    add_view_options(p)
     add_output_options(p)
     _add_viewer_options(p)
     p.add_argument("--global-align", action="store_true",
@@ -112,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(_ttsa3r_handler=_cmd_demo)
 
     _add_view(sub)
+    _add_query(sub)
     from .batch import add_batch_parser  # ttsa3r batch: many inputs, device-sized batches (app/batch.py)
 
     add_batch_parser(sub)
@@ -221,6 +223,40 @@ def _add_viewer_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rerun", default=None, metavar="FILE.rrd",
                    help="also write a Rerun recording (rerun-sdk, extra 'rerun'): per-frame image, depth, "
                         "confidence, points and pinhole camera with its pose on a 'frame' timeline")
+
+
+def _add_query(sub) -> None:
+    p = sub.add_parser(
+        "query", help="render virtual cameras from the state a 'ttsa3r run' saved",
+        description="Render each camera of a trajectory from the final state saved by 'ttsa3r run' in "
+                    "OUT_DIR/state/ (CUT3R's inference_step: the camera's ray map is decoded against the state, "
+                    "which is not changed): depth PNG16, colour PNG, a PLY of the points in the run's world, "
+                    "predictions.npz and a contact sheet query.png in QDIR.",
+        epilog="TRAJ poses are in the run's world frame (the run's own trajectory_tum.txt, transforms.json or "
+               "colmap/images.txt are), or in the frame of the --poses trajectory of the run, which is mapped "
+               "the same way. Example: ttsa3r query out/clip --poses novel.txt --checkpoint cut3r_512 --out q")
+    p.add_argument("out_dir", metavar="OUT_DIR", help="a directory written by 'ttsa3r run' (with its state/)")
+    p.add_argument("--poses", required=True, metavar="TRAJ",
+                   help="camera-to-world poses of the virtual cameras (TUM, COLMAP images.txt, transforms.json)")
+    p.add_argument("--intrinsics", default=None, metavar="fx,fy,cx,cy|FILE",
+                   help="their intrinsics, for the run's input frames (default: those in TRAJ when they belong "
+                        "to the run's frame size, else the run's first frame's)")
+    p.add_argument("--checkpoint", required=True, metavar="PATH", help="the checkpoint of the run")
+    p.add_argument("--out", required=True, metavar="QDIR", help="output directory (must not exist or be empty)")
+    p.add_argument("--conf-threshold", type=float, default=1.5, metavar="C",
+                   help="points with conf_self >= C go into points.ply (default: %(default)s)")
+    p.add_argument("--overwrite", action="store_true", help="replace QDIR if it exists and is not empty")
+    p.add_argument("--quiet", action="store_true", help="no messages")
+    p.set_defaults(_ttsa3r_handler=_cmd_query)
+
+
+def _cmd_query(args) -> int:
+    from .query_job import query_job
+
+    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    query_job(args.out_dir, args.poses, args.checkpoint, args.out, intrinsics=args.intrinsics,
+              conf_threshold=args.conf_threshold, overwrite=args.overwrite, log=log)
+    return 0
 
 
 def _add_view(sub) -> None:

@@ -15,8 +15,9 @@ from typing import Optional
 
 from ..errors import UserError
 from ..gates import DEFAULT_FUSION, DEFAULT_RULE, DEFAULT_TAU, FUSIONS, RULES, check_tau
+from ..validation import POSE_CHAININGS
 
-__all__ = ["RunOptions", "run_options", "add_model_options", "add_output_options", "positive_int",
+__all__ = ["RunOptions", "run_options", "add_model_options", "add_view_options", "add_output_options", "positive_int",
            "positive_float", "finite_float", "tau", "output_list", "image_size", "port", "DEMO_SIZE"]
 
 #: demo resolution: the default model's training resolution (128x128 frames stay 128x128)
@@ -49,6 +50,14 @@ class RunOptions:
     progress: bool = True
     seed: int = 0
     outputs: Optional[tuple] = None  # extra outputs for predictions.npz (None: all); EXPORT_OUTPUTS always
+    reset_at: tuple = ()  # frame indices after which state and memory reset
+    reset_pose: Optional[str] = None  # None: each rule's official path; "token" or "inquire"
+    pose_chaining: str = "anchored"
+    revisit: int = 1
+    freeze: bool = False
+    poses: Optional[str] = None  # a trajectory file: every frame gets image + ray map (app/known_cameras.py)
+    intrinsics: Optional[str] = None  # fx,fy,cx,cy or a file, for the source frames (with poses)
+    save_state: bool = True  # the final state in OUT/state/ (for ttsa3r query)
 
     def validate(self) -> "RunOptions":
         """Raise UserError naming the first bad option."""
@@ -71,6 +80,15 @@ class RunOptions:
         if self.outputs is not None:
             from ..validation import check_outputs
             check_outputs(self.outputs, False)
+        from ..forward import check_resets, check_revisit
+        from ..validation import POSE_CHAININGS, reset_pose_param
+        self.reset_at = check_resets(self.reset_at)
+        reset_pose_param(self.reset_pose)
+        if self.pose_chaining not in POSE_CHAININGS:
+            raise UserError(f"--pose-chaining must be one of {', '.join(POSE_CHAININGS)}, got {self.pose_chaining!r}")
+        check_revisit(self.revisit)
+        if self.intrinsics is not None and self.poses is None:
+            raise UserError("--intrinsics needs --poses (the cameras they belong to)")
         if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
             raise UserError(f"--voxel-size must be a positive number, got {self.voxel_size!r}")
         return self
@@ -136,6 +154,17 @@ def output_list(text: str) -> tuple:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
+def frame_list(text: str) -> tuple:
+    """``120,240`` -> (120, 240): frame indices >= 0."""
+    try:
+        vals = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected frame indices like 120,240, got {text!r}") from None
+    if not vals or min(vals) < 0:
+        raise argparse.ArgumentTypeError(f"expected frame indices >= 0 like 120,240, got {text!r}")
+    return vals
+
+
 def image_size(text: str) -> int:
     try:
         value = int(text)
@@ -172,6 +201,34 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--reset-every", type=positive_int, default=_DEFAULTS.reset_every, metavar="N",
                    help="reset state and memory after every N-th frame (TTT3R's long-video mode); poses are "
                         "chained into one world frame (default: never)")
+    g.add_argument("--reset-at", type=frame_list, default=_DEFAULTS.reset_at, metavar="I,J,...",
+                   help="reset state and memory after these frame indices (0-based, beside --reset-every)")
+    g.add_argument("--reset-pose", choices=("token", "inquire"), default=_DEFAULTS.reset_pose,
+                   help="pose token of the view after a reset: the pose_token parameter (TTT3R) or a read of the "
+                        "reset memory (TTSA3R); default: each rule's official code")
+    g.add_argument("--pose-chaining", choices=POSE_CHAININGS, default=_DEFAULTS.pose_chaining,
+                   help="how the poses of chunks between resets join: anchored (each chunk starts at the last pose "
+                        "of the one before) or ttt3r_demo (TTT3R demo.py); default: %(default)s")
+
+
+
+def add_view_options(p: argparse.ArgumentParser) -> None:
+    """``ttsa3r run``'s view options: revisit passes and known cameras (CUT3R's view model)."""
+    g = p.add_argument_group("revisit and known cameras")
+    g.add_argument("--revisit", type=positive_int, default=_DEFAULTS.revisit, metavar="R",
+                   help="show the frames R times (official demo/eval --revisit); the last pass is written")
+    g.add_argument("--freeze", action="store_true",
+                   help="with --revisit: the passes after the first read the state without writing it")
+    g = p.add_argument_group("known cameras")
+    g.add_argument("--poses", default=None, metavar="TRAJ",
+                   help="camera-to-world poses of the frames (TUM .txt, COLMAP images.txt or nerfstudio "
+                        "transforms.json, one per processed frame): every frame gets its image and the camera's "
+                        "ray map; poses are re-expressed relative to the first")
+    g.add_argument("--intrinsics", default=None, metavar="fx,fy,cx,cy|FILE",
+                   help="intrinsics of the input frames for --poses (default: those in TRAJ); mapped through the "
+                        "loader's resize and crop")
+    g.add_argument("--no-state", action="store_true",
+                   help="do not save the final state in DIR/state/ (saved by default, for 'ttsa3r query')")
 
 
 def add_output_options(p: argparse.ArgumentParser) -> None:
@@ -214,13 +271,15 @@ def add_output_options(p: argparse.ArgumentParser) -> None:
 
 
 _FLAG_FIELDS = ("update", "tau", "fusion", "reset_every", "size", "square_ok", "frame_interval", "max_frames",
-                "chunk_size", "conf_threshold", "voxel_size", "stride", "max_points", "overwrite", "outputs", "layout")
+                "chunk_size", "conf_threshold", "voxel_size", "stride", "max_points", "overwrite", "outputs", "layout",
+                "reset_at", "reset_pose", "pose_chaining", "revisit", "freeze", "poses", "intrinsics")
 
 
 def run_options(args: argparse.Namespace, **overrides) -> RunOptions:
     """The :class:`RunOptions` of parsed flags (those a command lacks keep their defaults), then ``overrides``."""
     fields = {f: getattr(args, f) for f in _FLAG_FIELDS if hasattr(args, f)}
     fields.update(glb=not getattr(args, "no_glb", False), previews=not getattr(args, "no_previews", False),
-                  save_cameras=getattr(args, "save_cameras", False), progress=not getattr(args, "quiet", False))
+                  save_cameras=getattr(args, "save_cameras", False), progress=not getattr(args, "quiet", False),
+                  save_state=not getattr(args, "no_state", False))
     fields.update(overrides)
     return RunOptions(**fields)

@@ -302,13 +302,56 @@ def write_staged(out: Path, write: Callable[[Path], "RunResult"], finalize=None)
 
 
 def reconstructor_for(model, opts: RunOptions):
-    """The streaming :class:`~ttsa3r_jax.streaming.Reconstructor` of a run: its rule and gate options, and the
-    outputs it asked for plus those the exports need (None: all)."""
+    """The streaming :class:`~ttsa3r_jax.streaming.Reconstructor` of a run: its rule, gate, reset and pose-chaining
+    options, and the outputs it asked for plus those the exports need (None: all)."""
     from ..streaming import Reconstructor
 
     outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
     return Reconstructor(model, opts.update, tau=opts.tau, fusion=opts.fusion, reset_every=opts.reset_every,
+                         resets=opts.reset_at, reset_pose=opts.reset_pose, pose_chaining=opts.pose_chaining,
                          outputs=outputs)
+
+
+STATE_DIR = "state"
+CAMERAS_NAME = "cameras.json"  # in STATE_DIR: how the run's frames and world relate to the input (ttsa3r query)
+
+
+class _KnownRays:
+    """Ray maps of the frames of a run with ``--poses``: the trajectory re-expressed relative to its first pose,
+    the intrinsics at the model's frames (app/known_cameras.py); checked before anything is computed."""
+
+    def __init__(self, opts: RunOptions, source: FrameSource):
+        from . import known_cameras as kc
+        from ..images import crop_geometry
+
+        cams = kc.read_trajectory(opts.poses)
+        if source.num_frames is not None:
+            kc.check_count(cams, source.num_frames, opts.poses)
+        self.num = len(cams)
+        self.rel, self.to_run = kc.relative_to_first(cams.c2w)
+        self.source_size = source.original_size()
+        (_, _), box = crop_geometry(self.source_size[1], self.source_size[0], opts.size, opts.square_ok)
+        box = [int(round(v)) for v in box]
+        self.frame_size = (box[3] - box[1], box[2] - box[0])
+        if opts.intrinsics is not None:
+            k, given = kc.parse_intrinsics(opts.intrinsics, len(cams)), None
+        elif cams.intrinsics is not None:
+            k, given = cams.intrinsics, cams.image_size
+        else:
+            raise UserError(f"{opts.poses} holds no intrinsics: give --intrinsics fx,fy,cx,cy (of the input frames)")
+        k = kc.model_intrinsics(k, self.source_size, given, self.frame_size, opts.size, opts.square_ok,
+                                opts.intrinsics or opts.poses)
+        self.k = np.broadcast_to(k, (len(cams), 3, 3)) if len(k) == 1 else k
+
+    def for_frames(self, first: int, n: int, hw) -> np.ndarray:
+        from ..geometry import ray_map
+
+        if first + n > self.num:
+            raise UserError(f"the input has more frames than the {self.num} poses of the trajectory")
+        if tuple(hw) != self.frame_size:
+            raise UserError(f"frames are {hw[1]}x{hw[0]}, the intrinsics were mapped for {self.frame_size[1]}x"
+                            f"{self.frame_size[0]}")
+        return np.asarray(ray_map(self.rel[first:first + n], self.k[first:first + n], hw[0], hw[1]))
 
 
 def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: RunOptions, log,
@@ -327,19 +370,41 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
     arrays = _NpzStream(tmp / ".arrays")
     cloud = _PointSample(opts.max_points, opts.seed)
     got = _Collected()
-    bar = tqdm(total=source.num_frames, unit="frame", desc="reconstructing", disable=not opts.progress,
+    rays = _KnownRays(opts, source) if opts.poses else None
+    total = None if source.num_frames is None else source.num_frames * opts.revisit
+    bar = tqdm(total=total, unit="frame", desc="reconstructing", disable=not opts.progress,
                dynamic_ncols=True, file=sys.stderr)
+    n_frames = None
     try:
-        for chunk in source.chunks(opts.chunk_size):
-            t0 = time.perf_counter()
-            pred = {k: np.asarray(v) for k, v in rec.push_chunk(chunk.images).items()}
-            got.compute_s += time.perf_counter() - t0
-            n = _add_chunk(tmp, opts, chunk, pred, arrays, cloud, got)
-            bar.update(n)
+        for p in range(opts.revisit):  # revisit passes: only the last one is written
+            src = source if p == 0 else reopen(source)
+            last, seen = p == opts.revisit - 1, 0
+            if p == 1 and opts.reset_at:  # the listed resets apply in every pass
+                rec.resets = tuple(r + q * n_frames for q in range(opts.revisit) for r in opts.reset_at)
+                rec.settings["resets"] = list(rec.resets)
+            for chunk in src.chunks(opts.chunk_size):
+                t0 = time.perf_counter()
+                kw = {}
+                if rays is not None:
+                    kw["ray_maps"] = rays.for_frames(seen, len(chunk), chunk.images.shape[1:3])
+                if opts.freeze and p > 0:
+                    kw["write_mask"] = np.zeros(len(chunk), bool)
+                pred = {k: np.asarray(v) for k, v in rec.push_chunk(chunk.images, **kw).items()}
+                got.compute_s += time.perf_counter() - t0
+                seen += len(chunk)
+                bar.update(_add_chunk(tmp, opts, chunk, pred, arrays, cloud, got) if last else len(chunk))
+            if p == 0:
+                n_frames = seen
+            elif seen != n_frames:
+                raise UserError(f"{source.path}: pass {p + 1} read {seen} frames, the first {n_frames}")
     finally:
         bar.close()
     if got.n_done == 0:
         raise UserError(f"{source.path}: no frames to process")
+    if rays is not None and rays.num != got.n_done:
+        raise UserError(f"{opts.poses}: {rays.num} poses for {got.n_done} frames (one pose per processed frame)")
+    if opts.save_state and hasattr(rec, "save"):
+        _save_state(tmp / STATE_DIR, rec, opts, rays, got)
 
     log(f"writing exports for {got.n_done} frames to {out}")
     points = _write_exports(tmp, opts, source, arrays, cloud, got)
@@ -349,6 +414,23 @@ def _run(source: FrameSource, model, checkpoint, out: Path, tmp: Path, opts: Run
     exports.atomic_write_bytes(tmp / RUN_INFO_NAME, (json.dumps(info, indent=2) + "\n").encode())
     return RunResult(out_dir=out, num_frames=got.n_done, frame_size=got.hw, num_points=int(len(points)),
                      seconds=seconds, fps=fps, frames=got.stats, focal_replaced=got.replaced)
+
+
+def reopen(source: FrameSource) -> FrameSource:
+    """A new reader of the same input with the same settings (a video is read once per reader)."""
+    return FrameSource(source.path, size=source.size, frame_interval=source.frame_interval,
+                       max_frames=source.max_frames, square_ok=source.square_ok)
+
+
+def _save_state(folder: Path, rec, opts: RunOptions, rays: Optional[_KnownRays], got: "_Collected") -> None:
+    """The run's final state (``Reconstructor.save``) and ``cameras.json``: the frames' size, the first frame's
+    intrinsics at that size, and the transform from the input trajectory's world to the run's (``--poses``)."""
+    rec.save(folder)
+    k0 = np.asarray(rays.k[0] if rays is not None else got.intrinsics[0][0], np.float64)
+    meta = {"frame_size": list(got.hw), "intrinsics": k0.tolist(), "size": opts.size, "square_ok": opts.square_ok,
+            "source_size": None if rays is None else list(rays.source_size),
+            "input_to_run": None if rays is None else rays.to_run.tolist()}
+    exports.atomic_write_bytes(folder / CAMERAS_NAME, (json.dumps(meta, indent=2) + "\n").encode())
 
 
 @dataclasses.dataclass

@@ -178,6 +178,21 @@ class FrameSource:
         if buf:
             yield _stack(buf)
 
+    def original_size(self) -> tuple[int, int]:
+        """``(height, width)`` of the first frame before the loader's resize and crop (EXIF orientation applied)."""
+        if self.kind == "video":
+            import cv2
+
+            if self._capture is None:
+                raise ValueError(f"video {self.path} was already read or closed")
+            return (int(self._capture.get(cv2.CAP_PROP_FRAME_HEIGHT)), int(self._capture.get(cv2.CAP_PROP_FRAME_WIDTH)))
+        import PIL.Image
+        from PIL.ImageOps import exif_transpose
+
+        with PIL.Image.open(self.files[0]) as img:
+            w, h = exif_transpose(img).size
+        return h, w
+
     def describe(self) -> str:
         """One line naming the input, e.g. ``video clip.mp4 (30.0 fps, 300 frames)``."""
         if self.kind == "video":

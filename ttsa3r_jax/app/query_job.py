@@ -1,0 +1,146 @@
+"""``ttsa3r query``: render virtual cameras from the state a ``ttsa3r run`` saved (CUT3R's ``inference_step``).
+
+The run's ``DIR/state/`` holds the final state (``Reconstructor.save``: carry, pose chain, settings, weights
+digest) and ``cameras.json`` (frame size, the first frame's intrinsics, the transform from an input trajectory's
+world to the run's). Each camera of a trajectory (the formats ``--poses`` reads) becomes a ray map at the run's
+frame size and is decoded against that state; nothing is written to the state.
+
+Output layout (``QDIR/``, written into a hidden sibling and renamed when complete)::
+
+    depth/query_XXXXX.png   16-bit depth, round(depth * 1000), 0 = invalid
+    rgb/query_XXXXX.png     the predicted colours
+    points.ply              every camera's points in the run's world frame (conf_self >= --conf-threshold)
+    predictions.npz         pts3d_in_self_view, conf_self, pts3d_in_other_view, conf, rgb, camera_pose,
+                            cam_to_world (predicted), depth, focal, intrinsics, and query_c2w / query_intrinsics
+                            (the cameras asked for, in the run's world)
+    query.png               a contact sheet: colour and depth of every camera
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from . import exports
+from . import known_cameras as kc
+from ..errors import UserError
+from ..provenance import load_model_cached
+from .run_job import CAMERAS_NAME, DEPTH_PNG_SCALE, STATE_DIR, check_output_dir, write_staged
+
+__all__ = ["query_job", "load_run_state", "query_rays"]
+
+
+def load_run_state(run_dir, model):
+    """The ``Reconstructor`` of a run folder, restored from ``DIR/state/`` with the run's settings, and its
+    ``cameras.json``. A missing state, or one made with other weights or settings, is one clear error."""
+    from ..streaming import Reconstructor
+
+    state_dir = Path(run_dir) / STATE_DIR
+    meta_file, cams_file = state_dir / "stream.json", state_dir / CAMERAS_NAME
+    if not meta_file.is_file() or not cams_file.is_file():
+        raise UserError(f"{run_dir} holds no saved state ({state_dir}/stream.json and {CAMERAS_NAME}); "
+                        "reconstruct with 'ttsa3r run' (it saves the state unless --no-state)")
+    settings = json.loads(meta_file.read_text()).get("settings", {})
+    try:
+        rec = Reconstructor(model, settings["update"], tau=settings["tau"], fusion=settings["fusion"],
+                            abs_after_mean=settings["abs_after_mean"], reset_every=settings["reset_every"],
+                            resets=settings.get("resets"), reset_pose=settings["reset_pose"],
+                            pose_chaining=settings["pose_chaining"], return_states=settings["return_states"],
+                            outputs=settings["outputs"], read_only=settings.get("read_only", "freeze"))
+    except (KeyError, TypeError) as err:
+        raise UserError(f"{meta_file}: not a state saved by ttsa3r run ({err})") from None
+    rec.restore(state_dir)  # refuses other weights or settings (digest, model config)
+    return rec, json.loads(cams_file.read_text())
+
+
+def query_rays(cams_meta: dict, state, poses: str, intrinsics: Optional[str] = None):
+    """Ray maps ``(K, H, W, 6)`` of the cameras of ``poses`` in the state's frame, their world poses in the run's
+    world ``(K, 4, 4)`` and intrinsics at the run's frame size ``(K, 3, 3)``."""
+    from ..geometry import ray_map
+
+    cams = kc.read_trajectory(poses)
+    c2w = cams.c2w
+    if cams_meta.get("input_to_run") is not None:  # the run's world is its first input camera
+        c2w = np.asarray(cams_meta["input_to_run"], np.float64) @ c2w
+    h, w = cams_meta["frame_size"]
+    if intrinsics is not None:
+        k = kc.parse_intrinsics(intrinsics, len(cams))
+        source = cams_meta.get("source_size") or [h, w]
+        k = kc.model_intrinsics(k, tuple(source), None, (h, w), cams_meta["size"], cams_meta["square_ok"],
+                                intrinsics)
+    elif cams.intrinsics is not None and cams.image_size is not None and tuple(cams.image_size) == (h, w):
+        k = cams.intrinsics
+    else:
+        k = np.asarray(cams_meta["intrinsics"], np.float64)[None]  # the run's first frame
+    k = np.broadcast_to(k, (len(cams), 3, 3)) if len(k) == 1 else k
+    # the state decodes in its chunk's frame: world = anchor @ local
+    anchor = np.asarray(state.chain.anchor, np.float64)
+    local = np.linalg.inv(anchor) @ c2w
+    return np.asarray(ray_map(local, k, h, w), np.float32), c2w, k
+
+
+def query_job(run_dir, poses, checkpoint, out, *, intrinsics: Optional[str] = None, conf_threshold: float = 1.5,
+              overwrite: bool = False, model=None, log: Callable[[str], None] = print):
+    """Render the cameras of ``poses`` from the state saved in ``run_dir`` into ``out`` (module docstring)."""
+    out = check_output_dir(out, overwrite, protected=(run_dir, poses, checkpoint))
+    if model is None:
+        model = load_model_cached(checkpoint)
+    rec, cams_meta = load_run_state(run_dir, model)
+    rays, c2w, k = query_rays(cams_meta, rec.final_state, poses, intrinsics)
+    pred = {key: np.asarray(v) for key, v in rec.query(rays).items()}
+    pred["query_c2w"], pred["query_intrinsics"] = c2w.astype(np.float32), k.astype(np.float32)
+    write_staged(out, lambda tmp: _write(tmp, pred, conf_threshold))
+    log(f"rendered {len(rays)} camera(s) into {out}")
+    return pred
+
+
+def _write(tmp: Path, pred: dict, conf_threshold: float) -> None:
+    (tmp / "depth").mkdir()
+    (tmp / "rgb").mkdir()
+    rgb_u8 = exports.colors_to_uint8(pred["rgb"])
+    for i in range(len(pred["depth"])):
+        stem = f"query_{i:05d}"
+        exports.write_depth_png16(tmp / "depth" / f"{stem}.png", pred["depth"][i], scale=DEPTH_PNG_SCALE)
+        _write_png(tmp / "rgb" / f"{stem}.png", rgb_u8[i])
+    c2w = pred["cam_to_world"].astype(np.float64)
+    world = np.einsum("kij,khwj->khwi", c2w[:, :3, :3], pred["pts3d_in_self_view"]) + c2w[:, None, None, :3, 3]
+    keep = pred["conf_self"] >= conf_threshold
+    exports.write_ply(tmp / "points.ply", world[keep].astype(np.float32), rgb_u8[keep])
+    with open(tmp / "predictions.npz", "wb") as f:
+        np.savez(f, **pred)
+    _contact_sheet(tmp / "query.png", rgb_u8, pred["depth"])
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise RuntimeError(f"cannot encode {path}")
+    exports.atomic_write_bytes(path, buf.tobytes())
+
+
+def _contact_sheet(path: Path, rgb: np.ndarray, depth: np.ndarray) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = len(rgb)
+    fig, axes = plt.subplots(2, k, figsize=(2.6 * k + 0.4, 4.4), squeeze=False)
+    for i in range(k):
+        axes[0, i].imshow(rgb[i])
+        axes[0, i].set_title(f"camera {i}: colour", fontsize=9)
+        d = np.where(depth[i] > 0, depth[i], np.nan)
+        axes[1, i].imshow(d, cmap="turbo")
+        axes[1, i].set_title("depth", fontsize=9)
+        for ax in axes[:, i]:
+            ax.axis("off")
+    fig.suptitle("novel views rendered from the saved state", fontsize=10)
+    fig.tight_layout()
+    tmp = path.with_name("." + path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(path)
