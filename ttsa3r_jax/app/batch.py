@@ -259,7 +259,7 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
 
     from .. import sharding
     from ..provenance import load_model_cached
-    from .run_job import RunOptions
+    from .options import RunOptions
 
     opts = dataclasses.replace(options or RunOptions(), progress=False, overwrite=False).validate()
     show = (options or RunOptions()).progress
