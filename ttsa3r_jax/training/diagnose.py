@@ -24,13 +24,19 @@ import argparse
 from typing import Optional
 
 import numpy as np
+from flax.traverse_util import flatten_dict
+
+from ..eval.sequence_metrics import depth_errors, trajectory_errors
+from ..loading import Model
+from ..synthetic.clips import TEST_SEED_BASE, render_clip
+from . import trainer as T
+from .evaluate import lean_predict
 
 SIZE_DEFAULT = (128, 128)
 
 
 def weight_change(params, init) -> dict:
     """Relative change ``|p - p0| / |p0|`` per part of the network."""
-    from flax.traverse_util import flatten_dict
 
     parts = {"encoder": ("enc_blocks", "patch_embed", "enc_norm"),
              "decoders": ("dec_blocks", "decoder_embed", "dec_norm"),
@@ -86,8 +92,6 @@ def _angle_deg(ra, rb) -> np.ndarray:
 def pose_dependence(pred_c2w, gt_c2w) -> dict:
     """``pred_c2w, gt_c2w (S, T, 4, 4)``: rotation error of the later views relative to the first (degrees) and
     ATE (% of the extent), each beside the baseline of a camera that does not move."""
-    from ..eval.sequence_metrics import trajectory_errors
-
     pr, gt = _relative(pred_c2w), _relative(gt_c2w)
     rot = _angle_deg(pr[:, 1:, :3, :3], gt[:, 1:, :3, :3])
     rot_static = _angle_deg(np.broadcast_to(np.eye(3), gt[:, 1:, :3, :3].shape), gt[:, 1:, :3, :3])
@@ -103,20 +107,12 @@ def pose_dependence(pred_c2w, gt_c2w) -> dict:
 
 def prior_image(num_sequences: int, size=SIZE_DEFAULT, frames: int = 8):
     """The mean median-normalised log depth of training sequences 0.. (seeds the training uses first), as depth."""
-    from ..synthetic.clips import render_clip
-
     logs = [_log_normalised(render_clip(s, frames, size, stride=2)["depth"]) for s in range(num_sequences)]
     return np.exp(np.mean(logs, axis=(0, 1)))
 
 
 def diagnose(run_dir, step: Optional[int] = None, sequences: int = 6, frames: int = 8,
              prior_sequences: int = 40) -> dict:
-    from ..eval.sequence_metrics import depth_errors
-    from ..loading import Model
-    from ..synthetic.clips import TEST_SEED_BASE, render_clip
-    from . import trainer as T
-    from .evaluate import lean_predict
-
     tc, cfg, params, step = T.load_run(run_dir, step)
     out = dict(step=step, weight_change=weight_change(params, T.init_state(tc)["params"]))
     model = Model(cfg, params)

@@ -19,6 +19,7 @@ import argparse
 import json
 from typing import Iterable, Optional
 
+import jax.numpy as jnp
 import numpy as np
 
 from ..api import reconstruct
@@ -26,6 +27,7 @@ from ..assets import DEMO_SEQUENCE_DIR, GROUND_TRUTH_NAME
 from ..eval.sequence_metrics import depth_errors, trajectory_errors
 from ..geometry import pose_encoding_to_c2w
 from ..loading import Model, load_model
+from ..model.network import random_params
 from ..synthetic.clips import DEMO_SEQUENCE, TEST_SEED_BASE, render_clip, write_demo_sequence
 from .default_model import load_default_model
 from .trainer import forward_jit
@@ -33,8 +35,6 @@ from .trainer import forward_jit
 
 def lean_predict(model, images) -> dict:
     """Depth and camera-to-world poses of one clip through the training forward (CUT3R's update, no resets)."""
-    import jax.numpy as jnp
-
     out = forward_jit(model.params, model.cfg, jnp.asarray(images))
     return dict(depth=np.asarray(out["pts3d_in_self_view"][..., 2]),
                 cam_to_world=np.asarray(pose_encoding_to_c2w(out["camera_pose"])))
@@ -67,8 +67,6 @@ def evaluate_model(model, seeds: Iterable[int], num_frames: int = 16, size=(128,
 
 
 def main(argv=None) -> int:
-    from ..model.network import random_params
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="checkpoint (.pth) or converted directory (default: the bundled "
                                                   "default model)")

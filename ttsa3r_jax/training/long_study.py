@@ -14,24 +14,25 @@ from pathlib import Path
 
 import numpy as np
 
+from ..api import reconstruct, reconstruct_sweep
 from ..eval.sequence_metrics import depth_errors, trajectory_errors
+from ..loading import load_model
 from ..synthetic.clips import TEST_SEED_BASE, render_clip
+from .default_model import load_default_model
 
 RULES = ("cut3r", "ttt3r", "ttsa3r")
 
 
 def run_study(model, lengths, size=(128, 128), reset_every: int = 16, seed: int = TEST_SEED_BASE + 100,
               trajectory: str = "loop", log=print) -> list:
-    import ttsa3r_jax
-
     rows = []
     for n in lengths:
         seq = render_clip(seed, n, size, stride=1, trajectory=trajectory)
-        sweep = ttsa3r_jax.reconstruct_sweep(model, seq["images"], update=list(RULES),
+        sweep = reconstruct_sweep(model, seq["images"], update=list(RULES),
                                              outputs=("depth", "cam_to_world"))
         runs = {rule: (np.asarray(sweep["depth"][k]), np.asarray(sweep["cam_to_world"][k]))
                 for k, rule in enumerate(RULES)}
-        reset = ttsa3r_jax.reconstruct(model, seq["images"], update="cut3r", reset_every=reset_every,
+        reset = reconstruct(model, seq["images"], update="cut3r", reset_every=reset_every,
                                        outputs=("depth", "cam_to_world"))
         runs[f"cut3r reset {reset_every}"] = (np.asarray(reset["depth"]), np.asarray(reset["cam_to_world"]))
         for name, (depth, c2w) in runs.items():
@@ -77,10 +78,6 @@ def write_outputs(rows, out: Path) -> None:
 
 
 def main(argv=None) -> int:
-    import ttsa3r_jax
-
-    from .default_model import load_default_model
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="checkpoint or converted directory (default: the bundled default "
                                                   "model)")
@@ -88,7 +85,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reset-every", type=int, default=16)
     ap.add_argument("--out", default="long_study")
     args = ap.parse_args(argv)
-    model = load_default_model() if args.model is None else ttsa3r_jax.load_model(args.model)
+    model = load_default_model() if args.model is None else load_model(args.model)
     rows = []
     for n in args.lengths:  # write after every length, so a cut-short study keeps what it measured
         rows += run_study(model, [n], reset_every=args.reset_every)
