@@ -5,7 +5,8 @@ batched call through ``lengths``). The official launch loads images with ``load_
 crop=False)``: the long side is resized to 512 and the image is then *resized* (LANCZOS) to the largest
 multiples of 16 instead of centre-cropped (``preprocess_no_crop``). The depth (z of ``pts3d_in_self_view``)
 is scored per frame by :func:`~ttsa3r_jax.eval.depth_metrics.monodepth_metrics` and averaged over all frames
-with the valid-pixel counts as weights (:func:`~ttsa3r_jax.eval.depth_metrics.average_frames`).
+with the valid-pixel counts as weights (:func:`~ttsa3r_jax.eval.depth_metrics.average_frames`); the driver is
+``runner.run_monodepth``.
 
 Layouts (the official ``data/`` folders; ``--root`` points at the dataset's own folder):
 
@@ -18,14 +19,13 @@ Layouts (the official ``data/`` folders; ``--root`` points at the dataset's own 
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
 from . import datasets as DS
 from . import protocols as P
-from .depth_metrics import MONODEPTH_CAPS, METRIC_KEYS, average_frames, monodepth_metrics
+from .depth_metrics import MONODEPTH_CAPS
 from ..errors import UserError
 
 NYU_LAYOUT = "<root>/val/{nyu_images/*.png,nyu_depths/*.npy}"
@@ -79,25 +79,20 @@ def read_gt(dataset: str, path) -> np.ndarray:
 
 
 def preprocess_no_crop(image, size: int = OFFICIAL_SIZE, square_ok: bool = False) -> np.ndarray:
-    """One frame as ``load_images_for_eval(..., crop=False)`` prepares it: the official resize of the long
+    """One image file as ``load_images_for_eval(..., crop=False)`` prepares it: the official resize of the long
     side, then a LANCZOS resize (not a crop) to the crop box's size. (H, W, 3) float32 in [-1, 1]."""
     import PIL.Image
+    from PIL.ImageOps import exif_transpose
 
-    from ..images import _check_size, _resize_long_side, _to_rgb_pil, normalize_uint8
+    from ..images import crop_geometry, normalize_uint8
 
-    size = _check_size(size)
-    img = _to_rgb_pil(image, "frame")
+    with PIL.Image.open(image) as opened:
+        opened.load()
+        img = exif_transpose(opened).convert("RGB")
     w0, h0 = img.size
-    img = _resize_long_side(img, round(size * max(w0 / h0, h0 / w0)) if size == 224 else size)
-    w, h = img.size
-    cx, cy = w // 2, h // 2
-    if size == 224:
-        half_w = half_h = min(cx, cy)
-    else:
-        half_w, half_h = ((2 * cx) // 16) * 8, ((2 * cy) // 16) * 8
-        if not square_ok and w == h:
-            half_h = 3 * half_w / 4
-    target = (int(round(2 * half_w)), int(round(2 * half_h)))
+    (w, h), box = crop_geometry(w0, h0, size, square_ok)
+    img = img.resize((w, h), PIL.Image.LANCZOS if max(w0, h0) > max(w, h) else PIL.Image.BICUBIC)
+    target = (int(round(box[2] - box[0])), int(round(box[3] - box[1])))
     if min(target) < 1:
         raise UserError(f"image {w0}x{h0} is too small for size={size}")
     if target != img.size:  # Pillow returns a copy for an unchanged size, so the branches agree
@@ -137,46 +132,3 @@ def protocol_record(cfg, num_frames: int) -> dict:
     if cfg.size != OFFICIAL_SIZE:
         record["deviation_size"] = f"input size {cfg.size} instead of the official {OFFICIAL_SIZE}"
     return record
-
-
-def run_monodepth(cfg, model=None, sequences=None):
-    """Single-image depth: per-frame median scaling, pixel-weighted average over every frame of the benchmark."""
-    from . import runner as R
-
-    seqs = sequences if sequences is not None else R._cap(
-        load_monodepth(cfg.dataset, cfg.root, cfg.sequences), cfg)
-    if cfg.max_frames is not None:
-        seqs = [R.dataclasses.replace(s, image_paths=s.image_paths[:cfg.max_frames],
-                                      depth_paths=s.depth_paths[:cfg.max_frames]) for s in seqs]
-    model = model if model is not None else R.load_model_cached(cfg.checkpoint)
-    timer = R.Timer()
-    per_frame: list[dict] = []
-    by_setting: list[list[dict]] = [[] for _ in cfg.settings]
-    n_batch = max(1, cfg.batch_sequences)
-    for seq in R._progress(seqs, cfg.progress, desc=f"{cfg.dataset} folders", unit="folder"):
-        for start in range(0, len(seq.image_paths), n_batch):
-            paths = seq.image_paths[start:start + n_batch]
-            clips = [load_frames_no_crop([p], cfg.size) for p in paths]
-            gts = [read_gt(cfg.dataset, d) for d in seq.depth_paths[start:start + n_batch]]
-            preds = R._predict_group(model, clips, cfg, ["depth"], timer)
-            for path, gt, per_setting in zip(paths, gts, preds):
-                for i, (s, p) in enumerate(zip(cfg.settings, per_setting)):
-                    depth = np.asarray(p["depth"])[0]
-                    m = monodepth_metrics(depth, gt, cfg.dataset)
-                    by_setting[i].append(m)
-                    per_frame.append({**R._setting_cols(s), "sequence": seq.name, "frame": Path(path).name, **m})
-                    if cfg.dump_dir is not None:
-                        from .dumps import setting_slug, write_monodepth_frame
-
-                        folder = Path(cfg.dump_dir) / setting_slug(s.label)
-                        write_monodepth_frame(folder if cfg.dataset == "nyu" else folder / seq.name, path, depth)
-    rows = []
-    for s, ms in zip(cfg.settings, by_setting):
-        try:
-            avg = average_frames(ms)
-        except ValueError as e:
-            avg = {**{k: float("nan") for k in METRIC_KEYS}, "num_frames": len(ms), "note": str(e)}
-        rows.append({**R._setting_cols(s), **avg})
-    n_frames = sum(len(s.image_paths) for s in seqs)
-    record = {**R._base_protocol(cfg), **protocol_record(cfg, n_frames), "num_sequences": len(seqs)}
-    return R.EvalResult("monodepth", cfg.dataset, list(METRIC_KEYS), rows, per_frame, record, timer.summary())

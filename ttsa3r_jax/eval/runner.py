@@ -10,6 +10,7 @@ dict that records every choice made (written into the report header by `report.p
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from typing import Any, Callable, Sequence
 
@@ -19,7 +20,8 @@ from ..provenance import load_model_cached  # shared with ttsa3r run
 from . import datasets as DS
 from . import protocols as P
 from . import dumps
-from .depth_metrics import ALIGN_MODES, METRIC_KEYS, average_sequences, depth_metrics
+from . import monodepth as MD
+from .depth_metrics import ALIGN_MODES, METRIC_KEYS, average_frames, average_sequences, depth_metrics, monodepth_metrics
 from .pose_metrics import evaluate_poses, mean_over_sequences
 from .recon_metrics import RECON_KEYS, has_open3d, mean_over_scenes, official_prealign, recon_metrics
 from ..errors import UserError
@@ -174,9 +176,7 @@ def load_frames(paths: Sequence[str], size: int, progress: bool = False, desc: s
     from ..images import load_images, preprocess_frame
 
     if not crop:
-        from .monodepth import preprocess_no_crop
-
-        prep = preprocess_no_crop
+        prep = MD.preprocess_no_crop
     elif not progress:
         return load_images(list(paths), size=size)
     else:
@@ -825,10 +825,43 @@ def run_long(cfg: EvalConfig, model=None) -> EvalResult:
 
 
 def run_monodepth(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
-    """Single-image depth (NYU / Sintel / Bonn / KITTI); see `monodepth.run_monodepth`."""
-    from .monodepth import run_monodepth as run
-
-    return run(cfg, model, sequences)
+    """Single-image depth (NYU / Sintel / Bonn / KITTI, `monodepth.py`): every image a clip of one, per-frame
+    median scaling, pixel-weighted average over every frame of the benchmark."""
+    seqs = sequences if sequences is not None else _cap(MD.load_monodepth(cfg.dataset, cfg.root, cfg.sequences), cfg)
+    if cfg.max_frames is not None:
+        seqs = [dataclasses.replace(s, image_paths=s.image_paths[:cfg.max_frames],
+                                    depth_paths=s.depth_paths[:cfg.max_frames]) for s in seqs]
+    model = model if model is not None else load_model_cached(cfg.checkpoint)
+    timer = Timer()
+    per_frame: list[dict] = []
+    by_setting: list[list[dict]] = [[] for _ in cfg.settings]
+    n_batch = max(1, cfg.batch_sequences)
+    for seq in _progress(seqs, cfg.progress, desc=f"{cfg.dataset} folders", unit="folder"):
+        for start in range(0, len(seq.image_paths), n_batch):
+            paths = seq.image_paths[start:start + n_batch]
+            clips = [MD.load_frames_no_crop([p], cfg.size) for p in paths]
+            gts = [MD.read_gt(cfg.dataset, d) for d in seq.depth_paths[start:start + n_batch]]
+            for path, gt, per_setting in zip(paths, gts, _predict_group(model, clips, cfg, ["depth"], timer)):
+                for i, (s, p) in enumerate(zip(cfg.settings, per_setting)):
+                    depth = np.asarray(p["depth"])[0]
+                    m = monodepth_metrics(depth, gt, cfg.dataset)
+                    by_setting[i].append(m)
+                    per_frame.append({**_setting_cols(s), "sequence": seq.name, "frame": os.path.basename(path),
+                                      **m})
+                    if cfg.dump_dir is not None:
+                        folder = _dump_folder(cfg, s)
+                        dumps.write_monodepth_frame(folder if cfg.dataset == "nyu" else folder / seq.name, path,
+                                                    depth)
+    rows = []
+    for s, ms in zip(cfg.settings, by_setting):
+        try:
+            avg = average_frames(ms)
+        except ValueError as e:  # every frame without valid pixels
+            avg = {**{k: float("nan") for k in DEPTH_KEYS}, "num_frames": len(ms), "note": str(e)}
+        rows.append({**_setting_cols(s), **avg})
+    n_frames = sum(len(s.image_paths) for s in seqs)
+    record = {**_base_protocol(cfg), **MD.protocol_record(cfg, n_frames), "num_sequences": len(seqs)}
+    return EvalResult("monodepth", cfg.dataset, list(DEPTH_KEYS), rows, per_frame, record, timer.summary())
 
 
 RUNNERS: dict[str, Callable[..., EvalResult]] = {
@@ -847,9 +880,7 @@ def preload(cfg: EvalConfig):
     if cfg.task == "recon":
         return _load_recon_sequences(cfg, _recon_protocol(cfg))
     if cfg.task == "monodepth":
-        from .monodepth import load_monodepth
-
-        return _cap(load_monodepth(cfg.dataset, cfg.root, cfg.sequences), cfg)
+        return _cap(MD.load_monodepth(cfg.dataset, cfg.root, cfg.sequences), cfg)
     return None  # long loads per length inside run_long, before any model work
 
 
