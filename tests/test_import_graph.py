@@ -20,13 +20,11 @@ ALLOWED_PRIVATE = {
     "ttsa3r_jax.app.ga_job": {f"ttsa3r_jax.app.run_job.{n}" for n in
                               ("_export_intrinsics", "_frame_name", "_masked_depth", "_thumbnail", "_write_png_rgb")},
     "ttsa3r_jax.app.viewer": {"ttsa3r_jax.app.run_job._export_intrinsics"},
-    # eval/ work in progress (2026-12-19): the monodepth protocol borrows the image helpers, the runner the ICP backend
-    "ttsa3r_jax.eval.monodepth": {f"ttsa3r_jax.images.{n}"
-                                  for n in ("_check_size", "_resize_long_side", "_to_rgb_pil")},
+    # the evaluation runner borrows the ICP backend of the reconstruction metrics
     "ttsa3r_jax.eval.runner": {"ttsa3r_jax.eval.recon_metrics._backend"},
 }
-# import circles, as sorted module lists; eval/ work in progress (2026-12-19):
-ALLOWED_CYCLES = [["ttsa3r_jax.eval.monodepth", "ttsa3r_jax.eval.runner"]]
+# import circles, as sorted module lists (none known)
+ALLOWED_CYCLES: list = []
 # in pyproject's test extra, not in the runtime's dependencies
 TEST_ONLY = ("chex", "torch", "pytest")
 
