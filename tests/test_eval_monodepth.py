@@ -453,3 +453,39 @@ def test_pred_traj_equals_the_evo_trajectory_the_official_writer_prints():
     ref = "".join(f"{traj.timestamps[i]} {' '.join(map(str, traj.positions_xyz[i]))} "
                   f"{' '.join(map(str, traj.orientations_quat_wxyz[i]))}\n" for i in range(5))
     assert dumps.tum_lines(c2w) == ref
+
+
+def _write_dpt(path, depth):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        np.array([D.SINTEL_TAG], np.float32).tofile(f)
+        np.array([depth.shape[1], depth.shape[0]], np.int32).tofile(f)
+        depth.astype(np.float32).tofile(f)
+
+
+def test_monodepth_loaders_and_gt_dtypes(tmp_path):
+    """Each benchmark's folders, pairing and GT reader dtype (no model needed)."""
+    rng = np.random.default_rng(9)
+    sintel = tmp_path / "sintel"
+    for seq in ("alley_2", "zzz_extra"):  # every sequence folder, not only the 14 of video depth
+        for i in (1, 2):
+            _rgb(sintel / "training" / "final" / seq / f"frame_{i:04d}.png", rng)
+            _write_dpt(sintel / "training" / "depth" / seq / f"frame_{i:04d}.dpt", rng.uniform(1, 90, (30, 50)))
+    seqs = monodepth.load_monodepth("sintel", sintel)
+    assert [s.name for s in seqs] == ["alley_2", "zzz_extra"] and all(len(s.image_paths) == 2 for s in seqs)
+    assert monodepth.read_gt("sintel", seqs[0].depth_paths[0]).dtype == np.float32
+    bonn = tmp_path / "bonn"
+    for seq in runner.P.BONN_SEQUENCES:
+        d = bonn / "rgbd_bonn_dataset" / f"rgbd_bonn_{seq}"
+        _rgb(d / "rgb_110" / "1.png", rng)
+        _png16(d / "depth_110" / "1.png", np.full((30, 50), 6000))
+    seqs = monodepth.load_monodepth("bonn", bonn)
+    assert [s.name for s in seqs] == list(runner.P.BONN_SEQUENCES)
+    gt = monodepth.read_gt("bonn", seqs[0].depth_paths[0])
+    assert gt.dtype == np.float64 and gt[0, 0] == 1.2
+    nyu = make_nyu(tmp_path / "nyu", n=2)
+    (seq,) = monodepth.load_monodepth("nyu", nyu)
+    assert seq.name == "nyu" and monodepth.read_gt("nyu", seq.depth_paths[0]).dtype == np.float32
+    (nyu / "val" / "nyu_depths" / "00001.npy").unlink()
+    with pytest.raises(ValueError, match="2 images but 1 GT depth maps"):
+        monodepth.load_monodepth("nyu", nyu)
