@@ -75,9 +75,9 @@ def test_one_program_serves_every_gate_setting(tiny_dpt, images, monkeypatch):
     """Rule, tau and fusion are traced: changing them reuses the compiled program. (Frames of a width no other test
     uses, so the first call traces without clearing the program cache that the rest of the suite shares.)"""
     traced = []
-    from ttsa3r_jax import forward
-    real = forward.scan_views
-    monkeypatch.setattr(forward, "scan_views", lambda *a, **k: traced.append(1) or real(*a, **k))
+    from ttsa3r_jax import sequence
+    real = sequence.scan_views
+    monkeypatch.setattr(sequence, "scan_views", lambda *a, **k: traced.append(1) or real(*a, **k))
     for update, tau, fusion in [("cut3r", 1.5, "mul"), ("ttt3r", 1.5, "mul"), ("ttsa3r", 0.7, "avg"),
                                 ("taum", 2.0, "max")]:
         ttsa3r_jax.reconstruct(tiny_dpt, images[:2, :, :80], update=update, tau=tau, fusion=fusion)
@@ -127,7 +127,7 @@ def test_bad_images(tiny_dpt, images, monkeypatch):
 @pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_memory_does_not_grow_with_frames(tiny_dpt, images):
     """The compiled scan's temporary buffers are the same for 6 and 24 frames (only the stacked outputs grow)."""
-    from ttsa3r_jax.forward import forward
+    from ttsa3r_jax.sequence import forward
 
     cfg = tiny_dpt.cfg
     fn = jax.jit(lambda p, im: forward(p, cfg, im, update="ttsa3r"))

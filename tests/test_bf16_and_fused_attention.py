@@ -65,7 +65,7 @@ def test_attention_settings_key_the_program_cache(tiny_dpt, images):
     """The attention settings are static fields of the model config: another setting gets its own compiled
     program (no module global read while tracing, no stale program)."""
     from ttsa3r_jax import api
-    from ttsa3r_jax.forward import step_options
+    from ttsa3r_jax.sequence import step_options
     opts = step_options("cut3r", None)
     base = api.chunk_program(tiny_dpt.cfg, opts, False, False)
     assert api.chunk_program(tiny_dpt.cfg, opts, False, False) is base

@@ -112,7 +112,7 @@ def test_the_model_uses_it_on_cpu_unless_switched_off(tiny_dpt):
         q4).as_text()
     assert kernel.TARGET not in hlo("xla")
     # the model's config chooses it: the whole recurrence program with and without
-    from ttsa3r_jax.forward import forward
+    from ttsa3r_jax.sequence import forward
     img = np.zeros((1, 32, 32, 3), np.float32)
     text = lambda cfg: jax.jit(lambda p: forward(p, cfg, img)[1]["depth"]).lower(tiny_dpt.params).as_text()
     assert kernel.TARGET in text(tiny_dpt.cfg)

@@ -10,7 +10,7 @@ import pytest
 
 import ttsa3r_jax
 from ttsa3r_jax import gates
-from ttsa3r_jax.forward import gather_views, run_views, schedule, start_state
+from ttsa3r_jax.sequence import gather_views, run_views, schedule, start_state
 from ttsa3r_jax.recurrent import StepOptions, encode, initial_carry
 
 from conftest import FIXTURES, golden, rel_err

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import ttsa3r_jax
-from ttsa3r_jax.forward import forward
+from ttsa3r_jax.sequence import forward
 
 from conftest import golden
 

@@ -65,7 +65,7 @@ def test_requested_outputs_are_bit_identical_to_a_full_run(tiny_dpt, images, ful
 @pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_outputs_skip_the_heads_they_do_not_need(tiny_dpt, images):
     """XLA's cost analysis of the program shrinks when heads are left out (they are not computed at all)."""
-    from ttsa3r_jax.forward import gather_views, schedule, start_state, step_options
+    from ttsa3r_jax.sequence import gather_views, schedule, start_state, step_options
     sched = schedule(4)
     gate = gates.gate_config("ttsa3r")
     views = gather_views(np, sched, images[:4])
@@ -118,7 +118,7 @@ def test_a_new_length_compiles_nothing(tiny_dpt, images, full):
 def test_padding_views_are_skipped(tiny_dpt, images):
     """A chunk's padding views take the lax.cond branch that computes nothing: their outputs are exactly zero
     and the state after them is the state after the last real view."""
-    from ttsa3r_jax.forward import gather_views, schedule, start_state, step_options
+    from ttsa3r_jax.sequence import gather_views, schedule, start_state, step_options
     from ttsa3r_jax.validation import pad_axis
     sched = schedule(5)
     views = gather_views(np, sched, images[:5])

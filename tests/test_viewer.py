@@ -389,3 +389,34 @@ sys.stderr.write("half written\\n")
         screenshot("http://127.0.0.1:1/", tmp_path / "half.png", wait_ms=100, browser=fake, blank_retries=0)
     assert not (tmp_path / "half.png").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fake-chromium"]
+
+
+@pytest.mark.slow  # loads the model and compiles the query (~20 s)
+def test_render_from_this_viewpoint_queries_the_saved_state(run_dir, pred, tmp_path):
+    """With the run's checkpoint the viewer has a "render from this viewpoint" button; rendering at a frame's own
+    camera queries the saved state (api.query on a ray map of that camera) and adds a frustum and points."""
+    import math
+
+    import ttsa3r_jax
+    from ttsa3r_jax.app.query_job import load_run_state
+
+    v = build_viewer(run_dir, port=0, checkpoint=TINY)
+    try:
+        assert "render" in v.gui
+        c2w = pred["cam_to_world"][2].astype(np.float64)
+        got = v.render_novel_view(c2w, fov_y=math.radians(55.0))
+        model = ttsa3r_jax.load_model(TINY)
+        rec, meta = load_run_state(run_dir, model)
+        h, w = meta["frame_size"]
+        f = (h / 2.0) / math.tan(math.radians(55.0) / 2.0)
+        k = np.array([[f, 0, w / 2.0], [0, f, h / 2.0], [0, 0, 1.0]])
+        rays = ttsa3r_jax.ray_map(c2w[None], k[None], h, w)
+        ref = ttsa3r_jax.query(model, rec.final_state, rays)
+        np.testing.assert_allclose(got["depth"], ref["depth"], rtol=0, atol=1e-6 * np.abs(ref["depth"]).max())
+        assert got["depth"].shape == (1, h, w)
+    finally:
+        v.close()
+    from ttsa3r_jax.app.viewer import NovelViews
+    from ttsa3r_jax.errors import UserError
+    with pytest.raises(UserError, match="no saved state"):
+        NovelViews(run_dir / "depth", TINY)

@@ -1,7 +1,7 @@
 """TTSA3R / TTT3R / CUT3R streaming 3D reconstruction in JAX/Flax, numerically matching the official PyTorch code."""
 
 from .api import query, reconstruct, reconstruct_sweep
-from .forward import StreamState, forward
+from .sequence import StreamState, forward
 from .geometry import ray_map
 from .loading import Model, load_model, with_dtype
 from .predictions import Predictions

@@ -1,5 +1,5 @@
 """Public entry points: ``reconstruct``, ``reconstruct_sweep`` and ``query``: the checked, jitted
-:func:`ttsa3r_jax.forward.run_views` over fixed-size chunks of views, with the host transfer.
+:func:`ttsa3r_jax.sequence.run_views` over fixed-size chunks of views, with the host transfer.
 
 Any sequence length runs through the same compiled chunk program (:data:`CHUNK_VIEWS` views; the state is carried
 from chunk to chunk and padding views are skipped), so a new length compiles nothing. Loading lives in
@@ -19,7 +19,7 @@ import numpy as np
 from . import gates as gates_lib
 from . import sharding as sharding_lib
 from .errors import UserError
-from .forward import (QUERY_OUTPUTS, Schedule, StreamState, check_resets, check_revisit, gather_views,  # noqa: F401
+from .sequence import (QUERY_OUTPUTS, Schedule, StreamState, check_resets, check_revisit, gather_views,  # noqa: F401
                       query_views, run_views, schedule, start_state, step_options)
 from .loading import Model, load_model, with_dtype  # noqa: F401  (re-exported)
 from .memory import trim_after_compile
@@ -36,7 +36,7 @@ CHUNK_VIEWS = 8  # views per call of the compiled chunk program (padding skipped
 @functools.lru_cache(maxsize=32)
 def chunk_program(cfg: ModelConfig, options: StepOptions, sweep: bool, batched: bool, pose_chaining: str = "anchored",
                   outputs: Optional[tuple[str, ...]] = None, stacking: str = "vmap"):
-    """The jitted chunk ``(params, gate, state, views) -> (state, outputs)`` (:func:`forward.run_views`); its
+    """The jitted chunk ``(params, gate, state, views) -> (state, outputs)`` (:func:`sequence.run_views`); its
     program cache keys on the model config (numerics included), the step's options and the layout."""
     def run(params, gate, state, views):
         return run_views(params, cfg, gate, state, views, options, pose_chaining, sweep=sweep, batched=batched,
@@ -116,7 +116,7 @@ def reconstruct(model: Model, images, update: str = "cut3r", *, tau: float = gat
     ``outputs``: names of the outputs to compute and return (``api.OUTPUTS``; a list or a comma-separated string),
     e.g. ``("depth", "cam_to_world")``; only the head branches they need run. None (default): everything.
 
-    Views (CUT3R's view model, :func:`ttsa3r_jax.forward.forward`): ``ray_maps (T, H, W, 6)``
+    Views (CUT3R's view model, :func:`ttsa3r_jax.forward`): ``ray_maps (T, H, W, 6)``
     (:func:`ttsa3r_jax.ray_map`, ``(B, T, ...)`` in a batch) used where ``ray_mask (T,)`` holds; ``image_mask
     (T,)`` (where False the image may be NaN); ``write_mask (T,)`` (False: decoded from the state, writes
     nothing); ``read_only`` "freeze" (default: such a view leaves the whole carry as it was) or "official" (each

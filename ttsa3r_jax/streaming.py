@@ -1,7 +1,7 @@
 """Streaming reconstruction for live sources: push frames (or chunks), get predictions as they come.
 
 Built on the same chunk program as :func:`ttsa3r_jax.reconstruct` (``api.run_schedule``); the carry between pushes
-is the same :class:`~ttsa3r_jax.forward.StreamState` (the recurrent carry and the pose chain), kept on the device,
+is the same :class:`~ttsa3r_jax.sequence.StreamState` (the recurrent carry and the pose chain), kept on the device,
 so streaming a video equals reconstructing it at once and a push needs no device->host round trip before the next.
 The state can be saved with orbax and restored to resume a stream or to query it
 (:meth:`Reconstructor.query`); the saved stream records every setting and a digest of the weights, and a mismatch
@@ -23,7 +23,7 @@ import numpy as np
 from . import api
 from . import gates as gates_lib
 from .errors import UserError
-from .forward import PoseChain, StreamState, check_resets, schedule, start_state, step_options
+from .sequence import PoseChain, StreamState, check_resets, schedule, start_state, step_options
 from .loading import Model
 from .model.config import config_to_string
 from .predictions import Predictions

@@ -271,13 +271,16 @@ def _add_view(sub) -> None:
                    help="port on localhost (default: %(default)s; 0 picks a free port)")
     p.add_argument("--max-points", type=positive_int, default=1_000_000, metavar="N",
                    help="most points drawn at once (default: %(default)s)")
+    p.add_argument("--checkpoint", default=None, metavar="PATH",
+                   help="the run's checkpoint: adds a 'render from this viewpoint' button that queries the run's "
+                        "saved state (OUT_DIR/state/) at the viewer's camera and shows the result in place")
     p.set_defaults(_ttsa3r_handler=_cmd_view)
 
 
-def _serve_viewer(out_dir, port: int, max_points: int = 1_000_000) -> None:
+def _serve_viewer(out_dir, port: int, max_points: int = 1_000_000, checkpoint=None) -> None:
     from .viewer import serve
 
-    serve(out_dir, port=port, max_points=max_points, log=lambda msg: print(msg, flush=True))
+    serve(out_dir, port=port, max_points=max_points, checkpoint=checkpoint, log=lambda msg: print(msg, flush=True))
 
 
 def _cmd_view(args) -> int:
@@ -287,7 +290,10 @@ def _cmd_view(args) -> int:
     missing = viser_missing()
     if missing:
         _fail(missing)
-    _serve_viewer(args.out_dir, args.port, args.max_points)
+    if args.checkpoint is not None:
+        from .viewer import NovelViews
+        NovelViews(args.out_dir, args.checkpoint)  # a run without a saved state: one clear error, before serving
+    _serve_viewer(args.out_dir, args.port, args.max_points, args.checkpoint)
     return 0
 
 

@@ -80,7 +80,7 @@ class RunOptions:
         if self.outputs is not None:
             from ..validation import check_outputs
             check_outputs(self.outputs, False)
-        from ..forward import check_resets, check_revisit
+        from ..sequence import check_resets, check_revisit
         from ..validation import POSE_CHAININGS, reset_pose_param
         self.reset_at = check_resets(self.reset_at)
         reset_pose_param(self.reset_pose)

@@ -289,11 +289,73 @@ class Viewer:
             if self.gui["play"].value and self.run.num_frames > 1:
                 self.set_frame((int(self.gui["frame"].value) + 1) % self.run.num_frames)
 
+    novel: Optional["NovelViews"] = None
+
+    def render_novel_view(self, cam_to_world, fov_y: float):
+        """Query the run's saved state at camera ``cam_to_world (4, 4)`` (OpenCV axes, the run's world) with a
+        vertical field of view ``fov_y`` (radians) at the run's frame size, and show the result in place: a
+        frustum textured with the predicted colours and its points (``conf_self`` above the slider's threshold).
+        Returns the query's predictions (one camera). Needs ``build_viewer(..., checkpoint=...)``."""
+        if self.novel is None:
+            raise RuntimeError("rendering novel views needs the run's checkpoint: ttsa3r view OUT_DIR --checkpoint")
+        import viser.transforms as vtf
+
+        with self._lock:
+            pred = self.novel.render(np.asarray(cam_to_world, np.float64), float(fov_y))
+            h, w = pred["depth"].shape[1:]
+            c2w = np.asarray(pred["query_c2w"][0], np.float64)
+            rgb = np.rint(np.clip(pred["rgb"][0], 0, 1) * 255).astype(np.uint8)
+            scale = self.frusta[0].scale if self.frusta else 0.1
+            self.server.scene.add_camera_frustum(
+                "/novel_view/camera", fov=float(fov_y), aspect=w / h, scale=scale * 1.5, thickness=scale / 30.0,
+                color=(230, 60, 200), image=rgb, wxyz=vtf.SO3.from_matrix(c2w[:3, :3]).wxyz, position=c2w[:3, 3])
+            pc2w = np.asarray(pred["cam_to_world"][0], np.float64)
+            pts = pred["pts3d_in_self_view"][0] @ pc2w[:3, :3].T + pc2w[:3, 3]
+            keep = pred["conf_self"][0] >= float(self.gui["conf"].value)
+            pts, col = pts[keep].astype(np.float32), rgb[keep]
+            if not len(pts):
+                pts, col = np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8)
+            self.server.scene.add_point_cloud("/novel_view/points", pts, col,
+                                              point_size=float(self.gui["point_size"].value), point_shape="rounded")
+            self._update_info(None)
+            return pred
+
     def close(self) -> None:
         self._stop.set()
         if self._player is not None:
             self._player.join(timeout=5)
         self.server.stop()
+
+
+class NovelViews:
+    """The run's saved state (``OUT_DIR/state/``) and its model, for rendering virtual cameras
+    (:mod:`ttsa3r_jax.app.query_job`); the model is loaded and the state restored on the first render."""
+
+    def __init__(self, run_dir, checkpoint):
+        from .query_job import STATE_DIR
+
+        self.run_dir, self.checkpoint = Path(run_dir), checkpoint
+        if not (self.run_dir / STATE_DIR / "stream.json").is_file():
+            raise UserError(f"{run_dir} holds no saved state ({STATE_DIR}/): novel views need a run saved by "
+                            "'ttsa3r run' (without --no-state)")
+        self._rec = self._meta = None
+
+    def render(self, cam_to_world: np.ndarray, fov_y: float):
+        from ..geometry import ray_map
+        from ..provenance import load_model_cached
+        from .query_job import load_run_state
+
+        if self._rec is None:
+            self._rec, self._meta = load_run_state(self.run_dir, load_model_cached(self.checkpoint))
+        h, w = self._meta["frame_size"]
+        f = (h / 2.0) / math.tan(fov_y / 2.0)
+        k = np.array([[f, 0, w / 2.0], [0, f, h / 2.0], [0, 0, 1.0]])
+        anchor = np.asarray(self._rec.final_state.chain.anchor, np.float64)
+        local = np.linalg.inv(anchor) @ cam_to_world
+        rays = np.asarray(ray_map(local[None], k[None], h, w), np.float32)
+        pred = {key: np.asarray(v) for key, v in self._rec.query(rays).items()}
+        pred["query_c2w"] = cam_to_world[None].astype(np.float32)
+        return pred
 
 
 def _candidates(run: RunOutput, source: str, conf_key: str, stride: int) -> _Candidates:
@@ -321,12 +383,15 @@ def _thumbnail(image: np.ndarray, side: int) -> np.ndarray:
 
 
 def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_points: int = 1_000_000,
-                 stride: Optional[int] = None, image_side: int = 256, verbose: bool = False) -> Viewer:
+                 stride: Optional[int] = None, image_side: int = 256, verbose: bool = False,
+                 checkpoint=None) -> Viewer:
     """Open the run output ``out_dir`` and start a viser server on ``host:port`` (0: a free port) with its scene.
 
     Returns at once (the server runs in background threads); :meth:`Viewer.close` stops it. ``max_points``: most
     points drawn at once; ``stride``: pixel stride of the per-frame points (default: the run's stride, raised so
     that all frames together hold at most ~4 M candidate points); ``image_side``: long side of the frustum images.
+    ``checkpoint``: the run's checkpoint; adds a "render from this viewpoint" button that queries the run's saved
+    state at the browser's camera (:meth:`Viewer.render_novel_view`).
     """
     missing = viser_missing()
     if missing:
@@ -335,6 +400,7 @@ def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_poin
     import viser.transforms as vtf
 
     run = RunOutput.open(out_dir)
+    novel = NovelViews(out_dir, checkpoint) if checkpoint is not None else None
     t, h, w = run.num_frames, run.height, run.width
     if stride is None:
         stride = max(run.stride, math.ceil(math.sqrt(t * h * w / 4_000_000)))
@@ -382,6 +448,11 @@ def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_poin
                                                     hint="hidden still shows the current camera")
             gui["trajectory"] = server.gui.add_checkbox("trajectory", True)
             gui["info"] = server.gui.add_markdown("")
+        if novel is not None:
+            with server.gui.add_folder("Novel view"):
+                gui["render"] = server.gui.add_button(
+                    "render from this viewpoint",
+                    hint="decode the run's saved state at the current camera (CUT3R's inference_step)")
 
         points = server.scene.add_point_cloud("/points", np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8),
                                               point_size=size_init, point_shape="rounded", precision="float32")
@@ -406,7 +477,16 @@ def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_poin
         server.initial_camera.up = tuple(-c0[:3, 1])
 
         viewer = Viewer(server=server, run=run, points=points, frusta=frusta, trajectory=trajectory, gui=gui,
-                        colors=colors, candidates=candidates, max_points=max_points, host=host)
+                        colors=colors, candidates=candidates, max_points=max_points, host=host, novel=novel)
+        if novel is not None:
+            def on_render(event) -> None:
+                cam = event.client.camera
+                c2w = np.eye(4)
+                c2w[:3, :3] = vtf.SO3(np.asarray(cam.wxyz)).as_matrix()
+                c2w[:3, 3] = np.asarray(cam.position)
+                viewer.render_novel_view(c2w, float(cam.fov))
+
+            gui["render"].on_click(on_render)
         gui["conf"].on_update(lambda _: viewer.refresh_points())
         gui["source"].on_update(lambda _: viewer.refresh_points())
         gui["show"].on_update(lambda _: viewer.refresh_points())

@@ -25,7 +25,7 @@ import numpy as np
 import optax
 
 from ..errors import UserError
-from ..forward import forward
+from ..sequence import forward
 from ..eval.sequence_metrics import depth_errors, trajectory_errors
 from ..geometry import pose_encoding_to_c2w
 from ..model.config import ModelConfig

@@ -169,8 +169,10 @@ def gather_views(xp, sched: Schedule, images, ray_maps=None, image_mask=None, ra
     write_mask = ones if write_mask is None else write_mask
     ray_mask = (ones if ray_maps is not None else ~ones) if ray_mask is None else ray_mask
     move = (lambda x: xp.moveaxis(x, frame_axis, 0)) if frame_axis else (lambda x: x)
-    image = move(xp.take(images, idx, axis=frame_axis))
-    rays = None if ray_maps is None else move(xp.take(ray_maps, idx, axis=frame_axis))
+    same = len(idx) == t and bool(np.all(idx == np.arange(t)))  # every frame once, in order: no copy
+    take = (lambda x: x) if same else (lambda x: xp.take(x, idx, axis=frame_axis))
+    image = move(take(images))
+    rays = None if ray_maps is None else move(take(ray_maps))
     has_image = xp.take(xp.asarray(image_mask, bool), idx)
     has_ray = xp.take(xp.asarray(ray_mask, bool), idx)
     write = xp.take(xp.asarray(write_mask, bool), idx) & sched.pass_write
@@ -264,6 +266,8 @@ def forward(params, cfg: ModelConfig, images, *, update="cut3r", tau=gates_lib.D
     views = views.replace(valid=jnp.asarray(views.valid), reset_after=jnp.asarray(views.reset_after))
     state = initial_state if initial_state is not None else start_state(params, cfg, tuple(images.shape[1:3]))
     state, out = run_views(params, cfg, gate, state, views, options, pose_chaining, outputs=out_names)
+    if len(sched.kept) == sched.num_views:  # no duplicates, one pass: every view is returned (no copy)
+        return state, out
     return state, {k: jnp.take(v, sched.kept, axis=0) for k, v in out.items()}
 
 
