@@ -271,7 +271,7 @@ def _cli(*args) -> list:
 
 @pytest.fixture(scope="module")
 def xla_cache(tmp_path_factory):
-    """One persistent compilation cache for this module's ``ttsa3r batch`` subprocesses (fresh per test session),
+    """One persistent compilation cache for this module's ``ttsa3r batch`` subprocesses (fresh per pytest run),
     as the CLI has by default: a later process loads the programs an earlier one compiled."""
     return tmp_path_factory.mktemp("xla_cache")
 

@@ -47,7 +47,7 @@ def test_recipe_checks():
     stages = [T.train_config(n) for n in ("small-mono", "small-clips", "small-clips-gauge")]  # the default's
     assert all(t.model == "small" and not t.metric for t in stages) and [t.clip_len for t in stages] == [1, 4, 4]
     assert [t.pose_gauge for t in stages] == [False, False, True]
-    probe = T.train_config("small-consecutive-gauge")  # session 11's probe: consecutive frames, gauge on
+    probe = T.train_config("small-consecutive-gauge")  # training/README.md's probe: consecutive frames, gauge on
     assert probe.max_stride == 1 and probe.pose_gauge and probe.model == "small" and not probe.metric
 
 
