@@ -1,0 +1,560 @@
+"""The one writer of a run's output folder: ``ttsa3r run``, ``batch``, ``run --global-align`` and ``demo`` feed it.
+
+:class:`RunWriter` takes the predictions of a run chunk by chunk (:meth:`RunWriter.add_chunk`, with the frames they
+came from) and writes each chunk's per-frame files at once; :meth:`RunWriter.finish` writes the whole-sequence files
+and renames the folder into place. Memory stays bounded:
+
+* per-frame prediction arrays are appended to raw files on disk and assembled into ``predictions.npz`` at the end
+  (streamed, never loaded as a whole);
+* the fused point cloud keeps a uniform random sample of at most ``max_points`` points (exact reservoir sampling);
+* the summary plot uses small thumbnails (long side <= 192 px), the only per-frame images kept in memory.
+
+Everything is written into a hidden temporary sibling of the output directory, which is renamed to the output
+directory only once complete (and removed on any error), so the output is never half-written.
+
+Poses are the model's camera-to-world matrices (OpenCV axes), unchanged: the world is the first frame's camera
+frame as the model defines it, so poses stay consistent with ``pts3d_in_other_view``. TUM timestamps are seconds
+(video with a known fps) or source frame indices (images).
+
+Output layout (``DIR/``)::
+
+    predictions.npz       every per-frame prediction (official key names) plus cam_to_world (OpenCV, first frame =
+                          world), intrinsics, depth, focal, source_index, timestamp, focal_replaced
+    depth/frame_XXXXX.png 16-bit depth, value = round(depth * depth_png_scale), 0 = invalid (<= 0 or too far)
+    depth_preview/, conf_preview/  colour-mapped 8-bit previews (per-frame 2-98 percentile range)
+    images/frame_XXXXX.png the model-resolution input frames (referenced by transforms.json and COLMAP)
+    cameras/frame_XXXXX.npz (with save_cameras) cam_to_world, intrinsics, focal of that frame
+    depth/%06d.npy, conf/%06d.npy, color/%06d.png, camera/%06d.npz (with layout="official") the CUT3R demo.py layout
+    state/                (when the caller saves one) the final recurrent state, for ttsa3r query
+    pointcloud.ply, scene.glb, trajectory_tum.txt, transforms.json, colmap/{cameras,images,points3D}.txt,
+    summary.png, run_info.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+import zipfile
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from . import exports
+from ..errors import UserError
+from ..geometry import fov_focal
+from ..provenance import checkpoint_sha256, device_info, software_versions
+from .options import RunOptions
+
+__all__ = ["RunWriter", "RunResult", "FrameStats", "DEPTH_PNG_SCALE", "RUN_INFO_NAME", "STATE_DIR",
+           "check_output_dir", "is_run_output", "write_staged", "export_intrinsics", "run_provenance", "frame_name"]
+
+#: depth PNGs store round(depth * DEPTH_PNG_SCALE): thousandths of the model's depth unit (max 65.535 units)
+DEPTH_PNG_SCALE = 1000.0
+RUN_INFO_NAME = "run_info.json"
+STATE_DIR = "state"
+_GENERATOR = "ttsa3r_jax run"
+_THUMB_SIDE = 192
+_DEPTH_NOTE = ("depth/*.png store round(depth * depth_png_scale) as uint16; 0 = invalid (depth <= 0 or not finite); "
+               "depth is in the model's (scale-free) units")
+_FOCAL_NOTE = ("exports use a 60-degree focal for frames whose estimated focal is unusable; predictions.npz keeps the "
+               "model's focal/intrinsics and marks those frames in focal_replaced")
+#: the two sources of the fused point cloud (RunWriter's ``cloud``)
+CLOUDS = {
+    # self-view points moved to the world by the chained pose, filtered by conf_self (the official demo's use_pose
+    # path; consistent across resets), reservoir-sampled as chunks stream in
+    "posed": "cam_to_world @ pts3d_in_self_view, conf_self >= conf_threshold",
+    # the predicted world points filtered by conf (global alignment: cleaned confidences, 0 = removed), all kept and
+    # subsampled once at the end
+    "world": "global-alignment world points, cleaned conf >= conf_threshold",
+}
+
+
+@dataclasses.dataclass
+class FrameStats:
+    """A few numbers per frame, for the demo's printout."""
+    frame: int
+    source_index: int
+    depth_min: float
+    depth_max: float
+    mean_conf: float
+    position: tuple[float, float, float]
+    mean_update_rate: float
+
+
+@dataclasses.dataclass
+class RunResult:
+    out_dir: Path
+    num_frames: int
+    frame_size: tuple[int, int]
+    num_points: int
+    seconds: float
+    fps: float
+    frames: list[FrameStats]
+    focal_replaced: list[int]
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# output directory handling
+# ---------------------------------------------------------------------------------------------------------------------
+
+def is_run_output(path) -> bool:
+    """True when ``path/run_info.json`` was written by a previous ``ttsa3r run`` (our marker)."""
+    info = Path(path) / RUN_INFO_NAME
+    try:
+        return json.loads(info.read_text()).get("generator") == _GENERATOR
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def check_output_dir(out, overwrite: bool, protected=()) -> Path:
+    """Resolve ``out``; refuse a file, a non-empty directory without ``overwrite``, or a directory that contains
+    one of ``protected`` (the input, the checkpoint) or is the home / root directory."""
+    out = Path(out).expanduser().resolve()
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"output {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise FileExistsError(f"output directory {out} is not empty (pass --overwrite to replace it)")
+        danger = [Path(p).expanduser().resolve() for p in protected if p is not None]
+        if out == Path(out.anchor) or out == Path.home().resolve() or out == Path.cwd().resolve() or any(
+                p == out or out in p.parents for p in danger):
+            raise UserError(f"refusing to overwrite {out}: it is the home, root or current directory, "
+                             "or it contains the input or the checkpoint")
+    return out
+
+
+class _Staging:
+    """A hidden temporary sibling of ``out``; :meth:`commit` swaps it in, :meth:`discard` removes it."""
+
+    def __init__(self, out: Path):
+        out.parent.mkdir(parents=True, exist_ok=True)
+        self.out = out
+        self.path = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+        umask = os.umask(0o22)
+        os.umask(umask)
+        os.chmod(self.path, 0o777 & ~umask)  # mkdtemp makes it private; the output should get normal permissions
+
+    def commit(self) -> None:
+        old = None
+        if self.out.exists():
+            old = self.out.parent / f".{self.out.name}.old-{os.getpid()}-{time.monotonic_ns()}"
+            os.replace(self.out, old)
+        os.replace(self.path, self.out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+    def discard(self) -> None:
+        shutil.rmtree(self.path, ignore_errors=True)
+
+
+def write_staged(out: Path, write: Callable[[Path], object], finalize=None):
+    """``write(tmp)`` into a staging folder beside ``out``, then ``finalize(tmp)``, then one rename into place;
+    on any failure the staging folder is removed (nothing half-written). Returns what ``write`` returned."""
+    staging = _Staging(out)
+    try:
+        result = write(staging.path)
+        if finalize is not None:
+            finalize(staging.path)
+        staging.commit()
+    except BaseException:
+        staging.discard()
+        raise
+    return result
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# bounded-memory accumulators
+# ---------------------------------------------------------------------------------------------------------------------
+
+class _NpzStream:
+    """Append per-frame arrays key by key to raw files; :meth:`write` assembles an uncompressed ``.npz``
+    (standard ``np.load`` format, the bytes ``np.savez`` writes) by streaming those files, so the arrays are never
+    all in memory."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        folder.mkdir()
+        self.meta: dict[str, tuple[np.dtype, tuple, int]] = {}
+
+    def append(self, key: str, array) -> None:
+        a = np.ascontiguousarray(array)
+        if key not in self.meta:
+            self.meta[key] = (a.dtype, a.shape[1:], 0)
+        dtype, tail, n = self.meta[key]
+        if a.dtype != dtype or a.shape[1:] != tail:
+            raise RuntimeError(f"prediction {key!r} changed from {dtype}{tail} to {a.dtype}{a.shape[1:]}")
+        with open(self.folder / f"{key}.raw", "ab") as f:
+            f.write(a.tobytes())
+        self.meta[key] = (dtype, tail, n + a.shape[0])
+
+    def memmap(self, key: str) -> np.ndarray:
+        dtype, tail, n = self.meta[key]
+        return np.memmap(self.folder / f"{key}.raw", dtype=dtype, mode="r", shape=(n,) + tail)
+
+    def write(self, path: Path) -> None:
+        with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for key, (dtype, tail, n) in self.meta.items():
+                with zf.open(f"{key}.npy", "w", force_zip64=True) as dst:
+                    header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+                              "shape": (n,) + tail}
+                    np.lib.format.write_array_header_1_0(dst, header)
+                    with open(self.folder / f"{key}.raw", "rb") as src:
+                        shutil.copyfileobj(src, dst, 16 << 20)
+
+    def remove(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+class _PointSample:
+    """Uniform sample without replacement of at most ``cap`` points from a stream (each point gets a random key;
+    the ``cap`` smallest keys are kept), pruned whenever the buffer exceeds twice the cap."""
+
+    def __init__(self, cap: int, seed: int):
+        self.cap = cap
+        self.rng = np.random.default_rng(seed)
+        self.parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self.count = 0
+        self.seen = 0
+
+    def add(self, pts: np.ndarray, col: np.ndarray) -> None:
+        if not len(pts):
+            return
+        self.parts.append((pts, col, self.rng.random(len(pts))))
+        self.count += len(pts)
+        self.seen += len(pts)
+        if self.count > 2 * self.cap:
+            self._prune()
+
+    def _prune(self) -> None:
+        pts, col, keys = (np.concatenate(x) for x in zip(*self.parts))
+        if len(keys) > self.cap:
+            keep = np.sort(np.argpartition(keys, self.cap - 1)[: self.cap])
+            pts, col, keys = pts[keep], col[keep], keys[keep]
+        self.parts, self.count = [(pts, col, keys)], len(keys)
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        if not self.parts:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
+        self._prune()
+        return self.parts[0][0], self.parts[0][1]
+
+
+class _PointsKept:
+    """Every point added, subsampled once at the end to at most ``cap`` (a sorted uniform choice): the cloud of a
+    result that arrives whole (global alignment)."""
+
+    def __init__(self, cap: int, seed: int):
+        self.cap, self.seed = cap, seed
+        self.parts: list[tuple[np.ndarray, np.ndarray]] = []
+        self.seen = 0
+
+    def add(self, pts: np.ndarray, col: np.ndarray) -> None:
+        self.parts.append((pts, col))
+        self.seen += len(pts)
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        if not self.parts:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
+        pts, col = self.parts[0] if len(self.parts) == 1 else (np.concatenate(x) for x in zip(*self.parts))
+        if len(pts) > self.cap:
+            keep = np.sort(np.random.default_rng(self.seed).choice(len(pts), self.cap, replace=False))
+            pts, col = pts[keep], col[keep]
+        return pts, col
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# helpers
+# ---------------------------------------------------------------------------------------------------------------------
+
+def export_intrinsics(focal: np.ndarray, intrinsics: np.ndarray, h: int, w: int):
+    """Intrinsics for the exports; frames whose estimated focal is non-finite or outside [0.01, 100] x the
+    60-degree focal (e.g. untrained weights) get the 60-degree focal. Returns ``(K (n,3,3), replaced (n,))``."""
+    base = fov_focal(h, w)  # the 60-degree focal
+    f = np.asarray(focal, np.float64)
+    bad = ~np.isfinite(f) | (f < 0.01 * base) | (f > 100.0 * base)
+    k = np.array(intrinsics, np.float64)
+    k[bad, 0, 0] = k[bad, 1, 1] = base
+    k[bad, 0, 2], k[bad, 1, 2] = w // 2, h // 2
+    return k, bad
+
+
+def thumbnail(a: np.ndarray) -> np.ndarray:
+    """Every k-th pixel of ``a`` so that its long side is at most 192 (the summary plot's tiles)."""
+    step = max(1, math.ceil(max(a.shape[:2]) / _THUMB_SIDE))
+    return np.ascontiguousarray(a[::step, ::step])
+
+
+def masked_depth(depth: np.ndarray) -> np.ndarray:
+    """Depth as float64 with NaN where it is not finite or not positive (invalid)."""
+    d = np.asarray(depth, np.float64)
+    return np.where(np.isfinite(d) & (d > 0), d, np.nan)
+
+
+def frame_name(i: int) -> str:
+    return f"frame_{i:05d}"
+
+
+def _write_png_rgb(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise RuntimeError(f"OpenCV could not encode {path}")
+    exports.atomic_write_bytes(path, buf.tobytes())
+
+
+def _model_config_string(model) -> str:
+    from ..model.config import config_to_string
+
+    try:
+        return config_to_string(model.cfg)
+    except Exception:  # informational only
+        return repr(model.cfg)
+
+
+def run_provenance(source, model, checkpoint, opts: RunOptions) -> dict:
+    """The fields of ``run_info.json`` every run command writes first: generator, input, checkpoint, model,
+    options. ``source``: the run's :class:`~ttsa3r_jax.app.video.FrameSource` (path, kind, describe, fps)."""
+    return {
+        "generator": _GENERATOR,
+        "command": "run",
+        "input": os.path.abspath(source.path),
+        "input_kind": source.kind,
+        "input_description": source.describe(),
+        "source_fps": source.source_fps,
+        "checkpoint": os.path.abspath(os.fspath(checkpoint)),
+        "checkpoint_sha256": checkpoint_sha256(checkpoint),
+        "model_config": _model_config_string(model),
+        "options": dataclasses.asdict(opts),
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# the writer
+# ---------------------------------------------------------------------------------------------------------------------
+
+class RunWriter:
+    """The output folder ``out`` of one run with ``options``, written chunk by chunk into a staging folder.
+
+    ``info``: the leading fields of ``run_info.json`` (:func:`run_provenance`, plus what a command adds, e.g.
+    ``global_align``). ``title``: the summary plot's title, before ``", N frames"``. ``cloud``: ``"posed"`` or
+    ``"world"`` (:data:`CLOUDS`). ``depth_unit``: what the depth values measure (run_info's depth note).
+    ``focal_note``: whether run_info explains the replaced focals. ``save_state(folder)``: called by
+    :meth:`finish` to write ``state/`` (e.g. the Reconstructor's final state). ``finalize(folder)``: called with
+    the complete staging folder just before the rename; an exception there discards the output like any other.
+    ``truth``: ``{"depth": (T,H,W), "cam_to_world": (T,4,4)}`` of exact ground truth for the summary plot.
+
+    Use it as a context manager (an exception inside discards the staging folder) or call :meth:`discard`.
+    """
+
+    def __init__(self, out, options: RunOptions, *, info: dict, title: str, cloud: str = "posed",
+                 depth_unit: Optional[str] = None, focal_note: bool = True,
+                 save_state: Optional[Callable[[Path], None]] = None,
+                 finalize: Optional[Callable[[Path], None]] = None, truth: Optional[dict] = None,
+                 log: Callable[[str], None] = print):
+        if cloud not in CLOUDS:
+            raise ValueError(f"cloud must be one of {sorted(CLOUDS)}, got {cloud!r}")
+        self.out = Path(out)
+        self.opts = options
+        self.info, self.title, self.cloud_kind = dict(info), title, cloud
+        self.depth_note = _DEPTH_NOTE if depth_unit is None else _DEPTH_NOTE.replace(
+            "in the model's (scale-free) units", depth_unit)
+        self.focal_note, self.save_state, self.finalize, self.truth, self.log = (
+            focal_note, save_state, finalize, truth, log)
+        self.started = time.time()
+        self._staging = _Staging(self.out)
+        self.path = self._staging.path
+        folders = ["depth", "images"] + (["depth_preview", "conf_preview"] if options.previews else []) + \
+            (["cameras"] if options.save_cameras else [])
+        for name in folders:
+            (self.path / name).mkdir()
+        self._arrays = _NpzStream(self.path / ".arrays")
+        self._cloud = (_PointSample if cloud == "posed" else _PointsKept)(options.max_points, options.seed)
+        self.stats: list[FrameStats] = []
+        self._thumbs_rgb: list = []
+        self._thumbs_depth: list = []
+        self._c2w: list = []
+        self._intrinsics: list = []
+        self._timestamps: list = []
+        self.names: list[str] = []
+        self.replaced: list[int] = []
+        self.num_frames = 0
+        self.frame_size: Optional[tuple[int, int]] = None
+        self._closed = False
+
+    # --- context manager ---------------------------------------------------------------------------------------
+    def __enter__(self) -> "RunWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.discard()
+
+    def discard(self) -> None:
+        """Remove the staging folder (nothing of this run is left)."""
+        if not self._closed:
+            self._closed = True
+            self._staging.discard()
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """(n, 3, 3) export intrinsics of the frames written so far."""
+        return np.concatenate(self._intrinsics)
+
+    # --- chunks ------------------------------------------------------------------------------------------------
+    def add_chunk(self, predictions: dict, frames) -> int:
+        """Write the per-frame files of one chunk, append its arrays to ``predictions.npz`` (in the given key
+        order, then ``source_index``, ``timestamp``, ``focal_replaced``) and its points to the cloud.
+        ``frames``: the :class:`~ttsa3r_jax.app.video.FrameChunk` the predictions came from. Returns its frames."""
+        opts, tmp = self.opts, self.path
+        pred = predictions
+        n, h, w = pred["depth"].shape
+        if len(frames) != n:
+            raise ValueError(f"{n} predicted frames for a chunk of {len(frames)}")
+        conf = pred.get("conf", pred["conf_self"])  # world-frame confidence unless --outputs left it out
+        self.frame_size = (h, w)
+        k_exp, replaced = export_intrinsics(pred["focal"], pred["intrinsics"], h, w)
+        c2w = pred["cam_to_world"].astype(np.float64)
+        for key, value in pred.items():
+            self._arrays.append(key, value)
+        self._arrays.append("source_index", frames.indices)
+        self._arrays.append("timestamp", frames.timestamps)
+        self._arrays.append("focal_replaced", replaced)
+        if self.cloud_kind == "posed":
+            world = np.einsum("tij,thwj->thwi", c2w[:, :3, :3], pred["pts3d_in_self_view"]) + \
+                c2w[:, None, None, :3, 3]
+            world, cloud_conf = world.astype(np.float32), pred["conf_self"]
+        else:
+            world, cloud_conf = pred["pts3d_in_other_view"], conf
+        pts, col = exports.fuse_point_cloud(world, frames.rgb, cloud_conf, conf_threshold=opts.conf_threshold,
+                                            stride=opts.stride, voxel_size=opts.voxel_size)
+        self._cloud.add(pts, col)
+        for j in range(n):
+            self._write_frame(self.num_frames + j, frames, j, pred, conf, c2w, k_exp)
+            if replaced[j]:
+                self.replaced.append(self.num_frames + j)
+        if opts.layout == "official":
+            exports.write_official_frames(tmp, self.num_frames, frames.images, pred["depth"], pred["conf_self"],
+                                          pred["cam_to_world"], pred["intrinsics"])
+        self._c2w.append(c2w)
+        self._intrinsics.append(k_exp)
+        self.names.extend(frames.names)
+        self._timestamps.append(frames.timestamps)
+        self.num_frames += n
+        return n
+
+    def _write_frame(self, i: int, frames, j: int, pred: dict, conf, c2w, k_exp) -> None:
+        """Frame ``i`` (row ``j`` of its chunk): depth PNG, image, previews, camera file, statistics, thumbnails."""
+        opts, tmp = self.opts, self.path
+        stem = frame_name(i)
+        depth = masked_depth(pred["depth"][j])  # z <= 0: invalid
+        exports.write_depth_png16(tmp / "depth" / f"{stem}.png", pred["depth"][j], scale=DEPTH_PNG_SCALE)
+        _write_png_rgb(tmp / "images" / f"{stem}.png", frames.rgb[j])
+        if opts.previews:
+            exports.write_preview_png(tmp / "depth_preview" / f"{stem}.png", depth)
+            exports.write_preview_png(tmp / "conf_preview" / f"{stem}.png", conf[j], cmap="viridis")
+        if opts.save_cameras:
+            with open(tmp / "cameras" / f"{stem}.npz", "wb") as f:
+                np.savez(f, cam_to_world=c2w[j], intrinsics=k_exp[j], focal=pred["focal"][j],
+                         source_index=frames.indices[j])
+        finite = np.isfinite(depth)
+        rate = pred.get("update_rate")
+        self.stats.append(FrameStats(
+            frame=i, source_index=int(frames.indices[j]),
+            depth_min=float(np.min(depth[finite])) if finite.any() else float("nan"),
+            depth_max=float(np.max(depth[finite])) if finite.any() else float("nan"),
+            mean_conf=float(np.mean(conf[j])), position=tuple(float(v) for v in c2w[j, :3, 3]),
+            mean_update_rate=float(np.mean(rate[j])) if rate is not None else float("nan")))
+        self._thumbs_rgb.append(thumbnail(frames.rgb[j]))
+        self._thumbs_depth.append(thumbnail(depth.astype(np.float32)))
+
+    # --- the end -----------------------------------------------------------------------------------------------
+    def finish(self, model_seconds: float, timing: Optional[dict] = None) -> RunResult:
+        """Write the state, the whole-sequence exports, ``summary.png`` and ``run_info.json``, call ``finalize``
+        and rename the folder into place. ``model_seconds``: the model's time (the result's fps);
+        ``timing``: run_info's timing after ``total_seconds`` (default: model seconds and fps)."""
+        if self._closed:
+            raise RuntimeError("this RunWriter was already finished or discarded")
+        try:
+            result = self._finish(model_seconds, timing)
+            if self.finalize is not None:
+                self.finalize(self.path)
+            self._staging.commit()
+        except BaseException:
+            self.discard()
+            raise
+        self._closed = True
+        return result
+
+    def _finish(self, model_seconds: float, timing: Optional[dict]) -> RunResult:
+        opts, tmp, n = self.opts, self.path, self.num_frames
+        if n == 0:
+            raise UserError(f"{self.info.get('input', self.out)}: no frames to process")
+        if self.save_state is not None:
+            self.save_state(tmp / STATE_DIR)
+        self.log(f"writing exports for {n} frames to {self.out}")
+        points, update_rate = self._write_exports()
+        fps = n / model_seconds if model_seconds > 0 else float("nan")
+        if timing is None:
+            timing = {"model_seconds": round(model_seconds, 3), "model_fps": round(fps, 4),
+                      "note": "model time includes JIT compilation"}
+        seconds = time.time() - self.started
+        info = {
+            **self.info,
+            "frames": n,
+            "frame_size_hw": list(self.frame_size),
+            "source_frames": self.names,
+            "depth_png_scale": DEPTH_PNG_SCALE,
+            "depth_png_note": self.depth_note,
+            "pointcloud": {"points": int(len(points)), "points_before_sampling": int(self._cloud.seen),
+                           "source": CLOUDS[self.cloud_kind], "max_points": opts.max_points},
+            "focal_replaced_frames": self.replaced,
+            **({"focal_note": _FOCAL_NOTE} if self.focal_note else {}),
+            "timing": {"total_seconds": round(seconds, 3), **timing},
+            "device": device_info(),
+            "versions": software_versions(),
+            "created_unix": time.time(),
+        }
+        exports.atomic_write_bytes(tmp / RUN_INFO_NAME, (json.dumps(info, indent=2) + "\n").encode())
+        return RunResult(out_dir=self.out, num_frames=n, frame_size=self.frame_size, num_points=int(len(points)),
+                         seconds=seconds, fps=fps, frames=self.stats, focal_replaced=self.replaced)
+
+    def _write_exports(self):
+        """predictions.npz, trajectory, COLMAP, transforms.json, point cloud, GLB and the summary plot.
+        Returns the exported points and the update rates (None when the predictions have none)."""
+        from .summary_plot import plot_summary
+
+        opts, tmp = self.opts, self.path
+        c2w = np.concatenate(self._c2w)
+        k_exp = np.concatenate(self._intrinsics)
+        ts = np.concatenate(self._timestamps)
+        points, colors = self._cloud.result()
+        if self.cloud_kind == "posed" and opts.voxel_size is not None and len(points):
+            n_pts = len(points)  # merge cells shared by points of different chunks
+            points, colors = exports.fuse_point_cloud(points.reshape(1, n_pts, 1, 3), colors.reshape(1, n_pts, 1, 3),
+                                                      np.full((1, n_pts, 1), 2.0, np.float32), conf_threshold=1.0,
+                                                      voxel_size=opts.voxel_size)
+        self._arrays.write(tmp / "predictions.npz")
+        update_rate = np.array(self._arrays.memmap("update_rate")) if "update_rate" in self._arrays.meta else None
+        self._arrays.remove()
+        write_scene_exports(tmp, c2w, k_exp, self.frame_size, ts, points, colors, glb=opts.glb)
+        plot_summary(tmp / "summary.png", c2w, np.stack(self._thumbs_rgb), np.stack(self._thumbs_depth),
+                     update_rate=update_rate, title=f"{self.title}, {self.num_frames} frames")
+        return points, update_rate
+
+
+def write_scene_exports(tmp: Path, c2w, k_exp, hw, timestamps, points, colors, glb: bool) -> None:
+    """The camera and scene files of a run folder: TUM trajectory, COLMAP text, transforms.json, PLY, GLB."""
+    image_names = [f"{frame_name(i)}.png" for i in range(len(c2w))]
+    exports.write_tum(tmp / "trajectory_tum.txt", c2w, timestamps=timestamps)
+    exports.write_colmap_text(tmp / "colmap", c2w, k_exp, hw, image_names, points=points, colors=colors)
+    exports.write_transforms_json(tmp / "transforms.json", c2w, k_exp, hw, [f"images/{name}" for name in image_names])
+    exports.write_ply(tmp / "pointcloud.ply", points, colors)
+    if glb:
+        exports.write_glb(tmp / "scene.glb", points, colors, c2w, k_exp, hw)
