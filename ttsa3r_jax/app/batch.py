@@ -5,9 +5,9 @@ share of the manifest (entry ``k`` goes to process ``k % N``), reads the first f
 its model-resolution frame size, groups the inputs by that size (within a size, by length, so that batched videos
 need little padding), and reconstructs ``--batch-size`` of them at a time with one
 :func:`ttsa3r_jax.reconstruct` call whose batch axis is split over this process's devices
-(:mod:`ttsa3r_jax.sharding`). Each input's predictions are then written by the ``ttsa3r run`` writer
-(:func:`ttsa3r_jax.app.run_job._run`, replaying the batch's predictions chunk by chunk), so ``DIR/<name>/`` holds
-exactly the files ``ttsa3r run INPUT --out DIR/<name>`` writes, produced in a hidden sibling and renamed when complete.
+(:mod:`ttsa3r_jax.sharding`). Each input's predictions then go, chunk by chunk, to the run writer
+(:class:`~ttsa3r_jax.app.run_writer.RunWriter`), so ``DIR/<name>/`` holds the files ``ttsa3r run INPUT --out
+DIR/<name> --no-state`` writes, produced in a hidden sibling and renamed when complete.
 
 Resuming: an input whose ``DIR/<name>/run_info.json`` exists is finished and skipped; a killed run leaves at most
 hidden ``.<name>.partial-*`` folders, removed when that input is redone. An input that cannot be read or written
@@ -158,42 +158,11 @@ def _one_line(err: BaseException) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------------------------
-# replaying a batch's predictions through the ttsa3r run writer
+# inputs
 # ---------------------------------------------------------------------------------------------------------------------
 
-class _LoadedSource:
-    """The frames of one input, read once: looks like the FrameSource that ``run_job._run`` reads."""
-
-    def __init__(self, source, chunks: list):
-        self.path, self.kind, self.source_fps = source.path, source.kind, source.source_fps
-        self._description = source.describe()
-        self._chunks = chunks
-        self.num_frames = sum(len(c) for c in chunks)
-
-    def describe(self) -> str:
-        return self._description
-
-    def chunks(self, chunk_size: int):
-        return iter(self._chunks)  # read with the same chunk size
-
-
-class _Replay:
-    """Stands in for the streaming Reconstructor: hands out one input's precomputed predictions chunk by chunk,
-    keys in the order the Reconstructor returns them."""
-
-    def __init__(self, pred: dict):
-        keys = sorted(k for k in pred if k != "cam_to_world") + (["cam_to_world"] if "cam_to_world" in pred else [])
-        self.pred = {k: pred[k] for k in keys}
-        self.done = 0
-
-    def push_chunk(self, frames) -> dict:
-        n = len(frames)
-        out = {k: v[self.done:self.done + n] for k, v in self.pred.items()}
-        self.done += n
-        return out
-
-
 def _load_frames(path: str, opts):
+    """``(source, chunks)``: the (closed) FrameSource of one input and its frames, read once in run-sized chunks."""
     from .video import FrameSource
 
     source = FrameSource(path, size=opts.size, frame_interval=opts.frame_interval, max_frames=opts.max_frames,
@@ -204,7 +173,14 @@ def _load_frames(path: str, opts):
         source.close()
     if not chunks:
         raise UserError(f"{path}: no frames to process")
-    return _LoadedSource(source, chunks)
+    return source, chunks
+
+
+def _stream_order(pred: dict) -> dict:
+    """The predictions' keys in the order the streaming Reconstructor gives them (sorted, cam_to_world last), so
+    predictions.npz lists them as ``ttsa3r run`` does."""
+    keys = sorted(k for k in pred if k != "cam_to_world") + (["cam_to_world"] if "cam_to_world" in pred else [])
+    return {k: pred[k] for k in keys}
 
 
 def _probe(path: str, opts) -> tuple[tuple[int, int], int]:
@@ -231,7 +207,7 @@ def _clean_partials(out_dir: Path, name: str) -> None:
 
 
 def _finished(folder: Path) -> Optional[dict]:
-    from .run_job import RUN_INFO_NAME, is_run_output
+    from .run_writer import RUN_INFO_NAME, is_run_output
 
     if not is_run_output(folder):
         return None
@@ -357,8 +333,10 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
 
 
 def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opts, mesh, bar_in, bar_fr):
+    from .. import sharding
     from ..api import reconstruct
-    from .run_job import EXPORT_OUTPUTS, _run, write_staged
+    from .run_job import EXPORT_OUTPUTS
+    from .run_writer import RunWriter, run_provenance
 
     loaded = {}
     for i in members:
@@ -370,14 +348,14 @@ def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opt
     if not loaded:
         return
     order = list(loaded)
-    lengths = [loaded[i].num_frames for i in order]
+    lengths = [sum(len(c) for c in loaded[i][1]) for i in order]
     bar_fr.total += sum(lengths)
     bar_fr.refresh()
     t_max = max(lengths)
-    first = loaded[order[0]]._chunks[0].images
+    first = loaded[order[0]][1][0].images
     images = np.zeros((len(order), t_max) + first.shape[1:], np.float32)
     for b, i in enumerate(order):
-        images[b, :lengths[b]] = np.concatenate([c.images for c in loaded[i]._chunks])
+        images[b, :lengths[b]] = np.concatenate([c.images for c in loaded[i][1]])
     outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
     t0 = time.perf_counter()
     try:
@@ -392,36 +370,28 @@ def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opt
         return
     compute_s = time.perf_counter() - t0
     del images
+    note = (f"ttsa3r batch: this input's share (by frames) of one reconstruct call over {len(order)} input(s) on "
+            f"{sharding.mesh_size(mesh)} device(s); includes JIT compilation")
     for b, i in enumerate(order):
         row, n = rows[i], lengths[b]
         share_s = compute_s * n / sum(lengths)  # this input's share of the batch's model time, by frames
-        folder = out_dir / names[i]
+        source, chunks = loaded[i]
         try:
             _clean_partials(out_dir, names[i])
-            replay = _Replay({k: v[b, :n] for k, v in pred.items()})
-            result = write_staged(
-                folder, lambda tmp: _run(loaded[i], model, checkpoint, folder, tmp, opts, lambda msg: None, rec=replay),
-                lambda tmp: _stamp_batch_timing(tmp, share_s, n, len(order), mesh))
-            row.status, row.frames, row.fps, row.error = "ok", result.num_frames, n / share_s, ""
+            mine = _stream_order({k: np.asarray(v[b, :n]) for k, v in pred.items()})
+            with RunWriter(out_dir / names[i], opts, info=run_provenance(source, model, checkpoint, opts),
+                           title=f"{Path(source.path).name}: {opts.update}", log=lambda msg: None) as writer:
+                done = 0
+                for chunk in chunks:
+                    done += writer.add_chunk({k: v[done:done + len(chunk)] for k, v in mine.items()}, chunk)
+                writer.finish(share_s, timing={"model_seconds": round(share_s, 3),
+                                               "model_fps": round(n / share_s, 4), "note": note})
+            row.status, row.frames, row.fps, row.error = "ok", n, n / share_s, ""
         except Exception as err:
             row.status, row.error = "failed", _one_line(err)
         loaded[i] = None  # frees the frames
         bar_in.update(1)
         bar_fr.update(n)
-
-
-def _stamp_batch_timing(folder: Path, model_s: float, frames: int, batch: int, mesh) -> None:
-    """run_info.json's timing as measured in the batch (the run writer timed only the replay)."""
-    from .. import sharding
-    from .exports import atomic_write_bytes
-    from .run_job import RUN_INFO_NAME
-
-    path = folder / RUN_INFO_NAME
-    info = json.loads(path.read_text())
-    info["timing"].update(model_seconds=round(model_s, 3), model_fps=round(frames / model_s, 4),
-                          note=f"ttsa3r batch: this input's share (by frames) of one reconstruct call over "
-                               f"{batch} input(s) on {sharding.mesh_size(mesh)} device(s); includes JIT compilation")
-    atomic_write_bytes(path, (json.dumps(info, indent=2) + "\n").encode())
 
 
 # ---------------------------------------------------------------------------------------------------------------------

@@ -20,7 +20,6 @@ is capped at ``GA_MAX_FRAMES``; subsample with ``--frame-interval`` / ``--max-fr
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -30,10 +29,9 @@ import numpy as np
 from ..errors import UserError
 from . import exports
 from ..provenance import device_info, load_model_cached, software_versions
-from .run_job import (DEPTH_PNG_SCALE, RUN_INFO_NAME, FrameStats, RunOptions, RunResult, _export_intrinsics,
-                      _frame_name, _masked_depth, _thumbnail, _write_png_rgb, check_output_dir, run_provenance,
-                      write_scene_exports, write_staged)
-from .video import FrameSource
+from .options import RunOptions
+from .run_writer import RunResult, RunWriter, check_output_dir, run_provenance
+from .video import FrameChunk, FrameSource
 
 __all__ = ["GA_MAX_FRAMES", "GA_NITER", "run_ga_job", "plot_loss"]
 
@@ -111,8 +109,7 @@ def run_ga_job(input_path, checkpoint, out, options: Optional[RunOptions] = None
             raise UserError(f"--global-align needs at least 2 frames, {source.path} gives {len(frames)}")
         if model is None:
             model = load_model_cached(checkpoint)
-        return write_staged(out, lambda tmp: _run(source, frames, model, checkpoint, out, tmp, opts, log, niter),
-                            finalize)
+        return _run(source, frames, model, checkpoint, out, opts, log, niter, finalize)
     finally:
         source.close()
 
@@ -122,17 +119,17 @@ def _too_many(count) -> str:
             f"{count}; subsample with --frame-interval or --max-frames")
 
 
-def _run(source, frames, model, checkpoint, out: Path, tmp: Path, opts: RunOptions, log, niter: int) -> RunResult:
+def _run(source, frames, model, checkpoint, out: Path, opts: RunOptions, log, niter: int, finalize) -> RunResult:
     from ..global_alignment import global_align, num_pairs, pair_predictions
-    from .summary_plot import plot_summary
 
     started = time.time()
-    images = np.stack([f.image for f in frames])
-    rgb = np.stack([f.rgb for f in frames])
-    n, h, w = images.shape[:3]
+    chunk = FrameChunk(images=np.stack([f.image for f in frames]), rgb=np.stack([f.rgb for f in frames]),
+                       indices=np.array([f.index for f in frames], np.int64), names=[f.name for f in frames],
+                       timestamps=np.array([f.timestamp for f in frames], np.float64))
+    n, h, w = chunk.images.shape[:3]
     log(f"global alignment of {n} frames: {num_pairs(n)} pairs")
     t0 = time.perf_counter()
-    pairs = pair_predictions(model, images, update=opts.update, tau=opts.tau, fusion=opts.fusion)
+    pairs = pair_predictions(model, chunk.images, update=opts.update, tau=opts.tau, fusion=opts.fusion)
     model_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = global_align(pairs["edges"], pairs["pred1_pts3d_in_self_view"], pairs["pred1_conf_self"],
@@ -145,92 +142,36 @@ def _run(source, frames, model, checkpoint, out: Path, tmp: Path, opts: RunOptio
                "are not a pinhole image (e.g. untrained weights)" if zero else "non-finite loss or poses")
         raise UserError(f"global alignment diverged ({why}); nothing was written")
     fin = res["final"]
-    c2w = fin["c2w"].astype(np.float64)
     focal = fin["focals"].astype(np.float32)
     intr = np.zeros((n, 3, 3), np.float32)
     intr[:, 0, 0] = intr[:, 1, 1] = focal
     intr[:, :2, 2] = fin["pp"]
     intr[:, 2, 2] = 1
-    k_exp, replaced = _export_intrinsics(focal, intr, h, w)
-    depth = fin["depth"]
-    conf = fin["conf"]
-    indices = np.array([f.index for f in frames], np.int64)
-    stamps = np.array([f.timestamp for f in frames], np.float64)
+    depth, conf = fin["depth"], fin["conf"]
     pred = {
-        "depth": depth, "cam_to_world": c2w.astype(np.float32), "intrinsics": intr, "focal": focal,
+        "depth": depth, "cam_to_world": fin["c2w"].astype(np.float32), "intrinsics": intr, "focal": focal,
         "pts3d_in_self_view": _self_view_points(depth, focal, fin["pp"]), "pts3d_in_other_view": fin["pts3d"],
         "conf_self": conf, "conf": conf, "conf_init": res["init"]["conf"],
-        "source_index": indices, "timestamp": stamps, "focal_replaced": replaced,
     }
-    np.savez(tmp / "predictions.npz", **pred)
-    ga_arrays = {"loss_history": res["loss_history"], "lr_history": res["lr_history"], "edges": res["edges"],
-                 "final_loss": np.float64(res["final_loss"]), "init_cam_to_world": res["init"]["c2w"],
-                 "init_focal": res["init"]["focals"], "init_depth": res["init"]["depth"]}
-    ga_arrays.update({f"raw_{stage}_{k}": v for stage in ("init", "final") for k, v in res["raw"][stage].items()})
-    np.savez(tmp / "global_alignment.npz", **ga_arrays)
-
-    folders = ["depth", "images"] + (["depth_preview", "conf_preview"] if opts.previews else []) + \
-        (["cameras"] if opts.save_cameras else [])
-    for name in folders:
-        (tmp / name).mkdir()
-    stats = []
-    for i in range(n):
-        stem = _frame_name(i)
-        exports.write_depth_png16(tmp / "depth" / f"{stem}.png", depth[i], scale=DEPTH_PNG_SCALE)
-        _write_png_rgb(tmp / "images" / f"{stem}.png", rgb[i])
-        if opts.previews:
-            exports.write_preview_png(tmp / "depth_preview" / f"{stem}.png", _masked_depth(depth[i]))
-            exports.write_preview_png(tmp / "conf_preview" / f"{stem}.png", conf[i], cmap="viridis")
-        if opts.save_cameras:
-            with open(tmp / "cameras" / f"{stem}.npz", "wb") as fh:
-                np.savez(fh, cam_to_world=c2w[i], intrinsics=k_exp[i], focal=focal[i], source_index=indices[i])
-        d = _masked_depth(depth[i])
-        finite = np.isfinite(d)
-        stats.append(FrameStats(frame=i, source_index=int(indices[i]),
-                                depth_min=float(np.min(d[finite])) if finite.any() else float("nan"),
-                                depth_max=float(np.max(d[finite])) if finite.any() else float("nan"),
-                                mean_conf=float(np.mean(conf[i])), position=tuple(float(v) for v in c2w[i, :3, 3]),
-                                mean_update_rate=float("nan")))
-
-    # fused cloud: the aligned world points whose cleaned confidence passes the threshold (removed points have 0)
-    points, colors = exports.fuse_point_cloud(fin["pts3d"], rgb, conf, conf_threshold=opts.conf_threshold,
-                                              stride=opts.stride, voxel_size=opts.voxel_size)
-    seen = len(points)
-    if len(points) > opts.max_points:
-        keep = np.sort(np.random.default_rng(opts.seed).choice(len(points), opts.max_points, replace=False))
-        points, colors = points[keep], colors[keep]
-    write_scene_exports(tmp, c2w, k_exp, (h, w), stamps, points, colors, glb=opts.glb)
-    plot_summary(tmp / "summary.png", c2w, np.stack([_thumbnail(x) for x in rgb]),
-                 np.stack([_thumbnail(_masked_depth(x).astype(np.float32)) for x in depth]),
-                 title=f"{Path(source.path).name}: global alignment, {n} frames")
-    plot_loss(tmp / "ga_loss.png", res["loss_history"], res["lr_history"],
-              title=f"global alignment: {len(res['edges'])} pairs, final loss {res['final_loss']:.4g}")
-    seconds = time.time() - started
-    info = {
-        **run_provenance(source, model, checkpoint, opts),
-        "global_align": {"niter": niter, "lr": GA_LR, "schedule": GA_SCHEDULE, "init": "mst",
-                         "pairs": int(len(res["edges"])), "final_loss": float(res["final_loss"]),
-                         "initial_loss": float(res["loss_history"][0]) if len(res["loss_history"]) else None,
-                         "max_frames": GA_MAX_FRAMES,
-                         "note": "official demo_ga.py pipeline: forward/backward pair sequences, MST init, Adam, "
-                                 "clean_pointcloud; conf = per-image max confidence after cleaning (0 = removed)"},
-        "frames": n,
-        "frame_size_hw": [h, w],
-        "source_frames": [f.name for f in frames],
-        "depth_png_scale": DEPTH_PNG_SCALE,
-        "depth_png_note": "depth/*.png store round(depth * depth_png_scale) as uint16; 0 = invalid (depth <= 0 "
-                          "or not finite); depth is in the aligner's units (pairwise scales' geometric mean 0.5)",
-        "pointcloud": {"points": int(len(points)), "points_before_sampling": int(seen),
-                       "source": "global-alignment world points, cleaned conf >= conf_threshold",
-                       "max_points": opts.max_points},
-        "focal_replaced_frames": [int(i) for i in np.flatnonzero(replaced)],
-        "timing": {"total_seconds": round(seconds, 3), "model_seconds": round(model_s, 3),
-                   "align_seconds": round(align_s, 3), "note": "times include JIT compilation"},
-        "device": device_info(),
-        "versions": software_versions(),
-        "created_unix": time.time(),
-    }
-    exports.atomic_write_bytes(tmp / RUN_INFO_NAME, (json.dumps(info, indent=2) + "\n").encode())
-    return RunResult(out_dir=out, num_frames=n, frame_size=(h, w), num_points=int(len(points)), seconds=seconds,
-                     fps=n / model_s if model_s > 0 else float("nan"), frames=stats,
-                     focal_replaced=[int(i) for i in np.flatnonzero(replaced)])
+    info = {**run_provenance(source, model, checkpoint, opts),
+            "global_align": {"niter": niter, "lr": GA_LR, "schedule": GA_SCHEDULE, "init": "mst",
+                             "pairs": int(len(res["edges"])), "final_loss": float(res["final_loss"]),
+                             "initial_loss": float(res["loss_history"][0]) if len(res["loss_history"]) else None,
+                             "max_frames": GA_MAX_FRAMES,
+                             "note": "official demo_ga.py pipeline: forward/backward pair sequences, MST init, "
+                                     "Adam, clean_pointcloud; conf = per-image max confidence after cleaning "
+                                     "(0 = removed)"}}
+    # the cloud: the aligned world points whose cleaned confidence passes the threshold (removed points have 0)
+    with RunWriter(out, opts, info=info, title=f"{Path(source.path).name}: global alignment", cloud="world",
+                   depth_unit="in the aligner's units (pairwise scales' geometric mean 0.5)", focal_note=False,
+                   finalize=finalize, log=log, started=started) as writer:
+        writer.add_chunk(pred, chunk)
+        ga_arrays = {"loss_history": res["loss_history"], "lr_history": res["lr_history"], "edges": res["edges"],
+                     "final_loss": np.float64(res["final_loss"]), "init_cam_to_world": res["init"]["c2w"],
+                     "init_focal": res["init"]["focals"], "init_depth": res["init"]["depth"]}
+        ga_arrays.update({f"raw_{stage}_{k}": v for stage in ("init", "final") for k, v in res["raw"][stage].items()})
+        np.savez(writer.path / "global_alignment.npz", **ga_arrays)
+        plot_loss(writer.path / "ga_loss.png", res["loss_history"], res["lr_history"],
+                  title=f"global alignment: {len(res['edges'])} pairs, final loss {res['final_loss']:.4g}")
+        return writer.finish(model_s, timing={"model_seconds": round(model_s, 3), "align_seconds": round(align_s, 3),
+                                              "note": "times include JIT compilation"})

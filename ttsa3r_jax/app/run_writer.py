@@ -349,6 +349,7 @@ class RunWriter:
     :meth:`finish` to write ``state/`` (e.g. the Reconstructor's final state). ``finalize(folder)``: called with
     the complete staging folder just before the rename; an exception there discards the output like any other.
     ``truth``: ``{"depth": (T,H,W), "cam_to_world": (T,4,4)}`` of exact ground truth for the summary plot.
+    ``started``: the ``time.time()`` the run began (default: now), for run_info's ``total_seconds``.
 
     Use it as a context manager (an exception inside discards the staging folder) or call :meth:`discard`.
     """
@@ -357,7 +358,7 @@ class RunWriter:
                  depth_unit: Optional[str] = None, focal_note: bool = True,
                  save_state: Optional[Callable[[Path], None]] = None,
                  finalize: Optional[Callable[[Path], None]] = None, truth: Optional[dict] = None,
-                 log: Callable[[str], None] = print):
+                 log: Callable[[str], None] = print, started: Optional[float] = None):
         if cloud not in CLOUDS:
             raise ValueError(f"cloud must be one of {sorted(CLOUDS)}, got {cloud!r}")
         self.out = Path(out)
@@ -367,7 +368,7 @@ class RunWriter:
             "in the model's (scale-free) units", depth_unit)
         self.focal_note, self.save_state, self.finalize, self.truth, self.log = (
             focal_note, save_state, finalize, truth, log)
-        self.started = time.time()
+        self.started = time.time() if started is None else started  # run_info's total_seconds count from here
         self._staging = _Staging(self.out)
         self.path = self._staging.path
         folders = ["depth", "images"] + (["depth_preview", "conf_preview"] if options.previews else []) + \
