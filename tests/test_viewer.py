@@ -410,7 +410,8 @@ def test_render_from_this_viewpoint_queries_the_saved_state(run_dir, pred, tmp_p
         h, w = meta["frame_size"]
         f = (h / 2.0) / math.tan(math.radians(55.0) / 2.0)
         k = np.array([[f, 0, w / 2.0], [0, f, h / 2.0], [0, 0, 1.0]])
-        rays = ttsa3r_jax.ray_map(c2w[None], k[None], h, w)
+        local = np.linalg.inv(np.asarray(rec.final_state.chain.anchor, np.float64)) @ c2w  # the state's frame
+        rays = ttsa3r_jax.ray_map(local[None], k[None], h, w)
         ref = ttsa3r_jax.query(model, rec.final_state, rays)
         np.testing.assert_allclose(got["depth"], ref["depth"], rtol=0, atol=1e-6 * np.abs(ref["depth"]).max())
         assert got["depth"].shape == (1, h, w)

@@ -172,3 +172,33 @@ def test_view_argument_errors(tiny_dpt):
         ttsa3r_jax.reconstruct(tiny_dpt, imgs, revisit=0)
     with pytest.raises(UserError, match="reset frame"):
         ttsa3r_jax.reconstruct(tiny_dpt, imgs, resets=[7])
+
+
+@pytest.mark.slow  # streams the mixed case, saves, restores and queries (~40 s)
+def test_streaming_views_save_restore_and_query(tiny_dpt, tmp_path):
+    """The Reconstructor pushes the mixed case's views (in chunks of other sizes) through the same program as
+    reconstruct; its saved state, restored into a new Reconstructor, answers the same queries as
+    reconstruct(..., return_final_state=True).final_state."""
+    from ttsa3r_jax.streaming import Reconstructor
+
+    g = _case("mixed", "ttt3r")
+    images, rays, image_mask, ray_mask, write = _inputs(g)
+    ref = ttsa3r_jax.reconstruct(tiny_dpt, images, "ttt3r", ray_maps=rays, image_mask=image_mask,
+                                 ray_mask=ray_mask, write_mask=write, return_final_state=True)
+    rec = Reconstructor(tiny_dpt, "ttt3r")
+    parts = []
+    for lo, hi in ((0, 3), (3, 4), (4, 7)):
+        parts.append(rec.push_chunk(images[lo:hi], rays[lo:hi], image_mask=image_mask[lo:hi],
+                                    ray_mask=ray_mask[lo:hi], write_mask=write[lo:hi]))
+    for key in HEAD_KEYS:
+        np.testing.assert_array_equal(np.concatenate([p[key] for p in parts]), ref[key])
+    # poses chained across pushes: the chain's matrix products round differently (1 ulp)
+    np.testing.assert_allclose(np.concatenate([p["cam_to_world"] for p in parts]), ref["cam_to_world"], atol=1e-6)
+    rec.save(tmp_path / "stream")
+    back = Reconstructor(tiny_dpt, "ttt3r").restore(tmp_path / "stream")
+    got = back.query(g["query_ray_map"])
+    want = ttsa3r_jax.query(tiny_dpt, ref.final_state, g["query_ray_map"])
+    for key in HEAD_KEYS + ("cam_to_world",):
+        np.testing.assert_array_equal(got[key], want[key])
+    with pytest.raises(UserError, match="nothing to query"):
+        Reconstructor(tiny_dpt, "ttt3r").query(g["query_ray_map"])
