@@ -78,11 +78,12 @@ def batch_run(inputs, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def run_outputs(inputs, tmp_path_factory):
-    """``ttsa3r run`` of the two 64x32 inputs: what the batch must have written for them."""
+    """``ttsa3r run --no-state`` of the two 64x32 inputs: what the batch must have written for them (a batch's
+    reconstruct call keeps no streaming state to save)."""
     root, _ = inputs
     base = tmp_path_factory.mktemp("runs")
     for name in ("clipA.avi", "folderB"):
-        assert main(["run", os.path.normpath(str(root / name)), "--out", str(base / name.split(".")[0])]
+        assert main(["run", os.path.normpath(str(root / name)), "--out", str(base / name.split(".")[0]), "--no-state"]
                     + COMMON) == 0
     return base
 

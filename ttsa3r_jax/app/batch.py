@@ -237,7 +237,8 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
     from ..provenance import load_model_cached
     from .options import RunOptions
 
-    opts = dataclasses.replace(options or RunOptions(), progress=False, overwrite=False).validate()
+    # save_state: a batch's reconstruct call keeps no streaming state (run_info says so)
+    opts = dataclasses.replace(options or RunOptions(), progress=False, overwrite=False, save_state=False).validate()
     show = (options or RunOptions()).progress
     inputs = read_manifest(manifest)
     names = output_names(inputs)
