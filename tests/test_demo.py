@@ -13,7 +13,9 @@ import pytest
 
 from ttsa3r_jax.app.cli import main
 from ttsa3r_jax.assets import DEMO_SEQUENCE_DIR as DEMO_SEQUENCE
-from ttsa3r_jax.eval.sequence_metrics import depth_errors
+from ttsa3r_jax.app import summary_plot
+from ttsa3r_jax.eval.sequence_metrics import (ate_alignment, depth_errors, ground_truth_in_prediction_frame,
+                                              in_first_camera, trajectory_errors)
 from ttsa3r_jax.synthetic import clips
 
 T, H, W = 16, 128, 128
@@ -60,9 +62,55 @@ def _finite_numbers(obj):
         yield obj
 
 
+def _sim3_ate(pred_c2w, gt_drawn, s):
+    """The ATE from the trajectories as drawn in the prediction's world: s x the RMS of their centres' distances."""
+    d = np.linalg.norm(np.asarray(pred_c2w, np.float64)[:, :3, 3] - gt_drawn[:, :3, 3], axis=1)
+    return s * np.sqrt(np.mean(d ** 2))
+
+
+def test_ground_truth_in_prediction_frame_is_the_ate_alignment():
+    """The ground truth drawn in the prediction's world is the ATE's Sim(3) inverted: mapped back by it, the
+    centres are the ground truth's (first camera as world); s x the RMS of the drawn distances is the ATE."""
+    gt = clips.load_demo_sequence(DEMO_SEQUENCE)["cam_to_world"].astype(np.float64)
+    rng = np.random.default_rng(0)
+    pred = in_first_camera(gt)
+    pred[:, :3, 3] = 0.37 * pred[:, :3, 3] + rng.normal(0, 0.02, (T, 3))  # scaled, noisy centres
+    drawn = ground_truth_in_prediction_frame(pred, gt)
+    r, t, s = ate_alignment(pred, gt)
+    np.testing.assert_allclose((s * drawn[:, :3, 3]) @ r.T + t, in_first_camera(gt)[:, :3, 3], atol=1e-12)
+    np.testing.assert_allclose(r @ drawn[:, :3, :3], in_first_camera(gt)[:, :3, :3], atol=1e-12)
+    assert _sim3_ate(pred, drawn, s) == pytest.approx(trajectory_errors(pred, gt)["ate"], rel=1e-9)
+    assert 1 / s == pytest.approx(0.37, rel=0.1)
+
+
+def test_summary_with_ground_truth(tmp_path):
+    """plot_summary with the ground truth's depth and trajectory: a taller figure (a third row of tiles); wrong
+    shapes are refused."""
+    import cv2
+
+    seq = clips.load_demo_sequence(DEMO_SEQUENCE)
+    c2w = in_first_camera(seq["cam_to_world"])
+    pred_c2w = c2w.copy()
+    pred_c2w[:, :3, 3] *= 0.5
+    depth = seq["depth"] * 0.5
+    plain, truth = tmp_path / "plain.png", tmp_path / "truth.png"
+    summary_plot.plot_summary(plain, pred_c2w, seq["frames"], depth)
+    summary_plot.plot_summary(truth, pred_c2w, seq["frames"], depth, truth_depth=seq["depth"] / 2,
+                              truth_cam_to_world=ground_truth_in_prediction_frame(pred_c2w, seq["cam_to_world"]))
+    a, b = cv2.imread(str(plain)), cv2.imread(str(truth))
+    assert a.shape[1] == b.shape[1] and b.shape[0] > a.shape[0] + 150 and b.std() > 0
+    with pytest.raises(ValueError, match="truth_depth"):
+        summary_plot.plot_summary(truth, pred_c2w, seq["frames"], depth, truth_depth=seq["depth"][:3])
+    with pytest.raises(ValueError, match="truth_cam_to_world"):
+        summary_plot.plot_summary(truth, pred_c2w, seq["frames"], depth, truth_cam_to_world=c2w[:, :3])
+
+
 @pytest.mark.slow  # converts the default model, two demo runs and the random-weight baseline (compiles)
-def test_demo_scores_the_trained_model_against_ground_truth(tmp_path, capsys):
+def test_demo_scores_the_trained_model_against_ground_truth(tmp_path, capsys, monkeypatch):
     out = tmp_path / "demo_output"
+    plotted = []
+    plot = summary_plot.plot_summary
+    monkeypatch.setattr(summary_plot, "plot_summary", lambda *a, **kw: (plotted.append(kw), plot(*a, **kw)))
     assert run_cli("demo", "--out", out) == 0
     text = capsys.readouterr().out
     lines = text.splitlines()
@@ -100,6 +148,16 @@ def test_demo_scores_the_trained_model_against_ground_truth(tmp_path, capsys):
     info = json.loads((out / "run_info.json").read_text())
     assert info["options"]["square_ok"] is True and info["frame_size_hw"] == [H, W]
     assert (out / "summary.png").is_file() and (out / "pointcloud.ply").stat().st_size > 1000
+
+    # summary.png shows the ground truth: its depth in the prediction's units (the metrics' median scale) and its
+    # trajectory moved by the ATE's own Sim(3), so that s x the drawn distances' RMS is the reported ATE
+    (kw,) = plotted
+    with np.load(out / "predictions.npz") as z:
+        c2w = z["cam_to_world"]
+    np.testing.assert_array_equal(kw["truth_cam_to_world"], ground_truth_in_prediction_frame(c2w, gt["cam_to_world"]))
+    _, _, s = ate_alignment(c2w, gt["cam_to_world"])
+    assert _sim3_ate(c2w, kw["truth_cam_to_world"], s) == pytest.approx(tr["ate_m"], rel=1e-9)
+    np.testing.assert_allclose(kw["truth_depth"], gt["depth"] / tr["median_scale"], rtol=1e-6)
 
     # rerunning over its own output replaces it; another rule works; someone else's folder is refused
     assert run_cli("demo", "--out", out, "--update", "cut3r", "--quiet") == 0

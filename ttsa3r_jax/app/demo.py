@@ -9,7 +9,9 @@ also in % of the ground-truth trajectory's extent: ``eval/sequence_metrics.py``)
 for random weights of the same architecture (``random_params(cfg, seed=0)``, jitted, streamed in memory through
 the run's own chunk programs: :func:`stream_like_the_run`).
 The numbers go to stdout and to ``DIR/metrics.json`` (written into the run's staging folder, so the output folder
-appears complete or not at all). ``--photos`` runs the same model on the 6 example photos instead.
+appears complete or not at all). ``summary.png`` shows the ground truth beside the prediction: its depth (divided by
+the metrics' median scale) under the predicted depth, and its trajectory after the ATE's Sim(3) alignment
+(:func:`summary_truth`). ``--photos`` runs the same model on the 6 example photos instead.
 """
 
 from __future__ import annotations
@@ -67,8 +69,13 @@ def run_demo(out="demo_output", photos: bool = False, size: int = 128, update: s
             scored.update(score_run(staging, model, opts, log))
             (staging / METRICS_NAME).write_text(json.dumps(scored, indent=1) + "\n")
 
+        truth = None
+        if not photos:
+            from ..synthetic.clips import load_demo_sequence
+
+            truth = summary_truth(load_demo_sequence(DEMO_SEQUENCE))
         result = run_job(source, model_dir, out, opts, model=model, log=log,
-                         finalize=None if photos else finalize)
+                         finalize=None if photos else finalize, truth=truth)
     if quiet:
         return 0
     if photos:
@@ -113,6 +120,26 @@ def score(pred_depth, pred_c2w, gt) -> dict:
               for t, f in enumerate(per_frame)]
     return dict(abs_rel=depth["abs_rel"], delta=depth["delta"], median_scale=depth["scale"], ate_m=traj["ate"],
                 ate_pct=traj["ate_pct"], extent_m=traj["extent"], per_frame=frames)
+
+
+def summary_truth(gt):
+    """The ground truth of ``summary.png`` (the run writer's ``truth``): a function of the run's depth and poses
+    giving the ground-truth depth divided by the median scale of the depth metrics (the prediction's units) and
+    the ground-truth poses moved into the prediction's world by the inverse of the ATE's Sim(3) alignment
+    (``eval.sequence_metrics.ground_truth_in_prediction_frame``; None when that alignment is degenerate)."""
+    from ..eval.pose_metrics import DegenerateAlignmentError
+    from ..eval.sequence_metrics import depth_errors, ground_truth_in_prediction_frame
+
+    def truth(depth, cam_to_world) -> dict:
+        at_gt, _ = _depth_at(np.asarray(depth, np.float32), gt["depth"].shape[1:])
+        scale = depth_errors(at_gt, gt["depth"])[0]["scale"]
+        try:
+            poses = ground_truth_in_prediction_frame(cam_to_world, gt["cam_to_world"])
+        except DegenerateAlignmentError:
+            poses = None
+        return {"depth": np.asarray(gt["depth"], np.float64) / scale, "cam_to_world": poses}
+
+    return truth
 
 
 def _depth_at(depth: np.ndarray, hw) -> tuple[np.ndarray, bool]:

@@ -348,7 +348,9 @@ class RunWriter:
     ``focal_note``: whether run_info explains the replaced focals. ``save_state(folder)``: called by
     :meth:`finish` to write ``state/`` (e.g. the Reconstructor's final state). ``finalize(folder)``: called with
     the complete staging folder just before the rename; an exception there discards the output like any other.
-    ``truth``: ``{"depth": (T,H,W), "cam_to_world": (T,4,4)}`` of exact ground truth for the summary plot.
+    ``truth(depth, cam_to_world)``: exact ground truth for the summary plot, called with the run's (T,h,w) depth
+    and (T,4,4) poses; returns ``{"depth": (T,H,W), "cam_to_world": (T,4,4)}`` in the prediction's units and world
+    (``ttsa3r demo``: :func:`ttsa3r_jax.app.demo.summary_truth`).
     ``started``: the ``time.time()`` the run began (default: now), for run_info's ``total_seconds``.
 
     Use it as a context manager (an exception inside discards the staging folder) or call :meth:`discard`.
@@ -357,7 +359,7 @@ class RunWriter:
     def __init__(self, out, options: RunOptions, *, info: dict, title: str, cloud: str = "posed",
                  depth_unit: Optional[str] = None, focal_note: bool = True,
                  save_state: Optional[Callable[[Path], None]] = None,
-                 finalize: Optional[Callable[[Path], None]] = None, truth: Optional[dict] = None,
+                 finalize: Optional[Callable[[Path], None]] = None, truth: Optional[Callable] = None,
                  log: Callable[[str], None] = print, started: Optional[float] = None):
         if cloud not in CLOUDS:
             raise ValueError(f"cloud must be one of {sorted(CLOUDS)}, got {cloud!r}")
@@ -543,10 +545,15 @@ class RunWriter:
                                                       voxel_size=opts.voxel_size)
         self._arrays.write(tmp / "predictions.npz")
         update_rate = np.array(self._arrays.memmap("update_rate")) if "update_rate" in self._arrays.meta else None
+        shown = {}
+        if self.truth is not None:
+            gt = self.truth(np.array(self._arrays.memmap("depth")), c2w)
+            shown = dict(truth_cam_to_world=gt["cam_to_world"],
+                         truth_depth=np.stack([thumbnail(masked_depth(d).astype(np.float32)) for d in gt["depth"]]))
         self._arrays.remove()
         write_scene_exports(tmp, c2w, k_exp, self.frame_size, ts, points, colors, glb=opts.glb)
         plot_summary(tmp / "summary.png", c2w, np.stack(self._thumbs_rgb), np.stack(self._thumbs_depth),
-                     update_rate=update_rate, title=f"{self.title}, {self.num_frames} frames")
+                     update_rate=update_rate, title=f"{self.title}, {self.num_frames} frames", **shown)
         return points, update_rate
 
 

@@ -1,4 +1,5 @@
-"""One-page PNG summary of a reconstruction: camera trajectory top view, sample frames with depth, update rates.
+"""One-page PNG summary of a reconstruction: camera trajectory top view, sample frames with depth, update rates,
+and, where exact ground truth is known (``ttsa3r demo``), its depth and its trajectory beside the prediction.
 
 Uses matplotlib's object API with the Agg canvas directly (no pyplot), so it never changes the global backend.
 """
@@ -6,6 +7,7 @@ Uses matplotlib's object API with the Agg canvas directly (no pyplot), so it nev
 from __future__ import annotations
 
 import io
+from typing import Optional
 
 import numpy as np
 
@@ -24,27 +26,37 @@ def strip_frame_indices(num_frames: int, max_frames: int = _MAX_STRIP) -> np.nda
     return np.unique(np.rint(np.linspace(0, num_frames - 1, min(max_frames, num_frames))).astype(int))
 
 
-def _draw_trajectory(ax, c2w: np.ndarray, marked: np.ndarray) -> None:
-    """Top view (x-z plane, seen from above, i.e. from -y in the OpenCV world) with heading arrows."""
+def _draw_trajectory(ax, c2w: np.ndarray, marked: np.ndarray, truth: Optional[np.ndarray] = None) -> None:
+    """Top view (x-z plane, seen from above, i.e. from -y in the OpenCV world) with heading arrows; ``truth``:
+    ground-truth poses in the same frame, drawn dashed with their own arrows."""
     x, z = c2w[:, 0, 3], c2w[:, 2, 3]
     n = len(x)
+    xs, zs = (x, z) if truth is None else (np.concatenate([x, truth[:, 0, 3]]), np.concatenate([z, truth[:, 2, 3]]))
     ax.plot(x, z, "-", color="0.6", lw=1.2, zorder=1)
     sc = ax.scatter(x, z, c=np.arange(n), cmap="viridis", s=14, zorder=2)
-    extent = float(max(np.ptp(x), np.ptp(z))) if n > 1 else 0.0
+    extent = float(max(np.ptp(xs), np.ptp(zs))) if len(xs) > 1 else 0.0
     arrow_len = 0.08 * extent if extent > 1e-9 else 1.0
     sel = strip_frame_indices(n, _MAX_ARROWS)
     fwd = c2w[sel][:, [0, 2], 2]  # camera z axis projected on x-z; shorter when the camera looks up or down
     ax.quiver(
         x[sel], z[sel], fwd[:, 0] * arrow_len, fwd[:, 1] * arrow_len,
         angles="xy", scale_units="xy", scale=1, color="tab:blue", width=0.004, zorder=3,
+        label=None if truth is None else "prediction",
     )
+    if truth is not None:
+        tx, tz = truth[:, 0, 3], truth[:, 2, 3]
+        tf = truth[sel][:, [0, 2], 2]
+        ax.plot(tx, tz, "--", color="k", lw=1.2, zorder=1, label="ground truth, Sim(3)-aligned as for the ATE")
+        ax.quiver(tx[sel], tz[sel], tf[:, 0] * arrow_len, tf[:, 1] * arrow_len, angles="xy", scale_units="xy",
+                  scale=1, color="k", width=0.003, alpha=0.6, zorder=3)
+        ax.plot(tx[0], tz[0], "o", ms=8, mfc="none", mec="k", zorder=4, label="ground-truth start")
     ax.plot(x[0], z[0], "o", ms=10, mfc="tab:green", mec="k", zorder=4, label="start")
     ax.plot(x[-1], z[-1], "s", ms=9, mfc="tab:red", mec="k", zorder=4, label="end")
     for i in marked:
         ax.annotate(str(i), (x[i], z[i]), textcoords="offset points", xytext=(4, 4), fontsize=7)
     # square limits around the path (plus room for the arrows) keep the x and z scales equal
     half = 0.5 * extent + (0.15 * extent if extent > 1e-9 else 1.0)
-    cx, cz = 0.5 * (x.min() + x.max()), 0.5 * (z.min() + z.max())
+    cx, cz = 0.5 * (xs.min() + xs.max()), 0.5 * (zs.min() + zs.max())
     ax.set_xlim(cx - half, cx + half)
     ax.set_ylim(cz - half, cz + half)
     ax.set_aspect("equal", adjustable="box")
@@ -69,9 +81,15 @@ def _draw_update_rate(ax, rate: np.ndarray) -> None:
     ax.legend(loc="best", fontsize=8)
 
 
-def plot_summary(path, cam_to_world, images_uint8, depth, update_rate=None, title: str = "") -> None:
+def plot_summary(path, cam_to_world, images_uint8, depth, update_rate=None, title: str = "", truth_depth=None,
+                 truth_cam_to_world=None) -> None:
     """Save a PNG with the trajectory top view, up to 6 evenly spaced frames above their depth maps, and
-    (when `update_rate` (T,S) is given and not all ones) the per-frame mean update rate with its min-max band."""
+    (when `update_rate` (T,S) is given and not all ones) the per-frame mean update rate with its min-max band.
+
+    Exact ground truth, when known: `truth_depth` (T,h,w) in the prediction's units (e.g. divided by the median
+    scale of the depth metrics) gets a row under the predicted depth, on the same colour scale;
+    `truth_cam_to_world` (T,4,4) in the prediction's world (e.g. moved by the ATE's Sim(3) alignment,
+    ``eval.sequence_metrics.ground_truth_in_prediction_frame``) is drawn dashed in the trajectory panel."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -86,6 +104,15 @@ def plot_summary(path, cam_to_world, images_uint8, depth, update_rate=None, titl
     imgs = colors_to_uint8(imgs)
     dep = check_array(depth, "depth", 3, (), "(T,H,W)").astype(np.float32)
     check_len(dep, n, "depth", "(T,H,W)")
+    gt_dep = gt_c2w = None
+    if truth_depth is not None:
+        gt_dep = check_array(truth_depth, "truth_depth", 3, (), "(T,H,W)").astype(np.float32)
+        check_len(gt_dep, n, "truth_depth", "(T,H,W)")
+    if truth_cam_to_world is not None:
+        gt_c2w = check_array(truth_cam_to_world, "truth_cam_to_world", 3, (4, 4), "(T,4,4)").astype(np.float64)
+        check_len(gt_c2w, n, "truth_cam_to_world", "(T,4,4)")
+        if not np.all(np.isfinite(gt_c2w)):
+            raise ValueError("truth_cam_to_world contains non-finite values")
     rate, rate_note = None, "no update-rate data given"
     if update_rate is not None:
         rate = check_array(update_rate, "update_rate", 2, (), "(T,S)").astype(np.float64)
@@ -99,10 +126,12 @@ def plot_summary(path, cam_to_world, images_uint8, depth, update_rate=None, titl
     shown = strip_frame_indices(n)
     k = len(shown)
     width, top_h = 14.0, 5.0
-    # two rows of tiles (image, depth) of the strip's aspect ratio, plus room for titles and the colour bar
+    # rows of tiles (image, depth, ground-truth depth) of the strip's aspect ratio, plus room for titles and the
+    # colour bar
+    rows = 2 if gt_dep is None else 3
     aspect = max(imgs.shape[1] / imgs.shape[2], dep.shape[1] / dep.shape[2])
     tile_h = min((width - 1.5) / max(k, 3) * aspect, 3.0)
-    bottom_h = 2 * tile_h + 0.8
+    bottom_h = rows * tile_h + 0.8
     fig = Figure(figsize=(width, top_h + bottom_h), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)
     top, bottom = fig.subfigures(2, 1, height_ratios=[top_h, bottom_h])
@@ -112,23 +141,27 @@ def plot_summary(path, cam_to_world, images_uint8, depth, update_rate=None, titl
     else:
         ax_rate.set_axis_off()
         ax_rate.text(0.5, 0.5, rate_note, ha="center", va="center", fontsize=11, color="0.4", transform=ax_rate.transAxes)
-    _draw_trajectory(ax_traj, c2w, shown)
+    _draw_trajectory(ax_traj, c2w, shown, gt_c2w)
 
     finite = dep[shown][np.isfinite(dep[shown])]
     vmin, vmax = (np.percentile(finite, [2, 98]) if finite.size else (0.0, 1.0))
     if vmax <= vmin:
         vmax = vmin + 1.0
-    axes = np.asarray(bottom.subplots(2, k, squeeze=False))
+    axes = np.asarray(bottom.subplots(rows, k, squeeze=False))
     im = None
     for j, i in enumerate(shown):
         axes[0, j].imshow(imgs[i])
         axes[0, j].set_title(f"frame {i}", fontsize=9)
         im = axes[1, j].imshow(np.ma.masked_invalid(dep[i]), cmap="turbo", vmin=vmin, vmax=vmax)
+        if gt_dep is not None:
+            axes[2, j].imshow(np.ma.masked_invalid(gt_dep[i]), cmap="turbo", vmin=vmin, vmax=vmax)
         for a in axes[:, j]:
             a.set_xticks([])
             a.set_yticks([])
     axes[0, 0].set_ylabel("image", fontsize=9)
-    axes[1, 0].set_ylabel("depth", fontsize=9)
+    axes[1, 0].set_ylabel("depth" if gt_dep is None else "predicted depth", fontsize=9)
+    if gt_dep is not None:
+        axes[2, 0].set_ylabel("ground-truth depth\n(/ median scale)", fontsize=9)
     bottom.colorbar(im, ax=axes.ravel().tolist(), label="depth (2-98 percentile range)", shrink=0.9)
     if title:
         fig.suptitle(title, fontsize=13)

@@ -42,10 +42,29 @@ def trajectory_errors(pred_c2w, gt_c2w):
     return dict(ate=float(res.ate), ate_pct=float(pct), extent=extent)
 
 
+def ate_alignment(pred_c2w, gt_c2w):
+    """``(R, t, s)`` of the ATE: the Sim(3) Umeyama alignment of the predicted camera centres onto the ground
+    truth's (first camera as world frame), ``gt ~ s R pred + t``, as :func:`trajectory_errors` computes it."""
+    gt = in_first_camera(gt_c2w)
+    return umeyama_alignment(np.asarray(pred_c2w, np.float64)[:, :3, 3], gt[:, :3, 3], with_scale=True)
+
+
 def aligned_position_errors(pred_c2w, gt_c2w) -> np.ndarray:
     """Per-frame camera-centre error (metres) after the Sim(3) Umeyama alignment of the predicted centres onto the
     ground truth's (first camera as world frame, as :func:`trajectory_errors`); its RMS is the ATE."""
     gt = in_first_camera(gt_c2w)
     est = np.asarray(pred_c2w, np.float64)[:, :3, 3]
-    r, t, s = umeyama_alignment(est, gt[:, :3, 3], with_scale=True)
+    r, t, s = ate_alignment(pred_c2w, gt_c2w)
     return np.linalg.norm(gt[:, :3, 3] - ((s * est) @ r.T + t), axis=1)
+
+
+def ground_truth_in_prediction_frame(pred_c2w, gt_c2w) -> np.ndarray:
+    """(T, 4, 4) ground-truth poses moved into the prediction's world by the inverse of :func:`ate_alignment`
+    (centres ``R^T (c - t) / s``, rotations ``R^T Q``), so both trajectories can be drawn in one frame; the
+    distances there are the ATE's errors divided by ``s``."""
+    gt = in_first_camera(gt_c2w)
+    r, t, s = ate_alignment(pred_c2w, gt_c2w)
+    out = gt.copy()
+    out[:, :3, :3] = r.T @ gt[:, :3, :3]
+    out[:, :3, 3] = ((gt[:, :3, 3] - t) @ r) / s
+    return out
