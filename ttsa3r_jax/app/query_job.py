@@ -8,7 +8,7 @@ frame size and is decoded against that state; nothing is written to the state.
 Output layout (``QDIR/``, written into a hidden sibling and renamed when complete)::
 
     depth/query_XXXXX.png   16-bit depth, round(depth * 1000), 0 = invalid
-    rgb/query_XXXXX.png     the predicted colours
+    rgb/query_XXXXX.png     the predicted colours (the head's (-1, 1) mapped to 0..255)
     points.ply              every camera's points in the run's world frame (conf_self >= --conf-threshold)
     predictions.npz         pts3d_in_self_view, conf_self, pts3d_in_other_view, conf, rgb, camera_pose,
                             cam_to_world (predicted), depth, focal, intrinsics, and query_c2w / query_intrinsics
@@ -100,7 +100,7 @@ def query_job(run_dir, poses, checkpoint, out, *, intrinsics: Optional[str] = No
 def _write(tmp: Path, pred: dict, conf_threshold: float) -> None:
     (tmp / "depth").mkdir()
     (tmp / "rgb").mkdir()
-    rgb_u8 = exports.colors_to_uint8(pred["rgb"])
+    rgb_u8 = exports.colors_to_uint8((pred["rgb"] + 1.0) / 2.0)  # the colour head predicts (-1, 1)
     for i in range(len(pred["depth"])):
         stem = f"query_{i:05d}"
         exports.write_depth_png16(tmp / "depth" / f"{stem}.png", pred["depth"][i], scale=DEPTH_PNG_SCALE)

@@ -304,7 +304,7 @@ class Viewer:
             pred = self.novel.render(np.asarray(cam_to_world, np.float64), float(fov_y))
             h, w = pred["depth"].shape[1:]
             c2w = np.asarray(pred["query_c2w"][0], np.float64)
-            rgb = np.rint(np.clip(pred["rgb"][0], 0, 1) * 255).astype(np.uint8)
+            rgb = np.rint(np.clip((pred["rgb"][0] + 1.0) / 2.0, 0, 1) * 255).astype(np.uint8)  # head: (-1, 1)
             scale = self.frusta[0].scale if self.frusta else 0.1
             self.server.scene.add_camera_frustum(
                 "/novel_view/camera", fov=float(fov_y), aspect=w / h, scale=scale * 1.5, thickness=scale / 30.0,
