@@ -177,10 +177,9 @@ def _load_frames(path: str, opts):
 
 
 def _stream_order(pred: dict) -> dict:
-    """The predictions' keys in the order the streaming Reconstructor gives them (sorted, cam_to_world last), so
-    predictions.npz lists them as ``ttsa3r run`` does."""
-    keys = sorted(k for k in pred if k != "cam_to_world") + (["cam_to_world"] if "cam_to_world" in pred else [])
-    return {k: pred[k] for k in keys}
+    """The predictions' keys in the order the streaming Reconstructor gives them (sorted), so predictions.npz lists
+    them as ``ttsa3r run`` does (tests/test_run_writer.py)."""
+    return {k: pred[k] for k in sorted(pred)}
 
 
 def _probe(path: str, opts) -> tuple[tuple[int, int], int]:
