@@ -15,8 +15,8 @@ Every other file is hashed byte for byte.
 
 ``python tests/run_folders.py OUT [--tag NAME]`` writes, with the tiny checkpoint and the example photos at
 ``--size 64``, ``OUT/run`` (``--save-cameras --layout official``), ``OUT/run_plain`` (the first batch input alone),
-``OUT/batch`` (two inputs), ``OUT/ga`` (``--global-align`` on 4 photos at ``--size 128``) and ``OUT/demo`` (``ttsa3r demo``), then
-``OUT/digests.json``.
+``OUT/batch`` (two inputs), ``OUT/ga`` (``--global-align`` on 4 photos at ``--size 128``) and ``OUT/demo``
+(``ttsa3r demo``), then ``OUT/digests.json``. Compare two such folders with ``compare``.
 """
 
 from __future__ import annotations

@@ -152,5 +152,7 @@ def test_files_equal_a_rebuild_from_predictions(folders, tmp_path, kind):
     assert set(want) <= set(got)
     assert [k for k in want if got[k] != want[k]] == []
     left = set(got) - set(want)
-    expected = {"predictions.npz", "run_info.json"} | ({"global_alignment.npz", "ga_loss.png"} if kind == "ga" else set())
+    expected = {"predictions.npz", "run_info.json"}
+    if kind == "ga":
+        expected |= {"global_alignment.npz", "ga_loss.png"}
     assert left == expected

@@ -2,7 +2,7 @@
 
 All frames are read (the aligner needs them at once), the official pair sequences run through the model in one
 batched call, ``global_align`` optimises depth maps, poses and focals (300 Adam iterations, official settings),
-and the aligned result is written in the layout of a plain run (see ``run_job``) so that every consumer
+and the aligned result goes, as one chunk, to the run writer (``run_writer.RunWriter``) so that every consumer
 (``ttsa3r view``, the exports) reads it the same way:
 
 * ``predictions.npz``: ``depth``, ``cam_to_world``, ``intrinsics``, ``focal`` of the aligned cameras;
@@ -11,8 +11,8 @@ and the aligned result is written in the layout of a plain run (see ``run_job``)
   (before cleaning), ``source_index``, ``timestamp``, ``focal_replaced``;
 * ``global_alignment.npz``: ``loss_history``, ``lr_history``, ``edges``, ``final_loss``, the init state
   (``init_cam_to_world``, ``init_focal``, ``init_depth``) and the raw parameters;
-* ``ga_loss.png``: the loss curve; the other files as in a plain run (no update-rate panel: the pair sequences
-  have no single state-update history).
+* ``ga_loss.png``: the loss curve; the other files as in a plain run, ``--layout official`` included (no update-rate
+  panel: the pair sequences have no single state-update history).
 
 The number of pairs grows as n^2 (n = 16 frames: 120 pairs of full-resolution point maps), so the frame count
 is capped at ``GA_MAX_FRAMES``; subsample with ``--frame-interval`` / ``--max-frames``.
