@@ -121,15 +121,14 @@ def _run(source: FrameSource, model, checkpoint, out: Path, opts: RunOptions, lo
 
     rec = reconstructor_for(model, opts)
     rays = _KnownRays(opts, source) if opts.poses else None
-    writer = RunWriter(out, opts, info=run_provenance(source, model, checkpoint, opts),
-                       title=f"{Path(source.path).name}: {opts.update}", finalize=finalize, truth=truth, log=log,
-                       save_state=(lambda folder: _save_state(folder, rec, opts, rays, writer))
-                       if opts.save_state else None)
     total = None if source.num_frames is None else source.num_frames * opts.revisit
-    bar = tqdm(total=total, unit="frame", desc="reconstructing", disable=not opts.progress,
-               dynamic_ncols=True, file=sys.stderr)
     n_frames, compute_s = None, 0.0
-    with writer:
+    with RunWriter(out, opts, info=run_provenance(source, model, checkpoint, opts),
+                   title=f"{Path(source.path).name}: {opts.update}", finalize=finalize, truth=truth, log=log,
+                   save_state=(lambda folder: _save_state(folder, rec, opts, rays, writer))
+                   if opts.save_state else None) as writer:
+        bar = tqdm(total=total, unit="frame", desc="reconstructing", disable=not opts.progress,
+                   dynamic_ncols=True, file=sys.stderr)
         try:
             for p in range(opts.revisit):  # revisit passes: only the last one is written
                 src = source if p == 0 else reopen(source)

@@ -353,7 +353,8 @@ class RunWriter:
     (``ttsa3r demo``: :func:`ttsa3r_jax.app.demo.summary_truth`).
     ``started``: the ``time.time()`` the run began (default: now), for run_info's ``total_seconds``.
 
-    Use it as a context manager (an exception inside discards the staging folder) or call :meth:`discard`.
+    Use it as a context manager (leaving it without :meth:`finish`, e.g. on an exception, discards the staging
+    folder) or call :meth:`discard`.
     """
 
     def __init__(self, out, options: RunOptions, *, info: dict, title: str, cloud: str = "posed",
@@ -396,8 +397,7 @@ class RunWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None:
-            self.discard()
+        self.discard()  # after finish(): nothing to do; otherwise (an error, no finish) nothing is left behind
 
     def discard(self) -> None:
         """Remove the staging folder (nothing of this run is left)."""
