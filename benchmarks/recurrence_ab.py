@@ -6,10 +6,10 @@ compile time, compiles for new lengths, and the training step.
 The baseline's code is read from git at run time (``git show BASELINE:...``) and imported beside the current
 package; nothing of it is kept in the repository. Released 512-DPT architecture with random weights.
 
-1. Per-frame time at --hw (default 144x512), ttsa3r, all outputs: the baseline program (``lax.fori_loop`` over a
-   power-of-two bucket replaying a ``make_jaxpr`` trace, then the derived outputs) against the new chunk program
-   (``sequence.run_views`` over a chunk of ``api.CHUNK_VIEWS`` views), both compiled first, then called alternately
-   (best of --repeats), --frames frames.
+1. Per-frame time at --hw (default 144x512), ttsa3r, all outputs: the baseline's ``reconstruct`` (a
+   ``lax.fori_loop`` over a power-of-two bucket replaying a ``make_jaxpr`` trace, then the derived outputs, host
+   transfer included) against today's (the chunk program of ``api.CHUNK_VIEWS`` views), both compiled first, then
+   called alternately (best of --repeats), --frames frames; and their largest output difference.
 2. Skipped padding: the new chunk program with 5 real views of 8 against 8 real views (time ratio; 5/8 = 0.625
    if padding costs nothing).
 3. Compile time of the new chunk program at --compile-hw (default 384x512), from jax.monitoring's events.
@@ -75,6 +75,29 @@ def baseline_recurrent(commit: str):
     return mod
 
 
+def baseline_api(commit: str):
+    """The baseline's whole ``reconstruct`` (its ``api.py`` over its ``recurrent.py`` and ``predictions.py``: the
+    bucketed program with the derived outputs and the host transfer), as ``ttsa3r_jax._baseline_api``. Three
+    names of today's package are mapped: its recurrent and predictions modules to the baseline's, and the
+    trace-settings cache key (module globals then, config fields now) to ``()``."""
+    baseline_recurrent(commit)
+    _exec_module("ttsa3r_jax._baseline_predictions", _git_show(commit, "ttsa3r_jax/predictions.py"))
+    src = _git_show(commit, "ttsa3r_jax/api.py")
+    src = src.replace("from .recurrent import", "from ._baseline_recurrent import")
+    src = src.replace("from .predictions import", "from ._baseline_predictions import")
+    src = src.replace("from .model import layers\n", "").replace("layers.trace_settings()", "()")
+    return _exec_module("ttsa3r_jax._baseline_api", src)
+
+
+def _exec_module(name: str, src: str):
+    spec = importlib.util.spec_from_loader(name, loader=None)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "ttsa3r_jax"
+    sys.modules[name] = mod
+    exec(compile(src, name, "exec"), mod.__dict__)
+    return mod
+
+
 def baseline_forward_clip(commit: str):
     """The baseline trainer's ``forward_clip`` (its own ``lax.scan``), taken from its source by name."""
     src = _git_show(commit, "ttsa3r_jax/training/trainer.py")
@@ -121,24 +144,22 @@ def main() -> None:
     images = rng.uniform(-1, 1, (t, h, w, 3)).astype(np.float32)
 
     if "step" not in skip:
-        old = baseline_recurrent(args.baseline)
-        frames, resets, _ = old.view_schedule(t, None)
-        v_pad = old.bucket_size(len(frames))
-        valid = pad_axis(np.ones(len(frames), bool), v_pad)
-        fr, rs = pad_axis(frames, v_pad), pad_axis(resets, v_pad)
-        old_fn = jax.jit(lambda p, g, im: old.scan_views(p, cfg, g, im, fr, rs, valid, old.StepOptions())[1])
-        SECONDS.clear()
-        t0 = time.perf_counter()
-        jax.block_until_ready(old_fn(params, gate, pad_axis(images, old.bucket_size(t))))
-        print(f"baseline first call {time.perf_counter() - t0:.1f} s ({SECONDS})", flush=True)
-        SECONDS.clear()
-        t0 = time.perf_counter()
-        ttsa3r_jax.reconstruct(model, images, "ttsa3r")
-        print(f"new first call {time.perf_counter() - t0:.1f} s ({SECONDS})", flush=True)
-        best = alternate({"baseline": lambda: old_fn(params, gate, pad_axis(images, old.bucket_size(t))),
-                          "new": lambda: dict(ttsa3r_jax.reconstruct(model, images, "ttsa3r"))}, args.repeats)
+        old = baseline_api(args.baseline)
+        runs = {"baseline": lambda: dict(old.reconstruct(model, images, "ttsa3r")),
+                "new": lambda: dict(ttsa3r_jax.reconstruct(model, images, "ttsa3r"))}
+        first = {}
+        for k, fn in runs.items():
+            SECONDS.clear()
+            t0 = time.perf_counter()
+            first[k] = fn()
+            print(f"{k} first call {time.perf_counter() - t0:.1f} s ("
+                  + ", ".join(f"{n} {v:.1f} s" for n, v in SECONDS.items()) + ")", flush=True)
+        a, b = first["baseline"], first["new"]
+        worst = max(float(np.abs(a[k] - b[k]).max() / max(np.abs(a[k]).max(), 1e-30)) for k in a if k != "focal")
+        best = alternate(runs, args.repeats)
         print(f"| {h}x{w}, ttsa3r, all outputs, {t} frames | baseline {best['baseline'] / t:.3f} s/frame | new "
-              f"{best['new'] / t:.3f} s/frame | new / baseline {best['new'] / best['baseline']:.3f} |", flush=True)
+              f"{best['new'] / t:.3f} s/frame | new / baseline {best['new'] / best['baseline']:.3f} | outputs max rel "
+              f"{worst:.2g} |", flush=True)
 
     if "padding" not in skip:
         opts = step_options(None, None)

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import sys
+from ttsa3r_jax.app.cli import main as cli_main
 
 
 def main(argv=None) -> int:
-    from ttsa3r_jax.app.cli import main as cli_main
-
     return cli_main(["convert", *(sys.argv[1:] if argv is None else argv)])
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import ttsa3r_jax
-from ttsa3r_jax import load_images, load_model, reconstruct
+from ttsa3r_jax import load_images, reconstruct
 from ttsa3r_jax.app import known_cameras as kc
 from ttsa3r_jax.app.cli import main
 from ttsa3r_jax.app.exports import read_depth_png16, write_tum
@@ -30,8 +30,8 @@ def run_cli(*argv):
 
 
 @pytest.fixture(scope="module")
-def model():
-    return load_model(TINY)
+def model(tiny_dpt):
+    return tiny_dpt  # the suite's session-wide model of TINY
 
 
 @pytest.fixture(scope="module")

@@ -14,15 +14,8 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = {"ttsa3r_jax": ROOT / "ttsa3r_jax", "ttsa3r_convert": ROOT / "convert"}
 
 # Known exceptions, each to be removed with the code that needs it (a stale entry is reported as a warning).
-# importer -> imported private names (module.name); the run writer's helpers, until one writer feeds every command:
-ALLOWED_PRIVATE = {
-    "ttsa3r_jax.app.batch": {"ttsa3r_jax.app.run_job._run"},
-    "ttsa3r_jax.app.ga_job": {f"ttsa3r_jax.app.run_job.{n}" for n in
-                              ("_export_intrinsics", "_frame_name", "_masked_depth", "_thumbnail", "_write_png_rgb")},
-    "ttsa3r_jax.app.viewer": {"ttsa3r_jax.app.run_job._export_intrinsics"},
-    # the evaluation runner borrows the ICP backend of the reconstruction metrics
-    "ttsa3r_jax.eval.runner": {"ttsa3r_jax.eval.recon_metrics._backend"},
-}
+# importer -> imported private names (module.name) (none known)
+ALLOWED_PRIVATE: dict = {}
 # import circles, as sorted module lists (none known)
 ALLOWED_CYCLES: list = []
 # in pyproject's test extra, not in the runtime's dependencies

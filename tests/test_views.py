@@ -15,7 +15,7 @@ import pytest
 import ttsa3r_jax
 from ttsa3r_jax.errors import UserError
 
-from conftest import FIXTURES, FREE_STATE_BAR, HEAD_BAR, HEAD_KEYS, assert_rel, golden
+from conftest import FREE_STATE_BAR, HEAD_BAR, HEAD_KEYS, assert_rel, golden
 
 RULES = ("cut3r", "ttt3r", "ttsa3r")
 
@@ -198,7 +198,8 @@ def test_streaming_views_save_restore_and_query(tiny_dpt, tmp_path):
     back = Reconstructor(tiny_dpt, "ttt3r").restore(tmp_path / "stream")
     got = back.query(g["query_ray_map"])
     want = ttsa3r_jax.query(tiny_dpt, ref.final_state, g["query_ray_map"])
-    for key in HEAD_KEYS + ("cam_to_world",):
+    for key in HEAD_KEYS:
         np.testing.assert_array_equal(got[key], want[key])
+    np.testing.assert_allclose(got["cam_to_world"], want["cam_to_world"], atol=1e-6)  # through the chain's anchor
     with pytest.raises(UserError, match="nothing to query"):
         Reconstructor(tiny_dpt, "ttt3r").query(g["query_ray_map"])

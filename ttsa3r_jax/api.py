@@ -13,7 +13,6 @@ import functools
 from typing import Optional, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from . import gates as gates_lib
@@ -25,7 +24,7 @@ from .loading import Model, load_model, with_dtype  # noqa: F401  (re-exported)
 from .memory import trim_after_compile
 from .model.config import ModelConfig
 from .predictions import OUTPUTS, STATE_OUTPUTS, Predictions, add_camera_geometry, heads_for  # noqa: F401
-from .recurrent import StepOptions, ViewInputs, check_read_only
+from .recurrent import StepOptions, check_read_only
 from .validation import (POSE_CHAININGS, check_image_values, check_images, check_outputs,  # noqa: F401
                          check_pose_chaining, check_reset_every, check_stacking, check_views, pad_axis,
                          reset_pose_param)
@@ -44,6 +43,13 @@ def chunk_program(cfg: ModelConfig, options: StepOptions, sweep: bool, batched: 
     return jax.jit(run)
 
 
+@functools.lru_cache(maxsize=32)
+def start_program(cfg: ModelConfig, hw: tuple, lead: tuple = ()):
+    """The jitted :func:`~ttsa3r_jax.sequence.start_state` for frames of size ``hw`` (eager Flax would trace the
+    state's initialisation op by op on every call)."""
+    return jax.jit(lambda params: start_state(params, cfg, hw, lead))
+
+
 def run_schedule(model: Model, gate, sched: Schedule, imgs, ray_maps, image_mask, ray_mask, write_mask,
                  options: StepOptions, pose_chaining: str, outputs, *, sweep: bool = False, lengths=None,
                  stacking: str = "vmap", state: Optional[StreamState] = None, mesh=None, n_sweep: int = 0,
@@ -56,7 +62,7 @@ def run_schedule(model: Model, gate, sched: Schedule, imgs, ray_maps, image_mask
     hw = tuple(imgs.shape[-3:-1])
     lead = ((imgs.shape[0],) if batched else ()) + ((n_sweep,) if sweep else ())
     if state is None:
-        state = start_state(model.params, cfg, hw, lead)
+        state = start_program(cfg, hw, lead)(model.params)
     views = gather_views(np, sched, imgs, ray_maps, image_mask, ray_mask, write_mask, frame_axis=int(batched))
     if batched:
         views = views.replace(valid=sched.frame[:, None] < np.asarray(lengths)[None, :])

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import platform
 from pathlib import Path
+from .loading import load_model
 
 PACKAGES = ("ttsa3r-jax", "jax", "jaxlib", "flax", "numpy", "scipy", "optax", "orbax-checkpoint",
             "opencv-python-headless", "evo", "open3d")
@@ -26,7 +27,6 @@ def _file_key(path) -> tuple:
 def load_model_cached(path):
     """``load_model``, remembering the last model (keyed by real path, size, mtime) so repeated runs in one process
     (the demo, tests, notebooks, several benchmarks) do not re-read the checkpoint. Holds at most one model."""
-    from .loading import load_model
 
     if not Path(path).expanduser().exists():
         return load_model(path)  # raises the usual FileNotFoundError

@@ -26,6 +26,7 @@ import numpy as np
 from . import gates as gates_lib
 from .errors import UserError
 from .model.config import ModelConfig
+from .model.encoder import patch_positions
 from .model.network import CUT3RNet
 from .model.postprocess import HEADS
 
@@ -119,7 +120,6 @@ def encode_view(params, cfg: ModelConfig, image, ray_map, has_image, has_ray):
     if ray_map is None:
         feat, pos = encode(params, cfg, image)
         return feat, pos
-    from .model.encoder import patch_positions
     pos = patch_positions(hw[0] // cfg.patch_size, hw[1] // cfg.patch_size)
     has_image, has_ray = jnp.asarray(has_image, jnp.bool_), jnp.asarray(has_ray, jnp.bool_)
     img = jax.lax.cond(has_image, lambda x: encode(params, cfg, x)[0], lambda x: zeros,

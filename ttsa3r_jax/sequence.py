@@ -24,6 +24,7 @@ from .model.config import ModelConfig
 from .predictions import add_camera_geometry, heads_for
 from .recurrent import (GATE_OUTPUTS, RecurrentState, StepOptions, ViewInputs, broadcast_carry, encode_ray_map,
                         initial_carry, scan_views, step, view_schedule)
+from .validation import reset_pose_param
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -227,7 +228,6 @@ def step_options(update, outputs: Optional[Sequence[str]], return_states: bool =
                  read_only: str = "freeze", rays: bool = False, pose_quat_norm: bool = False) -> StepOptions:
     """The step's static options for a run of ``update`` (a rule name, or a GateConfig / sweep: None) asking for
     ``outputs`` (None: all)."""
-    from .validation import reset_pose_param
     gate_outputs = outputs is None or any(o in GATE_OUTPUTS for o in outputs)
     return StepOptions(pose_param_after_reset=reset_pose_param(reset_pose), return_states=return_states,
                        heads=heads_for(outputs), read_only=read_only, rays=rays,

@@ -23,7 +23,7 @@ import numpy as np
 from . import api
 from . import gates as gates_lib
 from .errors import UserError
-from .sequence import PoseChain, StreamState, check_resets, schedule, start_state, step_options
+from .sequence import PoseChain, StreamState, check_resets, schedule, step_options
 from .loading import Model
 from .model.config import config_to_string
 from .predictions import Predictions
@@ -109,7 +109,7 @@ class Reconstructor:
         hw = tuple(imgs.shape[1:3])
         if self.frame_size is None:
             self.frame_size = hw
-            self.final_state = start_state(self.model.params, self.model.cfg, hw)
+            self.final_state = api.start_program(self.model.cfg, hw)(self.model.params)
         elif hw != self.frame_size:
             raise UserError(f"frame size {hw[0]}x{hw[1]} differs from the stream's {self.frame_size[0]}x"
                              f"{self.frame_size[1]} (HxW); start a new Reconstructor")
@@ -173,7 +173,7 @@ class Reconstructor:
             raise UserError(f"the saved stream {path} was made with other weights (digest "
                              f"{meta.get('weights_digest')}, this model {self._weights_digest()})")
         hw = tuple(meta["frame_size"])
-        start = start_state(self.model.params, self.model.cfg, hw)
+        start = api.start_program(self.model.cfg, hw)(self.model.params)
         abstract = jax.tree_util.tree_map(np.asarray, {"carry": start.carry, "chain": start.chain})
         with ocp.StandardCheckpointer() as ckptr:
             tree = ckptr.restore(path / "state", abstract)

@@ -33,7 +33,16 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from .. import sharding
+from ..api import reconstruct
 from ..errors import UserError
+from ..provenance import load_model_cached
+from .distributed import add_distributed_arguments, initialize, setup_from_args
+from .exports import atomic_write_bytes
+from .options import RunOptions, add_model_options, add_output_options, image_size, positive_int, run_options
+from .run_job import EXPORT_OUTPUTS
+from .run_writer import RUN_INFO_NAME, RunWriter, is_run_output, run_provenance
+from .video import FrameSource
 
 __all__ = ["read_manifest", "output_names", "process_share", "BatchResult", "run_batch", "SUMMARY_NAME",
            "SUMMARY_FIELDS"]
@@ -132,8 +141,6 @@ class BatchResult:
 
 
 def _write_csv(path: Path, rows: list) -> None:
-    from .exports import atomic_write_bytes
-
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=SUMMARY_FIELDS, lineterminator="\n")
     w.writeheader()
@@ -163,7 +170,6 @@ def _one_line(err: BaseException) -> str:
 
 def _load_frames(path: str, opts):
     """``(source, chunks)``: the (closed) FrameSource of one input and its frames, read once in run-sized chunks."""
-    from .video import FrameSource
 
     source = FrameSource(path, size=opts.size, frame_interval=opts.frame_interval, max_frames=opts.max_frames,
                          square_ok=opts.square_ok)
@@ -184,7 +190,6 @@ def _stream_order(pred: dict) -> dict:
 
 def _probe(path: str, opts) -> tuple[tuple[int, int], int]:
     """(model-resolution frame size (H, W), estimated number of frames) from the input's first frame."""
-    from .video import FrameSource
 
     source = FrameSource(path, size=opts.size, frame_interval=opts.frame_interval, max_frames=opts.max_frames,
                          square_ok=opts.square_ok)
@@ -206,8 +211,6 @@ def _clean_partials(out_dir: Path, name: str) -> None:
 
 
 def _finished(folder: Path) -> Optional[dict]:
-    from .run_writer import RUN_INFO_NAME, is_run_output
-
     if not is_run_output(folder):
         return None
     try:
@@ -232,9 +235,6 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
     """
     from tqdm import tqdm
 
-    from .. import sharding
-    from ..provenance import load_model_cached
-    from .options import RunOptions
 
     # save_state: a batch's reconstruct call keeps no streaming state (run_info says so)
     opts = dataclasses.replace(options or RunOptions(), progress=False, overwrite=False, save_state=False).validate()
@@ -333,11 +333,6 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
 
 
 def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opts, mesh, bar_in, bar_fr):
-    from .. import sharding
-    from ..api import reconstruct
-    from .run_job import EXPORT_OUTPUTS
-    from .run_writer import RunWriter, run_provenance
-
     loaded = {}
     for i in members:
         try:
@@ -400,8 +395,6 @@ def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opt
 
 def add_batch_parser(sub) -> None:
     """The ``ttsa3r batch`` subcommand: the ``run`` flags plus batching and distributed ones."""
-    from .distributed import add_distributed_arguments
-    from .options import add_model_options, add_output_options, image_size, positive_int
 
     p = sub.add_parser(
         "batch", help="reconstruct many videos / image folders listed in a manifest, a device-sized batch at a time",
@@ -431,9 +424,6 @@ def add_batch_parser(sub) -> None:
 
 
 def cmd_batch(args) -> int:
-    from .distributed import initialize, setup_from_args
-    from .options import run_options
-
     if args.overwrite:
         raise UserError("ttsa3r batch resumes and never overwrites: delete DIR/<name> to redo an input")
     setup = setup_from_args(args)

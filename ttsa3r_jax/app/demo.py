@@ -22,6 +22,18 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import ttsa3r_jax
+from ttsa3r_convert.converter import convert_checkpoint
+from ..assets import (DEFAULT_MODEL as DEMO_CHECKPOINT, DEMO_SEQUENCE_DIR, DEMO_SEQUENCE_DIR as DEMO_SEQUENCE,
+                      EXAMPLE_PHOTOS_DIR)
+from ..eval.pose_metrics import DegenerateAlignmentError
+from ..eval.sequence_metrics import aligned_position_errors, depth_errors, trajectory_errors
+from ..images import load_images
+from ..model.network import random_params
+from ..provenance import load_model_cached
+from ..synthetic.clips import load_demo_sequence
+from .options import RunOptions
+from .run_job import check_output_dir, is_run_output, reconstructor_for, run_job
 
 METRICS_NAME = "metrics.json"
 PHOTOS_NOTE = "a model trained only on synthetic rooms; real photos are out of its domain"
@@ -29,12 +41,7 @@ PHOTOS_NOTE = "a model trained only on synthetic rooms; real photos are out of i
 
 def run_demo(out="demo_output", photos: bool = False, size: int = 128, update: str = "ttsa3r",
              chunk_size: int = 16, quiet: bool = False) -> int:
-    from ttsa3r_convert.converter import convert_checkpoint
 
-    from ..assets import DEFAULT_MODEL as DEMO_CHECKPOINT, DEMO_SEQUENCE_DIR as DEMO_SEQUENCE, EXAMPLE_PHOTOS_DIR
-    from .options import RunOptions
-    from ..provenance import load_model_cached
-    from .run_job import check_output_dir, is_run_output, run_job
 
     if not DEMO_CHECKPOINT.is_file():
         raise FileNotFoundError(f"bundled demo checkpoint missing: {DEMO_CHECKPOINT} (broken installation)")
@@ -107,8 +114,6 @@ def _print_photo_table(result) -> None:
 
 def score(pred_depth, pred_c2w, gt) -> dict:
     """Depth and trajectory metrics of one prediction against the ground truth (``eval/sequence_metrics.py``)."""
-    from ..eval.pose_metrics import DegenerateAlignmentError
-    from ..eval.sequence_metrics import aligned_position_errors, depth_errors, trajectory_errors
 
     depth, per_frame = depth_errors(pred_depth, gt["depth"])
     traj = trajectory_errors(pred_c2w, gt["cam_to_world"])
@@ -127,7 +132,6 @@ def summary_truth(gt):
     giving the ground-truth depth divided by the median scale of the depth metrics (the prediction's units) and
     the ground-truth poses moved into the prediction's world by the inverse of the ATE's Sim(3) alignment
     (``eval.sequence_metrics.ground_truth_in_prediction_frame``; None when that alignment is degenerate)."""
-    from ..eval.pose_metrics import DegenerateAlignmentError
     from ..eval.sequence_metrics import depth_errors, ground_truth_in_prediction_frame
 
     def truth(depth, cam_to_world) -> dict:
@@ -154,11 +158,7 @@ def _depth_at(depth: np.ndarray, hw) -> tuple[np.ndarray, bool]:
 def score_run(run_dir: Path, model, opts, log=lambda msg: None) -> dict:
     """Score the run in ``run_dir`` (its ``predictions.npz``) and random weights of ``model``'s architecture on
     the same input frames against ``examples/synthetic_room/ground_truth.npz``."""
-    import ttsa3r_jax
 
-    from ..images import load_images
-    from ..assets import DEMO_SEQUENCE_DIR
-    from ..synthetic.clips import load_demo_sequence
 
     gt = load_demo_sequence(DEMO_SEQUENCE_DIR)
     T, H, W = gt["depth"].shape
@@ -199,7 +199,6 @@ def stream_like_the_run(model, images: np.ndarray, opts) -> dict:
     """``depth`` and ``cam_to_world`` of ``model`` on ``images``, through the streaming :class:`Reconstructor`
     with the run's options and chunks, so the run's compiled chunk programs serve it (the weights are
     arguments); equal to ``reconstruct`` with the same options (tests/test_streaming.py)."""
-    from .run_job import reconstructor_for
 
     rec = reconstructor_for(model, opts)
     parts = [rec.push_chunk(images[i:i + opts.chunk_size]) for i in range(0, len(images), opts.chunk_size)]
@@ -213,7 +212,6 @@ def random_weights(cfg, hw, seed: int = 0):
 
     import jax
 
-    from ..model.network import random_params
 
     return jax.jit(functools.partial(random_params, cfg, seed, tuple(int(v) for v in hw)))()
 

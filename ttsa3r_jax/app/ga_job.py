@@ -27,8 +27,9 @@ from typing import Callable, Optional
 import numpy as np
 
 from ..errors import UserError
-from . import exports
+from ..global_alignment import global_align, num_pairs, pair_predictions
 from ..provenance import device_info, load_model_cached, software_versions
+from . import exports
 from .options import RunOptions
 from .run_writer import RunResult, RunWriter, check_output_dir, run_provenance
 from .video import FrameChunk, FrameSource
@@ -120,8 +121,6 @@ def _too_many(count) -> str:
 
 
 def _run(source, frames, model, checkpoint, out: Path, opts: RunOptions, log, niter: int, finalize) -> RunResult:
-    from ..global_alignment import global_align, num_pairs, pair_predictions
-
     started = time.time()
     chunk = FrameChunk(images=np.stack([f.image for f in frames]), rgb=np.stack([f.rgb for f in frames]),
                        indices=np.array([f.index for f in frames], np.int64), names=[f.name for f in frames],

@@ -24,10 +24,12 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from ..errors import UserError
+from ..geometry import ray_map
+from ..provenance import load_model_cached
+from ..streaming import Reconstructor
 from . import exports
 from . import known_cameras as kc
-from ..errors import UserError
-from ..provenance import load_model_cached
 from .run_job import CAMERAS_NAME, DEPTH_PNG_SCALE, STATE_DIR, check_output_dir, write_staged
 
 __all__ = ["query_job", "load_run_state", "query_rays"]
@@ -36,7 +38,6 @@ __all__ = ["query_job", "load_run_state", "query_rays"]
 def load_run_state(run_dir, model):
     """The ``Reconstructor`` of a run folder, restored from ``DIR/state/`` with the run's settings, and its
     ``cameras.json``. A missing state, or one made with other weights or settings, is one clear error."""
-    from ..streaming import Reconstructor
 
     state_dir = Path(run_dir) / STATE_DIR
     meta_file, cams_file = state_dir / "stream.json", state_dir / CAMERAS_NAME
@@ -59,7 +60,6 @@ def load_run_state(run_dir, model):
 def query_rays(cams_meta: dict, state, poses: str, intrinsics: Optional[str] = None):
     """Ray maps ``(K, H, W, 6)`` of the cameras of ``poses`` in the state's frame, their world poses in the run's
     world ``(K, 4, 4)`` and intrinsics at the run's frame size ``(K, 3, 3)``."""
-    from ..geometry import ray_map
 
     cams = kc.read_trajectory(poses)
     c2w = cams.c2w

@@ -17,19 +17,22 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from . import exports
 from ..errors import UserError
+from ..geometry import ray_map
+from ..images import crop_geometry
 from ..provenance import load_model_cached
+from ..streaming import Reconstructor
+from . import exports
+from . import known_cameras as kc
 from .options import RunOptions
-from .run_writer import (DEPTH_PNG_SCALE, RUN_INFO_NAME, STATE_DIR, FrameStats, RunResult, RunWriter,
-                         check_output_dir, export_intrinsics, is_run_output, run_provenance, write_staged)
+from .run_writer import (DEPTH_PNG_SCALE, FrameStats, RUN_INFO_NAME, RunResult, RunWriter, STATE_DIR, check_output_dir,
+                         export_intrinsics, is_run_output, run_provenance, write_staged)
 from .video import FrameSource
 
 __all__ = ["RunOptions", "RunResult", "FrameStats", "run_job", "check_output_dir", "DEPTH_PNG_SCALE",
            "RUN_INFO_NAME", "is_run_output", "reconstructor_for", "reopen", "write_staged", "STATE_DIR",
            "CAMERAS_NAME", "EXPORT_OUTPUTS"]
 
-_export_intrinsics = export_intrinsics  # the name app/viewer.py imports
 
 # What the exports need: always computed, whatever --outputs asks for (no world-frame or colour head among them).
 EXPORT_OUTPUTS = ("pts3d_in_self_view", "conf_self", "depth", "focal", "intrinsics", "cam_to_world", "update_rate")
@@ -66,7 +69,6 @@ def run_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *
 def reconstructor_for(model, opts: RunOptions):
     """The streaming :class:`~ttsa3r_jax.streaming.Reconstructor` of a run: its rule, gate, reset and pose-chaining
     options, and the outputs it asked for plus those the exports need (None: all)."""
-    from ..streaming import Reconstructor
 
     outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
     return Reconstructor(model, opts.update, tau=opts.tau, fusion=opts.fusion, reset_every=opts.reset_every,
@@ -82,9 +84,6 @@ class _KnownRays:
     the intrinsics at the model's frames (app/known_cameras.py); checked before anything is computed."""
 
     def __init__(self, opts: RunOptions, source: FrameSource):
-        from . import known_cameras as kc
-        from ..images import crop_geometry
-
         cams = kc.read_trajectory(opts.poses)
         if source.num_frames is not None:
             kc.check_count(cams, source.num_frames, opts.poses)
@@ -105,8 +104,6 @@ class _KnownRays:
         self.k = np.broadcast_to(k, (len(cams), 3, 3)) if len(k) == 1 else k
 
     def for_frames(self, first: int, n: int, hw) -> np.ndarray:
-        from ..geometry import ray_map
-
         if first + n > self.num:
             raise UserError(f"the input has more frames than the {self.num} poses of the trajectory")
         if tuple(hw) != self.frame_size:

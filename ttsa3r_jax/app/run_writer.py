@@ -45,11 +45,13 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from . import exports
 from ..errors import UserError
 from ..geometry import fov_focal
+from ..model.config import config_to_string
 from ..provenance import checkpoint_sha256, device_info, software_versions
+from . import exports
 from .options import RunOptions
+from .summary_plot import plot_summary
 
 __all__ = ["RunWriter", "RunResult", "FrameStats", "DEPTH_PNG_SCALE", "RUN_INFO_NAME", "STATE_DIR",
            "check_output_dir", "is_run_output", "write_staged", "export_intrinsics", "run_provenance", "frame_name"]
@@ -310,8 +312,6 @@ def _write_png_rgb(path: Path, rgb: np.ndarray) -> None:
 
 
 def _model_config_string(model) -> str:
-    from ..model.config import config_to_string
-
     try:
         return config_to_string(model.cfg)
     except Exception:  # informational only
@@ -531,7 +531,6 @@ class RunWriter:
     def _write_exports(self):
         """predictions.npz, trajectory, COLMAP, transforms.json, point cloud, GLB and the summary plot.
         Returns the exported points and the update rates (None when the predictions have none)."""
-        from .summary_plot import plot_summary
 
         opts, tmp = self.opts, self.path
         c2w = np.concatenate(self._c2w)

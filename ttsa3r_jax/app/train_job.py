@@ -4,12 +4,12 @@ train CUT3R on synthetic scenes."""
 from __future__ import annotations
 
 import argparse
+from ..errors import UserError
+from ..training.trainer import TRAIN_PRESETS, TrainConfig, train, train_config
+from .options import positive_int as _positive
 
 
 def add_train_parser(sub) -> argparse.ArgumentParser:
-    from ..training.trainer import TRAIN_PRESETS
-    from .options import positive_int as _positive  # the commands' one check of counts
-
     p = sub.add_parser(
         "train", help="train a small CUT3R on synthetic scenes (CPU-sized configs)",
         description="Train a CUT3R model of the official architecture on procedural synthetic sequences with "
@@ -40,8 +40,6 @@ def add_train_parser(sub) -> argparse.ArgumentParser:
 def run_train(args) -> int:
     from pathlib import Path
 
-    from ..errors import UserError
-    from ..training.trainer import TrainConfig, train, train_config
 
     overrides = {}
     if args.steps is not None:

@@ -35,6 +35,10 @@ from typing import Optional
 import numpy as np
 
 from ..errors import UserError
+from ..geometry import ray_map
+from ..provenance import load_model_cached
+from .query_job import STATE_DIR, load_run_state
+from .run_writer import RUN_INFO_NAME, export_intrinsics, is_run_output
 
 __all__ = ["RunOutput", "Viewer", "build_viewer", "serve", "viser_missing", "find_chromium", "screenshot",
            "POINT_SOURCES"]
@@ -119,7 +123,6 @@ class RunOutput:
     @classmethod
     def open(cls, path) -> "RunOutput":
         """Open ``path``; UserError / FileNotFoundError (one line) when it is not a complete run output."""
-        from .run_job import RUN_INFO_NAME, _export_intrinsics, is_run_output
 
         path = Path(path).expanduser()
         if not path.exists():
@@ -150,7 +153,7 @@ class RunOutput:
         if t == 0:
             raise UserError(f"{npz}: no frames")
         c2w = np.asarray(arrays["cam_to_world"], np.float64)
-        k, _ = _export_intrinsics(np.asarray(arrays["focal"]), np.asarray(arrays["intrinsics"]), h, w)
+        k, _ = export_intrinsics(np.asarray(arrays["focal"]), np.asarray(arrays["intrinsics"]), h, w)
         for i in range(t):
             if not (path / "images" / f"frame_{i:05d}.png").is_file():
                 raise FileNotFoundError(f"{path}: images/frame_{i:05d}.png is missing (incomplete run output)")
@@ -332,8 +335,6 @@ class NovelViews:
     (:mod:`ttsa3r_jax.app.query_job`); the model is loaded and the state restored on the first render."""
 
     def __init__(self, run_dir, checkpoint):
-        from .query_job import STATE_DIR
-
         self.run_dir, self.checkpoint = Path(run_dir), checkpoint
         if not (self.run_dir / STATE_DIR / "stream.json").is_file():
             raise UserError(f"{run_dir} holds no saved state ({STATE_DIR}/): novel views need a run saved by "
@@ -341,10 +342,6 @@ class NovelViews:
         self._rec = self._meta = None
 
     def render(self, cam_to_world: np.ndarray, fov_y: float):
-        from ..geometry import ray_map
-        from ..provenance import load_model_cached
-        from .query_job import load_run_state
-
         if self._rec is None:
             self._rec, self._meta = load_run_state(self.run_dir, load_model_cached(self.checkpoint))
         h, w = self._meta["frame_size"]

@@ -12,10 +12,14 @@ import shutil
 import sys
 from pathlib import Path
 
-from . import protocols as P
-from .depth_metrics import ALIGN_MODES
-from .runner import TASK_DATASETS, TASKS
+from .. import provenance
 from ..errors import UserError
+from ..gates import RULES
+from . import protocols as P
+from . import report
+from . import runner
+from .depth_metrics import ALIGN_MODES
+from .runner import EvalConfig, TASKS, TASK_DATASETS, expand_settings
 
 DEFAULT_UPDATES = ("cut3r", "ttt3r", "ttsa3r")
 ERROR_PREFIX = "ttsa3r: error: "
@@ -103,7 +107,6 @@ def add_eval_parser(subparsers) -> argparse.ArgumentParser:
 
 def config_from_args(args):
     """Validated `EvalConfig` from parsed arguments (ValueError with a one-line message on bad input)."""
-    from .runner import EvalConfig, expand_settings
 
     if args.dataset not in TASK_DATASETS[args.task]:
         raise UserError(f"dataset {args.dataset!r} is not a {args.task} benchmark; "
@@ -134,7 +137,6 @@ def config_from_args(args):
     lengths = _split(args.lengths, int, "--lengths") or None
     if args.task == "long" and lengths and min(lengths) < 2:
         raise UserError(f"--lengths must be >= 2, got {lengths}")
-    from ..gates import RULES
 
     if args.reset_baseline_update not in RULES:
         raise UserError(f"unknown --reset-baseline-update {args.reset_baseline_update!r}; valid: {', '.join(RULES)}")
@@ -172,9 +174,6 @@ def _user_errors() -> tuple:
 
 def run_eval(args) -> int:
     """Run the evaluation described by parsed `eval` arguments; 0 on success, 2 on bad input or missing data."""
-    from .. import provenance
-    from . import report
-    from . import runner
 
     try:
         cfg = config_from_args(args)

@@ -23,10 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import UserError
+from ..images import crop_geometry, normalize_uint8
 from . import datasets as DS
 from . import protocols as P
 from .depth_metrics import MONODEPTH_CAPS
-from ..errors import UserError
 
 NYU_LAYOUT = "<root>/val/{nyu_images/*.png,nyu_depths/*.npy}"
 SINTEL_LAYOUT = "<root>/training/{final/<seq>/*.png,depth/<seq>/*.dpt}"
@@ -84,7 +85,6 @@ def preprocess_no_crop(image, size: int = OFFICIAL_SIZE, square_ok: bool = False
     import PIL.Image
     from PIL.ImageOps import exif_transpose
 
-    from ..images import crop_geometry, normalize_uint8
 
     with PIL.Image.open(image) as opened:
         opened.load()

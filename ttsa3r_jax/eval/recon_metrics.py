@@ -43,7 +43,7 @@ def has_open3d() -> bool:
     return _open3d() is not None
 
 
-def _backend(backend: str) -> str:
+def resolve_backend(backend: str) -> str:
     if backend not in ("auto", "open3d", "numpy"):
         raise UserError(f"backend must be 'auto', 'open3d' or 'numpy', got {backend!r}")
     if backend == "open3d" and not has_open3d():
@@ -174,7 +174,7 @@ def icp_point_to_point(
     """Rigid point-to-point ICP of source onto target; returns (T (4,4), fitness, inlier_rmse)."""
     src, dst = _points("source", source), _points("target", target)
     init = np.eye(4) if init is None else np.asarray(init, dtype=np.float64)
-    if _backend(backend) == "numpy":
+    if resolve_backend(backend) == "numpy":
         return _icp_numpy(src, dst, threshold, init, max_iteration, relative_fitness, relative_rmse)
     reg = _open3d().pipelines.registration
     res = reg.registration_icp(
@@ -199,7 +199,7 @@ def _o3d_cloud(pts: np.ndarray):
 def estimate_normals(points, knn: int = 30, *, backend: str = "auto", chunk: int = 200_000) -> np.ndarray:
     """Unit normals from PCA of the `knn` nearest neighbours (open3d's default estimation)."""
     pts = _points("points", points)
-    if _backend(backend) == "open3d":
+    if resolve_backend(backend) == "open3d":
         pcd = _o3d_cloud(pts)
         pcd.estimate_normals(_open3d().geometry.KDTreeSearchParamKNN(knn))
         return np.asarray(pcd.normals).copy()

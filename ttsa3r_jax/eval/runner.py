@@ -16,15 +16,20 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from .. import sharding
+from ..api import reconstruct, reconstruct_sweep
+from ..errors import UserError
+from ..gates import DEFAULT_TAU, RULES, check_tau
+from ..images import load_images, preprocess_frame
 from ..provenance import load_model_cached  # shared with ttsa3r run
 from . import datasets as DS
-from . import protocols as P
 from . import dumps
 from . import monodepth as MD
+from . import protocols as P
 from .depth_metrics import ALIGN_MODES, METRIC_KEYS, average_frames, average_sequences, depth_metrics, monodepth_metrics
-from .pose_metrics import evaluate_poses, mean_over_sequences
-from .recon_metrics import RECON_KEYS, has_open3d, mean_over_scenes, official_prealign, recon_metrics
-from ..errors import UserError
+from .pose_metrics import PoseResult, evaluate_poses, mean_over_sequences, solve_pose
+from .recon_metrics import (RECON_KEYS, has_open3d, mean_over_scenes, official_prealign, recon_metrics,
+                            resolve_backend)
 
 TASKS = ("video_depth", "monodepth", "pose", "recon", "long")
 DEPTH_DATASETS = ("sintel", "bonn", "kitti")
@@ -59,7 +64,6 @@ class Setting:
 
 def expand_settings(updates: Sequence[str], taus: Sequence[float], reset_every: int | None = None) -> list[Setting]:
     """Every update rule x every tau for rules that use tau (ttsa3r, taum); one setting for the others."""
-    from ..gates import DEFAULT_TAU, RULES, check_tau
 
     if not updates:
         raise UserError("at least one --update rule is needed")
@@ -173,7 +177,6 @@ def load_frames(paths: Sequence[str], size: int, progress: bool = False, desc: s
 
     ``crop=False``: resized to the crop box's size instead of cropped, as the official ``load_images_for_eval(...,
     crop=False)`` that the video-depth and single-image launches use (``monodepth.preprocess_no_crop``)."""
-    from ..images import load_images, preprocess_frame
 
     if not crop:
         prep = MD.preprocess_no_crop
@@ -196,7 +199,6 @@ def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequen
     with sweep=False, and for a group of one, each setting is a plain `reconstruct` call. Only the head branches
     that ``keys`` need are computed (poses alone skip every DPT head).
     """
-    from ..api import reconstruct, reconstruct_sweep
     from ..gates import DEFAULT_TAU
 
     out: list[dict | None] = [None] * len(settings)
@@ -231,8 +233,6 @@ def predict_many(model, clips: Sequence[np.ndarray], settings: Sequence[Setting]
     """`predict` for several clips at once: clips of one frame size go through one batched call per setting
     group (padded to the longest, ``lengths`` per clip), the batch split over ``mesh`` (default: every device of
     this process). Returns, per clip, one {key: array} per setting."""
-    from .. import sharding
-    from ..api import reconstruct, reconstruct_sweep
     from ..gates import DEFAULT_TAU
 
     mesh = sharding.make_mesh() if mesh is None else mesh
@@ -500,7 +500,6 @@ def _check_pose_gt(seq: DS.EvalSequence, n: int):
 
 def _score_pose(pred_c2w: np.ndarray, gt_c2w: np.ndarray):
     """`evaluate_poses`, with a non-finite prediction reported as a skipped sequence instead of an abort."""
-    from .pose_metrics import PoseResult
 
     if not np.all(np.isfinite(pred_c2w)):
         nan = float("nan")
@@ -546,7 +545,6 @@ def _predicted_c2w(p: dict, solve: bool) -> np.ndarray:
     """The pose head's camera-to-world, or with ``solve`` the official --solve_pose Procrustes fit."""
     if not solve:
         return p["cam_to_world"]
-    from .pose_metrics import solve_pose
 
     return solve_pose(p["pts3d_in_self_view"], p["pts3d_in_other_view"], p["conf_self"], p["conf"])
 
@@ -659,10 +657,9 @@ def gt_points_at_input(depth: np.ndarray, intrinsics: np.ndarray, c2w: np.ndarra
 
 def run_recon(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
     """Multi-view reconstruction (7-Scenes / NRGBD): official pre-alignment, crop, ICP, Acc / Comp / NC."""
-    from .recon_metrics import _backend
 
     proto = _recon_protocol(cfg)
-    backend = _backend(cfg.icp_backend)
+    backend = resolve_backend(cfg.icp_backend)
     seqs = sequences if sequences is not None else _load_recon_sequences(cfg, proto)
     model = model if model is not None else load_model_cached(cfg.checkpoint)
     timer = Timer()

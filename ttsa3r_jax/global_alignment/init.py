@@ -14,6 +14,7 @@ from __future__ import annotations
 from typing import Optional
 
 import numpy as np
+from .. import geometry
 
 MIN_CONF_THR = 3.0   # official default of the aligner: PnP uses pixels with im_conf > 3
 BASE_SCALE = 0.5     # geometric mean of the pairwise scales
@@ -110,7 +111,6 @@ def weighted_umeyama(src: np.ndarray, dst: np.ndarray, weights: np.ndarray) -> t
 
 def weiszfeld_focal(pts: np.ndarray) -> float:
     """The official ``estimate_focal`` (Weiszfeld, pp = (W/2, H/2), clipped at 0 only) as a Python float."""
-    from .. import geometry
 
     h, w = pts.shape[:2]
     pp = np.array([w / 2, h / 2], F32)

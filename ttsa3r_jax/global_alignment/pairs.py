@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
+from .. import api
 
 # Reading of demo_ga: pairs come from sequences with a stride of 2 (``forward_backward_permutations(n, interval=2)``).
 DEFAULT_INTERVAL = 2
@@ -71,7 +72,6 @@ def pair_predictions(model, images, *, update: str = DEFAULT_UPDATE, interval: i
     (E, H, W)`` (output of the edge's second view, in the first view's camera frame); plus ``sequences`` (list of
     lists) and ``edge_source (E, 2)`` (sequence number, position) for bookkeeping.
     """
-    from .. import api
 
     imgs = np.asarray(images)
     if imgs.ndim != 4:
