@@ -51,7 +51,7 @@ from ..model.config import config_to_string
 from ..provenance import checkpoint_sha256, device_info, software_versions
 from . import exports
 from .options import RunOptions
-from .summary_plot import plot_summary
+from . import summary_plot  # looked up at call time (tests wrap plot_summary)
 
 __all__ = ["RunWriter", "RunResult", "FrameStats", "DEPTH_PNG_SCALE", "RUN_INFO_NAME", "STATE_DIR",
            "check_output_dir", "is_run_output", "write_staged", "export_intrinsics", "run_provenance", "frame_name"]
@@ -551,7 +551,7 @@ class RunWriter:
                          truth_depth=np.stack([thumbnail(masked_depth(d).astype(np.float32)) for d in gt["depth"]]))
         self._arrays.remove()
         write_scene_exports(tmp, c2w, k_exp, self.frame_size, ts, points, colors, glb=opts.glb)
-        plot_summary(tmp / "summary.png", c2w, np.stack(self._thumbs_rgb), np.stack(self._thumbs_depth),
+        summary_plot.plot_summary(tmp / "summary.png", c2w, np.stack(self._thumbs_rgb), np.stack(self._thumbs_depth),
                      update_rate=update_rate, title=f"{self.title}, {self.num_frames} frames", **shown)
         return points, update_rate
 

@@ -16,8 +16,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .. import sharding
-from ..api import reconstruct, reconstruct_sweep
+from .. import api, sharding  # api.reconstruct looked up at call time (tests spy on it)
 from ..errors import UserError
 from ..gates import DEFAULT_TAU, RULES, check_tau
 from ..images import load_images, preprocess_frame
@@ -213,12 +212,12 @@ def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequen
             taus = [DEFAULT_TAU if settings[i].tau is None else settings[i].tau for i in chunk]
             start = time.perf_counter()
             if len(chunk) > 1:
-                pred = reconstruct_sweep(model, images, update=rules, tau=taus, reset_every=reset_every,
+                pred = api.reconstruct_sweep(model, images, update=rules, tau=taus, reset_every=reset_every,
                                          outputs=keys, **extra)
                 arrays = {k: np.asarray(pred[k]) for k in keys}
                 per = [{k: v[j] for k, v in arrays.items()} for j in range(len(chunk))]
             else:
-                pred = reconstruct(model, images, update=rules[0], tau=taus[0], reset_every=reset_every,
+                pred = api.reconstruct(model, images, update=rules[0], tau=taus[0], reset_every=reset_every,
                                   outputs=keys, **extra)
                 per = [{k: np.asarray(pred[k]) for k in keys}]
             timer.add(time.perf_counter() - start, t, len(chunk))
@@ -255,11 +254,11 @@ def predict_many(model, clips: Sequence[np.ndarray], settings: Sequence[Setting]
                 taus = [DEFAULT_TAU if settings[i].tau is None else settings[i].tau for i in chunk]
                 start = time.perf_counter()
                 if len(chunk) > 1:
-                    pred = reconstruct_sweep(model, batch, update=rules, tau=taus, reset_every=reset_every,
+                    pred = api.reconstruct_sweep(model, batch, update=rules, tau=taus, reset_every=reset_every,
                                              outputs=keys, lengths=lengths, mesh=mesh, **extra)
                     arrays = {k: np.asarray(pred[k]) for k in keys}  # (K, B, T, ...)
                 else:
-                    pred = reconstruct(model, batch, update=rules[0], tau=taus[0], reset_every=reset_every,
+                    pred = api.reconstruct(model, batch, update=rules[0], tau=taus[0], reset_every=reset_every,
                                        outputs=keys, lengths=lengths, mesh=mesh, **extra)
                     arrays = {k: np.asarray(pred[k])[None] for k in keys}
                 timer.add(time.perf_counter() - start, sum(lengths), len(chunk))
