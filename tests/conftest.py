@@ -162,3 +162,21 @@ def pytest_terminal_summary(terminalreporter):
     top = sorted(_COMPILE["per_test"].items(), key=lambda kv: -kv[1])[:15]
     for node, secs in top:
         rep.write_line(f"{secs:7.1f} s  {node}")
+
+
+def eval_parser():
+    """The ``ttsa3r eval`` command line alone (its subcommand parsers)."""
+    import argparse
+
+    from ttsa3r_jax.eval import cli
+    parser = argparse.ArgumentParser(prog="ttsa3r")
+    cli.add_eval_parser(parser.add_subparsers(dest="command", required=True))
+    return parser
+
+
+def eval_cli(*argv) -> int:
+    """``ttsa3r eval ARGV`` on the tiny checkpoint at size 64, quiet; returns the exit status."""
+    from ttsa3r_jax.eval import cli
+    args = eval_parser().parse_args(["eval", *map(str, argv), "--checkpoint", str(FIXTURES / "tiny_dpt.pth"),
+                                     "--size", "64", "--quiet"])
+    return cli.run_eval(args)

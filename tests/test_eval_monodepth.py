@@ -2,7 +2,6 @@
 the per-sequence dumps (--dump): golden parity with the official metric code, known answers, and the runner end to
 end on tiny datasets laid out on disk with the tiny DPT checkpoint."""
 
-import argparse
 import csv
 import json
 import math
@@ -16,6 +15,8 @@ from scipy.spatial.transform import Rotation
 from ttsa3r_jax.eval import cli, dumps, monodepth, runner
 from ttsa3r_jax.eval import depth_metrics as D
 from ttsa3r_jax.eval.pose_metrics import solve_pose, weighted_procrustes
+
+from conftest import eval_cli, eval_parser
 
 FIXTURES = Path(__file__).parent / "fixtures"
 GOLDEN = FIXTURES / "eval_monodepth" / "monodepth_public.npz"
@@ -180,15 +181,8 @@ def test_dump_formats(tmp_path):
 
 
 # ------------------------------------------------------------------------------------ end to end
-def _parser():
-    parser = argparse.ArgumentParser(prog="ttsa3r")
-    cli.add_eval_parser(parser.add_subparsers(dest="command", required=True))
-    return parser
-
-
 def _eval(*argv) -> int:
-    args = _parser().parse_args(["eval", *map(str, argv), "--checkpoint", CKPT, "--size", "64", "--quiet"])
-    return cli.run_eval(args)
+    return eval_cli(*argv)
 
 
 def _rows(path):
@@ -342,7 +336,7 @@ def test_new_options_are_validated(tmp_path, capsys):
     assert "not a monodepth benchmark" in capsys.readouterr().err
     assert _eval("monodepth", "--dataset", "nyu", "--root", root) == 2
     assert "nyu_images" in capsys.readouterr().err
-    text = _parser().format_help() + _parser()._subparsers._group_actions[0].choices["eval"].format_help()
+    text = eval_parser().format_help() + eval_parser()._subparsers._group_actions[0].choices["eval"].format_help()
     for flag in ("--solve-pose", "--pose-eval-stride", "--revisit", "--freeze", "--dump", "monodepth"):
         assert flag in text
 

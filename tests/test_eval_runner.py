@@ -4,7 +4,6 @@ Every run uses 3 frames of 64x32 input and the same 3 settings, so one compiled 
 (the tiny model still costs ~1 s per call on CPU, so clips are as short as the checks allow).
 """
 
-import argparse
 import csv
 import json
 import math
@@ -17,6 +16,8 @@ from scipy.spatial.transform import Rotation
 
 from ttsa3r_jax.eval import cli, report, runner
 
+from conftest import eval_cli, eval_parser
+
 FIXTURES = Path(__file__).parent / "fixtures"
 CKPT = str(FIXTURES / "tiny_dpt.pth")
 T = 3
@@ -24,15 +25,11 @@ SETTINGS = ["--update", "cut3r", "--update", "ttsa3r", "--tau", "1.0,2.0"]
 LABELS = ["cut3r", "ttsa3r (tau=1)", "ttsa3r (tau=2)"]
 
 
-def _parser():
-    parser = argparse.ArgumentParser(prog="ttsa3r")
-    cli.add_eval_parser(parser.add_subparsers(dest="command", required=True))
-    return parser
+_parser = eval_parser
 
 
 def _eval(*argv) -> int:
-    args = _parser().parse_args(["eval", *map(str, argv), "--checkpoint", CKPT, "--size", "64", "--quiet"])
-    return cli.run_eval(args)
+    return eval_cli(*argv)
 
 
 def _rgb(path, rng, w=64, h=32):
