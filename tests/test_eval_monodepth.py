@@ -12,7 +12,7 @@ import PIL.Image
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ttsa3r_jax.eval import cli, dumps, monodepth, runner
+from ttsa3r_jax.eval import dumps, monodepth, runner
 from ttsa3r_jax.eval import depth_metrics as D
 from ttsa3r_jax.eval.pose_metrics import solve_pose, weighted_procrustes
 
