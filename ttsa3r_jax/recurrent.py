@@ -130,12 +130,6 @@ def encode_view(params, cfg: ModelConfig, image, ray_map, has_image, has_ray):
     return feat, pos
 
 
-def _static_gate_rate(rule: str, d, carry, feat, gate):
-    """The cut3r rate without the other rules' signals (``StepOptions.static_rule == "cut3r"`` and no gate
-    outputs requested): 1 everywhere."""
-    return {"update_rate": jnp.ones(d["cand"].shape[:1], jnp.float32)}
-
-
 def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentState, feat, pos, hw,
          reset_after=False, valid=True, options: StepOptions = StepOptions(), initial=None, need_abs=None,
          write=True, has_image=True):
@@ -165,8 +159,8 @@ def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentS
     else:
         d = net.apply({"params": params}, carry.state, carry.mem, feat, pos, use_pose_param, hw,
                       options.heads, need_abs, method=method)
-    if fast_cut3r:
-        g = _static_gate_rate("cut3r", d, carry, feat, gate)
+    if fast_cut3r:  # cut3r's rate is 1 everywhere; the other rules' signals are not computed
+        g = {"update_rate": jnp.ones(d["cand"].shape[:1], jnp.float32)}
     else:
         g = gates_lib.update_rate(gate, gates_lib.GateInputs(
             cand=d["cand"], prev_cand=carry.prev_cand, feat=feat, prev_feat=carry.prev_feat,

@@ -258,6 +258,7 @@ def model_intrinsics(k: np.ndarray, source_size: tuple[int, int], given_size: Op
     return intrinsics_after_crop(k, w0, h0, size, square_ok)
 
 
-def check_count(cams: KnownCameras, n: int, what: str) -> None:
-    if len(cams) != n:
-        raise UserError(f"{what}: {len(cams)} poses for {n} frames (one pose per processed frame)")
+def check_count(n_poses: int, n: int, what: str) -> None:
+    """One pose per processed frame."""
+    if n_poses != n:
+        raise UserError(f"{what}: {n_poses} poses for {n} frames (one pose per processed frame)")

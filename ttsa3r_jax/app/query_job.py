@@ -76,10 +76,15 @@ def query_rays(cams_meta: dict, state, poses: str, intrinsics: Optional[str] = N
     else:
         k = np.asarray(cams_meta["intrinsics"], np.float64)[None]  # the run's first frame
     k = np.broadcast_to(k, (len(cams), 3, 3)) if len(k) == 1 else k
-    # the state decodes in its chunk's frame: world = anchor @ local
+    return state_rays(state, c2w, k, (h, w)), c2w, k
+
+
+def state_rays(state, cam_to_world, intrinsics, hw) -> np.ndarray:
+    """Ray maps ``(K, H, W, 6)`` of cameras ``cam_to_world (K, 4, 4)`` given in the run's world: the state decodes
+    in its chunk's frame (world = anchor @ local), so each pose is brought there first."""
     anchor = np.asarray(state.chain.anchor, np.float64)
-    local = np.linalg.inv(anchor) @ c2w
-    return np.asarray(ray_map(local, k, h, w), np.float32), c2w, k
+    local = np.linalg.inv(anchor) @ np.asarray(cam_to_world, np.float64)
+    return np.asarray(ray_map(local, intrinsics, hw[0], hw[1]), np.float32)
 
 
 def query_job(run_dir, poses, checkpoint, out, *, intrinsics: Optional[str] = None, conf_threshold: float = 1.5,

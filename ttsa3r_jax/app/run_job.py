@@ -86,7 +86,7 @@ class _KnownRays:
     def __init__(self, opts: RunOptions, source: FrameSource):
         cams = kc.read_trajectory(opts.poses)
         if source.num_frames is not None:
-            kc.check_count(cams, source.num_frames, opts.poses)
+            kc.check_count(len(cams), source.num_frames, opts.poses)
         self.num = len(cams)
         self.rel, self.to_run = kc.relative_to_first(cams.c2w)
         self.source_size = source.original_size()
@@ -152,9 +152,8 @@ def _run(source: FrameSource, model, checkpoint, out: Path, opts: RunOptions, lo
             bar.close()
         if writer.num_frames == 0:
             raise UserError(f"{source.path}: no frames to process")
-        if rays is not None and rays.num != writer.num_frames:
-            raise UserError(f"{opts.poses}: {rays.num} poses for {writer.num_frames} frames (one pose per processed "
-                            "frame)")
+        if rays is not None:
+            kc.check_count(rays.num, writer.num_frames, opts.poses)
         return writer.finish(compute_s)
 
 

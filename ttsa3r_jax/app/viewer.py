@@ -35,9 +35,8 @@ from typing import Optional
 import numpy as np
 
 from ..errors import UserError
-from ..geometry import ray_map
 from ..provenance import load_model_cached
-from .query_job import STATE_DIR, load_run_state
+from .query_job import STATE_DIR, load_run_state, state_rays
 from .run_writer import RUN_INFO_NAME, export_intrinsics, is_run_output
 
 __all__ = ["RunOutput", "Viewer", "build_viewer", "serve", "viser_missing", "find_chromium", "screenshot",
@@ -347,9 +346,7 @@ class NovelViews:
         h, w = self._meta["frame_size"]
         f = (h / 2.0) / math.tan(fov_y / 2.0)
         k = np.array([[f, 0, w / 2.0], [0, f, h / 2.0], [0, 0, 1.0]])
-        anchor = np.asarray(self._rec.final_state.chain.anchor, np.float64)
-        local = np.linalg.inv(anchor) @ cam_to_world
-        rays = np.asarray(ray_map(local[None], k[None], h, w), np.float32)
+        rays = state_rays(self._rec.final_state, cam_to_world[None], k[None], (h, w))
         pred = {key: np.asarray(v) for key, v in self._rec.query(rays).items()}
         pred["query_c2w"] = cam_to_world[None].astype(np.float32)
         return pred
