@@ -5,6 +5,8 @@ from setuptools import find_namespace_packages, setup
 
 # namespace discovery: the data folders (examples/...) count as packages too, so setuptools places their files
 # without warnings; which files ship is pyproject's package-data
-setup(packages=find_namespace_packages(include=["ttsa3r_jax", "ttsa3r_jax.*"], exclude=["*.__pycache__"])
-      + ["ttsa3r_convert"],
-      package_dir={"ttsa3r_convert": "convert"})
+setup(
+    packages=find_namespace_packages(include=["ttsa3r_jax", "ttsa3r_jax.*"], exclude=["*.__pycache__"])
+    + ["ttsa3r_convert"],
+    package_dir={"ttsa3r_convert": "convert"},
+)

@@ -48,7 +48,7 @@ def attentions_alone(repeats: int) -> None:
     rng = np.random.default_rng(0)
     for name, (nq, nk, heads, dh) in SHAPES.items():
         q, k, v = (jax.numpy.asarray(rng.normal(size=(n, heads, dh)).astype(np.float32)) for n in (nq, nk, nk))
-        scale = dh ** -0.5
+        scale = dh**-0.5
 
         def xla(q, k, v):
             return layers.attention(q, k, v, scale, need_logits=False, impl="xla")[0]
@@ -57,8 +57,11 @@ def attentions_alone(repeats: int) -> None:
         for fn in fns.values():
             jax.block_until_ready(fn(q, k, v))
         best = _best(fns, (q, k, v), repeats)
-        print(f"| {name} | {nq} x {nk}, {heads} x {dh} | {1e3 * best['xla']:.1f} | {1e3 * best['kernel']:.1f} | "
-              f"{best['xla'] / best['kernel']:.2f}x |", flush=True)
+        print(
+            f"| {name} | {nq} x {nk}, {heads} x {dh} | {1e3 * best['xla']:.1f} | {1e3 * best['kernel']:.1f} | "
+            f"{best['xla'] / best['kernel']:.2f}x |",
+            flush=True,
+        )
 
 
 def whole_step(hw: str, outputs, frames: int, repeats: int) -> None:
@@ -70,8 +73,9 @@ def whole_step(hw: str, outputs, frames: int, repeats: int) -> None:
     results, best = {}, {}
     for mode in ("xla", "auto"):  # first calls (compile)
         t = time.perf_counter()
-        results[mode] = {k: np.asarray(v) for k, v in ttsa3r_jax.reconstruct(models[mode], images, "ttsa3r",
-                                                                              outputs=outputs).items()}
+        results[mode] = {
+            k: np.asarray(v) for k, v in ttsa3r_jax.reconstruct(models[mode], images, "ttsa3r", outputs=outputs).items()
+        }
         print(f"{mode}: first call {time.perf_counter() - t:.1f} s", flush=True)
         best[mode] = float("inf")
     for _ in range(repeats):
@@ -83,8 +87,10 @@ def whole_step(hw: str, outputs, frames: int, repeats: int) -> None:
         if np.issubdtype(ref.dtype, np.floating):
             diff = np.abs(results["auto"][key] - ref).max()
             print(f"  {key}: max abs difference {diff:.2e} (max |value| {np.abs(ref).max():.2e})")
-    print(f"{hw}, {outputs or 'all outputs'}: XLA attention {best['xla']:.3f} s/frame, kernel "
-          f"{best['auto']:.3f} s/frame, {best['xla'] / best['auto']:.3f}x")
+    print(
+        f"{hw}, {outputs or 'all outputs'}: XLA attention {best['xla']:.3f} s/frame, kernel "
+        f"{best['auto']:.3f} s/frame, {best['xla'] / best['auto']:.3f}x"
+    )
 
 
 def main() -> None:

@@ -24,9 +24,11 @@ from ttsa3r_jax.model.network import random_params
 ROOT = Path(__file__).resolve().parent.parent
 
 
-COMPILE_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
-                  "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
-                  "/jax/core/compile/backend_compile_duration": "XLA compile"}
+COMPILE_EVENTS = {
+    "/jax/core/compile/jaxpr_trace_duration": "trace",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+    "/jax/core/compile/backend_compile_duration": "XLA compile",
+}
 COMPILE_SECONDS: dict[str, float] = {}
 
 
@@ -79,13 +81,16 @@ def main() -> None:
     args = p.parse_args()
     jax.config.update("jax_default_matmul_precision", "highest")
     h, w = (int(v) for v in args.hw.split("x"))
-    print(f"# machine: {platform.machine()} {platform.processor() or ''}, devices: {jax.devices()}, "
-          f"jax {jax.__version__}")
+    print(
+        f"# machine: {platform.machine()} {platform.processor() or ''}, devices: {jax.devices()}, jax {jax.__version__}"
+    )
     t0 = time.perf_counter()
     model = ttsa3r_jax.load_model(args.checkpoint) if args.checkpoint else build(args.model)
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(model.params))
-    print(f"# model {args.checkpoint or args.model}: {n_params:,} parameters, built in {time.perf_counter() - t0:.1f} s, "
-          f"RSS {peak_rss_gib():.2f} GiB; input {args.frames} frames of {h}x{w}")
+    print(
+        f"# model {args.checkpoint or args.model}: {n_params:,} parameters, built in {time.perf_counter() - t0:.1f} s, "
+        f"RSS {peak_rss_gib():.2f} GiB; input {args.frames} frames of {h}x{w}"
+    )
     images = np.random.default_rng(0).uniform(-1, 1, (args.frames, h, w, 3)).astype(np.float32)
     for update in [u for u in args.updates.split(",") if u]:
         compile_summary()
@@ -93,8 +98,11 @@ def main() -> None:
         ttsa3r_jax.reconstruct(model, images, update=update)
         first = time.perf_counter() - t0
         best = best_of(lambda: ttsa3r_jax.reconstruct(model, images, update=update), args.repeats)
-        print(f"{update:8s} first call {first:7.1f} s ({compile_summary()})  {best / args.frames:7.3f} s/frame  "
-              f"{args.frames / best:6.2f} frames/s  peak RSS {peak_rss_gib():.2f} GiB", flush=True)
+        print(
+            f"{update:8s} first call {first:7.1f} s ({compile_summary()})  {best / args.frames:7.3f} s/frame  "
+            f"{args.frames / best:6.2f} frames/s  peak RSS {peak_rss_gib():.2f} GiB",
+            flush=True,
+        )
     if args.batches:
         print("| videos B | s per call | frames/s | frames/s vs B=1 |")
         print("|---|---|---|---|")
@@ -103,8 +111,7 @@ def main() -> None:
             batch = np.stack([np.roll(images, i, axis=0) for i in range(b)])
             lengths = [args.frames] * b
             ttsa3r_jax.reconstruct(model, batch, update="ttsa3r", lengths=lengths)
-            best = best_of(lambda: ttsa3r_jax.reconstruct(model, batch, update="ttsa3r", lengths=lengths),
-                           args.repeats)
+            best = best_of(lambda: ttsa3r_jax.reconstruct(model, batch, update="ttsa3r", lengths=lengths), args.repeats)
             fps = b * args.frames / best
             base = base or fps
             print(f"| {b} | {best:.2f} | {fps:.3f} | {fps / base:.2f}x |", flush=True)
@@ -114,8 +121,10 @@ def main() -> None:
         one = best_of(lambda: ttsa3r_jax.reconstruct(model, images, update="ttsa3r"), args.repeats)
         ttsa3r_jax.reconstruct_sweep(model, images, tau=taus)
         dt = best_of(lambda: ttsa3r_jax.reconstruct_sweep(model, images, tau=taus), args.repeats)
-        print(f"sweep K={args.sweep}: {dt / args.frames:.3f} s/frame for all K settings, one run "
-              f"{one / args.frames:.3f} s/frame: {dt / one:.2f}x one run (encoder shared)")
+        print(
+            f"sweep K={args.sweep}: {dt / args.frames:.3f} s/frame for all K settings, one run "
+            f"{one / args.frames:.3f} s/frame: {dt / one:.2f}x one run (encoder shared)"
+        )
 
 
 if __name__ == "__main__":

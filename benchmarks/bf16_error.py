@@ -20,15 +20,29 @@ import numpy as np
 import ttsa3r_jax
 
 ROOT = Path(__file__).resolve().parent.parent
-KEYS = ("pts3d_in_self_view", "conf_self", "depth", "rgb", "camera_pose", "cam_to_world", "pts3d_in_other_view",
-        "conf", "update_rate", "state_out")
+KEYS = (
+    "pts3d_in_self_view",
+    "conf_self",
+    "depth",
+    "rgb",
+    "camera_pose",
+    "cam_to_world",
+    "pts3d_in_other_view",
+    "conf",
+    "update_rate",
+    "state_out",
+)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", help="official .pth or converted directory")
-    p.add_argument("--model", default="tiny_dpt", choices=["tiny_dpt", "tiny_linear"],
-                   help="bundled test model when no --checkpoint")
+    p.add_argument(
+        "--model",
+        default="tiny_dpt",
+        choices=["tiny_dpt", "tiny_linear"],
+        help="bundled test model when no --checkpoint",
+    )
     p.add_argument("--hw", default="144x512")
     p.add_argument("--frames", type=int, default=4)
     p.add_argument("--update", default="ttsa3r")
@@ -45,8 +59,10 @@ def main() -> None:
         t0 = time.perf_counter()
         results[name] = run()
         times[name] = (time.perf_counter() - t0) / args.frames
-    print(f"# {Path(path).name}, {args.frames} frames {h}x{w}, {args.update}; {platform.processor() or platform.machine()}, "
-          f"{jax.devices()[0].device_kind}, jax {jax.__version__}")
+    print(
+        f"# {Path(path).name}, {args.frames} frames {h}x{w}, {args.update}; {platform.processor() or platform.machine()}, "
+        f"{jax.devices()[0].device_kind}, jax {jax.__version__}"
+    )
     print(f"# s/frame: float32 {times['float32']:.2f}, bfloat16 {times['bfloat16']:.2f}")
     print("| output | max abs error | max abs / max abs float32 |")
     print("|---|---|---|")

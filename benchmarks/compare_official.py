@@ -104,8 +104,9 @@ def identify_repo(path: str | os.PathLike) -> dict:
         raise RepoError(f"--official-repo {path}: no src/dust3r/model.py, so not {expected}{hint}")
     text = model_py.read_text(errors="replace")
     if "class ARCroco3DStereo" not in text or "def load_model" not in text:
-        raise RepoError(f"--official-repo {path}: src/dust3r/model.py defines no ARCroco3DStereo/load_model, "
-                        f"so not {expected}")
+        raise RepoError(
+            f"--official-repo {path}: src/dust3r/model.py defines no ARCroco3DStereo/load_model, so not {expected}"
+        )
     if "def forward_recurrent_lighter" in text and "model_update_type" in text:
         kind = "ttt3r"
     elif "temporal_mask" in text and "spatial_mask" in text and "prev_new_state_feat" in text:
@@ -113,15 +114,18 @@ def identify_repo(path: str | os.PathLike) -> dict:
     elif "def forward_recurrent" in text and "model_update_type" not in text:
         kind = "cut3r"
     else:
-        raise RepoError(f"--official-repo {path}: a CUT3R-family model.py, but neither CUT3R's, TTT3R's nor "
-                        f"TTSA3R's (expected {expected})")
+        raise RepoError(
+            f"--official-repo {path}: a CUT3R-family model.py, but neither CUT3R's, TTT3R's nor "
+            f"TTSA3R's (expected {expected})"
+        )
     for needed in ("src/croco/models/croco.py", "src/croco/models/pos_embed.py"):
         if not (root / needed).is_file():
             raise RepoError(f"--official-repo {path}: {needed} is missing (incomplete clone)")
     commit = None
     try:  # only when the clone itself is a git work tree (not a folder inside some other repository)
-        top, head = subprocess.run(["git", "-C", str(root), "rev-parse", "--show-toplevel", "HEAD"],
-                                   capture_output=True, text=True, timeout=10).stdout.split()[:2]
+        top, head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--show-toplevel", "HEAD"], capture_output=True, text=True, timeout=10
+        ).stdout.split()[:2]
         commit = head if Path(top).resolve() == root else None
     except (OSError, subprocess.SubprocessError, ValueError):
         pass
@@ -212,14 +216,15 @@ def _curope_emulation(torch):
             dtype = tokens.dtype
             t = tokens.float()
             q = t.shape[-1] // 4
-            denom = torch.pow(torch.tensor(self.base, dtype=torch.float32),
-                              torch.arange(q, dtype=torch.float32) / float(q))
+            denom = torch.pow(
+                torch.tensor(self.base, dtype=torch.float32), torch.arange(q, dtype=torch.float32) / float(q)
+            )
             parts = []
             for axis in (0, 1):
                 angle = (self.F0 * positions[..., axis].float())[:, None, :, None] / denom  # (B, 1, N, q)
                 c, s = torch.cos(angle), torch.sin(angle)
-                u = t[..., 2 * q * axis: 2 * q * axis + q]
-                v = t[..., 2 * q * axis + q: 2 * q * (axis + 1)]
+                u = t[..., 2 * q * axis : 2 * q * axis + q]
+                v = t[..., 2 * q * axis + q : 2 * q * (axis + 1)]
                 parts += [u * c - v * s, v * c + u * s]
             return torch.cat(parts, dim=-1).to(dtype)
 
@@ -232,18 +237,20 @@ def _official_views(torch, frames: np.ndarray) -> list[dict]:
     t, h, w, _ = frames.shape
     for i in range(t):
         img = torch.from_numpy(np.ascontiguousarray(frames[i].transpose(2, 0, 1)[None]))
-        views.append({
-            "img": img,
-            "ray_map": torch.full((1, 6, h, w), torch.nan),
-            "true_shape": torch.from_numpy(np.int32([[h, w]])),
-            "idx": i,
-            "instance": str(i),
-            "camera_pose": torch.from_numpy(np.eye(4, dtype=np.float32)).unsqueeze(0),
-            "img_mask": torch.tensor(True).unsqueeze(0),
-            "ray_mask": torch.tensor(False).unsqueeze(0),
-            "update": torch.tensor(True).unsqueeze(0),
-            "reset": torch.tensor(False).unsqueeze(0),
-        })
+        views.append(
+            {
+                "img": img,
+                "ray_map": torch.full((1, 6, h, w), torch.nan),
+                "true_shape": torch.from_numpy(np.int32([[h, w]])),
+                "idx": i,
+                "instance": str(i),
+                "camera_pose": torch.from_numpy(np.eye(4, dtype=np.float32)).unsqueeze(0),
+                "img_mask": torch.tensor(True).unsqueeze(0),
+                "ray_mask": torch.tensor(False).unsqueeze(0),
+                "update": torch.tensor(True).unsqueeze(0),
+                "reset": torch.tensor(False).unsqueeze(0),
+            }
+        )
     return views
 
 
@@ -270,20 +277,33 @@ def official_worker(args) -> dict:
         import models.croco as croco_module
         import models.pos_embed as pos_embed_module
     except ImportError as err:
-        raise RepoError(f"cannot import the official code from {repo['src']}: {err}. It needs torch, transformers, "
-                        "accelerate and einops (e.g. pip install --no-deps --target DIR transformers accelerate "
-                        "einops huggingface_hub tokenizers safetensors regex, then --official-pythonpath DIR)") from err
+        raise RepoError(
+            f"cannot import the official code from {repo['src']}: {err}. It needs torch, transformers, "
+            "accelerate and einops (e.g. pip install --no-deps --target DIR transformers accelerate "
+            "einops huggingface_hub tokenizers safetensors regex, then --official-pythonpath DIR)"
+        ) from err
     if not official_model.__file__.startswith(repo["src"]):
-        raise RepoError(f"imported dust3r from {official_model.__file__}, not from {repo['src']}; "
-                        "another dust3r package shadows the clone")
+        raise RepoError(
+            f"imported dust3r from {official_model.__file__}, not from {repo['src']}; "
+            "another dust3r package shadows the clone"
+        )
     rope_cls = _curope_emulation(torch)
     croco_module.RoPE2D = rope_cls  # looked up by CroCoNet.__init__ when the model is built
     pos_embed_module.RoPE2D = rope_cls
     entry = ENTRIES[args.official_entry][repo["kind"]]
     w, h = args.size
     frames = make_frames(args.frames, w, h, args.seed)
-    result = {"impl": "official", "repo": repo, "entry": entry, "size": [w, h], "frames": args.frames,
-              "threads": args.threads, "cores": cores, "torch": torch.__version__, "rules": {}}
+    result = {
+        "impl": "official",
+        "repo": repo,
+        "entry": entry,
+        "size": [w, h],
+        "frames": args.frames,
+        "threads": args.threads,
+        "cores": cores,
+        "torch": torch.__version__,
+        "rules": {},
+    }
     with torch.inference_mode():
         t0 = time.perf_counter()
         model = official_model.load_model(args.checkpoint, device="cpu", verbose=False)
@@ -300,12 +320,18 @@ def official_worker(args) -> dict:
             ress = _official_call(model, entry, views)
             first = time.perf_counter() - t0
             if args.outdir:
-                arrays = {k: torch.cat([r[k] for r in ress], 0).float().numpy()
-                          for k in ress[0] if isinstance(ress[0][k], torch.Tensor)}
+                arrays = {
+                    k: torch.cat([r[k] for r in ress], 0).float().numpy()
+                    for k in ress[0]
+                    if isinstance(ress[0][k], torch.Tensor)
+                }
                 np.savez(_npz_path(args.outdir, f"official-{repo['kind']}", args.size, rule), **arrays)
             del ress
-            best = _best_of(lambda views: _official_call(model, entry, views), args.repeats,
-                            prepare=lambda: _official_views(torch, frames))
+            best = _best_of(
+                lambda views: _official_call(model, entry, views),
+                args.repeats,
+                prepare=lambda: _official_views(torch, frames),
+            )
             result["rules"][rule] = _rule_result(first, best, args)
     result["memory"] = _memory()
     return result
@@ -347,8 +373,17 @@ def ours_worker(args) -> dict:
             outputs_note = ",".join(args.outputs)
         else:
             outputs_note = "all (this ttsa3r_jax.reconstruct has no outputs= keyword; --outputs ignored)"
-    result = {"impl": "ours", "size": [w, h], "frames": args.frames, "threads": args.threads, "cores": cores,
-              "jax": jax.__version__, "backend": jax.default_backend(), "outputs": outputs_note, "rules": {}}
+    result = {
+        "impl": "ours",
+        "size": [w, h],
+        "frames": args.frames,
+        "threads": args.threads,
+        "cores": cores,
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "outputs": outputs_note,
+        "rules": {},
+    }
     t0 = time.perf_counter()
     model = ttsa3r_jax.load_model(args.checkpoint)
     jax.block_until_ready(model.params)
@@ -359,11 +394,15 @@ def ours_worker(args) -> dict:
         pred = jax.block_until_ready(dict(ttsa3r_jax.reconstruct(model, images, update=rule, **kwargs)))
         first = time.perf_counter() - t0
         if args.outdir:
-            np.savez(_npz_path(args.outdir, "ours", args.size, rule),
-                     **{k: np.asarray(v) for k, v in pred.items() if k in CHECK_KEYS or k == "depth"})
+            np.savez(
+                _npz_path(args.outdir, "ours", args.size, rule),
+                **{k: np.asarray(v) for k, v in pred.items() if k in CHECK_KEYS or k == "depth"},
+            )
         del pred
-        best = _best_of(lambda _: jax.block_until_ready(dict(ttsa3r_jax.reconstruct(model, images, update=rule,
-                                                                                    **kwargs))), args.repeats)
+        best = _best_of(
+            lambda _: jax.block_until_ready(dict(ttsa3r_jax.reconstruct(model, images, update=rule, **kwargs))),
+            args.repeats,
+        )
         result["rules"][rule] = _rule_result(first, best, args)
     result["memory"] = _memory()
     return result
@@ -383,16 +422,34 @@ def _run_worker(cmd: list[str], env: dict, label: str, timeout: float | None) ->
         print(f"# {label} failed (exit {proc.returncode}):\n{tail}", file=sys.stderr, flush=True)
         last = tail.strip().splitlines()[-1] if tail.strip() else f"exit {proc.returncode}"
         return {"error": last}
-    result = json.loads(lines[-1][len(MARKER):])
+    result = json.loads(lines[-1][len(MARKER) :])
     print(f"# {label} done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     return result
 
 
 def _worker_cmd(python: str, impl: str, checkpoint: str, size, rules, args, outdir, repo=None) -> list[str]:
-    cmd = [python, str(Path(__file__).resolve()), "--worker", impl, "--checkpoint", checkpoint,
-           "--size", f"{size[0]}x{size[1]}", "--rules", ",".join(rules), "--frames", str(args.frames),
-           "--repeats", str(args.repeats), "--seed", str(args.seed), "--threads", str(args.threads),
-           "--official-entry", args.official_entry]
+    cmd = [
+        python,
+        str(Path(__file__).resolve()),
+        "--worker",
+        impl,
+        "--checkpoint",
+        checkpoint,
+        "--size",
+        f"{size[0]}x{size[1]}",
+        "--rules",
+        ",".join(rules),
+        "--frames",
+        str(args.frames),
+        "--repeats",
+        str(args.repeats),
+        "--seed",
+        str(args.seed),
+        "--threads",
+        str(args.threads),
+        "--official-entry",
+        args.official_entry,
+    ]
     if repo:
         cmd += ["--repo", repo]
     if outdir:
@@ -446,8 +503,12 @@ def compare_arrays(official: dict, ours: dict) -> dict:
         diff = np.abs(a - b)
         scale = float(np.max(np.abs(b))) if b.size else 0.0
         max_abs = float(np.max(diff)) if diff.size else 0.0
-        out[key] = {"max_abs": max_abs, "max_rel": max_abs / scale if scale else max_abs, "max_official": scale,
-                    "finite": bool(np.isfinite(a).all() and np.isfinite(b).all())}
+        out[key] = {
+            "max_abs": max_abs,
+            "max_rel": max_abs / scale if scale else max_abs,
+            "max_official": scale,
+            "finite": bool(np.isfinite(a).all() and np.isfinite(b).all()),
+        }
     return out
 
 
@@ -456,46 +517,79 @@ def _print_tables(args, results, checks) -> None:
     print()
     versions = sorted({f"{k} {r[k]}" for r in results for k in ("jax", "torch") if r.get(k)})
     print(f"Machine: {_machine()}; {args.threads} threads per worker; {', '.join(versions)}")
-    clones = {(r["repo"]["name"], r["repo"]["path"], r["repo"].get("commit") or "commit unknown (not a git work tree)")
-              for r in results if r.get("impl") == "official" and "repo" in r}
+    clones = {
+        (r["repo"]["name"], r["repo"]["path"], r["repo"].get("commit") or "commit unknown (not a git work tree)")
+        for r in results
+        if r.get("impl") == "official" and "repo" in r
+    }
     for name, path, commit in sorted(clones):
         print(f"Official {name}: {path} @ {commit}")
-    print(f"Checkpoint: {args.checkpoint} ({Path(args.checkpoint).stat().st_size / 2**20:.1f} MiB); "
-          f"{args.frames} frames per run, best of {args.repeats}; official entry '{args.official_entry}'")
+    print(
+        f"Checkpoint: {args.checkpoint} ({Path(args.checkpoint).stat().st_size / 2**20:.1f} MiB); "
+        f"{args.frames} frames per run, best of {args.repeats}; official entry '{args.official_entry}'"
+    )
     if any(r.get("impl") == "ours" and r.get("outputs", "all") != "all" for r in results):
-        print("Our outputs: " + "; ".join(sorted({r['outputs'] for r in results if r.get('impl') == 'ours'})))
+        print("Our outputs: " + "; ".join(sorted({r["outputs"] for r in results if r.get("impl") == "ours"})))
     print()
-    print(f"| size (WxH) | rule | official code | official s/frame | {ours_label} s/frame | speed ratio "
-          "(official/ours) | official peak RSS | ours peak RSS | our first call (s) |")
+    print(
+        f"| size (WxH) | rule | official code | official s/frame | {ours_label} s/frame | speed ratio "
+        "(official/ours) | official peak RSS | ours peak RSS | our first call (s) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for size in args.sizes:
         sz = f"{size[0]}x{size[1]}"
         for rule in args.rules:
-            ours = next((r for r in results if r.get("impl") == "ours" and tuple(r["size"]) == size
-                         and rule in r.get("rules", {})), None)
-            ours_err = next((r for r in results if r.get("impl") == "ours" and tuple(r.get("size", ())) == size
-                             and "error" in r and rule in r.get("want_rules", ())), None)
-            offs = [r for r in results if r.get("impl") == "official" and tuple(r.get("size", ())) == size
-                    and rule in r.get("want_rules", r.get("rules", {}))]
+            ours = next(
+                (
+                    r
+                    for r in results
+                    if r.get("impl") == "ours" and tuple(r["size"]) == size and rule in r.get("rules", {})
+                ),
+                None,
+            )
+            ours_err = next(
+                (
+                    r
+                    for r in results
+                    if r.get("impl") == "ours"
+                    and tuple(r.get("size", ())) == size
+                    and "error" in r
+                    and rule in r.get("want_rules", ())
+                ),
+                None,
+            )
+            offs = [
+                r
+                for r in results
+                if r.get("impl") == "official"
+                and tuple(r.get("size", ())) == size
+                and rule in r.get("want_rules", r.get("rules", {}))
+            ]
             o_rule = (ours or {}).get("rules", {}).get(rule, {})
             o_s = o_rule.get("s_per_frame")
             o_cell = _fmt_s(o_s) if ours else f"failed: {(ours_err or {}).get('error', '?')}"
             o_mem = _gib(o_rule) if args.isolate_rules else _gib(ours)
             if not offs:
-                print(f"| {sz} | {rule} | (no official repo given) | — | {o_cell} | — | — | {o_mem} | "
-                      f"{_fmt_s(o_rule.get('first_s'))} |")
+                print(
+                    f"| {sz} | {rule} | (no official repo given) | — | {o_cell} | — | — | {o_mem} | "
+                    f"{_fmt_s(o_rule.get('first_s'))} |"
+                )
             for off in offs:
                 name = f"{off['repo_name']} `{_entry_label(ENTRIES[args.official_entry][off['repo_kind']])}`"
                 if "error" in off:
-                    print(f"| {sz} | {rule} | {name} | failed: {off['error']} | {o_cell} | — | — | {o_mem} | "
-                          f"{_fmt_s(o_rule.get('first_s'))} |")
+                    print(
+                        f"| {sz} | {rule} | {name} | failed: {off['error']} | {o_cell} | — | — | {o_mem} | "
+                        f"{_fmt_s(o_rule.get('first_s'))} |"
+                    )
                     continue
                 f_rule = off["rules"].get(rule, {})
                 f_s = f_rule.get("s_per_frame")
                 ratio = f"{f_s / o_s:.2f}x" if f_s and o_s else "—"
                 f_mem = _gib(f_rule) if args.isolate_rules else _gib(off)
-                print(f"| {sz} | {rule} | {name} | {_fmt_s(f_s)} | {o_cell} | {ratio} | {f_mem} | {o_mem} | "
-                      f"{_fmt_s(o_rule.get('first_s'))} |")
+                print(
+                    f"| {sz} | {rule} | {name} | {_fmt_s(f_s)} | {o_cell} | {ratio} | {f_mem} | {o_mem} | "
+                    f"{_fmt_s(o_rule.get('first_s'))} |"
+                )
     print()
     print("Per process (peak RSS: VmHWM over loading and every rule the process ran; ru_maxrss is in --json):")
     print()
@@ -507,8 +601,10 @@ def _print_tables(args, results, checks) -> None:
         who = "ours" if r["impl"] == "ours" else f"official {r['repo']['name']}"
         firsts = ", ".join(f"{k} {_fmt_s(v['first_s'])}" for k, v in r["rules"].items())
         after = r.get("after_load", {}).get("VmRSS_gib")
-        print(f"| {r['size'][0]}x{r['size'][1]} | {who} | {','.join(r['rules'])} | {r['load_s']:.2f} | "
-              f"{'—' if after is None else f'{after:.2f} GiB'} | {_gib(r)} | {firsts} |")
+        print(
+            f"| {r['size'][0]}x{r['size'][1]} | {who} | {','.join(r['rules'])} | {r['load_s']:.2f} | "
+            f"{'—' if after is None else f'{after:.2f} GiB'} | {_gib(r)} | {firsts} |"
+        )
     if checks:
         print()
         print("Output check, ours vs official on the same inputs: max abs (max rel = max abs / max |official|)")
@@ -547,19 +643,34 @@ def parent(args) -> int:
         print(f"# {r['path']}: {r['name']}" + (f" @ {r['commit'][:12]}" if r["commit"] else ""), file=sys.stderr)
     missing = [rule for rule in args.rules if not any(rule in REPO_RULES[k] for k in kinds)]
     if missing:
-        print(f"# no official repo given for rule(s) {', '.join(missing)}: only ours is timed for them",
-              file=sys.stderr)
+        print(
+            f"# no official repo given for rule(s) {', '.join(missing)}: only ours is timed for them", file=sys.stderr
+        )
     scratch = tempfile.mkdtemp(prefix="compare_official-")
     try:
         if not args.checkpoint:
             # In a child process: the parent stays small (a vfork-started worker's ru_maxrss can include the
             # parent's peak; VmHWM cannot) and never imports torch.
             args.checkpoint = str(Path(scratch) / "random_checkpoint.pth")
-            gen = subprocess.run([sys.executable, str(HERE / "random_checkpoint.py"), "--manifest", args.manifest,
-                                  "--out", args.checkpoint, "--seed", str(args.seed)], capture_output=True, text=True)
+            gen = subprocess.run(
+                [
+                    sys.executable,
+                    str(HERE / "random_checkpoint.py"),
+                    "--manifest",
+                    args.manifest,
+                    "--out",
+                    args.checkpoint,
+                    "--seed",
+                    str(args.seed),
+                ],
+                capture_output=True,
+                text=True,
+            )
             if gen.returncode != 0:
-                print(f"error: generating a checkpoint from {args.manifest} failed:\n{gen.stderr.strip()}",
-                      file=sys.stderr)
+                print(
+                    f"error: generating a checkpoint from {args.manifest} failed:\n{gen.stderr.strip()}",
+                    file=sys.stderr,
+                )
                 return 2
             print(f"# {gen.stdout.strip()}", file=sys.stderr)
         elif not Path(args.checkpoint).is_file():
@@ -573,7 +684,8 @@ def parent(args) -> int:
         off_env = dict(env)
         if args.official_pythonpath:
             off_env["PYTHONPATH"] = os.pathsep.join([*args.official_pythonpath, env.get("PYTHONPATH", "")]).strip(
-                os.pathsep)
+                os.pathsep
+            )
         ours_env = dict(env, PYTHONPATH=os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).strip(os.pathsep))
         groups = (lambda rules: [[r] for r in rules]) if args.isolate_rules else (lambda rules: [list(rules)])
         results = []
@@ -582,15 +694,29 @@ def parent(args) -> int:
             for repo in repos:
                 rules = [r for r in args.rules if r in REPO_RULES[repo["kind"]]]
                 for group in groups(rules) if rules else []:
-                    res = _run_worker(_worker_cmd(args.official_python, "official", args.checkpoint, size, group,
-                                                  args, outdir, repo["path"]), off_env,
-                                      f"official {repo['name']} {sz} {','.join(group)}", args.timeout)
-                    res.update(size=list(size), impl="official", repo_name=repo["name"], repo_kind=repo["kind"],
-                               want_rules=group)
+                    res = _run_worker(
+                        _worker_cmd(
+                            args.official_python, "official", args.checkpoint, size, group, args, outdir, repo["path"]
+                        ),
+                        off_env,
+                        f"official {repo['name']} {sz} {','.join(group)}",
+                        args.timeout,
+                    )
+                    res.update(
+                        size=list(size),
+                        impl="official",
+                        repo_name=repo["name"],
+                        repo_kind=repo["kind"],
+                        want_rules=group,
+                    )
                     results.append(res)
             for group in groups(args.rules):
-                res = _run_worker(_worker_cmd(sys.executable, "ours", args.checkpoint, size, group, args, outdir),
-                                  ours_env, f"ours {sz} {','.join(group)}", args.timeout)
+                res = _run_worker(
+                    _worker_cmd(sys.executable, "ours", args.checkpoint, size, group, args, outdir),
+                    ours_env,
+                    f"ours {sz} {','.join(group)}",
+                    args.timeout,
+                )
                 res.update(size=list(size), impl="ours", want_rules=group)
                 results.append(res)
         checks = []
@@ -602,17 +728,27 @@ def parent(args) -> int:
                         f_ours = _npz_path(outdir, "ours", size, rule)
                         if rule in REPO_RULES[repo["kind"]] and f_off.is_file() and f_ours.is_file():
                             with np.load(f_off) as a, np.load(f_ours) as b:
-                                checks.append({"size": f"{size[0]}x{size[1]}", "rule": rule,
-                                               "official": repo["name"], "keys": compare_arrays(dict(a), dict(b))})
+                                checks.append(
+                                    {
+                                        "size": f"{size[0]}x{size[1]}",
+                                        "rule": rule,
+                                        "official": repo["name"],
+                                        "keys": compare_arrays(dict(a), dict(b)),
+                                    }
+                                )
         _print_tables(args, results, checks)
         if args.json:
             Path(args.json).write_text(json.dumps({"results": results, "checks": checks}, indent=1))
         failed = any("error" in r for r in results)
-        bad_check = any(v.get("max_rel", 0) > args.check_tol or not v.get("finite", True) or "error" in v
-                        for c in checks for v in c["keys"].values())
+        bad_check = any(
+            v.get("max_rel", 0) > args.check_tol or not v.get("finite", True) or "error" in v
+            for c in checks
+            for v in c["keys"].values()
+        )
         if args.check and not checks:
-            print("\nerror: --check compared nothing (no official run for the requested rules succeeded)",
-                  file=sys.stderr)
+            print(
+                "\nerror: --check compared nothing (no official run for the requested rules succeeded)", file=sys.stderr
+            )
             return 1
         return 1 if failed or bad_check else 0
     finally:
@@ -621,8 +757,13 @@ def parent(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--official-repo", action="append", default=[], metavar="PATH",
-                   help="work tree of CUT3R/CUT3R, Inception3D/TTT3R or anonus2357/ttsa3r (repeatable)")
+    p.add_argument(
+        "--official-repo",
+        action="append",
+        default=[],
+        metavar="PATH",
+        help="work tree of CUT3R/CUT3R, Inception3D/TTT3R or anonus2357/ttsa3r (repeatable)",
+    )
     src = p.add_mutually_exclusive_group()
     src.add_argument("--checkpoint", help="official-layout .pth (e.g. from benchmarks/random_checkpoint.py)")
     src.add_argument("--manifest", help="generate a random checkpoint from this manifest first (into a temp dir)")
@@ -632,19 +773,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=2, help="timed calls after the first; best one is reported")
     p.add_argument("--seed", type=int, default=0, help="seed of the frames (and of a generated checkpoint)")
     p.add_argument("--threads", type=int, default=2, help="torch threads; both workers pinned to this many cores")
-    p.add_argument("--outputs", default=None,
-                   help="comma-separated outputs= for our reconstruct (only if it accepts that keyword)")
-    p.add_argument("--official-entry", choices=sorted(ENTRIES), default="stream",
-                   help="which official call runs (see the table above; default stream)")
-    p.add_argument("--isolate-rules", action="store_true",
-                   help="one process per rule (per-rule peak RSS; costs a model load per rule)")
+    p.add_argument(
+        "--outputs", default=None, help="comma-separated outputs= for our reconstruct (only if it accepts that keyword)"
+    )
+    p.add_argument(
+        "--official-entry",
+        choices=sorted(ENTRIES),
+        default="stream",
+        help="which official call runs (see the table above; default stream)",
+    )
+    p.add_argument(
+        "--isolate-rules",
+        action="store_true",
+        help="one process per rule (per-rule peak RSS; costs a model load per rule)",
+    )
     p.add_argument("--check", action="store_true", help="compare our outputs with the official ones")
     p.add_argument("--check-tol", type=float, default=1e-3, help="max rel above which --check fails (exit 1)")
     p.add_argument("--keep-outputs", metavar="DIR", help="with --check: keep the npz files here")
     p.add_argument("--official-python", default=sys.executable, help="interpreter for the official workers")
-    p.add_argument("--official-pythonpath", action="append", default=[], metavar="DIR",
-                   help="prepended to PYTHONPATH of the official workers (e.g. a --target dir with transformers, "
-                        "accelerate, einops)")
+    p.add_argument(
+        "--official-pythonpath",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="prepended to PYTHONPATH of the official workers (e.g. a --target dir with transformers, "
+        "accelerate, einops)",
+    )
     p.add_argument("--timeout", type=float, default=None, help="seconds per worker process")
     p.add_argument("--json", help="also write all raw results here")
     # internal: worker mode

@@ -32,8 +32,12 @@ def measure(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
     """Run the converter CLI as a child process; its peak RSS (bytes), wall time and exit status."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "ttsa3r_jax", "convert", str(src), str(dst), "--quiet"],
-                          cwd=ROOT, capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "ttsa3r_jax", "convert", str(src), str(dst), "--quiet"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     wall = time.perf_counter() - t0
     peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     if proc.returncode != 0:
@@ -41,8 +45,13 @@ def measure(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
     if peak_kib <= before:
         raise SystemExit("could not measure the child's peak (an earlier child peaked higher)")
     size = os.path.getsize(src)
-    return {"checkpoint": str(src), "checkpoint_bytes": size, "peak_rss_bytes": peak_kib * 1024,
-            "peak_over_checkpoint": peak_kib * 1024 / size, "wall_s": wall}
+    return {
+        "checkpoint": str(src),
+        "checkpoint_bytes": size,
+        "peak_rss_bytes": peak_kib * 1024,
+        "peak_over_checkpoint": peak_kib * 1024 / size,
+        "wall_s": wall,
+    }
 
 
 def verify(src, dst) -> int:
@@ -96,10 +105,12 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        gib = 2 ** 30
+        gib = 2**30
         print(f"checkpoint {result['checkpoint']}: {result['checkpoint_bytes'] / gib:.2f} GiB")
-        print(f"ttsa3r convert peak RSS: {result['peak_rss_bytes'] / gib:.2f} GiB "
-              f"({result['peak_over_checkpoint']:.2f}x the checkpoint), {result['wall_s']:.1f} s")
+        print(
+            f"ttsa3r convert peak RSS: {result['peak_rss_bytes'] / gib:.2f} GiB "
+            f"({result['peak_over_checkpoint']:.2f}x the checkpoint), {result['wall_s']:.1f} s"
+        )
         if "verified_leaves" in result:
             print(f"verified: {result['verified_leaves']} leaves bit-identical to the checkpoint")
     return 0

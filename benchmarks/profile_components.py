@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ttsa3r_jax import gates as gates_lib
 from ttsa3r_jax import geometry
+from ttsa3r_jax.core import gates as gates_lib
 from ttsa3r_jax.model.config import PRESETS
 from ttsa3r_jax.model.dpt_head import DPTAdapter
 from ttsa3r_jax.model.layers import ConditionModulationBlock
@@ -35,8 +35,12 @@ from ttsa3r_jax.model.pose_head import PoseDecoder
 from ttsa3r_jax.model.postprocess import pts_conf
 
 ROOT = Path(__file__).resolve().parent.parent
-IN_ALL_HEADS = ("pose head", "DPT self-view head (pts3d_in_self_view, conf_self)", "DPT rgb head",
-                "pose-conditioned blocks + DPT cross head (pts3d_in_other_view, conf)")
+IN_ALL_HEADS = (
+    "pose head",
+    "DPT self-view head (pts3d_in_self_view, conf_self)",
+    "DPT rgb head",
+    "pose-conditioned blocks + DPT cross head (pts3d_in_other_view, conf)",
+)
 
 
 def timed(fn, *args, repeats: int):
@@ -57,10 +61,12 @@ def timed(fn, *args, repeats: int):
 def build(name, checkpoint=None):
     if name == "from-checkpoint":
         import ttsa3r_jax
+
         m = ttsa3r_jax.load_model(checkpoint)
         return m.cfg, m.params
     if name in ("tiny_dpt", "tiny_linear"):
         import ttsa3r_jax
+
         m = ttsa3r_jax.load_model(ROOT / "tests" / "fixtures" / f"{name}.pth")
         return m.cfg, m.params
     cfg = PRESETS[name]()
@@ -68,9 +74,13 @@ def build(name, checkpoint=None):
 
 
 # our part -> the official module timed by profile_official.py
-TORCH_PART = {"encoder (patch embed + blocks + norm)": "encoder", "state + image decoders": "decoders",
-              "pose memory read (inquire)": "pose memory read", "pose memory write (update)": "pose memory write",
-              "all heads in one program (as in the step)": "all heads"}
+TORCH_PART = {
+    "encoder (patch embed + blocks + norm)": "encoder",
+    "state + image decoders": "decoders",
+    "pose memory read (inquire)": "pose memory read",
+    "pose memory write (update)": "pose memory write",
+    "all heads in one program (as in the step)": "all heads",
+}
 
 
 def official_times(args, h: int, w: int) -> dict:
@@ -85,8 +95,18 @@ def official_times(args, h: int, w: int) -> dict:
     env = dict(os.environ)
     if args.official_pythonpath:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (args.official_pythonpath, env.get("PYTHONPATH")) if p)
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "profile_official.py"), "--official-repo", args.official_repo,
-           "--checkpoint", args.checkpoint, "--hw", f"{h}x{w}", "--repeats", str(args.repeats)]
+    cmd = [
+        sys.executable,
+        str(ROOT / "benchmarks" / "profile_official.py"),
+        "--official-repo",
+        args.official_repo,
+        "--checkpoint",
+        args.checkpoint,
+        "--hw",
+        f"{h}x{w}",
+        "--repeats",
+        str(args.repeats),
+    ]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if out.returncode:
         raise SystemExit(f"official profile failed:\n{out.stderr[-3000:]}")
@@ -123,8 +143,8 @@ def main() -> None:
     state = state + 0.1 * jnp.asarray(rng.normal(size=state.shape).astype(np.float32))
     pose_tok = params["pose_token"][0, 0]
     cand, dec, dec_state, lm, am = jax.jit(
-        lambda s, f, ps: net.apply({"params": params}, s, f, pos, ps, method=CUT3RNet.decode_tokens))(
-        state, feat, pose_tok)
+        lambda s, f, ps: net.apply({"params": params}, s, f, pos, ps, method=CUT3RNet.decode_tokens)
+    )(state, feat, pose_tok)
     hooks = cfg.head_hooks
     head_in = [dec[0], dec[hooks[1]][1:], dec[hooks[2]][1:], dec[hooks[3]]]
     dh = params["downstream_head"]
@@ -135,9 +155,9 @@ def main() -> None:
         cross = plain[3]
         for i in range(2):
             cross = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq).apply(
-                {"params": ph[f"final_transform_{i}"]}, cross, ptok, pos)
-        return pts_conf(DPTAdapter(4, pp).apply({"params": ph["dpt_cross"]}, plain[:3] + [cross], hw),
-                        cfg.conf_mode)
+                {"params": ph[f"final_transform_{i}"]}, cross, ptok, pos
+            )
+        return pts_conf(DPTAdapter(4, pp).apply({"params": ph["dpt_cross"]}, plain[:3] + [cross], hw), cfg.conf_mode)
 
     # CUT3RNet methods need the whole tree (setup declares every parameter); unused leaves cost nothing.
     gate = gates_lib.gate_config("ttsa3r")
@@ -145,38 +165,85 @@ def main() -> None:
     self_pts, _ = pts_conf(head_pts, cfg.conf_mode)
     parts = {
         "encoder (patch embed + blocks + norm)": (
-            lambda pr, im: net.apply({"params": pr}, im, method=CUT3RNet.encode), params, image),
+            lambda pr, im: net.apply({"params": pr}, im, method=CUT3RNet.encode),
+            params,
+            image,
+        ),
         # need_abs=False: the mean of |logits| is computed only for the paper's variant of TTSA3R
         "state + image decoders": (
             lambda pr, s, f, pt: (lambda o: (o[0], o[3]))(
-                net.apply({"params": pr}, s, f, pos, pt, False, method=CUT3RNet.decode_tokens)),
-            params, state, feat, pose_tok),
+                net.apply({"params": pr}, s, f, pos, pt, False, method=CUT3RNet.decode_tokens)
+            ),
+            params,
+            state,
+            feat,
+            pose_tok,
+        ),
         "pose memory read (inquire)": (
             lambda pr, g, m: net.apply({"params": pr}, g, m, method=CUT3RNet.inquire),
-            params, jnp.mean(feat, 0), mem),
+            params,
+            jnp.mean(feat, 0),
+            mem,
+        ),
         "pose memory write (update)": (
             lambda pr, g, m, po: net.apply({"params": pr}, m, g, po, method=CUT3RNet.update_memory),
-            params, jnp.mean(feat, 0), mem, ptok),
+            params,
+            jnp.mean(feat, 0),
+            mem,
+            ptok,
+        ),
         "pose head": (lambda ph, t: PoseDecoder(cfg.dec_embed_dim).apply({"params": ph}, t), dh["pose_head"], ptok),
         "DPT self-view head (pts3d_in_self_view, conf_self)": (
             lambda ph, x: pts_conf(DPTAdapter(4, pp).apply({"params": ph}, x, hw), cfg.conf_mode),
-            dh["dpt_self"], plain),
+            dh["dpt_self"],
+            plain,
+        ),
         "DPT rgb head": (lambda ph, x: DPTAdapter(3, pp).apply({"params": ph}, x, hw), dh["dpt_rgb"], plain),
         "pose-conditioned blocks + DPT cross head (pts3d_in_other_view, conf)": (cross_head, dh, plain, ptok),
         "all heads in one program (as in the step)": (
-            lambda pr, hi: net.apply({"params": pr}, hi, pos, hw, method=CUT3RNet.head), params, head_in),
+            lambda pr, hi: net.apply({"params": pr}, hi, pos, hw, method=CUT3RNet.head),
+            params,
+            head_in,
+        ),
         "gates (ttsa3r update rate + state update)": (
-            lambda c, pc, f, pf, lm, am, s: gates_lib.apply_update(gates_lib.update_rate(gate, gates_lib.GateInputs(
-                cand=c, prev_cand=pc, feat=f, prev_feat=pf, logit_mean=lm, abs_logit_mean=am,
-                first=jnp.array(False)))["update_rate"], c, s),
-            cand, state, feat, feat * 0.9, lm, am, state),
+            lambda c, pc, f, pf, lm, am, s: gates_lib.apply_update(
+                gates_lib.update_rate(
+                    gate,
+                    gates_lib.GateInputs(
+                        cand=c,
+                        prev_cand=pc,
+                        feat=f,
+                        prev_feat=pf,
+                        logit_mean=lm,
+                        abs_logit_mean=am,
+                        first=jnp.array(False),
+                    ),
+                )["update_rate"],
+                c,
+                s,
+            ),
+            cand,
+            state,
+            feat,
+            feat * 0.9,
+            lm,
+            am,
+            state,
+        ),
         "post-processing (c2w, depth, focal, intrinsics)": (
-            lambda pts, cam: (geometry.pose_encoding_to_c2w(cam), geometry.depth_from_pts3d(pts),
-                              geometry.intrinsics_from_focal(geometry.estimate_focal_weiszfeld(pts), h, w)),
-            self_pts, jnp.zeros((7,)).at[3].set(1.0)),
+            lambda pts, cam: (
+                geometry.pose_encoding_to_c2w(cam),
+                geometry.depth_from_pts3d(pts),
+                geometry.intrinsics_from_focal(geometry.estimate_focal_weiszfeld(pts), h, w),
+            ),
+            self_pts,
+            jnp.zeros((7,)).at[3].set(1.0),
+        ),
     }
-    print(f"# {args.model}, one frame {h}x{w} ({n} tokens), {platform.machine()} {platform.processor()}, "
-          f"{jax.devices()}, jax {jax.__version__}; best of {args.repeats}")
+    print(
+        f"# {args.model}, one frame {h}x{w} ({n} tokens), {platform.machine()} {platform.processor()}, "
+        f"{jax.devices()}, jax {jax.__version__}; best of {args.repeats}"
+    )
     torch_col = bool(torch_ms)
     print("| part | ms/frame | GFLOP | GFLOP/s |" + (" torch ms/frame |" if torch_col else ""))
     print("|---|---|---|---|" + ("---|" if torch_col else ""))
@@ -192,8 +259,9 @@ def main() -> None:
         extra = (f" {ref:.1f} |" if ref is not None else " |") if torch_col else ""
         print(f"| {name} | {t * 1e3:.1f} | {f:.1f} | {f / t if t else 0:.0f} |{extra}", flush=True)
     extra = f" {sum(torch_ms.values()):.1f} |" if torch_col else ""
-    print(f"| sum of parts (heads counted once) | {total_t * 1e3:.1f} | {total_f:.1f} | {total_f / total_t:.0f} |"
-          f"{extra}")
+    print(
+        f"| sum of parts (heads counted once) | {total_t * 1e3:.1f} | {total_f:.1f} | {total_f / total_t:.0f} |{extra}"
+    )
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ import sys
 import time
 from pathlib import Path
 
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import compare_official as co  # noqa: E402  (the shared official-code arrangements)
 
@@ -61,19 +60,30 @@ def profile(args) -> dict:
         pose_pos = -torch.ones(1, 1, 2, dtype=pos.dtype)
 
         def decoders():
-            return model._recurrent_rollout(state, state_pos, feat, pos, pose, pose_pos, state.clone(),
-                                            img_mask=view["img_mask"], reset_mask=view["reset"],
-                                            update=view["update"], return_attn=True)
+            return model._recurrent_rollout(
+                state,
+                state_pos,
+                feat,
+                pos,
+                pose,
+                pose_pos,
+                state.clone(),
+                img_mask=view["img_mask"],
+                reset_mask=view["reset"],
+                update=view["update"],
+                return_attn=True,
+            )
+
         times["decoders"] = best_ms(decoders, args.repeats)
         _, dec, *_ = decoders()
         times["pose memory read"] = best_ms(lambda: model.pose_retriever.inquire(glob, mem), args.repeats)
-        times["pose memory write"] = best_ms(lambda: model.pose_retriever.update_mem(mem, glob, dec[-1][:, 0:1]),
-                                             args.repeats)
+        times["pose memory write"] = best_ms(
+            lambda: model.pose_retriever.update_mem(mem, glob, dec[-1][:, 0:1]), args.repeats
+        )
         d = model.dec_depth
         head_in = [dec[0].float(), dec[d * 2 // 4][:, 1:].float(), dec[d * 3 // 4][:, 1:].float(), dec[d].float()]
         times["all heads"] = best_ms(lambda: model._downstream_head(head_in, shape, pos=pos), args.repeats)
-    return {"repo": repo["name"], "torch": torch.__version__, "threads": args.threads, "hw": [h, w],
-            "ms": times}
+    return {"repo": repo["name"], "torch": torch.__version__, "threads": args.threads, "hw": [h, w], "ms": times}
 
 
 def main(argv=None) -> int:

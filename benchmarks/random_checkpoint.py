@@ -133,7 +133,7 @@ def tensor_for_key(key: str, shape, dtype: str = "float32", seed: int = 0) -> np
     return arr
 
 
-def build_state_dict(manifest: dict, seed: int = 0, progress=None) -> "OrderedDict[str, object]":
+def build_state_dict(manifest: dict, seed: int = 0, progress=None) -> OrderedDict[str, object]:
     """Torch tensors in manifest order; alias keys share their target's tensor."""
     import torch
 
@@ -159,8 +159,9 @@ def _torch_tensor(key, spec, seed, torch):
     return t if t.dtype == want else t.to(want)
 
 
-def write_checkpoint(manifest: dict, out: str | os.PathLike, seed: int = 0, exp_name: str = "random_checkpoint",
-                     progress=None) -> dict:
+def write_checkpoint(
+    manifest: dict, out: str | os.PathLike, seed: int = 0, exp_name: str = "random_checkpoint", progress=None
+) -> dict:
     """Generate and ``torch.save`` the checkpoint; returns a small summary."""
     import torch
 
@@ -172,9 +173,15 @@ def write_checkpoint(manifest: dict, out: str | os.PathLike, seed: int = 0, exp_
     torch.save({"model": state_dict, "args": args, "epoch": 0}, tmp)
     os.replace(tmp, out)
     unique = {id(t): t for t in state_dict.values()}
-    return {"out": str(out), "keys": len(state_dict), "unique_tensors": len(unique),
-            "parameters": int(sum(t.numel() for t in unique.values())), "bytes": out.stat().st_size,
-            "model": args.model, "seed": int(seed)}
+    return {
+        "out": str(out),
+        "keys": len(state_dict),
+        "unique_tensors": len(unique),
+        "parameters": int(sum(t.numel() for t in unique.values())),
+        "bytes": out.stat().st_size,
+        "model": args.model,
+        "seed": int(seed),
+    }
 
 
 def main(argv=None) -> int:
@@ -190,9 +197,11 @@ def main(argv=None) -> int:
         return 2
     t0 = time.perf_counter()
     summary = write_checkpoint(manifest, args.out, args.seed, exp_name=Path(args.manifest).stem)
-    print(f"wrote {summary['out']}: {summary['keys']} keys ({summary['unique_tensors']} tensors), "
-          f"{summary['parameters']:,} parameters, {summary['bytes'] / 2**20:.1f} MiB, seed {summary['seed']}, "
-          f"{time.perf_counter() - t0:.1f} s")
+    print(
+        f"wrote {summary['out']}: {summary['keys']} keys ({summary['unique_tensors']} tensors), "
+        f"{summary['parameters']:,} parameters, {summary['bytes'] / 2**20:.1f} MiB, seed {summary['seed']}, "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
     return 0
 
 

@@ -35,15 +35,17 @@ import numpy as np
 
 import ttsa3r_jax
 from ttsa3r_jax import api, gates
-from ttsa3r_jax.sequence import gather_views, schedule, start_state, step_options
+from ttsa3r_jax.core.checks import pad_axis
+from ttsa3r_jax.core.sequence import gather_views, schedule, start_state, step_options
 from ttsa3r_jax.model.config import PRESETS
 from ttsa3r_jax.model.network import random_params
-from ttsa3r_jax.validation import pad_axis
 
 ROOT = Path(__file__).resolve().parent.parent
-EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
-          "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
-          "/jax/core/compile/backend_compile_duration": "xla"}
+EVENTS = {
+    "/jax/core/compile/jaxpr_trace_duration": "trace",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+    "/jax/core/compile/backend_compile_duration": "xla",
+}
 SECONDS: dict = {}
 COMPILES = [0]
 
@@ -59,8 +61,9 @@ jax.monitoring.register_event_duration_secs_listener(_on_event)
 
 
 def _git_show(commit: str, path: str) -> str:
-    return subprocess.run(["git", "show", f"{commit}:{path}"], cwd=ROOT, check=True, capture_output=True,
-                          text=True).stdout
+    return subprocess.run(
+        ["git", "show", f"{commit}:{path}"], cwd=ROOT, check=True, capture_output=True, text=True
+    ).stdout
 
 
 def baseline_recurrent(commit: str):
@@ -105,6 +108,7 @@ def baseline_forward_clip(commit: str):
     fn = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "forward_clip")
     from ttsa3r_jax.model.network import CUT3RNet
     from ttsa3r_jax.training.trainer import HEAD_KEYS
+
     ns = {"jax": jax, "jnp": jnp, "CUT3RNet": CUT3RNet, "HEAD_KEYS": HEAD_KEYS, "ModelConfig": object}
     exec(compile(ast.Module([fn], []), f"{commit}:trainer.py", "exec"), ns)
     return ns["forward_clip"]
@@ -131,9 +135,11 @@ def main() -> None:
     args = ap.parse_args()
     skip = set(args.skip.split(","))
     jax.config.update("jax_default_matmul_precision", "highest")
-    print(f"# {platform.processor() or platform.machine()}, {jax.devices()[0].device_kind}, jax {jax.__version__}, "
-          f"baseline {args.baseline}, now {subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=ROOT, capture_output=True, text=True).stdout.strip()}",
-          flush=True)
+    print(
+        f"# {platform.processor() or platform.machine()}, {jax.devices()[0].device_kind}, jax {jax.__version__}, "
+        f"baseline {args.baseline}, now {subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=ROOT, capture_output=True, text=True).stdout.strip()}",
+        flush=True,
+    )
     cfg = PRESETS["cut3r_512_dpt"]()
     params = random_params(cfg)
     model = ttsa3r_jax.Model(cfg, params)
@@ -145,21 +151,30 @@ def main() -> None:
 
     if "step" not in skip:
         old = baseline_api(args.baseline)
-        runs = {"baseline": lambda: dict(old.reconstruct(model, images, "ttsa3r")),
-                "new": lambda: dict(ttsa3r_jax.reconstruct(model, images, "ttsa3r"))}
+        runs = {
+            "baseline": lambda: dict(old.reconstruct(model, images, "ttsa3r")),
+            "new": lambda: dict(ttsa3r_jax.reconstruct(model, images, "ttsa3r")),
+        }
         first = {}
         for k, fn in runs.items():
             SECONDS.clear()
             t0 = time.perf_counter()
             first[k] = fn()
-            print(f"{k} first call {time.perf_counter() - t0:.1f} s ("
-                  + ", ".join(f"{n} {v:.1f} s" for n, v in SECONDS.items()) + ")", flush=True)
+            print(
+                f"{k} first call {time.perf_counter() - t0:.1f} s ("
+                + ", ".join(f"{n} {v:.1f} s" for n, v in SECONDS.items())
+                + ")",
+                flush=True,
+            )
         a, b = first["baseline"], first["new"]
         worst = max(float(np.abs(a[k] - b[k]).max() / max(np.abs(a[k]).max(), 1e-30)) for k in a if k != "focal")
         best = alternate(runs, args.repeats)
-        print(f"| {h}x{w}, ttsa3r, all outputs, {t} frames | baseline {best['baseline'] / t:.3f} s/frame | new "
-              f"{best['new'] / t:.3f} s/frame | new / baseline {best['new'] / best['baseline']:.3f} | outputs max rel "
-              f"{worst:.2g} |", flush=True)
+        print(
+            f"| {h}x{w}, ttsa3r, all outputs, {t} frames | baseline {best['baseline'] / t:.3f} s/frame | new "
+            f"{best['new'] / t:.3f} s/frame | new / baseline {best['new'] / best['baseline']:.3f} | outputs max rel "
+            f"{worst:.2g} |",
+            flush=True,
+        )
 
     if "padding" not in skip:
         opts = step_options(None, None)
@@ -168,10 +183,18 @@ def main() -> None:
         views = gather_views(np, schedule(8), np.resize(images, (8, h, w, 3)))
         five = jax.tree_util.tree_map(lambda x: pad_axis(np.asarray(x)[:5], 8), views)
         program(params, gate, state, views)
-        best = alternate({"8 of 8": lambda: program(params, gate, state, views)[1],
-                          "5 of 8": lambda: program(params, gate, state, five)[1]}, args.repeats)
-        print(f"| padding | 8 real views {best['8 of 8']:.2f} s | 5 real views of 8 {best['5 of 8']:.2f} s | "
-              f"ratio {best['5 of 8'] / best['8 of 8']:.3f} (5/8 = 0.625) |", flush=True)
+        best = alternate(
+            {
+                "8 of 8": lambda: program(params, gate, state, views)[1],
+                "5 of 8": lambda: program(params, gate, state, five)[1],
+            },
+            args.repeats,
+        )
+        print(
+            f"| padding | 8 real views {best['8 of 8']:.2f} s | 5 real views of 8 {best['5 of 8']:.2f} s | "
+            f"ratio {best['5 of 8'] / best['8 of 8']:.3f} (5/8 = 0.625) |",
+            flush=True,
+        )
 
     if "compile" not in skip:
         ch, cw = (int(v) for v in args.compile_hw.split("x"))
@@ -194,6 +217,7 @@ def main() -> None:
 
     if "train" not in skip:
         from ttsa3r_jax.training import losses, trainer
+
         tc = trainer.TrainConfig()
         tcfg = trainer.model_preset(tc.model)
         tparams = random_params(tcfg, hw=tuple(tc.size))
@@ -205,10 +229,14 @@ def main() -> None:
             def loss(p):
                 def one(images, depth, c2w, k):
                     pred = fwd(p, tcfg, images)
-                    return losses.cut3r_loss(pred, dict(images=images, depth=depth, cam_to_world=c2w, intrinsics=k),
-                                             metric=tc.metric)[0]
-                return jnp.mean(jax.vmap(one)(batch["images"], batch["depth"], batch["cam_to_world"],
-                                              batch["intrinsics"]))
+                    return losses.cut3r_loss(
+                        pred, dict(images=images, depth=depth, cam_to_world=c2w, intrinsics=k), metric=tc.metric
+                    )[0]
+
+                return jnp.mean(
+                    jax.vmap(one)(batch["images"], batch["depth"], batch["cam_to_world"], batch["intrinsics"])
+                )
+
             return jax.jit(jax.value_and_grad(loss))
 
         steps = {k: loss_with(f) for k, f in forwards.items()}
@@ -216,12 +244,14 @@ def main() -> None:
             SECONDS.clear()
             t0 = time.perf_counter()
             val, _ = fn(tparams)
-            print(f"training step {k}: first call {time.perf_counter() - t0:.1f} s, loss {float(val):.6f}",
-                  flush=True)
+            print(f"training step {k}: first call {time.perf_counter() - t0:.1f} s, loss {float(val):.6f}", flush=True)
         best = alternate({k: (lambda fn=fn: fn(tparams)) for k, fn in steps.items()}, args.repeats)
-        print(f"| training step (value and grad, {tc.model}, {tc.size[0]}x{tc.size[1]}, {tc.batch_size}x"
-              f"{tc.clip_len} views) | baseline {best['baseline']:.3f} s | new {best['new']:.3f} s | new / baseline "
-              f"{best['new'] / best['baseline']:.3f} |", flush=True)
+        print(
+            f"| training step (value and grad, {tc.model}, {tc.size[0]}x{tc.size[1]}, {tc.batch_size}x"
+            f"{tc.clip_len} views) | baseline {best['baseline']:.3f} s | new {best['new']:.3f} s | new / baseline "
+            f"{best['new'] / best['baseline']:.3f} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

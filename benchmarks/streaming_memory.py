@@ -42,8 +42,22 @@ def write_frames(folder: Path, n: int, hw: tuple[int, int], seed: int = 3) -> No
 
 
 def run_once(frames: Path, checkpoint: str, out: Path, args) -> dict:
-    cmd = [sys.executable, "-c", _WRAPPER, "run", str(frames), "--checkpoint", checkpoint, "--out", str(out),
-           "--size", str(args.size), "--chunk-size", str(args.chunk_size), "--quiet"]
+    cmd = [
+        sys.executable,
+        "-c",
+        _WRAPPER,
+        "run",
+        str(frames),
+        "--checkpoint",
+        checkpoint,
+        "--out",
+        str(out),
+        "--size",
+        str(args.size),
+        "--chunk-size",
+        str(args.chunk_size),
+        "--quiet",
+    ]
     if args.square:
         cmd.append("--square-ok")
     env = dict(os.environ, TTSA3R_COMPILE_CACHE="off", JAX_PLATFORMS="cpu")
@@ -51,7 +65,7 @@ def run_once(frames: Path, checkpoint: str, out: Path, args) -> dict:
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     if proc.returncode != 0 or not lines:
         raise SystemExit(f"ttsa3r run failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    res = json.loads(lines[-1][len("RESULT "):])
+    res = json.loads(lines[-1][len("RESULT ") :])
     if res["rc"] != 0:
         raise SystemExit(f"ttsa3r run exited {res['rc']}:\n{proc.stderr[-3000:]}")
     return res
@@ -68,8 +82,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     hw = tuple(int(v) for v in args.hw.split("x"))
     counts = [int(v) for v in args.frames.split(",")]
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; checkpoint "
-          f"{args.checkpoint}; frames {hw[0]}x{hw[1]} -> --size {args.size}, chunks of {args.chunk_size}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; checkpoint "
+        f"{args.checkpoint}; frames {hw[0]}x{hw[1]} -> --size {args.size}, chunks of {args.chunk_size}"
+    )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in counts:

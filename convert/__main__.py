@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+
 from ttsa3r_jax.app.cli import main as cli_main
 
 

@@ -11,8 +11,8 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Callable, Iterable, Mapping, Optional
 
 import jax
 import numpy as np
@@ -47,9 +47,12 @@ def _problems_message(problems: Mapping[str, list[str]]) -> str:
     return "checkpoint does not match the model: " + "; ".join(lines)
 
 
-def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
-                         progress: Optional[Callable[[int, int], None]] = None,
-                         finalize: Optional[Callable[[np.ndarray], object]] = None):
+def state_dict_to_params(
+    state_dict: Mapping[str, np.ndarray],
+    cfg: ModelConfig,
+    progress: Callable[[int, int], None] | None = None,
+    finalize: Callable[[np.ndarray], object] | None = None,
+):
     """Map an official state dict to the Flax params tree of ``cfg``; raise listing every mismatch.
 
     ``progress(done, total)`` is called after each tensor. ``finalize`` (e.g. ``jax.device_put``) is applied to
@@ -61,10 +64,14 @@ def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
     target = _target_leaves(cfg)
     filled: dict[tuple, np.ndarray] = {}
     unused: dict[str, str] = {}
-    problems: dict[str, list[str]] = {"keys with no place in the model": [], "shape mismatches": [],
-                                      "dtype mismatches": [], "keys matched twice": [],
-                                      "aliases that differ from their target": []}
-    sd = {k[len("module."):] if k.startswith("module.") else k: v for k, v in state_dict.items()}
+    problems: dict[str, list[str]] = {
+        "keys with no place in the model": [],
+        "shape mismatches": [],
+        "dtype mismatches": [],
+        "keys matched twice": [],
+        "aliases that differ from their target": [],
+    }
+    sd = {k[len("module.") :] if k.startswith("module.") else k: v for k, v in state_dict.items()}
     for done, (key, value) in enumerate(sd.items(), 1):
         if progress:
             progress(done, len(sd))
@@ -93,8 +100,9 @@ def state_dict_to_params(state_dict: Mapping[str, np.ndarray], cfg: ModelConfig,
         except ValueError:  # a rank the layout change cannot apply to
             shape = None
         if shape != tuple(want.shape):
-            problems["shape mismatches"].append(f"{key} {tuple(value.shape)} -> {'/'.join(path)} "
-                                                f"expects {tuple(want.shape)} (torch layout {kind})")
+            problems["shape mismatches"].append(
+                f"{key} {tuple(value.shape)} -> {'/'.join(path)} expects {tuple(want.shape)} (torch layout {kind})"
+            )
             continue
         if value.dtype != want.dtype:
             problems["dtype mismatches"].append(f"{key} is {value.dtype}, expected {want.dtype}")
@@ -205,27 +213,31 @@ def read_official(path: str | os.PathLike):
     """Read an official checkpoint: ``(cfg, state_dict, checkpoint)``."""
     ckpt = read_checkpoint(path)
     if ckpt.model_config is None:
-        raise CheckpointError(f"{path}: no model configuration (args.model) in the checkpoint; "
-                              "not a CUT3R training checkpoint")
+        raise CheckpointError(
+            f"{path}: no model configuration (args.model) in the checkpoint; not a CUT3R training checkpoint"
+        )
     text = ckpt.model_config
     if len(text) > _MAX_CONFIG_CHARS:
-        raise CheckpointError(f"{path}: model configuration string is {len(text)} characters long "
-                              f"(at most {_MAX_CONFIG_CHARS})")
+        raise CheckpointError(
+            f"{path}: model configuration string is {len(text)} characters long (at most {_MAX_CONFIG_CHARS})"
+        )
     _check_nesting(path, text)
     try:
         cfg = parse_config_string(text)
     except ValueError:
         raise  # a config error naming the field
     except (RecursionError, MemoryError, TypeError, ArithmeticError) as err:
-        raise CheckpointError(f"{path}: model configuration string cannot be parsed "
-                              f"({type(err).__name__}: {' '.join(str(err).split())[:200]})") from None
+        raise CheckpointError(
+            f"{path}: model configuration string cannot be parsed "
+            f"({type(err).__name__}: {' '.join(str(err).split())[:200]})"
+        ) from None
     return cfg, ckpt.state_dict, ckpt
 
 
-def save_converted(dst: str | os.PathLike, params, cfg: ModelConfig, extra_meta: Optional[dict] = None,
-                   overwrite: bool = False) -> Path:
+def save_converted(
+    dst: str | os.PathLike, params, cfg: ModelConfig, extra_meta: dict | None = None, overwrite: bool = False
+) -> Path:
     """Write ``dst/config.json`` and ``dst/params`` atomically (a temporary sibling directory renamed at the end)."""
-    import orbax.checkpoint as ocp
 
     dst = Path(dst).resolve()
     occupied = (dst.is_dir() and any(dst.iterdir())) or (dst.exists() and not dst.is_dir())
@@ -235,8 +247,11 @@ def save_converted(dst: str | os.PathLike, params, cfg: ModelConfig, extra_meta:
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}.partial-", dir=dst.parent))
     try:
-        meta = {"format_version": FORMAT_VERSION, "model_config": config_to_string(cfg),
-                "encoder_fp16_rope": cfg.encoder_fp16_rope}
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "model_config": config_to_string(cfg),
+            "encoder_fp16_rope": cfg.encoder_fp16_rope,
+        }
         meta.update(extra_meta or {})
         (tmp / "config.json").write_text(json.dumps(meta, indent=2))
         _save_params(tmp / "params", jax.tree_util.tree_map(np.asarray, params))
@@ -258,7 +273,8 @@ def _save_params(path: Path, params) -> None:
 
     try:
         registry = ocp.type_handlers.create_type_handler_registry(
-            (np.ndarray, ocp.type_handlers.NumpyHandler(deepcopy_host_arrays=False)))
+            (np.ndarray, ocp.type_handlers.NumpyHandler(deepcopy_host_arrays=False))
+        )
         handler = ocp.PyTreeCheckpointHandler(type_handler_registry=registry, save_concurrent_gb=1)
         save_args = ocp.args.PyTreeSave(params, ocdbt_target_data_file_size=_DATA_FILE_BYTES)
     except (TypeError, AttributeError):  # an orbax without these options: the same format, more memory
@@ -278,8 +294,7 @@ def load_converted(src: str | os.PathLike):
     if not meta_path.is_file() or not (src / "params").is_dir():
         raise FileNotFoundError(f"{src} is not a converted model directory (expected config.json and params/)")
     meta = json.loads(meta_path.read_text())
-    cfg = parse_config_string(meta["model_config"]).replace(
-        encoder_fp16_rope=bool(meta.get("encoder_fp16_rope", True)))
+    cfg = parse_config_string(meta["model_config"]).replace(encoder_fp16_rope=bool(meta.get("encoder_fp16_rope", True)))
     abstract = abstract_params(cfg)
     with ocp.StandardCheckpointer() as ckptr:
         params = ckptr.restore(src / "params", abstract)
@@ -291,7 +306,7 @@ def load_converted(src: str | os.PathLike):
     return cfg, unflatten_dict(flat)
 
 
-def convert_checkpoint(src, dst, overwrite: bool = False, progress: Optional[Callable[[int, int], None]] = None):
+def convert_checkpoint(src, dst, overwrite: bool = False, progress: Callable[[int, int], None] | None = None):
     """Convert an official ``.pth`` into a model directory; returns a summary dict.
 
     ``progress(done, total)`` is called after each tensor is mapped.
@@ -299,10 +314,21 @@ def convert_checkpoint(src, dst, overwrite: bool = False, progress: Optional[Cal
     cfg, sd, ckpt = read_official(src)
     # Each converted tensor owns its memory and the checkpoint pages behind it are released at once, so the
     # conversion holds one copy of the weights (the checkpoint's views would otherwise stay resident beside it).
-    params, unused = state_dict_to_params(sd, cfg, progress=progress,
-                                          finalize=lambda a: a if a.flags.owndata else np.array(a))
+    params, unused = state_dict_to_params(
+        sd, cfg, progress=progress, finalize=lambda a: a if a.flags.owndata else np.array(a)
+    )
     n_params = int(sum(np.size(x) for x in jax.tree_util.tree_leaves(params)))
-    save_converted(dst, params, cfg, {"source": str(Path(src).name), "n_parameters": n_params,
-                                      "unused_keys": unused}, overwrite=overwrite)
-    return {"config": config_to_string(cfg), "n_parameters": n_params, "n_checkpoint_keys": len(sd),
-            "unused_keys": unused, "destination": str(Path(dst).resolve())}
+    save_converted(
+        dst,
+        params,
+        cfg,
+        {"source": str(Path(src).name), "n_parameters": n_params, "unused_keys": unused},
+        overwrite=overwrite,
+    )
+    return {
+        "config": config_to_string(cfg),
+        "n_parameters": n_params,
+        "n_checkpoint_keys": len(sd),
+        "unused_keys": unused,
+        "destination": str(Path(dst).resolve()),
+    }

@@ -14,13 +14,11 @@ import numpy as np
 # (module-path pattern, kind). First match wins. Patterns see the key without its final ``.weight``/``.bias``,
 # except for the bare parameters, which are matched on the whole key.
 RULES: tuple[tuple[str, str], ...] = (
-    (r"^(pose_token|masked_img_token|masked_ray_map_token|pose_retriever\.mem|pose_retriever\.masked_token)$",
-     "param"),
+    (r"^(pose_token|masked_img_token|masked_ray_map_token|pose_retriever\.mem|pose_retriever\.masked_token)$", "param"),
     (r"^register_tokens$", "embedding"),
     (r"(^|\.)(enc_|dec_)?norm(\d|_y|_state|_ray_map)?$", "layernorm"),
     (r"\.act_postprocess\.[01]\.1$", "conv_transpose"),
-    (r"(^patch_embed(_ray_map)?\.proj|\.act_postprocess\.\d\.\d|\.layer\d_rn|\.out_conv|\.conv\d|\.head\.\d)$",
-     "conv"),
+    (r"(^patch_embed(_ray_map)?\.proj|\.act_postprocess\.\d\.\d|\.layer\d_rn|\.out_conv|\.conv\d|\.head\.\d)$", "conv"),
     (r".", "linear"),
 )
 
@@ -28,11 +26,16 @@ RULES: tuple[tuple[str, str], ...] = (
 ALIAS_PATTERN = re.compile(r"^(.*\.scratch)\.layer_rn\.(\d)\.weight$")
 
 # Leaf name of a ``weight`` per kind, and the layout change torch -> flax / flax -> torch.
-WEIGHT_LEAF = {"linear": "kernel", "conv": "kernel", "conv_transpose": "kernel", "layernorm": "scale",
-               "embedding": "embedding"}
+WEIGHT_LEAF = {
+    "linear": "kernel",
+    "conv": "kernel",
+    "conv_transpose": "kernel",
+    "layernorm": "scale",
+    "embedding": "embedding",
+}
 TO_FLAX = {
     "linear": lambda w: w.T,
-    "conv": lambda w: w.transpose(2, 3, 1, 0),                       # (O, I, kh, kw) -> (kh, kw, I, O)
+    "conv": lambda w: w.transpose(2, 3, 1, 0),  # (O, I, kh, kw) -> (kh, kw, I, O)
     # torch ConvTranspose2d (I, O, kh, kw) scatters; flax ConvTranspose correlates a dilated input: flip the kernel.
     "conv_transpose": lambda w: w.transpose(2, 3, 0, 1)[::-1, ::-1],
     "layernorm": lambda w: w,

@@ -15,6 +15,7 @@ pickle runs, every opcode is costed from the bytes alone (its argument, one obje
 grows); while it runs, every container, string or buffer a permitted callable would build is costed from its
 arguments before it is built. Past the budget, loading stops with a :class:`CheckpointError`.
 """
+
 from __future__ import annotations
 
 import _compat_pickle
@@ -39,24 +40,88 @@ import numpy as np
 
 from .errors import CheckpointError
 
-__all__ = ["Checkpoint", "CheckpointError", "MAX_DIRECTORY_BYTES", "MAX_PICKLE_ALLOCATION", "MAX_PICKLE_BYTES",
-           "MAX_PICKLED_ITEMS", "MAX_RECORDS", "PickledObject", "read_checkpoint", "release_pages"]
+__all__ = [
+    "Checkpoint",
+    "CheckpointError",
+    "MAX_DIRECTORY_BYTES",
+    "MAX_PICKLE_ALLOCATION",
+    "MAX_PICKLE_BYTES",
+    "MAX_PICKLED_ITEMS",
+    "MAX_RECORDS",
+    "PickledObject",
+    "read_checkpoint",
+    "release_pages",
+]
 
 # torch storage class name -> element dtype of its raw record.
 _STORAGE_DTYPES = {
-    "FloatStorage": np.float32, "DoubleStorage": np.float64, "HalfStorage": np.float16,
-    "BFloat16Storage": ml_dtypes.bfloat16, "LongStorage": np.int64, "IntStorage": np.int32,
-    "ShortStorage": np.int16, "CharStorage": np.int8, "ByteStorage": np.uint8, "BoolStorage": np.bool_,
-    "ComplexFloatStorage": np.complex64, "ComplexDoubleStorage": np.complex128, "UntypedStorage": np.uint8,
+    "FloatStorage": np.float32,
+    "DoubleStorage": np.float64,
+    "HalfStorage": np.float16,
+    "BFloat16Storage": ml_dtypes.bfloat16,
+    "LongStorage": np.int64,
+    "IntStorage": np.int32,
+    "ShortStorage": np.int16,
+    "CharStorage": np.int8,
+    "ByteStorage": np.uint8,
+    "BoolStorage": np.bool_,
+    "ComplexFloatStorage": np.complex64,
+    "ComplexDoubleStorage": np.complex128,
+    "UntypedStorage": np.uint8,
 }
 # Data constructors that protocol-2 pickles use for sets, bytes, complex numbers and the like.
-_SAFE_BUILTINS = {"set", "frozenset", "bytearray", "bytes", "complex", "slice", "range",
-                  "int", "float", "str", "bool", "tuple", "list", "dict"}
+_SAFE_BUILTINS = {
+    "set",
+    "frozenset",
+    "bytearray",
+    "bytes",
+    "complex",
+    "slice",
+    "range",
+    "int",
+    "float",
+    "str",
+    "bool",
+    "tuple",
+    "list",
+    "dict",
+}
 # Top-level modules whose globals never belong in a checkpoint; naming one is treated as an attack.
-_DENIED_MODULES = {"builtins", "os", "posix", "nt", "subprocess", "sys", "shutil", "importlib", "runpy",
-                   "pickle", "_pickle", "marshal", "types", "code", "codeop", "ctypes", "socket", "pty",
-                   "webbrowser", "io", "_io", "operator", "functools", "inspect", "pdb", "timeit",
-                   "multiprocessing", "signal", "platform", "tempfile", "pathlib", "shlex", "asyncio"}
+_DENIED_MODULES = {
+    "builtins",
+    "os",
+    "posix",
+    "nt",
+    "subprocess",
+    "sys",
+    "shutil",
+    "importlib",
+    "runpy",
+    "pickle",
+    "_pickle",
+    "marshal",
+    "types",
+    "code",
+    "codeop",
+    "ctypes",
+    "socket",
+    "pty",
+    "webbrowser",
+    "io",
+    "_io",
+    "operator",
+    "functools",
+    "inspect",
+    "pdb",
+    "timeit",
+    "multiprocessing",
+    "signal",
+    "platform",
+    "tempfile",
+    "pathlib",
+    "shlex",
+    "asyncio",
+}
 
 # Containers and buffers that a pickle can make allocate from a number (``bytearray(2**31)``, ``list(range(2**28))``)
 # are built only up to this many elements; a checkpoint's own containers (keys, args) are far smaller.
@@ -93,7 +158,9 @@ def _describe(obj, depth: int = 2) -> str:
         if depth <= 0:
             return f"<{name} of {len(obj)} items>"
         if isinstance(obj, dict):
-            shown = [f"{_describe(k, depth - 1)}: {_describe(v, depth - 1)}" for k, v in itertools.islice(obj.items(), 4)]
+            shown = [
+                f"{_describe(k, depth - 1)}: {_describe(v, depth - 1)}" for k, v in itertools.islice(obj.items(), 4)
+            ]
         else:
             shown = [_describe(v, depth - 1) for v in itertools.islice(obj, 4)]
         more = f", ...({len(obj)} items)" if len(obj) > 4 else ""
@@ -114,8 +181,10 @@ class _Budget:
     def charge(self, nbytes: int, what: str) -> None:
         self.used += max(int(nbytes), 0)
         if self.used > self.limit:
-            raise CheckpointError(f"refusing to load: the pickle allocates more than {self.limit >> 20} MiB "
-                                  f"(MAX_PICKLE_ALLOCATION; reached at {what})")
+            raise CheckpointError(
+                f"refusing to load: the pickle allocates more than {self.limit >> 20} MiB "
+                f"(MAX_PICKLE_ALLOCATION; reached at {what})"
+            )
 
 
 def _charge_opcodes(data: bytes, budget: _Budget) -> None:
@@ -180,8 +249,10 @@ class PickledObject:
         self.list.extend(values)
 
     def __repr__(self):
-        return (f"PickledObject({self.module[:100]}.{self.name[:100]}, args={_describe(self.args)}, "
-                f"state={_describe(self.state)})")
+        return (
+            f"PickledObject({self.module[:100]}.{self.name[:100]}, args={_describe(self.args)}, "
+            f"state={_describe(self.state)})"
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -260,11 +331,11 @@ class _TensorView:
             raise CheckpointError(f"{what}: zero stride (a broadcast view); checkpoint weights are never broadcast")
         extent = offset + sum((n - 1) * s for n, s in zip(size, stride)) + 1
         if extent > storage.numel:
-            raise CheckpointError(f"{what}: tensor view needs {extent} elements but its storage holds "
-                                  f"{storage.numel}")
+            raise CheckpointError(f"{what}: tensor view needs {extent} elements but its storage holds {storage.numel}")
         flat = storage.array()
-        return np.lib.stride_tricks.as_strided(flat[offset:], shape=size,
-                                               strides=[s * flat.itemsize for s in stride], writeable=False)
+        return np.lib.stride_tricks.as_strided(
+            flat[offset:], shape=size, strides=[s * flat.itemsize for s in stride], writeable=False
+        )
 
 
 def _release_range(mm: mmap.mmap, start: int, length: int) -> None:
@@ -319,8 +390,9 @@ def _to_native(arr: np.ndarray, swap: bool) -> np.ndarray:
 def _as_int_tuple(value, what: str) -> tuple[int, ...]:
     if isinstance(value, int):
         value = (value,)
-    if not isinstance(value, (tuple, list)) or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0
-                                                       for v in value):
+    if not isinstance(value, (tuple, list)) or not all(
+        isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in value
+    ):
         raise CheckpointError(f"tensor {what} must be non-negative integers, got {_describe(value)}")
     return tuple(value)
 
@@ -407,15 +479,17 @@ class _RestrictedUnpickler(pickle.Unpickler):
                     n = _length(arg)
                     n = MAX_PICKLED_ITEMS + 1 if n is None else n  # an iterator of unknown length
                 if n > MAX_PICKLED_ITEMS:
-                    raise CheckpointError(f"refusing to load: the pickle builds {name}() of {n} items "
-                                          f"(more than {MAX_PICKLED_ITEMS})")
+                    raise CheckpointError(
+                        f"refusing to load: the pickle builds {name}() of {n} items (more than {MAX_PICKLED_ITEMS})"
+                    )
                 return n
             if name in ("list", "tuple", "set", "frozenset", "dict"):
                 n = _length(arg)
                 n = MAX_PICKLED_ITEMS + 1 if n is None else n
                 if n > MAX_PICKLED_ITEMS:
-                    raise CheckpointError(f"refusing to load: the pickle builds {name}() of {n} items "
-                                          f"(more than {MAX_PICKLED_ITEMS})")
+                    raise CheckpointError(
+                        f"refusing to load: the pickle builds {name}() of {n} items (more than {MAX_PICKLED_ITEMS})"
+                    )
                 return _ITEM_COST * n
             if name in ("str", "int"):
                 if isinstance(arg, (str, bytes, bytearray)):
@@ -441,8 +515,11 @@ class _RestrictedUnpickler(pickle.Unpickler):
 
     def _encode(self, text, encoding="latin1"):
         """``_codecs.encode`` as protocol-2 pickles use it for bytes: text to latin-1 (or utf-8/ascii) only."""
-        if not isinstance(text, str) or not isinstance(encoding, str) or \
-                encoding.lower().replace("_", "-") not in ("latin1", "latin-1", "iso-8859-1", "utf-8", "utf8", "ascii"):
+        if (
+            not isinstance(text, str)
+            or not isinstance(encoding, str)
+            or encoding.lower().replace("_", "-") not in ("latin1", "latin-1", "iso-8859-1", "utf-8", "utf8", "ascii")
+        ):
             raise CheckpointError(f"refusing to load: the pickle encodes {_describe(text)} as {_describe(encoding)}")
         self._budget.charge(_OPCODE_COST + 4 * len(text), "_codecs.encode")
         return text.encode(encoding)
@@ -470,7 +547,10 @@ class _RestrictedUnpickler(pickle.Unpickler):
             return self._encode
         if (module, name) == ("torch._utils", "_rebuild_tensor_v2"):
             return _rebuild_tensor
-        if (module, name) in (("torch._utils", "_rebuild_parameter"), ("torch._utils", "_rebuild_parameter_with_state")):
+        if (module, name) in (
+            ("torch._utils", "_rebuild_parameter"),
+            ("torch._utils", "_rebuild_parameter_with_state"),
+        ):
             return _rebuild_parameter
         if module in ("torch", "torch.storage") and name in _STORAGE_DTYPES:
             return _StorageType(name, np.dtype(_STORAGE_DTYPES[name]))
@@ -482,9 +562,16 @@ class _RestrictedUnpickler(pickle.Unpickler):
         return type("PickledObject", (PickledObject,), {"module": module, "name": name, "_budget": self._budget})
 
     def persistent_load(self, pid):
-        if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"
-                and isinstance(pid[1], _StorageType) and isinstance(pid[2], (str, int))
-                and isinstance(pid[4], int) and not isinstance(pid[4], bool) and pid[4] >= 0):
+        if not (
+            isinstance(pid, tuple)
+            and len(pid) == 5
+            and pid[0] == "storage"
+            and isinstance(pid[1], _StorageType)
+            and isinstance(pid[2], (str, int))
+            and isinstance(pid[4], int)
+            and not isinstance(pid[4], bool)
+            and pid[4] >= 0
+        ):
             raise CheckpointError(f"unsupported persistent id {_describe(pid)}")
         _, stype, key, _location, numel = pid
         key = str(key)
@@ -521,7 +608,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
         if info.file_size < need:
             raise CheckpointError(f"storage record {key!r} has {info.file_size} bytes, expected {need}")
         if self._mm is not None:
-            header = self._mm[info.header_offset: info.header_offset + 30]
+            header = self._mm[info.header_offset : info.header_offset + 30]
             if len(header) < 30 or header[:4] != b"PK\x03\x04":
                 raise CheckpointError(f"storage record {key!r}: bad local zip header")
             name_len, extra_len = struct.unpack("<HH", header[26:30])
@@ -531,13 +618,16 @@ class _RestrictedUnpickler(pickle.Unpickler):
             self._claim_extent(info.header_offset, start + info.compress_size, key)
             if info.compress_type == zipfile.ZIP_STORED:
                 if info.compress_size != info.file_size:
-                    raise CheckpointError(f"storage record {key!r}: stored record with {info.compress_size} bytes "
-                                          f"on disk but {info.file_size} declared")
+                    raise CheckpointError(
+                        f"storage record {key!r}: stored record with {info.compress_size} bytes "
+                        f"on disk but {info.file_size} declared"
+                    )
                 _check_crc(self._mm, start, info.file_size, info.CRC, key)
                 return np.frombuffer(self._mm, np.uint8, count=need, offset=start)
         if info.file_size != need:  # torch writes a storage's exact bytes; a longer stream is never inflated
-            raise CheckpointError(f"compressed storage record {key!r} declares {info.file_size} bytes but its "
-                                  f"storage holds {need}")
+            raise CheckpointError(
+                f"compressed storage record {key!r} declares {info.file_size} bytes but its storage holds {need}"
+            )
         with self._zf.open(info) as f:
             data = f.read(need)  # zipfile checks the CRC once the declared size is read
         if len(data) < need:
@@ -555,18 +645,20 @@ def _check_directory(path: str) -> None:
         at = tail.rfind(b"PK\x05\x06")
         if at < 0 or len(tail) < at + 22:
             return  # zipfile reports it
-        count, cd_size = struct.unpack("<HI", tail[at + 10: at + 16])
+        count, cd_size = struct.unpack("<HI", tail[at + 10 : at + 16])
         locator = tail.rfind(b"PK\x06\x07", 0, at)
         if locator >= 0 and len(tail) >= locator + 20:  # zip64: the real numbers are in the zip64 end record
-            (offset,) = struct.unpack("<Q", tail[locator + 8: locator + 16])
+            (offset,) = struct.unpack("<Q", tail[locator + 8 : locator + 16])
             if offset + 56 <= size:
                 f.seek(offset)
                 rec = f.read(56)
                 if rec[:4] == b"PK\x06\x06":
                     count, cd_size = struct.unpack("<QQ", rec[32:48])
     if count > MAX_RECORDS or cd_size > MAX_DIRECTORY_BYTES:
-        raise CheckpointError(f"zip directory declares {count} records in {cd_size} bytes (at most {MAX_RECORDS} "
-                              f"records, {MAX_DIRECTORY_BYTES >> 20} MiB): not a checkpoint")
+        raise CheckpointError(
+            f"zip directory declares {count} records in {cd_size} bytes (at most {MAX_RECORDS} "
+            f"records, {MAX_DIRECTORY_BYTES >> 20} MiB): not a checkpoint"
+        )
 
 
 def _read_bounded(zf: zipfile.ZipFile, name: str, limit: int) -> bytes:
@@ -633,8 +725,9 @@ def _model_config(args) -> str | None:
         args = _plain(args.state)
     model = args.get("model") if isinstance(args, dict) else None
     if isinstance(model, str) and len(model) > _MAX_CONFIG_CHARS:
-        raise CheckpointError(f"model configuration string is {len(model)} characters long "
-                              f"(at most {_MAX_CONFIG_CHARS})")
+        raise CheckpointError(
+            f"model configuration string is {len(model)} characters long (at most {_MAX_CONFIG_CHARS})"
+        )
     return model if isinstance(model, str) else None
 
 
@@ -644,7 +737,7 @@ def _tensor_dict(obj, what: str) -> dict[str, np.ndarray]:
         raise CheckpointError(f"{what} entry {_describe(bad[0])} is not a tensor")
     out: dict[str, np.ndarray] = {}
     for key, value in obj.items():
-        key = key[len("module."):] if key.startswith("module.") else key
+        key = key[len("module.") :] if key.startswith("module.") else key
         if key in out:
             raise CheckpointError(f"{what} has key {_describe(key)} both with and without the 'module.' prefix")
         out[key] = value.resolve(f"tensor {_describe(key)}")  # tied weights: each key gets its own (read-only) view

@@ -20,11 +20,17 @@ from pathlib import Path
 import numpy as np
 
 # numpy dtype -> the legacy storage class torch.save names for it
-_STORAGE_TYPES = {np.dtype(np.float32): "FloatStorage", np.dtype(np.float64): "DoubleStorage",
-                  np.dtype(np.float16): "HalfStorage", np.dtype(np.int64): "LongStorage",
-                  np.dtype(np.int32): "IntStorage", np.dtype(np.int16): "ShortStorage",
-                  np.dtype(np.int8): "CharStorage", np.dtype(np.uint8): "ByteStorage",
-                  np.dtype(np.bool_): "BoolStorage"}
+_STORAGE_TYPES = {
+    np.dtype(np.float32): "FloatStorage",
+    np.dtype(np.float64): "DoubleStorage",
+    np.dtype(np.float16): "HalfStorage",
+    np.dtype(np.int64): "LongStorage",
+    np.dtype(np.int32): "IntStorage",
+    np.dtype(np.int16): "ShortStorage",
+    np.dtype(np.int8): "CharStorage",
+    np.dtype(np.uint8): "ByteStorage",
+    np.dtype(np.bool_): "BoolStorage",
+}
 
 
 class _Pickle:
@@ -88,8 +94,14 @@ class _Pickle:
         self.op(pickle.REDUCE)
 
 
-def write_checkpoint(path: str | os.PathLike, state_dict: Mapping[str, np.ndarray], model: str,
-                     exp_name: str = "ttsa3r_jax", epoch: int = 0, seed: int = 0) -> None:
+def write_checkpoint(
+    path: str | os.PathLike,
+    state_dict: Mapping[str, np.ndarray],
+    model: str,
+    exp_name: str = "ttsa3r_jax",
+    epoch: int = 0,
+    seed: int = 0,
+) -> None:
     """Write ``{"model": state_dict, "args": Namespace(model=..., exp_name=..., seed=...), "epoch": epoch}``
     (the layout of the released CUT3R checkpoints) to ``path``; the tensors are stored C-contiguous."""
     arrays = {}

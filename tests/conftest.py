@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import os
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -62,21 +61,25 @@ def max_rel_predictions(a: dict, b: dict, check_focal: bool = True) -> float:
     10 %. With ``check_focal`` each focal is instead checked bit for bit against its own points (not possible for
     predictions stacked from several calls, whose focals were estimated in other batch shapes)."""
     from ttsa3r_jax.geometry import estimate_focal_weiszfeld
+
     for p in (a, b) if check_focal else ():
-        np.testing.assert_array_equal(np.asarray(p["focal"]),
-                                      np.asarray(estimate_focal_weiszfeld(p["pts3d_in_self_view"])))
+        np.testing.assert_array_equal(
+            np.asarray(p["focal"]), np.asarray(estimate_focal_weiszfeld(p["pts3d_in_self_view"]))
+        )
     return max(rel_err(a[k], b[k])[1] for k in b if k not in ("focal", "intrinsics"))
 
 
 @pytest.fixture(scope="session")
 def tiny_dpt():
     import ttsa3r_jax
+
     return ttsa3r_jax.load_model(FIXTURES / "tiny_dpt.pth")
 
 
 @pytest.fixture(scope="session")
 def tiny_linear():
     import ttsa3r_jax
+
     return ttsa3r_jax.load_model(FIXTURES / "tiny_linear.pth")
 
 
@@ -136,8 +139,9 @@ def _program_cache() -> str:
 def pytest_sessionfinish(session):
     workeroutput = getattr(session.config, "workeroutput", None)  # set on an xdist worker only
     if workeroutput is not None:
-        workeroutput["ttsa3r_compile"] = dict(total=_COMPILE["total"], count=_COMPILE["count"],
-                                              per_test=_COMPILE["per_test"], cache=_program_cache())
+        workeroutput["ttsa3r_compile"] = dict(
+            total=_COMPILE["total"], count=_COMPILE["count"], per_test=_COMPILE["per_test"], cache=_program_cache()
+        )
 
 
 @pytest.hookimpl(optionalhook=True)
@@ -157,8 +161,11 @@ def pytest_terminal_summary(terminalreporter):
     caches = "; ".join(_COMPILE["caches"]) or _program_cache()
     where = f"{len(_COMPILE['caches'])} workers" if _COMPILE["caches"] else "this process"
     rep = terminalreporter
-    rep.write_sep("-", f"XLA compiles in {where}: {_COMPILE['count']}, {_COMPILE['total']:.0f} s "
-                       f"(subprocesses not counted); API program cache {caches}")
+    rep.write_sep(
+        "-",
+        f"XLA compiles in {where}: {_COMPILE['count']}, {_COMPILE['total']:.0f} s "
+        f"(subprocesses not counted); API program cache {caches}",
+    )
     top = sorted(_COMPILE["per_test"].items(), key=lambda kv: -kv[1])[:15]
     for node, secs in top:
         rep.write_line(f"{secs:7.1f} s  {node}")
@@ -169,6 +176,7 @@ def eval_parser():
     import argparse
 
     from ttsa3r_jax.eval import cli
+
     parser = argparse.ArgumentParser(prog="ttsa3r")
     cli.add_eval_parser(parser.add_subparsers(dest="command", required=True))
     return parser
@@ -177,6 +185,8 @@ def eval_parser():
 def eval_cli(*argv) -> int:
     """``ttsa3r eval ARGV`` on the tiny checkpoint at size 64, quiet; returns the exit status."""
     from ttsa3r_jax.eval import cli
-    args = eval_parser().parse_args(["eval", *map(str, argv), "--checkpoint", str(FIXTURES / "tiny_dpt.pth"),
-                                     "--size", "64", "--quiet"])
+
+    args = eval_parser().parse_args(
+        ["eval", *map(str, argv), "--checkpoint", str(FIXTURES / "tiny_dpt.pth"), "--size", "64", "--quiet"]
+    )
     return cli.run_eval(args)

@@ -120,7 +120,7 @@ class Emitter:
     def __init__(self):
         self.out = io.BytesIO()
 
-    def emit(self, obj) -> "Emitter":
+    def emit(self, obj) -> Emitter:
         w = self.out.write
         if obj is None:
             w(b"N")
@@ -129,7 +129,7 @@ class Emitter:
         elif isinstance(obj, int):
             if 0 <= obj < 256:
                 w(b"K" + bytes([obj]))
-            elif -(2 ** 31) <= obj < 2 ** 31:
+            elif -(2**31) <= obj < 2**31:
                 w(b"J" + struct.pack("<i", obj))
             else:
                 raw = obj.to_bytes((obj.bit_length() + 8) // 8, "little", signed=True)
@@ -194,8 +194,10 @@ class Emitter:
 
 def tensor_call(t: TensorSpec, stype_module="torch"):
     storage = PersId(("storage", Global(stype_module, t.stype), t.key, "cpu", t.numel))
-    return Call(Global("torch._utils", "_rebuild_tensor_v2"),
-                (storage, t.offset, t.size, t.stride, False, Call(Global("collections", "OrderedDict"), ())))
+    return Call(
+        Global("torch._utils", "_rebuild_tensor_v2"),
+        (storage, t.offset, t.size, t.stride, False, Call(Global("collections", "OrderedDict"), ())),
+    )
 
 
 def namespace(d: dict):
@@ -207,8 +209,11 @@ def archive(records: dict[str, bytes], compress: dict[str, int] | None = None) -
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zf:
         for name, data in records.items():
-            zf.writestr(zipfile.ZipInfo(name, (1980, 1, 1, 0, 0, 0)), data,
-                        compress_type=(compress or {}).get(name, zipfile.ZIP_STORED))
+            zf.writestr(
+                zipfile.ZipInfo(name, (1980, 1, 1, 0, 0, 0)),
+                data,
+                compress_type=(compress or {}).get(name, zipfile.ZIP_STORED),
+            )
     return buf.getvalue()
 
 
@@ -223,9 +228,11 @@ class _Builder:
         self.cases: list[Case] = []
 
     def top(self, state=None, args=None, **extra):
-        top = {"model": dict(self.state if state is None else state),
-               "args": namespace(dict(self.extras["args"] if args is None else args)),
-               "epoch": self.extras.get("epoch", 0)}
+        top = {
+            "model": dict(self.state if state is None else state),
+            "args": namespace(dict(self.extras["args"] if args is None else args)),
+            "epoch": self.extras.get("epoch", 0),
+        }
         top.update(extra)
         return top
 
@@ -261,124 +268,212 @@ def _targeted(b: _Builder) -> None:
     recs = list(b.records.items())
     random.Random(1).shuffle(recs)
     b.add("baseline", "records_shuffled", lambda: archive(dict(recs)), expect="ok")
-    b.add_top("baseline", "storage_deflated", b.top(), expect="ok",
-              compress={b.prefix + f"data/{b.state[big].key}": zipfile.ZIP_DEFLATED})
+    b.add_top(
+        "baseline",
+        "storage_deflated",
+        b.top(),
+        expect="ok",
+        compress={b.prefix + f"data/{b.state[big].key}": zipfile.ZIP_DEFLATED},
+    )
 
     # amplification through strides: a small storage viewed as a huge tensor (valid extent, absurd size)
     side = (n + 1) // 2
-    for i, (size, stride) in enumerate([((side, side), (1, 1)), ((32768, 32768), (1, 1)),
-                                        ((1024, 1024, 1024), (1, 1, 1)), ((2 ** 20, 2 ** 20), (0, 1)),
-                                        ((2 ** 16, 2 ** 16, 2 ** 16, 2 ** 16), (1, 1, 1, 1)),
-                                        ((2 ** 31, 1), (0, 1)), ((side, 2), (1, 1)), ((4,) * 30, (1,) * 30)]):
+    for i, (size, stride) in enumerate(
+        [
+            ((side, side), (1, 1)),
+            ((32768, 32768), (1, 1)),
+            ((1024, 1024, 1024), (1, 1, 1)),
+            ((2**20, 2**20), (0, 1)),
+            ((2**16, 2**16, 2**16, 2**16), (1, 1, 1, 1)),
+            ((2**31, 1), (0, 1)),
+            ((side, 2), (1, 1)),
+            ((4,) * 30, (1,) * 30),
+        ]
+    ):
         key = big if i % 2 == 0 else second
         b.add_top("stride_amplification", f"{i}", b.top(b.replace_tensor(key, size=size, stride=stride, offset=0)))
     one = next(k for k in keys if b.state[k].numel >= 1)
-    b.add_top("stride_amplification", "one_element_32768sq",
-              b.top(b.replace_tensor(one, size=(32768, 32768), stride=(0, 0), offset=0)))
-    b.add_top("stride_amplification", "same_storage_every_key",
-              b.top({k: dataclasses.replace(b.state[big], size=(side, side), stride=(1, 1), offset=0)
-                     for k in keys}))
+    b.add_top(
+        "stride_amplification",
+        "one_element_32768sq",
+        b.top(b.replace_tensor(one, size=(32768, 32768), stride=(0, 0), offset=0)),
+    )
+    b.add_top(
+        "stride_amplification",
+        "same_storage_every_key",
+        b.top({k: dataclasses.replace(b.state[big], size=(side, side), stride=(1, 1), offset=0) for k in keys}),
+    )
 
     # negative, zero and nonsensical geometry
     t = b.state[big]
-    for i, ch in enumerate([dict(stride=(-1,) + t.stride[1:]), dict(stride=(0,) * len(t.stride)),
-                            dict(offset=-1), dict(size=(-4,) + t.size[1:]), dict(size=(2.5,) + t.size[1:]),
-                            dict(size=("64",) + t.size[1:]), dict(size=(2 ** 70,) + t.size[1:]),
-                            dict(stride=(2 ** 70,) + t.stride[1:]), dict(size=(1,) * 100, stride=(1,) * 100),
-                            dict(size=t.size + (1,)), dict(offset=(0, 0)), dict(size=(True,) + t.size[1:]),
-                            dict(size=(0, 2 ** 62, 2 ** 62), stride=(1, 1, 1))]):
+    for i, ch in enumerate(
+        [
+            dict(stride=(-1,) + t.stride[1:]),
+            dict(stride=(0,) * len(t.stride)),
+            dict(offset=-1),
+            dict(size=(-4,) + t.size[1:]),
+            dict(size=(2.5,) + t.size[1:]),
+            dict(size=("64",) + t.size[1:]),
+            dict(size=(2**70,) + t.size[1:]),
+            dict(stride=(2**70,) + t.stride[1:]),
+            dict(size=(1,) * 100, stride=(1,) * 100),
+            dict(size=t.size + (1,)),
+            dict(offset=(0, 0)),
+            dict(size=(True,) + t.size[1:]),
+            dict(size=(0, 2**62, 2**62), stride=(1, 1, 1)),
+        ]
+    ):
         b.add_top("bad_strides", f"{i}", b.top(b.replace_tensor(big, **ch)))
 
     # views past their storage, storages past their records
-    for i, ch in enumerate([dict(offset=t.numel), dict(offset=t.numel - 1), dict(numel=t.numel * 2),
-                            dict(numel=2 ** 62), dict(numel=-1), dict(key="no_such_record"),
-                            dict(key="../../etc/passwd"), dict(stride=tuple(s * 7 for s in t.stride)),
-                            dict(size=(t.size[0] + 1,) + t.size[1:]), dict(key=("tuple", "key")),
-                            dict(key="x" * 100_000)]):
+    for i, ch in enumerate(
+        [
+            dict(offset=t.numel),
+            dict(offset=t.numel - 1),
+            dict(numel=t.numel * 2),
+            dict(numel=2**62),
+            dict(numel=-1),
+            dict(key="no_such_record"),
+            dict(key="../../etc/passwd"),
+            dict(stride=tuple(s * 7 for s in t.stride)),
+            dict(size=(t.size[0] + 1,) + t.size[1:]),
+            dict(key=("tuple", "key")),
+            dict(key="x" * 100_000),
+        ]
+    ):
         b.add_top("view_past_storage", f"{i}", b.top(b.replace_tensor(big, **ch)))
 
     # pickled containers and buffers that allocate from a number
     B = Global("builtins", "bytearray")
     bombs = {
-        "bytearray_2e31": Call(B, (2 ** 31,)),
-        "bytes_2e31": Call(Global("builtins", "bytes"), (2 ** 31,)),
-        "range_2e40": Call(Global("builtins", "range"), (2 ** 40,)),
-        "list_range_2e28": Call(Global("builtins", "list"), (Call(Global("builtins", "range"), (2 ** 28,)),)),
-        "set_range_2e28": Call(Global("builtins", "set"), (Call(Global("builtins", "range"), (2 ** 28,)),)),
-        "tuple_range_2e20": Call(Global("builtins", "tuple"), (Call(Global("builtins", "range"), (2 ** 20 + 1,)),)),
+        "bytearray_2e31": Call(B, (2**31,)),
+        "bytes_2e31": Call(Global("builtins", "bytes"), (2**31,)),
+        "range_2e40": Call(Global("builtins", "range"), (2**40,)),
+        "list_range_2e28": Call(Global("builtins", "list"), (Call(Global("builtins", "range"), (2**28,)),)),
+        "set_range_2e28": Call(Global("builtins", "set"), (Call(Global("builtins", "range"), (2**28,)),)),
+        "tuple_range_2e20": Call(Global("builtins", "tuple"), (Call(Global("builtins", "range"), (2**20 + 1,)),)),
         "dict_zip": Call(Global("builtins", "dict"), (Call(Global("builtins", "zip"), ((), ())),)),
-        "many_bytearrays": [Call(B, (2 ** 20,)) for _ in range(300)],
-        "bytearray_of_text": Call(B, ("x" * 2 ** 20, "utf-32")),
-        "ordered_dict_range": Call(Global("collections", "OrderedDict"),
-                                   (Call(Global("builtins", "range"), (2 ** 20,)),)),
-        "str_of_huge_list": Call(Global("builtins", "str"), (Raw(b"X\x00\x00\x01\x00" + b"x" * 2 ** 16 + b"q\x000]("
-                                                                 + b"h\x00" * 2 ** 16 + b"e"),)),
-        "codecs_utf32": Call(Global("_codecs", "encode"), ("x" * 2 ** 16, "utf-32")),
-        "int_of_huge_text": Call(Global("builtins", "int"), ("1" * 2 ** 20, 16)),
+        "many_bytearrays": [Call(B, (2**20,)) for _ in range(300)],
+        "bytearray_of_text": Call(B, ("x" * 2**20, "utf-32")),
+        "ordered_dict_range": Call(
+            Global("collections", "OrderedDict"), (Call(Global("builtins", "range"), (2**20,)),)
+        ),
+        "str_of_huge_list": Call(
+            Global("builtins", "str"),
+            (Raw(b"X\x00\x00\x01\x00" + b"x" * 2**16 + b"q\x000](" + b"h\x00" * 2**16 + b"e"),),
+        ),
+        "codecs_utf32": Call(Global("_codecs", "encode"), ("x" * 2**16, "utf-32")),
+        "int_of_huge_text": Call(Global("builtins", "int"), ("1" * 2**20, 16)),
         "os_system": Call(Global("os", "system"), ("true",)),
         "builtins_eval": Call(Global("builtins", "eval"), ("1",)),
         "subprocess_popen": Call(Global("subprocess", "Popen"), (["true"],)),
         "compat_builtin_eval": Call(Global("__builtin__", "eval"), ("1",)),
         "getattr_chain": Call(Global("builtins", "getattr"), (Global("os", "path"), "join")),
-        "record_kwargs_amplified": Raw(b"(cshady.module\nThing\nq\x01}q\x00(" + b"".join(
-            b"X" + struct.pack("<I", 6) + f"k{i:05d}".encode() + b"N" for i in range(50000)) + b"u"
-            + b"h\x01)h\x00\x92" * 200 + b"t"),
+        "record_kwargs_amplified": Raw(
+            b"(cshady.module\nThing\nq\x01}q\x00("
+            + b"".join(b"X" + struct.pack("<I", 6) + f"k{i:05d}".encode() + b"N" for i in range(50000))
+            + b"u"
+            + b"h\x01)h\x00\x92" * 200
+            + b"t"
+        ),
         "dup_bomb": Raw(b"]X\x01\x00\x00\x00a(" + b"2" * 1_100_000 + b"e"),
         "memo_bomb": Raw(b"]r\xff\xff\xff\x7f"),
         "nested_lists": Raw(b"]" * 50_000 + b"a" * 49_999),
-        "unicode8_length": Raw(b"\x8d" + struct.pack("<Q", 2 ** 40) + b"abc"),
-        "namespace_state_amplified": Raw(b"}q\x00(" + b"".join(b"X" + struct.pack("<I", 6) + f"k{i:05d}".encode()
-                                                               + b"N" for i in range(20000)) + b"u"
-                                         + b"(" + b"cargparse\nNamespace\n)\x81h\x00b" * 2000 + b"t"),
+        "unicode8_length": Raw(b"\x8d" + struct.pack("<Q", 2**40) + b"abc"),
+        "namespace_state_amplified": Raw(
+            b"}q\x00("
+            + b"".join(b"X" + struct.pack("<I", 6) + f"k{i:05d}".encode() + b"N" for i in range(20000))
+            + b"u"
+            + b"("
+            + b"cargparse\nNamespace\n)\x81h\x00b" * 2000
+            + b"t"
+        ),
         "many_globals": Raw(b"(" + b"".join(f"cpkg{i}\nname\n".encode() for i in range(20000)) + b"t"),
     }
     harmless = {"int_of_huge_text"}  # bounded by the pickle's own size: may load
     for name, bomb in bombs.items():
-        b.add_top("container_bombs", name, b.top(args={**b.extras["args"], "payload": bomb}),
-                  expect="any" if name in harmless else "error")
+        b.add_top(
+            "container_bombs",
+            name,
+            b.top(args={**b.extras["args"], "payload": bomb}),
+            expect="any" if name in harmless else "error",
+        )
 
     # compressed storage records: inflating past the declared size, lying sizes, broken streams
     skey = b.prefix + f"data/{t.key}"
     real = b.records[skey]
+
     def zeros(n_mib, cut=1.0):  # a raw DEFLATE stream of n MiB of zeros
         z = zlib.compressobj(9, zlib.DEFLATED, -15)
         blob = b"".join(z.compress(bytes(1 << 20)) for _ in range(n_mib)) + z.flush()
         return blob[: int(len(blob) * cut)]
 
-    for i, (payload, declared) in enumerate([(lambda: zeros(64), 64 << 20), (lambda: zeros(64), len(real)),
-                                             (lambda: zeros(64, 0.5), 64 << 20),
-                                             (lambda: b"\x00garbage" * 64, len(real)),
-                                             (lambda: zlib.compress(real)[2:-4], len(real) * 3)]):
-        b.add("inflating_records", f"{i}",
-              lambda payload=payload, declared=declared: _patch_deflated(
-                  b.with_pickle(Emitter().pickle(b.top())), skey, payload(), declared, real),
-              expect="error" if i != 1 else "any")
-    b.add("inflating_records", "pickle_record_deflated",
-          lambda: archive({**b.records, b.pkl_name: b"\x80\x02N" + b"0" * (65 << 20) + b"."},
-                          compress={b.pkl_name: zipfile.ZIP_DEFLATED}))
+    for i, (payload, declared) in enumerate(
+        [
+            (lambda: zeros(64), 64 << 20),
+            (lambda: zeros(64), len(real)),
+            (lambda: zeros(64, 0.5), 64 << 20),
+            (lambda: b"\x00garbage" * 64, len(real)),
+            (lambda: zlib.compress(real)[2:-4], len(real) * 3),
+        ]
+    ):
+        b.add(
+            "inflating_records",
+            f"{i}",
+            lambda payload=payload, declared=declared: _patch_deflated(
+                b.with_pickle(Emitter().pickle(b.top())), skey, payload(), declared, real
+            ),
+            expect="error" if i != 1 else "any",
+        )
+    b.add(
+        "inflating_records",
+        "pickle_record_deflated",
+        lambda: archive(
+            {**b.records, b.pkl_name: b"\x80\x02N" + b"0" * (65 << 20) + b"."},
+            compress={b.pkl_name: zipfile.ZIP_DEFLATED},
+        ),
+    )
 
     # config bombs and nonsense in the constructor string
     cfg = b.config
+
     def sub(field, value):
         import re
+
         if re.search(rf"\b{field}=", cfg):
             return re.sub(rf"\b{field}=[^,)]*", f"{field}={value}", cfg, count=1)
         return cfg.replace("ARCroco3DStereoConfig(", f"ARCroco3DStereoConfig({field}={value}, ", 1)
+
     configs = {
-        "enc_depth_1e6": sub("enc_depth", "1000000"), "dec_depth_1e6": sub("dec_depth", "1000000"),
-        "dec_embed_dim_neg": sub("dec_embed_dim", "-64"), "enc_embed_dim_0": sub("enc_embed_dim", "0"),
-        "enc_num_heads_0": sub("enc_num_heads", "0"), "heads_not_dividing": sub("enc_num_heads", "7"),
-        "state_size_1e9": sub("state_size", "1000000000"), "patch_size_0": sub("patch_size", "0"),
-        "img_size_huge": sub("img_size", "(1000000, 1000000)"), "depth_float": sub("enc_depth", "2.5"),
-        "depth_string": sub("enc_depth", "'24'"), "depth_bool": sub("enc_depth", "True"),
-        "depth_huge_int": sub("enc_depth", "9" * 5000), "mlp_ratio_nan": sub("mlp_ratio", "float('nan')"),
-        "depth_mode_int": sub("depth_mode", "5"), "head_type_unknown": sub("head_type", "'resnet'"),
-        "unknown_field": sub("wormhole", "1"), "call_injection": sub("enc_depth", "__import__('os').getpid()"),
-        "lambda": sub("enc_depth", "(lambda: 1)()"), "attribute": sub("enc_depth", "os.sep"),
-        "syntax_error": cfg[:-3], "empty": "", "other_model": "ResNet50()",
-        "unary_chain": sub("enc_depth", "-" * 20000 + "1"), "nested_parens": sub("enc_depth", "(" * 5000 + "1" + ")" * 5000),
-        "huge_tuple": sub("img_size", "(" + "1," * 30000 + ")"), "oversized_string": cfg + " " * (1 << 20),
-        "ray_depth_neg": sub("ray_enc_depth", "-1"), "local_mem_0": sub("local_mem_size", "0"),
+        "enc_depth_1e6": sub("enc_depth", "1000000"),
+        "dec_depth_1e6": sub("dec_depth", "1000000"),
+        "dec_embed_dim_neg": sub("dec_embed_dim", "-64"),
+        "enc_embed_dim_0": sub("enc_embed_dim", "0"),
+        "enc_num_heads_0": sub("enc_num_heads", "0"),
+        "heads_not_dividing": sub("enc_num_heads", "7"),
+        "state_size_1e9": sub("state_size", "1000000000"),
+        "patch_size_0": sub("patch_size", "0"),
+        "img_size_huge": sub("img_size", "(1000000, 1000000)"),
+        "depth_float": sub("enc_depth", "2.5"),
+        "depth_string": sub("enc_depth", "'24'"),
+        "depth_bool": sub("enc_depth", "True"),
+        "depth_huge_int": sub("enc_depth", "9" * 5000),
+        "mlp_ratio_nan": sub("mlp_ratio", "float('nan')"),
+        "depth_mode_int": sub("depth_mode", "5"),
+        "head_type_unknown": sub("head_type", "'resnet'"),
+        "unknown_field": sub("wormhole", "1"),
+        "call_injection": sub("enc_depth", "__import__('os').getpid()"),
+        "lambda": sub("enc_depth", "(lambda: 1)()"),
+        "attribute": sub("enc_depth", "os.sep"),
+        "syntax_error": cfg[:-3],
+        "empty": "",
+        "other_model": "ResNet50()",
+        "unary_chain": sub("enc_depth", "-" * 20000 + "1"),
+        "nested_parens": sub("enc_depth", "(" * 5000 + "1" + ")" * 5000),
+        "huge_tuple": sub("img_size", "(" + "1," * 30000 + ")"),
+        "oversized_string": cfg + " " * (1 << 20),
+        "ray_depth_neg": sub("ray_enc_depth", "-1"),
+        "local_mem_0": sub("local_mem_size", "0"),
     }
     for name, text in configs.items():
         b.add_top("config_bombs", name, b.top(args={**b.extras["args"], "model": text}))
@@ -386,11 +481,23 @@ def _targeted(b: _Builder) -> None:
     b.add_top("config_bombs", "no_args", {"model": dict(b.state), "epoch": 0})
 
     # wrong dtypes: storage classes swapped, unknown ones
-    for i, stype in enumerate(["HalfStorage", "DoubleStorage", "LongStorage", "BoolStorage", "BFloat16Storage",
-                               "ComplexFloatStorage", "ByteStorage", "QuantizedStorage", "UntypedStorage"]):
+    for i, stype in enumerate(
+        [
+            "HalfStorage",
+            "DoubleStorage",
+            "LongStorage",
+            "BoolStorage",
+            "BFloat16Storage",
+            "ComplexFloatStorage",
+            "ByteStorage",
+            "QuantizedStorage",
+            "UntypedStorage",
+        ]
+    ):
         b.add_top("wrong_dtypes", stype, b.top(b.replace_tensor(big if i % 2 else second, stype=stype)))
-    b.add_top("wrong_dtypes", "all_half", b.top({k: dataclasses.replace(v, stype="HalfStorage")
-                                                 for k, v in b.state.items()}))
+    b.add_top(
+        "wrong_dtypes", "all_half", b.top({k: dataclasses.replace(v, stype="HalfStorage") for k, v in b.state.items()})
+    )
 
     # structure: not a state dict, entries that are not tensors, keys twice
     b.add_top("structure", "model_is_list", {"model": list(b.state), "args": namespace(b.extras["args"])})
@@ -425,23 +532,23 @@ def _patch_deflated(zip_bytes: bytes, name: str, payload: bytes, declared: int, 
         info = z2.getinfo(name)
     crc = zlib.crc32(real)
     hdr = info.header_offset
-    name_len, extra_len = struct.unpack("<HH", out[hdr + 26: hdr + 30])
+    name_len, extra_len = struct.unpack("<HH", out[hdr + 26 : hdr + 30])
     start = hdr + 30 + name_len + extra_len
     # the placeholder's compressed data is 2 bytes ("\x03\x00"); replace it by the payload
     old_len = info.compress_size
-    out[start: start + old_len] = payload
+    out[start : start + old_len] = payload
     shift = len(payload) - old_len
     struct.pack_into("<III", out, hdr + 14, crc, len(payload), declared)
     # fix the central directory: every later local header moved by `shift`
     eocd = out.rfind(b"PK\x05\x06")
-    cd_size, cd_off = struct.unpack("<II", out[eocd + 12: eocd + 20])
+    cd_size, cd_off = struct.unpack("<II", out[eocd + 12 : eocd + 20])
     cd_off += shift
     struct.pack_into("<I", out, eocd + 16, cd_off)
     pos = cd_off
-    while out[pos: pos + 4] == b"PK\x01\x02":
-        n_len, e_len, c_len = struct.unpack("<HHH", out[pos + 28: pos + 34])
-        (local,) = struct.unpack("<I", out[pos + 42: pos + 46])
-        entry_name = out[pos + 46: pos + 46 + n_len].decode()
+    while out[pos : pos + 4] == b"PK\x01\x02":
+        n_len, e_len, c_len = struct.unpack("<HHH", out[pos + 28 : pos + 34])
+        (local,) = struct.unpack("<I", out[pos + 42 : pos + 46])
+        entry_name = out[pos + 46 : pos + 46 + n_len].decode()
         if entry_name == name:
             struct.pack_into("<III", out, pos + 16, crc, len(payload), declared)
         elif local > hdr:
@@ -454,7 +561,7 @@ def _mutations(b: _Builder, rng: random.Random) -> None:
     base = FIXTURE.read_bytes()
     pkl = b.records[b.pkl_name]
     eocd = base.rfind(b"PK\x05\x06")
-    cd_size, cd_off = struct.unpack("<II", base[eocd + 12: eocd + 20])
+    cd_size, cd_off = struct.unpack("<II", base[eocd + 12 : eocd + 20])
 
     # random byte flips in the pickle (the archive rewritten around it, so only the pickle is damaged)
     def flipped(data: bytes, flips) -> bytes:
@@ -477,8 +584,12 @@ def _mutations(b: _Builder, rng: random.Random) -> None:
         infos = zf.infolist()
     for i in range(10):
         info = rng.choice(infos)
-        flips = [(info.header_offset + rng.randrange(30 + len(info.filename) + max(info.compress_size, 1)),
-                  rng.randrange(1, 256))]
+        flips = [
+            (
+                info.header_offset + rng.randrange(30 + len(info.filename) + max(info.compress_size, 1)),
+                rng.randrange(1, 256),
+            )
+        ]
         b.add("local_record_flips", f"{i}", lambda flips=flips: flipped(base, flips), expect="any")
 
     # truncation at random offsets
@@ -491,6 +602,7 @@ def _mutations(b: _Builder, rng: random.Random) -> None:
     for i in range(4):
         rng.shuffle(items)
         b.add("record_shuffles", f"shuffled_{i}", lambda order=list(items): archive(dict(order)), expect="ok")
+
     def duplicated(order, name, data) -> bytes:
         import warnings
 
@@ -504,13 +616,20 @@ def _mutations(b: _Builder, rng: random.Random) -> None:
 
     for i in range(6):
         name, data = rng.choice(items) if i else (b.pkl_name, pkl)
-        b.add("record_shuffles", f"duplicated_{i}",
-              lambda order=list(items), name=name, data=(data[::-1] if i % 2 else data): duplicated(order, name, data))
+        b.add(
+            "record_shuffles",
+            f"duplicated_{i}",
+            lambda order=list(items), name=name, data=(data[::-1] if i % 2 else data): duplicated(order, name, data),
+        )
     for i in range(4):
         name = rng.choice([n for n in b.records if "/data/" in n])
         b.add("record_shuffles", f"dropped_{i}", lambda name=name: archive({n: d for n, d in items if n != name}))
-    b.add("record_shuffles", "renamed_prefix",
-          lambda: archive({n.replace(b.prefix, "other/", 1): d for n, d in items}), expect="ok")
+    b.add(
+        "record_shuffles",
+        "renamed_prefix",
+        lambda: archive({n.replace(b.prefix, "other/", 1): d for n, d in items}),
+        expect="ok",
+    )
 
     # pickle opcode mutations: delete, duplicate, swap, replace an opcode, change an integer argument
     ops = list(pickletools.genops(pkl))
@@ -529,17 +648,21 @@ def _mutations(b: _Builder, rng: random.Random) -> None:
             (a, ah), (c, ch) = sorted([bounds[j], bounds[k]])
             data = pkl[:a] + pkl[c:ch] + pkl[ah:c] + pkl[a:ah] + pkl[ch:] if ah <= c else pkl
         elif kind == 3:
-            data = pkl[:lo] + rng.choice(codes) + pkl[lo + 1:]
+            data = pkl[:lo] + rng.choice(codes) + pkl[lo + 1 :]
         else:
             ints = [j for j, (op, arg, _) in enumerate(ops) if op.name in ("BININT1", "BININT2", "BININT")]
             j = rng.choice(ints)
             lo, hi = bounds[j]
-            op = ops[j][0]
-            value = rng.choice([0, 1, 255, 65535, 2 ** 31 - 1, rng.randrange(1 << (8 * (hi - lo - 1)))])
+            ops[j][0]
+            value = rng.choice([0, 1, 255, 65535, 2**31 - 1, rng.randrange(1 << (8 * (hi - lo - 1)))])
             value &= (1 << (8 * (hi - lo - 1))) - 1
-            data = pkl[:lo + 1] + value.to_bytes(hi - lo - 1, "little") + pkl[hi:]
-        b.add("opcode_mutations", f"{i}_{['delete', 'duplicate', 'swap', 'replace', 'int'][kind]}",
-              lambda data=data: b.with_pickle(data), expect="any")
+            data = pkl[: lo + 1] + value.to_bytes(hi - lo - 1, "little") + pkl[hi:]
+        b.add(
+            "opcode_mutations",
+            f"{i}_{['delete', 'duplicate', 'swap', 'replace', 'int'][kind]}",
+            lambda data=data: b.with_pickle(data),
+            expect="any",
+        )
 
 
 def generate(path=FIXTURE, seed=0) -> list[Case]:
@@ -621,7 +744,7 @@ def worker(spec_json: str, results_jsonl: str, address_space: int, case_timeout:
     cases = generate(seed=spec.get("seed", 0))
     by_name = {c.name: c for c in cases}
     with open(results_jsonl, "w") as out:
-        for case in cases[spec["worker"]::spec["workers"]]:
+        for case in cases[spec["worker"] :: spec["workers"]]:
             path = tmp / f"{case.name}.pth"
             path.write_bytes(case.data)
             gc.collect()
@@ -635,10 +758,13 @@ def worker(spec_json: str, results_jsonl: str, address_space: int, case_timeout:
                 params, _ = state_dict_to_params(sd, cfg)
                 flat = flatten_dict(params)
                 well_formed = set(flat) == set(ref) and all(
-                    flat[k].shape == ref[k].shape and flat[k].dtype == ref[k].dtype for k in ref)
-                result.update(outcome="ok", well_formed=bool(well_formed),
-                              identical=bool(well_formed and cfg == cfg0
-                                             and all(np.array_equal(flat[k], ref[k]) for k in ref)))
+                    flat[k].shape == ref[k].shape and flat[k].dtype == ref[k].dtype for k in ref
+                )
+                result.update(
+                    outcome="ok",
+                    well_formed=bool(well_formed),
+                    identical=bool(well_formed and cfg == cfg0 and all(np.array_equal(flat[k], ref[k]) for k in ref)),
+                )
                 del params, flat, sd
             except CaseTimeout:
                 result.update(outcome="timeout", message="")
@@ -647,8 +773,7 @@ def worker(spec_json: str, results_jsonl: str, address_space: int, case_timeout:
                 while e is not None and len(chain) < 8:
                     chain.append(type(e).__name__)
                     e = e.__cause__ if (e.__cause__ is not None or e.__suppress_context__) else e.__context__
-                result.update(outcome=_classify(err), type=type(err).__name__, message=str(err)[:500],
-                              chain=chain)
+                result.update(outcome=_classify(err), type=type(err).__name__, message=str(err)[:500], chain=chain)
                 if result["outcome"] == "other":
                     result["traceback"] = traceback.format_exc()[-2000:]
             finally:
@@ -666,8 +791,18 @@ def worker(spec_json: str, results_jsonl: str, address_space: int, case_timeout:
             t0 = time.perf_counter()
             with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
                 rc = cli_main(["convert", str(path), str(dst), "--quiet"])
-            out.write(json.dumps({"cli": name, "rc": rc, "stderr": err.getvalue(), "dst_exists": dst.exists(),
-                                  "seconds": time.perf_counter() - t0}) + "\n")
+            out.write(
+                json.dumps(
+                    {
+                        "cli": name,
+                        "rc": rc,
+                        "stderr": err.getvalue(),
+                        "dst_exists": dst.exists(),
+                        "seconds": time.perf_counter() - t0,
+                    }
+                )
+                + "\n"
+            )
             out.flush()
             path.unlink()
 

@@ -52,6 +52,7 @@ def file_digest(path: Path) -> str:
         h.update(json.dumps(run_info_view(path), sort_keys=True).encode())
     elif path.name == "summary.csv":
         import csv
+
         rows = list(csv.DictReader(path.read_text().splitlines()))
         h.update(json.dumps([{k: v for k, v in r.items() if k != "fps"} for r in rows]).encode())
     elif path.suffix == ".npz":

@@ -5,11 +5,10 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from conftest import golden, max_rel_predictions
 
 import ttsa3r_jax
 from ttsa3r_jax import api
-
-from conftest import golden, max_rel_predictions
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +36,12 @@ def test_sweep_slices_equal_their_own_runs(tiny_dpt, images):
 
 @pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_fusion_and_rule_ablation_in_one_sweep(tiny_dpt, images):
-    sweep = ttsa3r_jax.reconstruct_sweep(tiny_dpt, images[:3], update=["ttsa3r", "ttsa3r", "taum", "scum", "ttt3r"],
-                                         fusion=["mul", "min", "mul", "mul", "mul"])
+    sweep = ttsa3r_jax.reconstruct_sweep(
+        tiny_dpt,
+        images[:3],
+        update=["ttsa3r", "ttsa3r", "taum", "scum", "ttt3r"],
+        fusion=["mul", "min", "mul", "mul", "mul"],
+    )
     rate = np.asarray(sweep.update_rate)[:, 1:]
     t, s = np.asarray(sweep.temporal_mask)[:, 1:], np.asarray(sweep.spatial_mask)[:, 1:]
     np.testing.assert_allclose(rate[0], t[0] * s[0], rtol=1e-6)
@@ -75,26 +78,34 @@ def test_one_program_serves_every_gate_setting(tiny_dpt, images, monkeypatch):
     """Rule, tau and fusion are traced: changing them reuses the compiled program. (Frames of a width no other test
     uses, so the first call traces without clearing the program cache that the rest of the suite shares.)"""
     traced = []
-    from ttsa3r_jax import sequence
+    from ttsa3r_jax.core import sequence
+
     real = sequence.scan_views
     monkeypatch.setattr(sequence, "scan_views", lambda *a, **k: traced.append(1) or real(*a, **k))
-    for update, tau, fusion in [("cut3r", 1.5, "mul"), ("ttt3r", 1.5, "mul"), ("ttsa3r", 0.7, "avg"),
-                                ("taum", 2.0, "max")]:
+    for update, tau, fusion in [
+        ("cut3r", 1.5, "mul"),
+        ("ttt3r", 1.5, "mul"),
+        ("ttsa3r", 0.7, "avg"),
+        ("taum", 2.0, "max"),
+    ]:
         ttsa3r_jax.reconstruct(tiny_dpt, images[:2, :, :80], update=update, tau=tau, fusion=fusion)
     assert len(traced) == 1
 
 
-@pytest.mark.parametrize("kwargs,needle", [
-    (dict(update="ttt4r"), "unknown"),
-    (dict(update="ttsa3r", fusion="xor"), "fusion"),
-    (dict(update="ttsa3r", tau=float("nan")), "tau"),
-    (dict(update="ttsa3r", tau=float("inf")), "tau"),
-    (dict(reset_every=0), "reset_every"),
-    (dict(reset_every=2.5), "reset_every"),
-    (dict(pose_chaining="magic"), "pose_chaining"),
-    (dict(reset_pose="maybe", reset_every=2), "reset_pose"),
-    (dict(stacking="pmap"), "stacking"),
-])
+@pytest.mark.parametrize(
+    "kwargs,needle",
+    [
+        (dict(update="ttt4r"), "unknown"),
+        (dict(update="ttsa3r", fusion="xor"), "fusion"),
+        (dict(update="ttsa3r", tau=float("nan")), "tau"),
+        (dict(update="ttsa3r", tau=float("inf")), "tau"),
+        (dict(reset_every=0), "reset_every"),
+        (dict(reset_every=2.5), "reset_every"),
+        (dict(pose_chaining="magic"), "pose_chaining"),
+        (dict(reset_pose="maybe", reset_every=2), "reset_pose"),
+        (dict(stacking="pmap"), "stacking"),
+    ],
+)
 def test_bad_options_fail_before_compiling(tiny_dpt, images, kwargs, needle, monkeypatch):
     monkeypatch.setattr(api, "chunk_program", lambda *a, **k: pytest.fail("compiled before validating"))
     with pytest.raises(ValueError, match=needle):
@@ -127,7 +138,7 @@ def test_bad_images(tiny_dpt, images, monkeypatch):
 @pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_memory_does_not_grow_with_frames(tiny_dpt, images):
     """The compiled scan's temporary buffers are the same for 6 and 24 frames (only the stacked outputs grow)."""
-    from ttsa3r_jax.sequence import forward
+    from ttsa3r_jax.core.sequence import forward
 
     cfg = tiny_dpt.cfg
     fn = jax.jit(lambda p, im: forward(p, cfg, im, update="ttsa3r"))

@@ -12,9 +12,22 @@ import pytest
 from ttsa3r_jax.model import layers
 
 
-@pytest.mark.parametrize("n, n_keys, tile, expected", [
-    (768, 768, 256, 3), (768, 288, 256, 1), (288, 768, 256, 1), (511, 1024, 256, 1), (1024, 512, 256, 4),
-    (600, 600, 256, 3), (1536, 768, 256, 6), (768, 768, 0, 1), (96, 96, 16, 6), (97, 96, 16, 1), (769, 769, 256, 1)])
+@pytest.mark.parametrize(
+    "n, n_keys, tile, expected",
+    [
+        (768, 768, 256, 3),
+        (768, 288, 256, 1),
+        (288, 768, 256, 1),
+        (511, 1024, 256, 1),
+        (1024, 512, 256, 4),
+        (600, 600, 256, 3),
+        (1536, 768, 256, 6),
+        (768, 768, 0, 1),
+        (96, 96, 16, 6),
+        (97, 96, 16, 1),
+        (769, 769, 256, 1),
+    ],
+)
 def test_query_tiles(n, n_keys, tile, expected):
     got = layers._query_tiles(n, n_keys, tile)
     assert got == expected
@@ -29,8 +42,9 @@ def test_tiled_attention_equals_the_whole(n, n_keys, heads):
     k = jax.random.normal(keys[1], (n_keys, heads, 64))
     v = jax.random.normal(keys[2], (n_keys, heads, 64))
     # XLA's attention (the kernel's own tests: elsewhere)
-    run = lambda tile: jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.125, need_logits=False, impl="xla",
-                                                                query_tile=tile))(q, k, v)
+    run = lambda tile: jax.jit(
+        lambda q, k, v: layers.attention(q, k, v, 0.125, need_logits=False, impl="xla", query_tile=tile)
+    )(q, k, v)
     assert layers._query_tiles(n, n_keys, 256) > 1
     tiled, none = run(256)
     assert none is None

@@ -55,11 +55,10 @@ def inputs(tmp_path_factory):
     (root / "square").mkdir()
     for k, p in enumerate(sorted(EXAMPLES.glob("*.jpg"))[3:5]):
         img = cv2.imread(str(p))
-        cv2.imwrite(str(root / "square" / f"sq_{k}.png"), cv2.resize(img[:, :img.shape[0]], (48, 48)))
+        cv2.imwrite(str(root / "square" / f"sq_{k}.png"), cv2.resize(img[:, : img.shape[0]], (48, 48)))
     (root / "broken.avi").write_bytes(b"this is not a video" * 64)
     manifest = root / "manifest.txt"
-    manifest.write_text("# two 64x32 inputs, a square one, a corrupt video\nclipA.avi\nfolderB\n\nbroken.avi\n"
-                        "square\n")
+    manifest.write_text("# two 64x32 inputs, a square one, a corrupt video\nclipA.avi\nfolderB\n\nbroken.avi\nsquare\n")
     return root, manifest
 
 
@@ -83,14 +82,20 @@ def run_outputs(inputs, tmp_path_factory):
     root, _ = inputs
     base = tmp_path_factory.mktemp("runs")
     for name in ("clipA.avi", "folderB"):
-        assert main(["run", os.path.normpath(str(root / name)), "--out", str(base / name.split(".")[0]), "--no-state"]
-                    + COMMON) == 0
+        assert (
+            main(
+                ["run", os.path.normpath(str(root / name)), "--out", str(base / name.split(".")[0]), "--no-state"]
+                + COMMON
+            )
+            == 0
+        )
     return base
 
 
 # ---------------------------------------------------------------------------------------------------------------------
 # comparing two output folders
 # ---------------------------------------------------------------------------------------------------------------------
+
 
 def _files(d: Path) -> set:
     return {str(p.relative_to(d)) for p in d.rglob("*") if p.is_file()}
@@ -100,7 +105,7 @@ def _numbers_close(a: str, b: str, what: str) -> None:
     ta, tb = a.split(), b.split()
     assert len(ta) == len(tb), what
     for x, y in zip(ta, tb):
-        x, y = x.strip(",[]{}\""), y.strip(",[]{}\"")
+        x, y = x.strip(',[]{}"'), y.strip(',[]{}"')
         try:
             fx, fy = float(x), float(y)
         except ValueError:
@@ -165,13 +170,14 @@ def _read_ply(path: Path) -> np.ndarray:
 def _read_glb(path: Path) -> tuple[dict, bytes]:
     data = path.read_bytes()
     n_json = int.from_bytes(data[12:16], "little")
-    gltf = json.loads(data[20:20 + n_json])
-    return gltf, data[20 + n_json + 8:]
+    gltf = json.loads(data[20 : 20 + n_json])
+    return gltf, data[20 + n_json + 8 :]
 
 
 # ---------------------------------------------------------------------------------------------------------------------
 # the tests
 # ---------------------------------------------------------------------------------------------------------------------
+
 
 def test_manifest_names_and_shares(tmp_path):
     (tmp_path / "a").mkdir()
@@ -293,8 +299,13 @@ def test_killed_run_resumes_without_redoing(inputs, batch_run, tmp_path, xla_cac
     """SIGKILL a batch process once its first input is finished; the rerun skips that input, does the rest."""
     root, manifest = inputs
     out = tmp_path / "out"
-    proc = subprocess.Popen(_cli(manifest, "--out", out, *COMMON), env=_env(xla_cache), cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        _cli(manifest, "--out", out, *COMMON),
+        env=_env(xla_cache),
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         deadline = time.time() + 600
         done = []
@@ -337,10 +348,28 @@ def test_two_processes_equal_one(inputs, batch_run, tmp_path, xla_cache):
     root, manifest = inputs
     out = tmp_path / "out"
     port = _free_port()
-    procs = [subprocess.Popen(_cli(manifest, "--out", out, *COMMON, "--coordinator", f"127.0.0.1:{port}",
-                                   "--num-processes", 2, "--process-id", i),
-                              env=_env(xla_cache), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-              for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            _cli(
+                manifest,
+                "--out",
+                out,
+                *COMMON,
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                2,
+                "--process-id",
+                i,
+            ),
+            env=_env(xla_cache),
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
     results = [p.communicate(timeout=900) for p in procs]
     codes = [p.returncode for p in procs]
     # process 0 (clipA, broken.avi) and process 1 (folderB, square): process 0 saw the failure
@@ -378,8 +407,11 @@ def test_distributed_setup_from_flags_and_env(monkeypatch):
     s = setup_from_args(ns(process_id=0))  # flags win over the environment
     assert s.process_id == 0 and s.num_processes == 4
     assert setup_from_args(ns(distributed=True, coordinator=None)).auto
-    for kw, msg in ((dict(process_id=4), "process-id"), (dict(coordinator="nohost"), "HOST:PORT"),
-                    (dict(num_processes=0), "num-processes")):
+    for kw, msg in (
+        (dict(process_id=4), "process-id"),
+        (dict(coordinator="nohost"), "HOST:PORT"),
+        (dict(num_processes=0), "num-processes"),
+    ):
         with pytest.raises(UserError, match=msg):
             setup_from_args(ns(**kw))
     monkeypatch.setenv("JAX_NUM_PROCESSES", "two")

@@ -11,11 +11,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import FIXTURES, golden, rel_err
 
 import ttsa3r_jax
 from ttsa3r_jax.model import layers
-
-from conftest import FIXTURES, golden, rel_err
 
 KEYS = ("pts3d_in_self_view", "conf_self", "rgb", "camera_pose", "pts3d_in_other_view", "conf", "update_rate")
 
@@ -65,7 +64,8 @@ def test_attention_settings_key_the_program_cache(tiny_dpt, images):
     """The attention settings are static fields of the model config: another setting gets its own compiled
     program (no module global read while tracing, no stale program)."""
     from ttsa3r_jax import api
-    from ttsa3r_jax.sequence import step_options
+    from ttsa3r_jax.core.sequence import step_options
+
     opts = step_options("cut3r", None)
     base = api.chunk_program(tiny_dpt.cfg, opts, False, False)
     assert api.chunk_program(tiny_dpt.cfg, opts, False, False) is base

@@ -16,16 +16,15 @@ import pytest
 from ttsa3r_jax import load_images, load_model, reconstruct
 from ttsa3r_jax.app.cli import main
 from ttsa3r_jax.app.exports import opencv_to_nerfstudio_c2w, read_depth_png16
-from ttsa3r_jax.geometry import quaternion_to_rotation as quaternion_wxyz_to_rotation
-from ttsa3r_jax.images import preprocess_frame
 from ttsa3r_jax.app.run_job import DEPTH_PNG_SCALE
 from ttsa3r_jax.app.video import to_uint8
+from ttsa3r_jax.geometry import quaternion_to_rotation as quaternion_wxyz_to_rotation
+from ttsa3r_jax.images import preprocess_frame
 
 HERE = Path(__file__).resolve().parent
 TINY = HERE / "fixtures" / "tiny_dpt.pth"
 EXAMPLES = HERE.parent / "ttsa3r_jax" / "examples"
-OFFICIAL_KEYS = ("camera_pose", "conf", "conf_self", "pts3d_in_other_view", "pts3d_in_self_view", "rgb",
-                 "update_rate")
+OFFICIAL_KEYS = ("camera_pose", "conf", "conf_self", "pts3d_in_other_view", "pts3d_in_self_view", "rgb", "update_rate")
 SIZE = "64"
 T = 6
 H, W = 32, 64
@@ -50,8 +49,22 @@ def reference(model):
 def example_run(tmp_path_factory):
     """One chunked run (two chunks of 3 frames) on the 6 example frames."""
     out = tmp_path_factory.mktemp("run") / "out"
-    rc = run_cli("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--chunk-size", "3",
-                 "--stride", "1", "--save-cameras", "--quiet")
+    rc = run_cli(
+        "run",
+        EXAMPLES,
+        "--checkpoint",
+        TINY,
+        "--out",
+        out,
+        "--size",
+        SIZE,
+        "--chunk-size",
+        "3",
+        "--stride",
+        "1",
+        "--save-cameras",
+        "--quiet",
+    )
     assert rc == 0
     return out
 
@@ -65,6 +78,7 @@ def predictions(example_run):
 # ---------------------------------------------------------------------------------------------------------------------
 # the main run: every output exists and parses
 # ---------------------------------------------------------------------------------------------------------------------
+
 
 @pytest.mark.slow  # uses the module's CLI run / reference reconstruction (compiles the tiny model)
 def test_predictions_npz_keys_and_shapes(predictions):
@@ -235,6 +249,7 @@ def test_transforms_json(example_run, predictions):
 # inputs: video, frame selection, convert
 # ---------------------------------------------------------------------------------------------------------------------
 
+
 def _write_video(path, n=10):
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (192, 108))
     rng = np.random.default_rng(0)
@@ -256,8 +271,28 @@ def test_video_with_frame_interval_and_max_frames(tmp_path):
     video = tmp_path / "clip.avi"
     decoded = _write_video(video)  # 10 frames: interval 3 gives 0, 3, 6, 9; max-frames 3 drops 9
     out = tmp_path / "vid"
-    assert run_cli("run", video, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--frame-interval", "3",
-                   "--max-frames", "3", "--chunk-size", "3", "--quiet", "--no-glb", "--no-previews") == 0
+    assert (
+        run_cli(
+            "run",
+            video,
+            "--checkpoint",
+            TINY,
+            "--out",
+            out,
+            "--size",
+            SIZE,
+            "--frame-interval",
+            "3",
+            "--max-frames",
+            "3",
+            "--chunk-size",
+            "3",
+            "--quiet",
+            "--no-glb",
+            "--no-previews",
+        )
+        == 0
+    )
     with np.load(out / "predictions.npz") as z:
         np.testing.assert_array_equal(z["source_index"], [0, 3, 6])
         np.testing.assert_allclose(z["timestamp"], [0.0, 0.3, 0.6])
@@ -273,8 +308,28 @@ def test_video_with_frame_interval_and_max_frames(tmp_path):
 
 def test_image_folder_frame_selection(tmp_path):
     out = tmp_path / "sel"
-    assert run_cli("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--frame-interval", "2",
-                   "--max-frames", "3", "--chunk-size", "3", "--update", "cut3r", "--quiet") == 0
+    assert (
+        run_cli(
+            "run",
+            EXAMPLES,
+            "--checkpoint",
+            TINY,
+            "--out",
+            out,
+            "--size",
+            SIZE,
+            "--frame-interval",
+            "2",
+            "--max-frames",
+            "3",
+            "--chunk-size",
+            "3",
+            "--update",
+            "cut3r",
+            "--quiet",
+        )
+        == 0
+    )
     info = json.loads((out / "run_info.json").read_text())
     names = ["frame_0001.jpg", "frame_0003.jpg", "frame_0005.jpg"]
     assert [Path(p).name for p in info["source_frames"]] == names
@@ -308,6 +363,7 @@ def test_convert_then_run_from_directory(tmp_path, reference, capsys):
 # errors: one line, exit 2, nothing written
 # ---------------------------------------------------------------------------------------------------------------------
 
+
 def _assert_one_line_error(capsys, out: Path, needle: str):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("ttsa3r: error: "), err
@@ -323,21 +379,24 @@ def _not_cut3r_checkpoint(tmp_path):
     return path
 
 
-@pytest.mark.parametrize("case,needle", [
-    ("missing_input", "input not found"),
-    ("empty_folder", "no image files"),
-    ("broken_video", "cannot open video"),
-    ("missing_checkpoint", "no checkpoint"),
-    ("text_checkpoint", "not a zip archive"),
-    pytest.param("not_cut3r", "no model configuration", marks=pytest.mark.torch),
-    ("mixed_sizes", "all frames need one size"),
-    ("bad_size", "--size"),
-    ("bad_update", "--update"),
-    ("bad_tau", "--tau"),
-    ("bad_chunk", "--chunk-size"),
-    ("bad_interval", "--frame-interval"),
-    ("bad_voxel", "--voxel-size"),
-])
+@pytest.mark.parametrize(
+    "case,needle",
+    [
+        ("missing_input", "input not found"),
+        ("empty_folder", "no image files"),
+        ("broken_video", "cannot open video"),
+        ("missing_checkpoint", "no checkpoint"),
+        ("text_checkpoint", "not a zip archive"),
+        pytest.param("not_cut3r", "no model configuration", marks=pytest.mark.torch),
+        ("mixed_sizes", "all frames need one size"),
+        ("bad_size", "--size"),
+        ("bad_update", "--update"),
+        ("bad_tau", "--tau"),
+        ("bad_chunk", "--chunk-size"),
+        ("bad_interval", "--frame-interval"),
+        ("bad_voxel", "--voxel-size"),
+    ],
+)
 def test_bad_inputs_give_one_line_errors(tmp_path, capsys, case, needle):
     inp, ckpt, extra = EXAMPLES, TINY, []
     if case == "missing_input":
@@ -361,9 +420,14 @@ def test_bad_inputs_give_one_line_errors(tmp_path, capsys, case, needle):
         cv2.imwrite(str(inp / "a.png"), np.full((90, 160, 3), 100, np.uint8))
         cv2.imwrite(str(inp / "b.png"), np.full((160, 90, 3), 100, np.uint8))
     else:
-        extra = {"bad_size": ["--size", "100"], "bad_update": ["--update", "dust3r"], "bad_tau": ["--tau", "-1"],
-                 "bad_chunk": ["--chunk-size", "0"], "bad_interval": ["--frame-interval", "x"],
-                 "bad_voxel": ["--voxel-size", "nan"]}[case]
+        extra = {
+            "bad_size": ["--size", "100"],
+            "bad_update": ["--update", "dust3r"],
+            "bad_tau": ["--tau", "-1"],
+            "bad_chunk": ["--chunk-size", "0"],
+            "bad_interval": ["--frame-interval", "x"],
+            "bad_voxel": ["--voxel-size", "nan"],
+        }[case]
     out = tmp_path / "out"
     assert run_cli("run", inp, "--checkpoint", ckpt, "--out", out, "--size", SIZE, "--quiet", *extra) == 2
     _assert_one_line_error(capsys, out, needle)
@@ -377,8 +441,25 @@ def test_existing_output_is_refused_without_overwrite(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not empty" in err[0] and "--overwrite" in err[0]
     assert [p.name for p in out.iterdir()] == ["precious.txt"]
-    assert run_cli("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--quiet", "--overwrite",
-                   "--max-frames", "3", "--chunk-size", "3") == 0
+    assert (
+        run_cli(
+            "run",
+            EXAMPLES,
+            "--checkpoint",
+            TINY,
+            "--out",
+            out,
+            "--size",
+            SIZE,
+            "--quiet",
+            "--overwrite",
+            "--max-frames",
+            "3",
+            "--chunk-size",
+            "3",
+        )
+        == 0
+    )
     assert not (out / "precious.txt").exists() and (out / "run_info.json").is_file()
     assert not list(tmp_path.glob(".out.*"))
 
@@ -406,9 +487,23 @@ def test_help_texts(capsys):
         assert cmd in top
     assert run_cli("run", "--help") == 0
     text = capsys.readouterr().out
-    for flag in ("--checkpoint", "--out", "--update", "--tau", "--fusion", "--reset-every", "--size",
-                 "--frame-interval", "--max-frames", "--square-ok", "--chunk-size", "--conf-threshold", "--voxel-size",
-                 "--stride",
-                 "--no-glb", "--overwrite"):
+    for flag in (
+        "--checkpoint",
+        "--out",
+        "--update",
+        "--tau",
+        "--fusion",
+        "--reset-every",
+        "--size",
+        "--frame-interval",
+        "--max-frames",
+        "--square-ok",
+        "--chunk-size",
+        "--conf-threshold",
+        "--voxel-size",
+        "--stride",
+        "--no-glb",
+        "--overwrite",
+    ):
         assert flag in text
     assert run_cli() == 2  # no command: a usage error

@@ -26,15 +26,18 @@ def _raising(exc):
 
 
 def test_user_error_is_one_line_exit_2(monkeypatch, checkpoint, tmp_path, capsys):
-    monkeypatch.setattr(ttsa3r_convert.converter, "convert_checkpoint", _raising(UserError("the input is wrong\n  here")))
+    monkeypatch.setattr(
+        ttsa3r_convert.converter, "convert_checkpoint", _raising(UserError("the input is wrong\n  here"))
+    )
     assert main(["convert", str(checkpoint), str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["ttsa3r: error: the input is wrong here"]
     assert issubclass(UserError, ValueError)  # existing `except ValueError` callers keep catching it
 
 
-@pytest.mark.parametrize("exc", [ValueError("shapes (3,) and (4,) differ"), KeyError("pose"),
-                                 TypeError("unsupported operand")])
+@pytest.mark.parametrize(
+    "exc", [ValueError("shapes (3,) and (4,) differ"), KeyError("pose"), TypeError("unsupported operand")]
+)
 def test_internal_error_shows_traceback_and_exit_1(monkeypatch, checkpoint, tmp_path, capsys, exc):
     monkeypatch.setattr(ttsa3r_convert.converter, "convert_checkpoint", _raising(exc))
     assert main(["convert", str(checkpoint), str(tmp_path / "out")]) == 1

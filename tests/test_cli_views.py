@@ -47,8 +47,26 @@ def _npz(path):
 @pytest.fixture(scope="module")
 def plain_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("plain") / "out"
-    assert run_cli("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--chunk-size", 4,
-                   "--quiet", "--no-glb", "--no-previews", "--update", "ttt3r") == 0
+    assert (
+        run_cli(
+            "run",
+            EXAMPLES,
+            "--checkpoint",
+            TINY,
+            "--out",
+            out,
+            "--size",
+            SIZE,
+            "--chunk-size",
+            4,
+            "--quiet",
+            "--no-glb",
+            "--no-previews",
+            "--update",
+            "ttt3r",
+        )
+        == 0
+    )
     return out
 
 
@@ -78,15 +96,41 @@ def _check_crop(w0, h0):
 @pytest.mark.slow  # whole runs of the tiny model (compiles)
 def test_run_with_resets_revisit_and_chaining_equals_reconstruct(tmp_path, model, images):
     out = tmp_path / "out"
-    assert run_cli("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--chunk-size", 4,
-                   "--quiet", "--no-glb", "--no-previews", "--reset-at", "2", "--revisit", 2, "--freeze",
-                   "--pose-chaining", "ttt3r_demo", "--reset-pose", "inquire", "--update", "ttt3r") == 0
+    assert (
+        run_cli(
+            "run",
+            EXAMPLES,
+            "--checkpoint",
+            TINY,
+            "--out",
+            out,
+            "--size",
+            SIZE,
+            "--chunk-size",
+            4,
+            "--quiet",
+            "--no-glb",
+            "--no-previews",
+            "--reset-at",
+            "2",
+            "--revisit",
+            2,
+            "--freeze",
+            "--pose-chaining",
+            "ttt3r_demo",
+            "--reset-pose",
+            "inquire",
+            "--update",
+            "ttt3r",
+        )
+        == 0
+    )
     got = _npz(out / "predictions.npz")
-    ref = reconstruct(model, images, "ttt3r", resets=[2], revisit=2, freeze=True, pose_chaining="ttt3r_demo",
-                      reset_pose="inquire")
+    ref = reconstruct(
+        model, images, "ttt3r", resets=[2], revisit=2, freeze=True, pose_chaining="ttt3r_demo", reset_pose="inquire"
+    )
     for key in ("depth", "cam_to_world", "conf_self", "update_rate"):
-        np.testing.assert_allclose(got[key], ref[key], rtol=0, atol=1e-6 * max(1, np.abs(ref[key]).max()),
-                                   err_msg=key)
+        np.testing.assert_allclose(got[key], ref[key], rtol=0, atol=1e-6 * max(1, np.abs(ref[key]).max()), err_msg=key)
     other = reconstruct(model, images, "ttt3r", resets=[2], revisit=2, freeze=True)  # anchored chaining
     assert np.abs(other["cam_to_world"] - ref["cam_to_world"]).max() > 1e-6
     info = json.loads((out / "run_info.json").read_text())
@@ -99,8 +143,28 @@ def test_run_with_known_poses_equals_reconstruct_with_ray_maps(tmp_path, model, 
     the poses relative to the first."""
     traj = plain_run / "transforms.json"
     out = tmp_path / "posed"
-    assert run_cli("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--chunk-size", 4,
-                   "--quiet", "--no-glb", "--no-previews", "--update", "ttt3r", "--poses", traj) == 0
+    assert (
+        run_cli(
+            "run",
+            EXAMPLES,
+            "--checkpoint",
+            TINY,
+            "--out",
+            out,
+            "--size",
+            SIZE,
+            "--chunk-size",
+            4,
+            "--quiet",
+            "--no-glb",
+            "--no-previews",
+            "--update",
+            "ttt3r",
+            "--poses",
+            traj,
+        )
+        == 0
+    )
     cams = kc.read_trajectory(traj)
     rel, _ = kc.relative_to_first(cams.c2w)
     np.testing.assert_allclose(rel[0], np.eye(4), atol=1e-12)
@@ -108,8 +172,7 @@ def test_run_with_known_poses_equals_reconstruct_with_ray_maps(tmp_path, model, 
     ref = reconstruct(model, images, "ttt3r", ray_maps=rays)
     got = _npz(out / "predictions.npz")
     for key in ("depth", "cam_to_world", "conf_self"):
-        np.testing.assert_allclose(got[key], ref[key], rtol=0, atol=1e-6 * max(1, np.abs(ref[key]).max()),
-                                   err_msg=key)
+        np.testing.assert_allclose(got[key], ref[key], rtol=0, atol=1e-6 * max(1, np.abs(ref[key]).max()), err_msg=key)
     plain = _npz(plain_run / "predictions.npz")
     assert np.abs(plain["depth"] - got["depth"]).max() > 1e-6  # the rays reach the model
     meta = json.loads((out / "state" / "cameras.json").read_text())
@@ -133,22 +196,39 @@ def _bad_traj(tmp_path, kind):
     return path
 
 
-@pytest.mark.parametrize("kind,needle", [("count", "4 poses for 6 frames"), ("nonfinite", "non-finite|not a rotation"),
-                                         ("rotation", "not a rotation")])
+@pytest.mark.parametrize(
+    "kind,needle",
+    [("count", "4 poses for 6 frames"), ("nonfinite", "non-finite|not a rotation"), ("rotation", "not a rotation")],
+)
 def test_bad_poses_are_one_error_and_nothing_written(tmp_path, capsys, kind, needle):
     traj = _bad_traj(tmp_path, kind)
     out = tmp_path / "out"
-    rc = run_cli("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", SIZE, "--quiet", "--poses", traj,
-                 "--intrinsics", "50,50,32,16")
+    rc = run_cli(
+        "run",
+        EXAMPLES,
+        "--checkpoint",
+        TINY,
+        "--out",
+        out,
+        "--size",
+        SIZE,
+        "--quiet",
+        "--poses",
+        traj,
+        "--intrinsics",
+        "50,50,32,16",
+    )
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1, err
     import re
+
     assert re.search(needle, err), err
     assert not out.exists() and not any(p.name.startswith(".out") for p in tmp_path.iterdir())
 
 
-@pytest.mark.parametrize("text,needle", [("1,2,3", "four numbers"), ("0,50,32,16", "positive"),
-                                         ("a,b,c,d", "fx,fy,cx,cy")])
+@pytest.mark.parametrize(
+    "text,needle", [("1,2,3", "four numbers"), ("0,50,32,16", "positive"), ("a,b,c,d", "fx,fy,cx,cy")]
+)
 def test_bad_intrinsics(text, needle):
     with pytest.raises(UserError, match=needle):
         kc.parse_intrinsics(text)
@@ -157,20 +237,36 @@ def test_bad_intrinsics(text, needle):
 @pytest.mark.slow  # whole runs of the tiny model (compiles)
 def test_query_renders_the_saved_state(tmp_path, model, plain_run):
     qdir = tmp_path / "q"
-    assert run_cli("query", plain_run, "--poses", plain_run / "trajectory_tum.txt", "--checkpoint", TINY,
-                   "--out", qdir, "--quiet") == 0
+    assert (
+        run_cli(
+            "query",
+            plain_run,
+            "--poses",
+            plain_run / "trajectory_tum.txt",
+            "--checkpoint",
+            TINY,
+            "--out",
+            qdir,
+            "--quiet",
+        )
+        == 0
+    )
     for name in ("points.ply", "predictions.npz", "query.png", "depth/query_00000.png", "rgb/query_00005.png"):
         assert (qdir / name).is_file(), name
     got = _npz(qdir / "predictions.npz")
     # the same as the library's query on the restored state
     from ttsa3r_jax.app.query_job import load_run_state, query_rays
+
     rec, meta = load_run_state(plain_run, model)
     rays, c2w, _ = query_rays(meta, rec.final_state, str(plain_run / "trajectory_tum.txt"))
     ref = ttsa3r_jax.query(model, rec.final_state, rays)
     np.testing.assert_array_equal(got["depth"], ref["depth"])
     assert got["depth"].shape == (6, 32, 64)
-    np.testing.assert_allclose(read_depth_png16(qdir / "depth" / "query_00002.png"),
-                               np.where(got["depth"][2] > 0, np.round(got["depth"][2] * 1000) / 1000, 0), atol=1e-3)
+    np.testing.assert_allclose(
+        read_depth_png16(qdir / "depth" / "query_00002.png"),
+        np.where(got["depth"][2] > 0, np.round(got["depth"][2] * 1000) / 1000, 0),
+        atol=1e-3,
+    )
     # the state is what the run ended with: the run's own last frame, rendered as a camera, is close to its depth
     run = _npz(plain_run / "predictions.npz")
     assert np.isfinite(got["pts3d_in_self_view"]).all() and run["depth"].shape == got["depth"].shape
@@ -181,12 +277,15 @@ def test_query_errors_write_nothing(tmp_path, capsys, plain_run):
     qdir = tmp_path / "q"
     empty = tmp_path / "norun"
     empty.mkdir()
-    assert run_cli("query", empty, "--poses", plain_run / "trajectory_tum.txt", "--checkpoint", TINY,
-                   "--out", qdir) == 2
+    assert (
+        run_cli("query", empty, "--poses", plain_run / "trajectory_tum.txt", "--checkpoint", TINY, "--out", qdir) == 2
+    )
     assert "no saved state" in capsys.readouterr().err and not qdir.exists()
     other = HERE / "fixtures" / "tiny_linear.pth"
-    assert run_cli("query", plain_run, "--poses", plain_run / "trajectory_tum.txt", "--checkpoint", other,
-                   "--out", qdir) == 2
+    assert (
+        run_cli("query", plain_run, "--poses", plain_run / "trajectory_tum.txt", "--checkpoint", other, "--out", qdir)
+        == 2
+    )
     err = capsys.readouterr().err
     assert "other" in err and err.count("\n") == 1, err
     assert not qdir.exists()

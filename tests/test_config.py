@@ -5,16 +5,16 @@ from __future__ import annotations
 import math
 
 import pytest
-
-from ttsa3r_jax.model.config import (ModelConfig, config_to_string, cut3r_224_linear, cut3r_512_dpt, parse_config_string)
-
 from conftest import FIXTURES
+
+from ttsa3r_jax.model.config import ModelConfig, config_to_string, cut3r_224_linear, cut3r_512_dpt, parse_config_string
 
 TINY = (FIXTURES / "OFFICIAL_README.md").read_text()
 
 
 def _strings():
     import re
+
     return re.findall(r"^ARCroco3DStereo\(ARCroco3DStereoConfig\(.*\)\)$", TINY, flags=re.M)
 
 
@@ -39,14 +39,19 @@ def test_released_defaults():
     assert cfg.head_hooks == (0, 6, 9, 12)
 
 
-@pytest.mark.parametrize("text,needle", [
-    ("ARCroco3DStereo(ARCroco3DStereoConfig(bogus=1))", "unknown model config field"),
-    ("__import__('os').system('echo hi')", "must look like"),
-    ("ARCroco3DStereo(ARCroco3DStereoConfig(state_size=__import__('os')))", "unsupported expression"),
-    ("ARCroco3DStereo(ARCroco3DStereoConfig(state_size=", "not valid syntax"),
-    ("ARCroco3DStereo(ARCroco3DStereoConfig(pos_embed='cosine', pose_head=True, output_mode='pts3d+pose'))",
-     "pos_embed"),
-])
+@pytest.mark.parametrize(
+    "text,needle",
+    [
+        ("ARCroco3DStereo(ARCroco3DStereoConfig(bogus=1))", "unknown model config field"),
+        ("__import__('os').system('echo hi')", "must look like"),
+        ("ARCroco3DStereo(ARCroco3DStereoConfig(state_size=__import__('os')))", "unsupported expression"),
+        ("ARCroco3DStereo(ARCroco3DStereoConfig(state_size=", "not valid syntax"),
+        (
+            "ARCroco3DStereo(ARCroco3DStereoConfig(pos_embed='cosine', pose_head=True, output_mode='pts3d+pose'))",
+            "pos_embed",
+        ),
+    ],
+)
 def test_bad_strings(text, needle):
     with pytest.raises(ValueError, match=needle):
         parse_config_string(text)
@@ -58,9 +63,19 @@ def test_head_dim_must_suit_rope():
     ModelConfig().replace(pos_embed="RoPE100", pose_head=True, output_mode="pts3d+pose").validate()
 
 
-@pytest.mark.parametrize("field,value", [("enc_depth", 1000000), ("dec_embed_dim", -64), ("state_size", 0),
-                                         ("enc_num_heads", 0), ("patch_size", 1000), ("dec_depth", 2.5),
-                                         ("img_size", (512, -1)), ("mlp_ratio", -4.0)])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("enc_depth", 1000000),
+        ("dec_embed_dim", -64),
+        ("state_size", 0),
+        ("enc_num_heads", 0),
+        ("patch_size", 1000),
+        ("dec_depth", 2.5),
+        ("img_size", (512, -1)),
+        ("mlp_ratio", -4.0),
+    ],
+)
 def test_out_of_range_fields_are_refused_before_tracing(field, value):
     import time
 
@@ -80,9 +95,17 @@ def test_hostile_config_in_a_checkpoint_is_one_cli_line(tmp_path, capsys):
     text = config_to_string(cut3r_512_dpt()).replace("enc_depth=24", "enc_depth=1000000")
     path = tmp_path / "bomb.pth"
     torch.save({"model": {"pose_token": torch.zeros(1, 1, 4)}, "args": argparse.Namespace(model=text)}, path)
-    for argv in (["convert", str(path), str(tmp_path / "out")],
-                 ["run", str(FIXTURES.parent.parent / "ttsa3r_jax" / "examples"), "--checkpoint", str(path),
-                  "--out", str(tmp_path / "run")]):
+    for argv in (
+        ["convert", str(path), str(tmp_path / "out")],
+        [
+            "run",
+            str(FIXTURES.parent.parent / "ttsa3r_jax" / "examples"),
+            "--checkpoint",
+            str(path),
+            "--out",
+            str(tmp_path / "run"),
+        ],
+    ):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert err.startswith("ttsa3r: error:") and err.count("\n") == 1 and "enc_depth=1000000" in err

@@ -12,16 +12,23 @@ import chex
 import jax
 import numpy as np
 import pytest
+from conftest import FIXTURES
 from flax.traverse_util import flatten_dict
 
 import ttsa3r_jax
-from ttsa3r_convert import (CheckpointError, ConversionError, convert_checkpoint, load_converted, params_to_state_dict,
-                     read_checkpoint, read_official, state_dict_to_params)
+from ttsa3r_convert import (
+    CheckpointError,
+    ConversionError,
+    convert_checkpoint,
+    load_converted,
+    params_to_state_dict,
+    read_checkpoint,
+    read_official,
+    state_dict_to_params,
+)
 from ttsa3r_convert.key_table import alias_target, classify, flax_shape
 from ttsa3r_jax.model.config import config_to_string, cut3r_224_linear, cut3r_512_dpt, parse_config_string
 from ttsa3r_jax.model.network import abstract_params
-
-from conftest import FIXTURES
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -42,8 +49,10 @@ def test_round_trip_is_bit_exact(name):
     assert all("alias" in why for why in unused.values())
 
 
-@pytest.mark.parametrize("manifest,preset", [("full_512_dpt_manifest.json", cut3r_512_dpt),
-                                             ("full_224_linear_manifest.json", cut3r_224_linear)])
+@pytest.mark.parametrize(
+    "manifest,preset",
+    [("full_512_dpt_manifest.json", cut3r_512_dpt), ("full_224_linear_manifest.json", cut3r_224_linear)],
+)
 def test_full_released_config_accounts_for_every_key(manifest, preset):
     info = json.loads((FIXTURES / manifest).read_text())
     cfg = parse_config_string(info["model"])
@@ -95,26 +104,37 @@ def test_converted_directory_loads_and_reconstructs_identically(tmp_path):
 
 def test_command_line_converter(tmp_path):
     dst = tmp_path / "out"
-    res = subprocess.run([sys.executable, "-m", "ttsa3r_convert", str(FIXTURES / "tiny_linear.pth"), str(dst)],
-                         capture_output=True, text=True, check=False)
+    res = subprocess.run(
+        [sys.executable, "-m", "ttsa3r_convert", str(FIXTURES / "tiny_linear.pth"), str(dst)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert res.returncode == 0, res.stderr
     assert (dst / "config.json").is_file() and (dst / "params").is_dir()
     assert "parameters" in res.stdout
-    res = subprocess.run([sys.executable, "-m", "ttsa3r_convert", str(FIXTURES / "tiny_linear.pth"), str(dst)],
-                         capture_output=True, text=True, check=False)
+    res = subprocess.run(
+        [sys.executable, "-m", "ttsa3r_convert", str(FIXTURES / "tiny_linear.pth"), str(dst)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert res.returncode == 2 and "not empty" in res.stderr and len(res.stderr.strip().splitlines()) == 1
 
 
 def test_the_converter_never_imports_torch(tmp_path):
-    code = ("import sys, ttsa3r_convert, ttsa3r_jax; "
-            f"ttsa3r_convert.convert_checkpoint({str(FIXTURES / 'tiny_dpt.pth')!r}, {str(tmp_path / 'm')!r}); "
-            "m = ttsa3r_jax.load_model(" + repr(str(tmp_path / 'm')) + "); "
-            "assert 'torch' not in sys.modules, 'torch imported'")
+    code = (
+        "import sys, ttsa3r_convert, ttsa3r_jax; "
+        f"ttsa3r_convert.convert_checkpoint({str(FIXTURES / 'tiny_dpt.pth')!r}, {str(tmp_path / 'm')!r}); "
+        "m = ttsa3r_jax.load_model(" + repr(str(tmp_path / "m")) + "); "
+        "assert 'torch' not in sys.modules, 'torch imported'"
+    )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
 
 
 # --- bad input ---------------------------------------------------------------------------------------------------
+
 
 def _sd_and_cfg():
     cfg, sd, _ = read_official(FIXTURES / "tiny_dpt.pth")
@@ -131,8 +151,13 @@ def test_missing_extra_and_misshaped_keys_are_all_listed():
     with pytest.raises(ConversionError) as err:
         state_dict_to_params(sd, cfg)
     msg = str(err.value)
-    for needle in ("enc_norm/scale", "dec_blocks_1/mlp/fc1/bias", "surprise.weight", "decoder_embed.weight",
-                   "pose_token is float64"):
+    for needle in (
+        "enc_norm/scale",
+        "dec_blocks_1/mlp/fc1/bias",
+        "surprise.weight",
+        "decoder_embed.weight",
+        "pose_token is float64",
+    ):
         assert needle in msg, needle
 
 

@@ -33,18 +33,21 @@ def _inputs(shape_q, shape_k, seed=0, spread=1.0):
 
 
 @needs_kernel
-@pytest.mark.parametrize("nq, nk, heads, dh", [
-    (768, 768, 16, 64),   # the released encoder at 512x384
-    (288, 768, 12, 64),   # image tokens reading the released state
-    (768, 289, 12, 64),   # state reading the image tokens and the pose token
-    (37, 50, 3, 16),      # nothing a multiple of the blocks
-    (1, 1, 1, 8),         # one query, one key
-    (7, 17, 2, 24),       # 24 channels: two 8-wide tails
-    (64, 64, 4, 32),      # the small default model's encoder
-])
+@pytest.mark.parametrize(
+    "nq, nk, heads, dh",
+    [
+        (768, 768, 16, 64),  # the released encoder at 512x384
+        (288, 768, 12, 64),  # image tokens reading the released state
+        (768, 289, 12, 64),  # state reading the image tokens and the pose token
+        (37, 50, 3, 16),  # nothing a multiple of the blocks
+        (1, 1, 1, 8),  # one query, one key
+        (7, 17, 2, 24),  # 24 channels: two 8-wide tails
+        (64, 64, 4, 32),  # the small default model's encoder
+    ],
+)
 def test_kernel_as_accurate_as_xlas_attention(nq, nk, heads, dh):
     q, k, v = _inputs((nq, heads, dh), (nk, heads, dh), seed=nq + nk)
-    scale = dh ** -0.5
+    scale = dh**-0.5
     ours = np.asarray(jax.jit(lambda q, k, v: kernel.attention(q, k, v, scale))(q, k, v))
     xla = np.asarray(jax.jit(lambda q, k, v: layers._explicit_attention(q, k, v, scale))(q, k, v))
     truth = _reference(q, k, v, scale)
@@ -90,7 +93,7 @@ def test_deterministic():
 @needs_kernel
 def test_gradient_is_the_explicit_attentions():
     q, k, v = _inputs((12, 2, 8), (10, 2, 8), seed=11)
-    loss = lambda f: (lambda q, k, v: jnp.sum(jnp.sin(f(q, k, v))))
+    loss = lambda f: lambda q, k, v: jnp.sum(jnp.sin(f(q, k, v)))
     fused = jax.grad(loss(lambda q, k, v: layers._kernel_attention(q, k, v, 0.3)), argnums=(0, 1, 2))(q, k, v)
     plain = jax.grad(loss(lambda q, k, v: layers._explicit_attention(q, k, v, 0.3)), argnums=(0, 1, 2))(q, k, v)
     for a, b in zip(fused, plain):
@@ -100,19 +103,28 @@ def test_gradient_is_the_explicit_attentions():
 @needs_kernel
 def test_the_model_uses_it_on_cpu_unless_switched_off(tiny_dpt):
     q, k, v = _inputs((20, 2, 8), (20, 2, 8))
-    hlo = lambda impl: jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.3, need_logits=False, impl=impl)[0]
-                               ).lower(q, k, v).as_text()
+    hlo = lambda impl: (
+        jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.3, need_logits=False, impl=impl)[0])
+        .lower(q, k, v)
+        .as_text()
+    )
     assert kernel.TARGET in hlo("auto") and kernel.TARGET in hlo("cpu_kernel")
     # the logits' path (what the gates read) and the bfloat16 path stay XLA's
     assert kernel.TARGET not in jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.3)[0]).lower(q, k, v).as_text()
-    assert kernel.TARGET not in jax.jit(lambda q, k, v: layers.attention(
-        q, k, v, 0.3, need_logits=False, dtype=jnp.bfloat16)[0]).lower(q, k, v).as_text()
+    assert (
+        kernel.TARGET
+        not in jax.jit(lambda q, k, v: layers.attention(q, k, v, 0.3, need_logits=False, dtype=jnp.bfloat16)[0])
+        .lower(q, k, v)
+        .as_text()
+    )
     q4 = q[..., :4]  # 4 channels per head: not a multiple of 8, XLA's attention
-    assert kernel.TARGET not in jax.jit(lambda q: layers.attention(q, q, q, 0.3, need_logits=False)[0]).lower(
-        q4).as_text()
+    assert (
+        kernel.TARGET not in jax.jit(lambda q: layers.attention(q, q, q, 0.3, need_logits=False)[0]).lower(q4).as_text()
+    )
     assert kernel.TARGET not in hlo("xla")
     # the model's config chooses it: the whole recurrence program with and without
-    from ttsa3r_jax.sequence import forward
+    from ttsa3r_jax.core.sequence import forward
+
     img = np.zeros((1, 32, 32, 3), np.float32)
     text = lambda cfg: jax.jit(lambda p: forward(p, cfg, img)[1]["depth"]).lower(tiny_dpt.params).as_text()
     assert kernel.TARGET in text(tiny_dpt.cfg)
@@ -122,7 +134,7 @@ def test_the_model_uses_it_on_cpu_unless_switched_off(tiny_dpt):
 def test_a_machine_that_cannot_build_it(tmp_path, monkeypatch):
     """A compiler that fails leaves no library in the cache; the switch-off variable is honoured."""
     fake = tmp_path / "bad-c++"
-    fake.write_text("#!/bin/sh\nif [ \"$1\" = --version ]; then echo fake 1.0; exit 0; fi\necho broken >&2\nexit 1\n")
+    fake.write_text('#!/bin/sh\nif [ "$1" = --version ]; then echo fake 1.0; exit 0; fi\necho broken >&2\nexit 1\n')
     fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
     monkeypatch.setenv("TTSA3R_KERNEL_CACHE", str(tmp_path / "cache"))
     with pytest.raises(RuntimeError, match="broken"):

@@ -7,13 +7,12 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import FIXTURES, golden, rel_err
 
 import ttsa3r_jax
-from ttsa3r_jax import gates
-from ttsa3r_jax.sequence import gather_views, run_views, schedule, start_state
-from ttsa3r_jax.recurrent import StepOptions, encode, initial_carry
-
-from conftest import FIXTURES, golden, rel_err
+from ttsa3r_jax.core import gates
+from ttsa3r_jax.core.recurrent import StepOptions, encode, initial_carry
+from ttsa3r_jax.core.sequence import gather_views, run_views, schedule, start_state
 
 REPORT = json.loads((FIXTURES / "crosscheck_report.json").read_text())
 
@@ -35,15 +34,18 @@ def test_recurrence_identities(tiny_dpt, images, mode):
         "state_in_t_eq_state_out_t-1": np.array_equal(s_in[1:], s_out[:-1]),
         "mem_out_eq_mem_cand": np.array_equal(mem_out, np.asarray(p.mem_cand)),  # memory never gated
         "state_in0_eq_state_init": np.array_equal(s_in[0], np.asarray(init.state)),
-        "pose_in0_eq_pose_token_param": np.array_equal(np.asarray(p.pose_in[0]),
-                                                       np.asarray(tiny_dpt.params["pose_token"][0, 0])),
+        "pose_in0_eq_pose_token_param": np.array_equal(
+            np.asarray(p.pose_in[0]), np.asarray(tiny_dpt.params["pose_token"][0, 0])
+        ),
         "mem_in0_eq_mem_param": np.array_equal(mem_in[0], np.asarray(tiny_dpt.params["pose_retriever"]["mem"][0])),
         "all_finite": all(np.isfinite(np.asarray(v)).all() for v in p.values()),
     }
     reported = REPORT["identities"][mode]
     assert {k: reported[k] for k in ours} == ours
-    assert np.array_equal(np.asarray(p.depth), np.asarray(p.pts3d_in_self_view)[..., 2]) == \
-        REPORT["demo_depth_equals_pts3d_self_z"]
+    assert (
+        np.array_equal(np.asarray(p.depth), np.asarray(p.pts3d_in_self_view)[..., 2])
+        == REPORT["demo_depth_equals_pts3d_self_z"]
+    )
     # not in the report, implied by the recurrence: memory chains like the state, the first view is ungated
     np.testing.assert_array_equal(mem_in[1:], mem_out[:-1])
     np.testing.assert_array_equal(np.asarray(p.update_rate[0]), 1.0)
@@ -67,21 +69,34 @@ def test_reset_paths(tiny_dpt, images, mode):
     dups = sched.duplicate
     opts = StepOptions(return_states=True)  # pose_param_after_reset=None: each rule's official path, our choice
     state = start_state(tiny_dpt.params, tiny_dpt.cfg, images.shape[1:3])
-    _, out = run_views(tiny_dpt.params, tiny_dpt.cfg, gates.gate_config(mode), state,
-                       gather_views(jnp, sched, jnp.asarray(images)), opts)
+    _, out = run_views(
+        tiny_dpt.params,
+        tiny_dpt.cfg,
+        gates.gate_config(mode),
+        state,
+        gather_views(jnp, sched, jnp.asarray(images)),
+        opts,
+    )
     token = np.asarray(tiny_dpt.params["pose_token"][0, 0])
     init = np.asarray(out["state_in"][0])
     after = np.flatnonzero(dups)
-    assert [np.array_equal(np.asarray(out["pose_in"][v]), token) for v in after] == \
-        REPORT["pose_in_after_reset_equals_frame0_pose_in"][f"{mode}_reset3"]
-    assert [float(np.max(np.abs(np.asarray(out["state_in"][v]) - init))) for v in after] == \
-        REPORT["reset_state_equals_init"][f"{mode}_reset3"]
+    assert [np.array_equal(np.asarray(out["pose_in"][v]), token) for v in after] == REPORT[
+        "pose_in_after_reset_equals_frame0_pose_in"
+    ][f"{mode}_reset3"]
+    assert [float(np.max(np.abs(np.asarray(out["state_in"][v]) - init))) for v in after] == REPORT[
+        "reset_state_equals_init"
+    ][f"{mode}_reset3"]
     for v in after:
         np.testing.assert_array_equal(np.asarray(out["update_rate"][v]), 1.0)
 
 
 def test_dropping_the_fp16_rounding_costs_what_the_report_says(tiny_dpt, images):
-    ours = max(rel_err(encode(tiny_dpt.params, tiny_dpt.cfg.replace(encoder_fp16_rope=False), images[t])[0],
-                       golden("tiny_dpt_inputs.npz")["enc_feat"][t])[0] for t in range(images.shape[0]))
+    ours = max(
+        rel_err(
+            encode(tiny_dpt.params, tiny_dpt.cfg.replace(encoder_fp16_rope=False), images[t])[0],
+            golden("tiny_dpt_inputs.npz")["enc_feat"][t],
+        )[0]
+        for t in range(images.shape[0])
+    )
     reported = REPORT["verify_nofp16"]["enc_feat_without_fp16_qk_cast_vs_golden_maxabs"]
     assert 0.8 * reported < ours < 1.25 * reported, (ours, reported)

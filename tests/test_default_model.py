@@ -32,7 +32,7 @@ def test_one_layout_bundled_and_the_other_written_on_demand(tmp_path):
     assert converted.cfg == model.cfg
     chex.assert_trees_all_equal(_numpy(converted.params), _numpy(model.params))
     size = DEFAULT_MODEL.stat().st_size
-    assert size <= 16 * 2 ** 20, f"default model is {size / 2 ** 20:.1f} MiB"
+    assert size <= 16 * 2**20, f"default model is {size / 2**20:.1f} MiB"
 
 
 @pytest.mark.slow
@@ -62,8 +62,9 @@ def test_export_writes_the_pth_and_its_card_without_torch(tmp_path):
     model = ttsa3r_jax.load_default_model()
     info = export(model.params, model.cfg, tmp_path / "bundle", meta={"steps": 1})
     assert info["n_parameters"] == sum(np.size(x) for x in jax.tree_util.tree_leaves(model.params))
-    assert sorted(p.name for p in (tmp_path / "bundle").iterdir()) == sorted([DEFAULT_MODEL.name,
-                                                                              DEFAULT_MODEL_CARD.name])
+    assert sorted(p.name for p in (tmp_path / "bundle").iterdir()) == sorted(
+        [DEFAULT_MODEL.name, DEFAULT_MODEL_CARD.name]
+    )
     assert json.loads((tmp_path / "bundle" / DEFAULT_MODEL_CARD.name).read_text())["steps"] == 1
     back = ttsa3r_jax.load_model(tmp_path / "bundle" / DEFAULT_MODEL.name, encoder_fp16_rope=False)
     assert back.cfg == model.cfg
@@ -78,8 +79,8 @@ def test_official_key_order_needs_no_test_fixture():
     the bundled .pth was written with them."""
     from pathlib import Path
 
-    from ttsa3r_jax.training.default_model import official_key_order
     from ttsa3r_convert.converter import params_to_state_dict, read_official
+    from ttsa3r_jax.training.default_model import official_key_order
 
     model = ttsa3r_jax.load_default_model()
     own = list(params_to_state_dict(jax.tree_util.tree_map(np.asarray, model.params)))

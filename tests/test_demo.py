@@ -11,11 +11,16 @@ import math
 import numpy as np
 import pytest
 
+from ttsa3r_jax.app import summary_plot
 from ttsa3r_jax.app.cli import main
 from ttsa3r_jax.assets import DEMO_SEQUENCE_DIR as DEMO_SEQUENCE
-from ttsa3r_jax.app import summary_plot
-from ttsa3r_jax.eval.sequence_metrics import (ate_alignment, depth_errors, ground_truth_in_prediction_frame,
-                                              in_first_camera, trajectory_errors)
+from ttsa3r_jax.eval.sequence_metrics import (
+    ate_alignment,
+    depth_errors,
+    ground_truth_in_prediction_frame,
+    in_first_camera,
+    trajectory_errors,
+)
 from ttsa3r_jax.synthetic import clips
 
 T, H, W = 16, 128, 128
@@ -65,7 +70,7 @@ def _finite_numbers(obj):
 def _sim3_ate(pred_c2w, gt_drawn, s):
     """The ATE from the trajectories as drawn in the prediction's world: s x the RMS of their centres' distances."""
     d = np.linalg.norm(np.asarray(pred_c2w, np.float64)[:, :3, 3] - gt_drawn[:, :3, 3], axis=1)
-    return s * np.sqrt(np.mean(d ** 2))
+    return s * np.sqrt(np.mean(d**2))
 
 
 def test_ground_truth_in_prediction_frame_is_the_ate_alignment():
@@ -95,8 +100,14 @@ def test_summary_with_ground_truth(tmp_path):
     depth = seq["depth"] * 0.5
     plain, truth = tmp_path / "plain.png", tmp_path / "truth.png"
     summary_plot.plot_summary(plain, pred_c2w, seq["frames"], depth)
-    summary_plot.plot_summary(truth, pred_c2w, seq["frames"], depth, truth_depth=seq["depth"] / 2,
-                              truth_cam_to_world=ground_truth_in_prediction_frame(pred_c2w, seq["cam_to_world"]))
+    summary_plot.plot_summary(
+        truth,
+        pred_c2w,
+        seq["frames"],
+        depth,
+        truth_depth=seq["depth"] / 2,
+        truth_cam_to_world=ground_truth_in_prediction_frame(pred_c2w, seq["cam_to_world"]),
+    )
     a, b = cv2.imread(str(plain)), cv2.imread(str(truth))
     assert a.shape[1] == b.shape[1] and b.shape[0] > a.shape[0] + 150 and b.std() > 0
     with pytest.raises(ValueError, match="truth_depth"):
@@ -128,7 +139,7 @@ def test_demo_scores_the_trained_model_against_ground_truth(tmp_path, capsys, mo
         assert len(res["per_frame"]) == T
         assert 0 <= res["delta"] <= 1 and res["abs_rel"] > 0 and res["ate_m"] >= 0
         errs = np.array([f["camera_error_m"] for f in res["per_frame"]])
-        assert np.sqrt(np.mean(errs ** 2)) == pytest.approx(res["ate_m"], rel=1e-6)  # ATE = RMS of the column
+        assert np.sqrt(np.mean(errs**2)) == pytest.approx(res["ate_m"], rel=1e-6)  # ATE = RMS of the column
         assert res["ate_pct"] == pytest.approx(100 * res["ate_m"] / m["extent_m"], rel=1e-9)
     assert tr["abs_rel"] < rn["abs_rel"], (tr["abs_rel"], rn["abs_rel"])  # the trained model sees the room
     assert tr["delta"] > rn["delta"], (tr["delta"], rn["delta"])

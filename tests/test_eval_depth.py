@@ -66,7 +66,9 @@ def test_scale_and_shift_matches_a_torch_adam_loop():
     _, s, t, info = D.align_depth(pred, gt, np.ones_like(gt, bool), "scale&shift", max_iters=300)
     # Independent torch reference of the documented rule: Adam(lr=1e-4) on (s, t), sum-L1 loss.
     p_t, g_t = torch.from_numpy(pred), torch.from_numpy(gt)
-    s_t = torch.tensor([float(np.sort(gt)[(gt.size - 1) // 2] / np.sort(pred)[(pred.size - 1) // 2])], requires_grad=True)
+    s_t = torch.tensor(
+        [float(np.sort(gt)[(gt.size - 1) // 2] / np.sort(pred)[(pred.size - 1) // 2])], requires_grad=True
+    )
     t_t = torch.zeros(1, requires_grad=True)
     opt = torch.optim.Adam([s_t, t_t], lr=1e-4)
     steps, last = 0, None
@@ -261,8 +263,10 @@ def _kitti_like_cases(seed=0, n=30000, count=3):
     rng = _rng(seed)
     for _ in range(count):
         p = rng.uniform(3, 30, n).astype(np.float32)
-        g = np.round((rng.uniform(0.5, 2) * p.astype(np.float64) + rng.uniform(-1, 1) + rng.laplace(0, 1.0, n))
-                     * 256) / 256
+        g = (
+            np.round((rng.uniform(0.5, 2) * p.astype(np.float64) + rng.uniform(-1, 1) + rng.laplace(0, 1.0, n)) * 256)
+            / 256
+        )
         keep = g > 0
         yield p[keep], g[keep]
 

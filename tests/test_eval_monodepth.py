@@ -10,13 +10,12 @@ from pathlib import Path
 import numpy as np
 import PIL.Image
 import pytest
+from conftest import eval_cli, eval_parser
 from scipy.spatial.transform import Rotation
 
-from ttsa3r_jax.eval import dumps, monodepth, runner
 from ttsa3r_jax.eval import depth_metrics as D
+from ttsa3r_jax.eval import dumps, monodepth, runner
 from ttsa3r_jax.eval.pose_metrics import solve_pose, weighted_procrustes
-
-from conftest import eval_cli, eval_parser
 
 FIXTURES = Path(__file__).parent / "fixtures"
 GOLDEN = FIXTURES / "eval_monodepth" / "monodepth_public.npz"
@@ -68,8 +67,9 @@ def test_golden_catches_the_traps(golden, ds, monkeypatch):
     if ds in ("sintel", "bonn"):
         monkeypatch.setitem(D.MONODEPTH_CAPS, ds, (None, None))
         res = _frames(golden, ds)
-        assert [r["valid_pixels"] for r in res] != golden[f"{ds}/valid_pixels"].tolist() or \
-            _max_rel([[r[k] for k in D.METRIC_KEYS] for r in res], ref) > 1e-2
+        assert [r["valid_pixels"] for r in res] != golden[f"{ds}/valid_pixels"].tolist() or _max_rel(
+            [[r[k] for k in D.METRIC_KEYS] for r in res], ref
+        ) > 1e-2
 
 
 # ------------------------------------------------------------------------------------- known answers
@@ -113,8 +113,9 @@ def test_preprocess_no_crop_resizes_instead_of_cropping(tmp_path):
     path = tmp_path / "a.png"
     PIL.Image.fromarray(rng.integers(0, 255, (218, 500, 3), dtype=np.uint8)).save(path)  # -> 512x223 -> 512x208
     ours = monodepth.preprocess_no_crop(path, 512)
-    img = PIL.Image.open(path).convert("RGB").resize((512, 223), PIL.Image.BICUBIC).resize((512, 208),
-                                                                                          PIL.Image.LANCZOS)
+    img = (
+        PIL.Image.open(path).convert("RGB").resize((512, 223), PIL.Image.BICUBIC).resize((512, 208), PIL.Image.LANCZOS)
+    )
     assert ours.shape == (208, 512, 3)
     assert np.array_equal(ours, (np.asarray(img, np.float32) / np.float32(255) - np.float32(0.5)) / np.float32(0.5))
     from ttsa3r_jax.images import preprocess_frame
@@ -229,8 +230,9 @@ def test_monodepth_end_to_end(tmp_path):
     like the official launch's."""
     nyu = make_nyu(tmp_path / "nyu")
     out = tmp_path / "out_nyu"
-    assert _eval("monodepth", "--dataset", "nyu", "--root", nyu, "--out", out, "--update", "cut3r,ttsa3r",
-                 "--dump") == 0
+    assert (
+        _eval("monodepth", "--dataset", "nyu", "--root", nyu, "--out", out, "--update", "cut3r,ttsa3r", "--dump") == 0
+    )
     rows = _rows(out / "results.csv")
     assert [r["setting"] for r in rows] == ["cut3r", "ttsa3r (tau=1.5)"]
     # one view is decoded from the initial state: every rule gives the same numbers
@@ -249,8 +251,9 @@ def test_monodepth_end_to_end(tmp_path):
     # the average is the pixel-weighted mean of the frames
     frames = [r for r in per if r["setting"] == "cut3r"]
     w = np.array([float(r["valid_pixels"]) for r in frames])
-    assert math.isclose(float(rows[0]["RMSE"]), float(np.average([float(r["RMSE"]) for r in frames], weights=w)),
-                        rel_tol=1e-12)
+    assert math.isclose(
+        float(rows[0]["RMSE"]), float(np.average([float(r["RMSE"]) for r in frames], weights=w)), rel_tol=1e-12
+    )
     info = json.loads((out / "run_info.json").read_text(encoding="utf-8"))
     assert "crop=False" in info["protocol"]["input"] and info["protocol"]["gt_valid_mask"] == "gt > 0"
     md = (out / "results.md").read_text(encoding="utf-8")
@@ -258,11 +261,26 @@ def test_monodepth_end_to_end(tmp_path):
 
     kitti = make_kitti(tmp_path / "kitti")
     out = tmp_path / "out_kitti"
-    assert _eval("monodepth", "--dataset", "kitti", "--root", kitti, "--out", out, "--update", "cut3r", "--dump",
-                 "--batch-sequences", 2) == 0
-    assert sorted(p.relative_to(out / "predictions" / "cut3r").as_posix()
-                  for p in (out / "predictions").rglob("*.npy")) == \
-        ["d1/0000000000depth.npy", "d1/0000000001depth.npy", "d2/0000000000depth.npy", "d2/0000000001depth.npy"]
+    assert (
+        _eval(
+            "monodepth",
+            "--dataset",
+            "kitti",
+            "--root",
+            kitti,
+            "--out",
+            out,
+            "--update",
+            "cut3r",
+            "--dump",
+            "--batch-sequences",
+            2,
+        )
+        == 0
+    )
+    assert sorted(
+        p.relative_to(out / "predictions" / "cut3r").as_posix() for p in (out / "predictions").rglob("*.npy")
+    ) == ["d1/0000000000depth.npy", "d1/0000000001depth.npy", "d2/0000000000depth.npy", "d2/0000000001depth.npy"]
     (row,) = _rows(out / "results.csv")
     assert int(row["num_frames"]) == 4 and 0 < int(row["valid_pixels"]) < 4 * 30 * 50
 
@@ -299,8 +317,24 @@ def test_pose_solve_pose_stride_and_dumps(tmp_path, monkeypatch):
 
     monkeypatch.setattr(runner, "predict", spy)
     out = tmp_path / "pose"
-    assert _eval("pose", "--dataset", "tum", "--root", tum, "--out", out, "--update", "cut3r", "--solve-pose",
-                 "--pose-eval-stride", 2, "--dump") == 0
+    assert (
+        _eval(
+            "pose",
+            "--dataset",
+            "tum",
+            "--root",
+            tum,
+            "--out",
+            out,
+            "--update",
+            "cut3r",
+            "--solve-pose",
+            "--pose-eval-stride",
+            2,
+            "--dump",
+        )
+        == 0
+    )
     assert seen == [(3, ("cam_to_world",) + runner.SOLVE_POSE_KEYS + ("focal",))]  # frames [::2] of 6
     info = json.loads((out / "run_info.json").read_text(encoding="utf-8"))
     assert info["protocol"]["pose_eval_stride"] == 2 and "Procrustes" in info["protocol"]["prediction"]
@@ -318,8 +352,10 @@ def test_pose_solve_pose_stride_and_dumps(tmp_path, monkeypatch):
     # the Procrustes poses are the ones scored: re-derive them from the same run's points
     seen.clear()
     out2 = tmp_path / "pose_head"
-    assert _eval("pose", "--dataset", "tum", "--root", tum, "--out", out2, "--update", "cut3r",
-                 "--pose-eval-stride", 2) == 0
+    assert (
+        _eval("pose", "--dataset", "tum", "--root", tum, "--out", out2, "--update", "cut3r", "--pose-eval-stride", 2)
+        == 0
+    )
     assert seen == [(3, ("cam_to_world",))]
     assert _rows(out2 / "per_sequence.csv")[0]["ate"] != row["ate"]
 
@@ -352,8 +388,9 @@ def test_revisit_and_freeze_reach_reconstruct(tmp_path, monkeypatch):
     model = load_model_cached(CKPT)
     rng = np.random.default_rng(6)
     images = rng.uniform(-1, 1, (2, 32, 64, 3)).astype(np.float32)
-    cfg = runner.EvalConfig("pose", "tum", str(tmp_path), CKPT, runner.expand_settings(["cut3r"], []),
-                            revisit=2, freeze=True)
+    cfg = runner.EvalConfig(
+        "pose", "tum", str(tmp_path), CKPT, runner.expand_settings(["cut3r"], []), revisit=2, freeze=True
+    )
     (got,) = runner._predict_group(model, [images], cfg, ["depth"], runner.Timer())
     ref = reconstruct(model, images, "cut3r", revisit=2, freeze=True, outputs=["depth"])
     plain = reconstruct(model, images, "cut3r", outputs=["depth"])
@@ -371,15 +408,31 @@ def test_revisit_and_freeze_reach_reconstruct(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "predict", spy)
     nyu = make_nyu(tmp_path / "nyu", n=1)
     out = tmp_path / "out"
-    assert _eval("monodepth", "--dataset", "nyu", "--root", nyu, "--out", out, "--update", "cut3r,ttt3r",
-                 "--revisit", 2, "--freeze") == 0
+    assert (
+        _eval(
+            "monodepth",
+            "--dataset",
+            "nyu",
+            "--root",
+            nyu,
+            "--out",
+            out,
+            "--update",
+            "cut3r,ttt3r",
+            "--revisit",
+            2,
+            "--freeze",
+        )
+        == 0
+    )
     assert seen == [{"revisit": 2, "freeze": True}]
     rows = _rows(out / "results.csv")
     # every rule writes its first view whole (rate 1): one image revisited reads the same state under each rule
     assert rows[0]["Abs Rel"] == rows[1]["Abs Rel"]
     info = json.loads((out / "run_info.json").read_text(encoding="utf-8"))
-    assert info["protocol"]["revisit"] == ("each clip fed 2 times, the last pass scored; "
-                                           "state frozen after the first pass")
+    assert info["protocol"]["revisit"] == (
+        "each clip fed 2 times, the last pass scored; state frozen after the first pass"
+    )
 
 
 def make_bonn(root, n=2):
@@ -406,8 +459,23 @@ def test_video_depth_resizes_inputs_and_dumps_frames(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "load_frames", spy)
     root = make_bonn(tmp_path / "bonn")
     out = tmp_path / "out"
-    assert _eval("video_depth", "--dataset", "bonn", "--root", root, "--out", out, "--update", "cut3r",
-                 "--sequences", "balloon2", "--dump") == 0
+    assert (
+        _eval(
+            "video_depth",
+            "--dataset",
+            "bonn",
+            "--root",
+            root,
+            "--out",
+            out,
+            "--update",
+            "cut3r",
+            "--sequences",
+            "balloon2",
+            "--dump",
+        )
+        == 0
+    )
     assert crops == [False]
     frames = sorted((out / "predictions" / "cut3r" / "balloon2").glob("*.npy"))
     assert [f.name for f in frames] == ["frame_0000.npy", "frame_0001.npy"]
@@ -415,8 +483,9 @@ def test_video_depth_resizes_inputs_and_dumps_frames(tmp_path, monkeypatch):
     assert pred.dtype == np.float32 and pred.shape == (2, 32, 64)  # 72x40 -> 64x36 -> resized to 64x32
     from ttsa3r_jax.eval import datasets as DS
 
-    gt = DS.read_depth_sequence("bonn", sorted(str(p) for p in (root / "rgbd_bonn_dataset" / "rgbd_bonn_balloon2"
-                                                                 / "depth_110").glob("*.png")))
+    gt = DS.read_depth_sequence(
+        "bonn", sorted(str(p) for p in (root / "rgbd_bonn_dataset" / "rgbd_bonn_balloon2" / "depth_110").glob("*.png"))
+    )
     ref = D.depth_metrics(pred, gt, "scale", max_depth=70)
     (row,) = _rows(out / "results.csv")
     assert all(float(row[k]) == ref[k] for k in D.METRIC_KEYS)
@@ -441,11 +510,16 @@ def test_pred_traj_equals_the_evo_trajectory_the_official_writer_prints():
         c2w[i, :3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
         c2w[i, :3, 3] = rng.normal(size=3)
     quat = Rotation.from_matrix(c2w[:, :3, :3]).as_quat()
-    traj = evo_traj.PoseTrajectory3D(positions_xyz=c2w[:, :3, 3].astype(np.float64),
-                                     orientations_quat_wxyz=quat[:, [3, 0, 1, 2]],
-                                     timestamps=np.arange(5).astype(float))
-    ref = "".join(f"{traj.timestamps[i]} {' '.join(map(str, traj.positions_xyz[i]))} "
-                  f"{' '.join(map(str, traj.orientations_quat_wxyz[i]))}\n" for i in range(5))
+    traj = evo_traj.PoseTrajectory3D(
+        positions_xyz=c2w[:, :3, 3].astype(np.float64),
+        orientations_quat_wxyz=quat[:, [3, 0, 1, 2]],
+        timestamps=np.arange(5).astype(float),
+    )
+    ref = "".join(
+        f"{traj.timestamps[i]} {' '.join(map(str, traj.positions_xyz[i]))} "
+        f"{' '.join(map(str, traj.orientations_quat_wxyz[i]))}\n"
+        for i in range(5)
+    )
     assert dumps.tum_lines(c2w) == ref
 
 

@@ -60,7 +60,7 @@ def test_tum_round_trip():
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_matches_evo(seed):
-    evo = pytest.importorskip("evo")
+    pytest.importorskip("evo")
     from evo import main_ape, main_rpe
     from evo.core.metrics import PoseRelation, Unit
     from evo.core.trajectory import PoseTrajectory3D
@@ -72,7 +72,9 @@ def test_matches_evo(seed):
 
     def traj(c2w):
         tum = PM.c2w_to_tum(c2w)
-        return PoseTrajectory3D(positions_xyz=tum[:, :3], orientations_quat_wxyz=tum[:, 3:], timestamps=np.arange(n, dtype=float))
+        return PoseTrajectory3D(
+            positions_xyz=tum[:, :3], orientations_quat_wxyz=tum[:, 3:], timestamps=np.arange(n, dtype=float)
+        )
 
     ref, est = traj(gt), traj(pred)
     # Same calls and order as the official eval_metrics (est is aligned in place by the APE call).

@@ -11,12 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import eval_cli, eval_parser
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from ttsa3r_jax.eval import cli, report, runner
-
-from conftest import eval_cli, eval_parser
 
 FIXTURES = Path(__file__).parent / "fixtures"
 CKPT = str(FIXTURES / "tiny_dpt.pth")
@@ -77,7 +76,9 @@ def make_bonn(root, seqs=("balloon2", "crowd2"), n=T):
     return root
 
 
-def make_tum(root, lengths=(90,), n=T, seqs=("rgbd_dataset_freiburg3_walking_xyz", "rgbd_dataset_freiburg3_sitting_static")):
+def make_tum(
+    root, lengths=(90,), n=T, seqs=("rgbd_dataset_freiburg3_walking_xyz", "rgbd_dataset_freiburg3_sitting_static")
+):
     rng = np.random.default_rng(1)
     for k, seq in enumerate(seqs):
         for length in lengths:
@@ -170,7 +171,10 @@ def test_input_geometry_matches_image_preprocessing(w, h, size):
 
 def test_video_depth_bonn(data):
     out = data["out"] / "depth"
-    assert _eval("video_depth", "--dataset", "bonn", "--root", data["bonn"], "--out", out, "--max-sequences", 2, *SETTINGS) == 0
+    assert (
+        _eval("video_depth", "--dataset", "bonn", "--root", data["bonn"], "--out", out, "--max-sequences", 2, *SETTINGS)
+        == 0
+    )
     rows, md, info = _check_report(out, LABELS, ["Abs Rel", "δ < 1.25", "RMSE"])
     p = info["protocol"]
     assert p["alignment"] == "scale" and "gt < 70" in p["gt_valid_mask"] and "raw[30::1][:110]" in p["frames"]
@@ -183,20 +187,39 @@ def test_video_depth_bonn(data):
 
 def test_pose_tum_and_sweep_equals_plain_reconstruct(data):
     out = data["out"] / "pose"
-    assert _eval("pose", "--dataset", "tum", "--root", data["tum"], "--out", out, "--max-sequences", 1,
-                 *SETTINGS) == 0
+    assert _eval("pose", "--dataset", "tum", "--root", data["tum"], "--out", out, "--max-sequences", 1, *SETTINGS) == 0
     rows, md, info = _check_report(out, LABELS, ["ate", "rpe_trans", "rpe_rot"])
     assert "Umeyama" in info["protocol"]["ate"] and "6 decimals" in info["protocol"]["sequence_average"]
     assert "reconstruct_sweep" in info["protocol"]["execution"]
 
     single = data["out"] / "pose_single"
-    assert _eval("pose", "--dataset", "tum", "--root", data["tum"], "--out", single, "--update", "ttsa3r",
-                 "--tau", "2.0", "--no-sweep", "--max-sequences", 1) == 0
+    assert (
+        _eval(
+            "pose",
+            "--dataset",
+            "tum",
+            "--root",
+            data["tum"],
+            "--out",
+            single,
+            "--update",
+            "ttsa3r",
+            "--tau",
+            "2.0",
+            "--no-sweep",
+            "--max-sequences",
+            1,
+        )
+        == 0
+    )
     info1 = json.loads((single / "run_info.json").read_text(encoding="utf-8"))
     assert "one reconstruct call per setting" in info1["protocol"]["execution"]
     (plain,) = _rows(single / "per_sequence.csv")
-    (swept,) = [r for r in _rows(out / "per_sequence.csv")
-                if r["setting"] == "ttsa3r (tau=2)" and r["sequence"] == plain["sequence"]]
+    (swept,) = [
+        r
+        for r in _rows(out / "per_sequence.csv")
+        if r["setting"] == "ttsa3r (tau=2)" and r["sequence"] == plain["sequence"]
+    ]
     for k in ("ate", "rpe_trans", "rpe_rot", "sim3_scale"):
         a, b = _num(plain[k]), _num(swept[k])
         assert math.isfinite(a) and abs(a - b) <= 1e-5 * max(1.0, abs(b)), (k, a, b)
@@ -204,8 +227,27 @@ def test_pose_tum_and_sweep_equals_plain_reconstruct(data):
 
 def test_recon_7scenes(data):
     out = data["out"] / "recon"
-    assert _eval("recon", "--dataset", "7scenes", "--root", data["7scenes"], "--out", out, "--kf-every", "1",
-                 "--max-frames", T, "--crop", 32, "--icp-backend", "numpy", *SETTINGS) == 0
+    assert (
+        _eval(
+            "recon",
+            "--dataset",
+            "7scenes",
+            "--root",
+            data["7scenes"],
+            "--out",
+            out,
+            "--kf-every",
+            "1",
+            "--max-frames",
+            T,
+            "--crop",
+            32,
+            "--icp-backend",
+            "numpy",
+            *SETTINGS,
+        )
+        == 0
+    )
     rows, md, info = _check_report(out, LABELS, ["acc", "comp", "nc", "acc_med"])
     p = info["protocol"]
     assert p["icp_threshold"] == 0.1 and "numpy" in p["icp"] and p["kdtree"] == "scipy cKDTree"
@@ -227,8 +269,9 @@ def test_long_tum(data, monkeypatch):
     out = data["out"] / "long"
     # the default reset baseline (every 100 frames) never fires on 3 frames, which keeps the test to the
     # programs compiled by the other tests; the spy checks that the baseline really asks for the resets
-    assert _eval("long", "--dataset", "tum", "--root", data["long_tum"], "--out", out, "--lengths", "2,3",
-                 *SETTINGS) == 0
+    assert (
+        _eval("long", "--dataset", "tum", "--root", data["long_tum"], "--out", out, "--lengths", "2,3", *SETTINGS) == 0
+    )
     assert calls == [("cut3r", 100, T)]  # prefix mode: one run of the longest clip; the sweep is not a plain call
     rows = _rows(out / "results.csv")
     labels = LABELS + ["cut3r + reset@100"]
@@ -255,13 +298,45 @@ def test_long_tum(data, monkeypatch):
 def test_long_folders_mode_matches_prefix_mode(data):
     """Official per-length folders (one run per length) give the prefix-mode numbers (causal model)."""
     out = data["out"] / "long_folders"
-    assert _eval("long", "--dataset", "tum", "--root", data["long_tum"], "--out", out, "--lengths", T,
-                 "--long-source", "folders", "--reset-baseline", 0, *SETTINGS) == 0
+    assert (
+        _eval(
+            "long",
+            "--dataset",
+            "tum",
+            "--root",
+            data["long_tum"],
+            "--out",
+            out,
+            "--lengths",
+            T,
+            "--long-source",
+            "folders",
+            "--reset-baseline",
+            0,
+            *SETTINGS,
+        )
+        == 0
+    )
     rows = _rows(out / "results.csv")
     assert [r["setting"] for r in rows] == LABELS
     ref = data["out"] / "long_prefix"
-    assert _eval("long", "--dataset", "tum", "--root", data["long_tum"], "--out", ref, "--lengths", f"2,{T}",
-                 "--reset-baseline", 0, *SETTINGS) == 0
+    assert (
+        _eval(
+            "long",
+            "--dataset",
+            "tum",
+            "--root",
+            data["long_tum"],
+            "--out",
+            ref,
+            "--lengths",
+            f"2,{T}",
+            "--reset-baseline",
+            0,
+            *SETTINGS,
+        )
+        == 0
+    )
     prefix = {r["setting"]: r for r in _rows(ref / "results.csv") if r["length"] == str(T)}
     for r in rows:
         a, b = _num(r["ate"]), _num(prefix[r["setting"]]["ate"])
@@ -303,10 +378,17 @@ def test_task_specific_options_rejected(data, capsys):
 
 
 def test_atomic_write_replaces_earlier_report(tmp_path):
-    res = runner.EvalResult("pose", "tum", ["ate"], [{"setting": "a", "ate": 1.0}], [], {"x": 1},
-                            {"fps": 1.0, "frames": 1})
-    info = {"timing": res.timing, "checkpoint": "c", "checkpoint_sha256": "0" * 64, "devices": ["cpu"],
-            "software": {"jax": "1"}, "created_utc": "now"}
+    res = runner.EvalResult(
+        "pose", "tum", ["ate"], [{"setting": "a", "ate": 1.0}], [], {"x": 1}, {"fps": 1.0, "frames": 1}
+    )
+    info = {
+        "timing": res.timing,
+        "checkpoint": "c",
+        "checkpoint_sha256": "0" * 64,
+        "devices": ["cpu"],
+        "software": {"jax": "1"},
+        "created_utc": "now",
+    }
     out = tmp_path / "r"
     report.write_report(res, out, info)
     res.rows[0]["ate"] = 2.0

@@ -415,8 +415,16 @@ def test_colmap_per_camera_and_header_only(tmp_path, scene):
 
 
 def check_transforms_schema(meta, n):
-    for key, typ in [("camera_model", str), ("fl_x", float), ("fl_y", float), ("cx", float), ("cy", float),
-                     ("w", int), ("h", int), ("frames", list)]:
+    for key, typ in [
+        ("camera_model", str),
+        ("fl_x", float),
+        ("fl_y", float),
+        ("cx", float),
+        ("cy", float),
+        ("w", int),
+        ("h", int),
+        ("frames", list),
+    ]:
         assert isinstance(meta[key], typ) and not isinstance(meta[key], bool), key
     assert meta["camera_model"] == "OPENCV" and len(meta["frames"]) == n
     for fr in meta["frames"]:
@@ -651,9 +659,35 @@ def _points3d_by_loop(pts, col):
 
 def test_colmap_points3d_byte_identical_to_the_loop(tmp_path):
     rng = np.random.default_rng(11)
-    special = np.array([0.0, -0.0, 1.0, -1.0, 1e-4, 9.99999e-5, 1e-5, 0.5, 123456789.0, 1234567890.0, 999999999.5,
-                        1e9, 1e8, 1e16, 3.4e38, -3.4e38, 2.0**-149, 1.17549435e-38, 99999.9999, 0.1, 1 / 3,
-                        np.nan, np.inf, -np.inf], np.float64)
+    special = np.array(
+        [
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            1e-4,
+            9.99999e-5,
+            1e-5,
+            0.5,
+            123456789.0,
+            1234567890.0,
+            999999999.5,
+            1e9,
+            1e8,
+            1e16,
+            3.4e38,
+            -3.4e38,
+            2.0**-149,
+            1.17549435e-38,
+            99999.9999,
+            0.1,
+            1 / 3,
+            np.nan,
+            np.inf,
+            -np.inf,
+        ],
+        np.float64,
+    )
     with np.errstate(over="ignore"):
         wide = 10.0 ** rng.uniform(-44, 38, 3000) * rng.choice([-1.0, 1.0], 3000)
     vals = np.concatenate([special, rng.normal(0, 20, 6000), rng.normal(0, 1e-3, 3000), wide])

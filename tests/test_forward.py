@@ -9,11 +9,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import golden
 
 import ttsa3r_jax
-from ttsa3r_jax.sequence import forward
-
-from conftest import golden
+from ttsa3r_jax.core.sequence import forward
 
 
 @pytest.fixture(scope="module")
@@ -29,11 +28,12 @@ def _primitives(jaxpr) -> set:
         for eqn in j.eqns:
             names.add(eqn.primitive.name)
             for v in eqn.params.values():
-                for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                for sub in v if isinstance(v, (tuple, list)) else (v,):
                     if isinstance(sub, jax.extend.core.ClosedJaxpr):
                         walk(sub.jaxpr)
                     elif isinstance(sub, jax.extend.core.Jaxpr):
                         walk(sub)
+
     walk(jaxpr.jaxpr)
     return names
 
@@ -52,15 +52,21 @@ def test_forward_equals_reconstruct(tiny_dpt, images):
     assert sorted(out) == sorted(ref)
     for key in ref:
         assert isinstance(out[key], jax.Array)
-        np.testing.assert_allclose(np.asarray(out[key]), ref[key], rtol=0,
-                                   atol=1e-6 * max(1.0, np.abs(ref[key]).max()), err_msg=key)
+        np.testing.assert_allclose(
+            np.asarray(out[key]), ref[key], rtol=0, atol=1e-6 * max(1.0, np.abs(ref[key]).max()), err_msg=key
+        )
     np.testing.assert_allclose(np.asarray(state.carry.state), np.asarray(ref.final_state.carry.state), atol=1e-6)
 
 
 def test_vmap_over_tau(tiny_dpt, images):
     taus = jnp.asarray([0.5, 2.0])
-    depth = jax.jit(jax.vmap(lambda t: forward(tiny_dpt.params, tiny_dpt.cfg, images, update="ttsa3r", tau=t,
-                                               outputs=("depth",))[1]["depth"]))(taus)
+    depth = jax.jit(
+        jax.vmap(
+            lambda t: forward(tiny_dpt.params, tiny_dpt.cfg, images, update="ttsa3r", tau=t, outputs=("depth",))[1][
+                "depth"
+            ]
+        )
+    )(taus)
     for i, tau in enumerate((0.5, 2.0)):
         ref = ttsa3r_jax.reconstruct(tiny_dpt, images, "ttsa3r", tau=tau, outputs=("depth",))["depth"]
         np.testing.assert_allclose(np.asarray(depth[i]), ref, rtol=0, atol=2e-6 * np.abs(ref).max())
@@ -82,8 +88,9 @@ def test_grad_agrees_with_a_finite_difference(tiny_dpt, images):
 
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)))(1.0, 1.5)
     f = jax.jit(loss)
-    for i, (args_plus, args_minus, h) in enumerate([((1.0 + 1e-2, 1.5), (1.0 - 1e-2, 1.5), 1e-2),
-                                                    ((1.0, 1.5 + 5e-2), (1.0, 1.5 - 5e-2), 5e-2)]):
+    for i, (args_plus, args_minus, h) in enumerate(
+        [((1.0 + 1e-2, 1.5), (1.0 - 1e-2, 1.5), 1e-2), ((1.0, 1.5 + 5e-2), (1.0, 1.5 - 5e-2), 5e-2)]
+    ):
         fd = (float(f(*args_plus)) - float(f(*args_minus))) / (2 * h)
         assert np.isfinite(float(grad[i]))
         assert abs(float(grad[i]) - fd) <= 0.02 * abs(fd) + 1e-5, (i, float(grad[i]), fd)

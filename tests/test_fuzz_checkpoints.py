@@ -17,7 +17,6 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import pytest
-
 from fuzz_checkpoints import generate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,19 +42,39 @@ def fuzz_run(tmp_path_factory):
     cli.append(next(c.name for c in cases if "dec_embed_dim_neg" in c.name))
     procs = []
     for w in range(WORKERS):
-        (tmp / f"spec_{w}.json").write_text(json.dumps({"worker": w, "workers": WORKERS, "tmp": str(tmp),
-                                                        "cli": cli[w::WORKERS]}))
-        procs.append(subprocess.Popen(
-            [sys.executable, str(Path(__file__).with_name("fuzz_checkpoints.py")), "worker",
-             str(tmp / f"spec_{w}.json"), str(tmp / f"results_{w}.jsonl"), str(ADDRESS_SPACE), str(CASE_SECONDS)],
-            cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT)),
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        (tmp / f"spec_{w}.json").write_text(
+            json.dumps({"worker": w, "workers": WORKERS, "tmp": str(tmp), "cli": cli[w::WORKERS]})
+        )
+        procs.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    str(Path(__file__).with_name("fuzz_checkpoints.py")),
+                    "worker",
+                    str(tmp / f"spec_{w}.json"),
+                    str(tmp / f"results_{w}.jsonl"),
+                    str(ADDRESS_SPACE),
+                    str(CASE_SECONDS),
+                ],
+                cwd=ROOT,
+                env=dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT)),
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+        )
     # meanwhile, the real console entry point once: exit status 2, one error line, nothing written
     hostile = tmp / "console_case.pth"
     hostile.write_bytes(next(c for c in cases if "enc_depth_1e6" in c.name).data)
     dst = tmp / "out_console"
-    console = subprocess.run([sys.executable, "-m", "ttsa3r_jax", "convert", str(hostile), str(dst)], cwd=ROOT,
-                             capture_output=True, text=True, env=dict(os.environ, JAX_PLATFORMS="cpu"), timeout=300)
+    console = subprocess.run(
+        [sys.executable, "-m", "ttsa3r_jax", "convert", str(hostile), str(dst)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+        timeout=300,
+    )
     hostile.unlink()
     errors = []
     for w, proc in enumerate(procs):
@@ -68,8 +87,15 @@ def fuzz_run(tmp_path_factory):
         if path.exists():
             results += [json.loads(line) for line in path.read_text().splitlines()]
     elapsed = time.perf_counter() - t0
-    return {"cases": cases, "results": results, "errors": errors, "console": console, "console_dst": dst,
-            "elapsed": elapsed, "tmp": tmp}
+    return {
+        "cases": cases,
+        "results": results,
+        "errors": errors,
+        "console": console,
+        "console_dst": dst,
+        "elapsed": elapsed,
+        "tmp": tmp,
+    }
 
 
 def test_fuzz_cases_end_in_one_clear_error(fuzz_run):
@@ -107,15 +133,25 @@ def test_fuzz_cases_end_in_one_clear_error(fuzz_run):
             problems.append(f"{where}: peak RSS {r['peak_over_start'] / 2**20:.0f} MiB above its start")
     summary = {cls: dict(c) for cls, c in tally.items()}
     loads = [results[c.name] for c in cases if results[c.name]["outcome"] == "ok"]
-    print(f"\nfuzz: {len(cases)} cases in {fuzz_run['elapsed']:.1f} s; {len(loads)} loaded (all well-formed, "
-          f"{sum(r['identical'] for r in loads)} bit-identical to the fixture); outcomes by class: {json.dumps(summary)}")
+    print(
+        f"\nfuzz: {len(cases)} cases in {fuzz_run['elapsed']:.1f} s; {len(loads)} loaded (all well-formed, "
+        f"{sum(r['identical'] for r in loads)} bit-identical to the fixture); outcomes by class: {json.dumps(summary)}"
+    )
     assert not problems, "\n".join(problems[:30])
     loaded = sum(c["ok"] for c in tally.values())
     assert loaded == sum(1 for c in cases if results[c.name]["outcome"] == "ok")
     assert tally["baseline"]["ok"] == 3 and tally["record_shuffles"]["ok"] == 5  # the harmless rewrites load
     # every targeted class is refused in every case
-    for cls in ("stride_amplification", "bad_strides", "view_past_storage", "container_bombs", "config_bombs",
-                "wrong_dtypes", "structure", "truncation"):
+    for cls in (
+        "stride_amplification",
+        "bad_strides",
+        "view_past_storage",
+        "container_bombs",
+        "config_bombs",
+        "wrong_dtypes",
+        "structure",
+        "truncation",
+    ):
         assert tally[cls]["ok"] <= sum(1 for c in cases if c.cls == cls and c.expect != "error"), cls
     assert all(results[c.name]["peak_over_start"] is not None for c in cases[:1]), "VmHWM could not be reset"
 

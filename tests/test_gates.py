@@ -1,4 +1,4 @@
-"""Parity and property tests of the state-update rules in ttsa3r_jax.gates against the official golden data."""
+"""Parity and property tests of the state-update rules in ttsa3r_jax.core.gates against the official golden data."""
 
 import argparse
 from pathlib import Path
@@ -10,8 +10,8 @@ import pytest
 
 jax.config.update("jax_default_matmul_precision", "highest")
 
-from ttsa3r_jax import gates  # noqa: E402
-from ttsa3r_jax.gates import GateInputs, apply_update, gate_config, stack_gate_configs, update_rate  # noqa: E402
+from ttsa3r_jax.core import gates  # noqa: E402
+from ttsa3r_jax.core.gates import GateInputs, apply_update, gate_config, stack_gate_configs, update_rate  # noqa: E402
 
 FIXTURES = Path(__file__).parent / "fixtures"
 BAR = 1e-5  # max abs err / max |golden|
@@ -54,9 +54,15 @@ class Parity:
 
 def inputs_from_logits(logits, cand, prev_cand, feat, prev_feat, first=False) -> GateInputs:
     logit_mean, abs_logit_mean = gates.cross_attention_summary(jnp.asarray(logits))
-    return GateInputs(cand=jnp.asarray(cand), prev_cand=jnp.asarray(prev_cand), feat=jnp.asarray(feat),
-                      prev_feat=jnp.asarray(prev_feat), logit_mean=logit_mean, abs_logit_mean=abs_logit_mean,
-                      first=jnp.asarray(first))
+    return GateInputs(
+        cand=jnp.asarray(cand),
+        prev_cand=jnp.asarray(prev_cand),
+        feat=jnp.asarray(feat),
+        prev_feat=jnp.asarray(prev_feat),
+        logit_mean=logit_mean,
+        abs_logit_mean=abs_logit_mean,
+        first=jnp.asarray(first),
+    )
 
 
 def views_to_frames(reset_flag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -80,15 +86,19 @@ def test_dpt_ttsa3r_matches_official():
     gate = gate_config("ttsa3r")
     report = Parity("tiny_dpt ttsa3r, t=1..5")
     for t in range(1, feat.shape[0]):
-        x = inputs_from_logits(gold["cross_attn_state_logits"][t], gold["state_cand"][t], gold["state_cand"][t - 1],
-                               feat[t], feat[t - 1])
+        x = inputs_from_logits(
+            gold["cross_attn_state_logits"][t], gold["state_cand"][t], gold["state_cand"][t - 1], feat[t], feat[t - 1]
+        )
         out = update_rate_jit(gate, x)
         report.add("update_rate", out["update_rate"], gold["update_rate"][t])
         for key in ("temporal_mask", "spatial_mask", "state_change", "feat_dissimilarity", "spatial_signal"):
             report.add(key, out[key], gold[f"ttsa_{key}"][t])
-        report.add("attn_magnitude", gates.attention_magnitude(x.logit_mean, x.abs_logit_mean),
-                    gold["ttsa_attn_magnitude"][t])
-        new_state = apply_update(out["update_rate"], jnp.asarray(gold["state_cand"][t]), jnp.asarray(gold["state_in"][t]))
+        report.add(
+            "attn_magnitude", gates.attention_magnitude(x.logit_mean, x.abs_logit_mean), gold["ttsa_attn_magnitude"][t]
+        )
+        new_state = apply_update(
+            out["update_rate"], jnp.asarray(gold["state_cand"][t]), jnp.asarray(gold["state_in"][t])
+        )
         report.add("state_out", new_state, gold["state_out"][t])
     report.check()
 
@@ -99,12 +109,15 @@ def test_dpt_ttt3r_matches_official():
     gate = gate_config("ttt3r")
     report = Parity("tiny_dpt ttt3r, t=1..5")
     for t in range(1, feat.shape[0]):
-        x = inputs_from_logits(gold["cross_attn_state_logits"][t], gold["state_cand"][t], gold["state_cand"][t - 1],
-                               feat[t], feat[t - 1])
+        x = inputs_from_logits(
+            gold["cross_attn_state_logits"][t], gold["state_cand"][t], gold["state_cand"][t - 1], feat[t], feat[t - 1]
+        )
         out = update_rate_jit(gate, x)
         report.add("update_rate", out["update_rate"], gold["update_rate"][t])
         report.add("ttt3r_logit_mean", out["ttt3r_logit_mean"], gold["ttt3r_attn_logit_mean"][t])
-        new_state = apply_update(out["update_rate"], jnp.asarray(gold["state_cand"][t]), jnp.asarray(gold["state_in"][t]))
+        new_state = apply_update(
+            out["update_rate"], jnp.asarray(gold["state_cand"][t]), jnp.asarray(gold["state_in"][t])
+        )
         report.add("state_out", new_state, gold["state_out"][t])
     report.check()
 
@@ -118,20 +131,29 @@ def test_linear_ttsa3r_matches_official():
     for t in range(1, feat.shape[0]):
         mag = gold["ttsa_attn_magnitude"][t]
         logit_mean = jnp.asarray(np.concatenate([np.zeros((mag.shape[0], 1), np.float32), mag], axis=1))
-        x = GateInputs(cand=jnp.asarray(gold["state_cand"][t]), prev_cand=jnp.asarray(gold["state_cand"][t - 1]),
-                       feat=jnp.asarray(feat[t]), prev_feat=jnp.asarray(feat[t - 1]), logit_mean=logit_mean,
-                       abs_logit_mean=logit_mean, first=jnp.asarray(False))
+        x = GateInputs(
+            cand=jnp.asarray(gold["state_cand"][t]),
+            prev_cand=jnp.asarray(gold["state_cand"][t - 1]),
+            feat=jnp.asarray(feat[t]),
+            prev_feat=jnp.asarray(feat[t - 1]),
+            logit_mean=logit_mean,
+            abs_logit_mean=logit_mean,
+            first=jnp.asarray(False),
+        )
         out = update_rate_jit(gate, x)
         report.add("update_rate", out["update_rate"], gold["update_rate"][t])
         for key in ("temporal_mask", "spatial_mask", "state_change", "feat_dissimilarity", "spatial_signal"):
             report.add(key, out[key], gold[f"ttsa_{key}"][t])
-        new_state = apply_update(out["update_rate"], jnp.asarray(gold["state_cand"][t]), jnp.asarray(gold["state_in"][t]))
+        new_state = apply_update(
+            out["update_rate"], jnp.asarray(gold["state_cand"][t]), jnp.asarray(gold["state_in"][t])
+        )
         report.add("state_out", new_state, gold["state_out"][t])
     report.check()
 
 
-@pytest.mark.parametrize("name", ["tiny_dpt_cut3r.npz", "tiny_dpt_ttt3r.npz", "tiny_dpt_ttsa3r.npz",
-                                  "tiny_linear_ttsa3r.npz"])
+@pytest.mark.parametrize(
+    "name", ["tiny_dpt_cut3r.npz", "tiny_dpt_ttt3r.npz", "tiny_dpt_ttsa3r.npz", "tiny_linear_ttsa3r.npz"]
+)
 def test_apply_update_reproduces_official_state(name):
     """With the golden rate, op-by-op apply_update is bit-identical to state_out; jitted it stays within the bar."""
     gold = load(name)
@@ -170,9 +192,15 @@ def test_reset_views_ttsa3r_row_by_row():
         # a magnitude constant over image tokens whose max product with the dissimilarity is the stored signal
         mag = signal[:, None] / max(float(dissim.max()), 1e-12) * np.ones((1, n_img), np.float32)
         logit_mean = jnp.asarray(np.concatenate([np.zeros_like(signal)[:, None], mag], axis=1).astype(np.float32))
-        x = GateInputs(cand=jnp.asarray(gold["state_cand"][v]), prev_cand=jnp.asarray(gold["state_cand"][prev]),
-                       feat=jnp.asarray(feat[v]), prev_feat=jnp.asarray(feat[prev]), logit_mean=logit_mean,
-                       abs_logit_mean=logit_mean, first=jnp.asarray(first[v]))
+        x = GateInputs(
+            cand=jnp.asarray(gold["state_cand"][v]),
+            prev_cand=jnp.asarray(gold["state_cand"][prev]),
+            feat=jnp.asarray(feat[v]),
+            prev_feat=jnp.asarray(feat[prev]),
+            logit_mean=logit_mean,
+            abs_logit_mean=logit_mean,
+            first=jnp.asarray(first[v]),
+        )
         out = update_rate_jit(gate, x)
         if first[v]:
             assert np.all(np.asarray(out["update_rate"]) == 1.0), f"view {v}: first view must have rate exactly 1"
@@ -195,9 +223,15 @@ def test_reset_views_ttt3r_row_by_row():
     for v in range(len(first)):
         mean = np.nan_to_num(gold["ttt3r_attn_logit_mean"][v])
         logit_mean = jnp.asarray(np.repeat(mean[:, None], n_img + 1, axis=1))
-        x = GateInputs(cand=jnp.asarray(gold["state_cand"][v]), prev_cand=jnp.asarray(gold["state_cand"][max(v - 1, 0)]),
-                       feat=zeros_feat, prev_feat=zeros_feat, logit_mean=logit_mean, abs_logit_mean=jnp.abs(logit_mean),
-                       first=jnp.asarray(first[v]))
+        x = GateInputs(
+            cand=jnp.asarray(gold["state_cand"][v]),
+            prev_cand=jnp.asarray(gold["state_cand"][max(v - 1, 0)]),
+            feat=zeros_feat,
+            prev_feat=zeros_feat,
+            logit_mean=logit_mean,
+            abs_logit_mean=jnp.abs(logit_mean),
+            first=jnp.asarray(first[v]),
+        )
         out = update_rate_jit(gate, x)
         if first[v]:
             assert np.all(np.asarray(out["update_rate"]) == 1.0), f"view {v}: first view must have rate exactly 1"
@@ -240,8 +274,13 @@ def test_rule_and_fusion_formulas(tau, abs_after_mean):
     ref = numpy_gates(x, logits, tau, abs_after_mean)
     t, s = ref["temporal"], ref["spatial"]
     expected = {
-        ("ttsa3r", "mul"): t * s, ("ttsa3r", "avg"): (t + s) / 2, ("ttsa3r", "max"): np.maximum(t, s),
-        ("ttsa3r", "min"): np.minimum(t, s), ("taum", "mul"): t, ("scum", "mul"): s, ("ttt3r", "mul"): ref["ttt3r"],
+        ("ttsa3r", "mul"): t * s,
+        ("ttsa3r", "avg"): (t + s) / 2,
+        ("ttsa3r", "max"): np.maximum(t, s),
+        ("ttsa3r", "min"): np.minimum(t, s),
+        ("taum", "mul"): t,
+        ("scum", "mul"): s,
+        ("ttt3r", "mul"): ref["ttt3r"],
         ("cut3r", "mul"): np.ones_like(t),
     }
     report = Parity(f"formulas, tau={tau}, abs_after_mean={abs_after_mean}")
@@ -278,10 +317,12 @@ def test_apply_update_formula():
 # ----------------------------------------------------------------------------------------------------------------
 
 
-SWEEP = dict(update=["cut3r", "ttt3r", "ttsa3r", "ttsa3r", "ttsa3r", "ttsa3r", "taum", "scum", "ttsa3r"],
-             tau=[1.5, 1.5, 1.5, 1.0, 0.0, 1.5, 0.5, 1.5, 1.5],
-             fusion=["mul", "mul", "mul", "avg", "max", "min", "mul", "mul", "mul"],
-             abs_after_mean=[True, True, True, True, True, True, True, True, False])
+SWEEP = dict(
+    update=["cut3r", "ttt3r", "ttsa3r", "ttsa3r", "ttsa3r", "ttsa3r", "taum", "scum", "ttsa3r"],
+    tau=[1.5, 1.5, 1.5, 1.0, 0.0, 1.5, 0.5, 1.5, 1.5],
+    fusion=["mul", "mul", "mul", "avg", "max", "min", "mul", "mul", "mul"],
+    abs_after_mean=[True, True, True, True, True, True, True, True, False],
+)
 
 
 def test_vmap_over_stacked_configs_equals_single_calls():
@@ -292,8 +333,12 @@ def test_vmap_over_stacked_configs_equals_single_calls():
     single = jax.jit(update_rate)
     rates = []
     for i in range(k):
-        cfg = gate_config(SWEEP["update"][i], tau=SWEEP["tau"][i], fusion=SWEEP["fusion"][i],
-                          abs_after_mean=SWEEP["abs_after_mean"][i])
+        cfg = gate_config(
+            SWEEP["update"][i],
+            tau=SWEEP["tau"][i],
+            fusion=SWEEP["fusion"][i],
+            abs_after_mean=SWEEP["abs_after_mean"][i],
+        )
         one = single(cfg, x)
         for key, value in one.items():
             np.testing.assert_array_equal(np.asarray(batched[key][i]), np.asarray(value), err_msg=f"config {i} {key}")
@@ -320,8 +365,9 @@ def test_jit_does_not_retrace_across_configs():
         return update_rate(gate, x)["update_rate"]
 
     x, _ = random_inputs(seed=4)
-    results = [np.asarray(rate_of(gate_config(u, tau=t, fusion=f, abs_after_mean=a), x))
-               for u, t, f, a in zip(*SWEEP.values())]
+    results = [
+        np.asarray(rate_of(gate_config(u, tau=t, fusion=f, abs_after_mean=a), x)) for u, t, f, a in zip(*SWEEP.values())
+    ]
     assert len(traces) == 1, f"traced {len(traces)} times for {len(results)} configs"
     assert len({r.tobytes() for r in results}) == len(results)
 
@@ -363,7 +409,8 @@ def test_first_frame_rate_is_one_without_nans(rule):
 def test_gradients_finite_on_regular_frame():
     x, _ = random_inputs(seed=6)
     grads = jax.grad(lambda f: jnp.sum(update_rate(gate_config("ttsa3r"), x.replace(**f))["update_rate"]))(
-        float_fields(x))
+        float_fields(x)
+    )
     for name in ("cand", "prev_cand", "feat", "prev_feat", "logit_mean"):
         g = np.asarray(grads[name])
         assert np.all(np.isfinite(g)) and np.max(np.abs(g)) > 0, f"gradient wrt {name}"
@@ -382,16 +429,19 @@ def test_zero_state_change_on_regular_frame_is_finite():
 # ----------------------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(update="ttt4r"), "unknown update rule 'ttt4r'; valid names: cut3r, ttt3r, ttsa3r, taum, scum"),
-    (dict(fusion="sum"), "unknown fusion 'sum'; valid names: mul, avg, max, min"),
-    (dict(tau=float("nan")), "tau must be finite"),
-    (dict(tau=float("inf")), "tau must be finite"),
-    (dict(tau="1.5"), "tau must be a finite real number"),
-    (dict(tau=1j), "tau must be a finite real number"),
-    (dict(update=3), "unknown update rule 3"),
-    (dict(abs_after_mean=1), "abs_after_mean must be a bool"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(update="ttt4r"), "unknown update rule 'ttt4r'; valid names: cut3r, ttt3r, ttsa3r, taum, scum"),
+        (dict(fusion="sum"), "unknown fusion 'sum'; valid names: mul, avg, max, min"),
+        (dict(tau=float("nan")), "tau must be finite"),
+        (dict(tau=float("inf")), "tau must be finite"),
+        (dict(tau="1.5"), "tau must be a finite real number"),
+        (dict(tau=1j), "tau must be a finite real number"),
+        (dict(update=3), "unknown update rule 3"),
+        (dict(abs_after_mean=1), "abs_after_mean must be a bool"),
+    ],
+)
 def test_gate_config_rejects_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match.replace("(", r"\(")):
         gate_config(**kwargs)
@@ -439,7 +489,8 @@ def test_update_rate_rejects_bad_shapes():
 
 def test_tau_has_one_check_for_api_cli_and_eval():
     """tau: finite and >= 0, the same rule in gate_config, sweeps, the run options and the CLI flag."""
-    from ttsa3r_jax.app.options import RunOptions, tau as tau_flag
+    from ttsa3r_jax.app.options import RunOptions
+    from ttsa3r_jax.app.options import tau as tau_flag
     from ttsa3r_jax.eval.runner import expand_settings
 
     gate_config("ttsa3r", tau=0.0)

@@ -7,7 +7,6 @@ import jax
 jax.config.update("jax_enable_x64", False)
 jax.config.update("jax_default_matmul_precision", "highest")
 
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
@@ -96,7 +95,9 @@ def test_focal_synthetic_both_modes():
         # pp given here equals the default (W//2, H//2)
         assert _errs(fn(pts), d[key])[1] <= 2e-6
     assert np.allclose(d["focal_weiszfeld"], d["focal_used_to_make_pts"], rtol=1e-3)
-    assert np.array_equal(np.asarray(geo.estimate_focal(pts, pp, mode="median")), np.asarray(geo.estimate_focal_median(pts, pp)))
+    assert np.array_equal(
+        np.asarray(geo.estimate_focal(pts, pp, mode="median")), np.asarray(geo.estimate_focal_median(pts, pp))
+    )
     # fewer Weiszfeld iterations move the estimate (the iteration count is honoured)
     assert not np.array_equal(np.asarray(geo.estimate_focal(pts, pp, iters=0)), np.asarray(geo.estimate_focal(pts, pp)))
     with pytest.raises(ValueError, match="focal mode"):
@@ -126,7 +127,9 @@ def test_focal_median_ignores_nan_votes_lower_middle():
     u = np.arange(W, dtype=np.float32)[None, :] - np.float32(48)
     v = np.arange(H, dtype=np.float32)[:, None] - np.float32(24)
     with np.errstate(divide="ignore", invalid="ignore"):
-        votes = np.concatenate([((u * pts[0, ..., 2]) / pts[0, ..., 0]).ravel(), ((v * pts[0, ..., 2]) / pts[0, ..., 1]).ravel()])
+        votes = np.concatenate(
+            [((u * pts[0, ..., 2]) / pts[0, ..., 0]).ravel(), ((v * pts[0, ..., 2]) / pts[0, ..., 1]).ravel()]
+        )
     assert np.isnan(votes).sum() == 3 and np.isinf(votes).sum() == 1
     want = torch.nanmedian(torch.from_numpy(votes)).item()
     assert float(geo.estimate_focal_median(pts, np.array([[48.0, 24.0]], np.float32))[0]) == want

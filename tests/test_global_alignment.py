@@ -33,14 +33,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from conftest import EXAMPLES, FIXTURES, HEAD_BAR, assert_rel
 
 from ttsa3r_jax import global_alignment as ga
 from ttsa3r_jax.global_alignment import clean as ga_clean
 from ttsa3r_jax.global_alignment import init as ga_init
 from ttsa3r_jax.global_alignment import optimize as ga_opt
 from ttsa3r_jax.global_alignment import pairs as ga_pairs
-
-from conftest import EXAMPLES, FIXTURES, HEAD_BAR, assert_rel
 
 GA = FIXTURES / "ga"
 CASES = {"synpnp": "ga_synthetic_pnp.npz", "syn": "ga_synthetic.npz", "tiny": "ga_tiny_model.npz"}
@@ -67,8 +66,13 @@ def load_case(case: str) -> dict:
 
 
 def aligner_inputs(g: dict) -> tuple:
-    return (g["edges"], g["pred1_pts3d_in_self_view"], g["pred1_conf_self"], g["pred2_pts3d_in_other_view"],
-            g["pred2_conf"])
+    return (
+        g["edges"],
+        g["pred1_pts3d_in_self_view"],
+        g["pred1_conf_self"],
+        g["pred2_pts3d_in_other_view"],
+        g["pred2_conf"],
+    )
 
 
 def max_rel(ours, ref) -> float:
@@ -136,8 +140,7 @@ def test_sequences_and_edge_order(goldens):
     np.testing.assert_array_equal(source[order], g["edge_source"])
     # README's literal lists
     assert ga_pairs.view_sequences(4) == [[0, 1, 2, 3], [1, 3], [1], [2], [2, 0], [3], [3, 1]]
-    assert ga.pair_edges(5).tolist() == [[0, 1], [0, 2], [0, 3], [0, 4], [1, 3], [2, 4], [2, 0], [4, 0], [3, 1],
-                                         [4, 2]]
+    assert ga.pair_edges(5).tolist() == [[0, 1], [0, 2], [0, 3], [0, 4], [1, 3], [2, 4], [2, 0], [4, 0], [3, 1], [4, 2]]
     assert ga.num_pairs(5) == 10 and ga.num_pairs(4) == 6
 
 
@@ -181,8 +184,9 @@ def test_zero_focal_gives_nan_loss_like_the_official(goldens):
     x = jnp.array([[0.0, 0.0, 0.0], [3.0, 4.0, 0.0], [jnp.nan, 0.0, 0.0]])
     np.testing.assert_array_equal(np.asarray(ga_opt._norm(x))[:2], [0.0, 5.0])
     assert np.isnan(np.asarray(ga_opt._norm(x))[2])
-    np.testing.assert_array_equal(np.asarray(jax.grad(lambda v: ga_opt._norm(v).sum())(x[:2])),
-                                  np.float32([[0, 0, 0], [0.6, 0.8, 0]]))
+    np.testing.assert_array_equal(
+        np.asarray(jax.grad(lambda v: ga_opt._norm(v).sum())(x[:2])), np.float32([[0, 0, 0], [0.6, 0.8, 0]])
+    )
 
 
 def test_learning_rate_schedule(goldens):
@@ -283,8 +287,13 @@ def test_mst_initialisation(goldens, case):
     assert max_abs(init["c2w"], g["init_im_poses"]) <= 1e-5
     assert max_abs(init["pw_poses"], g["init_pw_poses"]) <= 1e-5
     assert rotation_deg(init["c2w"][:, :3, :3], g["init_im_poses"][:, :3, :3]) <= 1e-3
-    assert rotation_deg(init["pw_poses"][:, :3, :3] / init["pw_scale"][:, None, None],
-                        g["init_pw_poses"][:, :3, :3] / g["init_pw_scale"][:, None, None]) <= 1e-3
+    assert (
+        rotation_deg(
+            init["pw_poses"][:, :3, :3] / init["pw_scale"][:, None, None],
+            g["init_pw_poses"][:, :3, :3] / g["init_pw_scale"][:, None, None],
+        )
+        <= 1e-3
+    )
     assert max_rel(init["pw_scale"], g["init_pw_scale"]) <= 1e-5
     assert_rel(init["pts3d"], g["init_pts3d"], 1e-2 if case == "tiny" else 1e-5, f"{case} init pts3d")
     # the root camera's translation is exactly 0 (it never moves), as are identity-fallback cameras'
@@ -310,13 +319,21 @@ def test_three_images_focal_from_pnp(goldens):
     # the kept focal has the most RANSAC inliers (the first such candidate); with 5 px tolerance and 1 % point
     # noise that is near, not necessarily nearest to, 60
     import cv2
+
     mask = st["im_conf"][1] > 3
     pix = np.stack(np.meshgrid(np.arange(64, dtype=np.float32), np.arange(48, dtype=np.float32)), -1)[mask]
     counts = []
     for f in candidates:
         k = np.array([(f, 0, 32), (0, f, 24), (0, 0, 1)], np.float32)
-        ok, _, _, inl = cv2.solvePnPRansac(st["mst_pts3d_world"][1][mask], pix, k, None, iterationsCount=10,
-                                           reprojectionError=5, flags=cv2.SOLVEPNP_SQPNP)
+        ok, _, _, inl = cv2.solvePnPRansac(
+            st["mst_pts3d_world"][1][mask],
+            pix,
+            k,
+            None,
+            iterationsCount=10,
+            reprojectionError=5,
+            flags=cv2.SOLVEPNP_SQPNP,
+        )
         counts.append(len(inl) if ok and inl is not None else 0)
     assert calls[1]["focal_out"] == candidates[int(np.argmax(counts))]
     assert abs(np.log(calls[1]["focal_out"] / 60)) <= 2 * np.log(6) / 20  # within two steps of the grid
@@ -342,8 +359,14 @@ def test_clean_pointcloud_on_stored_state(goldens, case):
     land within float32 rounding of a pixel boundary (x.5) or of the 0.999 depth band may flip: at most 2 pixels
     per image (observed: 0-1)."""
     g = goldens[case]
-    ours = ga_clean.clean_pointcloud(g["im_conf_init"], g["final_im_poses"], g["final_focals"], g["final_pps"],
-                                     g["final_depthmaps"], g["final_pts3d"])
+    ours = ga_clean.clean_pointcloud(
+        g["im_conf_init"],
+        g["final_im_poses"],
+        g["final_focals"],
+        g["final_pps"],
+        g["final_depthmaps"],
+        g["final_pts3d"],
+    )
     diff = (ours != g["final_conf"]).sum(axis=(1, 2))
     assert diff.max() <= 2, diff
     kept = ours == g["im_conf_init"]
@@ -411,6 +434,7 @@ def test_final_tiny_model_stored_inputs(goldens, aligned):
 @pytest.fixture(scope="module")
 def tiny_pairs(tiny_dpt, goldens):
     from ttsa3r_jax import load_images
+
     frames = sorted(EXAMPLES.glob("frame_*.jpg"))[:4]
     images = load_images(frames, size=128)
     np.testing.assert_array_equal(images, goldens["tiny"]["img"].transpose(0, 2, 3, 1))
@@ -505,6 +529,7 @@ TINY = FIXTURES / "tiny_dpt.pth"
 
 def _frames_dir(tmp_path, count: int) -> Path:
     import shutil
+
     src = sorted(EXAMPLES.glob("frame_*.jpg"))
     folder = tmp_path / f"frames{count}"
     folder.mkdir()
@@ -525,15 +550,18 @@ def test_cli_global_align_refuses_too_many_frames(tmp_path, capsys):
 
     many = _frames_dir(tmp_path, GA_MAX_FRAMES + 1)
     out = tmp_path / "out"
-    argv = ["run", str(many), "--checkpoint", str(TINY), "--out", str(out), "--size", "64", "--global-align",
-            "--quiet"]
+    argv = ["run", str(many), "--checkpoint", str(TINY), "--out", str(out), "--size", "64", "--global-align", "--quiet"]
     assert main(argv) == 2
     _one_line_error(capsys, out, f"at most {GA_MAX_FRAMES} frames")
     assert main(argv[:-2] + ["--global-align", "--reset-every", "2", "--quiet"]) == 2
     _one_line_error(capsys, out, "--reset-every does not apply")
     one = _frames_dir(tmp_path, 1)
-    assert main(["run", str(one), "--checkpoint", str(TINY), "--out", str(out), "--size", "64",
-                 "--global-align", "--quiet"]) == 2
+    assert (
+        main(
+            ["run", str(one), "--checkpoint", str(TINY), "--out", str(out), "--size", "64", "--global-align", "--quiet"]
+        )
+        == 2
+    )
     _one_line_error(capsys, out, "at least 2 frames")
 
 
@@ -545,12 +573,37 @@ def test_cli_global_align_exports(tmp_path, tiny_pairs, goldens):
 
     frames = _frames_dir(tmp_path, 4)
     out = tmp_path / "ga_out"
-    rc = main(["run", str(frames), "--checkpoint", str(TINY), "--out", str(out), "--size", "128",
-               "--global-align", "--save-cameras", "--quiet"])
+    rc = main(
+        [
+            "run",
+            str(frames),
+            "--checkpoint",
+            str(TINY),
+            "--out",
+            str(out),
+            "--size",
+            "128",
+            "--global-align",
+            "--save-cameras",
+            "--quiet",
+        ]
+    )
     assert rc == 0
-    for name in ("predictions.npz", "global_alignment.npz", "ga_loss.png", "pointcloud.ply", "scene.glb",
-                 "trajectory_tum.txt", "transforms.json", "summary.png", "run_info.json", "colmap/images.txt",
-                 "depth/frame_00003.png", "images/frame_00003.png", "cameras/frame_00003.npz"):
+    for name in (
+        "predictions.npz",
+        "global_alignment.npz",
+        "ga_loss.png",
+        "pointcloud.ply",
+        "scene.glb",
+        "trajectory_tum.txt",
+        "transforms.json",
+        "summary.png",
+        "run_info.json",
+        "colmap/images.txt",
+        "depth/frame_00003.png",
+        "images/frame_00003.png",
+        "cameras/frame_00003.npz",
+    ):
         assert (out / name).is_file(), name
     keys = ("edges", "pred1_pts3d_in_self_view", "pred1_conf_self", "pred2_pts3d_in_other_view", "pred2_conf")
     ref = ga.global_align(*(tiny_pairs[k] for k in keys))
@@ -566,21 +619,30 @@ def test_cli_global_align_exports(tmp_path, tiny_pairs, goldens):
     np.testing.assert_allclose(gal["loss_history"], ref["loss_history"], rtol=1e-6)
     assert gal["loss_history"].shape == (300,)
     # self-view points = the aligned depth unprojected; moved by the pose they are the world points
-    world = np.einsum("nij,nhwj->nhwi", pred["cam_to_world"][:, :3, :3].astype(np.float64),
-                      pred["pts3d_in_self_view"]) + pred["cam_to_world"][:, None, None, :3, 3]
+    world = (
+        np.einsum("nij,nhwj->nhwi", pred["cam_to_world"][:, :3, :3].astype(np.float64), pred["pts3d_in_self_view"])
+        + pred["cam_to_world"][:, None, None, :3, 3]
+    )
     assert_rel(world, pred["pts3d_in_other_view"], 1e-6, "self-view points moved to the world")  # float32 of
     # points up to 3e4 (the random model's focal is ~1e-3 px)
     info = json.loads((out / "run_info.json").read_text())
     assert info["global_align"]["pairs"] == 6 and info["frames"] == 4
     # own model outputs: the bar of test_global_align_on_own_model_outputs
-    assert abs(info["global_align"]["final_loss"] - goldens["tiny"]["final_loss"]) <= 5e-2 * goldens["tiny"][
-        "final_loss"]
+    assert (
+        abs(info["global_align"]["final_loss"] - goldens["tiny"]["final_loss"]) <= 5e-2 * goldens["tiny"]["final_loss"]
+    )
     import cv2
+
     img = cv2.imread(str(out / "ga_loss.png"))
     assert img is not None and img.shape[0] > 100 and img.std() > 0
     # the viewer / Rerun reader accepts the output like a plain run's
     from ttsa3r_jax.app.viewer import RunOutput
+
     run = RunOutput.open(out)
     assert run.num_frames == 4 and (run.height, run.width) == (64, 128)
-    np.testing.assert_allclose(run.world_points(3), pred["pts3d_in_other_view"][3], rtol=1e-4, atol=1e-3 * np.abs(
-        pred["pts3d_in_other_view"][3]).max())
+    np.testing.assert_allclose(
+        run.world_points(3),
+        pred["pts3d_in_other_view"][3],
+        rtol=1e-4,
+        atol=1e-3 * np.abs(pred["pts3d_in_other_view"][3]).max(),
+    )

@@ -51,7 +51,7 @@ def test_input_forms_agree(tmp_path):
     assert np.array_equal(preprocess_frame(arrays[1], 96), ref[1])
     assert np.array_equal(load_images(FRAMES[0], size=96), ref[:1])
     # directory and glob: sorted image files only
-    for i, p in enumerate(FRAMES[:2][::-1]):
+    for _i, p in enumerate(FRAMES[:2][::-1]):
         (tmp_path / Path(p).name).write_bytes(Path(p).read_bytes())
     (tmp_path / "notes.txt").write_text("not an image")
     assert np.array_equal(load_images(str(tmp_path), size=96), ref)

@@ -60,7 +60,7 @@ def _imports(module: str):
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = module.split(".") if is_pkg else module.split(".")[:-1]
-                base = base[:len(base) - node.level + 1]
+                base = base[: len(base) - node.level + 1]
                 source = ".".join(base + ([node.module] if node.module else []))
             else:
                 source = node.module
@@ -149,7 +149,7 @@ def test_no_import_circles():
     assert not new, "import circles:\n" + "\n".join(report)
     stale = [c for c in ALLOWED_CYCLES if c not in found]
     if stale:
-        warnings.warn(f"no longer circles, remove them from ALLOWED_CYCLES: {stale}")
+        warnings.warn(f"no longer circles, remove them from ALLOWED_CYCLES: {stale}", stacklevel=2)
 
 
 def test_no_private_names_across_modules():
@@ -158,18 +158,26 @@ def test_no_private_names_across_modules():
         for line, target, name, _ in _imports(module):
             if name and name.startswith("_") and not name.startswith("__") and target != module:
                 found.setdefault(module, {})[f"{target}.{name}"] = line
-    new = [f"{m}:{line} imports {n}" for m, names in sorted(found.items()) for n, line in sorted(names.items())
-           if n not in ALLOWED_PRIVATE.get(m, set())]
+    new = [
+        f"{m}:{line} imports {n}"
+        for m, names in sorted(found.items())
+        for n, line in sorted(names.items())
+        if n not in ALLOWED_PRIVATE.get(m, set())
+    ]
     assert not new, "private names imported from other modules (make them public or move them):\n" + "\n".join(new)
-    stale = [f"{m}: {n}" for m, names in ALLOWED_PRIVATE.items() for n in sorted(names)
-             if n not in found.get(m, {})]
+    stale = [f"{m}: {n}" for m, names in ALLOWED_PRIVATE.items() for n in sorted(names) if n not in found.get(m, {})]
     if stale:
-        warnings.warn(f"no longer imported, remove them from ALLOWED_PRIVATE: {stale}")
+        warnings.warn(f"no longer imported, remove them from ALLOWED_PRIVATE: {stale}", stacklevel=2)
 
 
 def test_protocols_and_training_never_import_the_application():
-    bad = [_where(m, t) for m, targets in _graph().items() if m.startswith(("ttsa3r_jax.eval", "ttsa3r_jax.training"))
-           for t in sorted(targets) if t.startswith("ttsa3r_jax.app")]
+    bad = [
+        _where(m, t)
+        for m, targets in _graph().items()
+        if m.startswith(("ttsa3r_jax.eval", "ttsa3r_jax.training"))
+        for t in sorted(targets)
+        if t.startswith("ttsa3r_jax.app")
+    ]
     assert not bad, "eval/ and training/ must not import app/:\n" + "\n".join(bad)
 
 
@@ -187,7 +195,12 @@ def test_the_runtime_never_imports_test_only_packages():
     bad = []
     for module, (path, _) in MODULES.items():
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
-                     [node.module] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module]
+                if isinstance(node, ast.ImportFrom) and not node.level
+                else []
+            )
             bad += [f"{module}:{node.lineno} imports {n}" for n in names if n.split(".")[0] in TEST_ONLY]
     assert not bad, "\n".join(bad)

@@ -21,9 +21,16 @@ def _same_tree(a, b):
     chex.assert_trees_all_equal(as_numpy(a), as_numpy(b), strict=True)
 
 
-@pytest.mark.parametrize("shape,features,size,use_bias", [
-    ((9, 32, 64), 4, 1, True), ((10, 6, 48), 33, 1, True), ((8, 12, 7), 5, 1, False),
-    ((32, 48, 3), 40, 16, True), ((16, 16, 6), 24, 8, True)])
+@pytest.mark.parametrize(
+    "shape,features,size,use_bias",
+    [
+        ((9, 32, 64), 4, 1, True),
+        ((10, 6, 48), 33, 1, True),
+        ((8, 12, 7), 5, 1, False),
+        ((32, 48, 3), 40, 16, True),
+        ((16, 16, 6), 24, 8, True),
+    ],
+)
 def test_patch_conv_equals_flax_conv(shape, features, size, use_bias):
     x = jax.random.normal(jax.random.PRNGKey(0), shape)
     ref_mod = nn.Conv(features, (size, size), strides=(size, size), padding="VALID", use_bias=use_bias)

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
-import jax.numpy as jnp
 
 from ttsa3r_jax.geometry import c2w_to_pose_encoding
 from ttsa3r_jax.synthetic import render_sequence
@@ -17,11 +17,18 @@ def seq():
 
 
 def _perfect(seq, conf=1.0):
-    x_self, x_cross, rel = ground_truth(jnp.asarray(seq["depth"]), jnp.asarray(seq["intrinsics"]),
-                                        jnp.asarray(seq["cam_to_world"]))
+    x_self, x_cross, rel = ground_truth(
+        jnp.asarray(seq["depth"]), jnp.asarray(seq["intrinsics"]), jnp.asarray(seq["cam_to_world"])
+    )
     shape = seq["depth"].shape
-    return dict(pts3d_in_self_view=x_self, pts3d_in_other_view=x_cross, conf_self=jnp.full(shape, conf),
-                conf=jnp.full(shape, conf), camera_pose=c2w_to_pose_encoding(rel), rgb=jnp.asarray(seq["images"]))
+    return dict(
+        pts3d_in_self_view=x_self,
+        pts3d_in_other_view=x_cross,
+        conf_self=jnp.full(shape, conf),
+        conf=jnp.full(shape, conf),
+        camera_pose=c2w_to_pose_encoding(rel),
+        rgb=jnp.asarray(seq["images"]),
+    )
 
 
 def _gt(seq):
@@ -31,8 +38,9 @@ def _gt(seq):
 def test_ground_truth_points(seq):
     """Own-camera points re-project to their pixels; world-frame points of view 0 equal its own points; the
     world-frame points of every view, mapped with the view-0 pose, are the renderer's world points."""
-    x_self, x_cross, rel = ground_truth(jnp.asarray(seq["depth"]), jnp.asarray(seq["intrinsics"]),
-                                        jnp.asarray(seq["cam_to_world"]))
+    x_self, x_cross, rel = ground_truth(
+        jnp.asarray(seq["depth"]), jnp.asarray(seq["intrinsics"]), jnp.asarray(seq["cam_to_world"])
+    )
     K = seq["intrinsics"][0]
     x = np.asarray(x_self)
     u = x[..., 0] / x[..., 2] * K[0, 0] + K[0, 2]
@@ -68,16 +76,18 @@ def test_norm_factor_is_confidence_weighted_mean_distance():
 
 def test_scaled_prediction_metric_and_scale_invariant(seq):
     pred = _perfect(seq)
-    pred = dict(pred, pts3d_in_self_view=2 * pred["pts3d_in_self_view"],
-                pts3d_in_other_view=2 * pred["pts3d_in_other_view"])
+    pred = dict(
+        pred, pts3d_in_self_view=2 * pred["pts3d_in_self_view"], pts3d_in_other_view=2 * pred["pts3d_in_other_view"]
+    )
     # scale-invariant mode: a uniformly scaled prediction costs nothing
     _, parts = cut3r_loss(pred, _gt(seq), metric=False)
     assert float(parts["conf"]) == pytest.approx(0.0, abs=1e-5)
     # metric mode: the error is |2X - X| / n = |X| / n, n the mean distance over self and cross maps (conf 1:
     # all weights equal to the 1e-3 floor)
     _, parts = cut3r_loss(pred, _gt(seq), metric=True)
-    x_self, x_cross, _ = ground_truth(jnp.asarray(seq["depth"]), jnp.asarray(seq["intrinsics"]),
-                                      jnp.asarray(seq["cam_to_world"]))
+    x_self, x_cross, _ = ground_truth(
+        jnp.asarray(seq["depth"]), jnp.asarray(seq["intrinsics"]), jnp.asarray(seq["cam_to_world"])
+    )
     d_self = np.linalg.norm(np.asarray(x_self, np.float64), axis=-1)
     d_cross = np.linalg.norm(np.asarray(x_cross, np.float64), axis=-1)
     n = (d_self.sum() + d_cross.sum()) / (2 * d_self.size)

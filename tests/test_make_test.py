@@ -13,8 +13,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
-pytestmark = pytest.mark.skipif(shutil.which("make") is None or shutil.which("timeout") is None,
-                                reason="needs make and coreutils timeout")
+pytestmark = pytest.mark.skipif(
+    shutil.which("make") is None or shutil.which("timeout") is None, reason="needs make and coreutils timeout"
+)
 
 
 def _make_test(tmp_path, *pytest_args, limit_min=5.0):
@@ -22,10 +23,21 @@ def _make_test(tmp_path, *pytest_args, limit_min=5.0):
     pytest settings apply), with this interpreter's venv and without remaking it."""
     for name in ("a", "b"):
         (tmp_path / f"test_hang_{name}.py").write_text(
-            "import time\n\n\ndef test_quick():\n    pass\n\n\ndef test_hangs():\n    time.sleep(600)\n")
+            "import time\n\n\ndef test_quick():\n    pass\n\n\ndef test_hangs():\n    time.sleep(600)\n"
+        )
     args = " ".join([str(tmp_path), "-p", "no:cacheprovider", *pytest_args])
-    cmd = ["make", "-s", "-C", str(ROOT), "-o", ".venv/.installed", "test", f"BIN={Path(sys.executable).parent}",
-           f"TEST_TIMEOUT_MIN={limit_min}", f"PYTEST_ARGS={args}"]
+    cmd = [
+        "make",
+        "-s",
+        "-C",
+        str(ROOT),
+        "-o",
+        ".venv/.installed",
+        "test",
+        f"BIN={Path(sys.executable).parent}",
+        f"TEST_TIMEOUT_MIN={limit_min}",
+        f"PYTEST_ARGS={args}",
+    ]
     start = time.monotonic()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     out = proc.stdout + proc.stderr
@@ -36,7 +48,7 @@ def _make_test(tmp_path, *pytest_args, limit_min=5.0):
 def test_a_hung_test_fails_with_its_stack_and_the_suite_goes_on(tmp_path):
     rc, out, took = _make_test(tmp_path, "-o", "timeout=3")
     assert rc == 1 and took < 60, (rc, took, out[-3000:])
-    assert "2 workers [4 items]" in out                      # xdist, whole modules to each worker
+    assert "2 workers [4 items]" in out  # xdist, whole modules to each worker
     assert out.count("Timeout (>3.0s) from pytest-timeout") >= 2, out[-3000:]
     assert "test_hang_a.py::test_hangs" in out and "test_hang_b.py::test_hangs" in out
     assert "2 failed, 2 passed" in out

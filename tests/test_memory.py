@@ -29,8 +29,13 @@ print(json.dumps({"before": before, "after": status("VmRSS"), "peak": status("Vm
 
 
 def test_loading_a_pth_holds_one_copy_of_the_weights():
-    r = subprocess.run([sys.executable, "-c", LOAD, str(FIXTURES / "tiny_dpt.pth")], capture_output=True, text=True,
-                       cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    r = subprocess.run(
+        [sys.executable, "-c", LOAD, str(FIXTURES / "tiny_dpt.pth")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    )
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout.strip().splitlines()[-1])
     grew = m["peak"] - m["before"]

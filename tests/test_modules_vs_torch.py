@@ -21,13 +21,15 @@ F = torch.nn.functional
 tnn = torch.nn
 
 from ttsa3r_convert import key_table  # noqa: E402
-from ttsa3r_jax.model import dpt_head
-from ttsa3r_jax.model import layers
-from ttsa3r_jax.model import linear_head
-from ttsa3r_jax.model import postprocess  # noqa: E402
+from ttsa3r_jax.model import (
+    dpt_head,
+    layers,
+    linear_head,
+    postprocess,  # noqa: E402
+)
 
-BASE = 100.0          # RoPE100
-REL_BAR = 1e-6        # single module: max abs err / max |torch|
+BASE = 100.0  # RoPE100
+REL_BAR = 1e-6  # single module: max abs err / max |torch|
 MEASURED: dict[str, tuple[float, float]] = {}
 
 
@@ -74,10 +76,10 @@ def randomize(module, seed: int):
                 if isinstance(m, tnn.Linear):
                     fan_in = m.in_features
                 elif isinstance(m, tnn.ConvTranspose2d):
-                    fan_in = m.in_channels          # stride == kernel: one tap per output pixel
+                    fan_in = m.in_channels  # stride == kernel: one tap per output pixel
                 else:
                     fan_in = m.in_channels * m.kernel_size[0] * m.kernel_size[1]
-                m.weight.copy_(torch.randn(m.weight.shape, generator=g) / fan_in ** 0.5)
+                m.weight.copy_(torch.randn(m.weight.shape, generator=g) / fan_in**0.5)
                 if m.bias is not None:
                     m.bias.copy_(0.2 * torch.randn(m.bias.shape, generator=g))
             elif isinstance(m, tnn.LayerNorm):
@@ -101,8 +103,10 @@ def flax_params(module) -> dict:
 def assert_same_tree(params, module: nn.Module, *args):
     """The converted tree has exactly the parameter names and shapes that ``module.init`` creates."""
     want = jax.eval_shape(lambda: module.init(jax.random.PRNGKey(0), *args))
-    shapes = lambda t: {"/".join(str(getattr(k, "key", k)) for k in p): tuple(v.shape)  # noqa: E731
-                        for p, v in jax.tree_util.tree_flatten_with_path(t)[0]}
+    shapes = lambda t: {
+        "/".join(str(getattr(k, "key", k)) for k in p): tuple(v.shape)  # noqa: E731
+        for p, v in jax.tree_util.tree_flatten_with_path(t)[0]
+    }
     got, exp = shapes(params), shapes(want)
     assert got == exp, f"converted params differ from init: missing {set(exp) - set(got)}, extra {set(got) - set(exp)}"
 
@@ -129,8 +133,8 @@ def torch_rope(x, pos, base: float = BASE):
     first = (ch % (2 * q)) < q
     partner = torch.where(first, ch + q, ch - q)
     sign = torch.where(first, -1.0, 1.0)
-    denom = torch.tensor(base, dtype=torch.float32) ** (freq_idx / q)           # (Dh,)
-    angle = pos.to(torch.float32)[:, None, :, :][..., axis] / denom              # (B, 1, N, Dh)
+    denom = torch.tensor(base, dtype=torch.float32) ** (freq_idx / q)  # (Dh,)
+    angle = pos.to(torch.float32)[:, None, :, :][..., axis] / denom  # (B, 1, N, Dh)
     xf = x.to(torch.float32)
     out = xf * torch.cos(angle) + sign * xf[..., partner] * torch.sin(angle)
     return out.to(x.dtype)
@@ -154,7 +158,7 @@ class TSelfAttn(tnn.Module):
     def forward(self, x, pos):
         b, n, c = x.shape
         qkv = self.qkv(x).reshape(b, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv[0], qkv[1], qkv[2]                                     # (B, H, N, Dh)
+        q, k, v = qkv[0], qkv[1], qkv[2]  # (B, H, N, Dh)
         if self.base is not None:
             if self.fp16:
                 q, k = q.half(), k.half()
@@ -180,7 +184,7 @@ class TCrossAttn(tnn.Module):
         v = self.projv(y).reshape(b, nk, h, c // h).transpose(1, 2)
         if self.base is not None:
             q, k = torch_rope(q, xpos, self.base), torch_rope(k, ypos, self.base)
-        logits = (q @ k.transpose(-2, -1)) * (c // h) ** -0.5                 # (B, H, Nq, Nk)
+        logits = (q @ k.transpose(-2, -1)) * (c // h) ** -0.5  # (B, H, Nq, Nk)
         out = (logits.softmax(dim=-1) @ v).transpose(1, 2).reshape(b, nq, c)
         return self.proj(out), logits
 
@@ -217,7 +221,7 @@ class TModLN(tnn.Module):
         self.norm = tnn.LayerNorm(dim, eps=1e-6)
         self.mlp = tnn.Sequential(tnn.SiLU(), tnn.Linear(dim, 2 * dim))
 
-    def forward(self, x, mod):                       # x (B, N, C), mod (B, C)
+    def forward(self, x, mod):  # x (B, N, C), mod (B, C)
         shift, scale = self.mlp(mod).chunk(2, dim=-1)  # shift first, then scale
         return self.norm(x) * (1 + scale[:, None]) + shift[:, None]
 
@@ -271,19 +275,25 @@ class TDPT(tnn.Module):
     def __init__(self, token_dims, num_channels):
         super().__init__()
         d, fd, last = dpt_head.LAYER_DIMS, dpt_head.FEATURE_DIM, dpt_head.LAST_DIM
-        self.act_postprocess = tnn.ModuleList([
-            tnn.Sequential(tnn.Conv2d(token_dims[0], d[0], 1), tnn.ConvTranspose2d(d[0], d[0], 4, stride=4)),
-            tnn.Sequential(tnn.Conv2d(token_dims[1], d[1], 1), tnn.ConvTranspose2d(d[1], d[1], 2, stride=2)),
-            tnn.Sequential(tnn.Conv2d(token_dims[2], d[2], 1)),
-            tnn.Sequential(tnn.Conv2d(token_dims[3], d[3], 1), tnn.Conv2d(d[3], d[3], 3, stride=2, padding=1)),
-        ])
+        self.act_postprocess = tnn.ModuleList(
+            [
+                tnn.Sequential(tnn.Conv2d(token_dims[0], d[0], 1), tnn.ConvTranspose2d(d[0], d[0], 4, stride=4)),
+                tnn.Sequential(tnn.Conv2d(token_dims[1], d[1], 1), tnn.ConvTranspose2d(d[1], d[1], 2, stride=2)),
+                tnn.Sequential(tnn.Conv2d(token_dims[2], d[2], 1)),
+                tnn.Sequential(tnn.Conv2d(token_dims[3], d[3], 1), tnn.Conv2d(d[3], d[3], 3, stride=2, padding=1)),
+            ]
+        )
         self.scratch = tnn.Module()
         for i in range(4):
             setattr(self.scratch, f"layer{i + 1}_rn", tnn.Conv2d(d[i], fd, 3, padding=1, bias=False))
             setattr(self.scratch, f"refinenet{i + 1}", TFusion(fd))
-        self.head = tnn.Sequential(tnn.Conv2d(fd, fd // 2, 3, padding=1), TUp2(),
-                                   tnn.Conv2d(fd // 2, last, 3, padding=1), tnn.ReLU(),
-                                   tnn.Conv2d(last, num_channels, 1))
+        self.head = tnn.Sequential(
+            tnn.Conv2d(fd, fd // 2, 3, padding=1),
+            TUp2(),
+            tnn.Conv2d(fd // 2, last, 3, padding=1),
+            tnn.ReLU(),
+            tnn.Conv2d(last, num_channels, 1),
+        )
 
     def forward(self, tokens, hp, wp):
         maps = [t.reshape(t.shape[0], hp, wp, t.shape[-1]).permute(0, 3, 1, 2) for t in tokens]
@@ -312,10 +322,10 @@ def test_rope_negative_positions_match_curope_layout():
     x64 = x[0].astype(np.float64)
     want = np.empty_like(x64)
     for half in range(2):
-        u, v = x64[:, half * 2 * q: half * 2 * q + q], x64[:, half * 2 * q + q: (half + 1) * 2 * q]
+        u, v = x64[:, half * 2 * q : half * 2 * q + q], x64[:, half * 2 * q + q : (half + 1) * 2 * q]
         c, s = np.cos(-inv_freq), np.sin(-inv_freq)
-        want[:, half * 2 * q: half * 2 * q + q] = u * c - v * s
-        want[:, half * 2 * q + q: (half + 1) * 2 * q] = v * c + u * s
+        want[:, half * 2 * q : half * 2 * q + q] = u * c - v * s
+        want[:, half * 2 * q + q : (half + 1) * 2 * q] = v * c + u * s
     check(ours[0], want, "rope_2d at (-1, -1) vs float64 rotation by -inv_freq", 1e-6)
     # ... and not the rotation of the largest table index (what a cos/sin table lookup with a wrapped -1 gives).
     wrapped = layers.rope_2d(jnp.asarray(x[:1]), jnp.asarray([[pos.max(), pos.max()]], jnp.int32), BASE)
@@ -360,8 +370,9 @@ def _torch_ln(x, scale, bias, eps):
 
 
 def _flax_ln(module, x, scale, bias):
-    return np.asarray(jax.jit(module.apply)({"params": {"scale": jnp.asarray(scale), "bias": jnp.asarray(bias)}},
-                                   jnp.asarray(x)))
+    return np.asarray(
+        jax.jit(module.apply)({"params": {"scale": jnp.asarray(scale), "bias": jnp.asarray(bias)}}, jnp.asarray(x))
+    )
 
 
 def test_layer_norm_matches_torch():
@@ -370,8 +381,12 @@ def test_layer_norm_matches_torch():
     scale = (1 + 0.3 * rng.standard_normal(c)).astype(np.float32)
     bias = (0.3 * rng.standard_normal(c)).astype(np.float32)
     x = rng.standard_normal((11, c)).astype(np.float32)
-    check(_flax_ln(layers.layer_norm(), x, scale, bias), _torch_ln(x, scale, bias, 1e-6),
-          "layer_norm vs torch LayerNorm(eps=1e-6), N(0,1) input", 1e-6)
+    check(
+        _flax_ln(layers.layer_norm(), x, scale, bias),
+        _torch_ln(x, scale, bias, 1e-6),
+        "layer_norm vs torch LayerNorm(eps=1e-6), N(0,1) input",
+        1e-6,
+    )
 
     # Large mean: no float32 LayerNorm can centre a row better than about ulp(mean), so the bar is set by that
     # condition (8 ulp(1000) * max|scale| / min row std ~ 1e-3 abs); the one-pass E[x^2] - E[x]^2 variance loses
@@ -380,7 +395,7 @@ def test_layer_norm_matches_torch():
     ref_big = _torch_ln(big, scale, bias, 1e-6)
     b64 = big.astype(np.float64)
     centred = b64 - b64.mean(-1, keepdims=True)
-    truth = centred / np.sqrt((centred ** 2).mean(-1, keepdims=True) + 1e-6) * scale + bias
+    truth = centred / np.sqrt((centred**2).mean(-1, keepdims=True) + 1e-6) * scale + bias
     cond_bar = 8 * float(np.spacing(np.float32(1000))) * float(np.abs(scale).max()) / float(centred.std(-1).min())
     ours_big = _flax_ln(layers.layer_norm(), big, scale, bias)
     check(ours_big, ref_big, "layer_norm vs torch LayerNorm, input 1000 + N(0,1)", 1.0, abs_bar=cond_bar)
@@ -392,10 +407,18 @@ def test_layer_norm_matches_torch():
     # eps matters on small-variance rows: eps=1e-5 instead of 1e-6 is measurably off.
     small = (1e-3 * rng.standard_normal((11, c))).astype(np.float32)
     ref_small = _torch_ln(small, scale, bias, 1e-6)
-    check(_flax_ln(layers.layer_norm(), small, scale, bias), ref_small,
-          "layer_norm vs torch LayerNorm, input 1e-3 * N(0,1)", 1e-6)
-    check_differs(_flax_ln(layers.layer_norm(eps=1e-5), small, scale, bias), ref_small,
-                  "LayerNorm eps=1e-5 vs eps=1e-6 on 1e-3 * N(0,1)", 1e-2)
+    check(
+        _flax_ln(layers.layer_norm(), small, scale, bias),
+        ref_small,
+        "layer_norm vs torch LayerNorm, input 1e-3 * N(0,1)",
+        1e-6,
+    )
+    check_differs(
+        _flax_ln(layers.layer_norm(eps=1e-5), small, scale, bias),
+        ref_small,
+        "LayerNorm eps=1e-5 vs eps=1e-6 on 1e-3 * N(0,1)",
+        1e-2,
+    )
 
 
 # --------------------------------------------------------------------------------------------- 4. attention blocks
@@ -425,8 +448,12 @@ def test_self_attention_and_mlp_match_torch():
     fa = layers.SelfAttention(heads, BASE)
     params = flax_params(ta)
     assert_same_tree(params, fa, jnp.asarray(x), jnp.asarray(pos))
-    check(jax.jit(fa.apply)(params, jnp.asarray(x), jnp.asarray(pos)),
-          t2n(ta(torch.from_numpy(x)[None], torch.from_numpy(pos)[None].long()))[0], "SelfAttention vs torch", 1e-6)
+    check(
+        jax.jit(fa.apply)(params, jnp.asarray(x), jnp.asarray(pos)),
+        t2n(ta(torch.from_numpy(x)[None], torch.from_numpy(pos)[None].long()))[0],
+        "SelfAttention vs torch",
+        1e-6,
+    )
     tmlp = randomize(TMlp(c, 3 * c, c + 5), 51)
     fmlp = layers.Mlp(3 * c, c + 5)
     check(jax.jit(fmlp.apply)(flax_params(tmlp), jnp.asarray(x)), t2n(tmlp(torch.from_numpy(x))), "Mlp vs torch", 1e-6)
@@ -438,9 +465,13 @@ def test_decoder_block_and_head_averaged_logits_match_torch():
     x, y = _tokens(rng, nq, c), _tokens(rng, nk, c, 2.0)
     xpos, ypos = random_positions(rng, nq), random_positions(rng, nk, pose_first=False)
     tm = randomize(TDecoderBlock(c, heads), 60)
-    ref, ref_logits = tm(torch.from_numpy(x)[None], torch.from_numpy(y)[None],
-                         torch.from_numpy(xpos)[None].long(), torch.from_numpy(ypos)[None].long())
-    ref, ref_logits = t2n(ref)[0], t2n(ref_logits)[0]                      # (Nq, C), (H, Nq, Nk)
+    ref, ref_logits = tm(
+        torch.from_numpy(x)[None],
+        torch.from_numpy(y)[None],
+        torch.from_numpy(xpos)[None].long(),
+        torch.from_numpy(ypos)[None].long(),
+    )
+    ref, ref_logits = t2n(ref)[0], t2n(ref_logits)[0]  # (Nq, C), (H, Nq, Nk)
     fm = layers.DecoderBlock(heads, 4.0, BASE)
     params = flax_params(tm)
     args = tuple(jnp.asarray(a) for a in (x, y, xpos, ypos))
@@ -459,8 +490,11 @@ def test_cross_attention_logits_use_query_and_key_positions():
     x, y = _tokens(rng, nq, c), _tokens(rng, nk, c)
     xpos, ypos = random_positions(rng, nq), random_positions(rng, nk, pose_first=False)
     tm = randomize(TCrossAttn(c, heads), 70)
-    ref, ref_logits = tm(*(torch.from_numpy(a)[None] for a in (x, y)),
-                         torch.from_numpy(xpos)[None].long(), torch.from_numpy(ypos)[None].long())
+    ref, ref_logits = tm(
+        *(torch.from_numpy(a)[None] for a in (x, y)),
+        torch.from_numpy(xpos)[None].long(),
+        torch.from_numpy(ypos)[None].long(),
+    )
     fm = layers.CrossAttention(heads, BASE)
     run = jax.jit(fm.apply)
     out, logits = run(flax_params(tm), *(jnp.asarray(a) for a in (x, y, xpos, ypos)))
@@ -480,15 +514,25 @@ def test_modln_and_condition_modulation_block_match_torch():
     params = flax_params(tln)
     assert_same_tree(params, fln, jnp.asarray(x), jnp.asarray(mod))
     run = jax.jit(fln.apply)
-    check(run(params, jnp.asarray(x), jnp.asarray(mod)),
-          t2n(tln(torch.from_numpy(x)[None], torch.from_numpy(mod)[None]))[0], "ModLN vs torch", 1e-6)
+    check(
+        run(params, jnp.asarray(x), jnp.asarray(mod)),
+        t2n(tln(torch.from_numpy(x)[None], torch.from_numpy(mod)[None]))[0],
+        "ModLN vs torch",
+        1e-6,
+    )
     # shift comes first: a ModLN reading (scale, shift) would differ.
     p_sw = jax.tree_util.tree_map(lambda a: a, params)
     k, b = params["params"]["mlp_1"]["kernel"], params["params"]["mlp_1"]["bias"]
-    p_sw["params"]["mlp_1"] = {"kernel": jnp.concatenate([k[:, c:], k[:, :c]], 1),
-                               "bias": jnp.concatenate([b[c:], b[:c]])}
-    check_differs(run(p_sw, jnp.asarray(x), jnp.asarray(mod)),
-                  t2n(tln(torch.from_numpy(x)[None], torch.from_numpy(mod)[None]))[0], "ModLN with (scale, shift)", 1e-2)
+    p_sw["params"]["mlp_1"] = {
+        "kernel": jnp.concatenate([k[:, c:], k[:, :c]], 1),
+        "bias": jnp.concatenate([b[c:], b[:c]]),
+    }
+    check_differs(
+        run(p_sw, jnp.asarray(x), jnp.asarray(mod)),
+        t2n(tln(torch.from_numpy(x)[None], torch.from_numpy(mod)[None]))[0],
+        "ModLN with (scale, shift)",
+        1e-2,
+    )
 
     tb = randomize(TCondBlock(c, heads), 81)
     fb = layers.ConditionModulationBlock(heads, 4.0, BASE)
@@ -522,14 +566,21 @@ def test_conv_transpose_kernel_flip(k):
     ref = t2n(tm(torch.from_numpy(x).permute(2, 0, 1)[None]))[0].transpose(1, 2, 0)
     wt, b = t2n(tm.weight), t2n(tm.bias)
     fm = nn.ConvTranspose(co, (k, k), strides=(k, k), padding="VALID")
-    run = lambda kern: np.asarray(jax.jit(fm.apply)({"params": {"kernel": jnp.asarray(kern), "bias": jnp.asarray(b)}},  # noqa
-                                           jnp.asarray(x)))
+    run = lambda kern: np.asarray(
+        jax.jit(fm.apply)(
+            {"params": {"kernel": jnp.asarray(kern), "bias": jnp.asarray(b)}},  # noqa
+            jnp.asarray(x),
+        )
+    )
     check(run(key_table.to_flax("conv_transpose", wt)), ref, f"ConvTranspose k{k} s{k} vs torch", 1e-6)
     check_differs(run(wt.transpose(2, 3, 0, 1)), ref, f"ConvTranspose k{k} without the kernel flip", 0.1)
 
 
-@pytest.mark.parametrize("ksize,stride,hw", [(3, 1, (5, 7)), (3, 2, (5, 7)), (3, 2, (4, 6)), (1, 1, (5, 3))],
-                         ids=["3x3s1", "3x3s2_odd", "3x3s2_even", "1x1"])
+@pytest.mark.parametrize(
+    "ksize,stride,hw",
+    [(3, 1, (5, 7)), (3, 2, (5, 7)), (3, 2, (4, 6)), (1, 1, (5, 3))],
+    ids=["3x3s1", "3x3s2_odd", "3x3s2_even", "1x1"],
+)
 def test_conv2d_layout(ksize, stride, hw):
     rng = np.random.default_rng(20 + ksize + stride)
     ci, co = 5, 7
@@ -537,15 +588,24 @@ def test_conv2d_layout(ksize, stride, hw):
     tm = randomize(tnn.Conv2d(ci, co, ksize, stride=stride, padding=ksize // 2), 200 + ksize + stride)
     ref = t2n(tm(torch.from_numpy(x).permute(2, 0, 1)[None]))[0].transpose(1, 2, 0)
     fm = dpt_head.conv3x3(co, strides=stride) if ksize == 3 else dpt_head.conv1x1(co)
-    params = {"params": {"kernel": jnp.asarray(key_table.to_flax("conv", t2n(tm.weight))),
-                         "bias": jnp.asarray(t2n(tm.bias))}}
-    check(jax.jit(fm.apply)(params, jnp.asarray(x)), ref, f"Conv2d {ksize}x{ksize} stride {stride} on {hw} vs torch", 1e-6)
+    params = {
+        "params": {"kernel": jnp.asarray(key_table.to_flax("conv", t2n(tm.weight))), "bias": jnp.asarray(t2n(tm.bias))}
+    }
+    check(
+        jax.jit(fm.apply)(params, jnp.asarray(x)), ref, f"Conv2d {ksize}x{ksize} stride {stride} on {hw} vs torch", 1e-6
+    )
 
 
 def test_key_table_round_trip_bit_exact():
     rng = np.random.default_rng(30)
-    shapes = {"linear": (7, 5), "conv": (6, 4, 3, 2), "conv_transpose": (4, 6, 2, 3), "layernorm": (9,),
-              "embedding": (8, 5), "param": (1, 1, 5)}
+    shapes = {
+        "linear": (7, 5),
+        "conv": (6, 4, 3, 2),
+        "conv_transpose": (4, 6, 2, 3),
+        "layernorm": (9,),
+        "embedding": (8, 5),
+        "param": (1, 1, 5),
+    }
     assert set(key_table.TO_FLAX) == set(key_table.TO_TORCH) == set(shapes)
     for kind, shape in shapes.items():
         w = rng.standard_normal(shape).astype(np.float32)
@@ -609,7 +669,7 @@ def test_unpatchify_is_pixel_shuffle():
     hp, wp, p, c = 3, 2, 4, 3
     feat = rng.standard_normal((hp * wp, c * p * p)).astype(np.float32)
     t = torch.from_numpy(feat)[None].transpose(-1, -2).reshape(1, c * p * p, hp, wp)
-    ref = t2n(F.pixel_shuffle(t, p))[0].transpose(1, 2, 0)                   # (H, W, C)
+    ref = t2n(F.pixel_shuffle(t, p))[0].transpose(1, 2, 0)  # (H, W, C)
     ours = np.asarray(linear_head.unpatchify(jnp.asarray(feat), hp, wp, p))
     assert ours.shape == ref.shape and np.array_equal(ours, ref), "unpatchify != pixel_shuffle (not bit exact)"
     MEASURED["unpatchify vs pixel_shuffle"] = (float(np.abs(ours - ref).max()), 0.0)
@@ -631,28 +691,40 @@ def test_postprocess_matches_torch():
     rgb_sigmoid, pose_exp = jax.jit(postprocess.rgb_sigmoid), jax.jit(postprocess.pose_exp)
     rng = np.random.default_rng(60)
     raw = (rng.standard_normal((5, 7, 4)) * 1.5).astype(np.float32)
-    raw[0, 0, :3] = 0.0           # zero vector
-    raw[1, 1, 2] = 0.0            # z == 0: sign 0 zeroes the point under pos_z
+    raw[0, 0, :3] = 0.0  # zero vector
+    raw[1, 1, 2] = 0.0  # z == 0: sign 0 zeroes the point under pos_z
     tr = torch.from_numpy(raw)
     assert (raw[..., 2] < 0).any()
     for pos_z in (False, True):
-        check(points_exp(jnp.asarray(raw[..., :3]), pos_z), t2n(_t_points(tr[..., :3], pos_z)),
-              f"points_exp(pos_z={pos_z}) vs torch", 1e-6)
-    check_differs(points_exp(jnp.asarray(raw[..., :3]), True), t2n(_t_points(tr[..., :3], False)),
-                  "points_exp pos_z=True vs pos_z=False", 0.1)
+        check(
+            points_exp(jnp.asarray(raw[..., :3]), pos_z),
+            t2n(_t_points(tr[..., :3], pos_z)),
+            f"points_exp(pos_z={pos_z}) vs torch",
+            1e-6,
+        )
+    check_differs(
+        points_exp(jnp.asarray(raw[..., :3]), True),
+        t2n(_t_points(tr[..., :3], False)),
+        "points_exp pos_z=True vs pos_z=False",
+        0.1,
+    )
     assert float(np.abs(np.asarray(points_exp(jnp.asarray(raw[..., :3]), True))[1, 1]).max()) == 0.0
 
     conf_ref = t2n(1.0 + tr[..., 3].exp().clip(max=float("inf")))
     check(conf_exp(jnp.asarray(raw[..., 3])), conf_ref, "conf_exp(1, inf) vs torch", 1e-6)
-    check(conf_exp(jnp.asarray(raw[..., 3]), 1.0, 3.0), t2n(1.0 + tr[..., 3].exp().clip(max=2.0)),
-          "conf_exp(1, 3) vs torch", 1e-6)
+    check(
+        conf_exp(jnp.asarray(raw[..., 3]), 1.0, 3.0),
+        t2n(1.0 + tr[..., 3].exp().clip(max=2.0)),
+        "conf_exp(1, 3) vs torch",
+        1e-6,
+    )
     rgb_ref = t2n((torch.sigmoid(tr[..., :3]) * (1 - 2e-6) + 1e-6 - 0.5) * 2)
     check(rgb_sigmoid(jnp.asarray(raw[..., :3])), rgb_ref, "rgb_sigmoid vs torch", 1e-6)
 
     raw7 = (rng.standard_normal((6, 7)) * 0.8).astype(np.float32)
-    raw7[0, 3] = -abs(raw7[0, 3]) - 0.5          # negative real part: must be flipped
+    raw7[0, 3] = -abs(raw7[0, 3]) - 0.5  # negative real part: must be flipped
     raw7[1, 3] = abs(raw7[1, 3]) + 0.5
-    raw7[2, :3] = 0.0                             # zero translation
+    raw7[2, :3] = 0.0  # zero translation
     t7 = torch.from_numpy(raw7)
     t, q = t7[..., :3], t7[..., 3:]
     d = t.norm(dim=-1, keepdim=True)

@@ -67,8 +67,11 @@ def kernel_env(request, tmp_path_factory):
     root = tmp_path_factory.mktemp("jupyter")
     spec_dir = root / "kernels" / "python3"
     spec_dir.mkdir(parents=True)
-    spec = {"argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
-            "display_name": "Python 3 (test)", "language": "python"}
+    spec = {
+        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+        "display_name": "Python 3 (test)",
+        "language": "python",
+    }
     (spec_dir / "kernel.json").write_text(json.dumps(spec))
     mp = pytest.MonkeyPatch()
     mp.setenv("JUPYTER_PATH", os.pathsep.join([str(root), os.environ.get("JUPYTER_PATH", "")]).rstrip(os.pathsep))
@@ -97,8 +100,9 @@ def test_committed_notebook_is_executed(name):
     assert counts == list(range(1, len(code) + 1)), f"{name}: execution counts {counts}; run make notebooks"
     outputs = [o for c in code for o in c.outputs]
     assert not [o for o in outputs if o.output_type == "error"], f"{name} was saved with an error"
-    assert not [o for o in outputs if o.output_type == "stream" and o.name == "stderr"
-                and "Traceback" in o.text], f"{name} has a traceback in its outputs"
+    assert not [o for o in outputs if o.output_type == "stream" and o.name == "stderr" and "Traceback" in o.text], (
+        f"{name} has a traceback in its outputs"
+    )
     images = [o for o in outputs if "image/png" in o.get("data", {})]
     assert len(images) >= 3, f"{name} has {len(images)} PNG figures saved"
     first = "".join(o.text for o in code[0].outputs if o.output_type == "stream")
@@ -115,8 +119,9 @@ def test_notebook_executes(name, kernel_env, tmp_path, monkeypatch):
             cell.outputs, cell.execution_count = [], None
     checks = CHECKS[name].format(exe=sys.executable, tmp=str(tmp_path))
     nb.cells.append(nbformat.v4.new_code_cell(checks))
-    client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
-                                     resources={"metadata": {"path": str(tmp_path)}})
+    client = nbclient.NotebookClient(
+        nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
+    )
     client.execute()  # raises CellExecutionError naming the failing cell
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
     assert not errors, errors

@@ -20,13 +20,17 @@ def read_demo_output(outdir):
     frames = []
     for fid in ids:
         cam = np.load(os.path.join(outdir, "camera", f"{fid}.npz"))
-        frames.append({
-            "id": fid,
-            "depth": np.load(os.path.join(outdir, "depth", f"{fid}.npy")),
-            "conf": np.load(os.path.join(outdir, "conf", f"{fid}.npy")),
-            "color": np.asarray(PIL.Image.open(os.path.join(outdir, "color", f"{fid}.png"))),
-            "pose": cam["pose"], "intrinsics": cam["intrinsics"], "keys": sorted(cam.files),
-        })
+        frames.append(
+            {
+                "id": fid,
+                "depth": np.load(os.path.join(outdir, "depth", f"{fid}.npy")),
+                "conf": np.load(os.path.join(outdir, "conf", f"{fid}.npy")),
+                "color": np.asarray(PIL.Image.open(os.path.join(outdir, "color", f"{fid}.png"))),
+                "pose": cam["pose"],
+                "intrinsics": cam["intrinsics"],
+                "keys": sorted(cam.files),
+            }
+        )
     return frames
 
 
@@ -71,11 +75,13 @@ def test_writer_round_trip(tmp_path):
 def test_writer_checks_before_writing(tmp_path):
     z = np.zeros((2, 4, 4), np.float32)
     with pytest.raises(ValueError, match="depth must have shape"):
-        exports.write_official_frames(tmp_path, 0, np.zeros((2, 4, 4, 3)), z[:1], z, np.tile(np.eye(4), (2, 1, 1)),
-                                      np.tile(np.eye(3), (2, 1, 1)))
+        exports.write_official_frames(
+            tmp_path, 0, np.zeros((2, 4, 4, 3)), z[:1], z, np.tile(np.eye(4), (2, 1, 1)), np.tile(np.eye(3), (2, 1, 1))
+        )
     with pytest.raises(ValueError, match="intrinsics must have 2 entries"):
-        exports.write_official_frames(tmp_path, 0, np.zeros((2, 4, 4, 3)), z, z, np.tile(np.eye(4), (2, 1, 1)),
-                                      np.tile(np.eye(3), (1, 1, 1)))
+        exports.write_official_frames(
+            tmp_path, 0, np.zeros((2, 4, 4, 3)), z, z, np.tile(np.eye(4), (2, 1, 1)), np.tile(np.eye(3), (1, 1, 1))
+        )
     assert list(tmp_path.iterdir()) == []
 
 

@@ -7,9 +7,9 @@ import dataclasses
 
 import pytest
 
-from ttsa3r_jax import gates
 from ttsa3r_jax.app import options
 from ttsa3r_jax.app.cli import build_parser
+from ttsa3r_jax.core import gates
 
 
 def test_run_options_take_the_library_defaults():
@@ -20,8 +20,13 @@ def test_run_options_take_the_library_defaults():
     assert opts.validate() is opts
 
 
-@pytest.mark.parametrize("argv", [["run", "in.mp4", "--checkpoint", "m.pth", "--out", "o"],
-                                  ["batch", "list.txt", "--checkpoint", "m.pth", "--out", "o"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["run", "in.mp4", "--checkpoint", "m.pth", "--out", "o"],
+        ["batch", "list.txt", "--checkpoint", "m.pth", "--out", "o"],
+    ],
+)
 def test_flags_left_out_give_the_default_options(argv):
     args = build_parser().parse_args(argv)
     assert options.run_options(args) == options.RunOptions()
@@ -29,15 +34,72 @@ def test_flags_left_out_give_the_default_options(argv):
 
 def test_every_flag_reaches_its_field():
     args = build_parser().parse_args(
-        ["run", "in.mp4", "--checkpoint", "m.pth", "--out", "o", "--update", "ttt3r", "--tau", "0.5", "--fusion",
-         "max", "--reset-every", "8", "--size", "224", "--square-ok", "--frame-interval", "2", "--max-frames", "9",
-         "--chunk-size", "4", "--conf-threshold", "2", "--voxel-size", "0.1", "--stride", "3", "--max-points", "7",
-         "--outputs", "depth", "--no-glb", "--no-previews", "--save-cameras", "--layout", "official", "--overwrite",
-         "--quiet"])
+        [
+            "run",
+            "in.mp4",
+            "--checkpoint",
+            "m.pth",
+            "--out",
+            "o",
+            "--update",
+            "ttt3r",
+            "--tau",
+            "0.5",
+            "--fusion",
+            "max",
+            "--reset-every",
+            "8",
+            "--size",
+            "224",
+            "--square-ok",
+            "--frame-interval",
+            "2",
+            "--max-frames",
+            "9",
+            "--chunk-size",
+            "4",
+            "--conf-threshold",
+            "2",
+            "--voxel-size",
+            "0.1",
+            "--stride",
+            "3",
+            "--max-points",
+            "7",
+            "--outputs",
+            "depth",
+            "--no-glb",
+            "--no-previews",
+            "--save-cameras",
+            "--layout",
+            "official",
+            "--overwrite",
+            "--quiet",
+        ]
+    )
     got = dataclasses.asdict(options.run_options(args))
-    want = dict(update="ttt3r", tau=0.5, fusion="max", reset_every=8, size=224, square_ok=True, frame_interval=2,
-                max_frames=9, chunk_size=4, conf_threshold=2.0, voxel_size=0.1, stride=3, max_points=7,
-                outputs=("depth",), glb=False, previews=False, save_cameras=True, layout="official", overwrite=True,
-                progress=False, seed=0)
+    want = dict(
+        update="ttt3r",
+        tau=0.5,
+        fusion="max",
+        reset_every=8,
+        size=224,
+        square_ok=True,
+        frame_interval=2,
+        max_frames=9,
+        chunk_size=4,
+        conf_threshold=2.0,
+        voxel_size=0.1,
+        stride=3,
+        max_points=7,
+        outputs=("depth",),
+        glb=False,
+        previews=False,
+        save_cameras=True,
+        layout="official",
+        overwrite=True,
+        progress=False,
+        seed=0,
+    )
     assert {k: got[k] for k in want} == want
     assert options.run_options(args, overwrite=False).overwrite is False  # overrides win

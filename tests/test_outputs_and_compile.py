@@ -12,12 +12,11 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from conftest import EXAMPLES, FIXTURES, golden
 
 import ttsa3r_jax
 from ttsa3r_jax import api, gates
 from ttsa3r_jax.streaming import Reconstructor
-
-from conftest import EXAMPLES, FIXTURES, golden
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -47,12 +46,15 @@ class CompileCounter:
 COUNTER = CompileCounter()
 
 
-@pytest.mark.parametrize("outputs,absent", [
-    (("depth", "cam_to_world"), ("rgb", "pts3d_in_other_view", "conf")),
-    (("pts3d_in_other_view", "conf", "camera_pose"), ("rgb", "pts3d_in_self_view", "depth")),
-    (("rgb", "update_rate"), ("pts3d_in_self_view", "pts3d_in_other_view")),
-    (("cam_to_world",), ("pts3d_in_self_view", "rgb", "pts3d_in_other_view")),
-])
+@pytest.mark.parametrize(
+    "outputs,absent",
+    [
+        (("depth", "cam_to_world"), ("rgb", "pts3d_in_other_view", "conf")),
+        (("pts3d_in_other_view", "conf", "camera_pose"), ("rgb", "pts3d_in_self_view", "depth")),
+        (("rgb", "update_rate"), ("pts3d_in_self_view", "pts3d_in_other_view")),
+        (("cam_to_world",), ("pts3d_in_self_view", "rgb", "pts3d_in_other_view")),
+    ],
+)
 def test_requested_outputs_are_bit_identical_to_a_full_run(tiny_dpt, images, full, outputs, absent):
     pred = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", outputs=outputs)
     assert sorted(pred) == sorted(outputs)
@@ -65,7 +67,8 @@ def test_requested_outputs_are_bit_identical_to_a_full_run(tiny_dpt, images, ful
 @pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_outputs_skip_the_heads_they_do_not_need(tiny_dpt, images):
     """XLA's cost analysis of the program shrinks when heads are left out (they are not computed at all)."""
-    from ttsa3r_jax.sequence import gather_views, schedule, start_state, step_options
+    from ttsa3r_jax.core.sequence import gather_views, schedule, start_state, step_options
+
     sched = schedule(4)
     gate = gates.gate_config("ttsa3r")
     views = gather_views(np, sched, images[:4])
@@ -118,8 +121,9 @@ def test_a_new_length_compiles_nothing(tiny_dpt, images, full):
 def test_padding_views_are_skipped(tiny_dpt, images):
     """A chunk's padding views take the lax.cond branch that computes nothing: their outputs are exactly zero
     and the state after them is the state after the last real view."""
-    from ttsa3r_jax.sequence import gather_views, schedule, start_state, step_options
-    from ttsa3r_jax.validation import pad_axis
+    from ttsa3r_jax.core.checks import pad_axis
+    from ttsa3r_jax.core.sequence import gather_views, schedule, start_state, step_options
+
     sched = schedule(5)
     views = gather_views(np, sched, images[:5])
     padded = jax.tree_util.tree_map(lambda x: pad_axis(np.asarray(x), 8), views)
@@ -128,8 +132,9 @@ def test_padding_views_are_skipped(tiny_dpt, images):
     state0 = start_state(tiny_dpt.params, tiny_dpt.cfg, images.shape[1:3])
     gate = gates.gate_config("ttsa3r")
     state, out = program(tiny_dpt.params, gate, state0, padded)
-    state5, out5 = program(tiny_dpt.params, gate, state0, jax.tree_util.tree_map(
-        lambda x: pad_axis(np.asarray(x)[:5], 8), views))
+    state5, out5 = program(
+        tiny_dpt.params, gate, state0, jax.tree_util.tree_map(lambda x: pad_axis(np.asarray(x)[:5], 8), views)
+    )
     assert np.all(np.asarray(out["pts3d_in_self_view"][5:]) == 0)
     assert np.all(np.asarray(out["update_rate"][5:]) == 0)
     assert np.abs(np.asarray(out["pts3d_in_self_view"][:5])).min() >= 0 and np.any(out["pts3d_in_self_view"][4])
@@ -141,8 +146,9 @@ def test_padded_run_equals_the_unpadded_frames(tiny_dpt, images, full):
     """T = 6 runs in a chunk of 8 views; a run of the first 4 frames agrees with it."""
     four = ttsa3r_jax.reconstruct(tiny_dpt, images[:4], update="ttsa3r")
     for key in full:
-        np.testing.assert_allclose(four[key], full[key][:4], rtol=0, atol=2e-6 * max(1.0, np.abs(full[key]).max()),
-                                   err_msg=key)
+        np.testing.assert_allclose(
+            four[key], full[key][:4], rtol=0, atol=2e-6 * max(1.0, np.abs(full[key]).max()), err_msg=key
+        )
 
 
 def test_streaming_chunks_of_other_sizes_compile_once(tiny_dpt, images):
@@ -163,12 +169,15 @@ def test_streaming_outputs_equal_reconstruct(tiny_dpt, images, full):
     np.testing.assert_allclose(depth, full["depth"], rtol=0, atol=1e-5 * np.abs(full["depth"]).max())
 
 
-@pytest.mark.parametrize("bad,needle", [
-    (lambda x: np.where(np.arange(x.size).reshape(x.shape) == 7, np.nan, x), "non-finite"),
-    (lambda x: np.where(np.arange(x.size).reshape(x.shape) == 7, np.inf, x), "non-finite"),
-    (lambda x: (x + 1) * 127.5, "0..255"),
-    (lambda x: x * 1.1, r"\[-1, 1\]"),
-])
+@pytest.mark.parametrize(
+    "bad,needle",
+    [
+        (lambda x: np.where(np.arange(x.size).reshape(x.shape) == 7, np.nan, x), "non-finite"),
+        (lambda x: np.where(np.arange(x.size).reshape(x.shape) == 7, np.inf, x), "non-finite"),
+        (lambda x: (x + 1) * 127.5, "0..255"),
+        (lambda x: x * 1.1, r"\[-1, 1\]"),
+    ],
+)
 def test_image_values_are_checked_before_compiling(tiny_dpt, images, monkeypatch, bad, needle):
     monkeypatch.setattr(api, "chunk_program", lambda *a, **k: pytest.fail("compiled before validating"))
     with pytest.raises(ValueError, match=needle):
@@ -190,8 +199,23 @@ def test_cli_outputs_and_compile_cache(tmp_path):
     head); a second run of the same shapes reads its programs from the persistent cache."""
     cache = tmp_path / "xla-cache"
     env = dict(os.environ, TTSA3R_COMPILE_CACHE=str(cache))
-    cmd = [sys.executable, "-m", "ttsa3r_jax", "run", str(EXAMPLES), "--checkpoint", str(FIXTURES / "tiny_dpt.pth"),
-           "--size", "64", "--chunk-size", "3", "--outputs", "camera_pose", "--quiet", "--no-glb"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "ttsa3r_jax",
+        "run",
+        str(EXAMPLES),
+        "--checkpoint",
+        str(FIXTURES / "tiny_dpt.pth"),
+        "--size",
+        "64",
+        "--chunk-size",
+        "3",
+        "--outputs",
+        "camera_pose",
+        "--quiet",
+        "--no-glb",
+    ]
     r = subprocess.run(cmd + ["--out", str(tmp_path / "a")], env=env, capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     with np.load(tmp_path / "a" / "predictions.npz") as z:
@@ -203,6 +227,7 @@ def test_cli_outputs_and_compile_cache(tmp_path):
     r = subprocess.run(cmd + ["--out", str(tmp_path / "b")], env=env, capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in cache.rglob("*") if p.is_file()) == entries  # all hits, nothing new
-    r = subprocess.run(cmd + ["--out", str(tmp_path / "c"), "--outputs", "nope"], env=env, capture_output=True,
-                       text=True, cwd=ROOT)
+    r = subprocess.run(
+        cmd + ["--out", str(tmp_path / "c"), "--outputs", "nope"], env=env, capture_output=True, text=True, cwd=ROOT
+    )
     assert r.returncode == 2 and "unknown output" in r.stderr and r.stderr.count("\n") == 1

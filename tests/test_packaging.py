@@ -9,9 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 import check_wheel
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -20,8 +19,22 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_the_wheel_ships_the_converter_as_ttsa3r_convert_and_the_default_model_once(tmp_path):
     pytest.importorskip("setuptools")
     subprocess.run(["git", "clone", "--quiet", str(ROOT), str(tmp_path / "src")], check=True)
-    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-                           str(tmp_path / "dist"), str(tmp_path / "src")], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path / "dist"),
+            str(tmp_path / "src"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "BuildBackendWarning" not in proc.stderr, proc.stderr[-3000:]
     (wheel,) = (tmp_path / "dist").glob("ttsa3r_jax-*.whl")

@@ -15,11 +15,10 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from conftest import FREE_STATE_BAR, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, assert_rel, golden
 
 import ttsa3r_jax
 from ttsa3r_jax.model.network import CUT3RNet
-
-from conftest import FREE_STATE_BAR, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, assert_rel, golden
 
 STATE_BAR = FREE_STATE_BAR
 
@@ -72,23 +71,27 @@ def test_accumulated_logit_average_equals_explicit_maps(tiny_dpt, inputs, mode):
     net = CUT3RNet(tiny_dpt.cfg)
     fn = jax.jit(lambda s, f, p, q: net.apply({"params": tiny_dpt.params}, s, f, p, q, method=CUT3RNet.decode_tokens))
     for t in range(ref["state_in"].shape[0]):
-        _, _, _, logit_mean, abs_mean = fn(ref["state_in"][t], inputs["enc_feat"][t], inputs["enc_pos"][t],
-                                           ref["pose_in"][t])
+        _, _, _, logit_mean, abs_mean = fn(
+            ref["state_in"][t], inputs["enc_feat"][t], inputs["enc_pos"][t], ref["pose_in"][t]
+        )
         maps = ref["cross_attn_state_logits"][t]  # (L, H, S, 1+N)
         assert logit_mean.shape == maps.shape[2:]
         assert_rel(logit_mean, maps.mean(axis=(0, 1)), 1e-5, f"logit mean frame {t}")
         assert_rel(abs_mean, np.abs(maps).mean(axis=(0, 1)), 1e-5, f"mean |logit| frame {t}")
 
 
-RESET_CASES = [("cut3r", "tiny_dpt_cut3r_reset3.npz"), ("ttt3r", "tiny_dpt_ttt3r_reset3.npz"),
-               ("ttsa3r", "tiny_dpt_ttsa3r_reset3.npz")]
+RESET_CASES = [
+    ("cut3r", "tiny_dpt_cut3r_reset3.npz"),
+    ("ttt3r", "tiny_dpt_ttt3r_reset3.npz"),
+    ("ttsa3r", "tiny_dpt_ttsa3r_reset3.npz"),
+]
 
 
 @pytest.mark.parametrize("mode,name", RESET_CASES)
 def test_reset_every_3(tiny_dpt, images, mode, name):
     ref = golden(name)
     flags = ref["reset_flag"]
-    dup = np.r_[False, flags[:-1]]                       # the view after a reset view is its duplicate
+    dup = np.r_[False, flags[:-1]]  # the view after a reset view is its duplicate
     kept = np.flatnonzero(~dup)
     pred = ttsa3r_jax.reconstruct(tiny_dpt, images, update=mode, reset_every=3, return_states=True)
     assert pred.camera_pose.shape[0] == images.shape[0] == len(kept)

@@ -13,14 +13,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import ENCODER_BAR, EXAMPLES, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, STATE_BAR, assert_rel, golden, rel_err
 
 import ttsa3r_jax
+from ttsa3r_jax.core.recurrent import encode
 from ttsa3r_jax.model.network import CUT3RNet
-from ttsa3r_jax.recurrent import encode
-
-from conftest import (ENCODER_BAR, EXAMPLES, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, STATE_BAR, assert_rel, golden,
-                      rel_err)
-
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +59,9 @@ def test_encoder_tokens(tiny_dpt, inputs, images):
 def test_encoder_fp16_rounding_is_what_the_official_code_does(tiny_dpt, inputs, images):
     """Without the float16 rounding of q/k around RoPE, F_t moves several times further from the golden."""
     cfg32 = tiny_dpt.cfg.replace(encoder_fp16_rope=False)
-    with_fp16 = max(rel_err(encode(tiny_dpt.params, tiny_dpt.cfg, images[t])[0], inputs["enc_feat"][t])[1]
-                    for t in range(6))
+    with_fp16 = max(
+        rel_err(encode(tiny_dpt.params, tiny_dpt.cfg, images[t])[0], inputs["enc_feat"][t])[1] for t in range(6)
+    )
     without = max(rel_err(encode(tiny_dpt.params, cfg32, images[t])[0], inputs["enc_feat"][t])[1] for t in range(6))
     assert without > 4 * with_fp16, (with_fp16, without)
 
@@ -73,8 +71,10 @@ def test_initial_state_memory_and_positions(tiny_dpt, inputs):
     assert_rel(state, inputs["state_init"], STATE_BAR, "state_init")
     np.testing.assert_array_equal(np.asarray(mem), inputs["mem_init"])
     from ttsa3r_jax.model.decoder import POSE_POSITION, state_positions
-    np.testing.assert_array_equal(np.asarray(state_positions(tiny_dpt.cfg.state_size, tiny_dpt.cfg.state_width)),
-                                  inputs["state_pos"])
+
+    np.testing.assert_array_equal(
+        np.asarray(state_positions(tiny_dpt.cfg.state_size, tiny_dpt.cfg.state_width)), inputs["state_pos"]
+    )
     np.testing.assert_array_equal(np.array(POSE_POSITION), inputs["pose_pos"])
 
 
@@ -84,20 +84,27 @@ def test_pose_memory_read_and_write_teacher_forced(tiny_dpt, inputs, ref):
         pose = _apply(tiny_dpt, CUT3RNet.inquire, jnp.asarray(inputs["global_img_feat"][t]), ref["mem_in"][t])
         assert_rel(pose, ref["pose_in"][t], STATE_BAR, f"pose_in (inquire) frame {t}")
     for t in range(ref["mem_in"].shape[0]):
-        mem = _apply(tiny_dpt, CUT3RNet.update_memory, ref["mem_in"][t], jnp.asarray(inputs["global_img_feat"][t]),
-                     jnp.asarray(ref["pose_out"][t]))
+        mem = _apply(
+            tiny_dpt,
+            CUT3RNet.update_memory,
+            ref["mem_in"][t],
+            jnp.asarray(inputs["global_img_feat"][t]),
+            jnp.asarray(ref["pose_out"][t]),
+        )
         assert_rel(mem, ref["mem_cand"][t], STATE_BAR, f"mem_cand (update_mem) frame {t}")
 
 
 def test_every_decoder_layer_teacher_forced(tiny_dpt, inputs, ref):
     fn = jax.jit(lambda s, f, p, q: _apply(tiny_dpt, CUT3RNet.decode_tokens, s, f, p, q))
     for t in range(ref["state_in"].shape[0]):
-        cand, dec, dec_state, _, _ = fn(ref["state_in"][t], inputs["enc_feat"][t], inputs["enc_pos"][t],
-                                        ref["pose_in"][t])
+        cand, dec, dec_state, _, _ = fn(
+            ref["state_in"][t], inputs["enc_feat"][t], inputs["enc_pos"][t], ref["pose_in"][t]
+        )
         for layer in range(tiny_dpt.cfg.dec_depth):
             assert_rel(dec[layer + 1], ref["dec_img"][t, layer], STATE_BAR, f"dec_img frame {t} layer {layer + 1}")
-            assert_rel(dec_state[layer], ref["dec_state"][t, layer], STATE_BAR,
-                       f"dec_state frame {t} layer {layer + 1}")
+            assert_rel(
+                dec_state[layer], ref["dec_state"][t, layer], STATE_BAR, f"dec_state frame {t} layer {layer + 1}"
+            )
         assert_rel(cand, ref["state_cand"][t], STATE_BAR, f"state_cand frame {t}")
         assert_rel(dec[-1][0], ref["pose_out"][t], STATE_BAR, f"pose_out frame {t}")
 
@@ -122,10 +129,20 @@ def free_run(tiny_dpt, images):
 
 
 @pytest.mark.slow  # uses the module's free-running reconstruct with every state returned
-@pytest.mark.parametrize("key,bar", [("state_in", STATE_BAR), ("state_cand", STATE_BAR), ("state_out", STATE_BAR),
-                                     ("mem_in", STATE_BAR), ("mem_out", STATE_BAR), ("pose_in", POSE_FREE_BAR),
-                                     ("pose_out", POSE_FREE_BAR), ("update_rate", 0.0)]
-                         + [(k, HEAD_BAR) for k in HEAD_KEYS])
+@pytest.mark.parametrize(
+    "key,bar",
+    [
+        ("state_in", STATE_BAR),
+        ("state_cand", STATE_BAR),
+        ("state_out", STATE_BAR),
+        ("mem_in", STATE_BAR),
+        ("mem_out", STATE_BAR),
+        ("pose_in", POSE_FREE_BAR),
+        ("pose_out", POSE_FREE_BAR),
+        ("update_rate", 0.0),
+    ]
+    + [(k, HEAD_BAR) for k in HEAD_KEYS],
+)
 def test_free_running_every_frame(free_run, ref, key, bar):
     for t in range(ref[key].shape[0]):
         assert_rel(free_run[key][t], ref[key][t], bar, f"{key} frame {t}")
@@ -151,10 +168,21 @@ def test_free_running_derived_geometry(free_run, ref, inputs):
 def test_output_shapes_and_layout(free_run, images):
     t, h, w, _ = images.shape
     s = 36
-    expect = {"pts3d_in_self_view": (t, h, w, 3), "conf_self": (t, h, w), "pts3d_in_other_view": (t, h, w, 3),
-              "conf": (t, h, w), "rgb": (t, h, w, 3), "camera_pose": (t, 7), "update_rate": (t, s),
-              "state_cand": (t, s, 64), "state_out": (t, s, 64), "cam_to_world": (t, 4, 4), "depth": (t, h, w),
-              "focal": (t,), "intrinsics": (t, 3, 3)}
+    expect = {
+        "pts3d_in_self_view": (t, h, w, 3),
+        "conf_self": (t, h, w),
+        "pts3d_in_other_view": (t, h, w, 3),
+        "conf": (t, h, w),
+        "rgb": (t, h, w, 3),
+        "camera_pose": (t, 7),
+        "update_rate": (t, s),
+        "state_cand": (t, s, 64),
+        "state_out": (t, s, 64),
+        "cam_to_world": (t, 4, 4),
+        "depth": (t, h, w),
+        "focal": (t,),
+        "intrinsics": (t, 3, 3),
+    }
     for key, shape in expect.items():
         assert free_run[key].shape == shape, key
         assert getattr(free_run, key).shape == shape

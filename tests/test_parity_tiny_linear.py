@@ -5,13 +5,11 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-
-import ttsa3r_jax
-from ttsa3r_jax.model.network import CUT3RNet
-from ttsa3r_jax.recurrent import encode
-
 from conftest import ENCODER_BAR, EXAMPLES, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, STATE_BAR, assert_rel, golden
 
+import ttsa3r_jax
+from ttsa3r_jax.core.recurrent import encode
+from ttsa3r_jax.model.network import CUT3RNet
 
 
 @pytest.fixture(scope="module")

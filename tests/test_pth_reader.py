@@ -1,4 +1,5 @@
 """Tests for ttsa3r_convert.pth_reader: torch-free checkpoint reading, bit-exact against torch.load, and refusal of bad files."""
+
 import argparse
 import collections
 import json
@@ -160,9 +161,9 @@ def test_synthetic_module_prefix_dtypes_and_views(torch, tmp_path):
     path = tmp_path / "synthetic.pth"
     torch.save({"model": tensors, "args": {"model": "Net(width=3)"}, "epoch": 7, "best": 0.25}, path)
     ckpt = read_checkpoint(path)
-    assert list(ckpt.state_dict) == [k[len("module."):] for k in tensors]
+    assert list(ckpt.state_dict) == [k[len("module.") :] for k in tensors]
     for key, tensor in tensors.items():
-        _assert_bit_equal(ckpt.state_dict[key[len("module."):]], _torch_np(tensor), key)
+        _assert_bit_equal(ckpt.state_dict[key[len("module.") :]], _torch_np(tensor), key)
     assert ckpt.state_dict["bf16"].dtype == ml_dtypes.bfloat16
     assert ckpt.state_dict["scalar"].shape == () and ckpt.state_dict["scalar"] == 3.5
     assert ckpt.model_config == "Net(width=3)"
@@ -181,8 +182,17 @@ def test_top_level_state_dict(torch, tmp_path):
 
 def test_extras_plain_data_and_inert_records(torch, tmp_path):
     path = tmp_path / "extras.pth"
-    torch.save({"model": {"w": torch.zeros(1)}, "tags": {"a", "b"}, "blob": b"\x00\xffab", "z": 1 + 2j,
-                "device": torch.device("cpu"), "ns": argparse.Namespace(lr=0.5, steps=[1, 2])}, path)
+    torch.save(
+        {
+            "model": {"w": torch.zeros(1)},
+            "tags": {"a", "b"},
+            "blob": b"\x00\xffab",
+            "z": 1 + 2j,
+            "device": torch.device("cpu"),
+            "ns": argparse.Namespace(lr=0.5, steps=[1, 2]),
+        },
+        path,
+    )
     extras = read_checkpoint(path).extras
     assert extras["tags"] == {"a", "b"} and extras["blob"] == b"\x00\xffab" and extras["z"] == 1 + 2j
     assert extras["ns"] == {"lr": 0.5, "steps": [1, 2]}
@@ -210,12 +220,18 @@ def test_hydra_dictconfig_args_without_omegaconf(torch, tmp_path, monkeypatch):
 
     cfg, train = dict_config(), dict_config()
     train.__dict__.update(_content={"lr": node(1e-4, train)}, _parent=cfg, _metadata=metadata())
-    cfg.__dict__.update(_content={"model": node(config_string, cfg), "seed": node(5, cfg), "train": train},
-                        _parent=None, _metadata=metadata())
+    cfg.__dict__.update(
+        _content={"model": node(config_string, cfg), "seed": node(5, cfg), "train": train},
+        _parent=None,
+        _metadata=metadata(),
+    )
     path = tmp_path / "hydra.pth"
     with monkeypatch.context() as m:  # the fake omegaconf exists only while saving
-        for mod_name, cls in (("omegaconf.dictconfig", dict_config), ("omegaconf.nodes", any_node),
-                              ("omegaconf.base", metadata)):
+        for mod_name, cls in (
+            ("omegaconf.dictconfig", dict_config),
+            ("omegaconf.nodes", any_node),
+            ("omegaconf.base", metadata),
+        ):
             m.setitem(sys.modules, mod_name, types.SimpleNamespace(**{cls.__qualname__: cls}))
         m.setitem(sys.modules, "omegaconf", types.ModuleType("omegaconf"))
         torch.save({"model": {"w": torch.ones(2)}, "args": cfg, "epoch": 3}, path)
@@ -230,11 +246,18 @@ def test_hydra_dictconfig_args_without_omegaconf(torch, tmp_path, monkeypatch):
 @pytest.mark.parametrize("itemsize", [2, 4])
 def test_big_endian_byteorder_record(torch, tmp_path, itemsize):
     if itemsize == 2:
-        tensors = {"h": torch.randn(4, 3).half().t(), "bf": torch.randn(5).to(torch.bfloat16),
-                   "s": torch.tensor(-1.25, dtype=torch.float16)}
+        tensors = {
+            "h": torch.randn(4, 3).half().t(),
+            "bf": torch.randn(5).to(torch.bfloat16),
+            "s": torch.tensor(-1.25, dtype=torch.float16),
+        }
     else:
-        tensors = {"f": torch.randn(3, 4).t(), "i": torch.tensor([1, -2, 2**30], dtype=torch.int32),
-                   "c": torch.tensor([1 + 2j, -3.5j], dtype=torch.complex64), "s": torch.tensor(2.5)}
+        tensors = {
+            "f": torch.randn(3, 4).t(),
+            "i": torch.tensor([1, -2, 2**30], dtype=torch.int32),
+            "c": torch.tensor([1 + 2j, -3.5j], dtype=torch.complex64),
+            "s": torch.tensor(2.5),
+        }
     little, big = tmp_path / "little.pth", tmp_path / "big.pth"
     torch.save(tensors, little)
 
@@ -280,7 +303,7 @@ def test_corrupted_storage_bytes(tmp_path):
         info = max(zf.infolist(), key=lambda i: i.file_size)
     data = bytearray(src.read_bytes())
     start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra) + 64
-    data[start:start + 16] = bytes(16)  # central directory intact, CRC of that record now wrong
+    data[start : start + 16] = bytes(16)  # central directory intact, CRC of that record now wrong
     path = tmp_path / "corrupt.pth"
     path.write_bytes(bytes(data))
     with pytest.raises(CheckpointError, match="corrupt.pth: corrupt checkpoint.*CRC"):
@@ -309,8 +332,10 @@ def _crafted_tensor_pickle(torch, size, stride, offset=0, numel=4):
 
     class Tensor:
         def __reduce__(self):
-            return (torch._utils._rebuild_tensor_v2,
-                    (StorageRef(), offset, size, stride, False, collections.OrderedDict()))
+            return (
+                torch._utils._rebuild_tensor_v2,
+                (StorageRef(), offset, size, stride, False, collections.OrderedDict()),
+            )
 
     class Pickler(pickle.Pickler):
         def persistent_id(self, obj):
@@ -329,7 +354,9 @@ def test_crafted_view_geometry(torch, tmp_path):
     _write_archive(good, {"x/data.pkl": _crafted_tensor_pickle(torch, (2, 2), (1, 2)), "x/data/0": storage})
     assert np.array_equal(read_checkpoint(good).state_dict["t"], np.array([[0, 2], [1, 3]], np.float32))
     _write_archive(bad, {"x/data.pkl": _crafted_tensor_pickle(torch, (3, 2), (2, 1)), "x/data/0": storage})
-    with pytest.raises(CheckpointError, match="bad.pth: tensor 't': tensor view needs 6 elements but its storage holds 4"):
+    with pytest.raises(
+        CheckpointError, match="bad.pth: tensor 't': tensor view needs 6 elements but its storage holds 4"
+    ):
         read_checkpoint(bad)
     short = tmp_path / "short.pth"
     _write_archive(short, {"x/data.pkl": _crafted_tensor_pickle(torch, (2,), (1,)), "x/data/0": storage[:8]})
@@ -345,8 +372,7 @@ class _Evil:
         return (self.func, self.args)
 
 
-@pytest.mark.parametrize("kind", ["os.system", "builtins.eval", "builtins.exec", "subprocess.call",
-                                  "builtins.getattr"])
+@pytest.mark.parametrize("kind", ["os.system", "builtins.eval", "builtins.exec", "subprocess.call", "builtins.getattr"])
 def test_malicious_pickle_is_refused(tmp_path, kind):
     target = tmp_path / "pwned"
     code = f"open({str(target)!r}, 'w').close()"
@@ -358,8 +384,13 @@ def test_malicious_pickle_is_refused(tmp_path, kind):
         "builtins.getattr": _Evil(getattr, _Evil(__import__, "os"), "system"),
     }[kind]
     path = tmp_path / "evil.pth"
-    _write_archive(path, {"archive/data.pkl": pickle.dumps({"model": {"w": evil}, "epoch": 1}, protocol=2),
-                          "archive/byteorder": b"little"})
+    _write_archive(
+        path,
+        {
+            "archive/data.pkl": pickle.dumps({"model": {"w": evil}, "epoch": 1}, protocol=2),
+            "archive/byteorder": b"little",
+        },
+    )
     with pytest.raises(CheckpointError, match="evil.pth: refusing to load: the pickle references"):
         read_checkpoint(path)
     assert not target.exists()
@@ -370,8 +401,16 @@ def test_unknown_global_becomes_inert_record(tmp_path):
         return b"X" + struct.pack("<I", len(s)) + s.encode()
 
     # {'model': {}, 'extra': shady_pkg.payload.run('rm -rf /')} written opcode by opcode.
-    body = (b"\x80\x02}(" + unicode("model") + b"}" + unicode("extra") + b"cshady_pkg.payload\nrun\n"
-            + unicode("rm -rf /") + b"\x85R" + b"u.")
+    body = (
+        b"\x80\x02}("
+        + unicode("model")
+        + b"}"
+        + unicode("extra")
+        + b"cshady_pkg.payload\nrun\n"
+        + unicode("rm -rf /")
+        + b"\x85R"
+        + b"u."
+    )
     path = tmp_path / "shady.pth"
     _write_archive(path, {"archive/data.pkl": body})
     ckpt = read_checkpoint(path)
@@ -383,9 +422,11 @@ def test_unknown_global_becomes_inert_record(tmp_path):
 
 
 def test_reader_never_imports_torch():
-    code = ("import sys; from ttsa3r_convert.pth_reader import read_checkpoint; "
-            f"c = read_checkpoint({str(FIXTURES / 'tiny_linear.pth')!r}); "
-            "assert len(c.state_dict) == 408; assert 'torch' not in sys.modules, 'torch imported'")
+    code = (
+        "import sys; from ttsa3r_convert.pth_reader import read_checkpoint; "
+        f"c = read_checkpoint({str(FIXTURES / 'tiny_linear.pth')!r}); "
+        "assert len(c.state_dict) == 408; assert 'torch' not in sys.modules, 'torch imported'"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, timeout=120)
 
 
@@ -397,20 +438,24 @@ class _Alloc:
 
     def __reduce__(self):
         import builtins
+
         return (getattr(builtins, self.name), (self.arg,))
 
 
 class _ListOfRange:
     def __reduce__(self):
-        return (list, (range(2 ** 28),))
+        return (list, (range(2**28),))
 
 
-@pytest.mark.parametrize("obj,needle", [
-    (_Alloc("bytearray", 2 ** 31), "bytearray"),
-    (_Alloc("bytes", 2 ** 31), "bytes"),
-    (_ListOfRange(), "range"),
-    (_Alloc("range", 2 ** 40), "range"),
-])
+@pytest.mark.parametrize(
+    "obj,needle",
+    [
+        (_Alloc("bytearray", 2**31), "bytearray"),
+        (_Alloc("bytes", 2**31), "bytes"),
+        (_ListOfRange(), "range"),
+        (_Alloc("range", 2**40), "range"),
+    ],
+)
 def test_pickled_allocations_are_bounded(tmp_path, obj, needle):
     import resource
     import time
@@ -444,12 +489,12 @@ class _ManyBuffers:
         self.n = n
 
     def __reduce__(self):
-        return (tuple, ([_Alloc("bytearray", 2 ** 20) for _ in range(self.n)],))
+        return (tuple, ([_Alloc("bytearray", 2**20) for _ in range(self.n)],))
 
 
 def _memo_bomb() -> bytes:
     # PROTO 2, EMPTY_LIST, LONG_BINPUT 2**31 - 1 (the C unpickler would grow its memo array to 16 GiB), STOP
-    return b"\x80\x02]r" + struct.pack("<I", 2 ** 31 - 1) + b"."
+    return b"\x80\x02]r" + struct.pack("<I", 2**31 - 1) + b"."
 
 
 def _dup_bomb(n) -> bytes:
@@ -472,8 +517,8 @@ def test_total_pickle_allocation_is_capped(tmp_path, case):
     elif case == "dup_bomb":
         data = _dup_bomb(MAX_PICKLE_ALLOCATION // 128 + 1000)  # one more DUP than the budget's opcodes
     else:  # str() of a list of 2**19 references to a 2**19-character string would be 2**38 characters
-        big = "x" * 2 ** 19
-        body = pickle.dumps([big] * 2 ** 19, protocol=2)[2:-1]  # the list, memoised string referenced by BINGET
+        big = "x" * 2**19
+        body = pickle.dumps([big] * 2**19, protocol=2)[2:-1]  # the list, memoised string referenced by BINGET
         data = b"\x80\x02}(X\x05\x00\x00\x00modelN" + b"X\x04\x00\x00\x00argsc__builtin__\nstr\n" + body + b"\x85Ru."
     path = tmp_path / "bomb.pth"
     _write_archive(path, {"x/data.pkl": data})
@@ -486,8 +531,10 @@ def test_total_pickle_allocation_is_capped(tmp_path, case):
     if case == "str_of_list":
         assert "refusing to load: the pickle builds str() of a list" in msg
     else:
-        assert f"refusing to load: the pickle allocates more than {MAX_PICKLE_ALLOCATION >> 20} MiB " \
-               "(MAX_PICKLE_ALLOCATION" in msg, msg
+        assert (
+            f"refusing to load: the pickle allocates more than {MAX_PICKLE_ALLOCATION >> 20} MiB "
+            "(MAX_PICKLE_ALLOCATION" in msg
+        ), msg
     assert "MemoryError" not in msg and not isinstance(err.value.__cause__, MemoryError)
     assert elapsed < 15.0, elapsed
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 400 * 1024  # < 400 MiB more (KiB units)
@@ -521,6 +568,7 @@ def test_overlapping_and_duplicated_records_are_refused(tmp_path, torch):
         zf.writestr("x/data.pkl", _crafted_tensor_pickle(torch, (2, 2), (1, 2)))
         zf.writestr("x/data/0", storage)
         import warnings
+
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             zf.writestr("x/data/0", storage[::-1])
@@ -572,6 +620,7 @@ def test_compressed_record_must_declare_its_storage_size(torch, tmp_path):
     with zipfile.ZipFile(bad, "w", zipfile.ZIP_DEFLATED) as zf:  # inflates to 1 MiB for a 16-byte storage
         zf.writestr("x/data.pkl", pkl)
         zf.writestr("x/data/0", storage + bytes(1 << 20))
-    with pytest.raises(CheckpointError, match="compressed storage record '0' declares 1048592 bytes but its "
-                                              "storage holds 16"):
+    with pytest.raises(
+        CheckpointError, match="compressed storage record '0' declares 1048592 bytes but its storage holds 16"
+    ):
         read_checkpoint(bad)

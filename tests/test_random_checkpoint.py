@@ -60,7 +60,7 @@ def test_official_layout(two_runs):
     alias = "downstream_head.dpt_self.scratch.layer_rn.0.weight"
     assert sd[alias].data_ptr() == sd["downstream_head.dpt_self.scratch.layer1_rn.weight"].data_ptr()
     assert torch.all(sd["enc_norm.weight"] == 1) and torch.all(sd["enc_norm.bias"] == 0)
-    assert 0.5 < float(sd["enc_blocks.0.attn.qkv.weight"].std() * 128 ** 0.5) < 1.5  # N(0, 1/fan_in)
+    assert 0.5 < float(sd["enc_blocks.0.attn.qkv.weight"].std() * 128**0.5) < 1.5  # N(0, 1/fan_in)
 
 
 def test_values_independent_of_key_order_and_seeded():

@@ -47,9 +47,32 @@ def run(tmp_path_factory):
     base = tmp_path_factory.mktemp("rerun")
     out, rrd = base / "out", base / "rec" / "run.rrd"
     rrd.parent.mkdir()
-    rc = main([str(a) for a in ("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", 64,
-                                "--chunk-size", 3, "--max-frames", T, "--no-glb", "--no-previews", "--quiet",
-                                "--conf-threshold", 1.8, "--rerun", rrd)])
+    rc = main(
+        [
+            str(a)
+            for a in (
+                "run",
+                EXAMPLES,
+                "--checkpoint",
+                TINY,
+                "--out",
+                out,
+                "--size",
+                64,
+                "--chunk-size",
+                3,
+                "--max-frames",
+                T,
+                "--no-glb",
+                "--no-previews",
+                "--quiet",
+                "--conf-threshold",
+                1.8,
+                "--rerun",
+                rrd,
+            )
+        ]
+    )
     assert rc == 0
     assert sorted(p.name for p in rrd.parent.iterdir()) == ["run.rrd"]  # no temporary left behind
     return out, rrd
@@ -141,8 +164,27 @@ def test_refused_before_running(run, tmp_path, capsys):
 def test_missing_extra_is_one_line(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(rerun_log, "rerun_missing", lambda: "--rerun needs rerun-sdk (test)")
     out = tmp_path / "out"
-    assert main([str(a) for a in ("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", 64, "--quiet",
-                                  "--rerun", tmp_path / "a.rrd")]) == 2
+    assert (
+        main(
+            [
+                str(a)
+                for a in (
+                    "run",
+                    EXAMPLES,
+                    "--checkpoint",
+                    TINY,
+                    "--out",
+                    out,
+                    "--size",
+                    64,
+                    "--quiet",
+                    "--rerun",
+                    tmp_path / "a.rrd",
+                )
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["ttsa3r: error: --rerun needs rerun-sdk (test)"]
     assert not out.exists() and not (tmp_path / "a.rrd").exists()

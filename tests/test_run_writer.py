@@ -18,7 +18,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from run_folders import ROOT, TINY, folder_digest, run_info_view
 
 from ttsa3r_jax.app import exports
@@ -48,8 +47,7 @@ def folders(tmp_path_factory):
     assert main(["run", str(base / "four"), "--out", str(base / "run"), "--no-state", *FLAGS]) == 0
     # a batch of one input in chunks of 2: the writer gets the batch's predictions in two pieces, the run's in one
     (base / "manifest.txt").write_text("four\n")
-    assert main(["batch", str(base / "manifest.txt"), "--out", str(base / "batch"), "--chunk-size", "2",
-                 *FLAGS]) == 0
+    assert main(["batch", str(base / "manifest.txt"), "--out", str(base / "batch"), "--chunk-size", "2", *FLAGS]) == 0
     assert main(["run", str(base / "four"), "--out", str(base / "ga"), "--global-align", *FLAGS]) == 0
     return base
 
@@ -123,12 +121,18 @@ def _rebuild(folder: Path, input_dir: Path, title: str, cloud: str, out: Path) -
         (out / "images" / f"{stem}.png").write_bytes(png.tobytes())
         exports.write_preview_png(out / "depth_preview" / f"{stem}.png", masked_depth(p["depth"][i]))
         exports.write_preview_png(out / "conf_preview" / f"{stem}.png", conf[i], cmap="viridis")
-        np.savez(out / "cameras" / f"{stem}.npz", cam_to_world=c2w[i], intrinsics=k[i], focal=p["focal"][i],
-                 source_index=f.indices[i])
+        np.savez(
+            out / "cameras" / f"{stem}.npz",
+            cam_to_world=c2w[i],
+            intrinsics=k[i],
+            focal=p["focal"][i],
+            source_index=f.indices[i],
+        )
     exports.write_official_frames(out, 0, f.images, p["depth"], p["conf_self"], p["cam_to_world"], p["intrinsics"])
     if cloud == "posed":
-        world = (np.einsum("tij,thwj->thwi", c2w[:, :3, :3], p["pts3d_in_self_view"])
-                 + c2w[:, None, None, :3, 3]).astype(np.float32)
+        world = (
+            np.einsum("tij,thwj->thwi", c2w[:, :3, :3], p["pts3d_in_self_view"]) + c2w[:, None, None, :3, 3]
+        ).astype(np.float32)
         pts, col = exports.fuse_point_cloud(world, f.rgb, p["conf_self"], conf_threshold=1.5, stride=2)
     else:
         pts, col = exports.fuse_point_cloud(p["pts3d_in_other_view"], f.rgb, conf, conf_threshold=1.5, stride=2)
@@ -139,9 +143,14 @@ def _rebuild(folder: Path, input_dir: Path, title: str, cloud: str, out: Path) -
     exports.write_ply(out / "pointcloud.ply", pts, col)
     exports.write_glb(out / "scene.glb", pts, col, c2w, k, (h, w))
     rate = p.get("update_rate")
-    plot_summary(out / "summary.png", c2w, np.stack([thumbnail(x) for x in f.rgb]),
-                 np.stack([thumbnail(masked_depth(d).astype(np.float32)) for d in p["depth"]]), update_rate=rate,
-                 title=title)
+    plot_summary(
+        out / "summary.png",
+        c2w,
+        np.stack([thumbnail(x) for x in f.rgb]),
+        np.stack([thumbnail(masked_depth(d).astype(np.float32)) for d in p["depth"]]),
+        update_rate=rate,
+        title=title,
+    )
 
 
 @pytest.mark.parametrize("kind", ["run", "batch/four", "ga"])

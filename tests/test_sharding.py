@@ -96,7 +96,7 @@ _SCRIPT = textwrap.dedent("""
     # the batch really is split: one video of the padded batch of 4 per device
     placed = sharding.place_batch(mesh, np.zeros((4, 2, 32, 32, 3), np.float32), axis=0)
     shards = sorted((s.device.id, s.data.shape[0]) for s in placed.addressable_shards)
-    from ttsa3r_jax.sequence import gather_views, schedule
+    from ttsa3r_jax.core.sequence import gather_views, schedule
     views = gather_views(np, schedule(2), np.zeros((4, 2, 32, 32, 3), np.float32), frame_axis=1)
     views = sharding.place_views(mesh, views)
     view_shards = sorted((s.device.id, s.data.shape) for s in views.image.addressable_shards)
@@ -113,13 +113,23 @@ _SCRIPT = textwrap.dedent("""
 def four_devices(tmp_path_factory):
     script = tmp_path_factory.mktemp("shard") / "check.py"
     script.write_text(_SCRIPT)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
-               TTSA3R_COMPILE_CACHE="off")
-    proc = subprocess.run([sys.executable, str(script), str(ROOT / "tests" / "fixtures" / "tiny_linear.pth")],
-                          env=env, cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=4",
+        JAX_PLATFORMS="cpu",
+        TTSA3R_COMPILE_CACHE="off",
+    )
+    proc = subprocess.run(
+        [sys.executable, str(script), str(ROOT / "tests" / "fixtures" / "tiny_linear.pth")],
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
-    return json.loads(line[len("RESULT "):])
+    return json.loads(line[len("RESULT ") :])
 
 
 @pytest.mark.slow
@@ -148,14 +158,22 @@ def test_eval_runner_batches_sequences(tmp_path):
     import math
 
     from test_eval_runner import CKPT, make_tum
+
     from ttsa3r_jax.eval import runner
 
     root = make_tum(tmp_path / "tum")
     results = {}
     for n in (1, 2):
-        cfg = runner.EvalConfig(task="pose", dataset="tum", root=str(root), checkpoint=str(CKPT), size=64,
-                                settings=runner.expand_settings(["ttsa3r"], [1.0, 2.0]), batch_sequences=n,
-                                progress=False)
+        cfg = runner.EvalConfig(
+            task="pose",
+            dataset="tum",
+            root=str(root),
+            checkpoint=str(CKPT),
+            size=64,
+            settings=runner.expand_settings(["ttsa3r"], [1.0, 2.0]),
+            batch_sequences=n,
+            progress=False,
+        )
         results[n] = runner.run(cfg)
     assert "2 sequences per call" in results[2].protocol["execution"]
     one = {(r["setting"], r["sequence"]): r for r in results[1].per_sequence}

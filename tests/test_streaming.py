@@ -5,11 +5,10 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from conftest import golden, max_rel_predictions
 
 import ttsa3r_jax
 from ttsa3r_jax.streaming import Reconstructor
-
-from conftest import golden, max_rel_predictions
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +30,7 @@ def test_push_equals_reconstruct_with_resets(tiny_dpt, images, pose_chaining):
     ref = ttsa3r_jax.reconstruct(tiny_dpt, images, update="ttsa3r", reset_every=3, pose_chaining=pose_chaining)
     rec = Reconstructor(tiny_dpt, "ttsa3r", reset_every=3, pose_chaining=pose_chaining)
     preds = [rec.push(images[0]), rec.push(images[1])]
-    chunk = rec.push_chunk(images[2:5])                  # a chunk that contains a reset
+    chunk = rec.push_chunk(images[2:5])  # a chunk that contains a reset
     preds += [{k: v[i] for k, v in chunk.items()} for i in range(3)]
     preds.append(rec.push(images[5]))
     _assert_same(_stack(preds), ref)

@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
 import pytest
 
-from ttsa3r_jax.synthetic import TRAJECTORY_KINDS, cast_rays, empty_room, intrinsics_for, make_sequence, \
-    pixel_rays, render_sequence, render_views
+from ttsa3r_jax.synthetic import (
+    TRAJECTORY_KINDS,
+    cast_rays,
+    empty_room,
+    intrinsics_for,
+    make_sequence,
+    pixel_rays,
+    render_sequence,
+    render_views,
+)
 from ttsa3r_jax.synthetic.scenes import with_objects
 from ttsa3r_jax.synthetic.trajectories import look_at
 
@@ -87,8 +94,15 @@ def test_depth_exact_on_known_planes_and_sphere():
 
 def test_depth_exact_on_rotated_box_and_cylinder():
     room = empty_room()
-    scene = with_objects(room, box_center=[[0.0, 0.5, 1.0]], box_half=[[0.5, 0.5, 0.25]], box_yaw=[np.pi / 2],
-                         cyl_center=[[-1.0, -1.0]], cyl_y=[[0.0, 1.5]], cyl_radius=[0.3])
+    scene = with_objects(
+        room,
+        box_center=[[0.0, 0.5, 1.0]],
+        box_half=[[0.5, 0.5, 0.25]],
+        box_yaw=[np.pi / 2],
+        cyl_center=[[-1.0, -1.0]],
+        cyl_y=[[0.0, 1.5]],
+        cyl_radius=[0.3],
+    )
     o = np.array([0.0, 0.5, -1.0])
     # box rotated by 90 deg: its x half-extent 0.5 now lies along z, face at z = 0.5
     t, sid, normal = cast_rays(scene, o, np.array([[0.0, 0.0, 1.0]]))
@@ -152,6 +166,8 @@ def test_render_speed_printed(capsys):
     render_sequence(2, n, size=(128, 128))
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     with capsys.disabled():
-        print(f"\nsynthetic render 128x128: {n / wall * 60:.0f} frames/min wall, {n / cpu * 60:.0f} frames/min "
-              f"per CPU-second of this process")
+        print(
+            f"\nsynthetic render 128x128: {n / wall * 60:.0f} frames/min wall, {n / cpu * 60:.0f} frames/min "
+            f"per CPU-second of this process"
+        )
     assert wall > 0

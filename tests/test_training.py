@@ -76,8 +76,7 @@ def test_pose_gauge_keeps_the_pose_and_rescales_the_quaternion():
     ref = T.forward_jit(params, cfg, images)
     big = T.regauge_pose_quaternion(params, 50.0)
     out = T.forward_jit(big, cfg, images)
-    np.testing.assert_allclose(np.asarray(out["pose_quat_norm"]), 50.0 * np.asarray(ref["pose_quat_norm"]),
-                               rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(out["pose_quat_norm"]), 50.0 * np.asarray(ref["pose_quat_norm"]), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(out["camera_pose"]), np.asarray(ref["camera_pose"]), rtol=0, atol=1e-6)
     for key in T.HEAD_KEYS:
         if key != "camera_pose":
@@ -144,10 +143,13 @@ def test_warm_start_from_another_run(tmp_path):
     assert _params_equal(resumed["state"]["params"], run["state"]["params"])
     (tmp_path / "moved").rename(tmp_path / "src")
     from ttsa3r_jax.training.default_model import run_lineage  # what bundling records of the stages
+
     warm_recipe, _, _, warm_step = T.load_run(tmp_path / "warm")
     lineage = run_lineage(tmp_path / "warm", warm_recipe, warm_step)
-    assert [(d, t.init_from, k) for d, t, k in lineage] == [(tmp_path / "warm", warm.init_from, 1),
-                                                            (tmp_path / "src", "", 2)]
+    assert [(d, t.init_from, k) for d, t, k in lineage] == [
+        (tmp_path / "warm", warm.init_from, 1),
+        (tmp_path / "src", "", 2),
+    ]
     for spec, match in ((str(tmp_path / "nothing"), "holds no training run"), (f"{tmp_path / 'src'}@x", "DIR@STEP")):
         with pytest.raises(ValueError, match=match):
             T.train(dataclasses.replace(QUICK, init_from=spec), tmp_path / "bad", progress=False)
@@ -201,20 +203,28 @@ def test_tiny_run_loss_falls(tmp_path):
     assert result["metrics"]["step"] == 200
     # the diagnostics run on it (same frame count and size as the validation: no new compile)
     from ttsa3r_jax.training.diagnose import diagnose
+
     d = diagnose(tmp_path / "run", sequences=2, frames=3, prior_sequences=2)
     assert d["step"] == 200 and set(d["weight_change"]) == {"encoder", "decoders", "pose retriever", "heads"}
     assert all(0 < v < 10 for v in d["weight_change"].values()), d["weight_change"]
-    assert d["spread_gt"] > 0 and all(np.isfinite(d[k]) for k in ("spread_pred", "corr_first_view",
-                                                                  "model_abs_rel", "prior_abs_rel"))
+    assert d["spread_gt"] > 0 and all(
+        np.isfinite(d[k]) for k in ("spread_pred", "corr_first_view", "model_abs_rel", "prior_abs_rel")
+    )
 
 
 def test_diagnostics_on_known_cases():
     from ttsa3r_jax.training.diagnose import image_dependence, weight_change
 
-    params = {"enc_blocks_0": {"w": np.ones((2, 2))}, "downstream_head": {"w": np.full((3,), 2.0)},
-              "patch_embed_ray_map": {"w": np.ones(2)}}
-    moved = {"enc_blocks_0": {"w": 1.1 * np.ones((2, 2))}, "downstream_head": {"w": np.full((3,), 2.0)},
-             "patch_embed_ray_map": {"w": 5 * np.ones(2)}}  # the unused ray-map encoder is left out
+    params = {
+        "enc_blocks_0": {"w": np.ones((2, 2))},
+        "downstream_head": {"w": np.full((3,), 2.0)},
+        "patch_embed_ray_map": {"w": np.ones(2)},
+    }
+    moved = {
+        "enc_blocks_0": {"w": 1.1 * np.ones((2, 2))},
+        "downstream_head": {"w": np.full((3,), 2.0)},
+        "patch_embed_ray_map": {"w": 5 * np.ones(2)},
+    }  # the unused ray-map encoder is left out
     change = weight_change(moved, params)
     assert change == pytest.approx({"encoder": 0.1, "heads": 0.0})
     rng = np.random.default_rng(0)
@@ -291,12 +301,38 @@ def test_cli_errors(tmp_path, capsys):
     assert main(["train", "--config", "tiny", "--out", str(tmp_path / "busy"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not empty" in err[0]
-    assert main(["train", "--config", "tiny", "--out", str(tmp_path / "w"), "--init-from", str(tmp_path / "none"),
-                 "--quiet"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                "tiny",
+                "--out",
+                str(tmp_path / "w"),
+                "--init-from",
+                str(tmp_path / "none"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds no training run" in err[0] and not (tmp_path / "w").exists()
-    assert main(["train", "--config", "tiny", "--out", str(tmp_path / "busy"), "--resume", "--init-from",
-                 str(tmp_path / "none")]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                "tiny",
+                "--out",
+                str(tmp_path / "busy"),
+                "--resume",
+                "--init-from",
+                str(tmp_path / "none"),
+            ]
+        )
+        == 2
+    )
     assert "cannot be combined with --resume" in capsys.readouterr().err
     assert main(["train", "--config", "tiny", "--out", str(tmp_path / "s"), "--stop-at", "0"]) == 2
     assert "--stop-at" in capsys.readouterr().err and not (tmp_path / "s").exists()

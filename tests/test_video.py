@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from ttsa3r_jax.images import normalize_uint8, preprocess_frame
 from ttsa3r_jax.app.video import FrameSource, to_uint8
+from ttsa3r_jax.images import normalize_uint8, preprocess_frame
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "ttsa3r_jax" / "examples"
 
@@ -20,9 +20,9 @@ def write_video(path: Path, n: int = 7, size=(192, 108), fps: float = 10.0) -> l
     yy, xx = np.mgrid[0:h, 0:w]
     for k in range(n):
         bgr = np.zeros((h, w, 3), np.uint8)
-        bgr[..., 0] = (xx * 255 // w + 30 * k) % 256          # blue ramp shifted per frame
+        bgr[..., 0] = (xx * 255 // w + 30 * k) % 256  # blue ramp shifted per frame
         bgr[..., 1] = (yy * 255 // h) % 256
-        bgr[..., 2] = 20 + 30 * k                              # red level encodes k
+        bgr[..., 2] = 20 + 30 * k  # red level encodes k
         writer.write(bgr)
     writer.release()
     cap = cv2.VideoCapture(str(path))
@@ -64,9 +64,17 @@ def test_video_frames_are_rgb_and_preprocessed_like_images(video):
     assert [f.timestamp for f in frames] == pytest.approx([k / 10.0 for k in range(7)])
 
 
-@pytest.mark.parametrize("interval,max_frames,expected", [(1, None, list(range(7))), (2, None, [0, 2, 4, 6]),
-                                                          (3, None, [0, 3, 6]), (2, 3, [0, 2, 4]),
-                                                          (1, 2, [0, 1]), (5, 10, [0, 5])])
+@pytest.mark.parametrize(
+    "interval,max_frames,expected",
+    [
+        (1, None, list(range(7))),
+        (2, None, [0, 2, 4, 6]),
+        (3, None, [0, 3, 6]),
+        (2, 3, [0, 2, 4]),
+        (1, 2, [0, 1]),
+        (5, 10, [0, 5]),
+    ],
+)
 def test_video_frame_selection(video, interval, max_frames, expected):
     path, decoded = video
     src = FrameSource(path, size=64, frame_interval=interval, max_frames=max_frames)

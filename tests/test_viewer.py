@@ -15,7 +15,8 @@ viser = pytest.importorskip("viser", reason="the viewer extra (viser) is not ins
 
 import viser.transforms as vtf  # noqa: E402
 
-from ttsa3r_jax.app import cli, viewer as viewer_mod  # noqa: E402
+from ttsa3r_jax.app import cli  # noqa: E402
+from ttsa3r_jax.app import viewer as viewer_mod
 from ttsa3r_jax.app.cli import main  # noqa: E402
 from ttsa3r_jax.app.viewer import build_viewer, find_chromium, screenshot  # noqa: E402
 
@@ -32,9 +33,33 @@ def run_dir(tmp_path_factory):
     calls = []
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(cli, "_serve_viewer", lambda out_dir, port, max_points=1_000_000: calls.append((out_dir, port)))
-        rc = main([str(a) for a in ("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", 64,
-                                    "--chunk-size", 3, "--max-frames", T, "--stride", 1, "--no-glb",
-                                    "--no-previews", "--quiet", "--view", "--port", 0)])
+        rc = main(
+            [
+                str(a)
+                for a in (
+                    "run",
+                    EXAMPLES,
+                    "--checkpoint",
+                    TINY,
+                    "--out",
+                    out,
+                    "--size",
+                    64,
+                    "--chunk-size",
+                    3,
+                    "--max-frames",
+                    T,
+                    "--stride",
+                    1,
+                    "--no-glb",
+                    "--no-previews",
+                    "--quiet",
+                    "--view",
+                    "--port",
+                    0,
+                )
+            ]
+        )
     assert rc == 0
     assert calls == [(out.resolve(), 0)], calls  # --view opened the viewer on the finished output
     return out
@@ -118,8 +143,7 @@ def test_fused_cloud_and_confidence_slider(view, pred, run_dir):
             order_got, order_want = np.lexsort(got_p.T[::-1]), np.lexsort(want_p.T[::-1])
             np.testing.assert_array_equal(got_p[order_got], want_p[order_want])
             np.testing.assert_array_equal(got_c[order_got], want_c[order_want])
-    assert len(np.asarray(view.points.points)) < len(_expected_points(pred, run_dir, "world frame", thr,
-                                                                       range(T))[0])
+    assert len(np.asarray(view.points.points)) < len(_expected_points(pred, run_dir, "world frame", thr, range(T))[0])
     view.gui["point_size"].value = view.gui["point_size"].value * 2
     assert view.points.point_size == pytest.approx(view.gui["point_size"].value)
 
@@ -142,8 +166,11 @@ def test_frame_slider_modes_and_frusta(view, pred, run_dir):
     view.gui["frame"].value = 1
     want, _ = _expected_points(pred, run_dir, "self view + pose", thr, [1])
     np.testing.assert_array_equal(_sorted_rows(view.points.points), _sorted_rows(want))
-    assert [f.color for f in view.frusta] == [viewer_mod._CAMERA_COLOUR, viewer_mod._CURRENT_COLOUR,
-                                              viewer_mod._CAMERA_COLOUR]
+    assert [f.color for f in view.frusta] == [
+        viewer_mod._CAMERA_COLOUR,
+        viewer_mod._CURRENT_COLOUR,
+        viewer_mod._CAMERA_COLOUR,
+    ]
     view.gui["show"].value = "frames up to current"
     want, _ = _expected_points(pred, run_dir, "self view + pose", thr, [0, 1])
     np.testing.assert_array_equal(_sorted_rows(view.points.points), _sorted_rows(want))
@@ -250,8 +277,9 @@ def test_view_rejects_a_run_output_with_missing_predictions(run_dir, tmp_path, c
 def test_run_view_without_viser_fails_before_running(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(viewer_mod, "viser_missing", lambda: "the viewer needs viser (test)")
     out = tmp_path / "out"
-    rc = main([str(a) for a in ("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", 64, "--quiet",
-                                "--view")])
+    rc = main(
+        [str(a) for a in ("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", 64, "--quiet", "--view")]
+    )
     assert rc == 2 and "the viewer needs viser (test)" in capsys.readouterr().err
     assert not out.exists() and not list(tmp_path.iterdir())
 
@@ -282,7 +310,7 @@ def _fake_browser(tmp_path, body: str) -> str:
     fake.write_text(f"""#!{sys.executable}
 import os, subprocess, sys, time
 out = [a for a in sys.argv[1:] if a.startswith("--screenshot=")][0].split("=", 1)[1]
-pids = {str(tmp_path / 'pids.txt')!r}
+pids = {str(tmp_path / "pids.txt")!r}
 {body}
 """)
     fake.chmod(0o755)
@@ -293,17 +321,20 @@ def test_screenshot_takes_a_blank_page_again_waiting_longer(tmp_path):
     """A page not painted yet (one colour) is shot again with twice the wait; a painted one is kept at once."""
     log = tmp_path / "calls.txt"
     # writes a white PNG for its first `blank` calls, then a noisy one; logs the virtual-time budget of each call
-    fake = _fake_browser(tmp_path, f"""
+    fake = _fake_browser(
+        tmp_path,
+        f"""
 import numpy as np
 from PIL import Image
 budget = [a for a in sys.argv[1:] if a.startswith("--virtual-time-budget=")][0].split("=")[1]
 with open({str(log)!r}, "a") as f:
     f.write(budget + "\\n")
 n = len(open({str(log)!r}).read().split())
-blank = int(open({str(tmp_path / 'blank.txt')!r}).read())
+blank = int(open({str(tmp_path / "blank.txt")!r}).read())
 img = np.full((8, 8, 3), 255, np.uint8) if n <= blank else np.random.default_rng(n).integers(0, 255, (8, 8, 3), np.uint8)
 Image.fromarray(img).save(out)
-""")
+""",
+    )
     for blank, expect in ((0, ["100"]), (1, ["100", "200"]), (5, ["100", "200", "400"])):
         log.write_text("")
         (tmp_path / "blank.txt").write_text(str(blank))
@@ -333,17 +364,21 @@ def test_screenshot_stops_a_browser_that_wrote_its_image_but_never_exits(tmp_pat
 
     from PIL import Image
 
-    fake = _fake_browser(tmp_path, """
+    fake = _fake_browser(
+        tmp_path,
+        """
 import numpy as np
 from PIL import Image
 helper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
 open(pids, "w").write(f"{os.getpid()} {helper.pid}")
 Image.fromarray(np.random.default_rng(0).integers(0, 255, (8, 8, 3), np.uint8)).save(out)
 time.sleep(600)
-""")
+""",
+    )
     start = time.monotonic()
-    path = screenshot("http://127.0.0.1:1/", tmp_path / "hung.png", wait_ms=100, browser=fake, timeout=120.0,
-                      settle_s=0.5)
+    path = screenshot(
+        "http://127.0.0.1:1/", tmp_path / "hung.png", wait_ms=100, browser=fake, timeout=120.0, settle_s=0.5
+    )
     assert time.monotonic() - start < 30.0  # not the 120 s deadline
     img = np.asarray(Image.open(path).convert("RGB"))
     assert img.shape == (8, 8, 3) and img.std() > 5.0
@@ -357,11 +392,14 @@ def test_screenshot_kills_a_silent_browser_and_says_so(tmp_path):
     each attempt, an existing file at the path is left as it was and no attempt's file stays behind."""
     import time
 
-    fake = _fake_browser(tmp_path, """
+    fake = _fake_browser(
+        tmp_path,
+        """
 with open(pids, "a") as f:
     f.write(f"{os.getpid()} ")
 time.sleep(600)
-""")
+""",
+    )
     target = tmp_path / "old.png"
     target.write_bytes(b"an earlier screenshot")
     start = time.monotonic()
@@ -376,7 +414,9 @@ time.sleep(600)
 
 def test_screenshot_rejects_a_truncated_image(tmp_path):
     """A browser that exits after writing part of a PNG has taken no screenshot."""
-    fake = _fake_browser(tmp_path, """
+    fake = _fake_browser(
+        tmp_path,
+        """
 import io
 import numpy as np
 from PIL import Image
@@ -384,7 +424,8 @@ buf = io.BytesIO()
 Image.fromarray(np.random.default_rng(0).integers(0, 255, (64, 64, 3), np.uint8)).save(buf, format="PNG")
 open(out, "wb").write(buf.getvalue()[: len(buf.getvalue()) // 2])
 sys.stderr.write("half written\\n")
-""")
+""",
+    )
     with pytest.raises(RuntimeError, match=r"attempt 1: exit 0: half written"):
         screenshot("http://127.0.0.1:1/", tmp_path / "half.png", wait_ms=100, browser=fake, blank_retries=0)
     assert not (tmp_path / "half.png").exists()
@@ -419,5 +460,6 @@ def test_render_from_this_viewpoint_queries_the_saved_state(run_dir, pred, tmp_p
         v.close()
     from ttsa3r_jax.app.viewer import NovelViews
     from ttsa3r_jax.errors import UserError
+
     with pytest.raises(UserError, match="no saved state"):
         NovelViews(run_dir / "depth", TINY)

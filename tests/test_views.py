@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import FREE_STATE_BAR, HEAD_BAR, HEAD_KEYS, assert_rel, golden
 
 import ttsa3r_jax
 from ttsa3r_jax.errors import UserError
-
-from conftest import FREE_STATE_BAR, HEAD_BAR, HEAD_KEYS, assert_rel, golden
 
 RULES = ("cut3r", "ttt3r", "ttsa3r")
 
@@ -38,9 +37,19 @@ def _inputs(g: dict):
 
 def _run(model, g, rule, read_only="official", **kw):
     images, rays, image_mask, ray_mask, write = _inputs(g)
-    return ttsa3r_jax.reconstruct(model, images, rule, ray_maps=rays, image_mask=image_mask, ray_mask=ray_mask,
-                                  write_mask=write, read_only=read_only, return_states=True,
-                                  return_final_state=True, **kw)
+    return ttsa3r_jax.reconstruct(
+        model,
+        images,
+        rule,
+        ray_maps=rays,
+        image_mask=image_mask,
+        ray_mask=ray_mask,
+        write_mask=write,
+        read_only=read_only,
+        return_states=True,
+        return_final_state=True,
+        **kw,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -135,8 +144,9 @@ def test_revisit_equals_explicit_tiling(tiny_dpt):
     imgs = golden("tiny_dpt_inputs.npz")["img"].transpose(0, 2, 3, 1)[:4]
     for freeze in (False, True):
         got = ttsa3r_jax.reconstruct(tiny_dpt, imgs, "ttsa3r", revisit=2, freeze=freeze)
-        tiled = ttsa3r_jax.reconstruct(tiny_dpt, np.concatenate([imgs, imgs]), "ttsa3r",
-                                       write_mask=np.array([True] * 4 + [not freeze] * 4))
+        tiled = ttsa3r_jax.reconstruct(
+            tiny_dpt, np.concatenate([imgs, imgs]), "ttsa3r", write_mask=np.array([True] * 4 + [not freeze] * 4)
+        )
         assert got["depth"].shape[0] == 4
         for key in HEAD_KEYS:
             assert np.max(np.abs(got[key] - tiled[key][4:])) <= 1e-6, (freeze, key)
@@ -183,13 +193,28 @@ def test_streaming_views_save_restore_and_query(tiny_dpt, tmp_path):
 
     g = _case("mixed", "ttt3r")
     images, rays, image_mask, ray_mask, write = _inputs(g)
-    ref = ttsa3r_jax.reconstruct(tiny_dpt, images, "ttt3r", ray_maps=rays, image_mask=image_mask,
-                                 ray_mask=ray_mask, write_mask=write, return_final_state=True)
+    ref = ttsa3r_jax.reconstruct(
+        tiny_dpt,
+        images,
+        "ttt3r",
+        ray_maps=rays,
+        image_mask=image_mask,
+        ray_mask=ray_mask,
+        write_mask=write,
+        return_final_state=True,
+    )
     rec = Reconstructor(tiny_dpt, "ttt3r")
     parts = []
     for lo, hi in ((0, 3), (3, 4), (4, 7)):
-        parts.append(rec.push_chunk(images[lo:hi], rays[lo:hi], image_mask=image_mask[lo:hi],
-                                    ray_mask=ray_mask[lo:hi], write_mask=write[lo:hi]))
+        parts.append(
+            rec.push_chunk(
+                images[lo:hi],
+                rays[lo:hi],
+                image_mask=image_mask[lo:hi],
+                ray_mask=ray_mask[lo:hi],
+                write_mask=write[lo:hi],
+            )
+        )
     for key in HEAD_KEYS:
         np.testing.assert_array_equal(np.concatenate([p[key] for p in parts]), ref[key])
     # poses chained across pushes: the chain's matrix products round differently (1 ulp)

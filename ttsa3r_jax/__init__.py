@@ -1,17 +1,33 @@
 """TTSA3R / TTT3R / CUT3R streaming 3D reconstruction in JAX/Flax, numerically matching the official PyTorch code."""
 
 from .api import query, reconstruct, reconstruct_sweep
-from .sequence import StreamState, forward
+from .core.gates import GateConfig, gate_config
+from .core.predictions import Predictions
+from .core.sequence import StreamState, forward
 from .geometry import ray_map
-from .loading import Model, load_model, with_dtype
-from .predictions import Predictions
-from .model.config import ModelConfig, cut3r_224_linear, cut3r_512_dpt, parse_config_string
-from .gates import GateConfig, gate_config
 from .images import load_images
+from .loading import Model, load_model, with_dtype
+from .model.config import ModelConfig, cut3r_224_linear, cut3r_512_dpt, parse_config_string
 from .training.default_model import load_default_model  # the bundled synthetic-trained model
 
-__all__ = ["Model", "Predictions", "load_model", "reconstruct", "reconstruct_sweep", "forward", "query", "ray_map",
-           "StreamState", "with_dtype", "ModelConfig",
-           "cut3r_224_linear", "cut3r_512_dpt", "parse_config_string", "GateConfig", "gate_config", "load_images",
-           "load_default_model"]
+__all__ = [
+    "Model",
+    "Predictions",
+    "load_model",
+    "reconstruct",
+    "reconstruct_sweep",
+    "forward",
+    "query",
+    "ray_map",
+    "StreamState",
+    "with_dtype",
+    "ModelConfig",
+    "cut3r_224_linear",
+    "cut3r_512_dpt",
+    "parse_config_string",
+    "GateConfig",
+    "gate_config",
+    "load_images",
+    "load_default_model",
+]
 __version__ = "0.1.0"

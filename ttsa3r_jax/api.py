@@ -1,59 +1,112 @@
 """Public entry points: ``reconstruct``, ``reconstruct_sweep`` and ``query``: the checked, jitted
-:func:`ttsa3r_jax.sequence.run_views` over fixed-size chunks of views, with the host transfer.
+:func:`ttsa3r_jax.core.sequence.run_views` over fixed-size chunks of views, with the host transfer.
 
 Any sequence length runs through the same compiled chunk program (:data:`CHUNK_VIEWS` views; the state is carried
 from chunk to chunk and padding views are skipped), so a new length compiles nothing. Loading lives in
-:mod:`ttsa3r_jax.loading`, argument checks in :mod:`ttsa3r_jax.validation`, output names in
-:mod:`ttsa3r_jax.predictions`; their public names are re-exported here.
+:mod:`ttsa3r_jax.loading`, argument checks in :mod:`ttsa3r_jax.core.checks`, output names in
+:mod:`ttsa3r_jax.core.predictions`; their public names are re-exported here.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import jax
 import numpy as np
 
-from . import gates as gates_lib
 from . import sharding as sharding_lib
+from .core import gates as gates_lib
+from .core.checks import (
+    check_outputs,  # noqa: F401
+    check_pose_chaining,
+    check_reset_every,
+    check_stacking,
+    check_views,
+    pad_axis,
+)
+from .core.predictions import OUTPUTS, STATE_OUTPUTS, Predictions, add_camera_geometry, heads_for  # noqa: F401
+from .core.recurrent import StepOptions, check_read_only
+from .core.sequence import (
+    QUERY_OUTPUTS,
+    Schedule,
+    StreamState,
+    check_resets,
+    check_revisit,
+    gather_views,  # noqa: F401
+    query_views,
+    run_views,
+    schedule,
+    start_state,
+    step_options,
+)
 from .errors import UserError
-from .sequence import (QUERY_OUTPUTS, Schedule, StreamState, check_resets, check_revisit, gather_views,  # noqa: F401
-                      query_views, run_views, schedule, start_state, step_options)
 from .loading import Model, load_model, with_dtype  # noqa: F401  (re-exported)
 from .memory import trim_after_compile
 from .model.config import ModelConfig
-from .predictions import OUTPUTS, STATE_OUTPUTS, Predictions, add_camera_geometry, heads_for  # noqa: F401
-from .recurrent import StepOptions, check_read_only
-from .validation import (POSE_CHAININGS, check_image_values, check_images, check_outputs,  # noqa: F401
-                         check_pose_chaining, check_reset_every, check_stacking, check_views, pad_axis,
-                         reset_pose_param)
 
 CHUNK_VIEWS = 8  # views per call of the compiled chunk program (padding skipped: a short chunk costs its views)
 
 
 @functools.lru_cache(maxsize=32)
-def chunk_program(cfg: ModelConfig, options: StepOptions, sweep: bool, batched: bool, pose_chaining: str = "anchored",
-                  outputs: Optional[tuple[str, ...]] = None, stacking: str = "vmap"):
+def chunk_program(
+    cfg: ModelConfig,
+    options: StepOptions,
+    sweep: bool,
+    batched: bool,
+    pose_chaining: str = "anchored",
+    outputs: tuple[str, ...] | None = None,
+    stacking: str = "vmap",
+):
     """The jitted chunk ``(params, gate, state, views) -> (state, outputs)`` (:func:`sequence.run_views`); its
     program cache keys on the model config (numerics included), the step's options and the layout."""
+
     def run(params, gate, state, views):
-        return run_views(params, cfg, gate, state, views, options, pose_chaining, sweep=sweep, batched=batched,
-                         stacking=stacking, outputs=outputs)
+        return run_views(
+            params,
+            cfg,
+            gate,
+            state,
+            views,
+            options,
+            pose_chaining,
+            sweep=sweep,
+            batched=batched,
+            stacking=stacking,
+            outputs=outputs,
+        )
+
     return jax.jit(run)
 
 
 @functools.lru_cache(maxsize=32)
 def start_program(cfg: ModelConfig, hw: tuple, lead: tuple = ()):
-    """The jitted :func:`~ttsa3r_jax.sequence.start_state` for frames of size ``hw`` (eager Flax would trace the
+    """The jitted :func:`~ttsa3r_jax.core.sequence.start_state` for frames of size ``hw`` (eager Flax would trace the
     state's initialisation op by op on every call)."""
     return jax.jit(lambda params: start_state(params, cfg, hw, lead))
 
 
-def run_schedule(model: Model, gate, sched: Schedule, imgs, ray_maps, image_mask, ray_mask, write_mask,
-                 options: StepOptions, pose_chaining: str, outputs, *, sweep: bool = False, lengths=None,
-                 stacking: str = "vmap", state: Optional[StreamState] = None, mesh=None, n_sweep: int = 0,
-                 progress=None):
+def run_schedule(
+    model: Model,
+    gate,
+    sched: Schedule,
+    imgs,
+    ray_maps,
+    image_mask,
+    ray_mask,
+    write_mask,
+    options: StepOptions,
+    pose_chaining: str,
+    outputs,
+    *,
+    sweep: bool = False,
+    lengths=None,
+    stacking: str = "vmap",
+    state: StreamState | None = None,
+    mesh=None,
+    n_sweep: int = 0,
+    progress=None,
+):
     """Run the views of ``sched`` through the chunk program, carrying ``state`` (None: a new sequence).
     Host arrays in; returns ``(final state, per-view host outputs (V, [B], [K], ...))``. ``progress``: called with
     the number of views done after every chunk."""
@@ -76,7 +129,7 @@ def run_schedule(model: Model, gate, sched: Schedule, imgs, ray_maps, image_mask
     chunks = []
     with trim_after_compile():
         for lo in range(0, n, CHUNK_VIEWS):
-            part = jax.tree_util.tree_map(lambda x: pad_axis(np.asarray(x)[lo:lo + CHUNK_VIEWS], CHUNK_VIEWS), views)
+            part = jax.tree_util.tree_map(lambda x: pad_axis(np.asarray(x)[lo : lo + CHUNK_VIEWS], CHUNK_VIEWS), views)
             if mesh is not None:
                 part = sharding_lib.place_views(mesh, part)
             state, out = fn(params, gate, state, part)
@@ -86,8 +139,9 @@ def run_schedule(model: Model, gate, sched: Schedule, imgs, ray_maps, image_mask
     out = {k: np.concatenate([o[k][:m] for m, o in chunks], axis=0) for k in chunks[0][1]}
     if batched:  # views past a video's length: zeros
         valid = views.valid
-        out = {k: np.where(valid.reshape(valid.shape + (1,) * (v.ndim - 2)), v, 0).astype(v.dtype)
-               for k, v in out.items()}
+        out = {
+            k: np.where(valid.reshape(valid.shape + (1,) * (v.ndim - 2)), v, 0).astype(v.dtype) for k, v in out.items()
+        }
     return state, out
 
 
@@ -103,14 +157,32 @@ def _to_frames(out: dict, kept, lead: int, sweep: bool) -> dict:
     return res
 
 
-def reconstruct(model: Model, images, update: str = "cut3r", *, tau: float = gates_lib.DEFAULT_TAU,
-                fusion: str = "mul", abs_after_mean: bool = True, reset_every: Optional[int] = None,
-                resets: Optional[Sequence[int]] = None, reset_pose: Optional[str] = None,
-                pose_chaining: str = "anchored", lengths: Optional[Sequence[int]] = None,
-                return_states: bool = False, outputs: Optional[Sequence[str]] = None, mesh=None,
-                stacking: Optional[str] = None, ray_maps=None, image_mask=None, ray_mask=None, write_mask=None,
-                read_only: str = "freeze", revisit: int = 1, freeze: bool = False,
-                return_final_state: bool = False) -> Predictions:
+def reconstruct(
+    model: Model,
+    images,
+    update: str = "cut3r",
+    *,
+    tau: float = gates_lib.DEFAULT_TAU,
+    fusion: str = "mul",
+    abs_after_mean: bool = True,
+    reset_every: int | None = None,
+    resets: Sequence[int] | None = None,
+    reset_pose: str | None = None,
+    pose_chaining: str = "anchored",
+    lengths: Sequence[int] | None = None,
+    return_states: bool = False,
+    outputs: Sequence[str] | None = None,
+    mesh=None,
+    stacking: str | None = None,
+    ray_maps=None,
+    image_mask=None,
+    ray_mask=None,
+    write_mask=None,
+    read_only: str = "freeze",
+    revisit: int = 1,
+    freeze: bool = False,
+    return_final_state: bool = False,
+) -> Predictions:
     """Reconstruct a video ``(T, H, W, 3)`` (or a batch ``(B, T, H, W, 3)`` with ``lengths``).
 
     ``update``: cut3r | ttt3r | ttsa3r | taum | scum. ``reset_every=N`` resets state and memory after every N-th
@@ -139,33 +211,115 @@ def reconstruct(model: Model, images, update: str = "cut3r", *, tau: float = gat
     order); None: ``"map"`` on CPU, ``"vmap"`` on accelerators and over a mesh.
     """
     gate = gates_lib.gate_config(update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
-    return _run(model, images, gate, update, reset_every, resets, reset_pose, pose_chaining, lengths,
-                return_states, sweep=False, outputs=outputs, mesh=mesh, stacking=stacking, ray_maps=ray_maps,
-                image_mask=image_mask, ray_mask=ray_mask, write_mask=write_mask, read_only=read_only,
-                revisit=revisit, freeze=freeze, return_final_state=return_final_state)
+    return _run(
+        model,
+        images,
+        gate,
+        update,
+        reset_every,
+        resets,
+        reset_pose,
+        pose_chaining,
+        lengths,
+        return_states,
+        sweep=False,
+        outputs=outputs,
+        mesh=mesh,
+        stacking=stacking,
+        ray_maps=ray_maps,
+        image_mask=image_mask,
+        ray_mask=ray_mask,
+        write_mask=write_mask,
+        read_only=read_only,
+        revisit=revisit,
+        freeze=freeze,
+        return_final_state=return_final_state,
+    )
 
 
-def reconstruct_sweep(model: Model, images, update="ttsa3r", *, tau=gates_lib.DEFAULT_TAU, fusion="mul",
-                      abs_after_mean=True, reset_every: Optional[int] = None, resets=None,
-                      reset_pose: Optional[str] = None, pose_chaining: str = "anchored",
-                      lengths: Optional[Sequence[int]] = None, return_states: bool = False,
-                      outputs: Optional[Sequence[str]] = None, mesh=None, stacking: Optional[str] = None,
-                      ray_maps=None, image_mask=None, ray_mask=None, write_mask=None, read_only: str = "freeze",
-                      revisit: int = 1, freeze: bool = False, return_final_state: bool = False) -> Predictions:
+def reconstruct_sweep(
+    model: Model,
+    images,
+    update="ttsa3r",
+    *,
+    tau=gates_lib.DEFAULT_TAU,
+    fusion="mul",
+    abs_after_mean=True,
+    reset_every: int | None = None,
+    resets=None,
+    reset_pose: str | None = None,
+    pose_chaining: str = "anchored",
+    lengths: Sequence[int] | None = None,
+    return_states: bool = False,
+    outputs: Sequence[str] | None = None,
+    mesh=None,
+    stacking: str | None = None,
+    ray_maps=None,
+    image_mask=None,
+    ray_mask=None,
+    write_mask=None,
+    read_only: str = "freeze",
+    revisit: int = 1,
+    freeze: bool = False,
+    return_final_state: bool = False,
+) -> Predictions:
     """Run K gate settings in one program: any of ``update``, ``tau``, ``fusion``, ``abs_after_mean`` may be a list
     (lists broadcast). The encoder runs once per view for all settings; only the recurrence runs per setting,
     as ``stacking`` says (see :func:`reconstruct`; on CPU by default one setting after the other, so each slice
     equals the single run with that setting bit for bit). Arrays gain a leading K axis."""
     gate, k = gates_lib.stack_gate_configs(update=update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
-    return _run(model, images, gate, None, reset_every, resets, reset_pose, pose_chaining, lengths, return_states,
-                sweep=True, outputs=outputs, mesh=mesh, stacking=stacking, ray_maps=ray_maps,
-                image_mask=image_mask, ray_mask=ray_mask, write_mask=write_mask, read_only=read_only,
-                revisit=revisit, freeze=freeze, return_final_state=return_final_state, n_sweep=k)
+    return _run(
+        model,
+        images,
+        gate,
+        None,
+        reset_every,
+        resets,
+        reset_pose,
+        pose_chaining,
+        lengths,
+        return_states,
+        sweep=True,
+        outputs=outputs,
+        mesh=mesh,
+        stacking=stacking,
+        ray_maps=ray_maps,
+        image_mask=image_mask,
+        ray_mask=ray_mask,
+        write_mask=write_mask,
+        read_only=read_only,
+        revisit=revisit,
+        freeze=freeze,
+        return_final_state=return_final_state,
+        n_sweep=k,
+    )
 
 
-def _run(model, images, gate, update, reset_every, resets, reset_pose, pose_chaining, lengths, return_states, sweep,
-         outputs=None, mesh=None, stacking=None, ray_maps=None, image_mask=None, ray_mask=None, write_mask=None,
-         read_only="freeze", revisit=1, freeze=False, return_final_state=False, n_sweep=0):
+def _run(
+    model,
+    images,
+    gate,
+    update,
+    reset_every,
+    resets,
+    reset_pose,
+    pose_chaining,
+    lengths,
+    return_states,
+    sweep,
+    outputs=None,
+    mesh=None,
+    stacking=None,
+    ray_maps=None,
+    image_mask=None,
+    ray_mask=None,
+    write_mask=None,
+    read_only="freeze",
+    revisit=1,
+    freeze=False,
+    return_final_state=False,
+    n_sweep=0,
+):
     if not isinstance(model, Model):
         raise TypeError(f"model must be a ttsa3r_jax.Model (from load_model), got {type(model).__name__}")
     check_pose_chaining(pose_chaining)
@@ -173,8 +327,15 @@ def _run(model, images, gate, update, reset_every, resets, reset_pose, pose_chai
     revisit = check_revisit(revisit)
     cfg = model.cfg
     batched = lengths is not None
-    views_in = check_views(images, cfg.patch_size, batched, ray_maps=ray_maps, image_mask=image_mask,
-                           ray_mask=ray_mask, write_mask=write_mask)
+    views_in = check_views(
+        images,
+        cfg.patch_size,
+        batched,
+        ray_maps=ray_maps,
+        image_mask=image_mask,
+        ray_mask=ray_mask,
+        write_mask=write_mask,
+    )
     imgs = views_in["images"]
     reset_every = check_reset_every(reset_every)
     t = imgs.shape[-4]
@@ -197,10 +358,24 @@ def _run(model, images, gate, update, reset_every, resets, reset_pose, pose_chai
     options = step_options(None, outputs, return_states, reset_pose, read_only, rays is not None)
     sched = schedule(t, reset_every, resets, revisit, freeze)
     # a single run has nothing to stack: one program whatever ``stacking`` says
-    state, out = run_schedule(model, gate, sched, imgs, rays, views_in["image_mask"], views_in["ray_mask"],
-                              views_in["write_mask"], options, pose_chaining, outputs, sweep=sweep,
-                              lengths=lengths, stacking=stacking if (sweep or batched) else "vmap", mesh=mesh,
-                              n_sweep=n_sweep)
+    state, out = run_schedule(
+        model,
+        gate,
+        sched,
+        imgs,
+        rays,
+        views_in["image_mask"],
+        views_in["ray_mask"],
+        views_in["write_mask"],
+        options,
+        pose_chaining,
+        outputs,
+        sweep=sweep,
+        lengths=lengths,
+        stacking=stacking if (sweep or batched) else "vmap",
+        mesh=mesh,
+        n_sweep=n_sweep,
+    )
     lead = int(batched) + int(sweep)
     pred = _to_frames(out, sched.kept, lead, sweep)
     if mesh is not None:
@@ -211,7 +386,7 @@ def _run(model, images, gate, update, reset_every, resets, reset_pose, pose_chai
     return pred
 
 
-def query(model: Model, final_state: StreamState, ray_maps, outputs: Optional[Sequence[str]] = None) -> Predictions:
+def query(model: Model, final_state: StreamState, ray_maps, outputs: Sequence[str] | None = None) -> Predictions:
     """Render virtual cameras from a reconstruction's state: ``ray_maps (K, H, W, 6)``
     (:func:`ttsa3r_jax.ray_map`, at the frames' size) -> :class:`Predictions` with a leading K axis
     (``pts3d_in_self_view``, ``conf_self``, ``pts3d_in_other_view``, ``conf``, ``rgb``, ``camera_pose``,
@@ -221,19 +396,25 @@ def query(model: Model, final_state: StreamState, ray_maps, outputs: Optional[Se
     if not isinstance(model, Model):
         raise TypeError(f"model must be a ttsa3r_jax.Model (from load_model), got {type(model).__name__}")
     if not isinstance(final_state, StreamState):
-        raise TypeError("final_state must be the StreamState of reconstruct(..., return_final_state=True) "
-                        f"(pred.final_state), got {type(final_state).__name__}")
+        raise TypeError(
+            "final_state must be the StreamState of reconstruct(..., return_final_state=True) "
+            f"(pred.final_state), got {type(final_state).__name__}"
+        )
     if final_state.carry.index.ndim != 0:
-        raise UserError("query reads the state of one sequence; index a batched or swept state first "
-                        "(jax.tree_util.tree_map(lambda x: x[i], state))")
+        raise UserError(
+            "query reads the state of one sequence; index a batched or swept state first "
+            "(jax.tree_util.tree_map(lambda x: x[i], state))"
+        )
     rays = np.asarray(ray_maps, np.float32)
     if rays.ndim != 4 or rays.shape[-1] != 6:
         raise UserError(f"ray_maps must have shape (K, H, W, 6), got {rays.shape}")
     n_tokens = final_state.carry.prev_feat.shape[0]
     p = model.cfg.patch_size
     if rays.shape[1] % p or rays.shape[2] % p or (rays.shape[1] // p) * (rays.shape[2] // p) != n_tokens:
-        raise UserError(f"ray maps of {rays.shape[1]}x{rays.shape[2]} do not match the state's frame size "
-                        f"({n_tokens} patches of {p}px)")
+        raise UserError(
+            f"ray maps of {rays.shape[1]}x{rays.shape[2]} do not match the state's frame size "
+            f"({n_tokens} patches of {p}px)"
+        )
     if not np.isfinite(rays).all():
         raise UserError("ray_maps hold non-finite values")
     names = None if outputs is None else check_outputs(outputs, False)

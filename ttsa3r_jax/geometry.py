@@ -63,9 +63,7 @@ def _rotation_to_quaternion(m, xp):
     m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
     m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
     m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    four_sq = xp.stack(
-        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1
-    )
+    four_sq = xp.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1)
     pivot = xp.sqrt(xp.maximum(four_sq, 0.0))  # 2|w|, 2|x|, 2|y|, 2|z|
     # candidate k is 2*q*q_k (so dividing by 2*q_k gives q), rows k = pivot on w, x, y, z
     cand = xp.stack(

@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import glob
 import os
-from typing import Iterable, Sequence, Union
+from collections.abc import Iterable, Sequence
+from typing import Union
 
 import numpy as np
 import PIL.Image
 from PIL.ImageOps import exif_transpose
+
 from .errors import UserError
 
 __all__ = [
@@ -136,9 +138,7 @@ def _to_rgb_pil(image: FrameLike, name: str) -> PIL.Image.Image:
         return exif_transpose(image).convert("RGB")
     if isinstance(image, np.ndarray):
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise UserError(
-                f"{name}: arrays must be RGB uint8 of shape (H, W, 3), got {image.dtype} {image.shape}"
-            )
+            raise UserError(f"{name}: arrays must be RGB uint8 of shape (H, W, 3), got {image.dtype} {image.shape}")
         return PIL.Image.fromarray(np.ascontiguousarray(image))
     raise UserError(f"{name}: unsupported frame type {type(image).__name__} (use a path, PIL image or uint8 array)")
 
@@ -154,7 +154,7 @@ def preprocess_frame(image: FrameLike, size: int = 512, square_ok: bool = False)
     return normalize_uint8(np.asarray(resize_and_crop(pil, size, square_ok)))
 
 
-def list_image_files(source: Union[str, os.PathLike]) -> list[str]:
+def list_image_files(source: str | os.PathLike) -> list[str]:
     """A directory (its image files) or a glob pattern (matching image files), sorted by path."""
     source = os.fspath(source)
     if os.path.isdir(source):
@@ -195,7 +195,7 @@ def _describe(frame, index: int) -> str:
     return f"frame {index}"
 
 
-def load_images(paths: Union[FrameLike, Sequence[FrameLike]], size: int = 512, square_ok: bool = False) -> np.ndarray:
+def load_images(paths: FrameLike | Sequence[FrameLike], size: int = 512, square_ok: bool = False) -> np.ndarray:
     """Load and preprocess a sequence of frames -> (T, H, W, 3) float32 in [-1, 1].
 
     ``paths``: list of image paths / PIL images / RGB uint8 (H, W, 3) arrays, a (T, H, W, 3) uint8 array,

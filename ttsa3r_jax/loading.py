@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import jax
 import numpy as np
@@ -18,12 +18,12 @@ from .model.config import COMPUTE_DTYPES, ModelConfig
 @dataclasses.dataclass(frozen=True)
 class Model:
     """A CUT3R network: its configuration and its plain params dict (what the converter writes)."""
+
     cfg: ModelConfig
     params: Any
 
 
-def load_model(path: str | os.PathLike, encoder_fp16_rope: Optional[bool] = None,
-               dtype: str = "float32") -> Model:
+def load_model(path: str | os.PathLike, encoder_fp16_rope: bool | None = None, dtype: str = "float32") -> Model:
     """Load an official ``.pth`` checkpoint (converted in memory) or a directory written by the converter.
 
     ``dtype``: compute dtype of the matmuls and convolutions. "float32" (default) is the parity path;
@@ -58,7 +58,9 @@ def with_dtype(model: Model, dtype: str) -> Model:
     cfg.validate()
     params = model.params
     if dtype != "float32":
+
         def cast(path, x):
             return x.astype(dtype) if getattr(path[-1], "key", None) == "kernel" else x
+
         params = jax.tree_util.tree_map_with_path(cast, params)
     return Model(cfg, params)

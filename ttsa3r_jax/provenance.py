@@ -9,10 +9,22 @@ from __future__ import annotations
 import hashlib
 import platform
 from pathlib import Path
+
 from .loading import load_model
 
-PACKAGES = ("ttsa3r-jax", "jax", "jaxlib", "flax", "numpy", "scipy", "optax", "orbax-checkpoint",
-            "opencv-python-headless", "evo", "open3d")
+PACKAGES = (
+    "ttsa3r-jax",
+    "jax",
+    "jaxlib",
+    "flax",
+    "numpy",
+    "scipy",
+    "optax",
+    "orbax-checkpoint",
+    "opencv-python-headless",
+    "evo",
+    "open3d",
+)
 
 _MODEL: dict = {}
 _SHA: dict = {}
@@ -71,11 +83,19 @@ def device_info(attention: str = "auto") -> dict:
     import jax
 
     d = jax.devices()[0]
-    info = {"platform": d.platform, "kind": getattr(d, "device_kind", ""), "count": jax.device_count(),
-            "devices": [f"{x} ({x.platform}, {getattr(x, 'device_kind', 'unknown')})" for x in jax.devices()]}
+    info = {
+        "platform": d.platform,
+        "kind": getattr(d, "device_kind", ""),
+        "count": jax.device_count(),
+        "devices": [f"{x} ({x.platform}, {getattr(x, 'device_kind', 'unknown')})" for x in jax.devices()],
+    }
     if d.platform == "cpu":  # which float32 attention computed the numbers (same arithmetic, other roundings)
         from .kernels import attention as kernel
         from .model import layers
-        info["attention"] = ("ttsa3r_jax CPU kernel" if layers.cpu_kernel_enabled(attention)
-                             else f"XLA ({kernel.unavailable_reason() or 'kernel switched off'})")
+
+        info["attention"] = (
+            "ttsa3r_jax CPU kernel"
+            if layers.cpu_kernel_enabled(attention)
+            else f"XLA ({kernel.unavailable_reason() or 'kernel switched off'})"
+        )
     return info

@@ -13,7 +13,7 @@ each process its own share of the videos (``ttsa3r batch`` does) and a mesh of i
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import jax
 import numpy as np
@@ -21,13 +21,23 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .errors import UserError
 
-__all__ = ["BATCH_AXIS", "make_mesh", "check_mesh", "mesh_size", "pad_batch", "replicate", "replicated",
-           "place_batch", "place_views", "unpad_batch"]
+__all__ = [
+    "BATCH_AXIS",
+    "make_mesh",
+    "check_mesh",
+    "mesh_size",
+    "pad_batch",
+    "replicate",
+    "replicated",
+    "place_batch",
+    "place_views",
+    "unpad_batch",
+]
 
 BATCH_AXIS = "batch"
 
 
-def make_mesh(devices: Optional[Sequence[jax.Device]] = None, axis_name: str = BATCH_AXIS) -> Mesh:
+def make_mesh(devices: Sequence[jax.Device] | None = None, axis_name: str = BATCH_AXIS) -> Mesh:
     """A one-axis mesh over ``devices`` (default: every device of this process, ``jax.local_devices()``)."""
     devices = list(jax.local_devices() if devices is None else devices)
     if not devices:
@@ -40,13 +50,16 @@ def make_mesh(devices: Optional[Sequence[jax.Device]] = None, axis_name: str = B
 def check_mesh(mesh) -> Mesh:
     """Refuse anything but a ``jax.sharding.Mesh`` whose devices all belong to this process."""
     if not isinstance(mesh, Mesh):
-        raise TypeError(f"mesh must be a jax.sharding.Mesh (e.g. ttsa3r_jax.sharding.make_mesh()), "
-                        f"got {type(mesh).__name__}")
+        raise TypeError(
+            f"mesh must be a jax.sharding.Mesh (e.g. ttsa3r_jax.sharding.make_mesh()), got {type(mesh).__name__}"
+        )
     here = jax.process_index()
     foreign = [d for d in mesh.devices.flat if d.process_index != here]
     if foreign:
-        raise UserError(f"mesh holds {len(foreign)} device(s) of other processes (e.g. {foreign[0]}); use a mesh of "
-                         "this process's devices (make_mesh()) and give each process its own share of the videos")
+        raise UserError(
+            f"mesh holds {len(foreign)} device(s) of other processes (e.g. {foreign[0]}); use a mesh of "
+            "this process's devices (make_mesh()) and give each process its own share of the videos"
+        )
     return mesh
 
 
@@ -65,8 +78,10 @@ def pad_batch(mesh: Mesh, images: np.ndarray, lengths, ray_maps=None):
     video) is refused: a mesh splits the batch axis."""
     check_mesh(mesh)
     if lengths is None:
-        raise UserError("mesh= splits the batch axis: pass videos (B, T, H, W, 3) with lengths=[...] "
-                         "(one video runs on one device; call without mesh)")
+        raise UserError(
+            "mesh= splits the batch axis: pass videos (B, T, H, W, 3) with lengths=[...] "
+            "(one video runs on one device; call without mesh)"
+        )
     n = images.shape[0]
     total = -(-n // mesh_size(mesh)) * mesh_size(mesh)
     if total == n:
@@ -100,14 +115,18 @@ def place_batch(mesh: Mesh, tree, axis: int = 0):
 
 
 def place_views(mesh: Mesh, views):
-    """A chunk's :class:`~ttsa3r_jax.recurrent.ViewInputs` placed for the mesh: images, ray maps and the validity
+    """A chunk's :class:`~ttsa3r_jax.core.recurrent.ViewInputs` placed for the mesh: images, ray maps and the validity
     split along their batch axis (axis 1, after the view axis); the per-view flags replicated."""
     rep = replicated(mesh)
-    return views.replace(image=place_batch(mesh, views.image, 1),
-                         ray_map=None if views.ray_map is None else place_batch(mesh, views.ray_map, 1),
-                         valid=place_batch(mesh, views.valid, 1),
-                         has_image=jax.device_put(views.has_image, rep), has_ray=jax.device_put(views.has_ray, rep),
-                         write=jax.device_put(views.write, rep), reset_after=jax.device_put(views.reset_after, rep))
+    return views.replace(
+        image=place_batch(mesh, views.image, 1),
+        ray_map=None if views.ray_map is None else place_batch(mesh, views.ray_map, 1),
+        valid=place_batch(mesh, views.valid, 1),
+        has_image=jax.device_put(views.has_image, rep),
+        has_ray=jax.device_put(views.has_ray, rep),
+        write=jax.device_put(views.write, rep),
+        reset_after=jax.device_put(views.reset_after, rep),
+    )
 
 
 def unpad_batch(pred: dict, n: int, sweep: bool) -> dict:

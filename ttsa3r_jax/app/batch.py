@@ -28,8 +28,8 @@ import re
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 
@@ -44,8 +44,15 @@ from .run_job import EXPORT_OUTPUTS
 from .run_writer import RUN_INFO_NAME, RunWriter, is_run_output, run_provenance
 from .video import FrameSource
 
-__all__ = ["read_manifest", "output_names", "process_share", "BatchResult", "run_batch", "SUMMARY_NAME",
-           "SUMMARY_FIELDS"]
+__all__ = [
+    "read_manifest",
+    "output_names",
+    "process_share",
+    "BatchResult",
+    "run_batch",
+    "SUMMARY_NAME",
+    "SUMMARY_FIELDS",
+]
 
 SUMMARY_NAME = "summary.csv"
 SUMMARY_FIELDS = ("input", "frames", "fps", "status", "error", "output")
@@ -56,6 +63,7 @@ _PARTS_DIR = ".summary-parts"
 # the work list
 # ---------------------------------------------------------------------------------------------------------------------
 
+
 def read_manifest(spec) -> list[str]:
     """Inputs named by ``spec``: a text file (one video / image folder / glob per line; blank lines and lines
     starting with '#' ignored; relative paths are relative to the manifest's folder) or a glob of videos and image
@@ -65,8 +73,9 @@ def read_manifest(spec) -> list[str]:
         try:
             text = Path(spec).read_text(encoding="utf-8")
         except UnicodeDecodeError:
-            raise UserError(f"manifest {spec} is not a UTF-8 text file (one input per line; to process one video "
-                             "use 'ttsa3r run')") from None
+            raise UserError(
+                f"manifest {spec} is not a UTF-8 text file (one input per line; to process one video use 'ttsa3r run')"
+            ) from None
         base = os.path.dirname(spec)
         entries = [line.strip() for line in text.splitlines()]
         entries = [os.path.normpath(os.path.join(base, e)) for e in entries if e and not e.startswith("#")]
@@ -87,6 +96,7 @@ def read_manifest(spec) -> list[str]:
 def output_names(inputs: list[str]) -> list[str]:
     """One output folder name per input: its file / folder name without extension (characters other than
     letters, digits, '.', '-', '_' replaced by '_'); names shared by several inputs get ``-<8 hex of the path>``."""
+
     def stem(path: str) -> str:
         p = Path(path.rstrip("/\\") or path)
         while glob.has_magic(str(p)) and p.parent != p:  # a glob of images: named after its folder
@@ -94,6 +104,7 @@ def output_names(inputs: list[str]) -> list[str]:
         name = p.name if p.is_dir() or not p.suffix else p.stem
         name = re.sub(r"[^A-Za-z0-9._-]", "_", name).lstrip(".") or "input"
         return name
+
     stems = [stem(p) for p in inputs]
     counts: dict[str, int] = {}
     for s in stems:
@@ -101,8 +112,10 @@ def output_names(inputs: list[str]) -> list[str]:
     lowered: dict[str, int] = {}
     for s in stems:  # also case-insensitive file systems
         lowered[s.lower()] = lowered.get(s.lower(), 0) + 1
-    return [s if lowered[s.lower()] == 1 else
-            f"{s}-{hashlib.sha1(os.path.abspath(p).encode()).hexdigest()[:8]}" for s, p in zip(stems, inputs)]
+    return [
+        s if lowered[s.lower()] == 1 else f"{s}-{hashlib.sha1(os.path.abspath(p).encode()).hexdigest()[:8]}"
+        for s, p in zip(stems, inputs)
+    ]
 
 
 def process_share(n_inputs: int, num_processes: int, process_id: int) -> list[int]:
@@ -116,20 +129,26 @@ def process_share(n_inputs: int, num_processes: int, process_id: int) -> list[in
 # rows of the summary
 # ---------------------------------------------------------------------------------------------------------------------
 
+
 @dataclasses.dataclass
 class Row:
     index: int
     input: str
     output: str
-    frames: Optional[int] = None
-    fps: Optional[float] = None
+    frames: int | None = None
+    fps: float | None = None
     status: str = "pending"
     error: str = ""
 
     def csv(self) -> dict:
-        return {"input": self.input, "frames": "" if self.frames is None else self.frames,
-                "fps": "" if self.fps is None or not np.isfinite(self.fps) else f"{self.fps:.4g}",
-                "status": self.status, "error": self.error, "output": self.output}
+        return {
+            "input": self.input,
+            "frames": "" if self.frames is None else self.frames,
+            "fps": "" if self.fps is None or not np.isfinite(self.fps) else f"{self.fps:.4g}",
+            "status": self.status,
+            "error": self.error,
+            "output": self.output,
+        }
 
 
 @dataclasses.dataclass
@@ -137,7 +156,7 @@ class BatchResult:
     out_dir: Path
     rows: list  # of Row, this process's share (all inputs on process 0 of a multi-process run)
     failed: int
-    summary: Optional[Path]
+    summary: Path | None
 
 
 def _write_csv(path: Path, rows: list) -> None:
@@ -153,9 +172,17 @@ def _read_csv(path: Path, index_of: dict) -> list:
     rows = []
     with open(path, newline="") as f:
         for d in csv.DictReader(f):
-            rows.append(Row(index=index_of.get(d["input"], len(index_of)), input=d["input"], output=d["output"],
-                            frames=int(d["frames"]) if d["frames"] else None,
-                            fps=float(d["fps"]) if d["fps"] else None, status=d["status"], error=d["error"]))
+            rows.append(
+                Row(
+                    index=index_of.get(d["input"], len(index_of)),
+                    input=d["input"],
+                    output=d["output"],
+                    frames=int(d["frames"]) if d["frames"] else None,
+                    fps=float(d["fps"]) if d["fps"] else None,
+                    status=d["status"],
+                    error=d["error"],
+                )
+            )
     return rows
 
 
@@ -168,11 +195,13 @@ def _one_line(err: BaseException) -> str:
 # inputs
 # ---------------------------------------------------------------------------------------------------------------------
 
+
 def _load_frames(path: str, opts):
     """``(source, chunks)``: the (closed) FrameSource of one input and its frames, read once in run-sized chunks."""
 
-    source = FrameSource(path, size=opts.size, frame_interval=opts.frame_interval, max_frames=opts.max_frames,
-                         square_ok=opts.square_ok)
+    source = FrameSource(
+        path, size=opts.size, frame_interval=opts.frame_interval, max_frames=opts.max_frames, square_ok=opts.square_ok
+    )
     try:
         chunks = list(source.chunks(opts.chunk_size))
     finally:
@@ -191,8 +220,9 @@ def _stream_order(pred: dict) -> dict:
 def _probe(path: str, opts) -> tuple[tuple[int, int], int]:
     """(model-resolution frame size (H, W), estimated number of frames) from the input's first frame."""
 
-    source = FrameSource(path, size=opts.size, frame_interval=opts.frame_interval, max_frames=opts.max_frames,
-                         square_ok=opts.square_ok)
+    source = FrameSource(
+        path, size=opts.size, frame_interval=opts.frame_interval, max_frames=opts.max_frames, square_ok=opts.square_ok
+    )
     try:
         frames = source.frames()
         first = next(frames, None)
@@ -210,7 +240,7 @@ def _clean_partials(out_dir: Path, name: str) -> None:
         shutil.rmtree(p, ignore_errors=True)
 
 
-def _finished(folder: Path) -> Optional[dict]:
+def _finished(folder: Path) -> dict | None:
     if not is_run_output(folder):
         return None
     try:
@@ -223,9 +253,20 @@ def _finished(folder: Path) -> Optional[dict]:
 # the job
 # ---------------------------------------------------------------------------------------------------------------------
 
-def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[int] = None, mesh=None,
-              process_id: int = 0, num_processes: int = 1, barrier: Optional[Callable[[str], None]] = None,
-              log: Callable[[str], None] = print) -> BatchResult:
+
+def run_batch(
+    manifest,
+    checkpoint,
+    out,
+    options=None,
+    *,
+    batch_size: int | None = None,
+    mesh=None,
+    process_id: int = 0,
+    num_processes: int = 1,
+    barrier: Callable[[str], None] | None = None,
+    log: Callable[[str], None] = print,
+) -> BatchResult:
     """Reconstruct every input of ``manifest`` (this process's share) into ``out/<name>/``.
 
     ``options``: :class:`~ttsa3r_jax.app.run_job.RunOptions` (the ``ttsa3r run`` flags; ``overwrite`` is ignored:
@@ -234,7 +275,6 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
     for every process (multi-process runs; process 0 then merges the summaries).
     """
     from tqdm import tqdm
-
 
     # save_state: a batch's reconstruct call keeps no streaming state (run_info says so)
     opts = dataclasses.replace(options or RunOptions(), progress=False, overwrite=False, save_state=False).validate()
@@ -248,8 +288,10 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
     ckpt = Path(checkpoint).expanduser()
     if not ckpt.exists():
         raise FileNotFoundError(f"checkpoint not found: {checkpoint}")
-    if any(out_dir == Path(p).expanduser().resolve() or out_dir in Path(p).expanduser().resolve().parents
-           for p in [checkpoint] + [inputs[i] for i in share]):
+    if any(
+        out_dir == Path(p).expanduser().resolve() or out_dir in Path(p).expanduser().resolve().parents
+        for p in [checkpoint] + [inputs[i] for i in share]
+    ):
         raise UserError(f"output directory {out_dir} must not be or contain the checkpoint or an input")
     out_dir.mkdir(parents=True, exist_ok=True)
     model = load_model_cached(checkpoint)
@@ -260,8 +302,11 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
         raise UserError(f"--batch-size must be an integer >= 1, got {batch_size!r}")
 
     rows = {i: Row(index=i, input=inputs[i], output=names[i]) for i in share}
-    part = (out_dir / _PARTS_DIR / f"process-{process_id:05d}-of-{num_processes:05d}.csv"
-            if num_processes > 1 else out_dir / SUMMARY_NAME)
+    part = (
+        out_dir / _PARTS_DIR / f"process-{process_id:05d}-of-{num_processes:05d}.csv"
+        if num_processes > 1
+        else out_dir / SUMMARY_NAME
+    )
     part.parent.mkdir(exist_ok=True)
 
     def save_rows():
@@ -291,16 +336,29 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
     if n_skipped:
         log(f"batch: {n_skipped} of {len(share)} input(s) already finished in {out_dir}, skipped")
 
-    bar_in = tqdm(total=len(todo), unit="input", desc="inputs", disable=not show, position=0, file=sys.stderr,
-                  dynamic_ncols=True)
-    bar_fr = tqdm(total=0, unit="frame", desc="frames", disable=not show, position=1, file=sys.stderr,
-                  dynamic_ncols=True)
+    bar_in = tqdm(
+        total=len(todo), unit="input", desc="inputs", disable=not show, position=0, file=sys.stderr, dynamic_ncols=True
+    )
+    bar_fr = tqdm(
+        total=0, unit="frame", desc="frames", disable=not show, position=1, file=sys.stderr, dynamic_ncols=True
+    )
     try:
         for hw in sorted(groups):
             members = [i for _, i in sorted(groups[hw])]
             for start in range(0, len(members), batch_size):
-                _run_one_batch(members[start:start + batch_size], inputs, names, rows, out_dir, model, checkpoint,
-                               opts, mesh, bar_in, bar_fr)
+                _run_one_batch(
+                    members[start : start + batch_size],
+                    inputs,
+                    names,
+                    rows,
+                    out_dir,
+                    model,
+                    checkpoint,
+                    opts,
+                    mesh,
+                    bar_in,
+                    bar_fr,
+                )
                 save_rows()
     finally:
         bar_fr.close()
@@ -318,18 +376,22 @@ def run_batch(manifest, checkpoint, out, options=None, *, batch_size: Optional[i
             for p in sorted((out_dir / _PARTS_DIR).glob(f"process-*-of-{num_processes:05d}.csv")):
                 merged.extend(_read_csv(p, index_of))
             seen = {r.index for r in merged}
-            merged.extend(Row(index=k, input=inputs[k], output=names[k], status="missing",
-                              error="no process reported this input") for k in range(len(inputs)) if k not in seen)
+            merged.extend(
+                Row(index=k, input=inputs[k], output=names[k], status="missing", error="no process reported this input")
+                for k in range(len(inputs))
+                if k not in seen
+            )
             summary = out_dir / SUMMARY_NAME
             _write_csv(summary, merged)
             result_rows = sorted(merged, key=lambda r: r.index)
     missing = sum(r.status == "missing" for r in result_rows)
     if missing:
-        log(f"batch: {missing} input(s) not reported by any process in {out_dir / _PARTS_DIR} (another host's "
-            "disk?); their rows say 'missing'")
+        log(
+            f"batch: {missing} input(s) not reported by any process in {out_dir / _PARTS_DIR} (another host's "
+            "disk?); their rows say 'missing'"
+        )
     failed = sum(r.status == "failed" for r in result_rows)
-    return BatchResult(out_dir=out_dir, rows=sorted(result_rows, key=lambda r: r.index), failed=failed,
-                       summary=summary)
+    return BatchResult(out_dir=out_dir, rows=sorted(result_rows, key=lambda r: r.index), failed=failed, summary=summary)
 
 
 def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opts, mesh, bar_in, bar_fr):
@@ -350,13 +412,24 @@ def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opt
     first = loaded[order[0]][1][0].images
     images = np.zeros((len(order), t_max) + first.shape[1:], np.float32)
     for b, i in enumerate(order):
-        images[b, :lengths[b]] = np.concatenate([c.images for c in loaded[i][1]])
+        images[b, : lengths[b]] = np.concatenate([c.images for c in loaded[i][1]])
     outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
     t0 = time.perf_counter()
     try:
-        pred = reconstruct(model, images, opts.update, tau=opts.tau, fusion=opts.fusion,
-                           reset_every=opts.reset_every, resets=opts.reset_at, reset_pose=opts.reset_pose,
-                           pose_chaining=opts.pose_chaining, lengths=lengths, outputs=outputs, mesh=mesh)
+        pred = reconstruct(
+            model,
+            images,
+            opts.update,
+            tau=opts.tau,
+            fusion=opts.fusion,
+            reset_every=opts.reset_every,
+            resets=opts.reset_at,
+            reset_pose=opts.reset_pose,
+            pose_chaining=opts.pose_chaining,
+            lengths=lengths,
+            outputs=outputs,
+            mesh=mesh,
+        )
     except Exception as err:
         for i in order:
             rows[i].status, rows[i].error = "failed", f"batch of {len(order)} failed: {_one_line(err)}"
@@ -365,8 +438,10 @@ def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opt
         return
     compute_s = time.perf_counter() - t0
     del images
-    note = (f"ttsa3r batch: this input's share (by frames) of one reconstruct call over {len(order)} input(s) on "
-            f"{sharding.mesh_size(mesh)} device(s); includes JIT compilation")
+    note = (
+        f"ttsa3r batch: this input's share (by frames) of one reconstruct call over {len(order)} input(s) on "
+        f"{sharding.mesh_size(mesh)} device(s); includes JIT compilation"
+    )
     for b, i in enumerate(order):
         row, n = rows[i], lengths[b]
         share_s = compute_s * n / sum(lengths)  # this input's share of the batch's model time, by frames
@@ -374,13 +449,20 @@ def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opt
         try:
             _clean_partials(out_dir, names[i])
             mine = _stream_order({k: np.asarray(v[b, :n]) for k, v in pred.items()})
-            with RunWriter(out_dir / names[i], opts, info=run_provenance(source, model, checkpoint, opts),
-                           title=f"{Path(source.path).name}: {opts.update}", log=lambda msg: None) as writer:
+            with RunWriter(
+                out_dir / names[i],
+                opts,
+                info=run_provenance(source, model, checkpoint, opts),
+                title=f"{Path(source.path).name}: {opts.update}",
+                log=lambda msg: None,
+            ) as writer:
                 done = 0
                 for chunk in chunks:
-                    done += writer.add_chunk({k: v[done:done + len(chunk)] for k, v in mine.items()}, chunk)
-                writer.finish(share_s, timing={"model_seconds": round(share_s, 3),
-                                               "model_fps": round(n / share_s, 4), "note": note})
+                    done += writer.add_chunk({k: v[done : done + len(chunk)] for k, v in mine.items()}, chunk)
+                writer.finish(
+                    share_s,
+                    timing={"model_seconds": round(share_s, 3), "model_fps": round(n / share_s, 4), "note": note},
+                )
             row.status, row.frames, row.fps, row.error = "ok", n, n / share_s, ""
         except Exception as err:
             row.status, row.error = "failed", _one_line(err)
@@ -393,30 +475,50 @@ def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opt
 # command line (registered by ttsa3r_jax.app.cli)
 # ---------------------------------------------------------------------------------------------------------------------
 
+
 def add_batch_parser(sub) -> None:
     """The ``ttsa3r batch`` subcommand: the ``run`` flags plus batching and distributed ones."""
 
     p = sub.add_parser(
-        "batch", help="reconstruct many videos / image folders listed in a manifest, a device-sized batch at a time",
+        "batch",
+        help="reconstruct many videos / image folders listed in a manifest, a device-sized batch at a time",
         description="Reconstruct every input of MANIFEST (a text file with one video, image folder or glob per "
-                    "line, or a quoted glob of videos and image folders) into DIR/<name>/, each folder holding "
-                    "what 'ttsa3r run INPUT --out DIR/<name>' writes. Inputs are grouped by their model-resolution "
-                    "frame size and reconstructed --batch-size at a time, the batch split over this process's "
-                    "devices. Finished inputs are skipped (resume by running the same command again); a broken "
-                    "input is reported in DIR/summary.csv and the others go on.",
+        "line, or a quoted glob of videos and image folders) into DIR/<name>/, each folder holding "
+        "what 'ttsa3r run INPUT --out DIR/<name>' writes. Inputs are grouped by their model-resolution "
+        "frame size and reconstructed --batch-size at a time, the batch split over this process's "
+        "devices. Finished inputs are skipped (resume by running the same command again); a broken "
+        "input is reported in DIR/summary.csv and the others go on.",
         epilog="Exit status: 0 when every input finished, 1 when some input failed (see DIR/summary.csv), "
-               "2 on a usage error. Several processes: run the same command in each, adding --coordinator "
-               "HOST:PORT --num-processes N --process-id I; process I takes manifest entries I, I+N, ...")
-    p.add_argument("manifest", metavar="MANIFEST", help="text file of inputs (one per line, '#' comments) or a "
-                                                        "quoted glob such as 'videos/*.mp4'")
-    p.add_argument("--checkpoint", required=True, metavar="PATH",
-                   help="official .pth checkpoint or a directory written by 'ttsa3r convert'")
+        "2 on a usage error. Several processes: run the same command in each, adding --coordinator "
+        "HOST:PORT --num-processes N --process-id I; process I takes manifest entries I, I+N, ...",
+    )
+    p.add_argument(
+        "manifest",
+        metavar="MANIFEST",
+        help="text file of inputs (one per line, '#' comments) or a quoted glob such as 'videos/*.mp4'",
+    )
+    p.add_argument(
+        "--checkpoint",
+        required=True,
+        metavar="PATH",
+        help="official .pth checkpoint or a directory written by 'ttsa3r convert'",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created; reused to resume)")
-    p.add_argument("--size", type=image_size, default=512, metavar="{512,224}",
-                   help="model resolution, as for 'ttsa3r run' (default: %(default)s)")
-    p.add_argument("--batch-size", type=positive_int, default=None, metavar="B",
-                   help="inputs per reconstruct call (default: this process's device count); padded to a "
-                        "multiple of the device count")
+    p.add_argument(
+        "--size",
+        type=image_size,
+        default=512,
+        metavar="{512,224}",
+        help="model resolution, as for 'ttsa3r run' (default: %(default)s)",
+    )
+    p.add_argument(
+        "--batch-size",
+        type=positive_int,
+        default=None,
+        metavar="B",
+        help="inputs per reconstruct call (default: this process's device count); padded to a "
+        "multiple of the device count",
+    )
     add_model_options(p)
     add_output_options(p)
     add_distributed_arguments(p)
@@ -430,18 +532,31 @@ def cmd_batch(args) -> int:
     process_id, num_processes, barrier = initialize(setup)
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     opts = run_options(args, overwrite=False)
-    result = run_batch(args.manifest, args.checkpoint, args.out, opts, batch_size=args.batch_size,
-                       process_id=process_id, num_processes=num_processes, barrier=barrier, log=log)
+    result = run_batch(
+        args.manifest,
+        args.checkpoint,
+        args.out,
+        opts,
+        batch_size=args.batch_size,
+        process_id=process_id,
+        num_processes=num_processes,
+        barrier=barrier,
+        log=log,
+    )
     rows = result.rows
     counts = {s: sum(r.status == s for r in rows) for s in ("ok", "skipped", "failed", "missing")}
     where = f" -> {result.summary}" if result.summary else ""
     if not args.quiet:
         who = f"process {process_id}/{num_processes}: " if num_processes > 1 else ""
-        print(f"{who}{counts['ok']} done, {counts['skipped']} already done, {counts['failed']} failed"
-              f"{where}", file=sys.stderr)
+        print(
+            f"{who}{counts['ok']} done, {counts['skipped']} already done, {counts['failed']} failed{where}",
+            file=sys.stderr,
+        )
     if result.failed:
         bad = [r for r in rows if r.status == "failed"]
-        print(f"ttsa3r: error: {len(bad)} of {len(rows)} input(s) failed, first {bad[0].input}: "
-              f"{bad[0].error}{where}", file=sys.stderr)
+        print(
+            f"ttsa3r: error: {len(bad)} of {len(rows)} input(s) failed, first {bad[0].input}: {bad[0].error}{where}",
+            file=sys.stderr,
+        )
         return 1
     return 0

@@ -22,10 +22,16 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
 import ttsa3r_jax
 from ttsa3r_convert.converter import convert_checkpoint
-from ..assets import (DEFAULT_MODEL as DEMO_CHECKPOINT, DEMO_SEQUENCE_DIR, DEMO_SEQUENCE_DIR as DEMO_SEQUENCE,
-                      EXAMPLE_PHOTOS_DIR)
+
+from ..assets import DEFAULT_MODEL as DEMO_CHECKPOINT
+from ..assets import (
+    DEMO_SEQUENCE_DIR,
+    EXAMPLE_PHOTOS_DIR,
+)
+from ..assets import DEMO_SEQUENCE_DIR as DEMO_SEQUENCE
 from ..eval.pose_metrics import DegenerateAlignmentError
 from ..eval.sequence_metrics import aligned_position_errors, depth_errors, trajectory_errors
 from ..images import load_images
@@ -39,9 +45,14 @@ METRICS_NAME = "metrics.json"
 PHOTOS_NOTE = "a model trained only on synthetic rooms; real photos are out of its domain"
 
 
-def run_demo(out="demo_output", photos: bool = False, size: int = 128, update: str = "ttsa3r",
-             chunk_size: int = 16, quiet: bool = False) -> int:
-
+def run_demo(
+    out="demo_output",
+    photos: bool = False,
+    size: int = 128,
+    update: str = "ttsa3r",
+    chunk_size: int = 16,
+    quiet: bool = False,
+) -> int:
 
     if not DEMO_CHECKPOINT.is_file():
         raise FileNotFoundError(f"bundled demo checkpoint missing: {DEMO_CHECKPOINT} (broken installation)")
@@ -53,22 +64,35 @@ def run_demo(out="demo_output", photos: bool = False, size: int = 128, update: s
     check_output_dir(out, overwrite)  # refuses a non-empty directory that is not an earlier run's output
     # conf_threshold 1: every pixel in the point cloud (the default model's confidences are all close to 1, so
     # the usual threshold of 1.5 would keep no point)
-    opts = RunOptions(update=update, size=size, square_ok=not photos, chunk_size=chunk_size, progress=not quiet,
-                      overwrite=overwrite, conf_threshold=1.0)
+    opts = RunOptions(
+        update=update,
+        size=size,
+        square_ok=not photos,
+        chunk_size=chunk_size,
+        progress=not quiet,
+        overwrite=overwrite,
+        conf_threshold=1.0,
+    )
     log = (lambda msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr))
     if photos:
-        log(f"demo --photos: the default model, {PHOTOS_NOTE}; converted from {DEMO_CHECKPOINT.name}; the 6 "
-            f"example photos from {EXAMPLE_PHOTOS_DIR}, size {size}, update {update}")
+        log(
+            f"demo --photos: the default model, {PHOTOS_NOTE}; converted from {DEMO_CHECKPOINT.name}; the 6 "
+            f"example photos from {EXAMPLE_PHOTOS_DIR}, size {size}, update {update}"
+        )
     else:
-        log(f"demo: the default model (trained on synthetic rooms), converted from {DEMO_CHECKPOINT.name}; "
-            f"held-out sequence {DEMO_SEQUENCE}, size {size}, update {update}")
+        log(
+            f"demo: the default model (trained on synthetic rooms), converted from {DEMO_CHECKPOINT.name}; "
+            f"held-out sequence {DEMO_SEQUENCE}, size {size}, update {update}"
+        )
 
     # The main job as a user runs it: convert the official-format checkpoint, then reconstruct from the result.
     with tempfile.TemporaryDirectory(prefix="ttsa3r-demo-") as tmp:
         model_dir = Path(tmp) / "model"
         summary = convert_checkpoint(DEMO_CHECKPOINT, model_dir)
-        log(f"demo: converted {DEMO_CHECKPOINT.name} ({summary['n_checkpoint_keys']} tensors, "
-            f"{summary['n_parameters']:,} parameters, {len(summary['unused_keys'])} alias keys skipped)")
+        log(
+            f"demo: converted {DEMO_CHECKPOINT.name} ({summary['n_checkpoint_keys']} tensors, "
+            f"{summary['n_parameters']:,} parameters, {len(summary['unused_keys'])} alias keys skipped)"
+        )
         model = load_model_cached(model_dir)
         scored = {}
 
@@ -81,36 +105,46 @@ def run_demo(out="demo_output", photos: bool = False, size: int = 128, update: s
             from ..synthetic.clips import load_demo_sequence
 
             truth = summary_truth(load_demo_sequence(DEMO_SEQUENCE))
-        result = run_job(source, model_dir, out, opts, model=model, log=log,
-                         finalize=None if photos else finalize, truth=truth)
+        result = run_job(
+            source, model_dir, out, opts, model=model, log=log, finalize=None if photos else finalize, truth=truth
+        )
     if quiet:
         return 0
     if photos:
         _print_photo_table(result)
     else:
         print(format_metrics(scored))
-    print(f"outputs in {result.out_dir}: {'' if photos else METRICS_NAME + ', '}predictions.npz, pointcloud.ply "
-          f"({result.num_points} points), scene.glb, trajectory_tum.txt, colmap/, transforms.json, depth/, "
-          "summary.png, run_info.json")
+    print(
+        f"outputs in {result.out_dir}: {'' if photos else METRICS_NAME + ', '}predictions.npz, pointcloud.ply "
+        f"({result.num_points} points), scene.glb, trajectory_tum.txt, colmap/, transforms.json, depth/, "
+        "summary.png, run_info.json"
+    )
     if photos:
-        print(f"(the default model is {PHOTOS_NOTE}: expect rough depth and poses, and there is no ground truth "
-              "to score them; run 'ttsa3r demo' without --photos for the scored synthetic sequence)")
+        print(
+            f"(the default model is {PHOTOS_NOTE}: expect rough depth and poses, and there is no ground truth "
+            "to score them; run 'ttsa3r demo' without --photos for the scored synthetic sequence)"
+        )
     return 0
 
 
 def _print_photo_table(result) -> None:
     print(f"default model on the example photos ({PHOTOS_NOTE})")
-    print(f"{'frame':>5}  {'depth min':>9}  {'depth max':>9}  {'mean conf':>9}  "
-          f"{'camera position (x, y, z)':>28}  {'update rate':>11}")
+    print(
+        f"{'frame':>5}  {'depth min':>9}  {'depth max':>9}  {'mean conf':>9}  "
+        f"{'camera position (x, y, z)':>28}  {'update rate':>11}"
+    )
     for s in result.frames:
         pos = "(" + ", ".join(f"{v:+.3f}" for v in s.position) + ")"
-        print(f"{s.frame:>5}  {s.depth_min:>9.3f}  {s.depth_max:>9.3f}  {s.mean_conf:>9.3f}  "
-              f"{pos:>28}  {s.mean_update_rate:>11.3f}")
+        print(
+            f"{s.frame:>5}  {s.depth_min:>9.3f}  {s.depth_max:>9.3f}  {s.mean_conf:>9.3f}  "
+            f"{pos:>28}  {s.mean_update_rate:>11.3f}"
+        )
 
 
 # ---------------------------------------------------------------------------------------------------------------------
 # scoring
 # ---------------------------------------------------------------------------------------------------------------------
+
 
 def score(pred_depth, pred_c2w, gt) -> dict:
     """Depth and trajectory metrics of one prediction against the ground truth (``eval/sequence_metrics.py``)."""
@@ -121,10 +155,19 @@ def score(pred_depth, pred_c2w, gt) -> dict:
         pos = aligned_position_errors(pred_c2w, gt["cam_to_world"])
     except DegenerateAlignmentError:
         pos = np.full(len(pred_c2w), np.nan)
-    frames = [dict(frame=t, abs_rel=f["abs_rel"], delta=f["delta"], camera_error_m=float(pos[t]))
-              for t, f in enumerate(per_frame)]
-    return dict(abs_rel=depth["abs_rel"], delta=depth["delta"], median_scale=depth["scale"], ate_m=traj["ate"],
-                ate_pct=traj["ate_pct"], extent_m=traj["extent"], per_frame=frames)
+    frames = [
+        dict(frame=t, abs_rel=f["abs_rel"], delta=f["delta"], camera_error_m=float(pos[t]))
+        for t, f in enumerate(per_frame)
+    ]
+    return dict(
+        abs_rel=depth["abs_rel"],
+        delta=depth["delta"],
+        median_scale=depth["scale"],
+        ate_m=traj["ate"],
+        ate_pct=traj["ate_pct"],
+        extent_m=traj["extent"],
+        per_frame=frames,
+    )
 
 
 def summary_truth(gt):
@@ -159,7 +202,6 @@ def score_run(run_dir: Path, model, opts, log=lambda msg: None) -> dict:
     """Score the run in ``run_dir`` (its ``predictions.npz``) and random weights of ``model``'s architecture on
     the same input frames against ``examples/synthetic_room/ground_truth.npz``."""
 
-
     gt = load_demo_sequence(DEMO_SEQUENCE_DIR)
     T, H, W = gt["depth"].shape
     with np.load(run_dir / "predictions.npz") as z:
@@ -178,20 +220,31 @@ def score_run(run_dir: Path, model, opts, log=lambda msg: None) -> dict:
     random_depth, _ = _depth_at(np.asarray(rp["depth"], np.float32), (H, W))
     trained = score(trained_depth, c2w, gt)
     return dict(
-        sequence=dict(path=str(DEMO_SEQUENCE_DIR), frames=T, height=H, width=W, seed=gt["seed"],
-                      trajectory=gt["trajectory"], stride=gt["stride"]),
-        update=opts.update, size=opts.size, model_input_hw=list(depth.shape[1:]),
+        sequence=dict(
+            path=str(DEMO_SEQUENCE_DIR),
+            frames=T,
+            height=H,
+            width=W,
+            seed=gt["seed"],
+            trajectory=gt["trajectory"],
+            stride=gt["stride"],
+        ),
+        update=opts.update,
+        size=opts.size,
+        model_input_hw=list(depth.shape[1:]),
         depth_resized_to_ground_truth=resized,
         conventions="depth: one median scale (median gt / median prediction over the sequence), then Abs Rel = "
-                    "mean |d - gt| / gt and delta = fraction with max(d/gt, gt/d) < 1.25, over all valid pixels "
-                    "(overall) or a frame's pixels; camera_error_m: camera-centre distance after a Sim(3) "
-                    "Umeyama alignment of the predicted centres onto the ground truth's (first camera as world "
-                    "frame); ate_m: their RMS; ate_pct: in % of the largest distance between two ground-truth "
-                    "camera centres",
+        "mean |d - gt| / gt and delta = fraction with max(d/gt, gt/d) < 1.25, over all valid pixels "
+        "(overall) or a frame's pixels; camera_error_m: camera-centre distance after a Sim(3) "
+        "Umeyama alignment of the predicted centres onto the ground truth's (first camera as world "
+        "frame); ate_m: their RMS; ate_pct: in % of the largest distance between two ground-truth "
+        "camera centres",
         extent_m=trained["extent_m"],
         trained=dict(model="bundled default model (examples/default_model), converted from its .pth", **trained),
-        random=dict(model="random weights of the same architecture (random_params seed 0, jitted)",
-                    **score(random_depth, rp["cam_to_world"], gt)),
+        random=dict(
+            model="random weights of the same architecture (random_params seed 0, jitted)",
+            **score(random_depth, rp["cam_to_world"], gt),
+        ),
     )
 
 
@@ -201,7 +254,7 @@ def stream_like_the_run(model, images: np.ndarray, opts) -> dict:
     arguments); equal to ``reconstruct`` with the same options (tests/test_streaming.py)."""
 
     rec = reconstructor_for(model, opts)
-    parts = [rec.push_chunk(images[i:i + opts.chunk_size]) for i in range(0, len(images), opts.chunk_size)]
+    parts = [rec.push_chunk(images[i : i + opts.chunk_size]) for i in range(0, len(images), opts.chunk_size)]
     return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in ("depth", "cam_to_world")}
 
 
@@ -211,7 +264,6 @@ def random_weights(cfg, hw, seed: int = 0):
     import functools
 
     import jax
-
 
     return jax.jit(functools.partial(random_params, cfg, seed, tuple(int(v) for v in hw)))()
 
@@ -224,18 +276,27 @@ def format_metrics(m: dict) -> str:
         f"seed {seq['seed']} ({seq['trajectory']} trajectory, frame stride {seq['stride']}), update "
         f"{m['update']}",
         "depth after one median scale for the sequence (trained x{:.3f}, random x{:.3f}){}; camera error after a "
-        "Sim(3) alignment".format(tr["median_scale"], rn["median_scale"],
-                                  ", resized to the ground truth" if m["depth_resized_to_ground_truth"] else ""),
+        "Sim(3) alignment".format(
+            tr["median_scale"],
+            rn["median_scale"],
+            ", resized to the ground truth" if m["depth_resized_to_ground_truth"] else "",
+        ),
         "",
         f"{'':>5}  {'trained default model':^30}  |  {'random weights, same architecture':^33}",
         f"{'frame':>5}  {'Abs Rel':>8} {'delta<1.25':>10} {'cam err m':>10}  |  "
         f"{'Abs Rel':>8} {'delta<1.25':>10} {'cam err m':>10}",
     ]
     for a, b in zip(tr["per_frame"], rn["per_frame"]):
-        lines.append(f"{a['frame']:>5}  {a['abs_rel']:>8.3f} {a['delta']:>10.3f} {a['camera_error_m']:>10.3f}  |  "
-                     f"{b['abs_rel']:>8.3f} {b['delta']:>10.3f} {b['camera_error_m']:>10.3f}")
-    lines.append(f"{'all':>5}  {tr['abs_rel']:>8.3f} {tr['delta']:>10.3f} {tr['ate_m']:>10.3f}  |  "
-                 f"{rn['abs_rel']:>8.3f} {rn['delta']:>10.3f} {rn['ate_m']:>10.3f}")
-    lines.append(f"ATE (Sim(3)): trained {tr['ate_m']:.3f} m = {tr['ate_pct']:.1f} % of the {m['extent_m']:.2f} m "
-                 f"trajectory extent; random {rn['ate_m']:.3f} m = {rn['ate_pct']:.1f} %")
+        lines.append(
+            f"{a['frame']:>5}  {a['abs_rel']:>8.3f} {a['delta']:>10.3f} {a['camera_error_m']:>10.3f}  |  "
+            f"{b['abs_rel']:>8.3f} {b['delta']:>10.3f} {b['camera_error_m']:>10.3f}"
+        )
+    lines.append(
+        f"{'all':>5}  {tr['abs_rel']:>8.3f} {tr['delta']:>10.3f} {tr['ate_m']:>10.3f}  |  "
+        f"{rn['abs_rel']:>8.3f} {rn['delta']:>10.3f} {rn['ate_m']:>10.3f}"
+    )
+    lines.append(
+        f"ATE (Sim(3)): trained {tr['ate_m']:.3f} m = {tr['ate_pct']:.1f} % of the {m['extent_m']:.2f} m "
+        f"trajectory extent; random {rn['ate_m']:.3f} m = {rn['ate_pct']:.1f} %"
+    )
     return "\n".join(lines)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-from typing import Callable, Optional
+from collections.abc import Callable
 
 from ..errors import UserError
 
@@ -24,22 +24,31 @@ ENV_PROCESS_ID = "JAX_PROCESS_ID"
 
 def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("several processes / hosts (jax.distributed)")
-    g.add_argument("--coordinator", metavar="HOST:PORT", default=None,
-                   help=f"address of process 0's coordinator (env {ENV_COORDINATOR}); every process passes the same")
-    g.add_argument("--num-processes", type=int, default=None, metavar="N",
-                   help=f"number of processes (env {ENV_NUM_PROCESSES})")
-    g.add_argument("--process-id", type=int, default=None, metavar="I",
-                   help=f"this process's id in [0, N) (env {ENV_PROCESS_ID})")
-    g.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() and let JAX detect the cluster (TPU pod slice, Slurm, "
-                        "Open MPI); not needed with --coordinator")
+    g.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        default=None,
+        help=f"address of process 0's coordinator (env {ENV_COORDINATOR}); every process passes the same",
+    )
+    g.add_argument(
+        "--num-processes", type=int, default=None, metavar="N", help=f"number of processes (env {ENV_NUM_PROCESSES})"
+    )
+    g.add_argument(
+        "--process-id", type=int, default=None, metavar="I", help=f"this process's id in [0, N) (env {ENV_PROCESS_ID})"
+    )
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="call jax.distributed.initialize() and let JAX detect the cluster (TPU pod slice, Slurm, "
+        "Open MPI); not needed with --coordinator",
+    )
 
 
 @dataclasses.dataclass(frozen=True)
 class DistributedSetup:
-    coordinator: Optional[str]
-    num_processes: Optional[int]
-    process_id: Optional[int]
+    coordinator: str | None
+    num_processes: int | None
+    process_id: int | None
     auto: bool
 
     @property
@@ -47,7 +56,7 @@ class DistributedSetup:
         return self.auto or self.coordinator is not None or (self.num_processes or 1) > 1
 
 
-def _env_int(name: str) -> Optional[int]:
+def _env_int(name: str) -> int | None:
     text = os.environ.get(name, "").strip()
     if not text:
         return None
@@ -70,11 +79,11 @@ def setup_from_args(args) -> DistributedSetup:
         if not host or not port.isdigit() or not 0 < int(port) < 65536:
             raise UserError(f"--coordinator must be HOST:PORT, got {coord!r}")
         if n is None or i is None:
-            raise UserError("--coordinator needs --num-processes and --process-id (or JAX_NUM_PROCESSES and "
-                             "JAX_PROCESS_ID)")
+            raise UserError(
+                "--coordinator needs --num-processes and --process-id (or JAX_NUM_PROCESSES and JAX_PROCESS_ID)"
+            )
     elif (n is not None and n > 1) and not auto:
-        raise UserError("--num-processes > 1 needs --coordinator HOST:PORT (or --distributed on a cluster JAX "
-                         "detects)")
+        raise UserError("--num-processes > 1 needs --coordinator HOST:PORT (or --distributed on a cluster JAX detects)")
     if n is not None and n < 1:
         raise UserError(f"--num-processes must be >= 1, got {n}")
     if i is not None and not 0 <= i < (n if n is not None else 1 << 30):
@@ -82,15 +91,16 @@ def setup_from_args(args) -> DistributedSetup:
     return DistributedSetup(coord, n, i, auto)
 
 
-def initialize(setup: DistributedSetup) -> tuple[int, int, Optional[Callable[[str], None]]]:
+def initialize(setup: DistributedSetup) -> tuple[int, int, Callable[[str], None] | None]:
     """Start ``jax.distributed`` when ``setup`` asks for it; returns ``(process_id, num_processes, barrier)``
     (barrier None for one process). Call before any other JAX work."""
     import jax
 
     if not setup.enabled:
         return 0, 1, None
-    jax.distributed.initialize(coordinator_address=setup.coordinator, num_processes=setup.num_processes,
-                               process_id=setup.process_id)
+    jax.distributed.initialize(
+        coordinator_address=setup.coordinator, num_processes=setup.num_processes, process_id=setup.process_id
+    )
     pid, count = jax.process_index(), jax.process_count()
     return pid, count, (_barrier if count > 1 else None)
 

@@ -21,14 +21,14 @@ is capped at ``GA_MAX_FRAMES``; subsample with ``--frame-interval`` / ``--max-fr
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 
 from ..errors import UserError
 from ..global_alignment import global_align, num_pairs, pair_predictions
-from ..provenance import device_info, load_model_cached, software_versions
+from ..provenance import load_model_cached
 from . import exports
 from .options import RunOptions
 from .run_writer import RunResult, RunWriter, check_output_dir, run_provenance
@@ -83,9 +83,17 @@ def _self_view_points(depth: np.ndarray, focal: np.ndarray, pp: np.ndarray) -> n
     return np.stack([x, y, depth], axis=-1).astype(np.float32)
 
 
-def run_ga_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *, model=None,
-               log: Callable[[str], None] = print, finalize: Optional[Callable[[Path], None]] = None,
-               niter: int = GA_NITER) -> RunResult:
+def run_ga_job(
+    input_path,
+    checkpoint,
+    out,
+    options: RunOptions | None = None,
+    *,
+    model=None,
+    log: Callable[[str], None] = print,
+    finalize: Callable[[Path], None] | None = None,
+    niter: int = GA_NITER,
+) -> RunResult:
     """Global alignment of ``input_path`` (video, image folder or glob) into directory ``out``.
 
     Refuses (UserError, a ValueError; before any model work or output) more than ``GA_MAX_FRAMES`` frames,
@@ -93,11 +101,17 @@ def run_ga_job(input_path, checkpoint, out, options: Optional[RunOptions] = None
     """
     opts = (options or RunOptions()).validate()
     if opts.reset_every is not None:
-        raise UserError("--reset-every does not apply to --global-align (every pair sequence starts from a "
-                        "fresh state)")
+        raise UserError(
+            "--reset-every does not apply to --global-align (every pair sequence starts from a fresh state)"
+        )
     out = check_output_dir(out, opts.overwrite, protected=(input_path, checkpoint))
-    source = FrameSource(input_path, size=opts.size, frame_interval=opts.frame_interval,
-                         max_frames=opts.max_frames, square_ok=opts.square_ok)
+    source = FrameSource(
+        input_path,
+        size=opts.size,
+        frame_interval=opts.frame_interval,
+        max_frames=opts.max_frames,
+        square_ok=opts.square_ok,
+    )
     try:
         if source.num_frames is not None and source.num_frames > GA_MAX_FRAMES:
             raise UserError(_too_many(source.num_frames))
@@ -116,29 +130,47 @@ def run_ga_job(input_path, checkpoint, out, options: Optional[RunOptions] = None
 
 
 def _too_many(count) -> str:
-    return (f"--global-align accepts at most {GA_MAX_FRAMES} frames (pairs grow as n^2), the input gives "
-            f"{count}; subsample with --frame-interval or --max-frames")
+    return (
+        f"--global-align accepts at most {GA_MAX_FRAMES} frames (pairs grow as n^2), the input gives "
+        f"{count}; subsample with --frame-interval or --max-frames"
+    )
 
 
 def _run(source, frames, model, checkpoint, out: Path, opts: RunOptions, log, niter: int, finalize) -> RunResult:
     started = time.time()
-    chunk = FrameChunk(images=np.stack([f.image for f in frames]), rgb=np.stack([f.rgb for f in frames]),
-                       indices=np.array([f.index for f in frames], np.int64), names=[f.name for f in frames],
-                       timestamps=np.array([f.timestamp for f in frames], np.float64))
+    chunk = FrameChunk(
+        images=np.stack([f.image for f in frames]),
+        rgb=np.stack([f.rgb for f in frames]),
+        indices=np.array([f.index for f in frames], np.int64),
+        names=[f.name for f in frames],
+        timestamps=np.array([f.timestamp for f in frames], np.float64),
+    )
     n, h, w = chunk.images.shape[:3]
     log(f"global alignment of {n} frames: {num_pairs(n)} pairs")
     t0 = time.perf_counter()
     pairs = pair_predictions(model, chunk.images, update=opts.update, tau=opts.tau, fusion=opts.fusion)
     model_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res = global_align(pairs["edges"], pairs["pred1_pts3d_in_self_view"], pairs["pred1_conf_self"],
-                       pairs["pred2_pts3d_in_other_view"], pairs["pred2_conf"], niter=niter, lr=GA_LR,
-                       schedule=GA_SCHEDULE, progress=opts.progress)
+    res = global_align(
+        pairs["edges"],
+        pairs["pred1_pts3d_in_self_view"],
+        pairs["pred1_conf_self"],
+        pairs["pred2_pts3d_in_other_view"],
+        pairs["pred2_conf"],
+        niter=niter,
+        lr=GA_LR,
+        schedule=GA_SCHEDULE,
+        progress=opts.progress,
+    )
     align_s = time.perf_counter() - t0
     if not np.isfinite(res["final_loss"]) or not np.isfinite(res["final"]["c2w"]).all():
         zero = [int(i) for i in np.flatnonzero(~(res["init"]["focals"] > 0))]
-        why = (f"the initial Weiszfeld focal of image(s) {zero} is 0, as the official code gives for points that "
-               "are not a pinhole image (e.g. untrained weights)" if zero else "non-finite loss or poses")
+        why = (
+            f"the initial Weiszfeld focal of image(s) {zero} is 0, as the official code gives for points that "
+            "are not a pinhole image (e.g. untrained weights)"
+            if zero
+            else "non-finite loss or poses"
+        )
         raise UserError(f"global alignment diverged ({why}); nothing was written")
     fin = res["final"]
     focal = fin["focals"].astype(np.float32)
@@ -148,29 +180,68 @@ def _run(source, frames, model, checkpoint, out: Path, opts: RunOptions, log, ni
     intr[:, 2, 2] = 1
     depth, conf = fin["depth"], fin["conf"]
     pred = {
-        "depth": depth, "cam_to_world": fin["c2w"].astype(np.float32), "intrinsics": intr, "focal": focal,
-        "pts3d_in_self_view": _self_view_points(depth, focal, fin["pp"]), "pts3d_in_other_view": fin["pts3d"],
-        "conf_self": conf, "conf": conf, "conf_init": res["init"]["conf"],
+        "depth": depth,
+        "cam_to_world": fin["c2w"].astype(np.float32),
+        "intrinsics": intr,
+        "focal": focal,
+        "pts3d_in_self_view": _self_view_points(depth, focal, fin["pp"]),
+        "pts3d_in_other_view": fin["pts3d"],
+        "conf_self": conf,
+        "conf": conf,
+        "conf_init": res["init"]["conf"],
     }
-    info = {**run_provenance(source, model, checkpoint, opts),
-            "global_align": {"niter": niter, "lr": GA_LR, "schedule": GA_SCHEDULE, "init": "mst",
-                             "pairs": int(len(res["edges"])), "final_loss": float(res["final_loss"]),
-                             "initial_loss": float(res["loss_history"][0]) if len(res["loss_history"]) else None,
-                             "max_frames": GA_MAX_FRAMES,
-                             "note": "official demo_ga.py pipeline: forward/backward pair sequences, MST init, "
-                                     "Adam, clean_pointcloud; conf = per-image max confidence after cleaning "
-                                     "(0 = removed)"}}
+    info = {
+        **run_provenance(source, model, checkpoint, opts),
+        "global_align": {
+            "niter": niter,
+            "lr": GA_LR,
+            "schedule": GA_SCHEDULE,
+            "init": "mst",
+            "pairs": int(len(res["edges"])),
+            "final_loss": float(res["final_loss"]),
+            "initial_loss": float(res["loss_history"][0]) if len(res["loss_history"]) else None,
+            "max_frames": GA_MAX_FRAMES,
+            "note": "official demo_ga.py pipeline: forward/backward pair sequences, MST init, "
+            "Adam, clean_pointcloud; conf = per-image max confidence after cleaning "
+            "(0 = removed)",
+        },
+    }
     # the cloud: the aligned world points whose cleaned confidence passes the threshold (removed points have 0)
-    with RunWriter(out, opts, info=info, title=f"{Path(source.path).name}: global alignment", cloud="world",
-                   depth_unit="in the aligner's units (pairwise scales' geometric mean 0.5)", focal_note=False,
-                   finalize=finalize, log=log, started=started) as writer:
+    with RunWriter(
+        out,
+        opts,
+        info=info,
+        title=f"{Path(source.path).name}: global alignment",
+        cloud="world",
+        depth_unit="in the aligner's units (pairwise scales' geometric mean 0.5)",
+        focal_note=False,
+        finalize=finalize,
+        log=log,
+        started=started,
+    ) as writer:
         writer.add_chunk(pred, chunk)
-        ga_arrays = {"loss_history": res["loss_history"], "lr_history": res["lr_history"], "edges": res["edges"],
-                     "final_loss": np.float64(res["final_loss"]), "init_cam_to_world": res["init"]["c2w"],
-                     "init_focal": res["init"]["focals"], "init_depth": res["init"]["depth"]}
+        ga_arrays = {
+            "loss_history": res["loss_history"],
+            "lr_history": res["lr_history"],
+            "edges": res["edges"],
+            "final_loss": np.float64(res["final_loss"]),
+            "init_cam_to_world": res["init"]["c2w"],
+            "init_focal": res["init"]["focals"],
+            "init_depth": res["init"]["depth"],
+        }
         ga_arrays.update({f"raw_{stage}_{k}": v for stage in ("init", "final") for k, v in res["raw"][stage].items()})
         np.savez(writer.path / "global_alignment.npz", **ga_arrays)
-        plot_loss(writer.path / "ga_loss.png", res["loss_history"], res["lr_history"],
-                  title=f"global alignment: {len(res['edges'])} pairs, final loss {res['final_loss']:.4g}")
-        return writer.finish(model_s, timing={"model_seconds": round(model_s, 3), "align_seconds": round(align_s, 3),
-                                              "note": "times include JIT compilation"})
+        plot_loss(
+            writer.path / "ga_loss.png",
+            res["loss_history"],
+            res["lr_history"],
+            title=f"global alignment: {len(res['edges'])} pairs, final loss {res['final_loss']:.4g}",
+        )
+        return writer.finish(
+            model_s,
+            timing={
+                "model_seconds": round(model_s, 3),
+                "align_seconds": round(align_s, 3),
+                "note": "times include JIT compilation",
+            },
+        )

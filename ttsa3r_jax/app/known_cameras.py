@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -49,15 +48,15 @@ def _read_tum(path: Path) -> KnownCameras:
             continue
         vals = _numbers(line, path, i)
         if len(vals) != 8:
-            raise UserError(f"{path}:{i}: a TUM line holds 8 numbers (timestamp tx ty tz qx qy qz qw), "
-                            f"got {len(vals)}")
+            raise UserError(f"{path}:{i}: a TUM line holds 8 numbers (timestamp tx ty tz qx qy qz qw), got {len(vals)}")
         rows.append(vals)
     if not rows:
         raise UserError(f"{path}: no poses in the TUM trajectory")
     data = np.asarray(rows, np.float64)
     quat = np.concatenate([data[:, 7:8], data[:, 4:7]], axis=1)  # w, x, y, z
-    return KnownCameras(_c2w(np.asarray(quaternion_to_rotation(quat), np.float64), data[:, 1:4], path, quat),
-                        path=str(path))
+    return KnownCameras(
+        _c2w(np.asarray(quaternion_to_rotation(quat), np.float64), data[:, 1:4], path, quat), path=str(path)
+    )
 
 
 def _c2w(rot, trans, path, quat=None) -> np.ndarray:
@@ -80,8 +79,10 @@ def _read_colmap_images(path: Path) -> KnownCameras:
         if not head:
             continue
         if len(head) < 10:
-            raise UserError(f"{path}: an image line holds IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got "
-                            f"{lines[i].strip()[:80]!r}")
+            raise UserError(
+                f"{path}: an image line holds IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got "
+                f"{lines[i].strip()[:80]!r}"
+            )
         try:
             entries.append((int(head[0]), [float(v) for v in head[1:8]], int(head[8]), " ".join(head[9:])))
         except ValueError:
@@ -125,8 +126,10 @@ def _read_colmap_cameras(path: Path) -> dict:
         elif model in ("PINHOLE", "OPENCV", "FULL_OPENCV") and len(p) >= 4:
             fx, fy, cx, cy = p[:4]
         else:
-            raise UserError(f"{path}: camera model {model} is not supported (PINHOLE, SIMPLE_PINHOLE, OPENCV; "
-                            "distortion is ignored)")
+            raise UserError(
+                f"{path}: camera model {model} is not supported (PINHOLE, SIMPLE_PINHOLE, OPENCV; "
+                "distortion is ignored)"
+            )
         cams[cam_id] = (np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64), (h, w))
     return cams
 
@@ -202,19 +205,23 @@ def relative_to_first(c2w) -> tuple[np.ndarray, np.ndarray]:
     return to_run @ c2w, to_run
 
 
-def parse_intrinsics(text: str, n: Optional[int] = None) -> np.ndarray:
+def parse_intrinsics(text: str, n: int | None = None) -> np.ndarray:
     """``fx,fy,cx,cy`` or a file (4 numbers, a 3x3 matrix, or one line of 4 or 9 numbers per frame) -> ``(N, 3, 3)``
     float64 (N = 1 for one camera shared by every frame); ``n``: the number of frames (a per-frame file must match).
     """
     if os.path.isfile(text):
-        rows = [_numbers(ln, text, i) for i, ln in enumerate(Path(text).read_text().splitlines(), 1)
-                if ln.strip() and not ln.lstrip().startswith("#")]
+        rows = [
+            _numbers(ln, text, i)
+            for i, ln in enumerate(Path(text).read_text().splitlines(), 1)
+            if ln.strip() and not ln.lstrip().startswith("#")
+        ]
         flat = [v for r in rows for v in r]
         if len(flat) == 4 or (len(flat) == 9 and len(rows) in (1, 3)):
             rows = [flat]
         elif not rows or len({len(r) for r in rows}) != 1 or len(rows[0]) not in (4, 9):
-            raise UserError(f"{text}: intrinsics are 4 numbers (fx fy cx cy), a 3x3 matrix, or one line of 4 or 9 "
-                            "numbers per frame")
+            raise UserError(
+                f"{text}: intrinsics are 4 numbers (fx fy cx cy), a 3x3 matrix, or one line of 4 or 9 numbers per frame"
+            )
         where = text
     else:
         try:
@@ -243,8 +250,15 @@ def parse_intrinsics(text: str, n: Optional[int] = None) -> np.ndarray:
     return k
 
 
-def model_intrinsics(k: np.ndarray, source_size: tuple[int, int], given_size: Optional[tuple[int, int]],
-                     frame_size: tuple[int, int], size: int, square_ok: bool, what: str) -> np.ndarray:
+def model_intrinsics(
+    k: np.ndarray,
+    source_size: tuple[int, int],
+    given_size: tuple[int, int] | None,
+    frame_size: tuple[int, int],
+    size: int,
+    square_ok: bool,
+    what: str,
+) -> np.ndarray:
     """Intrinsics ``k (N, 3, 3)`` of images of ``given_size (h, w)`` (None: the source frames' ``source_size``)
     at the model's frames of ``frame_size (h, w)``: through the loader's resize and crop when they belong to the
     source frames; as they are when they already belong to the model's frames."""
@@ -252,8 +266,10 @@ def model_intrinsics(k: np.ndarray, source_size: tuple[int, int], given_size: Op
     if given == tuple(frame_size) and given != tuple(source_size):
         return k
     if given != tuple(source_size):
-        raise UserError(f"{what}: its intrinsics are for {given[1]}x{given[0]} images, the input frames are "
-                        f"{source_size[1]}x{source_size[0]} and the model's {frame_size[1]}x{frame_size[0]}")
+        raise UserError(
+            f"{what}: its intrinsics are for {given[1]}x{given[0]} images, the input frames are "
+            f"{source_size[1]}x{source_size[0]} and the model's {frame_size[1]}x{frame_size[0]}"
+        )
     h0, w0 = source_size
     return intrinsics_after_crop(k, w0, h0, size, square_ok)
 

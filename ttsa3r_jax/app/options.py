@@ -2,7 +2,7 @@
 (``run``, ``batch``), :class:`RunOptions` (every option of a run) and :func:`run_options` (flags -> RunOptions).
 
 The defaults live once, in :class:`RunOptions`, which takes the library's own where there is one (the update rule,
-tau and fusion of :mod:`ttsa3r_jax.gates`); the option groups read them from there. Light on purpose (no model,
+tau and fusion of :mod:`ttsa3r_jax.core.gates`); the option groups read them from there. Light on purpose (no model,
 no OpenCV), so ``ttsa3r --help`` stays quick.
 """
 
@@ -11,14 +11,26 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-from typing import Optional
 
+from ..core.checks import POSE_CHAININGS
+from ..core.gates import DEFAULT_FUSION, DEFAULT_RULE, DEFAULT_TAU, FUSIONS, RULES, check_tau
 from ..errors import UserError
-from ..gates import DEFAULT_FUSION, DEFAULT_RULE, DEFAULT_TAU, FUSIONS, RULES, check_tau
-from ..validation import POSE_CHAININGS
 
-__all__ = ["RunOptions", "run_options", "add_model_options", "add_view_options", "add_output_options", "positive_int",
-           "positive_float", "finite_float", "tau", "output_list", "image_size", "port", "DEMO_SIZE"]
+__all__ = [
+    "RunOptions",
+    "run_options",
+    "add_model_options",
+    "add_view_options",
+    "add_output_options",
+    "positive_int",
+    "positive_float",
+    "finite_float",
+    "tau",
+    "output_list",
+    "image_size",
+    "port",
+    "DEMO_SIZE",
+]
 
 #: demo resolution: the default model's training resolution (128x128 frames stay 128x128)
 DEMO_SIZE = 128
@@ -29,17 +41,18 @@ LAYOUTS = ("default", "official")
 @dataclasses.dataclass
 class RunOptions:
     """Every option of a run (the CLI flags, one to one)."""
+
     update: str = DEFAULT_RULE
     tau: float = DEFAULT_TAU
     fusion: str = DEFAULT_FUSION
-    reset_every: Optional[int] = None
+    reset_every: int | None = None
     size: int = 512
     square_ok: bool = False  # square frames stay square (official loader: cropped to 4:3 unless square_ok)
     frame_interval: int = 1
-    max_frames: Optional[int] = None
+    max_frames: int | None = None
     chunk_size: int = 16
     conf_threshold: float = 1.5
-    voxel_size: Optional[float] = None
+    voxel_size: float | None = None
     stride: int = 2
     max_points: int = 2_000_000
     glb: bool = True
@@ -49,19 +62,19 @@ class RunOptions:
     overwrite: bool = False
     progress: bool = True
     seed: int = 0
-    outputs: Optional[tuple] = None  # extra outputs for predictions.npz (None: all); EXPORT_OUTPUTS always
+    outputs: tuple | None = None  # extra outputs for predictions.npz (None: all); EXPORT_OUTPUTS always
     reset_at: tuple = ()  # frame indices after which state and memory reset
-    reset_pose: Optional[str] = None  # None: each rule's official path; "token" or "inquire"
+    reset_pose: str | None = None  # None: each rule's official path; "token" or "inquire"
     pose_chaining: str = "anchored"
     revisit: int = 1
     freeze: bool = False
-    poses: Optional[str] = None  # a trajectory file: every frame gets image + ray map (app/known_cameras.py)
-    intrinsics: Optional[str] = None  # fx,fy,cx,cy or a file, for the source frames (with poses)
+    poses: str | None = None  # a trajectory file: every frame gets image + ray map (app/known_cameras.py)
+    intrinsics: str | None = None  # fx,fy,cx,cy or a file, for the source frames (with poses)
     save_state: bool = True  # the final state in OUT/state/ (for ttsa3r query)
 
-    def validate(self) -> "RunOptions":
+    def validate(self) -> RunOptions:
         """Raise UserError naming the first bad option."""
-        from ..gates import gate_config
+        from ..core.gates import gate_config
 
         gate_config(self.update, tau=self.tau, fusion=self.fusion)  # the one check of rule, fusion and tau
         for name in ("frame_interval", "chunk_size", "stride", "max_points"):
@@ -73,15 +86,18 @@ class RunOptions:
         if self.layout not in LAYOUTS:
             raise UserError(f"--layout must be 'default' or 'official', got {self.layout!r}")
         if self.size != 224 and (self.size % 16 or self.size < 32):
-            raise UserError(f"--size must be 224 or a multiple of 16 that is >= 32 (512 for the 512 models), "
-                            f"got {self.size}")
+            raise UserError(
+                f"--size must be 224 or a multiple of 16 that is >= 32 (512 for the 512 models), got {self.size}"
+            )
         if not (isinstance(self.conf_threshold, (int, float)) and math.isfinite(self.conf_threshold)):
             raise UserError(f"--conf-threshold must be a finite number, got {self.conf_threshold!r}")
         if self.outputs is not None:
-            from ..validation import check_outputs
+            from ..core.checks import check_outputs
+
             check_outputs(self.outputs, False)
-        from ..sequence import check_resets, check_revisit
-        from ..validation import POSE_CHAININGS, reset_pose_param
+        from ..core.checks import POSE_CHAININGS, reset_pose_param
+        from ..core.sequence import check_resets, check_revisit
+
         self.reset_at = check_resets(self.reset_at)
         reset_pose_param(self.reset_pose)
         if self.pose_chaining not in POSE_CHAININGS:
@@ -107,6 +123,7 @@ def _check_count(value, name: str) -> None:
 # ---------------------------------------------------------------------------------------------------------------------
 # argparse types: each gives argparse one line to print for a bad value
 # ---------------------------------------------------------------------------------------------------------------------
+
 
 def positive_int(text: str) -> int:
     try:
@@ -146,7 +163,7 @@ def finite_float(text: str) -> float:
 
 
 def output_list(text: str) -> tuple:
-    from ..validation import check_outputs
+    from ..core.checks import check_outputs
 
     try:
         return check_outputs(text, False)
@@ -189,97 +206,223 @@ def port(text: str) -> int:
 # option groups
 # ---------------------------------------------------------------------------------------------------------------------
 
+
 def add_model_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("state update")
-    g.add_argument("--update", choices=RULES, default=_DEFAULTS.update,
-                   help="state update rule: cut3r (full update), ttt3r (attention-based rate), ttsa3r (temporal x "
-                        "spatial gate, default), taum (temporal gate only), scum (spatial gate only)")
-    g.add_argument("--tau", type=tau, default=_DEFAULTS.tau, metavar="T",
-                   help="temporal threshold of the ttsa3r/taum gate (default: %(default)s, the official value)")
-    g.add_argument("--fusion", choices=FUSIONS, default=_DEFAULTS.fusion,
-                   help="how ttsa3r fuses its temporal and spatial rates (default: %(default)s)")
-    g.add_argument("--reset-every", type=positive_int, default=_DEFAULTS.reset_every, metavar="N",
-                   help="reset state and memory after every N-th frame (TTT3R's long-video mode); poses are "
-                        "chained into one world frame (default: never)")
-    g.add_argument("--reset-at", type=frame_list, default=_DEFAULTS.reset_at, metavar="I,J,...",
-                   help="reset state and memory after these frame indices (0-based, beside --reset-every)")
-    g.add_argument("--reset-pose", choices=("token", "inquire"), default=_DEFAULTS.reset_pose,
-                   help="pose token of the view after a reset: the pose_token parameter (TTT3R) or a read of the "
-                        "reset memory (TTSA3R); default: each rule's official code")
-    g.add_argument("--pose-chaining", choices=POSE_CHAININGS, default=_DEFAULTS.pose_chaining,
-                   help="how the poses of chunks between resets join: anchored (each chunk starts at the last pose "
-                        "of the one before) or ttt3r_demo (TTT3R demo.py); default: %(default)s")
-
+    g.add_argument(
+        "--update",
+        choices=RULES,
+        default=_DEFAULTS.update,
+        help="state update rule: cut3r (full update), ttt3r (attention-based rate), ttsa3r (temporal x "
+        "spatial gate, default), taum (temporal gate only), scum (spatial gate only)",
+    )
+    g.add_argument(
+        "--tau",
+        type=tau,
+        default=_DEFAULTS.tau,
+        metavar="T",
+        help="temporal threshold of the ttsa3r/taum gate (default: %(default)s, the official value)",
+    )
+    g.add_argument(
+        "--fusion",
+        choices=FUSIONS,
+        default=_DEFAULTS.fusion,
+        help="how ttsa3r fuses its temporal and spatial rates (default: %(default)s)",
+    )
+    g.add_argument(
+        "--reset-every",
+        type=positive_int,
+        default=_DEFAULTS.reset_every,
+        metavar="N",
+        help="reset state and memory after every N-th frame (TTT3R's long-video mode); poses are "
+        "chained into one world frame (default: never)",
+    )
+    g.add_argument(
+        "--reset-at",
+        type=frame_list,
+        default=_DEFAULTS.reset_at,
+        metavar="I,J,...",
+        help="reset state and memory after these frame indices (0-based, beside --reset-every)",
+    )
+    g.add_argument(
+        "--reset-pose",
+        choices=("token", "inquire"),
+        default=_DEFAULTS.reset_pose,
+        help="pose token of the view after a reset: the pose_token parameter (TTT3R) or a read of the "
+        "reset memory (TTSA3R); default: each rule's official code",
+    )
+    g.add_argument(
+        "--pose-chaining",
+        choices=POSE_CHAININGS,
+        default=_DEFAULTS.pose_chaining,
+        help="how the poses of chunks between resets join: anchored (each chunk starts at the last pose "
+        "of the one before) or ttt3r_demo (TTT3R demo.py); default: %(default)s",
+    )
 
 
 def add_view_options(p: argparse.ArgumentParser) -> None:
     """``ttsa3r run``'s view options: revisit passes and known cameras (CUT3R's view model)."""
     g = p.add_argument_group("revisit and known cameras")
-    g.add_argument("--revisit", type=positive_int, default=_DEFAULTS.revisit, metavar="R",
-                   help="show the frames R times (official demo/eval --revisit); the last pass is written")
-    g.add_argument("--freeze", action="store_true",
-                   help="with --revisit: the passes after the first read the state without writing it")
+    g.add_argument(
+        "--revisit",
+        type=positive_int,
+        default=_DEFAULTS.revisit,
+        metavar="R",
+        help="show the frames R times (official demo/eval --revisit); the last pass is written",
+    )
+    g.add_argument(
+        "--freeze",
+        action="store_true",
+        help="with --revisit: the passes after the first read the state without writing it",
+    )
     g = p.add_argument_group("known cameras")
-    g.add_argument("--poses", default=None, metavar="TRAJ",
-                   help="camera-to-world poses of the frames (TUM .txt, COLMAP images.txt or nerfstudio "
-                        "transforms.json, one per processed frame): every frame gets its image and the camera's "
-                        "ray map; poses are re-expressed relative to the first")
-    g.add_argument("--intrinsics", default=None, metavar="fx,fy,cx,cy|FILE",
-                   help="intrinsics of the input frames for --poses (default: those in TRAJ); mapped through the "
-                        "loader's resize and crop")
-    g.add_argument("--no-state", action="store_true",
-                   help="do not save the final state in DIR/state/ (saved by default, for 'ttsa3r query')")
+    g.add_argument(
+        "--poses",
+        default=None,
+        metavar="TRAJ",
+        help="camera-to-world poses of the frames (TUM .txt, COLMAP images.txt or nerfstudio "
+        "transforms.json, one per processed frame): every frame gets its image and the camera's "
+        "ray map; poses are re-expressed relative to the first",
+    )
+    g.add_argument(
+        "--intrinsics",
+        default=None,
+        metavar="fx,fy,cx,cy|FILE",
+        help="intrinsics of the input frames for --poses (default: those in TRAJ); mapped through the "
+        "loader's resize and crop",
+    )
+    g.add_argument(
+        "--no-state",
+        action="store_true",
+        help="do not save the final state in DIR/state/ (saved by default, for 'ttsa3r query')",
+    )
 
 
 def add_output_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("frames")
-    g.add_argument("--frame-interval", type=positive_int, default=_DEFAULTS.frame_interval, metavar="K",
-                   help="use every K-th source frame (default: every frame)")
-    g.add_argument("--max-frames", type=positive_int, default=_DEFAULTS.max_frames, metavar="N",
-                   help="stop after N used frames (default: all)")
-    g.add_argument("--square-ok", action="store_true",
-                   help="keep square frames square (the official loader crops them to 4:3 at sizes other than "
-                        "224); for models trained on square inputs, e.g. the bundled default model at --size 128")
-    g.add_argument("--chunk-size", type=positive_int, default=_DEFAULTS.chunk_size, metavar="N",
-                   help="frames per jitted step; the recurrent state carries across chunks, so this only trades "
-                        "memory for speed (default: %(default)s)")
+    g.add_argument(
+        "--frame-interval",
+        type=positive_int,
+        default=_DEFAULTS.frame_interval,
+        metavar="K",
+        help="use every K-th source frame (default: every frame)",
+    )
+    g.add_argument(
+        "--max-frames",
+        type=positive_int,
+        default=_DEFAULTS.max_frames,
+        metavar="N",
+        help="stop after N used frames (default: all)",
+    )
+    g.add_argument(
+        "--square-ok",
+        action="store_true",
+        help="keep square frames square (the official loader crops them to 4:3 at sizes other than "
+        "224); for models trained on square inputs, e.g. the bundled default model at --size 128",
+    )
+    g.add_argument(
+        "--chunk-size",
+        type=positive_int,
+        default=_DEFAULTS.chunk_size,
+        metavar="N",
+        help="frames per jitted step; the recurrent state carries across chunks, so this only trades "
+        "memory for speed (default: %(default)s)",
+    )
     g = p.add_argument_group("point cloud")
-    g.add_argument("--conf-threshold", type=finite_float, default=_DEFAULTS.conf_threshold, metavar="C",
-                   help="keep pixels whose confidence (conf_self, always >= 1) is >= C (default: %(default)s)")
-    g.add_argument("--stride", type=positive_int, default=_DEFAULTS.stride, metavar="S",
-                   help="keep every S-th pixel row and column in the point cloud (default: %(default)s)")
-    g.add_argument("--voxel-size", type=positive_float, default=_DEFAULTS.voxel_size, metavar="V",
-                   help="average the points falling in each cell of a voxel grid of size V (model units; "
-                        "default: no voxel grid)")
-    g.add_argument("--max-points", type=positive_int, default=_DEFAULTS.max_points, metavar="N",
-                   help="keep a uniform random sample of at most N points (default: %(default)s)")
+    g.add_argument(
+        "--conf-threshold",
+        type=finite_float,
+        default=_DEFAULTS.conf_threshold,
+        metavar="C",
+        help="keep pixels whose confidence (conf_self, always >= 1) is >= C (default: %(default)s)",
+    )
+    g.add_argument(
+        "--stride",
+        type=positive_int,
+        default=_DEFAULTS.stride,
+        metavar="S",
+        help="keep every S-th pixel row and column in the point cloud (default: %(default)s)",
+    )
+    g.add_argument(
+        "--voxel-size",
+        type=positive_float,
+        default=_DEFAULTS.voxel_size,
+        metavar="V",
+        help="average the points falling in each cell of a voxel grid of size V (model units; default: no voxel grid)",
+    )
+    g.add_argument(
+        "--max-points",
+        type=positive_int,
+        default=_DEFAULTS.max_points,
+        metavar="N",
+        help="keep a uniform random sample of at most N points (default: %(default)s)",
+    )
     g = p.add_argument_group("outputs")
-    g.add_argument("--outputs", type=output_list, default=_DEFAULTS.outputs, metavar="LIST",
-                   help="comma-separated outputs to compute and keep in predictions.npz besides those the exports "
-                        "need (pts3d_in_self_view, conf_self, depth, focal, intrinsics, cam_to_world, update_rate); "
-                        "e.g. 'camera_pose' skips the world-frame and colour heads; default: all")
+    g.add_argument(
+        "--outputs",
+        type=output_list,
+        default=_DEFAULTS.outputs,
+        metavar="LIST",
+        help="comma-separated outputs to compute and keep in predictions.npz besides those the exports "
+        "need (pts3d_in_self_view, conf_self, depth, focal, intrinsics, cam_to_world, update_rate); "
+        "e.g. 'camera_pose' skips the world-frame and colour heads; default: all",
+    )
     g.add_argument("--no-glb", action="store_true", help="do not write scene.glb")
-    g.add_argument("--no-previews", action="store_true",
-                   help="do not write the colour-mapped depth and confidence preview PNGs")
-    g.add_argument("--save-cameras", action="store_true",
-                   help="also write cameras/frame_XXXXX.npz (cam_to_world, intrinsics, focal) per frame")
-    g.add_argument("--layout", choices=LAYOUTS, default=_DEFAULTS.layout,
-                   help="official: also write the CUT3R demo.py folders depth/%%06d.npy, conf/%%06d.npy, "
-                        "color/%%06d.png, camera/%%06d.npz (pose, intrinsics)")
+    g.add_argument(
+        "--no-previews", action="store_true", help="do not write the colour-mapped depth and confidence preview PNGs"
+    )
+    g.add_argument(
+        "--save-cameras",
+        action="store_true",
+        help="also write cameras/frame_XXXXX.npz (cam_to_world, intrinsics, focal) per frame",
+    )
+    g.add_argument(
+        "--layout",
+        choices=LAYOUTS,
+        default=_DEFAULTS.layout,
+        help="official: also write the CUT3R demo.py folders depth/%%06d.npy, conf/%%06d.npy, "
+        "color/%%06d.png, camera/%%06d.npz (pose, intrinsics)",
+    )
     g.add_argument("--overwrite", action="store_true", help="replace DIR if it exists and is not empty")
     g.add_argument("--quiet", action="store_true", help="no progress bar and no messages")
 
 
-_FLAG_FIELDS = ("update", "tau", "fusion", "reset_every", "size", "square_ok", "frame_interval", "max_frames",
-                "chunk_size", "conf_threshold", "voxel_size", "stride", "max_points", "overwrite", "outputs", "layout",
-                "reset_at", "reset_pose", "pose_chaining", "revisit", "freeze", "poses", "intrinsics")
+_FLAG_FIELDS = (
+    "update",
+    "tau",
+    "fusion",
+    "reset_every",
+    "size",
+    "square_ok",
+    "frame_interval",
+    "max_frames",
+    "chunk_size",
+    "conf_threshold",
+    "voxel_size",
+    "stride",
+    "max_points",
+    "overwrite",
+    "outputs",
+    "layout",
+    "reset_at",
+    "reset_pose",
+    "pose_chaining",
+    "revisit",
+    "freeze",
+    "poses",
+    "intrinsics",
+)
 
 
 def run_options(args: argparse.Namespace, **overrides) -> RunOptions:
     """The :class:`RunOptions` of parsed flags (those a command lacks keep their defaults), then ``overrides``."""
     fields = {f: getattr(args, f) for f in _FLAG_FIELDS if hasattr(args, f)}
-    fields.update(glb=not getattr(args, "no_glb", False), previews=not getattr(args, "no_previews", False),
-                  save_cameras=getattr(args, "save_cameras", False), progress=not getattr(args, "quiet", False),
-                  save_state=not getattr(args, "no_state", False))
+    fields.update(
+        glb=not getattr(args, "no_glb", False),
+        previews=not getattr(args, "no_previews", False),
+        save_cameras=getattr(args, "save_cameras", False),
+        progress=not getattr(args, "quiet", False),
+        save_state=not getattr(args, "no_state", False),
+    )
     fields.update(overrides)
     return RunOptions(**fields)

@@ -19,8 +19,8 @@ Output layout (``QDIR/``, written into a hidden sibling and renamed when complet
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 
@@ -42,22 +42,33 @@ def load_run_state(run_dir, model):
     state_dir = Path(run_dir) / STATE_DIR
     meta_file, cams_file = state_dir / "stream.json", state_dir / CAMERAS_NAME
     if not meta_file.is_file() or not cams_file.is_file():
-        raise UserError(f"{run_dir} holds no saved state ({state_dir}/stream.json and {CAMERAS_NAME}); "
-                        "reconstruct with 'ttsa3r run' (it saves the state unless --no-state)")
+        raise UserError(
+            f"{run_dir} holds no saved state ({state_dir}/stream.json and {CAMERAS_NAME}); "
+            "reconstruct with 'ttsa3r run' (it saves the state unless --no-state)"
+        )
     settings = json.loads(meta_file.read_text()).get("settings", {})
     try:
-        rec = Reconstructor(model, settings["update"], tau=settings["tau"], fusion=settings["fusion"],
-                            abs_after_mean=settings["abs_after_mean"], reset_every=settings["reset_every"],
-                            resets=settings.get("resets"), reset_pose=settings["reset_pose"],
-                            pose_chaining=settings["pose_chaining"], return_states=settings["return_states"],
-                            outputs=settings["outputs"], read_only=settings.get("read_only", "freeze"))
+        rec = Reconstructor(
+            model,
+            settings["update"],
+            tau=settings["tau"],
+            fusion=settings["fusion"],
+            abs_after_mean=settings["abs_after_mean"],
+            reset_every=settings["reset_every"],
+            resets=settings.get("resets"),
+            reset_pose=settings["reset_pose"],
+            pose_chaining=settings["pose_chaining"],
+            return_states=settings["return_states"],
+            outputs=settings["outputs"],
+            read_only=settings.get("read_only", "freeze"),
+        )
     except (KeyError, TypeError) as err:
         raise UserError(f"{meta_file}: not a state saved by ttsa3r run ({err})") from None
     rec.restore(state_dir)  # refuses other weights or settings (digest, model config)
     return rec, json.loads(cams_file.read_text())
 
 
-def query_rays(cams_meta: dict, state, poses: str, intrinsics: Optional[str] = None):
+def query_rays(cams_meta: dict, state, poses: str, intrinsics: str | None = None):
     """Ray maps ``(K, H, W, 6)`` of the cameras of ``poses`` in the state's frame, their world poses in the run's
     world ``(K, 4, 4)`` and intrinsics at the run's frame size ``(K, 3, 3)``."""
 
@@ -69,8 +80,7 @@ def query_rays(cams_meta: dict, state, poses: str, intrinsics: Optional[str] = N
     if intrinsics is not None:
         k = kc.parse_intrinsics(intrinsics, len(cams))
         source = cams_meta.get("source_size") or [h, w]
-        k = kc.model_intrinsics(k, tuple(source), None, (h, w), cams_meta["size"], cams_meta["square_ok"],
-                                intrinsics)
+        k = kc.model_intrinsics(k, tuple(source), None, (h, w), cams_meta["size"], cams_meta["square_ok"], intrinsics)
     elif cams.intrinsics is not None and cams.image_size is not None and tuple(cams.image_size) == (h, w):
         k = cams.intrinsics
     else:
@@ -87,8 +97,18 @@ def state_rays(state, cam_to_world, intrinsics, hw) -> np.ndarray:
     return np.asarray(ray_map(local, intrinsics, hw[0], hw[1]), np.float32)
 
 
-def query_job(run_dir, poses, checkpoint, out, *, intrinsics: Optional[str] = None, conf_threshold: float = 1.5,
-              overwrite: bool = False, model=None, log: Callable[[str], None] = print):
+def query_job(
+    run_dir,
+    poses,
+    checkpoint,
+    out,
+    *,
+    intrinsics: str | None = None,
+    conf_threshold: float = 1.5,
+    overwrite: bool = False,
+    model=None,
+    log: Callable[[str], None] = print,
+):
     """Render the cameras of ``poses`` from the state saved in ``run_dir`` into ``out`` (module docstring)."""
     out = check_output_dir(out, overwrite, protected=(run_dir, poses, checkpoint))
     if model is None:
@@ -130,6 +150,7 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
 
 def _contact_sheet(path: Path, rgb: np.ndarray, depth: np.ndarray) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import os
 import uuid
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -34,11 +33,19 @@ __all__ = ["write_recording", "rerun_missing", "check_rrd_path", "ENTITIES", "TI
 
 TIMELINE = "frame"
 #: the entities logged on every frame
-ENTITIES = ("world/trajectory", "world/points", "world/camera", "world/camera/image", "world/camera/image/rgb",
-            "world/camera/image/depth", "world/camera/image/confidence", "metrics/mean_update_rate")
+ENTITIES = (
+    "world/trajectory",
+    "world/points",
+    "world/camera",
+    "world/camera/image",
+    "world/camera/image/rgb",
+    "world/camera/image/depth",
+    "world/camera/image/confidence",
+    "metrics/mean_update_rate",
+)
 
 
-def rerun_missing() -> Optional[str]:
+def rerun_missing() -> str | None:
     """None when rerun-sdk can be imported, otherwise the message to show."""
     try:
         import rerun  # noqa: F401
@@ -60,8 +67,14 @@ def check_rrd_path(path, overwrite: bool = False) -> Path:
     return p
 
 
-def write_recording(out_dir, rrd_path, *, application_id: str = "ttsa3r", conf_threshold: Optional[float] = None,
-                    stride: Optional[int] = None) -> Path:
+def write_recording(
+    out_dir,
+    rrd_path,
+    *,
+    application_id: str = "ttsa3r",
+    conf_threshold: float | None = None,
+    stride: int | None = None,
+) -> Path:
     """Log the run output ``out_dir`` to the Rerun file ``rrd_path`` (atomically). ``conf_threshold`` / ``stride``
     default to the run's point-cloud options. Returns the path written."""
     missing = rerun_missing()
@@ -108,8 +121,10 @@ def _log_run(rec, rr, run: RunOutput, thr: float, step: int) -> None:
         rec.log("world/trajectory", rr.LineStrips3D([centres[: i + 1]], colors=[(230, 120, 20)]))
         rec.log("world/points", rr.Points3D(pts[keep], colors=image[::step, ::step].reshape(-1, 3)[keep]))
         rec.log("world/camera", rr.Transform3D(translation=c2w[:3, 3], mat3x3=c2w[:3, :3]))
-        rec.log("world/camera/image", rr.Pinhole(image_from_camera=run.intrinsics[i], resolution=[w, h],
-                                                 camera_xyz=rr.ViewCoordinates.RDF))
+        rec.log(
+            "world/camera/image",
+            rr.Pinhole(image_from_camera=run.intrinsics[i], resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF),
+        )
         rec.log("world/camera/image/rgb", rr.Image(image))
         depth = np.asarray(a["depth"][i] if "depth" in a else a["pts3d_in_self_view"][i, ..., 2], np.float32)
         rec.log("world/camera/image/depth", rr.DepthImage(depth, meter=1.0))

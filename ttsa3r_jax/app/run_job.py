@@ -12,8 +12,8 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 
@@ -25,13 +25,36 @@ from ..streaming import Reconstructor
 from . import exports
 from . import known_cameras as kc
 from .options import RunOptions
-from .run_writer import (DEPTH_PNG_SCALE, FrameStats, RUN_INFO_NAME, RunResult, RunWriter, STATE_DIR, check_output_dir,
-                         export_intrinsics, is_run_output, run_provenance, write_staged)
+from .run_writer import (
+    DEPTH_PNG_SCALE,
+    RUN_INFO_NAME,
+    STATE_DIR,
+    FrameStats,
+    RunResult,
+    RunWriter,
+    check_output_dir,
+    is_run_output,
+    run_provenance,
+    write_staged,
+)
 from .video import FrameSource
 
-__all__ = ["RunOptions", "RunResult", "FrameStats", "run_job", "check_output_dir", "DEPTH_PNG_SCALE",
-           "RUN_INFO_NAME", "is_run_output", "reconstructor_for", "reopen", "write_staged", "STATE_DIR",
-           "CAMERAS_NAME", "EXPORT_OUTPUTS"]
+__all__ = [
+    "RunOptions",
+    "RunResult",
+    "FrameStats",
+    "run_job",
+    "check_output_dir",
+    "DEPTH_PNG_SCALE",
+    "RUN_INFO_NAME",
+    "is_run_output",
+    "reconstructor_for",
+    "reopen",
+    "write_staged",
+    "STATE_DIR",
+    "CAMERAS_NAME",
+    "EXPORT_OUTPUTS",
+]
 
 
 # What the exports need: always computed, whatever --outputs asks for (no world-frame or colour head among them).
@@ -42,9 +65,18 @@ EXPORT_OUTPUTS = ("pts3d_in_self_view", "conf_self", "depth", "focal", "intrinsi
 # the run
 # ---------------------------------------------------------------------------------------------------------------------
 
-def run_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *, model=None,
-            log: Callable[[str], None] = print, finalize: Optional[Callable[[Path], None]] = None,
-            truth: Optional[dict] = None) -> RunResult:
+
+def run_job(
+    input_path,
+    checkpoint,
+    out,
+    options: RunOptions | None = None,
+    *,
+    model=None,
+    log: Callable[[str], None] = print,
+    finalize: Callable[[Path], None] | None = None,
+    truth: dict | None = None,
+) -> RunResult:
     """Reconstruct ``input_path`` (video file, image folder or glob) with ``checkpoint`` into directory ``out``.
 
     ``model``: an already loaded :class:`~ttsa3r_jax.api.Model` for ``checkpoint`` (skips loading). ``finalize``:
@@ -56,8 +88,13 @@ def run_job(input_path, checkpoint, out, options: Optional[RunOptions] = None, *
     """
     opts = (options or RunOptions()).validate()
     out = check_output_dir(out, opts.overwrite, protected=(input_path, checkpoint))
-    source = FrameSource(input_path, size=opts.size, frame_interval=opts.frame_interval,
-                         max_frames=opts.max_frames, square_ok=opts.square_ok)
+    source = FrameSource(
+        input_path,
+        size=opts.size,
+        frame_interval=opts.frame_interval,
+        max_frames=opts.max_frames,
+        square_ok=opts.square_ok,
+    )
     try:
         if model is None:
             model = load_model_cached(checkpoint)
@@ -71,9 +108,17 @@ def reconstructor_for(model, opts: RunOptions):
     options, and the outputs it asked for plus those the exports need (None: all)."""
 
     outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
-    return Reconstructor(model, opts.update, tau=opts.tau, fusion=opts.fusion, reset_every=opts.reset_every,
-                         resets=opts.reset_at, reset_pose=opts.reset_pose, pose_chaining=opts.pose_chaining,
-                         outputs=outputs)
+    return Reconstructor(
+        model,
+        opts.update,
+        tau=opts.tau,
+        fusion=opts.fusion,
+        reset_every=opts.reset_every,
+        resets=opts.reset_at,
+        reset_pose=opts.reset_pose,
+        pose_chaining=opts.pose_chaining,
+        outputs=outputs,
+    )
 
 
 CAMERAS_NAME = "cameras.json"  # in STATE_DIR: how the run's frames and world relate to the input (ttsa3r query)
@@ -99,17 +144,19 @@ class _KnownRays:
             k, given = cams.intrinsics, cams.image_size
         else:
             raise UserError(f"{opts.poses} holds no intrinsics: give --intrinsics fx,fy,cx,cy (of the input frames)")
-        k = kc.model_intrinsics(k, self.source_size, given, self.frame_size, opts.size, opts.square_ok,
-                                opts.intrinsics or opts.poses)
+        k = kc.model_intrinsics(
+            k, self.source_size, given, self.frame_size, opts.size, opts.square_ok, opts.intrinsics or opts.poses
+        )
         self.k = np.broadcast_to(k, (len(cams), 3, 3)) if len(k) == 1 else k
 
     def for_frames(self, first: int, n: int, hw) -> np.ndarray:
         if first + n > self.num:
             raise UserError(f"the input has more frames than the {self.num} poses of the trajectory")
         if tuple(hw) != self.frame_size:
-            raise UserError(f"frames are {hw[1]}x{hw[0]}, the intrinsics were mapped for {self.frame_size[1]}x"
-                            f"{self.frame_size[0]}")
-        return np.asarray(ray_map(self.rel[first:first + n], self.k[first:first + n], hw[0], hw[1]))
+            raise UserError(
+                f"frames are {hw[1]}x{hw[0]}, the intrinsics were mapped for {self.frame_size[1]}x{self.frame_size[0]}"
+            )
+        return np.asarray(ray_map(self.rel[first : first + n], self.k[first : first + n], hw[0], hw[1]))
 
 
 def _run(source: FrameSource, model, checkpoint, out: Path, opts: RunOptions, log, finalize, truth) -> RunResult:
@@ -120,12 +167,24 @@ def _run(source: FrameSource, model, checkpoint, out: Path, opts: RunOptions, lo
     rays = _KnownRays(opts, source) if opts.poses else None
     total = None if source.num_frames is None else source.num_frames * opts.revisit
     n_frames, compute_s = None, 0.0
-    with RunWriter(out, opts, info=run_provenance(source, model, checkpoint, opts),
-                   title=f"{Path(source.path).name}: {opts.update}", finalize=finalize, truth=truth, log=log,
-                   save_state=(lambda folder: _save_state(folder, rec, opts, rays, writer))
-                   if opts.save_state else None) as writer:
-        bar = tqdm(total=total, unit="frame", desc="reconstructing", disable=not opts.progress,
-                   dynamic_ncols=True, file=sys.stderr)
+    with RunWriter(
+        out,
+        opts,
+        info=run_provenance(source, model, checkpoint, opts),
+        title=f"{Path(source.path).name}: {opts.update}",
+        finalize=finalize,
+        truth=truth,
+        log=log,
+        save_state=(lambda folder: _save_state(folder, rec, opts, rays, writer)) if opts.save_state else None,
+    ) as writer:
+        bar = tqdm(
+            total=total,
+            unit="frame",
+            desc="reconstructing",
+            disable=not opts.progress,
+            dynamic_ncols=True,
+            file=sys.stderr,
+        )
         try:
             for p in range(opts.revisit):  # revisit passes: only the last one is written
                 src = source if p == 0 else reopen(source)
@@ -159,16 +218,26 @@ def _run(source: FrameSource, model, checkpoint, out: Path, opts: RunOptions, lo
 
 def reopen(source: FrameSource) -> FrameSource:
     """A new reader of the same input with the same settings (a video is read once per reader)."""
-    return FrameSource(source.path, size=source.size, frame_interval=source.frame_interval,
-                       max_frames=source.max_frames, square_ok=source.square_ok)
+    return FrameSource(
+        source.path,
+        size=source.size,
+        frame_interval=source.frame_interval,
+        max_frames=source.max_frames,
+        square_ok=source.square_ok,
+    )
 
 
-def _save_state(folder: Path, rec, opts: RunOptions, rays: Optional[_KnownRays], writer: RunWriter) -> None:
+def _save_state(folder: Path, rec, opts: RunOptions, rays: _KnownRays | None, writer: RunWriter) -> None:
     """The run's final state (``Reconstructor.save``) and ``cameras.json``: the frames' size, the first frame's
     intrinsics at that size, and the transform from the input trajectory's world to the run's (``--poses``)."""
     rec.save(folder)
     k0 = np.asarray(rays.k[0] if rays is not None else writer.intrinsics[0], np.float64)
-    meta = {"frame_size": list(writer.frame_size), "intrinsics": k0.tolist(), "size": opts.size,
-            "square_ok": opts.square_ok, "source_size": None if rays is None else list(rays.source_size),
-            "input_to_run": None if rays is None else rays.to_run.tolist()}
+    meta = {
+        "frame_size": list(writer.frame_size),
+        "intrinsics": k0.tolist(),
+        "size": opts.size,
+        "square_ok": opts.square_ok,
+        "source_size": None if rays is None else list(rays.source_size),
+        "input_to_run": None if rays is None else rays.to_run.tolist(),
+    }
     exports.atomic_write_bytes(folder / CAMERAS_NAME, (json.dumps(meta, indent=2) + "\n").encode())

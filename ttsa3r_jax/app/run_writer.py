@@ -40,8 +40,8 @@ import shutil
 import tempfile
 import time
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 
@@ -49,12 +49,26 @@ from ..errors import UserError
 from ..geometry import fov_focal
 from ..model.config import config_to_string
 from ..provenance import checkpoint_sha256, device_info, software_versions
-from . import exports
+from . import (
+    exports,
+    summary_plot,  # looked up at call time (tests wrap plot_summary)
+)
 from .options import RunOptions
-from . import summary_plot  # looked up at call time (tests wrap plot_summary)
 
-__all__ = ["RunWriter", "RunResult", "FrameStats", "DEPTH_PNG_SCALE", "RUN_INFO_NAME", "STATE_DIR",
-           "check_output_dir", "is_run_output", "write_staged", "export_intrinsics", "run_provenance", "frame_name"]
+__all__ = [
+    "RunWriter",
+    "RunResult",
+    "FrameStats",
+    "DEPTH_PNG_SCALE",
+    "RUN_INFO_NAME",
+    "STATE_DIR",
+    "check_output_dir",
+    "is_run_output",
+    "write_staged",
+    "export_intrinsics",
+    "run_provenance",
+    "frame_name",
+]
 
 #: depth PNGs store round(depth * DEPTH_PNG_SCALE): thousandths of the model's depth unit (max 65.535 units)
 DEPTH_PNG_SCALE = 1000.0
@@ -62,10 +76,14 @@ RUN_INFO_NAME = "run_info.json"
 STATE_DIR = "state"
 _GENERATOR = "ttsa3r_jax run"
 _THUMB_SIDE = 192
-_DEPTH_NOTE = ("depth/*.png store round(depth * depth_png_scale) as uint16; 0 = invalid (depth <= 0 or not finite); "
-               "depth is in the model's (scale-free) units")
-_FOCAL_NOTE = ("exports use a 60-degree focal for frames whose estimated focal is unusable; predictions.npz keeps the "
-               "model's focal/intrinsics and marks those frames in focal_replaced")
+_DEPTH_NOTE = (
+    "depth/*.png store round(depth * depth_png_scale) as uint16; 0 = invalid (depth <= 0 or not finite); "
+    "depth is in the model's (scale-free) units"
+)
+_FOCAL_NOTE = (
+    "exports use a 60-degree focal for frames whose estimated focal is unusable; predictions.npz keeps the "
+    "model's focal/intrinsics and marks those frames in focal_replaced"
+)
 #: the two sources of the fused point cloud (RunWriter's ``cloud``)
 CLOUDS = {
     # self-view points moved to the world by the chained pose, filtered by conf_self (the official demo's use_pose
@@ -80,6 +98,7 @@ CLOUDS = {
 @dataclasses.dataclass
 class FrameStats:
     """A few numbers per frame, for the demo's printout."""
+
     frame: int
     source_index: int
     depth_min: float
@@ -105,6 +124,7 @@ class RunResult:
 # output directory handling
 # ---------------------------------------------------------------------------------------------------------------------
 
+
 def is_run_output(path) -> bool:
     """True when ``path/run_info.json`` was written by a previous ``ttsa3r run`` (our marker)."""
     info = Path(path) / RUN_INFO_NAME
@@ -124,10 +144,16 @@ def check_output_dir(out, overwrite: bool, protected=()) -> Path:
         if not overwrite:
             raise FileExistsError(f"output directory {out} is not empty (pass --overwrite to replace it)")
         danger = [Path(p).expanduser().resolve() for p in protected if p is not None]
-        if out == Path(out.anchor) or out == Path.home().resolve() or out == Path.cwd().resolve() or any(
-                p == out or out in p.parents for p in danger):
-            raise UserError(f"refusing to overwrite {out}: it is the home, root or current directory, "
-                             "or it contains the input or the checkpoint")
+        if (
+            out == Path(out.anchor)
+            or out == Path.home().resolve()
+            or out == Path.cwd().resolve()
+            or any(p == out or out in p.parents for p in danger)
+        ):
+            raise UserError(
+                f"refusing to overwrite {out}: it is the home, root or current directory, "
+                "or it contains the input or the checkpoint"
+            )
     return out
 
 
@@ -174,6 +200,7 @@ def write_staged(out: Path, write: Callable[[Path], object], finalize=None):
 # bounded-memory accumulators
 # ---------------------------------------------------------------------------------------------------------------------
 
+
 class _NpzStream:
     """Append per-frame arrays key by key to raw files; :meth:`write` assembles an uncompressed ``.npz``
     (standard ``np.load`` format, the bytes ``np.savez`` writes) by streaming those files, so the arrays are never
@@ -203,8 +230,11 @@ class _NpzStream:
         with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
             for key, (dtype, tail, n) in self.meta.items():
                 with zf.open(f"{key}.npy", "w", force_zip64=True) as dst:
-                    header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
-                              "shape": (n,) + tail}
+                    header = {
+                        "descr": np.lib.format.dtype_to_descr(dtype),
+                        "fortran_order": False,
+                        "shape": (n,) + tail,
+                    }
                     np.lib.format.write_array_header_1_0(dst, header)
                     with open(self.folder / f"{key}.raw", "rb") as src:
                         shutil.copyfileobj(src, dst, 16 << 20)
@@ -274,6 +304,7 @@ class _PointsKept:
 # helpers
 # ---------------------------------------------------------------------------------------------------------------------
 
+
 def export_intrinsics(focal: np.ndarray, intrinsics: np.ndarray, h: int, w: int):
     """Intrinsics for the exports; frames whose estimated focal is non-finite or outside [0.01, 100] x the
     60-degree focal (e.g. untrained weights) get the 60-degree focal. Returns ``(K (n,3,3), replaced (n,))``."""
@@ -339,6 +370,7 @@ def run_provenance(source, model, checkpoint, opts: RunOptions) -> dict:
 # the writer
 # ---------------------------------------------------------------------------------------------------------------------
 
+
 class RunWriter:
     """The output folder ``out`` of one run with ``options``, written chunk by chunk into a staging folder.
 
@@ -357,25 +389,45 @@ class RunWriter:
     folder) or call :meth:`discard`.
     """
 
-    def __init__(self, out, options: RunOptions, *, info: dict, title: str, cloud: str = "posed",
-                 depth_unit: Optional[str] = None, focal_note: bool = True,
-                 save_state: Optional[Callable[[Path], None]] = None,
-                 finalize: Optional[Callable[[Path], None]] = None, truth: Optional[Callable] = None,
-                 log: Callable[[str], None] = print, started: Optional[float] = None):
+    def __init__(
+        self,
+        out,
+        options: RunOptions,
+        *,
+        info: dict,
+        title: str,
+        cloud: str = "posed",
+        depth_unit: str | None = None,
+        focal_note: bool = True,
+        save_state: Callable[[Path], None] | None = None,
+        finalize: Callable[[Path], None] | None = None,
+        truth: Callable | None = None,
+        log: Callable[[str], None] = print,
+        started: float | None = None,
+    ):
         if cloud not in CLOUDS:
             raise ValueError(f"cloud must be one of {sorted(CLOUDS)}, got {cloud!r}")
         self.out = Path(out)
         self.opts = options
         self.info, self.title, self.cloud_kind = dict(info), title, cloud
-        self.depth_note = _DEPTH_NOTE if depth_unit is None else _DEPTH_NOTE.replace(
-            "in the model's (scale-free) units", depth_unit)
+        self.depth_note = (
+            _DEPTH_NOTE if depth_unit is None else _DEPTH_NOTE.replace("in the model's (scale-free) units", depth_unit)
+        )
         self.focal_note, self.save_state, self.finalize, self.truth, self.log = (
-            focal_note, save_state, finalize, truth, log)
+            focal_note,
+            save_state,
+            finalize,
+            truth,
+            log,
+        )
         self.started = time.time() if started is None else started  # run_info's total_seconds count from here
         self._staging = _Staging(self.out)
         self.path = self._staging.path
-        folders = ["depth", "images"] + (["depth_preview", "conf_preview"] if options.previews else []) + \
-            (["cameras"] if options.save_cameras else [])
+        folders = (
+            ["depth", "images"]
+            + (["depth_preview", "conf_preview"] if options.previews else [])
+            + (["cameras"] if options.save_cameras else [])
+        )
         for name in folders:
             (self.path / name).mkdir()
         self._arrays = _NpzStream(self.path / ".arrays")
@@ -389,11 +441,11 @@ class RunWriter:
         self.names: list[str] = []
         self.replaced: list[int] = []
         self.num_frames = 0
-        self.frame_size: Optional[tuple[int, int]] = None
+        self.frame_size: tuple[int, int] | None = None
         self._closed = False
 
     # --- context manager ---------------------------------------------------------------------------------------
-    def __enter__(self) -> "RunWriter":
+    def __enter__(self) -> RunWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -430,21 +482,33 @@ class RunWriter:
         self._arrays.append("timestamp", frames.timestamps)
         self._arrays.append("focal_replaced", replaced)
         if self.cloud_kind == "posed":
-            world = np.einsum("tij,thwj->thwi", c2w[:, :3, :3], pred["pts3d_in_self_view"]) + \
-                c2w[:, None, None, :3, 3]
+            world = np.einsum("tij,thwj->thwi", c2w[:, :3, :3], pred["pts3d_in_self_view"]) + c2w[:, None, None, :3, 3]
             world, cloud_conf = world.astype(np.float32), pred["conf_self"]
         else:
             world, cloud_conf = pred["pts3d_in_other_view"], conf
-        pts, col = exports.fuse_point_cloud(world, frames.rgb, cloud_conf, conf_threshold=opts.conf_threshold,
-                                            stride=opts.stride, voxel_size=opts.voxel_size)
+        pts, col = exports.fuse_point_cloud(
+            world,
+            frames.rgb,
+            cloud_conf,
+            conf_threshold=opts.conf_threshold,
+            stride=opts.stride,
+            voxel_size=opts.voxel_size,
+        )
         self._cloud.add(pts, col)
         for j in range(n):
             self._write_frame(self.num_frames + j, frames, j, pred, conf, c2w, k_exp)
             if replaced[j]:
                 self.replaced.append(self.num_frames + j)
         if opts.layout == "official":
-            exports.write_official_frames(tmp, self.num_frames, frames.images, pred["depth"], pred["conf_self"],
-                                          pred["cam_to_world"], pred["intrinsics"])
+            exports.write_official_frames(
+                tmp,
+                self.num_frames,
+                frames.images,
+                pred["depth"],
+                pred["conf_self"],
+                pred["cam_to_world"],
+                pred["intrinsics"],
+            )
         self._c2w.append(c2w)
         self._intrinsics.append(k_exp)
         self.names.extend(frames.names)
@@ -464,21 +528,27 @@ class RunWriter:
             exports.write_preview_png(tmp / "conf_preview" / f"{stem}.png", conf[j], cmap="viridis")
         if opts.save_cameras:
             with open(tmp / "cameras" / f"{stem}.npz", "wb") as f:
-                np.savez(f, cam_to_world=c2w[j], intrinsics=k_exp[j], focal=pred["focal"][j],
-                         source_index=frames.indices[j])
+                np.savez(
+                    f, cam_to_world=c2w[j], intrinsics=k_exp[j], focal=pred["focal"][j], source_index=frames.indices[j]
+                )
         finite = np.isfinite(depth)
         rate = pred.get("update_rate")
-        self.stats.append(FrameStats(
-            frame=i, source_index=int(frames.indices[j]),
-            depth_min=float(np.min(depth[finite])) if finite.any() else float("nan"),
-            depth_max=float(np.max(depth[finite])) if finite.any() else float("nan"),
-            mean_conf=float(np.mean(conf[j])), position=tuple(float(v) for v in c2w[j, :3, 3]),
-            mean_update_rate=float(np.mean(rate[j])) if rate is not None else float("nan")))
+        self.stats.append(
+            FrameStats(
+                frame=i,
+                source_index=int(frames.indices[j]),
+                depth_min=float(np.min(depth[finite])) if finite.any() else float("nan"),
+                depth_max=float(np.max(depth[finite])) if finite.any() else float("nan"),
+                mean_conf=float(np.mean(conf[j])),
+                position=tuple(float(v) for v in c2w[j, :3, 3]),
+                mean_update_rate=float(np.mean(rate[j])) if rate is not None else float("nan"),
+            )
+        )
         self._thumbs_rgb.append(thumbnail(frames.rgb[j]))
         self._thumbs_depth.append(thumbnail(depth.astype(np.float32)))
 
     # --- the end -----------------------------------------------------------------------------------------------
-    def finish(self, model_seconds: float, timing: Optional[dict] = None) -> RunResult:
+    def finish(self, model_seconds: float, timing: dict | None = None) -> RunResult:
         """Write the state, the whole-sequence exports, ``summary.png`` and ``run_info.json``, call ``finalize``
         and rename the folder into place. ``model_seconds``: the model's time (the result's fps);
         ``timing``: run_info's timing after ``total_seconds`` (default: model seconds and fps)."""
@@ -495,7 +565,7 @@ class RunWriter:
         self._closed = True
         return result
 
-    def _finish(self, model_seconds: float, timing: Optional[dict]) -> RunResult:
+    def _finish(self, model_seconds: float, timing: dict | None) -> RunResult:
         opts, tmp, n = self.opts, self.path, self.num_frames
         if n == 0:
             raise UserError(f"{self.info.get('input', self.out)}: no frames to process")
@@ -505,8 +575,11 @@ class RunWriter:
         points, update_rate = self._write_exports()
         fps = n / model_seconds if model_seconds > 0 else float("nan")
         if timing is None:
-            timing = {"model_seconds": round(model_seconds, 3), "model_fps": round(fps, 4),
-                      "note": "model time includes JIT compilation"}
+            timing = {
+                "model_seconds": round(model_seconds, 3),
+                "model_fps": round(fps, 4),
+                "note": "model time includes JIT compilation",
+            }
         seconds = time.time() - self.started
         info = {
             **self.info,
@@ -515,8 +588,12 @@ class RunWriter:
             "source_frames": self.names,
             "depth_png_scale": DEPTH_PNG_SCALE,
             "depth_png_note": self.depth_note,
-            "pointcloud": {"points": int(len(points)), "points_before_sampling": int(self._cloud.seen),
-                           "source": CLOUDS[self.cloud_kind], "max_points": opts.max_points},
+            "pointcloud": {
+                "points": int(len(points)),
+                "points_before_sampling": int(self._cloud.seen),
+                "source": CLOUDS[self.cloud_kind],
+                "max_points": opts.max_points,
+            },
             "focal_replaced_frames": self.replaced,
             **({"focal_note": _FOCAL_NOTE} if self.focal_note else {}),
             "timing": {"total_seconds": round(seconds, 3), **timing},
@@ -525,8 +602,16 @@ class RunWriter:
             "created_unix": time.time(),
         }
         exports.atomic_write_bytes(tmp / RUN_INFO_NAME, (json.dumps(info, indent=2) + "\n").encode())
-        return RunResult(out_dir=self.out, num_frames=n, frame_size=self.frame_size, num_points=int(len(points)),
-                         seconds=seconds, fps=fps, frames=self.stats, focal_replaced=self.replaced)
+        return RunResult(
+            out_dir=self.out,
+            num_frames=n,
+            frame_size=self.frame_size,
+            num_points=int(len(points)),
+            seconds=seconds,
+            fps=fps,
+            frames=self.stats,
+            focal_replaced=self.replaced,
+        )
 
     def _write_exports(self):
         """predictions.npz, trajectory, COLMAP, transforms.json, point cloud, GLB and the summary plot.
@@ -539,20 +624,33 @@ class RunWriter:
         points, colors = self._cloud.result()
         if self.cloud_kind == "posed" and opts.voxel_size is not None and len(points):
             n_pts = len(points)  # merge cells shared by points of different chunks
-            points, colors = exports.fuse_point_cloud(points.reshape(1, n_pts, 1, 3), colors.reshape(1, n_pts, 1, 3),
-                                                      np.full((1, n_pts, 1), 2.0, np.float32), conf_threshold=1.0,
-                                                      voxel_size=opts.voxel_size)
+            points, colors = exports.fuse_point_cloud(
+                points.reshape(1, n_pts, 1, 3),
+                colors.reshape(1, n_pts, 1, 3),
+                np.full((1, n_pts, 1), 2.0, np.float32),
+                conf_threshold=1.0,
+                voxel_size=opts.voxel_size,
+            )
         self._arrays.write(tmp / "predictions.npz")
         update_rate = np.array(self._arrays.memmap("update_rate")) if "update_rate" in self._arrays.meta else None
         shown = {}
         if self.truth is not None:
             gt = self.truth(np.array(self._arrays.memmap("depth")), c2w)
-            shown = dict(truth_cam_to_world=gt["cam_to_world"],
-                         truth_depth=np.stack([thumbnail(masked_depth(d).astype(np.float32)) for d in gt["depth"]]))
+            shown = dict(
+                truth_cam_to_world=gt["cam_to_world"],
+                truth_depth=np.stack([thumbnail(masked_depth(d).astype(np.float32)) for d in gt["depth"]]),
+            )
         self._arrays.remove()
         write_scene_exports(tmp, c2w, k_exp, self.frame_size, ts, points, colors, glb=opts.glb)
-        summary_plot.plot_summary(tmp / "summary.png", c2w, np.stack(self._thumbs_rgb), np.stack(self._thumbs_depth),
-                     update_rate=update_rate, title=f"{self.title}, {self.num_frames} frames", **shown)
+        summary_plot.plot_summary(
+            tmp / "summary.png",
+            c2w,
+            np.stack(self._thumbs_rgb),
+            np.stack(self._thumbs_depth),
+            update_rate=update_rate,
+            title=f"{self.title}, {self.num_frames} frames",
+            **shown,
+        )
         return points, update_rate
 
 

@@ -7,7 +7,6 @@ Uses matplotlib's object API with the Agg canvas directly (no pyplot), so it nev
 from __future__ import annotations
 
 import io
-from typing import Optional
 
 import numpy as np
 
@@ -26,7 +25,7 @@ def strip_frame_indices(num_frames: int, max_frames: int = _MAX_STRIP) -> np.nda
     return np.unique(np.rint(np.linspace(0, num_frames - 1, min(max_frames, num_frames))).astype(int))
 
 
-def _draw_trajectory(ax, c2w: np.ndarray, marked: np.ndarray, truth: Optional[np.ndarray] = None) -> None:
+def _draw_trajectory(ax, c2w: np.ndarray, marked: np.ndarray, truth: np.ndarray | None = None) -> None:
     """Top view (x-z plane, seen from above, i.e. from -y in the OpenCV world) with heading arrows; ``truth``:
     ground-truth poses in the same frame, drawn dashed with their own arrows."""
     x, z = c2w[:, 0, 3], c2w[:, 2, 3]
@@ -39,16 +38,35 @@ def _draw_trajectory(ax, c2w: np.ndarray, marked: np.ndarray, truth: Optional[np
     sel = strip_frame_indices(n, _MAX_ARROWS)
     fwd = c2w[sel][:, [0, 2], 2]  # camera z axis projected on x-z; shorter when the camera looks up or down
     ax.quiver(
-        x[sel], z[sel], fwd[:, 0] * arrow_len, fwd[:, 1] * arrow_len,
-        angles="xy", scale_units="xy", scale=1, color="tab:blue", width=0.004, zorder=3,
+        x[sel],
+        z[sel],
+        fwd[:, 0] * arrow_len,
+        fwd[:, 1] * arrow_len,
+        angles="xy",
+        scale_units="xy",
+        scale=1,
+        color="tab:blue",
+        width=0.004,
+        zorder=3,
         label=None if truth is None else "prediction",
     )
     if truth is not None:
         tx, tz = truth[:, 0, 3], truth[:, 2, 3]
         tf = truth[sel][:, [0, 2], 2]
         ax.plot(tx, tz, "--", color="k", lw=1.2, zorder=1, label="ground truth, Sim(3)-aligned as for the ATE")
-        ax.quiver(tx[sel], tz[sel], tf[:, 0] * arrow_len, tf[:, 1] * arrow_len, angles="xy", scale_units="xy",
-                  scale=1, color="k", width=0.003, alpha=0.6, zorder=3)
+        ax.quiver(
+            tx[sel],
+            tz[sel],
+            tf[:, 0] * arrow_len,
+            tf[:, 1] * arrow_len,
+            angles="xy",
+            scale_units="xy",
+            scale=1,
+            color="k",
+            width=0.003,
+            alpha=0.6,
+            zorder=3,
+        )
         ax.plot(tx[0], tz[0], "o", ms=8, mfc="none", mec="k", zorder=4, label="ground-truth start")
     ax.plot(x[0], z[0], "o", ms=10, mfc="tab:green", mec="k", zorder=4, label="start")
     ax.plot(x[-1], z[-1], "s", ms=9, mfc="tab:red", mec="k", zorder=4, label="end")
@@ -81,8 +99,16 @@ def _draw_update_rate(ax, rate: np.ndarray) -> None:
     ax.legend(loc="best", fontsize=8)
 
 
-def plot_summary(path, cam_to_world, images_uint8, depth, update_rate=None, title: str = "", truth_depth=None,
-                 truth_cam_to_world=None) -> None:
+def plot_summary(
+    path,
+    cam_to_world,
+    images_uint8,
+    depth,
+    update_rate=None,
+    title: str = "",
+    truth_depth=None,
+    truth_cam_to_world=None,
+) -> None:
     """Save a PNG with the trajectory top view, up to 6 evenly spaced frames above their depth maps, and
     (when `update_rate` (T,S) is given and not all ones) the per-frame mean update rate with its min-max band.
 
@@ -140,11 +166,13 @@ def plot_summary(path, cam_to_world, images_uint8, depth, update_rate=None, titl
         _draw_update_rate(ax_rate, rate)
     else:
         ax_rate.set_axis_off()
-        ax_rate.text(0.5, 0.5, rate_note, ha="center", va="center", fontsize=11, color="0.4", transform=ax_rate.transAxes)
+        ax_rate.text(
+            0.5, 0.5, rate_note, ha="center", va="center", fontsize=11, color="0.4", transform=ax_rate.transAxes
+        )
     _draw_trajectory(ax_traj, c2w, shown, gt_c2w)
 
     finite = dep[shown][np.isfinite(dep[shown])]
-    vmin, vmax = (np.percentile(finite, [2, 98]) if finite.size else (0.0, 1.0))
+    vmin, vmax = np.percentile(finite, [2, 98]) if finite.size else (0.0, 1.0)
     if vmax <= vmin:
         vmax = vmin + 1.0
     axes = np.asarray(bottom.subplots(rows, k, squeeze=False))

@@ -13,12 +13,12 @@ import dataclasses
 import glob
 import math
 import os
-from typing import Iterator, Optional
+from collections.abc import Iterator
 
 import numpy as np
 
-from ..images import IMAGE_EXTENSIONS, list_image_files, preprocess_frame
 from ..errors import UserError
+from ..images import IMAGE_EXTENSIONS, list_image_files, preprocess_frame
 
 __all__ = ["Frame", "FrameChunk", "FrameSource", "to_uint8"]
 
@@ -31,27 +31,29 @@ def to_uint8(images: np.ndarray) -> np.ndarray:
 @dataclasses.dataclass
 class Frame:
     """One preprocessed frame: model input, its uint8 colours, where it came from."""
-    image: np.ndarray        # (H, W, 3) float32 in [-1, 1]
-    rgb: np.ndarray          # (H, W, 3) uint8
-    index: int               # position in the source (video frame number, or index in the sorted file list)
-    name: str                # file path, or "<video>#<frame number>"
-    timestamp: float         # seconds from the video's start (video fps known) else the source index
+
+    image: np.ndarray  # (H, W, 3) float32 in [-1, 1]
+    rgb: np.ndarray  # (H, W, 3) uint8
+    index: int  # position in the source (video frame number, or index in the sorted file list)
+    name: str  # file path, or "<video>#<frame number>"
+    timestamp: float  # seconds from the video's start (video fps known) else the source index
 
 
 @dataclasses.dataclass
 class FrameChunk:
     """Up to ``chunk_size`` consecutive frames, stacked."""
-    images: np.ndarray       # (n, H, W, 3) float32 in [-1, 1]
-    rgb: np.ndarray          # (n, H, W, 3) uint8
-    indices: np.ndarray      # (n,) int64 source indices
+
+    images: np.ndarray  # (n, H, W, 3) float32 in [-1, 1]
+    rgb: np.ndarray  # (n, H, W, 3) uint8
+    indices: np.ndarray  # (n,) int64 source indices
     names: list[str]
-    timestamps: np.ndarray   # (n,) float64
+    timestamps: np.ndarray  # (n,) float64
 
     def __len__(self) -> int:
         return len(self.names)
 
 
-def _check_positive_int(value, name: str, allow_none: bool = False) -> Optional[int]:
+def _check_positive_int(value, name: str, allow_none: bool = False) -> int | None:
     if value is None and allow_none:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -68,15 +70,16 @@ class FrameSource:
     Raises FileNotFoundError for a missing input and ValueError for an unreadable video, on construction.
     """
 
-    def __init__(self, path, size: int = 512, frame_interval: int = 1, max_frames: Optional[int] = None,
-                 square_ok: bool = False):
+    def __init__(
+        self, path, size: int = 512, frame_interval: int = 1, max_frames: int | None = None, square_ok: bool = False
+    ):
         self.path = os.fspath(path)
         self.size = size
         self.square_ok = square_ok
         self.frame_interval = _check_positive_int(frame_interval, "frame_interval")
         self.max_frames = _check_positive_int(max_frames, "max_frames", allow_none=True)
-        self.source_fps: Optional[float] = None
-        self.files: Optional[list[str]] = None
+        self.source_fps: float | None = None
+        self.files: list[str] | None = None
         self._capture = None
         if os.path.isdir(self.path) or (not os.path.exists(self.path) and glob.has_magic(self.path)):
             self.kind = "images"
@@ -91,9 +94,9 @@ class FrameSource:
         else:
             raise FileNotFoundError(f"input not found: {self.path} (expected a video file, an image folder or a glob)")
         if self.files is not None:
-            self.files = self.files[::self.frame_interval][:self.max_frames]
-            self.num_frames: Optional[int] = len(self.files)
-            self.source_frame_count: Optional[int] = None
+            self.files = self.files[:: self.frame_interval][: self.max_frames]
+            self.num_frames: int | None = len(self.files)
+            self.source_frame_count: int | None = None
         else:
             self.num_frames = self._video_frames_estimate()
 
@@ -109,7 +112,7 @@ class FrameSource:
         fps = cap.get(cv2.CAP_PROP_FPS)
         self.source_fps = float(fps) if math.isfinite(fps) and fps > 0 else None
 
-    def _video_frames_estimate(self) -> Optional[int]:
+    def _video_frames_estimate(self) -> int | None:
         import cv2
 
         count = int(self._capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
@@ -155,15 +158,19 @@ class FrameSource:
         if self.kind == "video":
             it = self._video_frames()
         else:
-            it = (self._make(p, i * self.frame_interval, p, float(i * self.frame_interval))
-                  for i, p in enumerate(self.files))
+            it = (
+                self._make(p, i * self.frame_interval, p, float(i * self.frame_interval))
+                for i, p in enumerate(self.files)
+            )
         first_shape = None
         for frame in it:
             if first_shape is None:
                 first_shape = frame.image.shape
             elif frame.image.shape != first_shape:
-                raise UserError(f"{frame.name} preprocesses to {frame.image.shape[1]}x{frame.image.shape[0]} (WxH) "
-                                 f"but the first frame gave {first_shape[1]}x{first_shape[0]}: all frames need one size")
+                raise UserError(
+                    f"{frame.name} preprocesses to {frame.image.shape[1]}x{frame.image.shape[0]} (WxH) "
+                    f"but the first frame gave {first_shape[1]}x{first_shape[0]}: all frames need one size"
+                )
             yield frame
 
     def chunks(self, chunk_size: int = 16) -> Iterator[FrameChunk]:
@@ -207,7 +214,7 @@ class FrameSource:
             self._capture.release()
             self._capture = None
 
-    def __enter__(self) -> "FrameSource":
+    def __enter__(self) -> FrameSource:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -215,6 +222,10 @@ class FrameSource:
 
 
 def _stack(frames: list[Frame]) -> FrameChunk:
-    return FrameChunk(images=np.stack([f.image for f in frames]), rgb=np.stack([f.rgb for f in frames]),
-                      indices=np.array([f.index for f in frames], np.int64), names=[f.name for f in frames],
-                      timestamps=np.array([f.timestamp for f in frames], np.float64))
+    return FrameChunk(
+        images=np.stack([f.image for f in frames]),
+        rgb=np.stack([f.rgb for f in frames]),
+        indices=np.array([f.index for f in frames], np.int64),
+        names=[f.name for f in frames],
+        timestamps=np.array([f.timestamp for f in frames], np.float64),
+    )

@@ -30,7 +30,6 @@ import threading
 import time
 import zipfile
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -39,8 +38,16 @@ from ..provenance import load_model_cached
 from .query_job import STATE_DIR, load_run_state, state_rays
 from .run_writer import RUN_INFO_NAME, export_intrinsics, is_run_output
 
-__all__ = ["RunOutput", "Viewer", "build_viewer", "serve", "viser_missing", "find_chromium", "screenshot",
-           "POINT_SOURCES"]
+__all__ = [
+    "RunOutput",
+    "Viewer",
+    "build_viewer",
+    "serve",
+    "viser_missing",
+    "find_chromium",
+    "screenshot",
+    "POINT_SOURCES",
+]
 
 #: labels of the point-source toggle -> (points key, confidence key); "self" points are moved by cam_to_world
 POINT_SOURCES = {
@@ -54,7 +61,7 @@ _CAMERA_COLOUR = (60, 60, 60)
 _TRAJECTORY_COLOUR = (230, 120, 20)
 
 
-def viser_missing() -> Optional[str]:
+def viser_missing() -> str | None:
     """None when viser can be imported, otherwise the message to show."""
     try:
         import viser  # noqa: F401
@@ -66,6 +73,7 @@ def viser_missing() -> Optional[str]:
 # ---------------------------------------------------------------------------------------------------------------------
 # reading a run output directory
 # ---------------------------------------------------------------------------------------------------------------------
+
 
 def _npz_arrays(path: Path) -> dict[str, np.ndarray]:
     """Read-only memory maps of the members of an uncompressed ``.npz`` (what ``ttsa3r run`` writes); compressed
@@ -96,8 +104,9 @@ def _npz_arrays(path: Path) -> dict[str, np.ndarray]:
             if int(np.prod(shape)) == 0:
                 out[key] = np.zeros(shape, dtype)
             else:
-                out[key] = np.memmap(path, dtype=dtype, mode="r", offset=f.tell(), shape=tuple(shape),
-                                     order="F" if fortran else "C")
+                out[key] = np.memmap(
+                    path, dtype=dtype, mode="r", offset=f.tell(), shape=tuple(shape), order="F" if fortran else "C"
+                )
     return out
 
 
@@ -108,6 +117,7 @@ class RunOutput:
     ``arrays``: memory maps of ``predictions.npz``; ``cam_to_world`` (T,4,4) float64; ``intrinsics`` (T,3,3): the
     exports' intrinsics (60-degree focal where the model's was unusable); ``conf_threshold``/``stride``: the run's
     point-cloud options."""
+
     path: Path
     info: dict
     arrays: dict
@@ -120,7 +130,7 @@ class RunOutput:
     stride: int
 
     @classmethod
-    def open(cls, path) -> "RunOutput":
+    def open(cls, path) -> RunOutput:
         """Open ``path``; UserError / FileNotFoundError (one line) when it is not a complete run output."""
 
         path = Path(path).expanduser()
@@ -129,8 +139,9 @@ class RunOutput:
         if not path.is_dir():
             raise NotADirectoryError(f"not a directory: {path} (expected a 'ttsa3r run' output directory)")
         if not is_run_output(path):
-            raise UserError(f"{path} is not a 'ttsa3r run' output directory (no {RUN_INFO_NAME} written by "
-                             "'ttsa3r run')")
+            raise UserError(
+                f"{path} is not a 'ttsa3r run' output directory (no {RUN_INFO_NAME} written by 'ttsa3r run')"
+            )
         info = json.loads((path / RUN_INFO_NAME).read_text())
         npz = path / "predictions.npz"
         if not npz.is_file():
@@ -143,8 +154,9 @@ class RunOutput:
         if missing:
             raise UserError(f"{npz} lacks {', '.join(missing)} (not written by 'ttsa3r run'?)")
         if arrays["pts3d_in_self_view"].ndim != 4 or arrays["pts3d_in_self_view"].shape[-1] != 3:
-            raise UserError(f"{npz}: pts3d_in_self_view has shape {arrays['pts3d_in_self_view'].shape}, "
-                            "expected (T, H, W, 3)")
+            raise UserError(
+                f"{npz}: pts3d_in_self_view has shape {arrays['pts3d_in_self_view'].shape}, expected (T, H, W, 3)"
+            )
         t, h, w, _ = arrays["pts3d_in_self_view"].shape
         for key in ("conf_self", "cam_to_world", "intrinsics", "focal"):
             if arrays[key].shape[0] != t:
@@ -157,9 +169,18 @@ class RunOutput:
             if not (path / "images" / f"frame_{i:05d}.png").is_file():
                 raise FileNotFoundError(f"{path}: images/frame_{i:05d}.png is missing (incomplete run output)")
         opts = info.get("options", {}) if isinstance(info.get("options"), dict) else {}
-        return cls(path=path, info=info, arrays=arrays, cam_to_world=c2w, intrinsics=k, num_frames=t, height=h,
-                   width=w, conf_threshold=float(opts.get("conf_threshold", 1.5)),
-                   stride=int(opts.get("stride", 2)))
+        return cls(
+            path=path,
+            info=info,
+            arrays=arrays,
+            cam_to_world=c2w,
+            intrinsics=k,
+            num_frames=t,
+            height=h,
+            width=w,
+            conf_threshold=float(opts.get("conf_threshold", 1.5)),
+            stride=int(opts.get("stride", 2)),
+        )
 
     def image(self, i: int) -> np.ndarray:
         """(H, W, 3) uint8 RGB input frame ``i`` (model resolution)."""
@@ -187,9 +208,11 @@ class RunOutput:
 # the viewer
 # ---------------------------------------------------------------------------------------------------------------------
 
+
 @dataclasses.dataclass
 class _Candidates:
     """Strided per-frame points of one source: pts (T,h,w,3) float32, conf (T,h,w) float32."""
+
     pts: np.ndarray
     conf: np.ndarray
 
@@ -201,6 +224,7 @@ class Viewer:
     ``points``: the point-cloud node (the fused cloud in the "all frames" mode); ``frusta``: one camera frustum per
     frame; ``trajectory``: the camera-path line (None for a single frame); ``gui``: the controls by name (``conf``,
     ``point_size``, ``source``, ``show``, ``frame``, ``play``, ``fps``, ``frusta``, ``trajectory``, ``info``)."""
+
     server: object
     run: RunOutput
     points: object
@@ -212,7 +236,7 @@ class Viewer:
     max_points: int
     _lock: threading.RLock = dataclasses.field(default_factory=threading.RLock)
     _stop: threading.Event = dataclasses.field(default_factory=threading.Event)
-    _player: Optional[threading.Thread] = None
+    _player: threading.Thread | None = None
 
     @property
     def port(self) -> int:
@@ -232,8 +256,11 @@ class Viewer:
             thr = float(self.gui["conf"].value)
             t = int(self.gui["frame"].value)
             mode = self.gui["show"].value
-            frames = {"all frames": slice(None), "current frame": slice(t, t + 1),
-                      "frames up to current": slice(0, t + 1)}[mode]
+            frames = {
+                "all frames": slice(None),
+                "current frame": slice(t, t + 1),
+                "frames up to current": slice(0, t + 1),
+            }[mode]
             pts, conf, col = cand.pts[frames], cand.conf[frames], self.colors[frames]
             keep = (conf >= thr) & np.all(np.isfinite(pts), axis=-1)
             idx = np.flatnonzero(keep)
@@ -271,7 +298,7 @@ class Viewer:
             else:
                 self._update_info(None)
 
-    def _update_info(self, n_points: Optional[int]) -> None:
+    def _update_info(self, n_points: int | None) -> None:
         t = int(self.gui["frame"].value)
         if n_points is not None:
             self._n_points = n_points
@@ -279,9 +306,11 @@ class Viewer:
         c = self.run.cam_to_world[t, :3, 3]
         src = self.run.info.get("source_frames") or []
         name = src[t] if t < len(src) else str(t)
-        self.gui["info"].content = (f"**frame {t}** / {self.run.num_frames - 1} (`{name}`)  \n"
-                                    f"camera at ({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}), "
-                                    f"focal {self.run.intrinsics[t, 0, 0]:.1f} px  \n{n:,} points shown")
+        self.gui["info"].content = (
+            f"**frame {t}** / {self.run.num_frames - 1} (`{name}`)  \n"
+            f"camera at ({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}), "
+            f"focal {self.run.intrinsics[t, 0, 0]:.1f} px  \n{n:,} points shown"
+        )
 
     def _play_loop(self) -> None:
         while not self._stop.is_set():
@@ -291,7 +320,7 @@ class Viewer:
             if self.gui["play"].value and self.run.num_frames > 1:
                 self.set_frame((int(self.gui["frame"].value) + 1) % self.run.num_frames)
 
-    novel: Optional["NovelViews"] = None
+    novel: NovelViews | None = None
 
     def render_novel_view(self, cam_to_world, fov_y: float):
         """Query the run's saved state at camera ``cam_to_world (4, 4)`` (OpenCV axes, the run's world) with a
@@ -309,16 +338,25 @@ class Viewer:
             rgb = np.rint(np.clip((pred["rgb"][0] + 1.0) / 2.0, 0, 1) * 255).astype(np.uint8)  # head: (-1, 1)
             scale = self.frusta[0].scale if self.frusta else 0.1
             self.server.scene.add_camera_frustum(
-                "/novel_view/camera", fov=float(fov_y), aspect=w / h, scale=scale * 1.5, thickness=scale / 30.0,
-                color=(230, 60, 200), image=rgb, wxyz=vtf.SO3.from_matrix(c2w[:3, :3]).wxyz, position=c2w[:3, 3])
+                "/novel_view/camera",
+                fov=float(fov_y),
+                aspect=w / h,
+                scale=scale * 1.5,
+                thickness=scale / 30.0,
+                color=(230, 60, 200),
+                image=rgb,
+                wxyz=vtf.SO3.from_matrix(c2w[:3, :3]).wxyz,
+                position=c2w[:3, 3],
+            )
             pc2w = np.asarray(pred["cam_to_world"][0], np.float64)
             pts = pred["pts3d_in_self_view"][0] @ pc2w[:3, :3].T + pc2w[:3, 3]
             keep = pred["conf_self"][0] >= float(self.gui["conf"].value)
             pts, col = pts[keep].astype(np.float32), rgb[keep]
             if not len(pts):
                 pts, col = np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8)
-            self.server.scene.add_point_cloud("/novel_view/points", pts, col,
-                                              point_size=float(self.gui["point_size"].value), point_shape="rounded")
+            self.server.scene.add_point_cloud(
+                "/novel_view/points", pts, col, point_size=float(self.gui["point_size"].value), point_shape="rounded"
+            )
             self._update_info(None)
             return pred
 
@@ -336,8 +374,10 @@ class NovelViews:
     def __init__(self, run_dir, checkpoint):
         self.run_dir, self.checkpoint = Path(run_dir), checkpoint
         if not (self.run_dir / STATE_DIR / "stream.json").is_file():
-            raise UserError(f"{run_dir} holds no saved state ({STATE_DIR}/): novel views need a run saved by "
-                            "'ttsa3r run' (without --no-state)")
+            raise UserError(
+                f"{run_dir} holds no saved state ({STATE_DIR}/): novel views need a run saved by "
+                "'ttsa3r run' (without --no-state)"
+            )
         self._rec = self._meta = None
 
     def render(self, cam_to_world: np.ndarray, fov_y: float):
@@ -376,9 +416,17 @@ def _thumbnail(image: np.ndarray, side: int) -> np.ndarray:
     return np.ascontiguousarray(image[::step, ::step])
 
 
-def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_points: int = 1_000_000,
-                 stride: Optional[int] = None, image_side: int = 256, verbose: bool = False,
-                 checkpoint=None) -> Viewer:
+def build_viewer(
+    out_dir,
+    *,
+    port: int = 8080,
+    host: str = "127.0.0.1",
+    max_points: int = 1_000_000,
+    stride: int | None = None,
+    image_side: int = 256,
+    verbose: bool = False,
+    checkpoint=None,
+) -> Viewer:
     """Open the run output ``out_dir`` and start a viser server on ``host:port`` (0: a free port) with its scene.
 
     Returns at once (the server runs in background threads); :meth:`Viewer.close` stops it. ``max_points``: most
@@ -422,57 +470,97 @@ def build_viewer(out_dir, *, port: int = 8080, host: str = "127.0.0.1", max_poin
         gui = {}
         with server.gui.add_folder("Points"):
             gui["source"] = server.gui.add_dropdown(
-                "source", tuple(sources), initial_value=default_source,
+                "source",
+                tuple(sources),
+                initial_value=default_source,
                 disabled=len(sources) < 2,
                 hint="world frame: pts3d_in_other_view (conf; with --reset-every each chunk's own frame); "
-                     "self view + pose: pts3d_in_self_view moved by cam_to_world (conf_self, as pointcloud.ply)")
-            gui["conf"] = server.gui.add_slider("confidence >=", min=1.0, max=round(conf_max, 3),
-                                                step=round(max((conf_max - 1.0) / 200.0, 1e-3), 4),
-                                                initial_value=round(conf_init, 3))
-            gui["point_size"] = server.gui.add_slider("point size", min=size_init / 10, max=size_init * 10,
-                                                      step=size_init / 20, initial_value=size_init)
+                "self view + pose: pts3d_in_self_view moved by cam_to_world (conf_self, as pointcloud.ply)",
+            )
+            gui["conf"] = server.gui.add_slider(
+                "confidence >=",
+                min=1.0,
+                max=round(conf_max, 3),
+                step=round(max((conf_max - 1.0) / 200.0, 1e-3), 4),
+                initial_value=round(conf_init, 3),
+            )
+            gui["point_size"] = server.gui.add_slider(
+                "point size", min=size_init / 10, max=size_init * 10, step=size_init / 20, initial_value=size_init
+            )
             gui["show"] = server.gui.add_dropdown("show", SHOW_MODES, initial_value="all frames")
         with server.gui.add_folder("Frames"):
-            gui["frame"] = server.gui.add_slider("frame", min=0, max=max(t - 1, 0), step=1, initial_value=0,
-                                                 disabled=t < 2)
+            gui["frame"] = server.gui.add_slider(
+                "frame", min=0, max=max(t - 1, 0), step=1, initial_value=0, disabled=t < 2
+            )
             gui["play"] = server.gui.add_checkbox("play", False, disabled=t < 2)
             gui["fps"] = server.gui.add_slider("fps", min=1, max=30, step=1, initial_value=5)
-            gui["frusta"] = server.gui.add_dropdown("cameras", ("all", "current only", "hidden"),
-                                                    initial_value="all",
-                                                    hint="hidden still shows the current camera")
+            gui["frusta"] = server.gui.add_dropdown(
+                "cameras",
+                ("all", "current only", "hidden"),
+                initial_value="all",
+                hint="hidden still shows the current camera",
+            )
             gui["trajectory"] = server.gui.add_checkbox("trajectory", True)
             gui["info"] = server.gui.add_markdown("")
         if novel is not None:
             with server.gui.add_folder("Novel view"):
                 gui["render"] = server.gui.add_button(
                     "render from this viewpoint",
-                    hint="decode the run's saved state at the current camera (CUT3R's inference_step)")
+                    hint="decode the run's saved state at the current camera (CUT3R's inference_step)",
+                )
 
-        points = server.scene.add_point_cloud("/points", np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8),
-                                              point_size=size_init, point_shape="rounded", precision="float32")
+        points = server.scene.add_point_cloud(
+            "/points",
+            np.zeros((1, 3), np.float32),
+            np.zeros((1, 3), np.uint8),
+            point_size=size_init,
+            point_shape="rounded",
+            precision="float32",
+        )
         fov_scale = extent / 12.0
         frusta = []
         for i in range(t):
             c2w, k = run.cam_to_world[i], run.intrinsics[i]
-            frusta.append(server.scene.add_camera_frustum(
-                f"/cameras/frame_{i:05d}", fov=float(2 * math.atan2(h / 2.0, k[1, 1])), aspect=w / h,
-                scale=fov_scale, thickness=fov_scale / 40.0, color=_CAMERA_COLOUR,
-                image=thumbs[i], wxyz=vtf.SO3.from_matrix(c2w[:3, :3]).wxyz,
-                position=c2w[:3, 3]))
+            frusta.append(
+                server.scene.add_camera_frustum(
+                    f"/cameras/frame_{i:05d}",
+                    fov=float(2 * math.atan2(h / 2.0, k[1, 1])),
+                    aspect=w / h,
+                    scale=fov_scale,
+                    thickness=fov_scale / 40.0,
+                    color=_CAMERA_COLOUR,
+                    image=thumbs[i],
+                    wxyz=vtf.SO3.from_matrix(c2w[:3, :3]).wxyz,
+                    position=c2w[:3, 3],
+                )
+            )
         trajectory = None
         if t > 1:
             segments = np.stack([centres[:-1], centres[1:]], axis=1).astype(np.float32)
-            trajectory = server.scene.add_line_segments("/trajectory", segments, _TRAJECTORY_COLOUR,
-                                                        thickness=fov_scale / 20.0)
+            trajectory = server.scene.add_line_segments(
+                "/trajectory", segments, _TRAJECTORY_COLOUR, thickness=fov_scale / 20.0
+            )
         # start behind and above the first camera, looking at the middle of the scene
         c0 = run.cam_to_world[0]
         server.initial_camera.position = tuple(c0[:3, 3] - c0[:3, 2] * 1.0 * extent - c0[:3, 1] * 0.5 * extent)
         server.initial_camera.look_at = tuple(middle)
         server.initial_camera.up = tuple(-c0[:3, 1])
 
-        viewer = Viewer(server=server, run=run, points=points, frusta=frusta, trajectory=trajectory, gui=gui,
-                        colors=colors, candidates=candidates, max_points=max_points, host=host, novel=novel)
+        viewer = Viewer(
+            server=server,
+            run=run,
+            points=points,
+            frusta=frusta,
+            trajectory=trajectory,
+            gui=gui,
+            colors=colors,
+            candidates=candidates,
+            max_points=max_points,
+            host=host,
+            novel=novel,
+        )
         if novel is not None:
+
             def on_render(event) -> None:
                 cam = event.client.camera
                 c2w = np.eye(4)
@@ -521,7 +609,8 @@ def serve(out_dir, *, port: int = 8080, host: str = "127.0.0.1", log=print, **kw
 # headless screenshots (tests, README figure)
 # ---------------------------------------------------------------------------------------------------------------------
 
-def find_chromium() -> Optional[str]:
+
+def find_chromium() -> str | None:
     """Path of a Chromium/Chrome executable on PATH (Debian's ``chromium`` first), or None."""
     import shutil
 
@@ -546,7 +635,7 @@ def _png_complete(path: Path) -> bool:
         return False
 
 
-def _run_browser(cmd: list[str], png: Path, *, deadline_s: float, settle_s: float) -> tuple[Optional[int], str]:
+def _run_browser(cmd: list[str], png: Path, *, deadline_s: float, settle_s: float) -> tuple[int | None, str]:
     """Run ``cmd`` (headless Chromium writing ``png``) in its own process group; return (its exit code, or None
     when it had to be killed; the last lines of its stderr). Chromium with ``--virtual-time-budget`` on a page with
     an open websocket (the viewer's) sometimes writes the screenshot and then never exits: once a whole image has
@@ -558,8 +647,9 @@ def _run_browser(cmd: list[str], png: Path, *, deadline_s: float, settle_s: floa
     import tempfile
 
     with tempfile.TemporaryFile() as err:
-        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True
+        )
         start, written_at = time.monotonic(), None
         try:
             while proc.poll() is None and time.monotonic() - start < deadline_s:
@@ -580,9 +670,17 @@ def _run_browser(cmd: list[str], png: Path, *, deadline_s: float, settle_s: floa
     return (None if killed else proc.returncode), tail
 
 
-def screenshot(url: str, path, *, size: tuple[int, int] = (1280, 800), wait_ms: int = 8000,
-               browser: Optional[str] = None, timeout: float = 30.0, blank_retries: int = 2,
-               settle_s: float = 3.0) -> Path:
+def screenshot(
+    url: str,
+    path,
+    *,
+    size: tuple[int, int] = (1280, 800),
+    wait_ms: int = 8000,
+    browser: str | None = None,
+    timeout: float = 30.0,
+    blank_retries: int = 2,
+    settle_s: float = 3.0,
+) -> Path:
     """Open ``url`` in headless Chromium (software WebGL, no network beyond ``url``, a fresh profile) and save a
     PNG screenshot of ``size`` (width, height) to ``path`` after ``wait_ms`` of (virtual) time.
 
@@ -604,17 +702,31 @@ def screenshot(url: str, path, *, size: tuple[int, int] = (1280, 800), wait_ms: 
     path.parent.mkdir(parents=True, exist_ok=True)
     failures, taken = [], False
     for attempt in range(int(blank_retries) + 1):
-        wait = int(wait_ms) * 2 ** attempt
+        wait = int(wait_ms) * 2**attempt
         # each attempt writes beside ``path`` and is moved there only once whole, so a failed attempt neither
         # leaves a partial file nor removes the image of an earlier (blank) one
         shot = path.with_name(f".{path.stem}.attempt{attempt}{path.suffix}")
         shot.unlink(missing_ok=True)
         with tempfile.TemporaryDirectory(prefix="ttsa3r-chromium-") as profile:
-            cmd = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
-                   "--disable-quic", "--disable-dev-shm-usage", "--no-first-run", "--disable-background-networking",
-                   "--disable-component-update", "--disable-sync", "--hide-scrollbars", f"--user-data-dir={profile}",
-                   f"--window-size={int(size[0])},{int(size[1])}", f"--virtual-time-budget={wait}",
-                   f"--screenshot={shot}", url]
+            cmd = [
+                browser,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--enable-unsafe-swiftshader",
+                "--disable-quic",
+                "--disable-dev-shm-usage",
+                "--no-first-run",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--hide-scrollbars",
+                f"--user-data-dir={profile}",
+                f"--window-size={int(size[0])},{int(size[1])}",
+                f"--virtual-time-budget={wait}",
+                f"--screenshot={shot}",
+                url,
+            ]
             deadline = float(timeout) + wait / 1000.0
             rc, tail = _run_browser(cmd, shot, deadline_s=deadline, settle_s=float(settle_s))
         if not _png_complete(shot):

@@ -6,12 +6,30 @@ data layouts), monodepth (the single-image benchmark's layouts), dumps (the offi
 """
 
 from .depth_metrics import align_depth, average_frames, average_sequences, monodepth_metrics
-from .pose_metrics import (PoseResult, evaluate_poses, mean_over_sequences, solve_pose, umeyama_alignment,
-                           weighted_procrustes)
+from .pose_metrics import (
+    PoseResult,
+    evaluate_poses,
+    mean_over_sequences,
+    solve_pose,
+    umeyama_alignment,
+    weighted_procrustes,
+)
 from .recon_metrics import accuracy, completion, icp_point_to_point, mean_over_scenes, official_prealign
 
 __all__ = [
-    "align_depth", "average_sequences", "monodepth_metrics", "average_frames",
-    "PoseResult", "evaluate_poses", "mean_over_sequences", "umeyama_alignment", "solve_pose", "weighted_procrustes",
-    "accuracy", "completion", "icp_point_to_point", "mean_over_scenes", "official_prealign",
+    "align_depth",
+    "average_sequences",
+    "monodepth_metrics",
+    "average_frames",
+    "PoseResult",
+    "evaluate_poses",
+    "mean_over_sequences",
+    "umeyama_alignment",
+    "solve_pose",
+    "weighted_procrustes",
+    "accuracy",
+    "completion",
+    "icp_point_to_point",
+    "mean_over_scenes",
+    "official_prealign",
 ]

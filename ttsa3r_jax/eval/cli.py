@@ -13,13 +13,12 @@ import sys
 from pathlib import Path
 
 from .. import provenance
+from ..core.gates import RULES
 from ..errors import UserError
-from ..gates import RULES
 from . import protocols as P
-from . import report
-from . import runner
+from . import report, runner
 from .depth_metrics import ALIGN_MODES
-from .runner import EvalConfig, TASKS, TASK_DATASETS, expand_settings
+from .runner import TASK_DATASETS, TASKS, EvalConfig, expand_settings
 
 DEFAULT_UPDATES = ("cut3r", "ttt3r", "ttsa3r")
 ERROR_PREFIX = "ttsa3r: error: "
@@ -44,62 +43,126 @@ def add_eval_parser(subparsers) -> argparse.ArgumentParser:
     """Register `eval` on an argparse subparsers object; returns the new parser (func=run_eval set)."""
     all_datasets = sorted({d for ds in TASK_DATASETS.values() for d in ds})
     p = subparsers.add_parser(
-        "eval", help="run an official benchmark protocol and write paper-style tables",
+        "eval",
+        help="run an official benchmark protocol and write paper-style tables",
         description="Evaluate update rules on a benchmark with the official CUT3R/TTT3R/TTSA3R protocol. "
-                    "Datasets per task: " + "; ".join(f"{t}: {', '.join(d)}" for t, d in TASK_DATASETS.items()))
+        "Datasets per task: " + "; ".join(f"{t}: {', '.join(d)}" for t, d in TASK_DATASETS.items()),
+    )
     p.add_argument("task", choices=TASKS, help="benchmark family")
     p.add_argument("--dataset", required=True, choices=all_datasets, help="benchmark dataset")
     p.add_argument("--root", required=True, help="dataset folder in the official prepared layout")
     p.add_argument("--checkpoint", required=True, help="official .pth checkpoint or converted directory")
-    p.add_argument("--update", action="append", metavar="RULE[,RULE]",
-                   help=f"update rule(s), repeatable or comma-separated (default: {','.join(DEFAULT_UPDATES)})")
-    p.add_argument("--tau", action="append", metavar="TAU[,TAU]",
-                   help="TAUM threshold(s) for ttsa3r/taum, repeatable or comma-separated (default 1.5)")
+    p.add_argument(
+        "--update",
+        action="append",
+        metavar="RULE[,RULE]",
+        help=f"update rule(s), repeatable or comma-separated (default: {','.join(DEFAULT_UPDATES)})",
+    )
+    p.add_argument(
+        "--tau",
+        action="append",
+        metavar="TAU[,TAU]",
+        help="TAUM threshold(s) for ttsa3r/taum, repeatable or comma-separated (default 1.5)",
+    )
     p.add_argument("--size", type=int, default=512, help="model input size (512 or 224; default 512)")
     p.add_argument("--out", default=None, help="output folder (default eval_results/<task>_<dataset>)")
     p.add_argument("--reset-every", type=int, default=None, help="reset state every N frames, for every setting")
     p.add_argument("--max-sequences", type=int, default=None, help="evaluate only the first N sequences")
     p.add_argument("--sequences", action="append", metavar="NAME[,NAME]", help="evaluate only these sequences")
-    p.add_argument("--max-frames", type=int, default=None,
-                   help="cap frames per clip (recon: the protocol's max_frames; elsewhere a recorded deviation)")
+    p.add_argument(
+        "--max-frames",
+        type=int,
+        default=None,
+        help="cap frames per clip (recon: the protocol's max_frames; elsewhere a recorded deviation)",
+    )
     p.add_argument("--align", choices=ALIGN_MODES, default="scale", help="video-depth alignment (default scale)")
-    p.add_argument("--no-sweep", action="store_true",
-                   help="run each setting with its own reconstruct call instead of one shared-encoder sweep")
-    p.add_argument("--batch-sequences", type=int, default=1, metavar="N",
-                   help="video_depth/pose: N sequences per batched reconstruct call, split over the devices "
-                        "(ttsa3r_jax.sharding; default 1: one call per sequence)")
-    p.add_argument("--pose-decimals", type=int, default=6,
-                   help="round per-sequence pose metrics before averaging (official 6; -1: full precision)")
-    p.add_argument("--solve-pose", action="store_true",
-                   help="pose: replace the pose head's camera by the weighted Procrustes fit of the self-view "
-                        "points onto the world points (official relpose --solve_pose)")
-    p.add_argument("--pose-eval-stride", type=int, default=1, metavar="K",
-                   help="pose: evaluate every K-th prepared frame and GT pose (official --pose_eval_stride; "
-                        "default 1)")
-    p.add_argument("--revisit", type=int, default=1, metavar="R",
-                   help="feed every clip R times and score the last pass (official --revisit; default 1)")
-    p.add_argument("--freeze", action="store_true",
-                   help="with --revisit > 1: no state update after the first pass (official --freeze_state)")
-    p.add_argument("--dump", action="store_true",
-                   help="also write the per-sequence prediction files of the official eval scripts "
-                        "(pred_traj.txt, pred_focal.txt, pred_intrinsics.txt, depth .npy) under "
-                        "<out>/predictions/<setting>/ (layout: ttsa3r_jax/eval/README.md)")
+    p.add_argument(
+        "--no-sweep",
+        action="store_true",
+        help="run each setting with its own reconstruct call instead of one shared-encoder sweep",
+    )
+    p.add_argument(
+        "--batch-sequences",
+        type=int,
+        default=1,
+        metavar="N",
+        help="video_depth/pose: N sequences per batched reconstruct call, split over the devices "
+        "(ttsa3r_jax.sharding; default 1: one call per sequence)",
+    )
+    p.add_argument(
+        "--pose-decimals",
+        type=int,
+        default=6,
+        help="round per-sequence pose metrics before averaging (official 6; -1: full precision)",
+    )
+    p.add_argument(
+        "--solve-pose",
+        action="store_true",
+        help="pose: replace the pose head's camera by the weighted Procrustes fit of the self-view "
+        "points onto the world points (official relpose --solve_pose)",
+    )
+    p.add_argument(
+        "--pose-eval-stride",
+        type=int,
+        default=1,
+        metavar="K",
+        help="pose: evaluate every K-th prepared frame and GT pose (official --pose_eval_stride; default 1)",
+    )
+    p.add_argument(
+        "--revisit",
+        type=int,
+        default=1,
+        metavar="R",
+        help="feed every clip R times and score the last pass (official --revisit; default 1)",
+    )
+    p.add_argument(
+        "--freeze",
+        action="store_true",
+        help="with --revisit > 1: no state update after the first pass (official --freeze_state)",
+    )
+    p.add_argument(
+        "--dump",
+        action="store_true",
+        help="also write the per-sequence prediction files of the official eval scripts "
+        "(pred_traj.txt, pred_focal.txt, pred_intrinsics.txt, depth .npy) under "
+        "<out>/predictions/<setting>/ (layout: ttsa3r_jax/eval/README.md)",
+    )
     g = p.add_argument_group("3D reconstruction")
-    g.add_argument("--recon-protocol", choices=("cut3r", "ttt3r"), default="cut3r",
-                   help="cut3r/ttsa3r launch (kf_every 200, NRGBD 500) or ttt3r (kf_every 2, max_frames 200)")
+    g.add_argument(
+        "--recon-protocol",
+        choices=("cut3r", "ttt3r"),
+        default="cut3r",
+        help="cut3r/ttsa3r launch (kf_every 200, NRGBD 500) or ttt3r (kf_every 2, max_frames 200)",
+    )
     g.add_argument("--kf-every", type=int, default=None, help="override the keyframe stride")
     g.add_argument("--crop", type=int, default=None, help="override the 224 centre crop (recorded deviation)")
     g.add_argument("--icp-threshold", type=float, default=None, help="override the ICP threshold (0.1)")
-    g.add_argument("--icp-backend", choices=("auto", "open3d", "numpy"), default="auto",
-                   help="ICP/normal backend: open3d when importable (auto), or the numpy fallback")
+    g.add_argument(
+        "--icp-backend",
+        choices=("auto", "open3d", "numpy"),
+        default="auto",
+        help="ICP/normal backend: open3d when importable (auto), or the numpy fallback",
+    )
     g = p.add_argument_group("long sequences")
-    g.add_argument("--lengths", action="append", metavar="L[,L]",
-                   help="sequence lengths (default: the official list of the dataset)")
-    g.add_argument("--reset-baseline", type=int, default=P.RESET_EVERY,
-                   help=f"add a reset baseline row resetting every N frames (default {P.RESET_EVERY}; 0: none)")
+    g.add_argument(
+        "--lengths",
+        action="append",
+        metavar="L[,L]",
+        help="sequence lengths (default: the official list of the dataset)",
+    )
+    g.add_argument(
+        "--reset-baseline",
+        type=int,
+        default=P.RESET_EVERY,
+        help=f"add a reset baseline row resetting every N frames (default {P.RESET_EVERY}; 0: none)",
+    )
     g.add_argument("--reset-baseline-update", default="cut3r", help="update rule of the reset baseline (cut3r)")
-    g.add_argument("--long-source", choices=("prefix", "folders"), default="prefix",
-                   help="prefix: run the longest clip once and score its prefixes; folders: one run per length")
+    g.add_argument(
+        "--long-source",
+        choices=("prefix", "folders"),
+        default="prefix",
+        help="prefix: run the longest clip once and score its prefixes; folders: one run per length",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run_eval)
     return p
@@ -109,8 +172,10 @@ def config_from_args(args):
     """Validated `EvalConfig` from parsed arguments (ValueError with a one-line message on bad input)."""
 
     if args.dataset not in TASK_DATASETS[args.task]:
-        raise UserError(f"dataset {args.dataset!r} is not a {args.task} benchmark; "
-                         f"expected one of {', '.join(TASK_DATASETS[args.task])}")
+        raise UserError(
+            f"dataset {args.dataset!r} is not a {args.task} benchmark; "
+            f"expected one of {', '.join(TASK_DATASETS[args.task])}"
+        )
     for name in ("size", "reset_every", "max_sequences", "max_frames", "kf_every", "crop"):
         v = getattr(args, name)
         if v is not None and v < 1:
@@ -141,16 +206,33 @@ def config_from_args(args):
     if args.reset_baseline_update not in RULES:
         raise UserError(f"unknown --reset-baseline-update {args.reset_baseline_update!r}; valid: {', '.join(RULES)}")
     return EvalConfig(
-        task=args.task, dataset=args.dataset, root=args.root, checkpoint=args.checkpoint,
-        settings=expand_settings(updates, taus, args.reset_every), size=args.size, align=args.align,
-        max_sequences=args.max_sequences, sequences=_split(args.sequences, str, "--sequences") or None,
-        max_frames=args.max_frames, sweep=not args.no_sweep, recon_protocol=args.recon_protocol,
-        kf_every=args.kf_every, recon_crop=args.crop, icp_threshold=args.icp_threshold,
-        icp_backend=args.icp_backend, pose_decimals=None if args.pose_decimals < 0 else args.pose_decimals,
-        lengths=lengths, reset_baseline=args.reset_baseline or None,
-        reset_baseline_update=args.reset_baseline_update, long_source=args.long_source, progress=not args.quiet,
-        batch_sequences=args.batch_sequences, solve_pose=args.solve_pose,
-        pose_eval_stride=args.pose_eval_stride, revisit=args.revisit, freeze=args.freeze,
+        task=args.task,
+        dataset=args.dataset,
+        root=args.root,
+        checkpoint=args.checkpoint,
+        settings=expand_settings(updates, taus, args.reset_every),
+        size=args.size,
+        align=args.align,
+        max_sequences=args.max_sequences,
+        sequences=_split(args.sequences, str, "--sequences") or None,
+        max_frames=args.max_frames,
+        sweep=not args.no_sweep,
+        recon_protocol=args.recon_protocol,
+        kf_every=args.kf_every,
+        recon_crop=args.crop,
+        icp_threshold=args.icp_threshold,
+        icp_backend=args.icp_backend,
+        pose_decimals=None if args.pose_decimals < 0 else args.pose_decimals,
+        lengths=lengths,
+        reset_baseline=args.reset_baseline or None,
+        reset_baseline_update=args.reset_baseline_update,
+        long_source=args.long_source,
+        progress=not args.quiet,
+        batch_sequences=args.batch_sequences,
+        solve_pose=args.solve_pose,
+        pose_eval_stride=args.pose_eval_stride,
+        revisit=args.revisit,
+        freeze=args.freeze,
     )
 
 
@@ -180,8 +262,9 @@ def run_eval(args) -> int:
         out = Path(args.out) if args.out else Path("eval_results") / f"{cfg.task}_{cfg.dataset}"
         report.check_out_dir(out)
         if not Path(cfg.checkpoint).exists():
-            raise FileNotFoundError(f"no checkpoint at {cfg.checkpoint} (expected an official .pth file or a "
-                                    "converted directory)")
+            raise FileNotFoundError(
+                f"no checkpoint at {cfg.checkpoint} (expected an official .pth file or a converted directory)"
+            )
         dump = report.dump_staging(out) if getattr(args, "dump", False) else None
         try:
             cfg.dump_dir = None if dump is None else str(dump)

@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..errors import UserError
 from . import protocols as P
 from .depth_metrics import SINTEL_TAG, read_bonn_depth, read_kitti_depth, read_sintel_depth
 from .pose_metrics import tum_to_c2w
-from ..errors import UserError
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 
@@ -213,7 +213,9 @@ def load_scannet(root, num_frames: int = 90) -> list[EvalSequence]:
     return out
 
 
-SEVEN_SCENES_LAYOUT = "<root>/<scene>/TestSplit.txt + <root>/<scene>/seq-XX/frame-XXXXXX.{color.png,depth.proj.png,pose.txt}"
+SEVEN_SCENES_LAYOUT = (
+    "<root>/<scene>/TestSplit.txt + <root>/<scene>/seq-XX/frame-XXXXXX.{color.png,depth.proj.png,pose.txt}"
+)
 
 
 def _intrinsics(fx, fy, cx, cy) -> np.ndarray:
@@ -231,17 +233,21 @@ def load_7scenes(root, kf_every: int = 200, max_frames: int | None = None, split
     for scene in _subdirs(root):
         lines = _need_file(root / scene / split_file, SEVEN_SCENES_LAYOUT).read_text().splitlines()
         for line in filter(str.strip, lines):
-            seq_dir = _need_dir(root / scene / f"seq-{''.join(filter(str.isdigit, line)).zfill(2)}", SEVEN_SCENES_LAYOUT)
+            seq_dir = _need_dir(
+                root / scene / f"seq-{''.join(filter(str.isdigit, line)).zfill(2)}", SEVEN_SCENES_LAYOUT
+            )
             n = sum("color" in name for name in os.listdir(seq_dir))
             ids = [f"{i:06d}" for i in range(n)][::kf_every][:max_frames]
             c2w = np.stack([np.loadtxt(seq_dir / f"frame-{i}.pose.txt") for i in ids]) if ids else np.zeros((0, 4, 4))
-            out.append(EvalSequence(
-                f"{scene}/{seq_dir.name}",
-                [str(seq_dir / f"frame-{i}.color.png") for i in ids],
-                [str(seq_dir / f"frame-{i}.depth.proj.png") for i in ids],
-                c2w=c2w.astype(np.float32).astype(np.float64),
-                intrinsics=k,
-            ))
+            out.append(
+                EvalSequence(
+                    f"{scene}/{seq_dir.name}",
+                    [str(seq_dir / f"frame-{i}.color.png") for i in ids],
+                    [str(seq_dir / f"frame-{i}.depth.proj.png") for i in ids],
+                    c2w=c2w.astype(np.float32).astype(np.float64),
+                    intrinsics=k,
+                )
+            )
     return out
 
 
@@ -276,14 +282,16 @@ def load_nrgbd(root, kf_every: int = 500, max_frames: int | None = None) -> list
         sel = [int(i) for i in ids]
         c2w = poses[sel].copy()
         c2w[:, :, 1:3] *= -1.0  # OpenGL -> OpenCV camera axes
-        out.append(EvalSequence(
-            scene,
-            [str(img_dir / f"img{i}.png") for i in ids],
-            [str(root / scene / "depth" / f"depth{i}.png") for i in ids],
-            c2w=c2w.astype(np.float64),
-            intrinsics=k,
-            pose_valid=valid[sel],
-        ))
+        out.append(
+            EvalSequence(
+                scene,
+                [str(img_dir / f"img{i}.png") for i in ids],
+                [str(root / scene / "depth" / f"depth{i}.png") for i in ids],
+                c2w=c2w.astype(np.float64),
+                intrinsics=k,
+                pose_valid=valid[sel],
+            )
+        )
     return out
 
 

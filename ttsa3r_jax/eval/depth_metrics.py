@@ -25,11 +25,12 @@ thread count. With that one sum replaced by a float64 one, torch's loop gives ou
 from __future__ import annotations
 
 import functools
-from typing import Iterable, Mapping
+from collections.abc import Iterable, Mapping
 
 import cv2
 import numpy as np
 from PIL import Image
+
 from ..errors import UserError
 
 ALIGN_MODES = ("scale", "scale&shift", "metric")
@@ -101,9 +102,7 @@ def resize_to_gt(pred_seq, height: int, width: int) -> np.ndarray:
     pred_seq = np.asarray(pred_seq)
     if pred_seq.dtype not in (np.float32, np.float64):
         pred_seq = pred_seq.astype(np.float32)
-    return np.stack(
-        [cv2.resize(f, (width, height), interpolation=cv2.INTER_CUBIC) for f in pred_seq], axis=0
-    )
+    return np.stack([cv2.resize(f, (width, height), interpolation=cv2.INTER_CUBIC) for f in pred_seq], axis=0)
 
 
 def _irls_scale(p: np.ndarray, g: np.ndarray, iters: int = 10, min_scale: float = 1e-3):
@@ -125,7 +124,7 @@ def _fit_bucket(n: int) -> int:
     return max(4096, 1 << (int(n) - 1).bit_length())
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _adam_l1_fitter(lr: float, max_iters: int, tol: float, param_dtype: str, loss_dtype: str):
     """Jitted Adam L1 fit; built and called under `jax.enable_x64` so float64 is honoured."""
     import jax
@@ -343,12 +342,12 @@ def _monodepth_metrics_on(p: np.ndarray, g: np.ndarray) -> dict:
     """The official metric block on valid pixels, dtype for dtype: terms in the promoted dtype of (p, g),
     the delta ratios' booleans averaged as float32 (torch's ``.float().mean()``)."""
     diff = p - g
-    out = {"Abs Rel": _mean(np.abs(diff) / g), "Sq Rel": _mean(diff ** 2 / g)}
-    out["RMSE"] = np.sqrt(_mean(diff ** 2))
+    out = {"Abs Rel": _mean(np.abs(diff) / g), "Sq Rel": _mean(diff**2 / g)}
+    out["RMSE"] = np.sqrt(_mean(diff**2))
     pc = np.maximum(p, p.dtype.type(1e-5))
     out["Log RMSE"] = np.sqrt(_mean((np.log(pc) - np.log(g)) ** 2))
     ratio = np.maximum(pc / g, g / pc)
-    for key, thr in zip(METRIC_KEYS[4:], (1.0, 1.25, 1.25 ** 2, 1.25 ** 3)):
+    for key, thr in zip(METRIC_KEYS[4:], (1.0, 1.25, 1.25**2, 1.25**3)):
         out[key] = np.float32(np.count_nonzero(ratio < thr)) / np.float32(ratio.size)
     return {k: float(v) for k, v in out.items()}
 

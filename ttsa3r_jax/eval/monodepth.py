@@ -52,23 +52,39 @@ def load_monodepth(dataset: str, root, sequences=None) -> list[DS.EvalSequence]:
     if dataset == "sintel":
         final = DS._need_dir(root / "training" / "final", SINTEL_LAYOUT)
         names = list(sequences) if sequences else DS._subdirs(final)
-        return [_pair(s, DS._list(DS._need_dir(final / s, SINTEL_LAYOUT), (".png",)),
-                      DS._list(DS._need_dir(root / "training" / "depth" / s, SINTEL_LAYOUT), (".dpt",)))
-                for s in names]
+        return [
+            _pair(
+                s,
+                DS._list(DS._need_dir(final / s, SINTEL_LAYOUT), (".png",)),
+                DS._list(DS._need_dir(root / "training" / "depth" / s, SINTEL_LAYOUT), (".dpt",)),
+            )
+            for s in names
+        ]
     if dataset == "bonn":
         out = []
-        for s in (list(sequences) if sequences else P.BONN_SEQUENCES):
+        for s in list(sequences) if sequences else P.BONN_SEQUENCES:
             base = DS._need_dir(root / "rgbd_bonn_dataset" / f"rgbd_bonn_{s}", BONN_LAYOUT)
-            out.append(_pair(s, DS._list(DS._need_dir(base / "rgb_110", BONN_LAYOUT), (".png",)),
-                             DS._list(DS._need_dir(base / "depth_110", BONN_LAYOUT), (".png",))))
+            out.append(
+                _pair(
+                    s,
+                    DS._list(DS._need_dir(base / "rgb_110", BONN_LAYOUT), (".png",)),
+                    DS._list(DS._need_dir(base / "depth_110", BONN_LAYOUT), (".png",)),
+                )
+            )
         return out
     if dataset == "kitti":
         base = DS._need_dir(root / "depth_selection" / "val_selection_cropped", KITTI_LAYOUT)
         img_root = DS._need_dir(base / "image_gathered", KITTI_LAYOUT)
         gt_root = DS._need_dir(base / "groundtruth_depth_gathered", KITTI_LAYOUT)
         names = list(sequences) if sequences else DS._subdirs(img_root)
-        return [_pair(d, DS._list(DS._need_dir(img_root / d, KITTI_LAYOUT), (".png",)),
-                      DS._list(DS._need_dir(gt_root / d, KITTI_LAYOUT), (".png",))) for d in names]
+        return [
+            _pair(
+                d,
+                DS._list(DS._need_dir(img_root / d, KITTI_LAYOUT), (".png",)),
+                DS._list(DS._need_dir(gt_root / d, KITTI_LAYOUT), (".png",)),
+            )
+            for d in names
+        ]
     raise UserError(f"no monodepth benchmark {dataset!r}; expected one of {', '.join(MONODEPTH_CAPS)}")
 
 
@@ -84,7 +100,6 @@ def preprocess_no_crop(image, size: int = OFFICIAL_SIZE, square_ok: bool = False
     side, then a LANCZOS resize (not a crop) to the crop box's size. (H, W, 3) float32 in [-1, 1]."""
     import PIL.Image
     from PIL.ImageOps import exif_transpose
-
 
     with PIL.Image.open(image) as opened:
         opened.load()
@@ -113,22 +128,28 @@ def protocol_record(cfg, num_frames: int) -> dict:
     record = {
         "protocol": f"CUT3R eval/monodepth ({cfg.dataset})",
         "input": "each image alone (a sequence of one); long side resized to the input size, then resized "
-                 "(LANCZOS) to multiples of 16 instead of cropped (official load_images_for_eval, crop=False)",
+        "(LANCZOS) to multiples of 16 instead of cropped (official load_images_for_eval, crop=False)",
         "alignment": "per frame: median(gt) / median(pred) over valid pixels (torch's lower median)",
         "gt_valid_mask": "gt > 0" + (f" and gt < {max_depth:g}" if max_depth is not None else ""),
         "pred_clip_after_alignment": clip,
         "pred_resize_to_gt": "OpenCV INTER_CUBIC, always",
-        "gt_dtype": {"nyu": "as stored in the .npy (float32)", "sintel": "float32 (.dpt)",
-                     "bonn": "float64 (PNG / 5000)", "kitti": "float64 (PNG / 256)"}[cfg.dataset],
+        "gt_dtype": {
+            "nyu": "as stored in the .npy (float32)",
+            "sintel": "float32 (.dpt)",
+            "bonn": "float64 (PNG / 5000)",
+            "kitti": "float64 (PNG / 256)",
+        }[cfg.dataset],
         "frame_average": "every metric weighted by the frame's valid pixel count (np.average), over all frames",
         "prediction": "depth = z of pts3d_in_self_view",
         "update_rules": "a single view is decoded from the initial state and every rule writes a first view "
-                        "whole (rate 1), so every update rule gives the same depth, with --revisit too",
+        "whole (rate 1), so every update rule gives the same depth, with --revisit too",
         "num_frames": num_frames,
     }
     if cfg.dataset == "sintel":
-        record["sequences"] = ("every folder under training/final (the official launch sets full_seq for Sintel; "
-                               "eval_metrics.py then scores every .dpt)")
+        record["sequences"] = (
+            "every folder under training/final (the official launch sets full_seq for Sintel; "
+            "eval_metrics.py then scores every .dpt)"
+        )
     if cfg.size != OFFICIAL_SIZE:
         record["deviation_size"] = f"input size {cfg.size} instead of the official {OFFICIAL_SIZE}"
     return record

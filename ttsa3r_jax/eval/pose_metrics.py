@@ -9,8 +9,8 @@ quaternions on both sides, as they do officially via the TUM format.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 

@@ -7,11 +7,24 @@ the `run*.sh` scripts and TTT3R's `datasets_preprocess/long_prepare_*.py`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 from ..errors import UserError
 
 SINTEL_SEQUENCES = (
-    "alley_2", "ambush_4", "ambush_5", "ambush_6", "cave_2", "cave_4", "market_2",
-    "market_5", "market_6", "shaman_3", "sleeping_1", "sleeping_2", "temple_2", "temple_3",
+    "alley_2",
+    "ambush_4",
+    "ambush_5",
+    "ambush_6",
+    "cave_2",
+    "cave_4",
+    "market_2",
+    "market_5",
+    "market_6",
+    "shaman_3",
+    "sleeping_1",
+    "sleeping_2",
+    "temple_2",
+    "temple_3",
 )
 BONN_SEQUENCES = ("balloon2", "crowd2", "crowd3", "person_tracking2", "synchronous")
 
@@ -108,7 +121,9 @@ NRGBD_INTRINSICS = (554.2562584220408, 554.2562584220408, 320.0, 240.0)
 def long_depth_protocol(name: str, length: int) -> DepthProtocol:
     """Long-sequence video depth (TTT3R): Bonn frames [30:30+L], KITTI first L frames, stride 1."""
     if name == "bonn":
-        return DepthProtocol(f"bonn_s1_{length}", 70.0, None, FrameSelection(start=30, num_frames=length), BONN_SEQUENCES)
+        return DepthProtocol(
+            f"bonn_s1_{length}", 70.0, None, FrameSelection(start=30, num_frames=length), BONN_SEQUENCES
+        )
     if name == "kitti":
         return DepthProtocol(f"kitti_s1_{length}", None, None, FrameSelection(num_frames=length), None)
     raise UserError(f"no long depth protocol for {name!r}; expected 'bonn' or 'kitti'")

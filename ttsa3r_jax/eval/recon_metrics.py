@@ -15,10 +15,11 @@ backends, as open3d leaves it; the metric uses |dot|, so orientation never matte
 
 from __future__ import annotations
 
-from typing import Iterable, Mapping
+from collections.abc import Iterable, Mapping
 
 import numpy as np
 from scipy.spatial import cKDTree
+
 from ..errors import UserError
 
 _O3D_STATE: dict = {}
@@ -34,6 +35,7 @@ def _open3d():
         except (ImportError, OSError):  # OSError: missing system libraries such as libusb
             _O3D_STATE["mod"] = None
     return _O3D_STATE["mod"]
+
 
 RECON_KEYS = ("acc", "acc_med", "comp", "comp_med", "nc1", "nc1_med", "nc2", "nc2_med", "nc", "nc_med")
 
@@ -253,9 +255,16 @@ def recon_metrics(pred_points, gt_points, *, icp_threshold: float | None = 0.1, 
     acc, acc_med, nc1, nc1_med = accuracy(gt, pred, n_gt, n_pred)
     comp, comp_med, nc2, nc2_med = completion(gt, pred, n_gt, n_pred)
     return dict(
-        acc=acc, acc_med=acc_med, comp=comp, comp_med=comp_med,
-        nc1=nc1, nc1_med=nc1_med, nc2=nc2, nc2_med=nc2_med,
-        nc=(nc1 + nc2) / 2, nc_med=(nc1_med + nc2_med) / 2,
+        acc=acc,
+        acc_med=acc_med,
+        comp=comp,
+        comp_med=comp_med,
+        nc1=nc1,
+        nc1_med=nc1_med,
+        nc2=nc2,
+        nc2_med=nc2_med,
+        nc=(nc1 + nc2) / 2,
+        nc_med=(nc1_med + nc2_med) / 2,
         icp_transform=transform,
     )
 

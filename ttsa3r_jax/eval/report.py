@@ -16,9 +16,9 @@ import platform
 import shutil
 import sys
 import tempfile
-from datetime import datetime, timezone
+from collections.abc import Sequence
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -26,11 +26,27 @@ from .. import provenance
 from .runner import EvalResult
 
 # Which way is better, for the arrows of the markdown header.
-LOWER_IS_BETTER = {"Abs Rel", "Sq Rel", "RMSE", "Log RMSE", "ate", "rpe_trans", "rpe_rot",
-                   "acc", "acc_med", "comp", "comp_med"}
+LOWER_IS_BETTER = {
+    "Abs Rel",
+    "Sq Rel",
+    "RMSE",
+    "Log RMSE",
+    "ate",
+    "rpe_trans",
+    "rpe_rot",
+    "acc",
+    "acc_med",
+    "comp",
+    "comp_med",
+}
 SETTING_COLS = ("setting", "update", "tau", "reset_every")
-TITLES = {"video_depth": "Video depth", "monodepth": "Single-image depth", "pose": "Camera pose",
-          "recon": "3D reconstruction", "long": "Long sequences"}
+TITLES = {
+    "video_depth": "Video depth",
+    "monodepth": "Single-image depth",
+    "pose": "Camera pose",
+    "recon": "3D reconstruction",
+    "long": "Long sequences",
+}
 
 
 def device_info() -> list[str]:
@@ -41,10 +57,12 @@ def device_info() -> list[str]:
 def build_run_info(result: EvalResult, checkpoint: str, sha256: str, command: Sequence[str] | None = None) -> dict:
     """The full record written to run_info.json (and summarised in the results.md header)."""
     return {
-        "task": result.task, "dataset": result.dataset,
-        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "task": result.task,
+        "dataset": result.dataset,
+        "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "command": list(command) if command is not None else sys.argv,
-        "checkpoint": str(checkpoint), "checkpoint_sha256": sha256,
+        "checkpoint": str(checkpoint),
+        "checkpoint_sha256": sha256,
         "protocol": result.protocol,
         "timing": result.timing,
         "software": provenance.software_versions(),
@@ -129,8 +147,10 @@ def results_tables(result: EvalResult) -> str:
     if result.task != "long":
         extra = [c for c in ("num_sequences", "num_frames", "skipped") if any(c in r for r in result.rows)]
         header = ["Method"] + [_header_name(k) for k in result.metric_keys] + extra
-        body = [[r["setting"]] + [_fmt(r.get(k)) for k in result.metric_keys] + [_fmt(r.get(c)) for c in extra]
-                for r in result.rows]
+        body = [
+            [r["setting"]] + [_fmt(r.get(k)) for k in result.metric_keys] + [_fmt(r.get(c)) for c in extra]
+            for r in result.rows
+        ]
         text = markdown_table(header, body)
         notes = [f"- {r['setting']}: {r['note']}" for r in result.rows if r.get("note")]
         return text + ("\n\n" + "\n".join(notes) if notes else "")
@@ -154,12 +174,18 @@ def markdown_report(result: EvalResult, info: dict) -> str:
     lines.append(f"- checkpoint: `{info['checkpoint']}` (sha256 `{info['checkpoint_sha256']}`)")
     lines.append("- devices: " + ", ".join(info["devices"]))
     sw = info["software"]
-    lines.append("- software: " + ", ".join(f"{k} {v}" for k, v in sw.items() if v is not None)
-                 + "; absent: " + (", ".join(k for k, v in sw.items() if v is None) or "none"))
-    lines.append(f"- throughput: {_fmt(t.get('fps'), 2)} frames/s over {t.get('frames')} frames "
-                 f"({_fmt(t.get('setting_fps'), 2)} setting-frames/s; first call, compilation included, "
-                 f"{_fmt(t.get('first_call_seconds'), 2)} s; after it {_fmt(t.get('fps_after_first_call'), 2)} "
-                 "frames/s)")
+    lines.append(
+        "- software: "
+        + ", ".join(f"{k} {v}" for k, v in sw.items() if v is not None)
+        + "; absent: "
+        + (", ".join(k for k, v in sw.items() if v is None) or "none")
+    )
+    lines.append(
+        f"- throughput: {_fmt(t.get('fps'), 2)} frames/s over {t.get('frames')} frames "
+        f"({_fmt(t.get('setting_fps'), 2)} setting-frames/s; first call, compilation included, "
+        f"{_fmt(t.get('first_call_seconds'), 2)} s; after it {_fmt(t.get('fps_after_first_call'), 2)} "
+        "frames/s)"
+    )
     lines.append(f"- created: {info['created_utc']}")
     lines += ["", "## Protocol", ""]
     for k, v in result.protocol.items():
@@ -207,8 +233,9 @@ def check_out_dir(out_dir) -> None:
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"output path {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not (out / "run_info.json").is_file():
-        raise FileExistsError(f"output folder {out} is not empty and holds no earlier report (run_info.json); "
-                              "choose another --out")
+        raise FileExistsError(
+            f"output folder {out} is not empty and holds no earlier report (run_info.json); choose another --out"
+        )
 
 
 def dump_staging(out_dir) -> Path:
@@ -234,9 +261,10 @@ def write_report(result: EvalResult, out_dir, info: dict, extra: dict | None = N
         write_csv(tmp / "results.csv", result.rows)
         write_csv(tmp / "per_sequence.csv", result.per_sequence)
         (tmp / "results.md").write_text(markdown_report(result, info), encoding="utf-8")
-        (tmp / "run_info.json").write_text(json.dumps(_json_safe(info), indent=2, default=_json_default,
-                                                      ensure_ascii=False, allow_nan=False),
-                                           encoding="utf-8")
+        (tmp / "run_info.json").write_text(
+            json.dumps(_json_safe(info), indent=2, default=_json_default, ensure_ascii=False, allow_nan=False),
+            encoding="utf-8",
+        )
         if result.task == "long":
             plot_long(result, tmp / "long.png")
         os.chmod(tmp, 0o755)

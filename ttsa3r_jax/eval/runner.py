@@ -12,13 +12,14 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
 from .. import api, sharding  # api.reconstruct looked up at call time (tests spy on it)
+from ..core.gates import DEFAULT_TAU, RULES, check_tau
 from ..errors import UserError
-from ..gates import DEFAULT_TAU, RULES, check_tau
 from ..images import load_images, preprocess_frame
 from ..provenance import load_model_cached  # shared with ttsa3r run
 from . import datasets as DS
@@ -27,8 +28,7 @@ from . import monodepth as MD
 from . import protocols as P
 from .depth_metrics import ALIGN_MODES, METRIC_KEYS, average_frames, average_sequences, depth_metrics, monodepth_metrics
 from .pose_metrics import PoseResult, evaluate_poses, mean_over_sequences, solve_pose
-from .recon_metrics import (RECON_KEYS, has_open3d, mean_over_scenes, official_prealign, recon_metrics,
-                            resolve_backend)
+from .recon_metrics import RECON_KEYS, has_open3d, mean_over_scenes, official_prealign, recon_metrics, resolve_backend
 
 TASKS = ("video_depth", "monodepth", "pose", "recon", "long")
 DEPTH_DATASETS = ("sintel", "bonn", "kitti")
@@ -36,10 +36,19 @@ POSE_DATASETS = ("sintel", "tum", "scannet")
 RECON_DATASETS = ("7scenes", "nrgbd")
 LONG_DATASETS = {"bonn": "depth", "kitti": "depth", "tum": "pose", "scannet": "pose"}
 MONODEPTH_DATASETS = ("nyu", "sintel", "bonn", "kitti")
-TASK_DATASETS = {"video_depth": DEPTH_DATASETS, "monodepth": MONODEPTH_DATASETS, "pose": POSE_DATASETS,
-                 "recon": RECON_DATASETS, "long": tuple(LONG_DATASETS)}
-LONG_LENGTHS = {"bonn": P.BONN_LONG_LENGTHS, "kitti": P.KITTI_LONG_LENGTHS, "tum": P.TUM_LONG_LENGTHS,
-                "scannet": P.SCANNET_LONG_LENGTHS}
+TASK_DATASETS = {
+    "video_depth": DEPTH_DATASETS,
+    "monodepth": MONODEPTH_DATASETS,
+    "pose": POSE_DATASETS,
+    "recon": RECON_DATASETS,
+    "long": tuple(LONG_DATASETS),
+}
+LONG_LENGTHS = {
+    "bonn": P.BONN_LONG_LENGTHS,
+    "kitti": P.KITTI_LONG_LENGTHS,
+    "tum": P.TUM_LONG_LENGTHS,
+    "scannet": P.SCANNET_LONG_LENGTHS,
+}
 TAU_RULES = ("ttsa3r", "taum")  # rules whose rate depends on tau; the others get one row whatever --tau is
 POSE_KEYS = ("ate", "rpe_trans", "rpe_rot")
 DEPTH_KEYS = tuple(METRIC_KEYS)
@@ -71,7 +80,7 @@ def expand_settings(updates: Sequence[str], taus: Sequence[float], reset_every: 
     for u in updates:
         if u not in RULES:
             raise UserError(f"unknown update rule {u!r}; valid names: {', '.join(RULES)}")
-        for tau in (taus if u in TAU_RULES else [None]):
+        for tau in taus if u in TAU_RULES else [None]:
             if tau is not None:
                 check_tau(tau)
             s = Setting(u, None if tau is None else float(tau), reset_every)
@@ -151,11 +160,15 @@ class Timer:
         secs = sum(c[0] for c in self.calls)
         frames = sum(c[1] for c in self.calls)
         setting_frames = sum(c[1] * c[2] for c in self.calls)
-        out = {"model_calls": len(self.calls), "model_seconds": secs, "frames": frames,
-               "setting_frames": setting_frames,
-               "fps": frames / secs if secs > 0 else float("nan"),
-               "setting_fps": setting_frames / secs if secs > 0 else float("nan"),
-               "first_call_seconds": self.calls[0][0] if self.calls else float("nan")}
+        out = {
+            "model_calls": len(self.calls),
+            "model_seconds": secs,
+            "frames": frames,
+            "setting_frames": setting_frames,
+            "fps": frames / secs if secs > 0 else float("nan"),
+            "setting_fps": setting_frames / secs if secs > 0 else float("nan"),
+            "first_call_seconds": self.calls[0][0] if self.calls else float("nan"),
+        }
         warm = self.calls[1:]
         wsecs = sum(c[0] for c in warm)
         out["fps_after_first_call"] = sum(c[1] for c in warm) / wsecs if warm and wsecs > 0 else float("nan")
@@ -170,8 +183,9 @@ def _progress(iterable, enabled: bool, **kw):
     return tqdm(iterable, **kw)
 
 
-def load_frames(paths: Sequence[str], size: int, progress: bool = False, desc: str = "frames",
-                crop: bool = True) -> np.ndarray:
+def load_frames(
+    paths: Sequence[str], size: int, progress: bool = False, desc: str = "frames", crop: bool = True
+) -> np.ndarray:
     """Preprocess a clip frame by frame (same result as `load_images`), with an optional frame progress bar.
 
     ``crop=False``: resized to the crop box's size instead of cropped, as the official ``load_images_for_eval(...,
@@ -190,15 +204,22 @@ def load_frames(paths: Sequence[str], size: int, progress: bool = False, desc: s
     return np.stack(frames)
 
 
-def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequence[str], timer: Timer,
-            sweep: bool = True, **extra) -> list[dict]:
+def predict(
+    model,
+    images: np.ndarray,
+    settings: Sequence[Setting],
+    keys: Sequence[str],
+    timer: Timer,
+    sweep: bool = True,
+    **extra,
+) -> list[dict]:
     """Run every setting on one clip; returns one {key: numpy array} per setting, in `settings` order.
 
     Settings sharing a reset interval go through one `reconstruct_sweep` (encoder once, recurrence vmapped);
     with sweep=False, and for a group of one, each setting is a plain `reconstruct` call. Only the head branches
     that ``keys`` need are computed (poses alone skip every DPT head).
     """
-    from ..gates import DEFAULT_TAU
+    from ..core.gates import DEFAULT_TAU
 
     out: list[dict | None] = [None] * len(settings)
     groups: dict = {}
@@ -212,13 +233,15 @@ def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequen
             taus = [DEFAULT_TAU if settings[i].tau is None else settings[i].tau for i in chunk]
             start = time.perf_counter()
             if len(chunk) > 1:
-                pred = api.reconstruct_sweep(model, images, update=rules, tau=taus, reset_every=reset_every,
-                                         outputs=keys, **extra)
+                pred = api.reconstruct_sweep(
+                    model, images, update=rules, tau=taus, reset_every=reset_every, outputs=keys, **extra
+                )
                 arrays = {k: np.asarray(pred[k]) for k in keys}
                 per = [{k: v[j] for k, v in arrays.items()} for j in range(len(chunk))]
             else:
-                pred = api.reconstruct(model, images, update=rules[0], tau=taus[0], reset_every=reset_every,
-                                  outputs=keys, **extra)
+                pred = api.reconstruct(
+                    model, images, update=rules[0], tau=taus[0], reset_every=reset_every, outputs=keys, **extra
+                )
                 per = [{k: np.asarray(pred[k]) for k in keys}]
             timer.add(time.perf_counter() - start, t, len(chunk))
             del pred
@@ -227,12 +250,20 @@ def predict(model, images: np.ndarray, settings: Sequence[Setting], keys: Sequen
     return out  # type: ignore[return-value]
 
 
-def predict_many(model, clips: Sequence[np.ndarray], settings: Sequence[Setting], keys: Sequence[str],
-                 timer: Timer, sweep: bool = True, mesh=None, **extra) -> list[list[dict]]:
+def predict_many(
+    model,
+    clips: Sequence[np.ndarray],
+    settings: Sequence[Setting],
+    keys: Sequence[str],
+    timer: Timer,
+    sweep: bool = True,
+    mesh=None,
+    **extra,
+) -> list[list[dict]]:
     """`predict` for several clips at once: clips of one frame size go through one batched call per setting
     group (padded to the longest, ``lengths`` per clip), the batch split over ``mesh`` (default: every device of
     this process). Returns, per clip, one {key: array} per setting."""
-    from ..gates import DEFAULT_TAU
+    from ..core.gates import DEFAULT_TAU
 
     mesh = sharding.make_mesh() if mesh is None else mesh
     out: list = [None] * len(clips)
@@ -243,43 +274,61 @@ def predict_many(model, clips: Sequence[np.ndarray], settings: Sequence[Setting]
         lengths = [int(clips[c].shape[0]) for c in members]
         batch = np.zeros((len(members), max(lengths)) + clips[members[0]].shape[1:], np.float32)
         for b, c in enumerate(members):
-            batch[b, :lengths[b]] = clips[c]
+            batch[b, : lengths[b]] = clips[c]
         per_clip: list[list] = [[None] * len(settings) for _ in members]
         groups: dict = {}
         for i, s in enumerate(settings):
             groups.setdefault(s.reset_every, []).append(i)
         for reset_every, idx in groups.items():
-            for chunk in ([idx] if sweep else [[i] for i in idx]):
+            for chunk in [idx] if sweep else [[i] for i in idx]:
                 rules = [settings[i].update for i in chunk]
                 taus = [DEFAULT_TAU if settings[i].tau is None else settings[i].tau for i in chunk]
                 start = time.perf_counter()
                 if len(chunk) > 1:
-                    pred = api.reconstruct_sweep(model, batch, update=rules, tau=taus, reset_every=reset_every,
-                                             outputs=keys, lengths=lengths, mesh=mesh, **extra)
+                    pred = api.reconstruct_sweep(
+                        model,
+                        batch,
+                        update=rules,
+                        tau=taus,
+                        reset_every=reset_every,
+                        outputs=keys,
+                        lengths=lengths,
+                        mesh=mesh,
+                        **extra,
+                    )
                     arrays = {k: np.asarray(pred[k]) for k in keys}  # (K, B, T, ...)
                 else:
-                    pred = api.reconstruct(model, batch, update=rules[0], tau=taus[0], reset_every=reset_every,
-                                       outputs=keys, lengths=lengths, mesh=mesh, **extra)
+                    pred = api.reconstruct(
+                        model,
+                        batch,
+                        update=rules[0],
+                        tau=taus[0],
+                        reset_every=reset_every,
+                        outputs=keys,
+                        lengths=lengths,
+                        mesh=mesh,
+                        **extra,
+                    )
                     arrays = {k: np.asarray(pred[k])[None] for k in keys}
                 timer.add(time.perf_counter() - start, sum(lengths), len(chunk))
                 del pred
                 for j, i in enumerate(chunk):
                     for b in range(len(members)):
-                        per_clip[b][i] = {k: v[j, b, :lengths[b]] for k, v in arrays.items()}
+                        per_clip[b][i] = {k: v[j, b, : lengths[b]] for k, v in arrays.items()}
         for b, c in enumerate(members):
             out[c] = per_clip[b]
     return out
 
 
-def _sequence_batches(seqs: list, cfg: "EvalConfig") -> list:
+def _sequence_batches(seqs: list, cfg: EvalConfig) -> list:
     """The sequences in consecutive groups of ``cfg.batch_sequences`` (one per group by default)."""
     n = cfg.batch_sequences
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise UserError(f"batch_sequences must be an integer >= 1, got {n!r}")
-    return [seqs[i:i + n] for i in range(0, len(seqs), n)]
+    return [seqs[i : i + n] for i in range(0, len(seqs), n)]
 
 
-def _revisit_kw(cfg: "EvalConfig") -> dict:
+def _revisit_kw(cfg: EvalConfig) -> dict:
     """The ``reconstruct`` arguments of --revisit/--freeze (none at their defaults, so any API version works)."""
     revisit, freeze = int(cfg.revisit), bool(cfg.freeze)
     if revisit < 1:
@@ -293,19 +342,21 @@ def _revisit_kw(cfg: "EvalConfig") -> dict:
     from ..api import reconstruct
 
     if "revisit" not in inspect.signature(reconstruct).parameters:
-        raise UserError("--revisit/--freeze need ttsa3r_jax.api.reconstruct(revisit=, freeze=), which this "
-                        "version does not have yet")
+        raise UserError(
+            "--revisit/--freeze need ttsa3r_jax.api.reconstruct(revisit=, freeze=), which this "
+            "version does not have yet"
+        )
     return {"revisit": revisit, "freeze": freeze}
 
 
-def _predict_group(model, images: list, cfg: "EvalConfig", keys, timer, **extra) -> list:
+def _predict_group(model, images: list, cfg: EvalConfig, keys, timer, **extra) -> list:
     extra = extra or _revisit_kw(cfg)
     if cfg.batch_sequences == 1:
         return [predict(model, im, cfg.settings, keys, timer, cfg.sweep, **extra) for im in images]
     return predict_many(model, images, cfg.settings, keys, timer, cfg.sweep, **extra)
 
 
-def _dump_folder(cfg: "EvalConfig", s: Setting):
+def _dump_folder(cfg: EvalConfig, s: Setting):
     """The official ``--output_dir`` of one setting inside the dump folder."""
     from pathlib import Path
 
@@ -313,8 +364,12 @@ def _dump_folder(cfg: "EvalConfig", s: Setting):
 
 
 def _setting_cols(s: Setting) -> dict:
-    return {"setting": s.label, "update": s.update, "tau": "" if s.tau is None else s.tau,
-            "reset_every": "" if s.reset_every is None else s.reset_every}
+    return {
+        "setting": s.label,
+        "update": s.update,
+        "tau": "" if s.tau is None else s.tau,
+        "reset_every": "" if s.reset_every is None else s.reset_every,
+    }
 
 
 def _cap(seqs: list, cfg: EvalConfig) -> list:
@@ -349,10 +404,15 @@ def _clip(seq: DS.EvalSequence, num: int | None, cfg: EvalConfig) -> DS.EvalSequ
     def cut(x):
         return None if x is None else x[:n]
 
-    return dataclasses.replace(seq, image_paths=seq.image_paths[:n], depth_paths=cut(seq.depth_paths),
-                               c2w=cut(seq.c2w), timestamps=cut(seq.timestamps), pose_valid=cut(seq.pose_valid),
-                               intrinsics=seq.intrinsics if seq.intrinsics is None or seq.intrinsics.ndim == 2
-                               else seq.intrinsics[:n])
+    return dataclasses.replace(
+        seq,
+        image_paths=seq.image_paths[:n],
+        depth_paths=cut(seq.depth_paths),
+        c2w=cut(seq.c2w),
+        timestamps=cut(seq.timestamps),
+        pose_valid=cut(seq.pose_valid),
+        intrinsics=seq.intrinsics if seq.intrinsics is None or seq.intrinsics.ndim == 2 else seq.intrinsics[:n],
+    )
 
 
 def _frames_text(sel: P.FrameSelection) -> str:
@@ -363,21 +423,40 @@ def _frames_text(sel: P.FrameSelection) -> str:
 def _base_protocol(cfg: EvalConfig) -> dict:
     resets = sorted({s.reset_every for s in cfg.settings if s.reset_every is not None})
     return {
-        "task": cfg.task, "dataset": cfg.dataset, "root": str(cfg.root), "image_size": cfg.size,
+        "task": cfg.task,
+        "dataset": cfg.dataset,
+        "root": str(cfg.root),
+        "image_size": cfg.size,
         "settings": [s.label for s in cfg.settings],
-        "execution": ("reconstruct_sweep (encoder shared by all settings)" if cfg.sweep
-                      else "one reconstruct call per setting")
-        + (f"; {cfg.batch_sequences} sequences per call (video_depth/pose), batch split over the devices"
-           if cfg.batch_sequences > 1 else ""),
+        "execution": (
+            "reconstruct_sweep (encoder shared by all settings)" if cfg.sweep else "one reconstruct call per setting"
+        )
+        + (
+            f"; {cfg.batch_sequences} sequences per call (video_depth/pose), batch split over the devices"
+            if cfg.batch_sequences > 1
+            else ""
+        ),
         "reset_every": resets[0] if len(resets) == 1 else (resets or None),
-        "reset_pose_after_reset": ("each rule's official path (cut3r/ttt3r: pose_token parameter; "
-                                   "ttsa3r/taum/scum: read from the reset memory)") if resets else "n/a (no resets)",
-        "max_sequences": cfg.max_sequences, "sequences_requested": cfg.sequences,
+        "reset_pose_after_reset": (
+            "each rule's official path (cut3r/ttt3r: pose_token parameter; "
+            "ttsa3r/taum/scum: read from the reset memory)"
+        )
+        if resets
+        else "n/a (no resets)",
+        "max_sequences": cfg.max_sequences,
+        "sequences_requested": cfg.sequences,
         "max_frames_cap": cfg.max_frames,
-        "revisit": (f"each clip fed {cfg.revisit} times, the last pass scored"
-                    + ("; state frozen after the first pass" if cfg.freeze else "")) if cfg.revisit > 1 else 1,
-        "prediction_dumps": (f"{DUMP_FOLDER}/<setting>/ in the official scripts' layout (eval/README.md)"
-                             if cfg.dump_dir is not None else None),
+        "revisit": (
+            f"each clip fed {cfg.revisit} times, the last pass scored"
+            + ("; state frozen after the first pass" if cfg.freeze else "")
+        )
+        if cfg.revisit > 1
+        else 1,
+        "prediction_dumps": (
+            f"{DUMP_FOLDER}/<setting>/ in the official scripts' layout (eval/README.md)"
+            if cfg.dump_dir is not None
+            else None
+        ),
     }
 
 
@@ -400,20 +479,22 @@ def _load_depth_sequences(cfg: EvalConfig, dataset: str, num_frames: int) -> lis
 
 def _depth_protocol_record(cfg: EvalConfig, proto: P.DepthProtocol) -> dict:
     return {
-        "protocol": proto.name, "alignment": cfg.align,
+        "protocol": proto.name,
+        "alignment": cfg.align,
         "alignment_details": {
             "scale": "per sequence, all frames pooled: mean-ratio start + 10 IRLS steps, s >= 1e-3",
             "scale&shift": "per sequence: Adam lr 1e-4, <= 1000 steps, L1, median-ratio start, t = 0",
-            "metric": "none"}[cfg.align],
+            "metric": "none",
+        }[cfg.align],
         "gt_valid_mask": "gt > 0" + (f" and gt < {proto.max_depth:g}" if proto.max_depth is not None else ""),
         "pred_clip_after_alignment": proto.clip_pred,
         "pred_resize_to_gt": "OpenCV INTER_CUBIC, always; negative undershoot not masked",
         "frames": f"{_frames_text(proto.frames)} of the raw sequence, as prepared by the official script "
-                  "(the runner caps the prepared clip at that length)",
+        "(the runner caps the prepared clip at that length)",
         "sequence_average": "weighted by valid pixel count",
         "prediction": "depth = z of pts3d_in_self_view",
         "input": "long side resized to the input size, then resized (LANCZOS) to multiples of 16 instead of "
-                 "cropped (official video_depth launch: no_crop=True, load_images_for_eval(crop=False))",
+        "cropped (official video_depth launch: no_crop=True, load_images_for_eval(crop=False))",
     }
 
 
@@ -426,13 +507,19 @@ def run_video_depth(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
     if cfg.align not in ALIGN_MODES:
         raise UserError(f"unknown alignment {cfg.align!r}; expected one of {', '.join(ALIGN_MODES)}")
     proto = _depth_protocol(cfg.dataset)
-    seqs = sequences if sequences is not None else _load_depth_sequences(cfg, cfg.dataset, proto.frames.num_frames or 110)
+    seqs = (
+        sequences if sequences is not None else _load_depth_sequences(cfg, cfg.dataset, proto.frames.num_frames or 110)
+    )
     model = model if model is not None else load_model_cached(cfg.checkpoint)
     timer = Timer()
     per_seq: list[dict] = []
     by_setting: list[list[dict]] = [[] for _ in cfg.settings]
-    for group in _progress(_sequence_batches(seqs, cfg), cfg.progress, desc=f"{cfg.dataset} sequences",
-                           unit="seq" if cfg.batch_sequences == 1 else "batch"):
+    for group in _progress(
+        _sequence_batches(seqs, cfg),
+        cfg.progress,
+        desc=f"{cfg.dataset} sequences",
+        unit="seq" if cfg.batch_sequences == 1 else "batch",
+    ):
         group = [_clip(seq, proto.frames.num_frames, cfg) for seq in group]
         clips = [load_frames(seq.image_paths, cfg.size, cfg.progress, desc=seq.name, crop=False) for seq in group]
         gts = [DS.read_depth_sequence(cfg.dataset, seq.depth_paths) for seq in group]
@@ -478,13 +565,17 @@ def _pose_protocol_record(cfg: EvalConfig, proto: P.PoseProtocol) -> dict:
     return {
         "protocol": proto.name,
         "frames": f"{_frames_text(proto.frames)} of the raw sequence, as prepared by the official script "
-                  "(the runner caps the prepared clip at that length)",
+        "(the runner caps the prepared clip at that length)",
         "trajectory_format": proto.traj_format,
         "ate": "translation APE RMSE after Sim(3) Umeyama alignment with scale",
         "rpe": "delta 1 frame, all pairs, RMSE, on the aligned estimate (official order); rotation in degrees",
         "degenerate_alignment": "sequence skipped (evo's absolute rank test), listed in 'skipped'",
-        "sequence_average": "plain mean" + (f" of values rounded to {cfg.pose_decimals} decimals (official)"
-                                            if cfg.pose_decimals is not None else " at full precision"),
+        "sequence_average": "plain mean"
+        + (
+            f" of values rounded to {cfg.pose_decimals} decimals (official)"
+            if cfg.pose_decimals is not None
+            else " at full precision"
+        ),
         "pose_backend": "numpy re-implementation of evo's APE/RPE (evo not called)",
         "prediction": "cam_to_world",
     }
@@ -507,9 +598,15 @@ def _score_pose(pred_c2w: np.ndarray, gt_c2w: np.ndarray):
 
 
 def _pose_row(result) -> dict:
-    return {"ate": result.ate, "rpe_trans": result.rpe_trans, "rpe_rot": result.rpe_rot,
-            "num_poses": result.num_poses, "sim3_scale": result.scale, "degenerate": result.degenerate,
-            "note": result.reason}
+    return {
+        "ate": result.ate,
+        "rpe_trans": result.rpe_trans,
+        "rpe_rot": result.rpe_rot,
+        "num_poses": result.num_poses,
+        "sim3_scale": result.scale,
+        "degenerate": result.degenerate,
+        "note": result.reason,
+    }
 
 
 def _pose_summary(results: dict, decimals) -> dict:
@@ -518,8 +615,11 @@ def _pose_summary(results: dict, decimals) -> dict:
     out["num_sequences"] = avg["num_sequences"]
     out["skipped"] = len(avg["skipped"])
     if avg["skipped"]:
-        out["note"] = ("degenerate alignment, skipped: " + " ".join(avg["skipped"])
-                       + (" (no sequence left: metrics NaN)" if not avg["num_sequences"] else ""))
+        out["note"] = (
+            "degenerate alignment, skipped: "
+            + " ".join(avg["skipped"])
+            + (" (no sequence left: metrics NaN)" if not avg["num_sequences"] else "")
+        )
     return out
 
 
@@ -534,10 +634,15 @@ def _stride(seq: DS.EvalSequence, k: int) -> DS.EvalSequence:
     def cut(x):
         return None if x is None else x[::k]
 
-    return dataclasses.replace(seq, image_paths=seq.image_paths[::k], depth_paths=cut(seq.depth_paths),
-                               c2w=cut(seq.c2w), timestamps=cut(seq.timestamps), pose_valid=cut(seq.pose_valid),
-                               intrinsics=seq.intrinsics if seq.intrinsics is None or seq.intrinsics.ndim == 2
-                               else seq.intrinsics[::k])
+    return dataclasses.replace(
+        seq,
+        image_paths=seq.image_paths[::k],
+        depth_paths=cut(seq.depth_paths),
+        c2w=cut(seq.c2w),
+        timestamps=cut(seq.timestamps),
+        pose_valid=cut(seq.pose_valid),
+        intrinsics=seq.intrinsics if seq.intrinsics is None or seq.intrinsics.ndim == 2 else seq.intrinsics[::k],
+    )
 
 
 def _predicted_c2w(p: dict, solve: bool) -> np.ndarray:
@@ -556,13 +661,20 @@ def run_pose(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
         raise UserError(f"--pose-eval-stride must be an integer >= 1, got {stride!r}")
     seqs = sequences if sequences is not None else _load_pose_sequences(cfg, cfg.dataset, proto.frames.num_frames or 90)
     model = model if model is not None else load_model_cached(cfg.checkpoint)
-    keys = ["cam_to_world"] + (list(SOLVE_POSE_KEYS) if cfg.solve_pose else []) \
+    keys = (
+        ["cam_to_world"]
+        + (list(SOLVE_POSE_KEYS) if cfg.solve_pose else [])
         + (["focal"] if cfg.dump_dir is not None else [])
+    )
     timer = Timer()
     per_seq: list[dict] = []
     by_setting: list[dict] = [{} for _ in cfg.settings]
-    for group in _progress(_sequence_batches(seqs, cfg), cfg.progress, desc=f"{cfg.dataset} sequences",
-                           unit="seq" if cfg.batch_sequences == 1 else "batch"):
+    for group in _progress(
+        _sequence_batches(seqs, cfg),
+        cfg.progress,
+        desc=f"{cfg.dataset} sequences",
+        unit="seq" if cfg.batch_sequences == 1 else "batch",
+    ):
         group = [_stride(_clip(seq, proto.frames.num_frames, cfg), stride) for seq in group]
         clips = [load_frames(seq.image_paths, cfg.size, cfg.progress, desc=seq.name) for seq in group]
         for seq, images in zip(group, clips):
@@ -574,14 +686,18 @@ def run_pose(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
                 by_setting[i][seq.name] = r
                 per_seq.append({**_setting_cols(s), "sequence": seq.name, "frames": len(images), **_pose_row(r)})
                 if cfg.dump_dir is not None:
-                    dumps.write_pose_sequence(_dump_folder(cfg, s) / seq.name, c2w, p["focal"],
-                                              images.shape[1], images.shape[2])
+                    dumps.write_pose_sequence(
+                        _dump_folder(cfg, s) / seq.name, c2w, p["focal"], images.shape[1], images.shape[2]
+                    )
     rows = [{**_setting_cols(s), **_pose_summary(r, cfg.pose_decimals)} for s, r in zip(cfg.settings, by_setting)]
     record = {**_base_protocol(cfg), **_pose_protocol_record(cfg, proto), "num_sequences": len(seqs)}
     record["pose_eval_stride"] = stride
-    record["prediction"] = ("solve_pose: per frame, the rigid weighted Procrustes fit of pts3d_in_self_view onto "
-                            "pts3d_in_other_view, weights log(conf_self) * log(conf) (official --solve_pose)"
-                            if cfg.solve_pose else "cam_to_world (pose head)")
+    record["prediction"] = (
+        "solve_pose: per frame, the rigid weighted Procrustes fit of pts3d_in_self_view onto "
+        "pts3d_in_other_view, weights log(conf_self) * log(conf) (official --solve_pose)"
+        if cfg.solve_pose
+        else "cam_to_world (pose head)"
+    )
     return EvalResult("pose", cfg.dataset, list(POSE_KEYS), rows, per_seq, record, timer.summary())
 
 
@@ -669,15 +785,18 @@ def run_recon(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
         depth = DS.read_depth_sequence(cfg.dataset, seq.depth_paths)
         _check_pose_gt(seq, len(images))
         k = seq.intrinsics if seq.intrinsics.ndim == 2 else None
-        gts = [gt_points_at_input(depth[i], k if k is not None else seq.intrinsics[i], seq.c2w[i], cfg.size)
-               for i in range(len(images))]
+        gts = [
+            gt_points_at_input(depth[i], k if k is not None else seq.intrinsics[i], seq.c2w[i], cfg.size)
+            for i in range(len(images))
+        ]
         gt_pts = np.stack([g[0] for g in gts])
         valid = np.stack([g[1] for g in gts])
         if seq.pose_valid is not None:
             valid &= np.asarray(seq.pose_valid, bool)[:, None, None]
         if gt_pts.shape[1:3] != images.shape[1:3]:
-            raise ValueError(f"{seq.name}: GT resampled to {gt_pts.shape[1:3]} but the model input is "
-                             f"{images.shape[1:3]}")
+            raise ValueError(
+                f"{seq.name}: GT resampled to {gt_pts.shape[1:3]} but the model input is {images.shape[1:3]}"
+            )
         preds = predict(model, images, cfg.settings, ["pts3d_in_other_view"], timer, cfg.sweep, **_revisit_kw(cfg))
         for i, (s, p) in enumerate(zip(cfg.settings, preds)):
             try:
@@ -687,23 +806,27 @@ def run_recon(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
             m = recon_metrics(pred, gt, icp_threshold=proto.icp_threshold, backend=backend)
             m = {key: m[key] for key in RECON_KEYS}
             by_setting[i].append(m)
-            per_seq.append({**_setting_cols(s), "sequence": seq.name, "frames": len(images),
-                            "points": len(pred), **m})
-    rows = [{**_setting_cols(s), **mean_over_scenes(ms), "num_sequences": len(ms)}
-            for s, ms in zip(cfg.settings, by_setting)]
+            per_seq.append({**_setting_cols(s), "sequence": seq.name, "frames": len(images), "points": len(pred), **m})
+    rows = [
+        {**_setting_cols(s), **mean_over_scenes(ms), "num_sequences": len(ms)}
+        for s, ms in zip(cfg.settings, by_setting)
+    ]
     record = {
         **_base_protocol(cfg),
         "protocol": f"{proto.name} ({cfg.recon_protocol} launch settings)",
-        "frames": f"range(n)[::{proto.kf_every}]" + (f"[:{proto.max_frames}]" if proto.max_frames else "")
+        "frames": f"range(n)[::{proto.kf_every}]"
+        + (f"[:{proto.max_frames}]" if proto.max_frames else "")
         + (" (NRGBD stride min(kf_every, n // 2))" if cfg.dataset == "nrgbd" else ""),
-        "kf_every": proto.kf_every, "max_frames": proto.max_frames,
-        "centre_crop": proto.crop, "icp_threshold": proto.icp_threshold,
+        "kf_every": proto.kf_every,
+        "max_frames": proto.max_frames,
+        "centre_crop": proto.crop,
+        "icp_threshold": proto.icp_threshold,
         "prealign": "median-z shift, median-radius scale (prediction to GT), back to world with view 0's GT pose",
         "icp": f"point-to-point, {backend} backend (open3d default criteria: 30 iterations, 1e-6)",
         "normals": f"PCA of 30 nearest neighbours ({backend} backend)",
         "kdtree": "scipy cKDTree",
         "gt_points": "GT depth resampled to the model input (nearest, same resize and centre crop as the image), "
-                     "intrinsics adjusted, back-projected with the GT camera-to-world",
+        "intrinsics adjusted, back-projected with the GT camera-to-world",
         "prediction": "pts3d_in_other_view",
         "scene_average": "plain mean",
         "open3d_available": has_open3d(),
@@ -719,7 +842,7 @@ def run_recon(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
 def _long_settings(cfg: EvalConfig) -> list[Setting]:
     settings = list(cfg.settings)
     if cfg.reset_baseline:
-        from ..gates import DEFAULT_TAU
+        from ..core.gates import DEFAULT_TAU
 
         rule = cfg.reset_baseline_update
         base = Setting(rule, DEFAULT_TAU if rule in TAU_RULES else None, cfg.reset_baseline)
@@ -783,7 +906,7 @@ def run_long(cfg: EvalConfig, model=None) -> EvalResult:
                 if len(gt_full) != len(images):
                     raise UserError(f"{seq.name}: {len(images)} images but {len(gt_full)} GT depth maps")
             preds = predict(model, images, settings, [key], timer, cfg.sweep, **_revisit_kw(cfg))
-            for length in (lengths if cfg.long_source == "prefix" else [src_len]):
+            for length in lengths if cfg.long_source == "prefix" else [src_len]:
                 score(seq, preds, gt_full, len(images), length)
 
     rows = []
@@ -803,14 +926,19 @@ def run_long(cfg: EvalConfig, model=None) -> EvalResult:
         detail["frames"] = ", ".join(_frames_text(P.long_pose_protocol(cfg.dataset, L).frames) for L in lengths)
     detail["protocol"] = f"TTT3R long sequences ({cfg.dataset}, {kind})"
     record = {
-        **_base_protocol(base), **detail, "lengths": lengths,
+        **_base_protocol(base),
+        **detail,
+        "lengths": lengths,
         "official_lengths": list(LONG_LENGTHS[cfg.dataset]),
-        "reset_baseline": (f"{cfg.reset_baseline_update} with reset_every={cfg.reset_baseline}"
-                           if cfg.reset_baseline else None),
-        "long_source": ("prefix: the longest prepared clip is run once and its first L frames are scored for "
-                        "each L (the official clips of length L are these prefixes and the model is causal)"
-                        if cfg.long_source == "prefix" else
-                        "folders: every length's prepared clip is read and run separately (official)"),
+        "reset_baseline": (
+            f"{cfg.reset_baseline_update} with reset_every={cfg.reset_baseline}" if cfg.reset_baseline else None
+        ),
+        "long_source": (
+            "prefix: the longest prepared clip is run once and its first L frames are scored for "
+            "each L (the official clips of length L are these prefixes and the model is causal)"
+            if cfg.long_source == "prefix"
+            else "folders: every length's prepared clip is read and run separately (official)"
+        ),
         "num_sequences": len(next(iter(sources.values()))),
     }
     if cfg.lengths and sorted(set(cfg.lengths)) != sorted(LONG_LENGTHS[cfg.dataset]):
@@ -825,8 +953,12 @@ def run_monodepth(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
     median scaling, pixel-weighted average over every frame of the benchmark."""
     seqs = sequences if sequences is not None else _cap(MD.load_monodepth(cfg.dataset, cfg.root, cfg.sequences), cfg)
     if cfg.max_frames is not None:
-        seqs = [dataclasses.replace(s, image_paths=s.image_paths[:cfg.max_frames],
-                                    depth_paths=s.depth_paths[:cfg.max_frames]) for s in seqs]
+        seqs = [
+            dataclasses.replace(
+                s, image_paths=s.image_paths[: cfg.max_frames], depth_paths=s.depth_paths[: cfg.max_frames]
+            )
+            for s in seqs
+        ]
     model = model if model is not None else load_model_cached(cfg.checkpoint)
     timer = Timer()
     per_frame: list[dict] = []
@@ -834,20 +966,18 @@ def run_monodepth(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
     n_batch = max(1, cfg.batch_sequences)
     for seq in _progress(seqs, cfg.progress, desc=f"{cfg.dataset} folders", unit="folder"):
         for start in range(0, len(seq.image_paths), n_batch):
-            paths = seq.image_paths[start:start + n_batch]
+            paths = seq.image_paths[start : start + n_batch]
             clips = [MD.load_frames_no_crop([p], cfg.size) for p in paths]
-            gts = [MD.read_gt(cfg.dataset, d) for d in seq.depth_paths[start:start + n_batch]]
+            gts = [MD.read_gt(cfg.dataset, d) for d in seq.depth_paths[start : start + n_batch]]
             for path, gt, per_setting in zip(paths, gts, _predict_group(model, clips, cfg, ["depth"], timer)):
                 for i, (s, p) in enumerate(zip(cfg.settings, per_setting)):
                     depth = np.asarray(p["depth"])[0]
                     m = monodepth_metrics(depth, gt, cfg.dataset)
                     by_setting[i].append(m)
-                    per_frame.append({**_setting_cols(s), "sequence": seq.name, "frame": os.path.basename(path),
-                                      **m})
+                    per_frame.append({**_setting_cols(s), "sequence": seq.name, "frame": os.path.basename(path), **m})
                     if cfg.dump_dir is not None:
                         folder = _dump_folder(cfg, s)
-                        dumps.write_monodepth_frame(folder if cfg.dataset == "nyu" else folder / seq.name, path,
-                                                    depth)
+                        dumps.write_monodepth_frame(folder if cfg.dataset == "nyu" else folder / seq.name, path, depth)
     rows = []
     for s, ms in zip(cfg.settings, by_setting):
         try:
@@ -861,7 +991,10 @@ def run_monodepth(cfg: EvalConfig, model=None, sequences=None) -> EvalResult:
 
 
 RUNNERS: dict[str, Callable[..., EvalResult]] = {
-    "video_depth": run_video_depth, "monodepth": run_monodepth, "pose": run_pose, "recon": run_recon,
+    "video_depth": run_video_depth,
+    "monodepth": run_monodepth,
+    "pose": run_pose,
+    "recon": run_recon,
     "long": run_long,
 }
 
@@ -885,8 +1018,10 @@ def run(cfg: EvalConfig, model=None) -> EvalResult:
     if cfg.task not in TASKS:
         raise UserError(f"unknown task {cfg.task!r}; expected one of {', '.join(TASKS)}")
     if cfg.dataset not in TASK_DATASETS[cfg.task]:
-        raise UserError(f"dataset {cfg.dataset!r} is not a {cfg.task} benchmark; "
-                         f"expected one of {', '.join(TASK_DATASETS[cfg.task])}")
+        raise UserError(
+            f"dataset {cfg.dataset!r} is not a {cfg.task} benchmark; "
+            f"expected one of {', '.join(TASK_DATASETS[cfg.task])}"
+        )
     if cfg.task == "long":
         return run_long(cfg, model)
     seqs = preload(cfg)

@@ -19,8 +19,9 @@ def depth_errors(pred_depth, gt_depth):
     p = np.maximum(pred * scale, 1e-5)
 
     def metrics(pp, gg):
-        return dict(abs_rel=float(np.mean(np.abs(pp - gg) / gg)),
-                    delta=float(np.mean(np.maximum(pp / gg, gg / pp) < 1.25)))
+        return dict(
+            abs_rel=float(np.mean(np.abs(pp - gg) / gg)), delta=float(np.mean(np.maximum(pp / gg, gg / pp) < 1.25))
+        )
 
     per_frame = [metrics(p[t][mask[t]], gt[t][mask[t]]) for t in range(len(gt))]
     return dict(metrics(p[mask], gt[mask]), scale=float(scale)), per_frame

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,8 +20,7 @@ from . import init as _init
 from . import optimize as _opt
 from .pairs import check_inputs, num_pairs, pair_edges, pair_predictions, view_sequences
 
-__all__ = ["pair_predictions", "global_align", "view_sequences", "pair_edges", "num_pairs", "scene_state",
-           "INITS"]
+__all__ = ["pair_predictions", "global_align", "view_sequences", "pair_edges", "num_pairs", "scene_state", "INITS"]
 
 INITS = ("mst",)
 
@@ -49,9 +49,21 @@ def scene_state(params: dict, h: int, w: int, conf: np.ndarray) -> dict:
     return out
 
 
-def global_align(edges, pts_i, conf_i, pts_j, conf_j, *, niter: int = 300, lr: float = 0.01,
-                 schedule: str = "linear", init: str = "mst", lr_min: float = _opt.LR_MIN,
-                 clean: bool = True, progress: bool = False) -> dict:
+def global_align(
+    edges,
+    pts_i,
+    conf_i,
+    pts_j,
+    conf_j,
+    *,
+    niter: int = 300,
+    lr: float = 0.01,
+    schedule: str = "linear",
+    init: str = "mst",
+    lr_min: float = _opt.LR_MIN,
+    clean: bool = True,
+    progress: bool = False,
+) -> dict:
     """Globally align pairwise predictions into one world frame (the official demo_ga settings by default).
 
     ``edges (E, 2)`` = (i, j) per edge over images 0..n-1; ``pts_i (E, H, W, 3)`` / ``conf_i (E, H, W)``: image i's
@@ -67,8 +79,9 @@ def global_align(edges, pts_i, conf_i, pts_j, conf_j, *, niter: int = 300, lr: f
         raise ValueError(f"init must be one of {', '.join(INITS)}, got {init!r}")
     if isinstance(niter, bool) or not isinstance(niter, (int, np.integer)) or niter < 0:
         raise ValueError(f"niter must be an integer >= 0, got {niter!r}")
-    if isinstance(lr, bool) or not (isinstance(lr, (int, float, np.integer, np.floating)) and math.isfinite(lr)
-                                    and lr > 0):
+    if isinstance(lr, bool) or not (
+        isinstance(lr, (int, float, np.integer, np.floating)) and math.isfinite(lr) and lr > 0
+    ):
         raise ValueError(f"lr must be a positive number, got {lr!r}")
     lrs = _opt.learning_rates(int(niter), float(lr), schedule, lr_min)
     edges, pts_i, conf_i, pts_j, conf_j = check_inputs(edges, pts_i, conf_i, pts_j, conf_j)
@@ -77,16 +90,26 @@ def global_align(edges, pts_i, conf_i, pts_j, conf_j, *, niter: int = 300, lr: f
 
     state = _init.mst_init(edges, pts_i, conf_i, pts_j, conf_j, n)
     raw0 = state["raw"]
-    params0 = {"pw_poses": raw0["pw_poses"], "im_poses": raw0["im_poses"],
-               "im_focals": raw0["im_focals"], "im_depthmaps": raw0["im_depthmaps"]}
+    params0 = {
+        "pw_poses": raw0["pw_poses"],
+        "im_poses": raw0["im_poses"],
+        "im_focals": raw0["im_focals"],
+        "im_depthmaps": raw0["im_depthmaps"],
+    }
     data = _opt.loss_data(edges, pts_i, conf_i, pts_j, conf_j)
     params, losses = _opt.optimize(params0, data, h, w, lrs, progress=progress)
     final_loss = float(_opt.loss_jit(params, data, h=h, w=w))
     init_out = scene_state(params0, h, w, state["im_conf"])
     final_out = scene_state(params, h, w, state["im_conf"])
     if clean:
-        final_out["conf"] = _clean.clean_pointcloud(state["im_conf"], final_out["c2w"], final_out["focals"],
-                                                    final_out["pp"], final_out["depth"], final_out["pts3d"])
+        final_out["conf"] = _clean.clean_pointcloud(
+            state["im_conf"],
+            final_out["c2w"],
+            final_out["focals"],
+            final_out["pp"],
+            final_out["depth"],
+            final_out["pts3d"],
+        )
     return {
         "init": init_out,
         "final": final_out,
@@ -94,8 +117,12 @@ def global_align(edges, pts_i, conf_i, pts_j, conf_j, *, niter: int = 300, lr: f
         "final_loss": final_loss,
         "lr_history": lrs,
         "edges": edges.astype(np.int32),
-        "raw": {"init": {k: np.asarray(v) for k, v in params0.items()},
-                "final": {k: np.asarray(v) for k, v in params.items()}},
-        "mst": {k: state[k] for k in ("edge_score", "msp_edges", "mst_pts3d_world", "mst_im_focals_raw",
-                                      "mst_im_poses_raw", "log")},
+        "raw": {
+            "init": {k: np.asarray(v) for k, v in params0.items()},
+            "final": {k: np.asarray(v) for k, v in params.items()},
+        },
+        "mst": {
+            k: state[k]
+            for k in ("edge_score", "msp_edges", "mst_pts3d_world", "mst_im_focals_raw", "mst_im_poses_raw", "log")
+        },
     }

@@ -13,8 +13,16 @@ import numpy as np
 F32 = np.float32
 
 
-def clean_pointcloud(im_conf: np.ndarray, c2w: np.ndarray, focals: np.ndarray, pp: np.ndarray,
-                     depth: np.ndarray, pts3d: np.ndarray, tol: float = 0.001, bad_conf: float = 0.0) -> np.ndarray:
+def clean_pointcloud(
+    im_conf: np.ndarray,
+    c2w: np.ndarray,
+    focals: np.ndarray,
+    pp: np.ndarray,
+    depth: np.ndarray,
+    pts3d: np.ndarray,
+    tol: float = 0.001,
+    bad_conf: float = 0.0,
+) -> np.ndarray:
     """Cleaned copy of ``im_conf (n, H, W)``; ``c2w (n, 4, 4)``, ``focals (n,)``, ``pp (n, 2)``, ``depth (n, H, W)``,
     ``pts3d (n, H, W, 3)`` world points."""
     if not 0 <= tol < 1:

@@ -11,15 +11,14 @@ official is float32 (means, covariances, transforms); scalars that the official 
 
 from __future__ import annotations
 
-from typing import Optional
-
 import numpy as np
+
 from .. import geometry
 
-MIN_CONF_THR = 3.0   # official default of the aligner: PnP uses pixels with im_conf > 3
-BASE_SCALE = 0.5     # geometric mean of the pairwise scales
-FOCAL_BREAK = 20.0   # focal parameter phi = 20 ln f
-NITER_PNP = 10       # RANSAC iterations of the PnP fallback
+MIN_CONF_THR = 3.0  # official default of the aligner: PnP uses pixels with im_conf > 3
+BASE_SCALE = 0.5  # geometric mean of the pairwise scales
+FOCAL_BREAK = 20.0  # focal parameter phi = 20 ln f
+NITER_PNP = 10  # RANSAC iterations of the PnP fallback
 
 F32 = np.float32
 
@@ -117,8 +116,9 @@ def weiszfeld_focal(pts: np.ndarray) -> float:
     return float(np.asarray(geometry.estimate_focal_weiszfeld(pts.astype(F32), pp)))
 
 
-def fast_pnp(pts3d: np.ndarray, focal: Optional[float], mask: np.ndarray,
-             niter: int = NITER_PNP) -> Optional[tuple[float, np.ndarray]]:
+def fast_pnp(
+    pts3d: np.ndarray, focal: float | None, mask: np.ndarray, niter: int = NITER_PNP
+) -> tuple[float, np.ndarray] | None:
     """(focal, camera-to-world 4x4 float32) from RANSAC PnP (SQPnP) on the masked world points; None when fewer
     than 4 pixels are masked or OpenCV finds nothing. With ``focal`` None, 21 focals from max(H, W)/2 to
     3 max(H, W) (geometric) are tried and the one with most inliers kept (first on ties), as the official code."""
@@ -135,8 +135,9 @@ def fast_pnp(pts3d: np.ndarray, focal: Optional[float], mask: np.ndarray,
     for f in candidates:
         k = np.array([(f, 0, w / 2), (0, f, h / 2), (0, 0, 1)], F32)
         try:
-            ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, k, None, iterationsCount=niter,
-                                                         reprojectionError=5, flags=cv2.SOLVEPNP_SQPNP)
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                obj, img, k, None, iterationsCount=niter, reprojectionError=5, flags=cv2.SOLVEPNP_SQPNP
+            )
         except cv2.error:
             continue
         if not ok or inliers is None or len(inliers) == 0:
@@ -167,9 +168,17 @@ def spanning_tree(n: int, edges: np.ndarray, scores: np.ndarray) -> list[tuple[f
 # The initialisation
 
 
-def mst_init(edges: np.ndarray, pts_i: np.ndarray, conf_i: np.ndarray, pts_j: np.ndarray, conf_j: np.ndarray,
-             n: int, min_conf_thr: float = MIN_CONF_THR, base_scale: float = BASE_SCALE,
-             niter_pnp: int = NITER_PNP) -> dict:
+def mst_init(
+    edges: np.ndarray,
+    pts_i: np.ndarray,
+    conf_i: np.ndarray,
+    pts_j: np.ndarray,
+    conf_j: np.ndarray,
+    n: int,
+    min_conf_thr: float = MIN_CONF_THR,
+    base_scale: float = BASE_SCALE,
+    niter_pnp: int = NITER_PNP,
+) -> dict:
     """The raw aligner parameters after the official MST initialisation, plus the intermediate results.
 
     Returns ``raw`` (pw_poses (E, 8) = (q_xyzw, tau, sigma), im_poses (n, 7) = (q_xyzw, tau), im_focals (n,) = phi,
@@ -201,8 +210,10 @@ def mst_init(edges: np.ndarray, pts_i: np.ndarray, conf_i: np.ndarray, pts_j: np
     stalled = 0  # edges put back in a row: a full round without progress means a disconnected graph
     while todo:
         if stalled > len(todo):
-            raise ValueError(f"the edges do not connect all {n} images (no edge path reaches "
-                             f"{sorted(set(range(n)) - done)}): global alignment needs a connected pair graph")
+            raise ValueError(
+                f"the edges do not connect all {n} images (no edge path reaches "
+                f"{sorted(set(range(n)) - done)}): global alignment needs a connected pair graph"
+            )
         score, i, j = todo.pop()
         if focals[i] is None:
             focals[i] = focal_of(cur)  # stale on purpose: the last attached edge, not (i, j)
@@ -233,8 +244,15 @@ def mst_init(edges: np.ndarray, pts_i: np.ndarray, conf_i: np.ndarray, pts_j: np
         if poses[i] is None:
             mask = im_conf[i] > min_conf_thr
             res = fast_pnp(pts3d[i], focals[i], mask, niter_pnp)
-            log["pnp_calls"].append({"image": i, "n_mask": int(mask.sum()), "ok": res is not None,
-                                     "focal_in": focals[i], "focal_out": None if res is None else res[0]})
+            log["pnp_calls"].append(
+                {
+                    "image": i,
+                    "n_mask": int(mask.sum()),
+                    "ok": res is not None,
+                    "focal_in": focals[i],
+                    "focal_out": None if res is None else res[0],
+                }
+            )
             if res is not None:
                 focals[i], poses[i] = res
             else:

@@ -38,9 +38,11 @@ def quat_xyzw_to_rotation(q):
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     x2, y2, z2, w2 = x * x, y * y, z * z, w * w
     xy, xz, xw, yz, yw, zw = x * y, x * z, x * w, y * z, y * w, z * w
-    rows = ((x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)),
-            (2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)),
-            (2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2))
+    rows = (
+        (x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)),
+        (2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)),
+        (2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2),
+    )
     return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
@@ -102,7 +104,8 @@ def loss_data(edges, pts_i, conf_i, pts_j, conf_j) -> dict:
     """The constant inputs of the loss as device arrays (weights = ln conf, pixels raveled row-major)."""
     e = edges.shape[0]
     return {
-        "ei": jnp.asarray(edges[:, 0], jnp.int32), "ej": jnp.asarray(edges[:, 1], jnp.int32),
+        "ei": jnp.asarray(edges[:, 0], jnp.int32),
+        "ej": jnp.asarray(edges[:, 1], jnp.int32),
         "pred_i": jnp.asarray(pts_i, jnp.float32).reshape(e, -1, 3),
         "pred_j": jnp.asarray(pts_j, jnp.float32).reshape(e, -1, 3),
         "w_i": jnp.log(jnp.asarray(conf_i, jnp.float32).reshape(e, -1)),
@@ -156,8 +159,16 @@ def _run_steps(params, opt_state, data, lrs, h: int, w: int, base_scale: float =
     return params, opt_state, losses
 
 
-def optimize(params: dict, data: dict, h: int, w: int, lrs: np.ndarray, progress: bool = False,
-             chunk: int = 10, base_scale: float = BASE_SCALE):
+def optimize(
+    params: dict,
+    data: dict,
+    h: int,
+    w: int,
+    lrs: np.ndarray,
+    progress: bool = False,
+    chunk: int = 10,
+    base_scale: float = BASE_SCALE,
+):
     """Run ``len(lrs)`` iterations; returns (params, loss_history float64). Without ``progress`` the whole loop is
     one jitted scan; with it a tqdm bar advances every ``chunk`` iterations (scans of ``chunk`` steps)."""
     params = jax.tree_util.tree_map(jnp.asarray, params)
@@ -176,7 +187,7 @@ def optimize(params: dict, data: dict, h: int, w: int, lrs: np.ndarray, progress
         done = 0
         while done < niter:
             k = min(chunk, niter - done)
-            params, state, losses = _run_steps(params, state, data, lrs32[done:done + k], h, w, base_scale)
+            params, state, losses = _run_steps(params, state, data, lrs32[done : done + k], h, w, base_scale)
             out.append(np.asarray(losses, np.float64))
             done += k
             bar.set_postfix_str(f"lr={lrs[done - 1]:.3g} loss={out[-1][-1]:.6g}")

@@ -8,9 +8,10 @@ per-sequence lengths); single-frame sequences give no edge and are not run.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
+
 from .. import api
 
 # Reading of demo_ga: pairs come from sequences with a stride of 2 (``forward_backward_permutations(n, interval=2)``).
@@ -61,8 +62,9 @@ def num_pairs(n: int, interval: int = DEFAULT_INTERVAL) -> int:
     return sum(len(s) - 1 for s in view_sequences(n, interval))
 
 
-def pair_predictions(model, images, *, update: str = DEFAULT_UPDATE, interval: int = DEFAULT_INTERVAL,
-                     **reconstruct_kw) -> dict:
+def pair_predictions(
+    model, images, *, update: str = DEFAULT_UPDATE, interval: int = DEFAULT_INTERVAL, **reconstruct_kw
+) -> dict:
     """Run the official pair sequences through the network and collect the per-edge arrays.
 
     ``images (n, H, W, 3)`` in [-1, 1] (as ``load_images`` returns). Every sequence starts from a fresh state (a
@@ -86,8 +88,8 @@ def pair_predictions(model, images, *, update: str = DEFAULT_UPDATE, interval: i
     batch = np.zeros((len(run), n) + imgs.shape[1:], np.float32)
     lengths = np.zeros(len(run), np.int64)
     for b, s in enumerate(run):
-        batch[b, :len(seqs[s])] = imgs[seqs[s]]
-        batch[b, len(seqs[s]):] = imgs[seqs[s][0]]  # padding frames (masked out; any valid image)
+        batch[b, : len(seqs[s])] = imgs[seqs[s]]
+        batch[b, len(seqs[s]) :] = imgs[seqs[s][0]]  # padding frames (masked out; any valid image)
         lengths[b] = len(seqs[s])
     # The batch stays vmapped unless asked otherwise (the path the aligner's tests were validated on): the
     # pair predictions of stacking="map" differ from it by ~2e-5 (both within the model parity bar of the
@@ -125,8 +127,11 @@ def check_inputs(edges, pts_i, conf_i, pts_j, conf_j) -> tuple[np.ndarray, ...]:
     if pts_i.ndim != 4 or pts_i.shape[0] != e or pts_i.shape[-1] != 3:
         raise ValueError(f"pts_i must be (E={e}, H, W, 3), got {pts_i.shape}")
     hw = pts_i.shape[1:3]
-    for name, a, want in (("pts_j", pts_j, (e,) + hw + (3,)), ("conf_i", conf_i, (e,) + hw),
-                          ("conf_j", conf_j, (e,) + hw)):
+    for name, a, want in (
+        ("pts_j", pts_j, (e,) + hw + (3,)),
+        ("conf_i", conf_i, (e,) + hw),
+        ("conf_j", conf_j, (e,) + hw),
+    ):
         if a.shape != want:
             raise ValueError(f"{name} must have shape {want}, got {a.shape}")
     ids = np.unique(edges)

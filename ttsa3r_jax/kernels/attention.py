@@ -23,7 +23,6 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
-from typing import Optional
 
 import jax
 import numpy as np
@@ -32,7 +31,7 @@ TARGET = "ttsa3r_attention_f32"
 SOURCE = Path(__file__).with_name("attention_cpu.cc")
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno")
 
-_reason: Optional[str] = None
+_reason: str | None = None
 
 
 def cache_dir() -> Path:
@@ -51,27 +50,29 @@ def _cpu_signature() -> str:
 def _build(compiler: str) -> Path:
     include = jax.ffi.include_dir()
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=True).stdout
-    key = hashlib.sha256("\0".join([SOURCE.read_text(), compiler, version, " ".join(FLAGS), include,
-                                    _cpu_signature()]).encode()).hexdigest()[:16]
+    key = hashlib.sha256(
+        "\0".join([SOURCE.read_text(), compiler, version, " ".join(FLAGS), include, _cpu_signature()]).encode()
+    ).hexdigest()[:16]
     lib = cache_dir() / f"attention_cpu_{key}.so"
     if lib.is_file():
         return lib
     lib.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:  # built aside, then moved: no half-written library
         out = Path(tmp) / lib.name
-        proc = subprocess.run([compiler, *FLAGS, f"-I{include}", str(SOURCE), "-o", str(out)],
-                              capture_output=True, text=True)
+        proc = subprocess.run(
+            [compiler, *FLAGS, f"-I{include}", str(SOURCE), "-o", str(out)], capture_output=True, text=True
+        )
         if proc.returncode != 0:
             raise RuntimeError(f"{compiler} failed: {proc.stderr.strip()[-800:]}")
         os.replace(out, lib)
     return lib
 
 
-def _compiler() -> Optional[str]:
+def _compiler() -> str | None:
     return os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _register() -> bool:
     global _reason
     if os.environ.get("TTSA3R_CPU_ATTENTION", "1") == "0":
@@ -98,7 +99,7 @@ def available() -> bool:
     return _register()
 
 
-def unavailable_reason() -> Optional[str]:
+def unavailable_reason() -> str | None:
     _register()
     return _reason
 

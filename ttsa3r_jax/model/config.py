@@ -79,6 +79,7 @@ class ModelConfig:
         if self.compute_dtype == "float32":
             return None
         import jax.numpy as jnp
+
         return jnp.dtype(self.compute_dtype)
 
     # Derived sizes -------------------------------------------------------------------------------
@@ -89,7 +90,7 @@ class ModelConfig:
 
     @property
     def rope_freq(self) -> float:
-        return float(self.pos_embed[len("RoPE"):])
+        return float(self.pos_embed[len("RoPE") :])
 
     @property
     def ray_map_num_heads(self) -> int:
@@ -102,7 +103,7 @@ class ModelConfig:
 
     @property
     def state_width(self) -> int:
-        width = int(self.state_size ** 0.5)
+        width = int(self.state_size**0.5)
         return width + 1 if width % 2 == 1 else width
 
     def validate(self) -> None:
@@ -111,8 +112,7 @@ class ModelConfig:
         for name, (lo, hi) in FIELD_BOUNDS.items():
             value = getattr(self, name)
             values = value if isinstance(value, tuple) else (value,)
-            if not values or not all(isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi
-                                     for v in values):
+            if not values or not all(isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi for v in values):
                 problems.append(f"{name}={value!r} (expected integers in [{lo}, {hi}])")
         if not (isinstance(self.mlp_ratio, (int, float)) and 0 < self.mlp_ratio <= 16):
             problems.append(f"mlp_ratio={self.mlp_ratio!r} (expected a number in (0, 16])")
@@ -122,22 +122,29 @@ class ModelConfig:
             problems.append(f"compute_dtype={self.compute_dtype!r} (expected one of {', '.join(COMPUTE_DTYPES)})")
         if self.attention not in ATTENTION_IMPLS:
             problems.append(f"attention={self.attention!r} (expected one of {', '.join(ATTENTION_IMPLS)})")
-        if isinstance(self.attention_query_tile, bool) or not isinstance(self.attention_query_tile, int) \
-                or self.attention_query_tile < 0:
+        if (
+            isinstance(self.attention_query_tile, bool)
+            or not isinstance(self.attention_query_tile, int)
+            or self.attention_query_tile < 0
+        ):
             problems.append(f"attention_query_tile={self.attention_query_tile!r} (expected an integer >= 0)")
         if not str(self.pos_embed).startswith("RoPE"):
             problems.append(f"pos_embed={self.pos_embed!r} (only RoPE<freq> is supported)")
         if self.output_mode != "pts3d+pose" or not self.pose_head:
-            problems.append(f"output_mode={self.output_mode!r}, pose_head={self.pose_head} "
-                            "(CUT3R checkpoints use 'pts3d+pose' with a pose head)")
+            problems.append(
+                f"output_mode={self.output_mode!r}, pose_head={self.pose_head} "
+                "(CUT3R checkpoints use 'pts3d+pose' with a pose head)"
+            )
         if self.head_type not in ("dpt", "linear"):
             problems.append(f"head_type={self.head_type!r} (expected 'dpt' or 'linear')")
         if self.state_pe != "2d":
             problems.append(f"state_pe={self.state_pe!r} (only '2d' is supported)")
-        for name, dim, heads in (("enc", self.enc_embed_dim, self.enc_num_heads),
-                                 ("dec", self.dec_embed_dim, self.dec_num_heads),
-                                 ("state_dec", self.dec_embed_dim, self.state_dec_num_heads),
-                                 ("ray_map", self.enc_embed_dim, 16)):
+        for name, dim, heads in (
+            ("enc", self.enc_embed_dim, self.enc_num_heads),
+            ("dec", self.dec_embed_dim, self.dec_num_heads),
+            ("state_dec", self.dec_embed_dim, self.state_dec_num_heads),
+            ("ray_map", self.enc_embed_dim, 16),
+        ):
             if dim % heads or (dim // heads) % 4:
                 problems.append(f"{name}: dim {dim} / {heads} heads must give a head dim divisible by 4 (2D RoPE)")
         for name in ("depth_mode", "conf_mode", "pose_mode"):
@@ -151,7 +158,7 @@ class ModelConfig:
         if problems:
             raise ConfigError("unsupported model configuration: " + "; ".join(problems))
 
-    def replace(self, **changes) -> "ModelConfig":
+    def replace(self, **changes) -> ModelConfig:
         return dataclasses.replace(self, **changes)
 
 
@@ -159,10 +166,18 @@ class ModelConfig:
 # tokens, 256 memory slots, patch 16, images up to 512): checked before any tracing, so a hostile config string
 # (enc_depth=1000000, dec_embed_dim=-64) is one clear error instead of minutes of tracing or a JAX traceback.
 FIELD_BOUNDS = {
-    "enc_depth": (1, 64), "dec_depth": (1, 64), "ray_enc_depth": (0, 64),
-    "enc_embed_dim": (4, 8192), "dec_embed_dim": (4, 8192),
-    "enc_num_heads": (1, 256), "dec_num_heads": (1, 256), "state_dec_num_heads": (1, 256),
-    "state_size": (1, 16384), "local_mem_size": (1, 16384), "patch_size": (1, 64), "img_size": (1, 8192),
+    "enc_depth": (1, 64),
+    "dec_depth": (1, 64),
+    "ray_enc_depth": (0, 64),
+    "enc_embed_dim": (4, 8192),
+    "dec_embed_dim": (4, 8192),
+    "enc_num_heads": (1, 256),
+    "dec_num_heads": (1, 256),
+    "state_dec_num_heads": (1, 256),
+    "state_size": (1, 16384),
+    "local_mem_size": (1, 16384),
+    "patch_size": (1, 64),
+    "img_size": (1, 8192),
 }
 
 
@@ -181,19 +196,46 @@ ATTENTION_IMPLS = ("auto", "xla", "cpu_kernel", "fused")  # = layers.ATTENTION_I
 def cut3r_512_dpt() -> ModelConfig:
     """Preset of the released ``cut3r_512_dpt_4_64.pth`` (config/dpt_512_vary_4_64.yaml)."""
     return ModelConfig(
-        freeze="encoder", state_size=768, state_pe="2d", pos_embed="RoPE100", rgb_head=True, pose_head=True,
-        patch_embed_cls="ManyAR_PatchEmbed", img_size=(512, 512), head_type="dpt", output_mode="pts3d+pose",
-        enc_embed_dim=1024, enc_depth=24, enc_num_heads=16, dec_embed_dim=768, dec_depth=12, dec_num_heads=12,
-        landscape_only=False)
+        freeze="encoder",
+        state_size=768,
+        state_pe="2d",
+        pos_embed="RoPE100",
+        rgb_head=True,
+        pose_head=True,
+        patch_embed_cls="ManyAR_PatchEmbed",
+        img_size=(512, 512),
+        head_type="dpt",
+        output_mode="pts3d+pose",
+        enc_embed_dim=1024,
+        enc_depth=24,
+        enc_num_heads=16,
+        dec_embed_dim=768,
+        dec_depth=12,
+        dec_num_heads=12,
+        landscape_only=False,
+    )
 
 
 def cut3r_224_linear() -> ModelConfig:
     """Preset of the released ``cut3r_224_linear_4.pth`` (config/linear_224_fixed_16.yaml)."""
     return ModelConfig(
-        freeze="encoder", state_size=768, state_pe="2d", pos_embed="RoPE100", rgb_head=True, pose_head=True,
-        img_size=(224, 224), head_type="linear", output_mode="pts3d+pose",
-        enc_embed_dim=1024, enc_depth=24, enc_num_heads=16, dec_embed_dim=768, dec_depth=12, dec_num_heads=12,
-        landscape_only=False)
+        freeze="encoder",
+        state_size=768,
+        state_pe="2d",
+        pos_embed="RoPE100",
+        rgb_head=True,
+        pose_head=True,
+        img_size=(224, 224),
+        head_type="linear",
+        output_mode="pts3d+pose",
+        enc_embed_dim=1024,
+        enc_depth=24,
+        enc_num_heads=16,
+        dec_embed_dim=768,
+        dec_depth=12,
+        dec_num_heads=12,
+        landscape_only=False,
+    )
 
 
 PRESETS = {"cut3r_512_dpt": cut3r_512_dpt, "cut3r_224_linear": cut3r_224_linear}
@@ -215,8 +257,13 @@ def _literal(node: ast.AST) -> Any:
             return -value if isinstance(node.op, ast.USub) else value
     if isinstance(node, (ast.Tuple, ast.List)):
         return tuple(_literal(e) for e in node.elts)
-    if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "float" \
-            and len(node.args) == 1 and not node.keywords:
+    if (
+        isinstance(node, ast.Call)
+        and isinstance(node.func, ast.Name)
+        and node.func.id == "float"
+        and len(node.args) == 1
+        and not node.keywords
+    ):
         value = _literal(node.args[0])
         if isinstance(value, str):
             return float(value)
@@ -230,13 +277,23 @@ def parse_config_string(text: str) -> ModelConfig:
     except SyntaxError as err:
         raise ConfigError(f"model config string is not valid syntax: {err.msg}") from None
     call = tree.body
-    if isinstance(call, ast.Call) and isinstance(call.func, ast.Name) and call.func.id == "ARCroco3DStereo" \
-            and len(call.args) == 1 and not call.keywords:
+    if (
+        isinstance(call, ast.Call)
+        and isinstance(call.func, ast.Name)
+        and call.func.id == "ARCroco3DStereo"
+        and len(call.args) == 1
+        and not call.keywords
+    ):
         call = call.args[0]
-    if not (isinstance(call, ast.Call) and isinstance(call.func, ast.Name)
-            and call.func.id == "ARCroco3DStereoConfig" and not call.args):
-        raise ConfigError("model config string must look like "
-                         "'ARCroco3DStereo(ARCroco3DStereoConfig(name=value, ...))'")
+    if not (
+        isinstance(call, ast.Call)
+        and isinstance(call.func, ast.Name)
+        and call.func.id == "ARCroco3DStereoConfig"
+        and not call.args
+    ):
+        raise ConfigError(
+            "model config string must look like 'ARCroco3DStereo(ARCroco3DStereoConfig(name=value, ...))'"
+        )
     kwargs = {kw.arg: _literal(kw.value) for kw in call.keywords}
     unknown = sorted(k for k in kwargs if k not in FIELD_NAMES)
     if unknown:

@@ -32,10 +32,14 @@ class Decoder(nn.Module):
         self.register_tokens = nn.Embed(cfg.state_size, cfg.enc_embed_dim)
         self.decoder_embed_state = nn.Dense(cfg.dec_embed_dim)  # once per sequence: float32
         self.decoder_embed = nn.Dense(cfg.dec_embed_dim, dtype=cfg.dtype)
-        self.dec_blocks_state = [DecoderBlock(cfg.state_dec_num_heads, cfg.mlp_ratio, base, cfg.dtype, **cfg.attention_kwargs)
-                                 for _ in range(cfg.dec_depth)]
-        self.dec_blocks = [DecoderBlock(cfg.dec_num_heads, cfg.mlp_ratio, base, cfg.dtype, **cfg.attention_kwargs)
-                           for _ in range(cfg.dec_depth)]
+        self.dec_blocks_state = [
+            DecoderBlock(cfg.state_dec_num_heads, cfg.mlp_ratio, base, cfg.dtype, **cfg.attention_kwargs)
+            for _ in range(cfg.dec_depth)
+        ]
+        self.dec_blocks = [
+            DecoderBlock(cfg.dec_num_heads, cfg.mlp_ratio, base, cfg.dtype, **cfg.attention_kwargs)
+            for _ in range(cfg.dec_depth)
+        ]
         self.dec_norm_state = layer_norm()
         self.dec_norm = layer_norm()
 

@@ -6,7 +6,7 @@ independent of the model dims. Layout is channels-last; tokens are row-major ove
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
@@ -40,7 +40,7 @@ def upsample2x_align_corners(x):
     h, w, _ = x.shape
     hi0, hi1, hw0, hw1 = _align_corners_weights(h, 2 * h)
     wi0, wi1, ww0, ww1 = _align_corners_weights(w, 2 * w)
-    r0, r1 = x[hi0], x[hi1]                                   # (2H, W, C)
+    r0, r1 = x[hi0], x[hi1]  # (2H, W, C)
     ww0, ww1 = ww0[None, :, None], ww1[None, :, None]
     top = ww0 * r0[:, wi0] + ww1 * r0[:, wi1]
     bot = ww0 * r1[:, wi0] + ww1 * r1[:, wi1]
@@ -48,8 +48,9 @@ def upsample2x_align_corners(x):
 
 
 def conv3x3(features: int, bias: bool = True, strides: int = 1, name=None, dtype=None):
-    return nn.Conv(features, (3, 3), strides=(strides, strides), padding=((1, 1), (1, 1)), use_bias=bias,
-                   dtype=dtype, name=name)
+    return nn.Conv(
+        features, (3, 3), strides=(strides, strides), padding=((1, 1), (1, 1)), use_bias=bias, dtype=dtype, name=name
+    )
 
 
 def conv1x1(features: int, name=None, dtype=None):
@@ -68,6 +69,7 @@ class ResidualConvUnit(nn.Module):
 
 class FeatureFusionBlock(nn.Module):
     """``out_conv(up2(rcu2(x + rcu1(skip))))``."""
+
     dtype: object = None
 
     def setup(self):
@@ -110,6 +112,7 @@ class Scratch(nn.Module):
 
 class DPTAdapter(nn.Module):
     """Reassemble four token maps at 1/4, 1/8, 1/16, 1/32 of the image, fuse, regress ``num_channels``."""
+
     num_channels: int
     patch: int
     dtype: object = None
@@ -140,6 +143,7 @@ class DPTHead(nn.Module):
     ``cross`` (pose-conditioned blocks, then world-frame points and confidence), ``rgb``. The camera pose is
     always computed (one small MLP).
     """
+
     cfg: ModelConfig
 
     @nn.compact

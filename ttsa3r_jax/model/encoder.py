@@ -22,6 +22,7 @@ def patch_positions(hp: int, wp: int) -> jnp.ndarray:
 class PatchEmbed(nn.Module):
     """Conv(k=p, stride=p) (as a product over patches) then flatten row-major; no additive position embedding
     (RoPE carries positions)."""
+
     dim: int
     patch: int
     dtype: object = None
@@ -35,15 +36,24 @@ class PatchEmbed(nn.Module):
 
 class ImageEncoder(nn.Module):
     """``image (H, W, 3)`` in [-1, 1] -> encoder tokens ``F_t (N, C)`` after enc_norm, positions ``(N, 2)``."""
+
     cfg: ModelConfig
 
     def setup(self):
         cfg = self.cfg
         self.patch_embed = PatchEmbed(cfg.enc_embed_dim, cfg.patch_size, cfg.dtype)
         # croco Block: q and k rounded to float16 around RoPE (cfg.encoder_fp16_rope, official default).
-        self.enc_blocks = [EncoderBlock(cfg.enc_num_heads, cfg.mlp_ratio, cfg.rope_freq, cfg.encoder_fp16_rope,
-                                        cfg.dtype, **cfg.attention_kwargs)
-                           for _ in range(cfg.enc_depth)]
+        self.enc_blocks = [
+            EncoderBlock(
+                cfg.enc_num_heads,
+                cfg.mlp_ratio,
+                cfg.rope_freq,
+                cfg.encoder_fp16_rope,
+                cfg.dtype,
+                **cfg.attention_kwargs,
+            )
+            for _ in range(cfg.enc_depth)
+        ]
         self.enc_norm = layer_norm()
 
     def __call__(self, image):
@@ -59,13 +69,16 @@ class RayMapEncoder(nn.Module):
     Image-only reconstruction never needs it: the official forward adds its output multiplied by 0.0. It exists so
     that converted checkpoints keep every parameter.
     """
+
     cfg: ModelConfig
 
     def setup(self):
         cfg = self.cfg
         self.patch_embed_ray_map = PatchEmbed(cfg.enc_embed_dim, cfg.patch_size)
-        self.enc_blocks_ray_map = [EncoderBlock(cfg.ray_map_num_heads, cfg.mlp_ratio, cfg.rope_freq, False, **cfg.attention_kwargs)
-                                   for _ in range(cfg.ray_enc_depth)]
+        self.enc_blocks_ray_map = [
+            EncoderBlock(cfg.ray_map_num_heads, cfg.mlp_ratio, cfg.rope_freq, False, **cfg.attention_kwargs)
+            for _ in range(cfg.ray_enc_depth)
+        ]
         self.enc_norm_ray_map = layer_norm()
 
     def __call__(self, ray_map):

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 Array = jax.Array
 
 
-def layer_norm(name: Optional[str] = None, eps: float = 1e-6) -> nn.LayerNorm:
+def layer_norm(name: str | None = None, eps: float = 1e-6) -> nn.LayerNorm:
     """torch.nn.LayerNorm equivalent: two-pass variance (flax's fast variance loses float32 digits); always
     computed in float32, whatever the compute dtype of the layers around it."""
     return nn.LayerNorm(epsilon=eps, use_fast_variance=False, dtype=jnp.float32, name=name)
@@ -39,11 +39,11 @@ def rope_2d(x: Array, pos: Array, base: float) -> Array:
     freq = jnp.power(jnp.float32(base), jnp.arange(q, dtype=jnp.float32) / jnp.float32(q))
     out = []
     for axis in range(2):
-        angle = pos[:, axis].astype(jnp.float32)[:, None] / freq[None, :]   # (N, q)
+        angle = pos[:, axis].astype(jnp.float32)[:, None] / freq[None, :]  # (N, q)
         cos = jnp.cos(angle)[:, None, :]
         sin = jnp.sin(angle)[:, None, :]
-        u = x[..., axis * 2 * q: axis * 2 * q + q]
-        v = x[..., axis * 2 * q + q: axis * 2 * q + 2 * q]
+        u = x[..., axis * 2 * q : axis * 2 * q + q]
+        v = x[..., axis * 2 * q + q : axis * 2 * q + 2 * q]
         out += [u * cos - v * sin, v * cos + u * sin]
     return jnp.concatenate(out, axis=-1)
 
@@ -52,7 +52,7 @@ def _round_fp16(x: Array) -> Array:
     return x.astype(jnp.float16).astype(jnp.float32)
 
 
-def apply_rope(x: Array, pos: Optional[Array], base: Optional[float], fp16: bool) -> Array:
+def apply_rope(x: Array, pos: Array | None, base: float | None, fp16: bool) -> Array:
     """RoPE with the official image-encoder quirk: q/k rounded to float16 before and after rotation."""
     if base is None or pos is None:
         return x
@@ -81,6 +81,7 @@ class PatchConv(nn.Module):
     the pointwise convolution of the heads, ``k = patch`` the patch embedding. Input ``(H, W, C_in)``, output
     ``(H // k, W // k, C_out)``.
     """
+
     features: int
     size: int = 1
     use_bias: bool = True
@@ -102,6 +103,7 @@ class PatchConvTranspose(nn.Module):
     blocks do not overlap) as one product: every input pixel writes a ``k x k`` block. flax correlates a dilated
     input, so block offset ``(a, b)`` takes the kernel's ``(k-1-a, k-1-b)`` tap. Same parameters and the same
     values (bit for bit at the model's shapes on CPU) as the flax module."""
+
     features: int
     size: int
     dtype: Dtype = None
@@ -145,11 +147,13 @@ def cpu_kernel_enabled(impl: str = "auto") -> bool:
     if impl not in ("auto", "cpu_kernel") or jax.default_backend() != "cpu":
         return False
     from ..kernels import attention as kernel
+
     return kernel.available()
 
 
 def _use_cpu_kernel(q: Array, k: Array, dtype: Dtype, impl: str = "auto") -> bool:
     from ..kernels import attention as kernel
+
     return dtype is None and kernel.supports(q.shape, k.shape, q.dtype) and cpu_kernel_enabled(impl)
 
 
@@ -161,6 +165,7 @@ def _explicit_attention(q: Array, k: Array, v: Array, scale: float) -> Array:
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
 def _kernel_attention(q: Array, k: Array, v: Array, scale: float) -> Array:
     from ..kernels import attention as kernel
+
     return kernel.attention(q, k, v, scale)
 
 
@@ -183,9 +188,16 @@ def _query_tiles(n: int, n_keys: int, tile: int) -> int:
     return next((d for d in range(2, n + 1) if n % d == 0 and tile // 2 <= n // d <= tile), 1)
 
 
-def attention(q: Array, k: Array, v: Array, scale: float, need_logits: bool = True,
-              dtype: Dtype = None, impl: str = "auto",
-              query_tile: int = DEFAULT_QUERY_TILE) -> tuple[Array, Optional[Array]]:
+def attention(
+    q: Array,
+    k: Array,
+    v: Array,
+    scale: float,
+    need_logits: bool = True,
+    dtype: Dtype = None,
+    impl: str = "auto",
+    query_tile: int = DEFAULT_QUERY_TILE,
+) -> tuple[Array, Array | None]:
     """Softmax attention. ``q (Nq,H,Dh)``, ``k/v (Nk,H,Dh)`` -> output (Nq, H*Dh), logits (H, Nq, Nk) or None.
 
     float32 (``dtype`` None): explicit products and softmax, as the official code; on CPU, without ``need_logits``,
@@ -209,8 +221,9 @@ def attention(q: Array, k: Array, v: Array, scale: float, need_logits: bool = Tr
         probs = jax.nn.softmax(logits, axis=-1)
         out = jnp.einsum("hqk,khd->qhd", probs, v)
     else:
-        logits = jnp.einsum("qhd,khd->hqk", _cast(q, dtype), _cast(k, dtype),
-                            preferred_element_type=jnp.float32) * scale
+        logits = (
+            jnp.einsum("qhd,khd->hqk", _cast(q, dtype), _cast(k, dtype), preferred_element_type=jnp.float32) * scale
+        )
         probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
         out = jnp.einsum("hqk,khd->qhd", probs, _cast(v, dtype), preferred_element_type=jnp.float32)
     return out.reshape(out.shape[0], -1), logits
@@ -218,6 +231,7 @@ def attention(q: Array, k: Array, v: Array, scale: float, need_logits: bool = Tr
 
 class Mlp(nn.Module):
     """fc1 -> exact GELU -> fc2."""
+
     hidden: int
     out: int
     dtype: Dtype = None
@@ -230,8 +244,9 @@ class Mlp(nn.Module):
 
 class SelfAttention(nn.Module):
     """Multi-head self-attention with a fused qkv projection and optional 2D RoPE."""
+
     num_heads: int
-    rope_base: Optional[float] = None
+    rope_base: float | None = None
     fp16_rope: bool = False
     dtype: Dtype = None
     attention: str = "auto"  # ATTENTION_IMPLS
@@ -245,8 +260,9 @@ class SelfAttention(nn.Module):
         q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]
         q = apply_rope(q, pos, self.rope_base, self.fp16_rope)
         k = apply_rope(k, pos, self.rope_base, self.fp16_rope)
-        out, _ = attention(q, k, v, dh ** -0.5, need_logits=False, dtype=self.dtype, impl=self.attention,
-                           query_tile=self.query_tile)
+        out, _ = attention(
+            q, k, v, dh**-0.5, need_logits=False, dtype=self.dtype, impl=self.attention, query_tile=self.query_tile
+        )
         return nn.Dense(c, dtype=self.dtype, name="proj")(out)
 
 
@@ -279,8 +295,9 @@ def logit_head_means(q: Array, k: Array, scale: float, need_abs=True, dtype: Dty
 class CrossAttention(nn.Module):
     """Multi-head cross-attention; also returns the pre-softmax logits ``(H, Nq, Nk)``, or with ``head_means``
     their mean over heads, plain and absolute (:func:`logit_head_means`)."""
+
     num_heads: int
-    rope_base: Optional[float] = None
+    rope_base: float | None = None
     head_means: bool = False
     dtype: Dtype = None
     attention: str = "auto"
@@ -296,19 +313,28 @@ class CrossAttention(nn.Module):
         v = split(nn.Dense(c, dtype=self.dtype, name="projv")(y))
         q = apply_rope(q, xpos, self.rope_base, False)
         k = apply_rope(k, ypos, self.rope_base, False)
-        out, logits = attention(q, k, v, dh ** -0.5, need_logits=not self.head_means, dtype=self.dtype,
-                                impl=self.attention, query_tile=self.query_tile)
+        out, logits = attention(
+            q,
+            k,
+            v,
+            dh**-0.5,
+            need_logits=not self.head_means,
+            dtype=self.dtype,
+            impl=self.attention,
+            query_tile=self.query_tile,
+        )
         proj = nn.Dense(c, dtype=self.dtype, name="proj")(out)
         if self.head_means:
-            return proj, logit_head_means(q, k, dh ** -0.5, need_abs, self.dtype)
+            return proj, logit_head_means(q, k, dh**-0.5, need_abs, self.dtype)
         return proj, logits
 
 
 class EncoderBlock(nn.Module):
     """Pre-norm ViT block (croco ``Block``)."""
+
     num_heads: int
     mlp_ratio: float = 4.0
-    rope_base: Optional[float] = None
+    rope_base: float | None = None
     fp16_rope: bool = False
     dtype: Dtype = None
     attention: str = "auto"
@@ -317,8 +343,9 @@ class EncoderBlock(nn.Module):
     @nn.compact
     def __call__(self, x, pos):
         c = x.shape[-1]
-        x = x + SelfAttention(self.num_heads, self.rope_base, self.fp16_rope, self.dtype, self.attention,
-                              self.query_tile, name="attn")(layer_norm("norm1")(x), pos)
+        x = x + SelfAttention(
+            self.num_heads, self.rope_base, self.fp16_rope, self.dtype, self.attention, self.query_tile, name="attn"
+        )(layer_norm("norm1")(x), pos)
         return x + Mlp(int(c * self.mlp_ratio), c, self.dtype, name="mlp")(layer_norm("norm2")(x))
 
 
@@ -329,9 +356,10 @@ class DecoderBlock(nn.Module):
     (``(Nq, Nk)`` each; the absolute one only where ``need_abs``, else zeros): the gates need only these running
     averages, never the per-head maps.
     """
+
     num_heads: int
     mlp_ratio: float = 4.0
-    rope_base: Optional[float] = None
+    rope_base: float | None = None
     dtype: Dtype = None
     attention: str = "auto"
     query_tile: int = DEFAULT_QUERY_TILE
@@ -339,14 +367,24 @@ class DecoderBlock(nn.Module):
     @nn.compact
     def __call__(self, x, y, xpos, ypos, need_abs=True):
         c = x.shape[-1]
-        x = x + SelfAttention(self.num_heads, self.rope_base, dtype=self.dtype, attention=self.attention,
-                              query_tile=self.query_tile, name="attn")(
-            layer_norm("norm1")(x), xpos)
+        x = x + SelfAttention(
+            self.num_heads,
+            self.rope_base,
+            dtype=self.dtype,
+            attention=self.attention,
+            query_tile=self.query_tile,
+            name="attn",
+        )(layer_norm("norm1")(x), xpos)
         y_ = layer_norm("norm_y")(y)
-        ca, (logit_mean, abs_logit_mean) = CrossAttention(self.num_heads, self.rope_base, head_means=True,
-                                                          dtype=self.dtype, attention=self.attention,
-                                                          query_tile=self.query_tile, name="cross_attn")(
-            layer_norm("norm2")(x), y_, xpos, ypos, need_abs)
+        ca, (logit_mean, abs_logit_mean) = CrossAttention(
+            self.num_heads,
+            self.rope_base,
+            head_means=True,
+            dtype=self.dtype,
+            attention=self.attention,
+            query_tile=self.query_tile,
+            name="cross_attn",
+        )(layer_norm("norm2")(x), y_, xpos, ypos, need_abs)
         x = x + ca
         x = x + Mlp(int(c * self.mlp_ratio), c, self.dtype, name="mlp")(layer_norm("norm3")(x))
         return x, logit_mean, abs_logit_mean
@@ -354,6 +392,7 @@ class DecoderBlock(nn.Module):
 
 class ModLN(nn.Module):
     """adaLN: LayerNorm then ``x * (1 + scale) + shift`` with (shift, scale) = Linear(SiLU(mod))."""
+
     dtype: Dtype = None
 
     @nn.compact
@@ -365,9 +404,10 @@ class ModLN(nn.Module):
 
 class ConditionModulationBlock(nn.Module):
     """Pose-conditioned ViT block of the cross-view head (adaLN on both sub-layers, RoPE in float32)."""
+
     num_heads: int
     mlp_ratio: float = 4.0
-    rope_base: Optional[float] = None
+    rope_base: float | None = None
     dtype: Dtype = None
     attention: str = "auto"
     query_tile: int = DEFAULT_QUERY_TILE
@@ -375,7 +415,12 @@ class ConditionModulationBlock(nn.Module):
     @nn.compact
     def __call__(self, x, mod, pos):
         c = x.shape[-1]
-        x = x + SelfAttention(self.num_heads, self.rope_base, dtype=self.dtype, attention=self.attention,
-                              query_tile=self.query_tile, name="attn")(
-            ModLN(self.dtype, name="norm1")(x, mod), pos)
+        x = x + SelfAttention(
+            self.num_heads,
+            self.rope_base,
+            dtype=self.dtype,
+            attention=self.attention,
+            query_tile=self.query_tile,
+            name="attn",
+        )(ModLN(self.dtype, name="norm1")(x, mod), pos)
         return x + Mlp(int(c * self.mlp_ratio), c, self.dtype, name="mlp")(ModLN(self.dtype, name="norm2")(x, mod))

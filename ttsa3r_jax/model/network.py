@@ -1,7 +1,7 @@
 """The whole CUT3R network as one Flax Linen module whose parameter tree mirrors the official state dict.
 
 Call its methods through ``apply(params, ..., method=...)``; the pure per-frame functions live in
-:mod:`ttsa3r_jax.recurrent`.
+:mod:`ttsa3r_jax.core.recurrent`.
 """
 
 from __future__ import annotations
@@ -70,8 +70,17 @@ class CUT3RNet(nn.Module):
         hooks = self.cfg.head_hooks
         head_in = [dec[0], dec[hooks[1]][1:], dec[hooks[2]][1:], dec[hooks[3]]]
         heads = self.head(head_in, pos, hw, heads)
-        return dict(cand=cand, mem=new_mem, pose_in=pose_in, pose_out=pose_out, logit_mean=logit_mean,
-                    abs_logit_mean=abs_logit_mean, dec=dec, dec_state=dec_state, heads=heads)
+        return dict(
+            cand=cand,
+            mem=new_mem,
+            pose_in=pose_in,
+            pose_out=pose_out,
+            logit_mean=logit_mean,
+            abs_logit_mean=abs_logit_mean,
+            dec=dec,
+            dec_state=dec_state,
+            heads=heads,
+        )
 
     def head(self, head_in, pos, hw, heads=HEADS):
         """Head outputs from ``[F_t, dec[L/2][1:], dec[3L/4][1:], dec[L]]`` (pose token at index 0 of the last)."""

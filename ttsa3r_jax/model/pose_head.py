@@ -39,6 +39,7 @@ def pose_prologue(cfg, last_block):
 def pose_conditioned(cfg, tokens, pose_token, pos):
     """The cross-view branch's two pose-modulated blocks (submodules ``final_transform_0`` and ``_1`` of the head)."""
     for i in range(2):
-        tokens = ConditionModulationBlock(cfg.dec_num_heads, 4.0, cfg.rope_freq, cfg.dtype,
-                                          **cfg.attention_kwargs, name=f"final_transform_{i}")(tokens, pose_token, pos)
+        tokens = ConditionModulationBlock(
+            cfg.dec_num_heads, 4.0, cfg.rope_freq, cfg.dtype, **cfg.attention_kwargs, name=f"final_transform_{i}"
+        )(tokens, pose_token, pos)
     return tokens

@@ -22,8 +22,12 @@ class PoseMemory(nn.Module):
         self.proj_q = nn.Dense(d, dtype=cfg.dtype)
         self.masked_token = self.param("masked_token", nn.initializers.normal(0.2), (1, 1, d))
         self.mem = self.param("mem", nn.initializers.normal(0.2), (1, cfg.local_mem_size, 2 * d))
-        self.write_blocks = [DecoderBlock(cfg.dec_num_heads, 4.0, None, cfg.dtype, **cfg.attention_kwargs) for _ in range(2)]
-        self.read_blocks = [DecoderBlock(cfg.dec_num_heads, 4.0, None, cfg.dtype, **cfg.attention_kwargs) for _ in range(2)]
+        self.write_blocks = [
+            DecoderBlock(cfg.dec_num_heads, 4.0, None, cfg.dtype, **cfg.attention_kwargs) for _ in range(2)
+        ]
+        self.read_blocks = [
+            DecoderBlock(cfg.dec_num_heads, 4.0, None, cfg.dtype, **cfg.attention_kwargs) for _ in range(2)
+        ]
 
     def initial(self):
         """Initial memory ``(M, 2D)``."""

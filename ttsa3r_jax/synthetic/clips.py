@@ -30,8 +30,13 @@ def render_clip(seed: int, clip_len: int, size, stride: int = 1, start: int = 0,
     c2w = c2w[start::stride][:clip_len]
     K = np.broadcast_to(intrinsics_for(fov, *size), (clip_len, 3, 3))
     images, depth = render_views(scene, c2w, K, size)
-    return dict(images=(images * 2.0 - 1.0).astype(np.float32), depth=depth.astype(np.float32),
-                cam_to_world=c2w.astype(np.float32), intrinsics=np.array(K, np.float32), kind=kind)
+    return dict(
+        images=(images * 2.0 - 1.0).astype(np.float32),
+        depth=depth.astype(np.float32),
+        cam_to_world=c2w.astype(np.float32),
+        intrinsics=np.array(K, np.float32),
+        kind=kind,
+    )
 
 
 def _frame_file(i: int) -> str:
@@ -62,9 +67,15 @@ def write_demo_sequence(dst=DEMO_SEQUENCE_DIR) -> Path:
         old.unlink()
     for i, frame in enumerate(seq["frames"]):
         Image.fromarray(frame).save(dst / _frame_file(i), optimize=True)
-    np.savez_compressed(dst / GROUND_TRUTH_NAME, depth=seq["depth"], cam_to_world=seq["cam_to_world"],
-                        intrinsics=seq["intrinsics"], seed=np.int64(seq["seed"]),
-                        trajectory=np.array(seq["trajectory"]), stride=np.int64(seq["stride"]))
+    np.savez_compressed(
+        dst / GROUND_TRUTH_NAME,
+        depth=seq["depth"],
+        cam_to_world=seq["cam_to_world"],
+        intrinsics=seq["intrinsics"],
+        seed=np.int64(seq["seed"]),
+        trajectory=np.array(seq["trajectory"]),
+        stride=np.int64(seq["stride"]),
+    )
     return dst
 
 
@@ -80,10 +91,17 @@ def load_demo_sequence(src=DEMO_SEQUENCE_DIR) -> dict:
     frames = np.stack([np.asarray(Image.open(f).convert("RGB")) for f in files])
     with np.load(src / GROUND_TRUTH_NAME) as z:
         gt = {k: z[k] for k in z.files}
-    out = dict(frames=frames, images=(frames.astype(np.float32) / np.float32(255.0) - np.float32(0.5))
-               / np.float32(0.5), frame_files=files, depth=gt["depth"], cam_to_world=gt["cam_to_world"],
-               intrinsics=gt["intrinsics"], seed=int(gt["seed"]), trajectory=str(gt["trajectory"]),
-               stride=int(gt["stride"]))
+    out = dict(
+        frames=frames,
+        images=(frames.astype(np.float32) / np.float32(255.0) - np.float32(0.5)) / np.float32(0.5),
+        frame_files=files,
+        depth=gt["depth"],
+        cam_to_world=gt["cam_to_world"],
+        intrinsics=gt["intrinsics"],
+        seed=int(gt["seed"]),
+        trajectory=str(gt["trajectory"]),
+        stride=int(gt["stride"]),
+    )
     if out["depth"].shape != frames.shape[:3]:
         raise ValueError(f"{src}: depth {out['depth'].shape} does not match the frames {frames.shape[:3]}")
     return out

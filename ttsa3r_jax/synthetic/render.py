@@ -7,7 +7,7 @@ Intersections are closed form (planes, slabs, quadrics), not marched: depth is e
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -100,12 +100,17 @@ def cast_rays(scene: scenes_lib.Scene, origins, directions):
     o = np.broadcast_to(o, d.shape)
     t, surface, normal = _room_exit(scene, o, d)
     b0, s0, c0 = scene.object_offsets
-    candidates = ([(b0 + i, _box, (scene.box_center[i], scene.box_half[i], scene.box_yaw[i]))
-                   for i in range(len(scene.box_center))]
-                  + [(s0 + i, _sphere, (scene.sphere_center[i], scene.sphere_radius[i]))
-                     for i in range(len(scene.sphere_center))]
-                  + [(c0 + i, _cylinder, (scene.cyl_center[i], scene.cyl_y[i], scene.cyl_radius[i]))
-                     for i in range(len(scene.cyl_center))])
+    candidates = (
+        [
+            (b0 + i, _box, (scene.box_center[i], scene.box_half[i], scene.box_yaw[i]))
+            for i in range(len(scene.box_center))
+        ]
+        + [(s0 + i, _sphere, (scene.sphere_center[i], scene.sphere_radius[i])) for i in range(len(scene.sphere_center))]
+        + [
+            (c0 + i, _cylinder, (scene.cyl_center[i], scene.cyl_y[i], scene.cyl_radius[i]))
+            for i in range(len(scene.cyl_center))
+        ]
+    )
     for sid, fn, args in candidates:
         with np.errstate(invalid="ignore", divide="ignore"):  # misses: inf * 0 and 0 / 0, masked below
             t_obj, n_obj = fn(*args, o, d)
@@ -186,7 +191,7 @@ def intrinsics_for(fov_x_deg: float, H: int, W: int) -> np.ndarray:
     return np.array([[f, 0.0, W // 2], [0.0, f, H // 2], [0.0, 0.0, 1.0]])
 
 
-def make_sequence(seed: int, num_frames: int, trajectory: Optional[str] = None):
+def make_sequence(seed: int, num_frames: int, trajectory: str | None = None):
     """The scene, camera path and field of view a seed stands for: ``(scene, cam_to_world, fov_x, kind)``."""
     if num_frames < 1:
         raise ValueError(f"num_frames must be >= 1, got {num_frames}")
@@ -207,7 +212,7 @@ def make_sequence(seed: int, num_frames: int, trajectory: Optional[str] = None):
     return scene, c2w, fov, kind
 
 
-def render_sequence(seed: int, num_frames: int, size=(128, 128), trajectory: Optional[str] = None) -> dict:
+def render_sequence(seed: int, num_frames: int, size=(128, 128), trajectory: str | None = None) -> dict:
     """Render a procedural sequence: one room, one camera path, ``num_frames`` frames, deterministic per seed.
 
     ``trajectory``: ``walk``, ``orbit``, ``pan``, ``loop`` or None (chosen by the seed). Returns ``images
@@ -220,5 +225,10 @@ def render_sequence(seed: int, num_frames: int, size=(128, 128), trajectory: Opt
     scene, c2w, fov, kind = make_sequence(seed, num_frames, trajectory)
     K = np.broadcast_to(intrinsics_for(fov, H, W), (num_frames, 3, 3))
     images, depth = render_views(scene, c2w, K, (H, W))
-    return dict(images=(images * 2.0 - 1.0).astype(np.float32), depth=depth.astype(np.float32),
-                cam_to_world=c2w.astype(np.float32), intrinsics=np.array(K, np.float32), kind=kind)
+    return dict(
+        images=(images * 2.0 - 1.0).astype(np.float32),
+        depth=depth.astype(np.float32),
+        cam_to_world=c2w.astype(np.float32),
+        intrinsics=np.array(K, np.float32),
+        kind=kind,
+    )

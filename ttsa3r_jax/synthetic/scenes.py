@@ -24,26 +24,26 @@ class Scene:
     """A room and its objects. Surfaces are numbered: 0..5 room faces (x-, x+, y- floor, y+ ceiling, z-, z+),
     then the boxes, the spheres and the cylinders in that order; material arrays are indexed by surface."""
 
-    room_lo: np.ndarray          # (3,)
-    room_hi: np.ndarray          # (3,)
-    box_center: np.ndarray       # (B, 3)
-    box_half: np.ndarray         # (B, 3) half extents in the box frame
-    box_yaw: np.ndarray          # (B,) rotation about the world y axis
-    sphere_center: np.ndarray    # (S, 3)
-    sphere_radius: np.ndarray    # (S,)
-    cyl_center: np.ndarray       # (C, 2) axis position (x, z); vertical axis
-    cyl_y: np.ndarray            # (C, 2) bottom and top heights
-    cyl_radius: np.ndarray       # (C,)
-    color_a: np.ndarray          # (M, 3) in [0, 1]
-    color_b: np.ndarray          # (M, 3)
-    pattern: np.ndarray          # (M,) int pattern kind
-    frequency: np.ndarray        # (M,) cycles per metre of the main pattern
-    wave_k: np.ndarray           # (M, N_WAVES, 3) wave vectors (radians per metre) of WAVES / stripes direction
-    wave_phase: np.ndarray       # (M, N_WAVES)
-    detail_k: np.ndarray         # (M, N_WAVES, 3) wave vectors of the detail layer
-    detail_phase: np.ndarray     # (M, N_WAVES)
-    light_pos: np.ndarray        # (L, 3) point lights
-    light_power: np.ndarray      # (L,)
+    room_lo: np.ndarray  # (3,)
+    room_hi: np.ndarray  # (3,)
+    box_center: np.ndarray  # (B, 3)
+    box_half: np.ndarray  # (B, 3) half extents in the box frame
+    box_yaw: np.ndarray  # (B,) rotation about the world y axis
+    sphere_center: np.ndarray  # (S, 3)
+    sphere_radius: np.ndarray  # (S,)
+    cyl_center: np.ndarray  # (C, 2) axis position (x, z); vertical axis
+    cyl_y: np.ndarray  # (C, 2) bottom and top heights
+    cyl_radius: np.ndarray  # (C,)
+    color_a: np.ndarray  # (M, 3) in [0, 1]
+    color_b: np.ndarray  # (M, 3)
+    pattern: np.ndarray  # (M,) int pattern kind
+    frequency: np.ndarray  # (M,) cycles per metre of the main pattern
+    wave_k: np.ndarray  # (M, N_WAVES, 3) wave vectors (radians per metre) of WAVES / stripes direction
+    wave_phase: np.ndarray  # (M, N_WAVES)
+    detail_k: np.ndarray  # (M, N_WAVES, 3) wave vectors of the detail layer
+    detail_phase: np.ndarray  # (M, N_WAVES)
+    light_pos: np.ndarray  # (L, 3) point lights
+    light_power: np.ndarray  # (L,)
     ambient: float
 
     @property
@@ -67,6 +67,7 @@ def random_room(rng: np.random.Generator):
 
 def _materials(rng: np.random.Generator, n: int):
     hue_base = rng.uniform(0, 1, size=n)
+
     def colour(h, s, v):
         # HSV -> RGB, vectorised
         h6 = (h % 1.0) * 6.0
@@ -78,6 +79,7 @@ def _materials(rng: np.random.Generator, n: int):
         g = np.choose(sector, [x, c, c, x, 0 * c, 0 * c])
         b = np.choose(sector, [0 * c, 0 * c, x, c, c, x])
         return np.stack([r + m, g + m, b + m], axis=-1)
+
     color_a = colour(hue_base, rng.uniform(0.2, 0.9, n), rng.uniform(0.55, 0.95, n))
     color_b = colour(hue_base + rng.uniform(0.1, 0.5, n), rng.uniform(0.2, 0.9, n), rng.uniform(0.1, 0.5, n))
     pattern = rng.integers(0, 4, size=n)
@@ -90,12 +92,21 @@ def _materials(rng: np.random.Generator, n: int):
     ddirs /= np.linalg.norm(ddirs, axis=-1, keepdims=True)
     detail_k = ddirs * rng.uniform(12.0, 25.0, size=(n, N_WAVES, 1))
     detail_phase = rng.uniform(0, 2 * np.pi, size=(n, N_WAVES))
-    return dict(color_a=color_a, color_b=color_b, pattern=pattern, frequency=frequency, wave_k=wave_k,
-                wave_phase=wave_phase, detail_k=detail_k, detail_phase=detail_phase)
+    return dict(
+        color_a=color_a,
+        color_b=color_b,
+        pattern=pattern,
+        frequency=frequency,
+        wave_k=wave_k,
+        wave_phase=wave_phase,
+        detail_k=detail_k,
+        detail_phase=detail_phase,
+    )
 
 
-def random_scene(rng: np.random.Generator, room, keep_clear: np.ndarray, clearance: float = 0.45,
-                 max_objects: int = 10) -> Scene:
+def random_scene(
+    rng: np.random.Generator, room, keep_clear: np.ndarray, clearance: float = 0.45, max_objects: int = 10
+) -> Scene:
     """Furnish ``room`` with up to ``max_objects`` objects that stay ``clearance`` metres (plus their size) away
     from every point of ``keep_clear`` (N, 3) (the camera path), so no camera is ever inside or touching one."""
     lo, hi = room
@@ -144,22 +155,43 @@ def random_scene(rng: np.random.Generator, room, keep_clear: np.ndarray, clearan
         return np.array([it[idx] for it in items], np.float64).reshape((len(items),) + shape)
 
     return Scene(
-        room_lo=np.asarray(lo, np.float64), room_hi=np.asarray(hi, np.float64),
-        box_center=stack(boxes, 0, (3,)), box_half=stack(boxes, 1, (3,)), box_yaw=stack(boxes, 2, ()),
-        sphere_center=stack(spheres, 0, (3,)), sphere_radius=stack(spheres, 1, ()),
-        cyl_center=stack(cyls, 0, (2,)), cyl_y=stack(cyls, 1, (2,)), cyl_radius=stack(cyls, 2, ()),
-        light_pos=light_pos, light_power=light_power, ambient=float(rng.uniform(0.25, 0.4)), **mats)
+        room_lo=np.asarray(lo, np.float64),
+        room_hi=np.asarray(hi, np.float64),
+        box_center=stack(boxes, 0, (3,)),
+        box_half=stack(boxes, 1, (3,)),
+        box_yaw=stack(boxes, 2, ()),
+        sphere_center=stack(spheres, 0, (3,)),
+        sphere_radius=stack(spheres, 1, ()),
+        cyl_center=stack(cyls, 0, (2,)),
+        cyl_y=stack(cyls, 1, (2,)),
+        cyl_radius=stack(cyls, 2, ()),
+        light_pos=light_pos,
+        light_power=light_power,
+        ambient=float(rng.uniform(0.25, 0.4)),
+        **mats,
+    )
 
 
 def empty_room(lo=(-2.0, 0.0, -2.0), hi=(2.0, 3.0, 2.0), seed: int = 0) -> Scene:
     """A room with no objects (tests: every hit is on a known plane)."""
     rng = np.random.default_rng(seed)
     z3 = np.zeros((0, 3))
-    return Scene(room_lo=np.asarray(lo, np.float64), room_hi=np.asarray(hi, np.float64), box_center=z3,
-                 box_half=z3, box_yaw=np.zeros(0), sphere_center=z3, sphere_radius=np.zeros(0),
-                 cyl_center=np.zeros((0, 2)), cyl_y=np.zeros((0, 2)), cyl_radius=np.zeros(0),
-                 light_pos=np.array([[0.0, hi[1] - 0.2, 0.0]]), light_power=np.array([5.0]), ambient=0.3,
-                 **_materials(rng, 6))
+    return Scene(
+        room_lo=np.asarray(lo, np.float64),
+        room_hi=np.asarray(hi, np.float64),
+        box_center=z3,
+        box_half=z3,
+        box_yaw=np.zeros(0),
+        sphere_center=z3,
+        sphere_radius=np.zeros(0),
+        cyl_center=np.zeros((0, 2)),
+        cyl_y=np.zeros((0, 2)),
+        cyl_radius=np.zeros(0),
+        light_pos=np.array([[0.0, hi[1] - 0.2, 0.0]]),
+        light_power=np.array([5.0]),
+        ambient=0.3,
+        **_materials(rng, 6),
+    )
 
 
 def with_objects(scene: Scene, **arrays) -> Scene:

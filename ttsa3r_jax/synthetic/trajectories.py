@@ -42,14 +42,17 @@ def orbit(rng, room, num_frames: int) -> np.ndarray:
     t = np.arange(num_frames, dtype=np.float64)
     half = (hi - lo)[[0, 2]] / 2
     radius = rng.uniform(0.45, 0.7) * min(half)
-    centre = np.array([0.0, 0.0, 0.0]) + np.array([rng.uniform(-0.2, 0.2) * half[0], 0.0,
-                                                   rng.uniform(-0.2, 0.2) * half[1]])
+    centre = np.array([0.0, 0.0, 0.0]) + np.array(
+        [rng.uniform(-0.2, 0.2) * half[0], 0.0, rng.uniform(-0.2, 0.2) * half[1]]
+    )
     step = np.radians(rng.uniform(3.0, 6.0)) * rng.choice([-1, 1])
     angle = rng.uniform(0, 2 * np.pi) + step * t
-    pos = np.stack([centre[0] + radius * np.cos(angle), _heights(rng, room, t),
-                    centre[2] + radius * np.sin(angle)], axis=-1)
-    target = np.stack([np.full_like(t, centre[0]), np.full_like(t, rng.uniform(0.4, 1.2)),
-                       np.full_like(t, centre[2])], axis=-1)
+    pos = np.stack(
+        [centre[0] + radius * np.cos(angle), _heights(rng, room, t), centre[2] + radius * np.sin(angle)], axis=-1
+    )
+    target = np.stack(
+        [np.full_like(t, centre[0]), np.full_like(t, rng.uniform(0.4, 1.2)), np.full_like(t, centre[2])], axis=-1
+    )
     target = target + 0.3 * np.stack([np.sin(0.07 * t), 0 * t, np.cos(0.05 * t)], axis=-1)
     return look_at(pos, target, roll=np.radians(3.0) * np.sin(0.1 * t))
 

@@ -33,6 +33,7 @@ def official_key_order(params, manifest: Path) -> list[str]:
     ``tests/fixtures/full_224_linear_manifest.json``); every parameter must have a key. (The export needs no
     manifest: :func:`ttsa3r_convert.converter.params_to_state_dict` names each leaf in the params tree's order.)"""
     from flax.traverse_util import flatten_dict
+
     from ttsa3r_convert.key_table import alias_target, classify
 
     flat = flatten_dict(params)
@@ -55,8 +56,8 @@ def export(params, cfg, dst: Path = DEFAULT_MODEL_DIR, meta: dict | None = None,
     :mod:`ttsa3r_convert.pth_writer`) and ``dst/model_card.json`` (``meta`` and the config string), then read the
     .pth back through the converter and check that it gives the same parameters bit for bit."""
     import jax
-
     from flax.traverse_util import flatten_dict
+
     from ttsa3r_convert.converter import params_to_state_dict, read_official, state_dict_to_params
     from ttsa3r_convert.pth_writer import write_checkpoint
 
@@ -68,10 +69,21 @@ def export(params, cfg, dst: Path = DEFAULT_MODEL_DIR, meta: dict | None = None,
         raise FileExistsError(f"{dst} already holds a bundled model (pass overwrite=True)")
     dst.mkdir(parents=True, exist_ok=True)
     sd = params_to_state_dict(jax.tree_util.tree_map(np.asarray, params))
-    write_checkpoint(pth, sd, config_to_string(cfg), exp_name="ttsa3r_jax synthetic default",
-                     epoch=int((meta or {}).get("steps", 0)))
-    card.write_text(json.dumps(dict(checkpoint=pth.name, model_config=config_to_string(cfg),
-                                    encoder_fp16_rope=cfg.encoder_fp16_rope, **(meta or {})), indent=2) + "\n")
+    write_checkpoint(
+        pth, sd, config_to_string(cfg), exp_name="ttsa3r_jax synthetic default", epoch=int((meta or {}).get("steps", 0))
+    )
+    card.write_text(
+        json.dumps(
+            dict(
+                checkpoint=pth.name,
+                model_config=config_to_string(cfg),
+                encoder_fp16_rope=cfg.encoder_fp16_rope,
+                **(meta or {}),
+            ),
+            indent=2,
+        )
+        + "\n"
+    )
     cfg2, sd2, _ = read_official(pth)
     back, unused = state_dict_to_params(sd2, cfg2)
     a, b = flatten_dict(jax.tree_util.tree_map(np.asarray, params)), flatten_dict(back)
@@ -90,9 +102,11 @@ def run_lineage(run_dir, recipe, step: int) -> list:
     while recipe.init_from:
         src, at = parse_init_from(recipe.init_from)
         if is_model_dir(src):
-            raise UserError(f"{lineage[-1][0]} was warm-started from the model directory {src}, not from a run: "
-                            "the recipes and curves of the stages before it are not runs here, so it cannot be "
-                            "bundled with its lineage (bundle a run whose stages are all runs)")
+            raise UserError(
+                f"{lineage[-1][0]} was warm-started from the model directory {src}, not from a run: "
+                "the recipes and curves of the stages before it are not runs here, so it cannot be "
+                "bundled with its lineage (bundle a run whose stages are all runs)"
+            )
         if Path(src).resolve() in seen:
             raise ValueError(f"warm starts loop through {src}")
         seen.add(Path(src).resolve())
@@ -126,13 +140,17 @@ def main(argv=None) -> int:
     here = Path(__file__).resolve().parent
     copies = [(Path(args.run_dir) / name, here / name) for name in ("metrics.csv", "loss.png")]
     for i, (src_dir, _, _) in enumerate(stages[:-1], start=1):
-        copies += [(src_dir / "metrics.csv", here / f"metrics_stage{i}.csv"),
-                   (src_dir / "loss.png", here / f"loss_stage{i}.png")]
+        copies += [
+            (src_dir / "metrics.csv", here / f"metrics_stage{i}.csv"),
+            (src_dir / "loss.png", here / f"loss_stage{i}.png"),
+        ]
     for src, dst in copies:
         if src.is_file():
             shutil.copyfile(src, dst)
-    print(f"step {step}: {info['n_parameters']} parameters, {info['n_keys']} official keys -> {DEFAULT_MODEL}"
-          + (f" ({len(stages)} stages)" if len(stages) > 1 else ""))
+    print(
+        f"step {step}: {info['n_parameters']} parameters, {info['n_keys']} official keys -> {DEFAULT_MODEL}"
+        + (f" ({len(stages)} stages)" if len(stages) > 1 else "")
+    )
     return 0
 
 

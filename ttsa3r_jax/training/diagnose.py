@@ -21,7 +21,6 @@ Prints, for the run's checkpoint (latest or ``--step``):
 from __future__ import annotations
 
 import argparse
-from typing import Optional
 
 import numpy as np
 from flax.traverse_util import flatten_dict
@@ -38,9 +37,12 @@ SIZE_DEFAULT = (128, 128)
 def weight_change(params, init) -> dict:
     """Relative change ``|p - p0| / |p0|`` per part of the network."""
 
-    parts = {"encoder": ("enc_blocks", "patch_embed", "enc_norm"),
-             "decoders": ("dec_blocks", "decoder_embed", "dec_norm"),
-             "pose retriever": ("pose_retriever",), "heads": ("downstream",)}
+    parts = {
+        "encoder": ("enc_blocks", "patch_embed", "enc_norm"),
+        "decoders": ("dec_blocks", "decoder_embed", "dec_norm"),
+        "pose retriever": ("pose_retriever",),
+        "heads": ("downstream",),
+    }
     a, b = flatten_dict(params), flatten_dict(init)
     acc = {name: [0.0, 0.0] for name in parts}
     for key, value in a.items():
@@ -50,7 +52,7 @@ def weight_change(params, init) -> dict:
             if key[0].startswith(prefixes):
                 x, y = np.asarray(value, np.float64), np.asarray(b[key], np.float64)
                 acc[name][0] += float(((x - y) ** 2).sum())
-                acc[name][1] += float((y ** 2).sum())
+                acc[name][1] += float((y**2).sum())
     return {name: float(np.sqrt(d / n)) for name, (d, n) in acc.items() if n > 0}
 
 
@@ -62,9 +64,9 @@ def _log_normalised(depth):
 def _corr(x, y) -> float:
     """Correlation (uncentred: the deviations are already centred); 0 when either has none (a constant map: RMS
     deviation of log depth below 1e-9, float64 rounding)."""
-    if min(np.sqrt(np.mean(x ** 2)), np.sqrt(np.mean(y ** 2))) < 1e-9:
+    if min(np.sqrt(np.mean(x**2)), np.sqrt(np.mean(y**2))) < 1e-9:
         return 0.0
-    return float((x * y).sum() / np.sqrt((x ** 2).sum() * (y ** 2).sum()))
+    return float((x * y).sum() / np.sqrt((x**2).sum() * (y**2).sum()))
 
 
 def image_dependence(pred_depth, gt_depth) -> dict:
@@ -72,10 +74,13 @@ def image_dependence(pred_depth, gt_depth) -> dict:
     p, g = _log_normalised(pred_depth), _log_normalised(gt_depth)
     dp, dg = p - p.mean((0, 1)), g - g.mean((0, 1))
     h, w = p.shape[-2:]
-    return dict(spread_pred=float(p.reshape(-1, h, w).std(0).mean()),
-                spread_gt=float(g.reshape(-1, h, w).std(0).mean()),
-                corr_all=_corr(dp, dg), corr_first_view=_corr(dp[:, 0], dg[:, 0]),
-                corr_later_views=_corr(dp[:, 1:], dg[:, 1:]) if p.shape[1] > 1 else float("nan"))
+    return dict(
+        spread_pred=float(p.reshape(-1, h, w).std(0).mean()),
+        spread_gt=float(g.reshape(-1, h, w).std(0).mean()),
+        corr_all=_corr(dp, dg),
+        corr_first_view=_corr(dp[:, 0], dg[:, 0]),
+        corr_later_views=_corr(dp[:, 1:], dg[:, 1:]) if p.shape[1] > 1 else float("nan"),
+    )
 
 
 def _relative(c2w) -> np.ndarray:
@@ -101,8 +106,12 @@ def pose_dependence(pred_c2w, gt_c2w) -> dict:
         ate.append(e["ate_pct"])
         centres = g[:, :3, 3]  # best Sim(3) of one point: the centres' mean
         ate_static.append(100.0 * np.sqrt(np.mean(np.sum((centres - centres.mean(0)) ** 2, -1))) / e["extent"])
-    return dict(rot_err_deg=float(rot.mean()), rot_err_static_deg=float(rot_static.mean()),
-                ate_pct=float(np.nanmean(ate)), ate_static_pct=float(np.mean(ate_static)))
+    return dict(
+        rot_err_deg=float(rot.mean()),
+        rot_err_static_deg=float(rot_static.mean()),
+        ate_pct=float(np.nanmean(ate)),
+        ate_static_pct=float(np.mean(ate_static)),
+    )
 
 
 def prior_image(num_sequences: int, size=SIZE_DEFAULT, frames: int = 8):
@@ -111,8 +120,7 @@ def prior_image(num_sequences: int, size=SIZE_DEFAULT, frames: int = 8):
     return np.exp(np.mean(logs, axis=(0, 1)))
 
 
-def diagnose(run_dir, step: Optional[int] = None, sequences: int = 6, frames: int = 8,
-             prior_sequences: int = 40) -> dict:
+def diagnose(run_dir, step: int | None = None, sequences: int = 6, frames: int = 8, prior_sequences: int = 40) -> dict:
     tc, cfg, params, step = T.load_run(run_dir, step)
     out = dict(step=step, weight_change=weight_change(params, T.init_state(tc)["params"]))
     model = Model(cfg, params)
@@ -121,8 +129,9 @@ def diagnose(run_dir, step: Optional[int] = None, sequences: int = 6, frames: in
     preds = np.stack([np.asarray(p["depth"]) for p in lean])
     gts = np.stack([s["depth"] for s in seqs])
     out.update(image_dependence(preds, gts))
-    out.update(pose_dependence(np.stack([p["cam_to_world"] for p in lean]),
-                               np.stack([s["cam_to_world"] for s in seqs])))
+    out.update(
+        pose_dependence(np.stack([p["cam_to_world"] for p in lean]), np.stack([s["cam_to_world"] for s in seqs]))
+    )
     prior = prior_image(prior_sequences, tc.size)
     model_err = [depth_errors(p, g)[0] for p, g in zip(preds, gts)]
     prior_err = [depth_errors(np.broadcast_to(prior, g.shape), g)[0] for g in gts]
@@ -144,12 +153,18 @@ def main(argv=None) -> int:
     print(f"{args.run_dir} step {r['step']}")
     print("  weights moved from init: " + ", ".join(f"{k} {v:.3f}" for k, v in r["weight_change"].items()))
     print(f"  log-depth spread across views: predicted {r['spread_pred']:.3f}, ground truth {r['spread_gt']:.3f}")
-    print(f"  correlation with the ground truth's deviations: first view {r['corr_first_view']:.3f}, later views "
-          f"{r['corr_later_views']:.3f}, all {r['corr_all']:.3f}")
-    print(f"  depth on these sequences: model Abs Rel {r['model_abs_rel']:.3f} / delta {r['model_delta']:.3f}; "
-          f"fixed prior image {r['prior_abs_rel']:.3f} / {r['prior_delta']:.3f}")
-    print(f"  camera rotation error (later views vs the first): {r['rot_err_deg']:.1f} deg; a camera that does not "
-          f"turn {r['rot_err_static_deg']:.1f} deg")
+    print(
+        f"  correlation with the ground truth's deviations: first view {r['corr_first_view']:.3f}, later views "
+        f"{r['corr_later_views']:.3f}, all {r['corr_all']:.3f}"
+    )
+    print(
+        f"  depth on these sequences: model Abs Rel {r['model_abs_rel']:.3f} / delta {r['model_delta']:.3f}; "
+        f"fixed prior image {r['prior_abs_rel']:.3f} / {r['prior_delta']:.3f}"
+    )
+    print(
+        f"  camera rotation error (later views vs the first): {r['rot_err_deg']:.1f} deg; a camera that does not "
+        f"turn {r['rot_err_static_deg']:.1f} deg"
+    )
     print(f"  ATE: {r['ate_pct']:.1f} % of the extent; a camera that does not move {r['ate_static_pct']:.1f} %")
     return 0
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Iterable, Optional
+from collections.abc import Iterable
 
 import jax.numpy as jnp
 import numpy as np
@@ -36,12 +36,22 @@ from .trainer import forward_jit
 def lean_predict(model, images) -> dict:
     """Depth and camera-to-world poses of one clip through the training forward (CUT3R's update, no resets)."""
     out = forward_jit(model.params, model.cfg, jnp.asarray(images))
-    return dict(depth=np.asarray(out["pts3d_in_self_view"][..., 2]),
-                cam_to_world=np.asarray(pose_encoding_to_c2w(out["camera_pose"])))
+    return dict(
+        depth=np.asarray(out["pts3d_in_self_view"][..., 2]),
+        cam_to_world=np.asarray(pose_encoding_to_c2w(out["camera_pose"])),
+    )
 
 
-def evaluate_model(model, seeds: Iterable[int], num_frames: int = 16, size=(128, 128), update: str = "cut3r",
-                   reset_every: Optional[int] = None, stride: int = 2, sequences=None) -> dict:
+def evaluate_model(
+    model,
+    seeds: Iterable[int],
+    num_frames: int = 16,
+    size=(128, 128),
+    update: str = "cut3r",
+    reset_every: int | None = None,
+    stride: int = 2,
+    sequences=None,
+) -> dict:
     """Run ``model`` (a :class:`ttsa3r_jax.Model`) on synthetic sequences and score them. ``sequences``: already
     rendered sequences (else rendered from ``seeds``: frames 0, stride, 2*stride, ...)."""
     rows = []
@@ -50,12 +60,18 @@ def evaluate_model(model, seeds: Iterable[int], num_frames: int = 16, size=(128,
         if update == "cut3r" and reset_every is None:  # the training forward (equal to the API's, tested)
             pred = lean_predict(model, seq["images"])
         else:
-            pred = reconstruct(model, seq["images"], update=update, reset_every=reset_every,
-                               outputs=("depth", "cam_to_world"))
+            pred = reconstruct(
+                model, seq["images"], update=update, reset_every=reset_every, outputs=("depth", "cam_to_world")
+            )
         depth, per_frame = depth_errors(pred["depth"], seq["depth"])
-        rows.append(dict(kind=seq.get("kind", ""), **depth, **trajectory_errors(pred["cam_to_world"],
-                                                                                 seq["cam_to_world"]),
-                         per_frame=per_frame))
+        rows.append(
+            dict(
+                kind=seq.get("kind", ""),
+                **depth,
+                **trajectory_errors(pred["cam_to_world"], seq["cam_to_world"]),
+                per_frame=per_frame,
+            )
+        )
     summary = {}
     for k in ("abs_rel", "delta", "ate", "ate_pct"):
         values = np.array([r[k] for r in rows], np.float64)
@@ -68,18 +84,24 @@ def evaluate_model(model, seeds: Iterable[int], num_frames: int = 16, size=(128,
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default=None, help="checkpoint (.pth) or converted directory (default: the bundled "
-                                                  "default model)")
+    ap.add_argument(
+        "--model", default=None, help="checkpoint (.pth) or converted directory (default: the bundled default model)"
+    )
     ap.add_argument("--frames", type=int, default=16)
-    ap.add_argument("--sequences", type=int, default=32,
-                    help="held-out sequences (seeds from TEST_SEED_BASE)")
+    ap.add_argument("--sequences", type=int, default=32, help="held-out sequences (seeds from TEST_SEED_BASE)")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--update", default="cut3r")
     ap.add_argument("--random-baseline", action="store_true", help="also score the same architecture, random weights")
     ap.add_argument("--per-frame", action="store_true", help="print per-frame depth metrics too")
     ap.add_argument("--json", default=None, help="write the results here")
-    ap.add_argument("--write-demo-sequence", nargs="?", const=str(DEMO_SEQUENCE_DIR), default=None, metavar="DIR",
-                    help="only (re)write the bundled demo sequence (default DIR: examples/synthetic_room) and exit")
+    ap.add_argument(
+        "--write-demo-sequence",
+        nargs="?",
+        const=str(DEMO_SEQUENCE_DIR),
+        default=None,
+        metavar="DIR",
+        help="only (re)write the bundled demo sequence (default DIR: examples/synthetic_room) and exit",
+    )
     args = ap.parse_args(argv)
     if args.write_demo_sequence is not None:
         dst = write_demo_sequence(args.write_demo_sequence)
@@ -94,12 +116,15 @@ def main(argv=None) -> int:
         results["random"] = evaluate_model(rnd, seeds, args.frames, update=args.update, sequences=seqs)
     for name, res in results.items():
         s = res["summary"]
-        print(f"{name:8s} depth Abs Rel {s['abs_rel']:.4f} +- {s['abs_rel_se']:.4f}  delta<1.25 {s['delta']:.4f} "
-              f"+- {s['delta_se']:.4f}  ATE {s['ate']:.4f} m ({s['ate_pct']:.2f} +- {s['ate_pct_se']:.2f} % of "
-              f"extent)  [mean +- standard error over {len(res['sequences'])} sequences]")
+        print(
+            f"{name:8s} depth Abs Rel {s['abs_rel']:.4f} +- {s['abs_rel_se']:.4f}  delta<1.25 {s['delta']:.4f} "
+            f"+- {s['delta_se']:.4f}  ATE {s['ate']:.4f} m ({s['ate_pct']:.2f} +- {s['ate_pct_se']:.2f} % of "
+            f"extent)  [mean +- standard error over {len(res['sequences'])} sequences]"
+        )
         for i, r in enumerate(res["sequences"]):
-            print(f"  seq {i} ({r['kind']}): Abs Rel {r['abs_rel']:.4f} delta {r['delta']:.4f} "
-                  f"ATE {r['ate_pct']:.2f} %")
+            print(
+                f"  seq {i} ({r['kind']}): Abs Rel {r['abs_rel']:.4f} delta {r['delta']:.4f} ATE {r['ate_pct']:.2f} %"
+            )
             if args.per_frame:
                 print("    per frame Abs Rel: " + " ".join(f"{f['abs_rel']:.3f}" for f in r["per_frame"]))
                 print("    per frame delta:   " + " ".join(f"{f['delta']:.3f}" for f in r["per_frame"]))

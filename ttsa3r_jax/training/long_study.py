@@ -23,25 +23,36 @@ from .default_model import load_default_model
 RULES = ("cut3r", "ttt3r", "ttsa3r")
 
 
-def run_study(model, lengths, size=(128, 128), reset_every: int = 16, seed: int = TEST_SEED_BASE + 100,
-              trajectory: str = "loop", log=print) -> list:
+def run_study(
+    model,
+    lengths,
+    size=(128, 128),
+    reset_every: int = 16,
+    seed: int = TEST_SEED_BASE + 100,
+    trajectory: str = "loop",
+    log=print,
+) -> list:
     rows = []
     for n in lengths:
         seq = render_clip(seed, n, size, stride=1, trajectory=trajectory)
-        sweep = reconstruct_sweep(model, seq["images"], update=list(RULES),
-                                             outputs=("depth", "cam_to_world"))
-        runs = {rule: (np.asarray(sweep["depth"][k]), np.asarray(sweep["cam_to_world"][k]))
-                for k, rule in enumerate(RULES)}
-        reset = reconstruct(model, seq["images"], update="cut3r", reset_every=reset_every,
-                                       outputs=("depth", "cam_to_world"))
+        sweep = reconstruct_sweep(model, seq["images"], update=list(RULES), outputs=("depth", "cam_to_world"))
+        runs = {
+            rule: (np.asarray(sweep["depth"][k]), np.asarray(sweep["cam_to_world"][k])) for k, rule in enumerate(RULES)
+        }
+        reset = reconstruct(
+            model, seq["images"], update="cut3r", reset_every=reset_every, outputs=("depth", "cam_to_world")
+        )
         runs[f"cut3r reset {reset_every}"] = (np.asarray(reset["depth"]), np.asarray(reset["cam_to_world"]))
         for name, (depth, c2w) in runs.items():
             d, _ = depth_errors(depth, seq["depth"])
             t = trajectory_errors(c2w, seq["cam_to_world"])
-            rows.append(dict(frames=n, method=name, abs_rel=d["abs_rel"], delta=d["delta"], ate=t["ate"],
-                             ate_pct=t["ate_pct"]))
-            log(f"{n:4d} frames  {name:16s} Abs Rel {d['abs_rel']:.4f}  delta {d['delta']:.4f}  "
-                f"ATE {t['ate']:.4f} ({t['ate_pct']:.1f} %)")
+            rows.append(
+                dict(frames=n, method=name, abs_rel=d["abs_rel"], delta=d["delta"], ate=t["ate"], ate_pct=t["ate_pct"])
+            )
+            log(
+                f"{n:4d} frames  {name:16s} Abs Rel {d['abs_rel']:.4f}  delta {d['delta']:.4f}  "
+                f"ATE {t['ate']:.4f} ({t['ate_pct']:.1f} %)"
+            )
     return rows
 
 
@@ -50,8 +61,10 @@ def write_outputs(rows, out: Path) -> None:
     (out / "study.json").write_text(json.dumps(rows, indent=1))
     methods = list(dict.fromkeys(r["method"] for r in rows))
     lengths = sorted({r["frames"] for r in rows})
-    lines = ["| frames | " + " | ".join(f"{m} Abs Rel / ATE %" for m in methods) + " |",
-             "|---|" + "---|" * len(methods)]
+    lines = [
+        "| frames | " + " | ".join(f"{m} Abs Rel / ATE %" for m in methods) + " |",
+        "|---|" + "---|" * len(methods),
+    ]
     for n in lengths:
         cells = []
         for m in methods:
@@ -60,8 +73,10 @@ def write_outputs(rows, out: Path) -> None:
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
     (out / "study.md").write_text("\n".join(lines) + "\n")
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for m in methods:
         rs = sorted((r for r in rows if r["method"] == m), key=lambda r: r["frames"])
@@ -79,8 +94,9 @@ def write_outputs(rows, out: Path) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default=None, help="checkpoint or converted directory (default: the bundled default "
-                                                  "model)")
+    ap.add_argument(
+        "--model", default=None, help="checkpoint or converted directory (default: the bundled default model)"
+    )
     ap.add_argument("--lengths", type=int, nargs="+", default=[32, 64, 128, 256, 512])
     ap.add_argument("--reset-every", type=int, default=16)
     ap.add_argument("--out", default="long_study")

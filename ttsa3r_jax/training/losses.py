@@ -61,8 +61,9 @@ def ground_truth(depth, intrinsics, cam_to_world):
 def norm_factor(pts_self, pts_cross, valid, w_self, w_cross):
     """Confidence-weighted mean distance (``avg_dis``) over the valid pixels of both point maps of all views."""
     v = valid.astype(pts_self.dtype)
-    num = jnp.sum(w_self * v * jnp.linalg.norm(pts_self, axis=-1)) + jnp.sum(w_cross * v * jnp.linalg.norm(
-        pts_cross, axis=-1))
+    num = jnp.sum(w_self * v * jnp.linalg.norm(pts_self, axis=-1)) + jnp.sum(
+        w_cross * v * jnp.linalg.norm(pts_cross, axis=-1)
+    )
     den = jnp.sum(w_self * v) + jnp.sum(w_cross * v)
     return num / (den + 1e-8)
 
@@ -97,7 +98,7 @@ def cut3r_loss(pred: dict, gt: dict, metric: bool = True, alpha: float = ALPHA):
     l_self = jnp.linalg.norm(p_self / n_pr - x_self / n_gt, axis=-1)
     l_cross = jnp.linalg.norm(p_cross / n_pr - x_cross / n_gt, axis=-1)
     per_view = jax.vmap(_masked_mean)
-    conf_self = per_view(l_self * c_self - alpha * jnp.log(c_self), valid)    # (T,)
+    conf_self = per_view(l_self * c_self - alpha * jnp.log(c_self), valid)  # (T,)
     conf_cross = per_view(l_cross * c_cross - alpha * jnp.log(c_cross), valid)
     conf = (jnp.sum(conf_self) + jnp.sum(conf_cross)) / (2 * conf_self.shape[0]) * 2.0
 
@@ -108,10 +109,18 @@ def cut3r_loss(pred: dict, gt: dict, metric: bool = True, alpha: float = ALPHA):
     pose = jnp.where(pose_ok, jnp.mean(t_err) + jnp.mean(q_err), 0.0)
 
     total = conf + pose
-    parts = dict(conf_self=jnp.mean(conf_self), conf_cross=jnp.mean(conf_cross), conf=conf, pose=pose,
-                 pose_trans=jnp.mean(t_err), pose_rot=jnp.mean(q_err),
-                 regr_self=_masked_mean(l_self, valid), regr_cross=_masked_mean(l_cross, valid),
-                 norm_gt=n_gt, norm_pred=n_pr)
+    parts = dict(
+        conf_self=jnp.mean(conf_self),
+        conf_cross=jnp.mean(conf_cross),
+        conf=conf,
+        pose=pose,
+        pose_trans=jnp.mean(t_err),
+        pose_rot=jnp.mean(q_err),
+        regr_self=_masked_mean(l_self, valid),
+        regr_cross=_masked_mean(l_cross, valid),
+        norm_gt=n_gt,
+        norm_pred=n_pr,
+    )
     if "rgb" in pred:
         rgb = jnp.mean(jnp.mean((pred["rgb"] - gt["images"]) ** 2, axis=(1, 2, 3)))
         parts["rgb"] = rgb

@@ -13,19 +13,18 @@ import csv
 import dataclasses
 import functools
 import json
-import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..core.sequence import forward
 from ..errors import UserError
-from ..sequence import forward
 from ..eval.sequence_metrics import depth_errors, trajectory_errors
 from ..geometry import pose_encoding_to_c2w
 from ..model.config import ModelConfig
@@ -36,21 +35,63 @@ from . import losses, xla_options
 
 def model_preset(name: str) -> ModelConfig:
     """Architectures of the official family that this CPU can train (linear head, RGB and pose heads)."""
-    common = dict(freeze="none", pos_embed="RoPE100", rgb_head=True, pose_head=True, head_type="linear",
-                  output_mode="pts3d+pose", landscape_only=False, state_pe="2d", patch_size=16,
-                  encoder_fp16_rope=False)
-    if name == "tiny":   # tests: a few seconds per step
-        cfg = ModelConfig(**common, enc_embed_dim=64, enc_depth=1, enc_num_heads=4, dec_embed_dim=32, dec_depth=2,
-                          dec_num_heads=2, state_dec_num_heads=2, state_size=16, local_mem_size=8,
-                          ray_enc_depth=0, img_size=(32, 32))
+    common = dict(
+        freeze="none",
+        pos_embed="RoPE100",
+        rgb_head=True,
+        pose_head=True,
+        head_type="linear",
+        output_mode="pts3d+pose",
+        landscape_only=False,
+        state_pe="2d",
+        patch_size=16,
+        encoder_fp16_rope=False,
+    )
+    if name == "tiny":  # tests: a few seconds per step
+        cfg = ModelConfig(
+            **common,
+            enc_embed_dim=64,
+            enc_depth=1,
+            enc_num_heads=4,
+            dec_embed_dim=32,
+            dec_depth=2,
+            dec_num_heads=2,
+            state_dec_num_heads=2,
+            state_size=16,
+            local_mem_size=8,
+            ray_enc_depth=0,
+            img_size=(32, 32),
+        )
     elif name == "small":  # the bundled default: 3.6 M parameters
-        cfg = ModelConfig(**common, enc_embed_dim=128, enc_depth=4, enc_num_heads=4, dec_embed_dim=64, dec_depth=4,
-                          dec_num_heads=4, state_dec_num_heads=4, state_size=64, local_mem_size=64,
-                          ray_enc_depth=0, img_size=(128, 128))
-    elif name == "base":   # the size the issue suggested (42.7 M parameters; too big to bundle)
-        cfg = ModelConfig(**common, enc_embed_dim=256, enc_depth=6, enc_num_heads=8, dec_embed_dim=256, dec_depth=6,
-                          dec_num_heads=8, state_dec_num_heads=8, state_size=64, local_mem_size=64,
-                          ray_enc_depth=0, img_size=(128, 128))
+        cfg = ModelConfig(
+            **common,
+            enc_embed_dim=128,
+            enc_depth=4,
+            enc_num_heads=4,
+            dec_embed_dim=64,
+            dec_depth=4,
+            dec_num_heads=4,
+            state_dec_num_heads=4,
+            state_size=64,
+            local_mem_size=64,
+            ray_enc_depth=0,
+            img_size=(128, 128),
+        )
+    elif name == "base":  # the size the issue suggested (42.7 M parameters; too big to bundle)
+        cfg = ModelConfig(
+            **common,
+            enc_embed_dim=256,
+            enc_depth=6,
+            enc_num_heads=8,
+            dec_embed_dim=256,
+            dec_depth=6,
+            dec_num_heads=8,
+            state_dec_num_heads=8,
+            state_size=64,
+            local_mem_size=64,
+            ray_enc_depth=0,
+            img_size=(128, 128),
+        )
     else:
         raise UserError(f"unknown training config {name!r}; expected one of {', '.join(TRAIN_PRESETS)}")
     cfg.validate()
@@ -63,7 +104,7 @@ class TrainConfig:
 
     model: str = "small"
     size: tuple = (128, 128)
-    clip_len: int = 4            # views per training clip (the scan is truncated here)
+    clip_len: int = 4  # views per training clip (the scan is truncated here)
     batch_size: int = 2
     steps: int = 2000
     lr: float = 3e-4
@@ -73,22 +114,32 @@ class TrainConfig:
     clip_norm: float = 1.0
     b2: float = 0.95
     seed: int = 0
-    max_stride: int = 3          # frames between consecutive views of a clip: 1..max_stride
-    max_start: int = 48          # clips start at a random frame of the path, below this
-    metric: bool = True          # synthetic depth is metric: '?avg_dis' keeps the prediction's scale
+    max_stride: int = 3  # frames between consecutive views of a clip: 1..max_stride
+    max_start: int = 48  # clips start at a random frame of the path, below this
+    metric: bool = True  # synthetic depth is metric: '?avg_dis' keeps the prediction's scale
     ckpt_every: int = 50
     keep: int = 3
     val_every: int = 100
-    val_sequences: int = 4       # 0: no validation
+    val_sequences: int = 4  # 0: no validation
     val_len: int = 8
     log_every: int = 1
-    init_from: str = ""          # warm start: a run directory (its latest checkpoint) or "DIR@STEP"; "" = random
-    pose_gauge: bool = False     # keep the pose head's raw quaternion norm near 1 (see regauge_pose_quaternion)
+    init_from: str = ""  # warm start: a run directory (its latest checkpoint) or "DIR@STEP"; "" = random
+    pose_gauge: bool = False  # keep the pose head's raw quaternion norm near 1 (see regauge_pose_quaternion)
 
     def __post_init__(self):
         object.__setattr__(self, "size", tuple(int(v) for v in self.size))
-        for name in ("clip_len", "batch_size", "steps", "ckpt_every", "keep", "val_every", "max_stride",
-                     "val_len", "log_every", "max_start"):
+        for name in (
+            "clip_len",
+            "batch_size",
+            "steps",
+            "ckpt_every",
+            "keep",
+            "val_every",
+            "max_stride",
+            "val_len",
+            "log_every",
+            "max_start",
+        ):
             if int(getattr(self, name)) < 1:
                 raise UserError(f"{name} must be >= 1, got {getattr(self, name)}")
         if any(s % 16 or s < 16 for s in self.size):
@@ -98,26 +149,47 @@ class TrainConfig:
         return json.dumps(dataclasses.asdict(self), indent=2)
 
     @classmethod
-    def from_json(cls, text: str) -> "TrainConfig":
+    def from_json(cls, text: str) -> TrainConfig:
         return cls(**json.loads(text))
 
 
 TRAIN_PRESETS = {
-    "tiny": TrainConfig(model="tiny", size=(32, 32), clip_len=3, batch_size=1, steps=200, lr=1e-3, warmup=10,
-                        ckpt_every=20, val_every=50, val_sequences=2, val_len=3, max_start=16),
+    "tiny": TrainConfig(
+        model="tiny",
+        size=(32, 32),
+        clip_len=3,
+        batch_size=1,
+        steps=200,
+        lr=1e-3,
+        warmup=10,
+        ckpt_every=20,
+        val_every=50,
+        val_sequences=2,
+        val_len=3,
+        max_start=16,
+    ),
     "small": TrainConfig(model="small"),
     # the bundled default's two stages (training/README.md): single views (stopped at step 5200), then clips
     # warm-started from them (--init-from); and a third-stage probe with the pose quaternion kept in gauge (not
     # in the bundle)
-    "small-mono": TrainConfig(model="small", clip_len=1, batch_size=8, lr=1e-3, steps=6000, metric=False,
-                              val_every=200),
+    "small-mono": TrainConfig(
+        model="small", clip_len=1, batch_size=8, lr=1e-3, steps=6000, metric=False, val_every=200
+    ),
     "small-clips": TrainConfig(model="small", lr=5e-4, steps=12000, metric=False, val_every=200),
-    "small-clips-gauge": TrainConfig(model="small", lr=5e-4, steps=10000, metric=False, val_every=200,
-                                     pose_gauge=True),
+    "small-clips-gauge": TrainConfig(model="small", lr=5e-4, steps=10000, metric=False, val_every=200, pose_gauge=True),
     # a probe from the bundled default (--init-from ttsa3r_jax/examples/default_model/cut3r_small_synthetic.pth):
     # consecutive frames only, the quaternion in gauge (training/README.md; not bundled)
-    "small-consecutive-gauge": TrainConfig(model="small", lr=3e-4, steps=9000, metric=False, val_every=500,
-                                           ckpt_every=500, keep=20, max_stride=1, pose_gauge=True),
+    "small-consecutive-gauge": TrainConfig(
+        model="small",
+        lr=3e-4,
+        steps=9000,
+        metric=False,
+        val_every=500,
+        ckpt_every=500,
+        keep=20,
+        max_stride=1,
+        pose_gauge=True,
+    ),
     "base": TrainConfig(model="base", lr=2e-4),
 }
 
@@ -130,6 +202,7 @@ def train_config(name: str, **overrides) -> TrainConfig:
 
 # ---------------------------------------------------------------------------------------------------------------
 # data
+
 
 def batch_plan(tc: TrainConfig, key, data_index: int):
     """The clips of one batch: ``[(seed, stride, start)]`` from the step's key and the data position."""
@@ -162,9 +235,11 @@ def forward_clip(params, cfg: ModelConfig, images):
 def batch_loss(params, cfg: ModelConfig, batch: dict, metric: bool):
     def one(images, depth, c2w, K):
         pred = forward_clip(params, cfg, images)
-        total, parts = losses.cut3r_loss(pred, dict(images=images, depth=depth, cam_to_world=c2w, intrinsics=K),
-                                         metric=metric)
+        total, parts = losses.cut3r_loss(
+            pred, dict(images=images, depth=depth, cam_to_world=c2w, intrinsics=K), metric=metric
+        )
         return total, dict(parts, quat_norm=jax.lax.stop_gradient(jnp.mean(pred["pose_quat_norm"])))
+
     total, parts = jax.vmap(one)(batch["images"], batch["depth"], batch["cam_to_world"], batch["intrinsics"])
     return jnp.mean(total), jax.tree_util.tree_map(jnp.mean, parts)
 
@@ -194,16 +269,19 @@ def regauge_pose_quaternion(params, scale):
 # ---------------------------------------------------------------------------------------------------------------
 # optimizer and state
 
+
 def make_schedule(tc: TrainConfig):
-    return optax.warmup_cosine_decay_schedule(0.0, tc.lr, min(tc.warmup, tc.steps), max(tc.steps, tc.warmup + 1),
-                                              tc.min_lr)
+    return optax.warmup_cosine_decay_schedule(
+        0.0, tc.lr, min(tc.warmup, tc.steps), max(tc.steps, tc.warmup + 1), tc.min_lr
+    )
 
 
 def make_optimizer(tc: TrainConfig):
     decay_mask = lambda params: jax.tree_util.tree_map(lambda p: p.ndim >= 2, params)  # no decay: biases, norms
-    return optax.chain(optax.clip_by_global_norm(tc.clip_norm),
-                       optax.adamw(make_schedule(tc), b1=0.9, b2=tc.b2, weight_decay=tc.weight_decay,
-                                   mask=decay_mask))
+    return optax.chain(
+        optax.clip_by_global_norm(tc.clip_norm),
+        optax.adamw(make_schedule(tc), b1=0.9, b2=tc.b2, weight_decay=tc.weight_decay, mask=decay_mask),
+    )
 
 
 def init_state(tc: TrainConfig, warm_start: bool = True) -> dict:
@@ -212,12 +290,17 @@ def init_state(tc: TrainConfig, warm_start: bool = True) -> dict:
     cfg = model_preset(tc.model)
     key = jax.random.PRNGKey(tc.seed)
     key, init_key = jax.random.split(key)
-    params = random_params(cfg, seed=int(jax.random.randint(init_key, (), 0, 2 ** 31 - 1)), hw=tc.size)
+    params = random_params(cfg, seed=int(jax.random.randint(init_key, (), 0, 2**31 - 1)), hw=tc.size)
     if tc.init_from and warm_start:
         params = warm_start_params(tc.init_from, tc.model, params)
     opt_state = make_optimizer(tc).init(params)
-    return dict(params=params, opt_state=opt_state, key=key, step=jnp.zeros((), jnp.int32),
-                data_index=jnp.zeros((), jnp.int64 if jax.config.jax_enable_x64 else jnp.int32))
+    return dict(
+        params=params,
+        opt_state=opt_state,
+        key=key,
+        step=jnp.zeros((), jnp.int32),
+        data_index=jnp.zeros((), jnp.int64 if jax.config.jax_enable_x64 else jnp.int32),
+    )
 
 
 def parse_init_from(spec: str):
@@ -236,6 +319,7 @@ def warm_start_params(spec: str, model: str, template):
     run_dir, step = parse_init_from(spec)
     if is_model_dir(run_dir):
         from ..loading import load_model
+
         if step is not None:
             raise UserError(f"init_from: {run_dir} is a model directory, which has no steps (drop '@{step}')")
         # (a .pth records no encoder_fp16_rope: the recipe's)
@@ -244,15 +328,17 @@ def warm_start_params(spec: str, model: str, template):
             raise UserError(f"init_from: the model in {run_dir} is not the {model!r} architecture")
         params = jax.tree_util.tree_map(jnp.asarray, loaded.params)
     elif not (Path(run_dir) / "train_config.json").is_file():
-        raise UserError(f"init_from: {run_dir} holds no training run (train_config.json missing) and no model "
-                        "(config.json missing)")
+        raise UserError(
+            f"init_from: {run_dir} holds no training run (train_config.json missing) and no model (config.json missing)"
+        )
     else:
         src, _, params, _ = load_run(run_dir, step)
         if src.model != model:
             raise UserError(f"init_from: {run_dir} trained model {src.model!r}, this recipe trains {model!r}")
     shapes = lambda tree: jax.tree_util.tree_map(np.shape, tree)
-    if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(template) or \
-            shapes(params) != shapes(template):
+    if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(template) or shapes(params) != shapes(
+        template
+    ):
         raise UserError(f"init_from: the parameters in {run_dir} do not fit model {model!r}")
     return params
 
@@ -266,16 +352,29 @@ def is_model_dir(path) -> bool:
 
 # Recipe fields the compiled training step never reads (data sampling, checkpoints, validation, logging; image size
 # and clip length reach it as the batch's shapes). Every other field, including any added later, keys the cache.
-_NOT_IN_STEP = ("size", "clip_len", "seed", "max_stride", "max_start", "ckpt_every", "keep", "val_every",
-                "val_sequences", "val_len", "log_every", "init_from")
+_NOT_IN_STEP = (
+    "size",
+    "clip_len",
+    "seed",
+    "max_stride",
+    "max_start",
+    "ckpt_every",
+    "keep",
+    "val_every",
+    "val_sequences",
+    "val_len",
+    "log_every",
+    "init_from",
+)
 
 
 def make_train_step(tc: TrainConfig):
     """The jitted step of a recipe (cached on the fields it reads: runs whose recipes differ only in checkpoint,
     validation or data settings share one compiled program in a process)."""
     defaults = TrainConfig()
-    return _train_step(dataclasses.replace(tc, **{name: getattr(defaults, name) for name in _NOT_IN_STEP}),
-                       xla_options.settings())
+    return _train_step(
+        dataclasses.replace(tc, **{name: getattr(defaults, name) for name in _NOT_IN_STEP}), xla_options.settings()
+    )
 
 
 @functools.lru_cache(maxsize=8)
@@ -293,8 +392,13 @@ def _train_step(tc: TrainConfig, compile_settings: tuple = ()):
         if tc.pose_gauge:
             params = regauge_pose_quaternion(params, 1.0 / jnp.maximum(parts["quat_norm"], 1e-6))
         parts = dict(parts, grad_norm=optax.tree.norm(grads), lr=schedule(state["step"]))
-        new = dict(state, params=params, opt_state=opt_state, step=state["step"] + 1,
-                   data_index=state["data_index"] + tc.batch_size)
+        new = dict(
+            state,
+            params=params,
+            opt_state=opt_state,
+            step=state["step"] + 1,
+            data_index=state["data_index"] + tc.batch_size,
+        )
         return new, parts
 
     return train_step
@@ -308,6 +412,7 @@ def next_key(state):
 
 # ---------------------------------------------------------------------------------------------------------------
 # evaluation
+
 
 def sequence_metrics(pred: dict, seq: dict) -> dict:
     """Depth Abs Rel and delta < 1.25 after one median scale per sequence, and ATE (Sim(3) Umeyama) in % of the
@@ -333,23 +438,30 @@ def validate(params, cfg, tc: TrainConfig, seqs) -> dict:
         gt = {k: jnp.asarray(s[k]) for k in ("images", "depth", "cam_to_world", "intrinsics")}
         totals.append(float(_seq_loss_jit(pred, gt, tc.metric)[0]))
         metrics.append(sequence_metrics(pred, s))
-    return dict(val_loss=float(np.mean(totals)), val_abs_rel=float(np.mean([m["abs_rel"] for m in metrics])),
-                val_delta=float(np.mean([m["delta"] for m in metrics])),
-                val_ate_pct=float(np.nanmean([m["ate_pct"] for m in metrics])))
+    return dict(
+        val_loss=float(np.mean(totals)),
+        val_abs_rel=float(np.mean([m["abs_rel"] for m in metrics])),
+        val_delta=float(np.mean([m["delta"] for m in metrics])),
+        val_ate_pct=float(np.nanmean([m["ate_pct"] for m in metrics])),
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # checkpoints
 
+
 def _manager(ckpt_dir: Path, tc: TrainConfig):
     import orbax.checkpoint as ocp
-    opts = ocp.CheckpointManagerOptions(max_to_keep=tc.keep, save_interval_steps=1, enable_async_checkpointing=False,
-                                        create=True)
+
+    opts = ocp.CheckpointManagerOptions(
+        max_to_keep=tc.keep, save_interval_steps=1, enable_async_checkpointing=False, create=True
+    )
     return ocp.CheckpointManager(ckpt_dir.resolve(), options=opts)
 
 
 def _save(mgr, state):
     import orbax.checkpoint as ocp
+
     step = int(state["step"])
     mgr.save(step, args=ocp.args.StandardSave(jax.tree_util.tree_map(np.asarray, state)), force=True)
     mgr.wait_until_finished()
@@ -357,6 +469,7 @@ def _save(mgr, state):
 
 def _restore(mgr, template, step=None):
     import orbax.checkpoint as ocp
+
     step = mgr.latest_step() if step is None else step
     abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), template)
     restored = mgr.restore(step, args=ocp.args.StandardRestore(abstract))
@@ -366,13 +479,30 @@ def _restore(mgr, template, step=None):
 # ---------------------------------------------------------------------------------------------------------------
 # the run
 
-METRIC_FIELDS = ("step", "loss", "conf", "pose", "rgb", "regr_self", "regr_cross", "grad_norm", "lr", "seconds",
-                 "val_loss", "val_abs_rel", "val_delta", "val_ate_pct", "pose_rot", "quat_norm")
+METRIC_FIELDS = (
+    "step",
+    "loss",
+    "conf",
+    "pose",
+    "rgb",
+    "regr_self",
+    "regr_cross",
+    "grad_norm",
+    "lr",
+    "seconds",
+    "val_loss",
+    "val_abs_rel",
+    "val_delta",
+    "val_ate_pct",
+    "pose_rot",
+    "quat_norm",
+)
 
 
 def _prefetch(fn, items):
     """Yield ``fn(item)`` for each item, computing the next one in a background thread (numpy releases the GIL)."""
     from concurrent.futures import ThreadPoolExecutor
+
     items = iter(items)
     with ThreadPoolExecutor(1) as pool:
         nxt = None
@@ -387,8 +517,14 @@ def _prefetch(fn, items):
         yield nxt.result()
 
 
-def train(tc: TrainConfig, out: os.PathLike, resume: bool = False, stop_at: Optional[int] = None,
-          progress: bool = True, on_step: Optional[Callable] = None) -> dict:
+def train(
+    tc: TrainConfig,
+    out: os.PathLike,
+    resume: bool = False,
+    stop_at: int | None = None,
+    progress: bool = True,
+    on_step: Callable | None = None,
+) -> dict:
     """Run (or resume) training into ``out``: ``checkpoints/``, ``train_config.json``, ``metrics.csv``,
     ``loss.png``. ``stop_at``: stop after this step (as if interrupted; the schedule still spans ``tc.steps``).
     Returns the final state and the last metrics."""
@@ -431,6 +567,7 @@ def train(tc: TrainConfig, out: os.PathLike, resume: bool = False, stop_at: Opti
     bar = None
     if progress:
         from tqdm import tqdm
+
         bar = tqdm(total=end, initial=start, desc="train", unit="step", dynamic_ncols=True)
     last = {}
     t0 = time.perf_counter()
@@ -487,6 +624,7 @@ def plot_losses(rows: list, path: Path) -> None:
     if not rows:
         return
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -496,7 +634,7 @@ def plot_losses(rows: list, path: Path) -> None:
         y = np.array([r[key] for r in rows])
         k = max(1, len(y) // 50)
         smooth = np.convolve(y, np.ones(k) / k, mode="valid")
-        axes[0].plot(steps[k - 1:], smooth, label=key)
+        axes[0].plot(steps[k - 1 :], smooth, label=key)
     axes[0].set_title("training loss (moving mean)")
     axes[0].set_xlabel("step")
     axes[0].legend()
@@ -517,7 +655,7 @@ def plot_losses(rows: list, path: Path) -> None:
     plt.close(fig)
 
 
-def load_run(run_dir: os.PathLike, step: Optional[int] = None):
+def load_run(run_dir: os.PathLike, step: int | None = None):
     """``(train config, model config, params, step)`` of a run's latest (or given) checkpoint."""
     run_dir = Path(run_dir)
     tc = TrainConfig.from_json((run_dir / "train_config.json").read_text())

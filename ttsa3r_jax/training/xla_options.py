@@ -12,16 +12,15 @@ is a measured gain there. Accelerator backends get no options.
 from __future__ import annotations
 
 import functools
-from typing import Optional
 
 import jax
 
 # None: XLA's default. Otherwise a comma-separated list of ``LIBRARY_FUSION_TYPE_*`` values ("": nothing to
 # YNNPACK).
-TRAINING_CPU_YNN_FUSION: Optional[str] = ""
+TRAINING_CPU_YNN_FUSION: str | None = ""
 
 
-def compiler_options(backend: Optional[str] = None) -> Optional[dict]:
+def compiler_options(backend: str | None = None) -> dict | None:
     """The options of a training program compiled for ``backend`` (default: JAX's default backend); None: none
     (also where this jax / jaxlib does not know the option: older ones have no YNNPACK)."""
     backend = backend or jax.default_backend()
@@ -31,7 +30,7 @@ def compiler_options(backend: Optional[str] = None) -> Optional[dict]:
     return options if _accepted(tuple(options.items())) else None
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _accepted(options: tuple) -> bool:
     """Whether this jax / jaxlib compiles a trivial program with ``options`` (once per process and setting)."""
     try:

@@ -141,8 +141,8 @@ def join_columns(parts, chunk: int = 1 << 14) -> bytes:
         m = min(chunk, n - r0)
         for p, a, b in zip(parts, starts[:-1], starts[1:]):
             if isinstance(p, tuple):
-                chars[:m, a:b] = p[0][:, r0:r0 + m].T
-                keep[:m, a:b] = p[1][:, r0:r0 + m].T
+                chars[:m, a:b] = p[0][:, r0 : r0 + m].T
+                keep[:m, a:b] = p[1][:, r0 : r0 + m].T
         out.append(chars[:m][keep[:m]].tobytes())
     return b"".join(out)
 

@@ -9,8 +9,19 @@ import numpy as np
 
 from ...geometry import rotation_to_quaternion
 from . import _text
-from .common import (atomic_write_bytes, atomic_write_text, check_array, check_image_size, check_intrinsics,
-                     check_len, check_names, check_points_colors, check_poses, colors_to_uint8, fmt)
+from .common import (
+    atomic_write_bytes,
+    atomic_write_text,
+    check_array,
+    check_image_size,
+    check_intrinsics,
+    check_len,
+    check_names,
+    check_points_colors,
+    check_poses,
+    colors_to_uint8,
+    fmt,
+)
 
 __all__ = ["write_tum", "write_colmap_text", "write_transforms_json", "opencv_to_nerfstudio_c2w", "points3d_lines"]
 

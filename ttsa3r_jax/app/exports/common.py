@@ -9,8 +9,20 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "colors_to_uint8", "fmt", "shape_str", "check_array",
-           "check_len", "check_points_colors", "check_poses", "check_intrinsics", "check_image_size", "check_names"]
+__all__ = [
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "colors_to_uint8",
+    "fmt",
+    "shape_str",
+    "check_array",
+    "check_len",
+    "check_points_colors",
+    "check_poses",
+    "check_intrinsics",
+    "check_image_size",
+    "check_names",
+]
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -46,7 +58,7 @@ def shape_str(shape) -> str:
 def check_array(x, name: str, ndim: int, tail: tuple = (), expected: str = "") -> np.ndarray:
     """Return `x` as an ndarray with `ndim` dims whose trailing dims equal `tail`; ValueError naming `name` otherwise."""
     a = np.asarray(x)
-    if a.ndim != ndim or (tail and tuple(a.shape[ndim - len(tail):]) != tuple(tail)):
+    if a.ndim != ndim or (tail and tuple(a.shape[ndim - len(tail) :]) != tuple(tail)):
         raise ValueError(f"{name} must have shape {expected}, got {shape_str(a.shape)}")
     if a.dtype == object or not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
         raise ValueError(f"{name} must be a numeric array, got dtype {a.dtype}")
@@ -55,7 +67,9 @@ def check_array(x, name: str, ndim: int, tail: tuple = (), expected: str = "") -
 
 def check_len(a: np.ndarray, n: int, name: str, expected: str) -> None:
     if a.shape[0] != n:
-        raise ValueError(f"{name} must have shape {expected} with the same first dimension {n}, got {shape_str(a.shape)}")
+        raise ValueError(
+            f"{name} must have shape {expected} with the same first dimension {n}, got {shape_str(a.shape)}"
+        )
 
 
 def check_points_colors(points, colors_u8) -> tuple[np.ndarray, np.ndarray]:

@@ -92,7 +92,12 @@ def write_glb(
         pad = (-len(raw)) % 4
         bin_parts.append(raw + b"\x00" * pad)
         offset += len(raw) + pad
-        acc = {"bufferView": len(buffer_views) - 1, "componentType": component, "count": int(len(data)), "type": acc_type}
+        acc = {
+            "bufferView": len(buffer_views) - 1,
+            "componentType": component,
+            "count": int(len(data)),
+            "type": acc_type,
+        }
         if normalized:
             acc["normalized"] = True
         if bounds:
@@ -108,7 +113,9 @@ def write_glb(
         rgba = np.concatenate([col, np.full((len(col), 1), 255, np.uint8)], axis=1)
         a_pos = add_accessor(pos, _GL_FLOAT, "VEC3", bounds=True)
         a_col = add_accessor(rgba, _GL_UNSIGNED_BYTE, "VEC4", normalized=True)
-        meshes.append({"name": "points", "primitives": [{"attributes": {"POSITION": a_pos, "COLOR_0": a_col}, "mode": 0}]})
+        meshes.append(
+            {"name": "points", "primitives": [{"attributes": {"POSITION": a_pos, "COLOR_0": a_col}, "mode": 0}]}
+        )
         nodes.append({"name": "points", "mesh": len(meshes) - 1})
 
     seg = np.array([[4, 0], [4, 1], [4, 2], [4, 3], [0, 1], [1, 2], [2, 3], [3, 0]])  # 4 = centre
@@ -121,7 +128,10 @@ def write_glb(
         a_pos = add_accessor(lines, _GL_FLOAT, "VEC3", bounds=True)
         a_col = add_accessor(rgba, _GL_UNSIGNED_BYTE, "VEC4", normalized=True)
         meshes.append(
-            {"name": f"camera_{i:05d}", "primitives": [{"attributes": {"POSITION": a_pos, "COLOR_0": a_col}, "mode": 1}]}
+            {
+                "name": f"camera_{i:05d}",
+                "primitives": [{"attributes": {"POSITION": a_pos, "COLOR_0": a_col}, "mode": 1}],
+            }
         )
         nodes.append({"name": f"camera_{i:05d}", "mesh": len(meshes) - 1})
 

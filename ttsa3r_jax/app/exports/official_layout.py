@@ -64,10 +64,12 @@ def write_official_frames(root, first_index: int, images, depth, conf_self, cam_
     """
     img = check_array(images, "images", 4, (3,), "(T,H,W,3)")
     t, h, w = img.shape[:3]
-    arrays = {"depth": check_array(depth, "depth", 3, (), "(T,H,W)"),
-              "conf_self": check_array(conf_self, "conf_self", 3, (), "(T,H,W)"),
-              "cam_to_world": check_array(cam_to_world, "cam_to_world", 3, (4, 4), "(T,4,4)"),
-              "intrinsics": check_array(intrinsics, "intrinsics", 3, (3, 3), "(T,3,3)")}
+    arrays = {
+        "depth": check_array(depth, "depth", 3, (), "(T,H,W)"),
+        "conf_self": check_array(conf_self, "conf_self", 3, (), "(T,H,W)"),
+        "cam_to_world": check_array(cam_to_world, "cam_to_world", 3, (4, 4), "(T,4,4)"),
+        "intrinsics": check_array(intrinsics, "intrinsics", 3, (3, 3), "(T,3,3)"),
+    }
     for name in ("depth", "conf_self"):
         if arrays[name].shape != (t, h, w):
             raise ValueError(f"{name} must have shape ({t},{h},{w}) like the images, got {arrays[name].shape}")
@@ -80,12 +82,17 @@ def write_official_frames(root, first_index: int, images, depth, conf_self, cam_
     root = os.fspath(root)
     for j in range(t):
         stem = f"{int(first_index) + j:06d}"
-        atomic_write_bytes(os.path.join(root, "depth", f"{stem}.npy"),
-                           _npy_bytes(arrays["depth"][j].astype(np.float32)))
-        atomic_write_bytes(os.path.join(root, "conf", f"{stem}.npy"),
-                           _npy_bytes(arrays["conf_self"][j].astype(np.float32)))
+        atomic_write_bytes(
+            os.path.join(root, "depth", f"{stem}.npy"), _npy_bytes(arrays["depth"][j].astype(np.float32))
+        )
+        atomic_write_bytes(
+            os.path.join(root, "conf", f"{stem}.npy"), _npy_bytes(arrays["conf_self"][j].astype(np.float32))
+        )
         atomic_write_bytes(os.path.join(root, "color", f"{stem}.png"), _png_rgb_bytes(colors[j]))
-        atomic_write_bytes(os.path.join(root, "camera", f"{stem}.npz"),
-                           _npz_bytes(pose=arrays["cam_to_world"][j].astype(np.float32),
-                                      intrinsics=arrays["intrinsics"][j].astype(np.float32)))
+        atomic_write_bytes(
+            os.path.join(root, "camera", f"{stem}.npz"),
+            _npz_bytes(
+                pose=arrays["cam_to_world"][j].astype(np.float32), intrinsics=arrays["intrinsics"][j].astype(np.float32)
+            ),
+        )
     return t

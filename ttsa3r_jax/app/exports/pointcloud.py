@@ -72,8 +72,12 @@ def _voxel_average(pts: np.ndarray, col: np.ndarray, voxel: float) -> tuple[np.n
     inverse = inverse.reshape(-1)
     n = int(inverse.max()) + 1
     count = np.bincount(inverse, minlength=n).astype(np.float64)
-    mean_p = np.stack([np.bincount(inverse, pts[:, i].astype(np.float64), n) for i in range(3)], axis=1) / count[:, None]
-    mean_c = np.stack([np.bincount(inverse, col[:, i].astype(np.float64), n) for i in range(3)], axis=1) / count[:, None]
+    mean_p = (
+        np.stack([np.bincount(inverse, pts[:, i].astype(np.float64), n) for i in range(3)], axis=1) / count[:, None]
+    )
+    mean_c = (
+        np.stack([np.bincount(inverse, col[:, i].astype(np.float64), n) for i in range(3)], axis=1) / count[:, None]
+    )
     return mean_p.astype(np.float32), np.clip(np.rint(mean_c), 0, 255).astype(np.uint8)
 
 

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import UserError
+from ..errors import UserError
 
 RULES = ("cut3r", "ttt3r", "ttsa3r", "taum", "scum")
 FUSIONS = ("mul", "avg", "max", "min")
@@ -58,12 +58,25 @@ def _index_of(name, valid: tuple[str, ...], what: str) -> int:
     return valid.index(name)
 
 
+def rule_index(name) -> int:
+    """The index of an update rule's name in :data:`RULES` (UserError naming the valid ones)."""
+    return _index_of(name, RULES, "update rule")
+
+
+def fusion_index(name) -> int:
+    """The index of a fusion's name in :data:`FUSIONS`."""
+    return _index_of(name, FUSIONS, "fusion")
+
+
 def check_tau(tau) -> float:
     """The one check of tau (API, sweeps, CLI, evaluation): a finite real number >= 0. TAUM compares the
     non-negative ratio delta / mean(delta) with tau; 0 (every gate at least half open) is the ablation's end point,
     a negative threshold lies below anything the ratio can be."""
-    is_real = np.ndim(tau) == 0 and np.issubdtype(np.asarray(tau).dtype, np.number) \
+    is_real = (
+        np.ndim(tau) == 0
+        and np.issubdtype(np.asarray(tau).dtype, np.number)
         and not np.issubdtype(np.asarray(tau).dtype, np.complexfloating)
+    )
     if isinstance(tau, bool) or not is_real:
         raise UserError(f"tau must be a finite real number >= 0, got {tau!r}")
     if not math.isfinite(float(tau)):
@@ -79,8 +92,9 @@ def _check_bool(flag) -> bool:
     return bool(flag)
 
 
-def gate_config(update: str = DEFAULT_RULE, tau: float = DEFAULT_TAU, fusion: str = DEFAULT_FUSION,
-                abs_after_mean: bool = True) -> GateConfig:
+def gate_config(
+    update: str = DEFAULT_RULE, tau: float = DEFAULT_TAU, fusion: str = DEFAULT_FUSION, abs_after_mean: bool = True
+) -> GateConfig:
     """Build a validated GateConfig from names; raises ValueError on an unknown rule/fusion or a bad tau."""
     rule_i = _index_of(update, RULES, "update rule")
     fusion_i = _index_of(fusion, FUSIONS, "fusion")
@@ -106,12 +120,19 @@ def _as_list(value) -> list:
     return items
 
 
-def stack_gate_configs(update: str | Sequence[str] = "ttsa3r", tau: float | Sequence[float] = DEFAULT_TAU,
-                       fusion: str | Sequence[str] = "mul",
-                       abs_after_mean: bool | Sequence[bool] = True) -> tuple[GateConfig, int]:
+def stack_gate_configs(
+    update: str | Sequence[str] = "ttsa3r",
+    tau: float | Sequence[float] = DEFAULT_TAU,
+    fusion: str | Sequence[str] = "mul",
+    abs_after_mean: bool | Sequence[bool] = True,
+) -> tuple[GateConfig, int]:
     """Stack K configs along a leading axis for vmap sweeps; scalars and length-1 lists broadcast to length K."""
-    columns = {"update": _as_list(update), "tau": _as_list(tau), "fusion": _as_list(fusion),
-               "abs_after_mean": _as_list(abs_after_mean)}
+    columns = {
+        "update": _as_list(update),
+        "tau": _as_list(tau),
+        "fusion": _as_list(fusion),
+        "abs_after_mean": _as_list(abs_after_mean),
+    }
     lengths = {name: len(col) for name, col in columns.items()}
     k = max(lengths.values())
     bad = {name: n for name, n in lengths.items() if n not in (1, k)}
@@ -122,8 +143,12 @@ def stack_gate_configs(update: str | Sequence[str] = "ttsa3r", tau: float | Sequ
     fusions = [_index_of(f, FUSIONS, "fusion") for f in columns["fusion"]]
     taus = [check_tau(t) for t in columns["tau"]]
     flags = [_check_bool(a) for a in columns["abs_after_mean"]]
-    stacked = GateConfig(rule=jnp.asarray(rules, jnp.int32), fusion=jnp.asarray(fusions, jnp.int32),
-                         tau=jnp.asarray(taus, jnp.float32), abs_after_mean=jnp.asarray(flags, jnp.bool_))
+    stacked = GateConfig(
+        rule=jnp.asarray(rules, jnp.int32),
+        fusion=jnp.asarray(fusions, jnp.int32),
+        tau=jnp.asarray(taus, jnp.float32),
+        abs_after_mean=jnp.asarray(flags, jnp.bool_),
+    )
     return stacked, k
 
 
@@ -156,6 +181,7 @@ def feat_dissimilarity(feat: jax.Array, prev_feat: jax.Array) -> jax.Array:
 
     A zero-norm token (official code: NaN) is treated as the zero vector, i.e. dissimilarity 1.
     """
+
     def unit(x):
         n = _safe_l2(x)[..., None]
         return x / jnp.where(n > 0, n, 1.0)
@@ -186,8 +212,10 @@ def temporal_signal(change: jax.Array, tau) -> jax.Array:
 def _check_inputs(gate: GateConfig, x: GateInputs) -> None:
     for name in ("rule", "fusion", "tau", "abs_after_mean"):
         if jnp.ndim(getattr(gate, name)) != 0:
-            raise ValueError(f"GateConfig.{name} must be a scalar (got shape {jnp.shape(getattr(gate, name))}); "
-                             "vmap update_rate over stacked configs")
+            raise ValueError(
+                f"GateConfig.{name} must be a scalar (got shape {jnp.shape(getattr(gate, name))}); "
+                "vmap update_rate over stacked configs"
+            )
     s, d = x.cand.shape
     n, c = x.feat.shape
     if x.prev_cand.shape != (s, d):
@@ -221,8 +249,9 @@ def update_rate(gate: GateConfig, x: GateInputs) -> dict[str, jax.Array]:
     spatial_sig = jnp.max(magnitude * dissim[None, :], axis=-1)
     spatial = jax.nn.sigmoid(spatial_sig)
 
-    fused = jnp.stack([temporal * spatial, (temporal + spatial) * 0.5,
-                       jnp.maximum(temporal, spatial), jnp.minimum(temporal, spatial)])[gate.fusion]
+    fused = jnp.stack(
+        [temporal * spatial, (temporal + spatial) * 0.5, jnp.maximum(temporal, spatial), jnp.minimum(temporal, spatial)]
+    )[gate.fusion]
     ones = jnp.ones_like(temporal)
     rate = jnp.stack([ones, ttt3r_rate, fused, temporal, spatial])[gate.rule]
 

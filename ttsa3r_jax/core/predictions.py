@@ -3,13 +3,12 @@ the jit (depth, focal, intrinsics); ``Predictions``, a dict that is also a pytre
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import jax
-import jax.numpy as jnp
 
-from . import geometry
-from .model.postprocess import HEADS
+from .. import geometry
+from ..model.postprocess import HEADS
 
 
 class Predictions(dict):
@@ -29,22 +28,34 @@ jax.tree_util.register_pytree_with_keys(
     Predictions,
     lambda p: (tuple((jax.tree_util.DictKey(k), p[k]) for k in sorted(p)), tuple(sorted(p))),
     lambda keys, leaves: Predictions(zip(keys, leaves)),
-    flatten_func=lambda p: (tuple(p[k] for k in sorted(p)), tuple(sorted(p))))
+    flatten_func=lambda p: (tuple(p[k] for k in sorted(p)), tuple(sorted(p))),
+)
 
 
 # Every output by name, and the head branch it needs (None: always computed, cheap).
 OUTPUTS = {
-    "pts3d_in_self_view": "self", "conf_self": "self", "depth": "self", "focal": "self", "intrinsics": "self",
-    "pts3d_in_other_view": "cross", "conf": "cross",
+    "pts3d_in_self_view": "self",
+    "conf_self": "self",
+    "depth": "self",
+    "focal": "self",
+    "intrinsics": "self",
+    "pts3d_in_other_view": "cross",
+    "conf": "cross",
     "rgb": "rgb",
-    "camera_pose": None, "cam_to_world": None,
-    "update_rate": None, "temporal_mask": None, "spatial_mask": None, "state_change": None,
-    "feat_dissimilarity": None, "spatial_signal": None, "ttt3r_logit_mean": None,
+    "camera_pose": None,
+    "cam_to_world": None,
+    "update_rate": None,
+    "temporal_mask": None,
+    "spatial_mask": None,
+    "state_change": None,
+    "feat_dissimilarity": None,
+    "spatial_signal": None,
+    "ttt3r_logit_mean": None,
 }
 STATE_OUTPUTS = ("state_in", "state_cand", "state_out", "mem_in", "mem_cand", "mem_out", "pose_in", "pose_out")
 
 
-def heads_for(outputs: Optional[Sequence[str]]) -> tuple[str, ...]:
+def heads_for(outputs: Sequence[str] | None) -> tuple[str, ...]:
     """The head branches (``postprocess.HEADS`` order) that the requested outputs need."""
     if outputs is None:
         return HEADS

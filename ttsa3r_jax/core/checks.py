@@ -6,12 +6,10 @@ Every check runs on the host before anything is traced or compiled; each failure
 
 from __future__ import annotations
 
-from typing import Optional
-
 import jax
 import numpy as np
 
-from .errors import UserError
+from ..errors import UserError
 from .predictions import OUTPUTS, STATE_OUTPUTS
 
 POSE_CHAININGS = ("anchored", "ttt3r_demo")
@@ -26,15 +24,19 @@ def check_images(images, patch: int, batched: bool) -> np.ndarray:
         raise UserError(f"images must have shape {want} in [-1, 1], got {shape}")
     if shape[-1] != 3:
         if shape[-3] == 3:
-            raise UserError(f"images have shape {shape}, which looks like official (T, 3, H, W) tensors; "
-                             f"pass channels-last {want} arrays (e.g. images.transpose(0, 2, 3, 1))")
+            raise UserError(
+                f"images have shape {shape}, which looks like official (T, 3, H, W) tensors; "
+                f"pass channels-last {want} arrays (e.g. images.transpose(0, 2, 3, 1))"
+            )
         raise UserError(f"images must have 3 colour channels last, got shape {shape}")
     if shape[-4] == 0:
         raise UserError("images hold no frames (T = 0)")
     h, w = shape[-3], shape[-2]
     if h % patch or w % patch or h == 0 or w == 0:
-        raise UserError(f"image size {h}x{w} (HxW) must be a positive multiple of the patch size {patch}; "
-                         "load_images crops to such sizes")
+        raise UserError(
+            f"image size {h}x{w} (HxW) must be a positive multiple of the patch size {patch}; "
+            "load_images crops to such sizes"
+        )
     dtype = np.asarray(images).dtype if not isinstance(images, jax.Array) else images.dtype
     if not np.issubdtype(dtype, np.floating):
         raise UserError(f"images must be float in [-1, 1] (as load_images returns), got dtype {dtype}")
@@ -46,19 +48,23 @@ def check_images(images, patch: int, batched: bool) -> np.ndarray:
 def check_image_values(arr: np.ndarray) -> None:
     """Refuse non-finite pixels and values outside [-1, 1] beyond rounding (host-side, no compile)."""
     if not np.isfinite(arr).all():
-        raise UserError(f"images hold {int(np.size(arr) - np.isfinite(arr).sum())} non-finite values (NaN or inf); "
-                         "pass images in [-1, 1] as ttsa3r_jax.load_images returns them")
+        raise UserError(
+            f"images hold {int(np.size(arr) - np.isfinite(arr).sum())} non-finite values (NaN or inf); "
+            "pass images in [-1, 1] as ttsa3r_jax.load_images returns them"
+        )
     lo, hi = float(arr.min()), float(arr.max())
     if lo < -1.0 - IMAGE_RANGE_SLACK or hi > 1.0 + IMAGE_RANGE_SLACK:
         hint = " (these look like 0..255 pixel values)" if hi > 2.0 else ""
-        raise UserError(f"images must lie in [-1, 1], got values in [{lo:.4g}, {hi:.4g}]{hint}; "
-                         "ttsa3r_jax.load_images (or images.preprocess_frame) normalises them")
+        raise UserError(
+            f"images must lie in [-1, 1], got values in [{lo:.4g}, {hi:.4g}]{hint}; "
+            "ttsa3r_jax.load_images (or images.preprocess_frame) normalises them"
+        )
 
 
 IMAGE_RANGE_SLACK = 1e-3  # rounding of resized or re-encoded images may step just past +-1
 
 
-def check_reset_every(reset_every) -> Optional[int]:
+def check_reset_every(reset_every) -> int | None:
     if reset_every is None:
         return None
     if isinstance(reset_every, bool) or not isinstance(reset_every, (int, np.integer)) or reset_every < 1:
@@ -66,7 +72,7 @@ def check_reset_every(reset_every) -> Optional[int]:
     return int(reset_every)
 
 
-def reset_pose_param(reset_pose: Optional[str]) -> Optional[bool]:
+def reset_pose_param(reset_pose: str | None) -> bool | None:
     """``StepOptions.pose_param_after_reset`` for the user's ``reset_pose`` (None: each rule's official path)."""
     if reset_pose is None:
         return None
@@ -75,7 +81,7 @@ def reset_pose_param(reset_pose: Optional[str]) -> Optional[bool]:
     return reset_pose == "token"
 
 
-def check_outputs(outputs, return_states: bool) -> Optional[tuple[str, ...]]:
+def check_outputs(outputs, return_states: bool) -> tuple[str, ...] | None:
     """Requested outputs as a sorted tuple (None: all of them)."""
     if outputs is None:
         return None
@@ -85,8 +91,7 @@ def check_outputs(outputs, return_states: bool) -> Optional[tuple[str, ...]]:
     allowed = tuple(OUTPUTS) + (STATE_OUTPUTS if return_states else ())
     bad = [o for o in outputs if o not in allowed]
     if bad or not outputs:
-        raise UserError(f"unknown output(s) {', '.join(bad) or '(none requested)'}; choose from "
-                         f"{', '.join(allowed)}")
+        raise UserError(f"unknown output(s) {', '.join(bad) or '(none requested)'}; choose from {', '.join(allowed)}")
     return outputs
 
 
@@ -114,29 +119,32 @@ def default_stacking() -> str:
     return "map" if jax.default_backend() == "cpu" else "vmap"
 
 
-def check_stacking(stacking: Optional[str]) -> str:
+def check_stacking(stacking: str | None) -> str:
     if stacking is None:
         return default_stacking()
     if stacking not in STACKINGS:
-        raise UserError(f"stacking must be one of {', '.join(STACKINGS)} (or None for the backend's default), "
-                        f"got {stacking!r}")
+        raise UserError(
+            f"stacking must be one of {', '.join(STACKINGS)} (or None for the backend's default), got {stacking!r}"
+        )
     return stacking
 
 
-def _check_mask(mask, t: int, name: str) -> Optional[np.ndarray]:
+def _check_mask(mask, t: int, name: str) -> np.ndarray | None:
     if mask is None:
         return None
     arr = np.asarray(mask)
     if arr.shape != (t,) or not (arr.dtype == bool or np.issubdtype(arr.dtype, np.integer)):
-        raise UserError(f"{name} must be a bool array of shape ({t},) (one flag per frame), got "
-                        f"{arr.dtype} {arr.shape}")
+        raise UserError(
+            f"{name} must be a bool array of shape ({t},) (one flag per frame), got {arr.dtype} {arr.shape}"
+        )
     if np.issubdtype(arr.dtype, np.integer) and not np.isin(arr, (0, 1)).all():
         raise UserError(f"{name} must hold booleans, got values {np.unique(arr).tolist()}")
     return arr.astype(bool)
 
 
-def check_views(images, patch: int, batched: bool, ray_maps=None, image_mask=None, ray_mask=None,
-                write_mask=None) -> dict:
+def check_views(
+    images, patch: int, batched: bool, ray_maps=None, image_mask=None, ray_mask=None, write_mask=None
+) -> dict:
     """Check a sequence's views (CUT3R's view model): images ``(T, H, W, 3)`` (``(B, T, ...)`` when batched),
     ``ray_maps`` of the same frame size with 6 channels, per-frame masks ``(T,)``. Images may be NaN only where
     ``image_mask`` is False (they are ignored there and replaced by zeros); every view needs an image or a ray
@@ -156,8 +164,10 @@ def check_views(images, patch: int, batched: bool, ray_maps=None, image_mask=Non
         rays = np.asarray(ray_maps, np.float32)
         want = imgs.shape[:-1] + (6,)
         if rays.shape != want:
-            raise UserError(f"ray_maps must have shape {want} (one (H, W, 6) ray map per frame, as "
-                            f"ttsa3r_jax.ray_map builds), got {rays.shape}")
+            raise UserError(
+                f"ray_maps must have shape {want} (one (H, W, 6) ray map per frame, as "
+                f"ttsa3r_jax.ray_map builds), got {rays.shape}"
+            )
     r_mask = _check_mask(ray_mask, t, "ray_mask")
     if r_mask is None:
         r_mask = np.full(t, rays is not None)
@@ -166,13 +176,19 @@ def check_views(images, patch: int, batched: bool, ray_maps=None, image_mask=Non
     if rays is not None:
         sel = rays[..., r_mask, :, :, :]
         if not np.isfinite(sel).all():
-            raise UserError(f"ray_maps hold {int(sel.size - np.isfinite(sel).sum())} non-finite values in views "
-                            "that use them")
+            raise UserError(
+                f"ray_maps hold {int(sel.size - np.isfinite(sel).sum())} non-finite values in views that use them"
+            )
         rays = np.where(r_mask.reshape((t, 1, 1, 1)), rays, 0.0).astype(np.float32)
     i_mask = np.ones(t, bool) if img_mask is None else img_mask
     empty = np.flatnonzero(~i_mask & ~r_mask)
     if len(empty):
         raise UserError(f"view(s) {empty.tolist()} have neither an image (image_mask) nor a ray map (ray_mask)")
     w_mask = _check_mask(write_mask, t, "write_mask")
-    return {"images": imgs, "ray_maps": rays, "image_mask": img_mask, "ray_mask": r_mask if rays is not None
-            else None, "write_mask": w_mask}
+    return {
+        "images": imgs,
+        "ray_maps": rays,
+        "image_mask": img_mask,
+        "ray_mask": r_mask if rays is not None else None,
+        "write_mask": w_mask,
+    }

@@ -16,33 +16,40 @@ that duplicate's outputs are dropped. Views are laid out once, statically, by :f
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import UserError
+from ..model.config import ModelConfig
+from ..model.encoder import patch_positions
+from ..model.network import CUT3RNet
+from ..model.postprocess import HEADS
 from . import gates as gates_lib
-from .errors import UserError
-from .model.config import ModelConfig
-from .model.encoder import patch_positions
-from .model.network import CUT3RNet
-from .model.postprocess import HEADS
 
 READ_ONLY_MODES = ("freeze", "official")
-GATE_OUTPUTS = ("update_rate", "temporal_mask", "spatial_mask", "state_change", "feat_dissimilarity",
-                "spatial_signal", "ttt3r_logit_mean")
+GATE_OUTPUTS = (
+    "update_rate",
+    "temporal_mask",
+    "spatial_mask",
+    "state_change",
+    "feat_dissimilarity",
+    "spatial_signal",
+    "ttt3r_logit_mean",
+)
 
 
 @flax.struct.dataclass
 class RecurrentState:
-    state: jax.Array      # (S, D) persistent state S_{t-1}
-    mem: jax.Array        # (M, 2D) pose-retriever memory
+    state: jax.Array  # (S, D) persistent state S_{t-1}
+    mem: jax.Array  # (M, 2D) pose-retriever memory
     prev_cand: jax.Array  # (S, D) candidate state of the previously decoded view
     prev_feat: jax.Array  # (N, C) tokens of the previously decoded view
-    index: jax.Array      # int32 (): views written so far (0 -> the very first view)
-    first: jax.Array      # bool (): the next view starts a chunk (start of the sequence or right after a reset)
+    index: jax.Array  # int32 (): views written so far (0 -> the very first view)
+    first: jax.Array  # bool (): the next view starts a chunk (start of the sequence or right after a reset)
 
 
 @flax.struct.dataclass
@@ -59,12 +66,13 @@ class StepOptions:
     None: the traced ``GateConfig.rule`` picks. ``gate_outputs``: compute the gate signals as outputs.
     ``pose_quat_norm``: also return the pose head's quaternion norm before normalisation (training).
     """
-    pose_param_after_reset: Optional[bool] = flax.struct.field(pytree_node=False, default=None)
+
+    pose_param_after_reset: bool | None = flax.struct.field(pytree_node=False, default=None)
     return_states: bool = flax.struct.field(pytree_node=False, default=False)
     heads: tuple = flax.struct.field(pytree_node=False, default=HEADS)  # head branches to run
     read_only: str = flax.struct.field(pytree_node=False, default="freeze")
     rays: bool = flax.struct.field(pytree_node=False, default=False)
-    static_rule: Optional[str] = flax.struct.field(pytree_node=False, default=None)
+    static_rule: str | None = flax.struct.field(pytree_node=False, default=None)
     gate_outputs: bool = flax.struct.field(pytree_node=False, default=True)
     pose_quat_norm: bool = flax.struct.field(pytree_node=False, default=False)
 
@@ -77,8 +85,9 @@ class ViewInputs:
     ``image (V, [B], H, W, 3)``; ``ray_map (V, [B], H, W, 6)`` or None (no view has one); ``has_image``,
     ``has_ray``, ``write``, ``reset_after`` ``(V,)`` bool; ``valid (V, [B])`` bool (False: padding, skipped).
     """
+
     image: jax.Array
-    ray_map: Optional[jax.Array]
+    ray_map: jax.Array | None
     has_image: jax.Array
     has_ray: jax.Array
     write: jax.Array
@@ -95,9 +104,14 @@ def check_read_only(read_only: str) -> str:
 def initial_carry(params, cfg: ModelConfig, num_tokens: int) -> RecurrentState:
     """Carry before the first view, for images with ``num_tokens`` patches."""
     state, mem = CUT3RNet(cfg).apply({"params": params}, method=CUT3RNet.initial_state)
-    return RecurrentState(state=state, mem=mem, prev_cand=jnp.zeros_like(state),
-                          prev_feat=jnp.zeros((num_tokens, cfg.enc_embed_dim), jnp.float32),
-                          index=jnp.zeros((), jnp.int32), first=jnp.ones((), jnp.bool_))
+    return RecurrentState(
+        state=state,
+        mem=mem,
+        prev_cand=jnp.zeros_like(state),
+        prev_feat=jnp.zeros((num_tokens, cfg.enc_embed_dim), jnp.float32),
+        index=jnp.zeros((), jnp.int32),
+        first=jnp.ones((), jnp.bool_),
+    )
 
 
 def encode(params, cfg: ModelConfig, image):
@@ -122,17 +136,32 @@ def encode_view(params, cfg: ModelConfig, image, ray_map, has_image, has_ray):
         return feat, pos
     pos = patch_positions(hw[0] // cfg.patch_size, hw[1] // cfg.patch_size)
     has_image, has_ray = jnp.asarray(has_image, jnp.bool_), jnp.asarray(has_ray, jnp.bool_)
-    img = jax.lax.cond(has_image, lambda x: encode(params, cfg, x)[0], lambda x: zeros,
-                       jnp.where(has_image, image, 0.0))
-    ray = jax.lax.cond(has_ray, lambda x: encode_ray_map(params, cfg, x)[0], lambda x: zeros,
-                       jnp.where(has_ray, ray_map, 0.0))
+    img = jax.lax.cond(
+        has_image, lambda x: encode(params, cfg, x)[0], lambda x: zeros, jnp.where(has_image, image, 0.0)
+    )
+    ray = jax.lax.cond(
+        has_ray, lambda x: encode_ray_map(params, cfg, x)[0], lambda x: zeros, jnp.where(has_ray, ray_map, 0.0)
+    )
     feat = jnp.where(has_image & has_ray, img + ray, jnp.where(has_image, img, ray))
     return feat, pos
 
 
-def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentState, feat, pos, hw,
-         reset_after=False, valid=True, options: StepOptions = StepOptions(), initial=None, need_abs=None,
-         write=True, has_image=True):
+def step(
+    params,
+    cfg: ModelConfig,
+    gate: gates_lib.GateConfig,
+    carry: RecurrentState,
+    feat,
+    pos,
+    hw,
+    reset_after=False,
+    valid=True,
+    options: StepOptions = StepOptions(),
+    initial=None,
+    need_abs=None,
+    write=True,
+    has_image=True,
+):
     """Decode one view with the update rule ``gate``; returns the next carry and the view's outputs.
 
     ``reset_after`` (bool): return state and memory to their initial values after this view.
@@ -154,17 +183,47 @@ def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentS
         need_abs = False if fast_cut3r else ~jnp.asarray(gate.abs_after_mean)
     method = CUT3RNet.decode
     if options.pose_quat_norm:
-        d, sown = net.apply({"params": params}, carry.state, carry.mem, feat, pos, use_pose_param, hw,
-                            options.heads, need_abs, method=method, mutable=["intermediates"])
+        d, sown = net.apply(
+            {"params": params},
+            carry.state,
+            carry.mem,
+            feat,
+            pos,
+            use_pose_param,
+            hw,
+            options.heads,
+            need_abs,
+            method=method,
+            mutable=["intermediates"],
+        )
     else:
-        d = net.apply({"params": params}, carry.state, carry.mem, feat, pos, use_pose_param, hw,
-                      options.heads, need_abs, method=method)
+        d = net.apply(
+            {"params": params},
+            carry.state,
+            carry.mem,
+            feat,
+            pos,
+            use_pose_param,
+            hw,
+            options.heads,
+            need_abs,
+            method=method,
+        )
     if fast_cut3r:  # cut3r's rate is 1 everywhere; the other rules' signals are not computed
         g = {"update_rate": jnp.ones(d["cand"].shape[:1], jnp.float32)}
     else:
-        g = gates_lib.update_rate(gate, gates_lib.GateInputs(
-            cand=d["cand"], prev_cand=carry.prev_cand, feat=feat, prev_feat=carry.prev_feat,
-            logit_mean=d["logit_mean"], abs_logit_mean=d["abs_logit_mean"], first=carry.first))
+        g = gates_lib.update_rate(
+            gate,
+            gates_lib.GateInputs(
+                cand=d["cand"],
+                prev_cand=carry.prev_cand,
+                feat=feat,
+                prev_feat=carry.prev_feat,
+                logit_mean=d["logit_mean"],
+                abs_logit_mean=d["abs_logit_mean"],
+                first=carry.first,
+            ),
+        )
     writes = jnp.asarray(write, jnp.bool_) & jnp.asarray(has_image, jnp.bool_)
     updated = gates_lib.apply_update(g["update_rate"], d["cand"], carry.state)
     if options.read_only == "freeze":
@@ -185,13 +244,20 @@ def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentS
         new_prev_cand, new_prev_feat = d["cand"], feat
         new_index = carry.index + 1
         new_first = jnp.zeros((), jnp.bool_)
-    init_state, init_mem = initial if initial is not None else net.apply({"params": params},
-                                                                         method=CUT3RNet.initial_state)
+    init_state, init_mem = (
+        initial if initial is not None else net.apply({"params": params}, method=CUT3RNet.initial_state)
+    )
     reset_after = jnp.asarray(reset_after, jnp.bool_)
     new_state = jnp.where(reset_after, init_state, new_state)
     new_mem = jnp.where(reset_after, init_mem, new_mem)
-    nxt = RecurrentState(state=new_state, mem=new_mem, prev_cand=new_prev_cand, prev_feat=new_prev_feat,
-                         index=new_index, first=reset_after | new_first)
+    nxt = RecurrentState(
+        state=new_state,
+        mem=new_mem,
+        prev_cand=new_prev_cand,
+        prev_feat=new_prev_feat,
+        index=new_index,
+        first=reset_after | new_first,
+    )
     valid = jnp.asarray(valid, jnp.bool_)
     nxt = jax.tree_util.tree_map(lambda n, o: jnp.where(valid, n, o), nxt, carry)
 
@@ -202,12 +268,20 @@ def step(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentS
     if options.pose_quat_norm:
         (out["pose_quat_norm"],) = jax.tree_util.tree_leaves(sown["intermediates"])
     if options.return_states:
-        out.update(state_in=carry.state, state_cand=d["cand"], state_out=new_state, mem_in=carry.mem,
-                   mem_cand=d["mem"], mem_out=new_mem, pose_in=d["pose_in"], pose_out=d["pose_out"])
+        out.update(
+            state_in=carry.state,
+            state_cand=d["cand"],
+            state_out=new_state,
+            mem_in=carry.mem,
+            mem_cand=d["mem"],
+            mem_out=new_mem,
+            pose_in=d["pose_in"],
+            pose_out=d["pose_out"],
+        )
     return nxt, out
 
 
-def view_schedule(num_frames: int, reset_every: Optional[int], start: int = 0, resets: Sequence[int] = ()):
+def view_schedule(num_frames: int, reset_every: int | None, start: int = 0, resets: Sequence[int] = ()):
     """Static view layout for a sequence: ``(frame_of_view, reset_after, is_duplicate)`` numpy arrays.
 
     Without resets, views are the frames. A frame after which the state resets (every frame whose index + 1 is a
@@ -220,9 +294,13 @@ def view_schedule(num_frames: int, reset_every: Optional[int], start: int = 0, r
     frames, flags, dups = [], [], []
     for t in range(num_frames):
         is_reset = (bool(reset_every) and (start + t + 1) % reset_every == 0) or (start + t) in reset_at
-        frames.append(t); flags.append(is_reset); dups.append(False)
+        frames.append(t)
+        flags.append(is_reset)
+        dups.append(False)
         if is_reset:
-            frames.append(t); flags.append(False); dups.append(True)
+            frames.append(t)
+            flags.append(False)
+            dups.append(True)
     return np.array(frames, np.int32), np.array(flags, bool), np.array(dups, bool)
 
 
@@ -249,12 +327,21 @@ def broadcast_carry(carry: RecurrentState, lead: tuple) -> RecurrentState:
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, lead + x.shape), carry)
 
 
-def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: RecurrentState, views: ViewInputs,
-               options: StepOptions, sweep: bool = False, batched: bool = False, stacking: str = "vmap"):
+def scan_views(
+    params,
+    cfg: ModelConfig,
+    gate: gates_lib.GateConfig,
+    carry: RecurrentState,
+    views: ViewInputs,
+    options: StepOptions,
+    sweep: bool = False,
+    batched: bool = False,
+    stacking: str = "vmap",
+):
     """``lax.scan`` of :func:`step` over ``views`` (:class:`ViewInputs`), starting from ``carry``: each view is
     encoded (:func:`encode_view`), then decoded by the recurrent step (over a stacked ``gate`` when ``sweep``, and
     over videos when ``batched``; ``stacking`` says how: ``"vmap"`` or ``"map"``, see
-    :func:`ttsa3r_jax.validation.default_stacking`).
+    :func:`ttsa3r_jax.core.checks.default_stacking`).
 
     A view that is invalid for every video (padding) is skipped by a ``lax.cond``: it costs nothing, its outputs
     are zero and the carry passes through. In a batch, a view valid for some videos only is computed for all and
@@ -264,8 +351,11 @@ def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: Recu
     """
     hw = views.image.shape[-3:-1]
     initial = CUT3RNet(cfg).apply({"params": params}, method=CUT3RNet.initial_state)
-    need_abs = False if options.static_rule == "cut3r" and not options.gate_outputs \
-        else jnp.any(~jnp.asarray(gate.abs_after_mean))  # one flag for all settings of a sweep
+    need_abs = (
+        False
+        if options.static_rule == "cut3r" and not options.gate_outputs
+        else jnp.any(~jnp.asarray(gate.abs_after_mean))
+    )  # one flag for all settings of a sweep
 
     def run(params, gate, c, v):
         ray_map = v.ray_map
@@ -283,8 +373,22 @@ def scan_views(params, cfg: ModelConfig, gate: gates_lib.GateConfig, carry: Recu
             feat, pos = enc(v.image, ray_map)
 
         def rec(c1, g, f, ok):
-            return step(params, cfg, g, c1, f, pos, hw, v.reset_after, ok, options, initial, need_abs,
-                        write=v.write, has_image=v.has_image)
+            return step(
+                params,
+                cfg,
+                g,
+                c1,
+                f,
+                pos,
+                hw,
+                v.reset_after,
+                ok,
+                options,
+                initial,
+                need_abs,
+                write=v.write,
+                has_image=v.has_image,
+            )
 
         if sweep:
             rec = _over_leading(rec, (0, 0, None, None), stacking)
