@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-from conftest import golden, max_rel_predictions
+from helpers import golden, max_rel_predictions
 
 import ttsa3r_jax
 from ttsa3r_jax import api

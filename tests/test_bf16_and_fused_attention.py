@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import FIXTURES, golden, rel_err
+from helpers import FIXTURES, golden, rel_err
 
 import ttsa3r_jax
 from ttsa3r_jax.model import layers

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from conftest import FIXTURES
+from helpers import FIXTURES
 
 from ttsa3r_jax.model.config import ModelConfig, config_to_string, cut3r_224_linear, cut3r_512_dpt, parse_config_string
 

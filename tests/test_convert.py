@@ -12,7 +12,7 @@ import chex
 import jax
 import numpy as np
 import pytest
-from conftest import FIXTURES
+from helpers import FIXTURES
 from flax.traverse_util import flatten_dict
 
 import ttsa3r_jax

@@ -7,7 +7,7 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import FIXTURES, golden, rel_err
+from helpers import FIXTURES, golden, rel_err
 
 import ttsa3r_jax
 from ttsa3r_jax.core import gates

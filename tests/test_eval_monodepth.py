@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import PIL.Image
 import pytest
-from conftest import eval_cli, eval_parser
+from helpers import eval_cli, eval_parser
 from scipy.spatial.transform import Rotation
 
 from ttsa3r_jax.eval import depth_metrics as D

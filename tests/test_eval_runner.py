@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import eval_cli, eval_parser
+from helpers import eval_cli, eval_parser
 from PIL import Image
 from scipy.spatial.transform import Rotation
 

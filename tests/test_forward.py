@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import golden
+from helpers import golden
 
 import ttsa3r_jax
 from ttsa3r_jax.core.sequence import forward

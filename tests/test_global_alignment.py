@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from conftest import EXAMPLES, FIXTURES, HEAD_BAR, assert_rel
+from helpers import EXAMPLES, FIXTURES, HEAD_BAR, assert_rel
 
 from ttsa3r_jax import global_alignment as ga
 from ttsa3r_jax.global_alignment import clean as ga_clean

@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from conftest import FIXTURES
+from helpers import FIXTURES
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from conftest import EXAMPLES, FIXTURES, golden
+from helpers import EXAMPLES, FIXTURES, golden
 
 import ttsa3r_jax
 from ttsa3r_jax import api, gates

@@ -1,6 +1,6 @@
 """Parity of the gated rules (TTT3R, TTSA3R) and of the reset paths, through the whole model, every frame.
 
-Bars (max abs / max |golden|): 2e-5 (conftest.FREE_STATE_BAR) for what the recurrence carries frame to frame
+Bars (max abs / max |golden|): 2e-5 (helpers.FREE_STATE_BAR) for what the recurrence carries frame to frame
 (state_in, state_cand, state_out, mem_in) and the update rates; 1e-5 for the memory written each frame
 (mem_cand), the TTSA3R masks and the attention-logit means; 3e-5 (POSE_FREE_BAR) for pose tokens; 1e-4 for head
 outputs, camera poses and the TTSA3R input signals built from encoder tokens (float16 noise floor ~5e-5).
@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-from conftest import FREE_STATE_BAR, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, assert_rel, golden
+from helpers import FREE_STATE_BAR, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, assert_rel, golden
 
 import ttsa3r_jax
 from ttsa3r_jax.model.network import CUT3RNet

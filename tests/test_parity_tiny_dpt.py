@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import ENCODER_BAR, EXAMPLES, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, STATE_BAR, assert_rel, golden, rel_err
+from helpers import ENCODER_BAR, EXAMPLES, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, STATE_BAR, assert_rel, golden, rel_err
 
 import ttsa3r_jax
 from ttsa3r_jax.core.recurrent import encode

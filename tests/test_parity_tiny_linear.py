@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-from conftest import ENCODER_BAR, EXAMPLES, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, STATE_BAR, assert_rel, golden
+from helpers import ENCODER_BAR, EXAMPLES, HEAD_BAR, HEAD_KEYS, POSE_FREE_BAR, STATE_BAR, assert_rel, golden
 
 import ttsa3r_jax
 from ttsa3r_jax.core.recurrent import encode

@@ -25,7 +25,7 @@ from ttsa3r_jax.errors import UserError
 ROOT = Path(__file__).resolve().parent.parent
 
 # Sharded vs one device, max abs error / max |reference| per prediction (every one but the focal, which
-# conftest.max_rel_predictions explains is ill-conditioned with random weights; intrinsics carry the focal too).
+# helpers.max_rel_predictions explains is ill-conditioned with random weights; intrinsics carry the focal too).
 # XLA compiles the partitioned program (batched arithmetic over the mesh) with other float32 roundings than one
 # device's single runs: measured ~2e-6 on CPU.
 SHARD_BAR = 1e-5

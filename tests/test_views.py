@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import FREE_STATE_BAR, HEAD_BAR, HEAD_KEYS, assert_rel, golden
+from helpers import FREE_STATE_BAR, HEAD_BAR, HEAD_KEYS, assert_rel, golden
 
 import ttsa3r_jax
 from ttsa3r_jax.errors import UserError
