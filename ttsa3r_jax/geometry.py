@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import UserError
+
 __all__ = [
     "quaternion_to_rotation",
     "rotation_to_quaternion",
@@ -39,7 +41,52 @@ __all__ = [
 _HIGHEST = jax.lax.Precision.HIGHEST
 
 
-def _matmul(a, b):
+# ----------------------------------------------------------------------------------------------------------------
+# Argument checks: on the host, before anything is traced (shapes only, so tracers from an enclosing jit pass too)
+
+
+def _shape(x, name: str) -> tuple[int, ...]:
+    """The shape of ``x`` (an array, a tracer or nested lists of numbers); a :class:`UserError` for anything else."""
+    dtype = getattr(x, "dtype", None)
+    if dtype is not None and hasattr(x, "shape"):
+        shape = tuple(x.shape)
+    else:
+        try:
+            arr = np.asarray(x)
+        except (TypeError, ValueError) as err:  # ragged nested lists
+            raise UserError(f"{name} must be an array of numbers, got {type(x).__name__} ({err})") from None
+        dtype, shape = arr.dtype, arr.shape
+    if not (jnp.issubdtype(dtype, jnp.number) or jnp.issubdtype(dtype, jnp.bool_)):
+        raise UserError(f"{name} must be an array of numbers, got dtype {dtype} (shape {shape})")
+    return shape
+
+
+def _trailing(x, name: str, *tails: tuple[int, ...]) -> tuple[int, ...]:
+    """The shape of ``x``, which must end with one of ``tails`` (e.g. ``(4, 4)``)."""
+    shape = _shape(x, name)
+    if not any(len(shape) >= len(t) and shape[len(shape) - len(t) :] == t for t in tails):
+        want = " or ".join("(..., " + ", ".join(map(str, t)) + ")" for t in tails)
+        raise UserError(f"{name} must have shape {want}, got {shape}")
+    return shape
+
+
+def _broadcast(shapes: dict[str, tuple[int, ...]], what: str) -> tuple[int, ...]:
+    """The common batch shape of the named batch shapes (numpy broadcasting), else a :class:`UserError`."""
+    try:
+        return tuple(np.broadcast_shapes(*shapes.values()))
+    except ValueError:
+        listed = ", ".join(f"{k} {v}" for k, v in shapes.items())
+        raise UserError(f"{what}: the batch shapes do not broadcast: {listed}") from None
+
+
+def _size(v, name: str) -> int:
+    """A positive image dimension (a Python or numpy integer)."""
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise UserError(f"{name} must be a positive integer, got {v!r}")
+    return int(v)
+
+
+def matmul(a, b):
     """Batched matrix product at full float32 precision (TPU/GPU default would use bf16 passes)."""
     return jnp.matmul(a, b, precision=_HIGHEST)
 
@@ -98,6 +145,7 @@ def quaternion_to_rotation(q):
     The one definition of this conversion: a numpy array in gives numpy out, on the host, in its float dtype
     (float64 for the exporters and the evaluation); anything else (jax arrays, tracers) runs jitted.
     """
+    _trailing(q, "quaternion_to_rotation: q", (4,))
     if isinstance(q, (np.ndarray, np.generic)):
         return _quaternion_to_rotation(_host_float(q), np)
     return _quaternion_to_rotation_jit(jnp.asarray(q))
@@ -110,35 +158,49 @@ def rotation_to_quaternion(rot):
     4w^2, 4x^2, 4y^2, 4z^2), and the candidate whose pivot component is largest is kept. numpy in -> numpy out
     (host, same float dtype); jax arrays and tracers run jitted.
     """
+    _trailing(rot, "rotation_to_quaternion: rot", (3, 3))
     if isinstance(rot, (np.ndarray, np.generic)):
         return _rotation_to_quaternion(_host_float(rot), np)
     return _rotation_to_quaternion_jit(jnp.asarray(rot))
 
 
-@jax.jit
 def pose_encoding_to_c2w(pose7):
     """(..., 7) ``[tx, ty, tz, qw, qx, qy, qz]`` -> (..., 4, 4) camera-to-world (official absT_quaR decoding)."""
+    shape = _shape(pose7, "pose encoding")
+    if not shape or shape[-1] != 7:
+        raise UserError(f"pose encoding must end with 7 values [t(3), q(4)], got shape {shape}")
+    return _pose_encoding_to_c2w(pose7)
+
+
+@jax.jit
+def _pose_encoding_to_c2w(pose7):
     pose7 = jnp.asarray(pose7)
-    if pose7.shape[-1] != 7:
-        raise ValueError(f"pose encoding must end with 7 values [t(3), q(4)], got shape {pose7.shape}")
     rot = quaternion_to_rotation(pose7[..., 3:7])
     top = jnp.concatenate([rot, pose7[..., :3, None]], axis=-1)
     bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype=top.dtype), top.shape[:-2] + (1, 4))
     return jnp.concatenate([top, bottom], axis=-2)
 
 
-@jax.jit
 def c2w_to_pose_encoding(c2w):
     """(..., 4, 4) or (..., 3, 4) camera-to-world -> (..., 7) ``[t, q]`` with unit q and q_w >= 0."""
+    _trailing(c2w, "c2w", (4, 4), (3, 4))
+    return _c2w_to_pose_encoding(c2w)
+
+
+@jax.jit
+def _c2w_to_pose_encoding(c2w):
     c2w = jnp.asarray(c2w)
-    if c2w.shape[-2:] not in ((4, 4), (3, 4)):
-        raise ValueError(f"c2w must have shape (..., 4, 4) or (..., 3, 4), got {c2w.shape}")
     return jnp.concatenate([c2w[..., :3, 3], rotation_to_quaternion(c2w[..., :3, :3])], axis=-1)
 
 
-@jax.jit
 def invert_rigid(c2w):
     """Inverse of a rigid (rotation + translation) 4x4 transform: [R^T, -R^T t]; assumes R orthonormal."""
+    _trailing(c2w, "invert_rigid: c2w", (4, 4))
+    return _invert_rigid(c2w)
+
+
+@jax.jit
+def _invert_rigid(c2w):
     c2w = jnp.asarray(c2w)
     rot_t = jnp.swapaxes(c2w[..., :3, :3], -1, -2)
     trans = -jnp.einsum("...ij,...j->...i", rot_t, c2w[..., :3, 3], precision=_HIGHEST)
@@ -150,30 +212,41 @@ def invert_rigid(c2w):
 # Points
 
 
-@jax.jit
 def transform_points(c2w, pts):
     """Apply ``R p + t`` (official geotrf with a 4x4 / 3x4 matrix).
 
     ``c2w``: (*B, 4, 4) or (*B, 3, 4); ``pts``: (*B, *P, 3), i.e. the leading dims of pts start with the batch dims
     of c2w and any number of point dims follow (e.g. c2w (T, 4, 4) with pts (T, H, W, 3)).
     """
+    cs, ps = _shape(c2w, "transform_points: c2w"), _shape(pts, "transform_points: pts")
+    if len(cs) < 2 or cs[-2:] not in ((4, 4), (3, 4)) or not ps or ps[-1] != 3:
+        raise UserError(f"transform_points needs c2w (..., 4, 4) and pts (..., 3), got {cs} and {ps}")
+    batch = len(cs) - 2
+    if len(ps) - 1 - batch < 0 or ps[:batch] != cs[:batch]:
+        raise UserError(f"pts {ps} must start with the batch dims of c2w {cs[:batch]}")
+    return _transform_points(c2w, pts)
+
+
+@jax.jit
+def _transform_points(c2w, pts):
     c2w = jnp.asarray(c2w)
     pts = jnp.asarray(pts)
-    if c2w.shape[-2:] not in ((4, 4), (3, 4)) or pts.shape[-1] != 3:
-        raise ValueError(f"transform_points needs c2w (..., 4, 4) and pts (..., 3), got {c2w.shape} and {pts.shape}")
     batch = c2w.ndim - 2
     n_point_dims = pts.ndim - 1 - batch
-    if n_point_dims < 0 or pts.shape[:batch] != c2w.shape[:batch]:
-        raise ValueError(f"pts {pts.shape} must start with the batch dims of c2w {c2w.shape[:batch]}")
     expand = (slice(None),) * batch + (None,) * n_point_dims
     rot = c2w[..., :3, :3][expand]
     trans = c2w[..., :3, 3][expand]
     return jnp.einsum("...ij,...j->...i", rot, pts, precision=_HIGHEST) + trans
 
 
-@jax.jit
 def depth_from_pts3d(pts3d_self):
     """Depth map of points in their own camera frame: the z channel, (..., H, W, 3) -> (..., H, W)."""
+    _trailing(pts3d_self, "depth_from_pts3d: pts3d_self", (3,))
+    return _depth_from_pts3d(pts3d_self)
+
+
+@jax.jit
+def _depth_from_pts3d(pts3d_self):
     return jnp.asarray(pts3d_self)[..., 2]
 
 
@@ -183,6 +256,8 @@ def depth_from_pts3d(pts3d_self):
 
 def pixel_grid(H: int, W: int, dtype=jnp.float32):
     """(H, W, 2) pixel coordinates: [..., 0] = column index x, [..., 1] = row index y."""
+    if not isinstance(H, jax.core.Tracer):
+        H, W = _size(H, "pixel_grid: H"), _size(W, "pixel_grid: W")
     xs, ys = jnp.meshgrid(jnp.arange(W, dtype=dtype), jnp.arange(H, dtype=dtype), indexing="xy")
     return jnp.stack([xs, ys], axis=-1)
 
@@ -221,7 +296,17 @@ def _clip_focal(focal, H, W, min_focal, max_focal):
     return jnp.clip(focal, min_focal * base, max_focal * base)
 
 
-@functools.partial(jax.jit, static_argnames=("iters", "min_focal", "max_focal"))
+def _check_focal_args(pts3d, pp, what: str) -> None:
+    shape = _shape(pts3d, f"{what}: pts3d")
+    if len(shape) < 3 or shape[-1] != 3:
+        raise UserError(f"{what}: pts3d must have shape (..., H, W, 3), got {shape}")
+    if pp is not None:
+        pps = _shape(pp, f"{what}: pp")
+        if not pps or pps[-1] != 2:
+            raise UserError(f"{what}: pp must have shape (..., 2), got {pps}")
+        _broadcast({"pts3d": shape[:-3], "pp": pps[:-1]}, what)
+
+
 def estimate_focal_weiszfeld(pts3d, pp=None, iters: int = 10, min_focal: float = 0.0, max_focal: float = float("inf")):
     """Focal f (...,) minimising sum_i |p_i - f * (x_i/z_i, y_i/z_i)| by Weiszfeld iterations (official demo mode).
 
@@ -229,6 +314,12 @@ def estimate_focal_weiszfeld(pts3d, pp=None, iters: int = 10, min_focal: float =
     minus pp. x/z, y/z that are inf or NaN count as 0. Start: least squares; each iteration reweights by
     1/max(residual, 1e-8). Result clipped as in the official code (by default: to >= 0).
     """
+    _check_focal_args(pts3d, pp, "estimate_focal_weiszfeld")
+    return _estimate_focal_weiszfeld(pts3d, pp, iters=iters, min_focal=min_focal, max_focal=max_focal)
+
+
+@functools.partial(jax.jit, static_argnames=("iters", "min_focal", "max_focal"))
+def _estimate_focal_weiszfeld(pts3d, pp, iters, min_focal, max_focal):
     pix, pts, H, W = _centred_pixels(pts3d, pp)
     ray = pts[..., :2] / pts[..., 2:3]
     ray = jnp.where(jnp.isfinite(ray), ray, 0.0)
@@ -245,12 +336,17 @@ def estimate_focal_weiszfeld(pts3d, pp=None, iters: int = 10, min_focal: float =
     return _clip_focal(focal, H, W, min_focal, max_focal)
 
 
-@functools.partial(jax.jit, static_argnames=("min_focal", "max_focal"))
 def estimate_focal_median(pts3d, pp=None, min_focal: float = 0.0, max_focal: float = float("inf")):
     """Focal (...,) as the median of the per-pixel votes u*z/x and v*z/y (official "median" mode).
 
     Like torch.nanmedian: NaN votes are ignored and for an even count the lower middle value is taken.
     """
+    _check_focal_args(pts3d, pp, "estimate_focal_median")
+    return _estimate_focal_median(pts3d, pp, min_focal=min_focal, max_focal=max_focal)
+
+
+@functools.partial(jax.jit, static_argnames=("min_focal", "max_focal"))
+def _estimate_focal_median(pts3d, pp, min_focal, max_focal):
     pix, pts, H, W = _centred_pixels(pts3d, pp)
     fx = (pix[..., 0] * pts[..., 2]) / pts[..., 0]
     fy = (pix[..., 1] * pts[..., 2]) / pts[..., 1]
@@ -269,12 +365,17 @@ def estimate_focal(
         return estimate_focal_weiszfeld(pts3d, pp, iters=iters, min_focal=min_focal, max_focal=max_focal)
     if mode == "median":
         return estimate_focal_median(pts3d, pp, min_focal=min_focal, max_focal=max_focal)
-    raise ValueError(f"focal mode must be 'weiszfeld' or 'median', got {mode!r}")
+    raise UserError(f"focal mode must be 'weiszfeld' or 'median', got {mode!r}")
+
+
+def intrinsics_from_focal(focal, H: int, W: int):
+    """(...,) focal -> (..., 3, 3) pinhole K = [[f, 0, W//2], [0, f, H//2], [0, 0, 1]] (demo convention)."""
+    _shape(focal, "intrinsics_from_focal: focal")
+    return _intrinsics_from_focal(focal, _size(H, "intrinsics_from_focal: H"), _size(W, "intrinsics_from_focal: W"))
 
 
 @functools.partial(jax.jit, static_argnames=("H", "W"))
-def intrinsics_from_focal(focal, H: int, W: int):
-    """(...,) focal -> (..., 3, 3) pinhole K = [[f, 0, W//2], [0, f, H//2], [0, 0, 1]] (demo convention)."""
+def _intrinsics_from_focal(focal, H: int, W: int):
     focal = jnp.asarray(focal, dtype=jnp.float32)
     zero = jnp.zeros_like(focal)
     one = jnp.ones_like(focal)
@@ -291,10 +392,15 @@ def intrinsics_from_focal(focal, H: int, W: int):
 
 def _cumulative_matmul(mats, axis):
     """Inclusive prefix product M_0 @ M_1 @ ... @ M_t along ``axis`` (parallel associative scan)."""
-    return jax.lax.associative_scan(_matmul, mats, axis=axis)
+    return jax.lax.associative_scan(matmul, mats, axis=axis)
 
 
-@jax.jit
+def _check_chain_args(c2w, flags, name: str, what: str) -> None:
+    cs, fs = _shape(c2w, f"{what}: c2w"), _shape(flags, f"{what}: {name}")
+    if len(cs) < 3 or cs[-2:] != (4, 4) or fs != cs[:-2]:
+        raise UserError(f"{what}: need c2w (..., T, 4, 4) and {name} (..., T), got {cs} and {fs}")
+
+
 def chain_reset_poses(c2w, reset_after):
     """Express chunks estimated independently after state resets in one world frame (anchored chaining).
 
@@ -309,19 +415,23 @@ def chain_reset_poses(c2w, reset_after):
     On the TTT3R demo's view list pass all V views with ``reset_after = reset_flag`` (the duplicate view is then
     each chunk's first frame) and drop the duplicates afterwards with :func:`ttt3r_demo_kept_views`.
     """
+    _check_chain_args(c2w, reset_after, "reset_after", "chain_reset_poses")
+    return _chain_reset_poses(c2w, reset_after)
+
+
+@jax.jit
+def _chain_reset_poses(c2w, reset_after):
     c2w = jnp.asarray(c2w)
     reset_after = jnp.asarray(reset_after, dtype=bool)
-    if c2w.ndim < 3 or c2w.shape[-2:] != (4, 4) or reset_after.shape != c2w.shape[:-2]:
-        raise ValueError(f"need c2w (..., T, 4, 4) and reset_after (..., T), got {c2w.shape} and {reset_after.shape}")
     axis = c2w.ndim - 3
     # step into frame t: L(t-1) @ inv(L(t)) where a chunk starts at t, identity elsewhere
     prev = jnp.concatenate([c2w[..., :1, :, :], c2w[..., :-1, :, :]], axis=-3)
     starts = jnp.concatenate([jnp.zeros_like(reset_after[..., :1]), reset_after[..., :-1]], axis=-1)
-    step = _matmul(prev, invert_rigid(c2w))
+    step = matmul(prev, invert_rigid(c2w))
     eye = jnp.eye(4, dtype=c2w.dtype)
     step = jnp.where(starts[..., None, None], step, eye)
     anchors = _cumulative_matmul(step, axis)
-    return _matmul(anchors, c2w)
+    return matmul(anchors, c2w)
 
 
 def ttt3r_demo_kept_views(reset_flag) -> np.ndarray:
@@ -331,12 +441,11 @@ def ttt3r_demo_kept_views(reset_flag) -> np.ndarray:
     """
     reset_flag = np.asarray(reset_flag, dtype=bool)
     if reset_flag.ndim != 1:
-        raise ValueError(f"reset_flag must be 1-D (V,), got shape {reset_flag.shape}")
+        raise UserError(f"reset_flag must be 1-D (V,), got shape {reset_flag.shape}")
     follows_reset = np.concatenate([[False], reset_flag[:-1]])
     return ~follows_reset
 
 
-@jax.jit
 def chain_reset_poses_ttt3r_demo(c2w, is_reset_view):
     """Reproduce TTT3R ``demo.prepare_output`` pose chaining on the kept views (duplicates already dropped).
 
@@ -349,18 +458,20 @@ def chain_reset_poses_ttt3r_demo(c2w, is_reset_view):
     To get the demo's input from all V processed views: ``kept = ttt3r_demo_kept_views(reset_flag)``, then
     ``c2w[kept]``, ``reset_flag[kept]``.
     """
+    _check_chain_args(c2w, is_reset_view, "is_reset_view", "chain_reset_poses_ttt3r_demo")
+    return _chain_reset_poses_ttt3r_demo(c2w, is_reset_view)
+
+
+@jax.jit
+def _chain_reset_poses_ttt3r_demo(c2w, is_reset_view):
     c2w = jnp.asarray(c2w)
     is_reset_view = jnp.asarray(is_reset_view, dtype=bool)
-    if c2w.ndim < 3 or c2w.shape[-2:] != (4, 4) or is_reset_view.shape != c2w.shape[:-2]:
-        raise ValueError(
-            f"need c2w (..., T, 4, 4) and is_reset_view (..., T), got {c2w.shape} and {is_reset_view.shape}"
-        )
     axis = c2w.ndim - 3
     eye = jnp.eye(4, dtype=c2w.dtype)
     factors = jnp.where(is_reset_view[..., None, None], c2w, eye)
     shifted = jnp.concatenate([jnp.broadcast_to(eye, factors[..., :1, :, :].shape), factors[..., :-1, :, :]], axis=-3)
     bases = _cumulative_matmul(shifted, axis)
-    return _matmul(bases, c2w)
+    return matmul(bases, c2w)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -375,11 +486,15 @@ def ray_map(cam_to_world, intrinsics, height: int, width: int):
     (``get_ray_map`` of its dataset base class): the integer pixel grid ``(u, v)`` (no half-pixel offset),
     ``d = K^-1 [u, v, 1]``, direction ``normalize((c2w @ [d; 1])[:3])`` (the camera's translation IS added before
     normalising, as the model was trained; it is not a pure rotation of ``d``), origin = the camera centre.
+    The batch shapes of ``cam_to_world`` and ``intrinsics`` broadcast (one K for every camera: ``(3, 3)``).
     """
+    cs = _trailing(cam_to_world, "ray_map: cam_to_world", (4, 4))
+    ks = _trailing(intrinsics, "ray_map: intrinsics", (3, 3))
+    _broadcast({"cam_to_world": cs[:-2], "intrinsics": ks[:-2]}, "ray_map")
+    if not isinstance(height, jax.core.Tracer):
+        height, width = _size(height, "ray_map: height"), _size(width, "ray_map: width")
     c2w = jnp.asarray(cam_to_world, jnp.float32)
     k = jnp.asarray(intrinsics, jnp.float32)
-    if c2w.shape[-2:] != (4, 4) or k.shape[-2:] != (3, 3):
-        raise ValueError(f"need cam_to_world (..., 4, 4) and intrinsics (..., 3, 3), got {c2w.shape}, {k.shape}")
     u, v = jnp.meshgrid(jnp.arange(width, dtype=jnp.float32), jnp.arange(height, dtype=jnp.float32), indexing="xy")
     grid = jnp.stack([u, v, jnp.ones_like(u)], axis=-1)  # (H, W, 3)
     k_inv = jnp.linalg.inv(k)

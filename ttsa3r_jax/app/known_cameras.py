@@ -3,13 +3,27 @@ COLMAP ``images.txt``, nerfstudio ``transforms.json``) and intrinsics (``fx,fy,c
 brought to the model's frames.
 
 Poses are camera-to-world in OpenCV convention (x right, y down, z forward). Every check raises one
-:class:`~ttsa3r_jax.errors.UserError` naming the file and what is wrong, before anything is written.
+:class:`~ttsa3r_jax.errors.UserError` naming the file (and the line or the JSON field) and what is wrong, before
+anything is written:
+
+* every file is read as text by :func:`read_text`: UTF-8 (a byte-order mark is accepted), no NUL or other control
+  bytes, at most :data:`MAX_FILE_BYTES`; JSON by :func:`read_json`: nesting, number sizes and the type of every
+  field are checked;
+* numbers are ASCII decimals and finite (:func:`parse_float`); intrinsics, from whichever source, go through
+  :func:`check_intrinsics` (focal lengths > 0, pinhole form) and image sizes through :func:`check_image_size`;
+* COLMAP text is read the way COLMAP's own reader reads it: blank and ``#`` lines are skipped between records, an
+  image record is two lines (the second, POINTS2D, may be empty and is taken whatever follows), tokens are separated
+  by ASCII whitespace;
+* COLMAP and nerfstudio name their frames: :func:`match_frames` gives each input frame the pose of its name (TUM has
+  no names and is matched by order).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -18,9 +32,58 @@ from ..errors import UserError
 from ..geometry import quaternion_to_rotation
 from ..images import intrinsics_after_crop
 
-__all__ = ["KnownCameras", "read_trajectory", "parse_intrinsics", "check_rigid", "relative_to_first"]
+__all__ = [
+    "KnownCameras",
+    "read_trajectory",
+    "parse_intrinsics",
+    "check_rigid",
+    "check_intrinsics",
+    "check_image_size",
+    "relative_to_first",
+    "match_frames",
+    "read_text",
+    "read_json",
+    "model_intrinsics",
+    "check_count",
+]
 
 ROTATION_TOLERANCE = 1e-3  # |R^T R - I| and |det R - 1|: poses written with 6+ significant digits pass
+QUATERNION_TOLERANCE = 1e-2  # | |q| - 1 |: a quaternion further from unit length is a damaged file, not rounding
+MAX_FILE_BYTES = 256 << 20  # a camera file of 10^6 frames is ~100 MB; anything larger is not a camera file
+MAX_JSON_DEPTH = 16  # transforms.json nests 4 deep (frames -> frame -> matrix -> row)
+MAX_INT_DIGITS = 19  # |n| < 10^19: every id, size and count of these formats
+
+# COLMAP camera models and their parameter counts (COLMAP's src/colmap/sensor/models.h); the first group is read
+# as a pinhole camera (its distortion ignored), the second refused.
+_PINHOLE_MODELS = {
+    "SIMPLE_PINHOLE": 3,  # f cx cy
+    "PINHOLE": 4,  # fx fy cx cy
+    "SIMPLE_RADIAL": 4,  # f cx cy k
+    "RADIAL": 5,  # f cx cy k1 k2
+    "OPENCV": 8,  # fx fy cx cy k1 k2 p1 p2
+    "FULL_OPENCV": 12,  # fx fy cx cy k1 k2 p1 p2 k3 k4 k5 k6
+}
+_OTHER_MODELS = {
+    "OPENCV_FISHEYE": 8,
+    "FOV": 5,
+    "SIMPLE_RADIAL_FISHEYE": 4,
+    "RADIAL_FISHEYE": 5,
+    "THIN_PRISM_FISHEYE": 12,
+    "RAD_TAN_THIN_PRISM_FISHEYE": 16,
+    "SIMPLE_DIVISION": 4,
+    "DIVISION": 5,
+    "SIMPLE_FISHEYE": 3,
+    "FISHEYE": 4,
+}
+# nerfstudio camera_model values read as a pinhole camera (distortion ignored)
+_NERFSTUDIO_PERSPECTIVE = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "PERSPECTIVE")
+
+_FLOAT = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+_INT = re.compile(r"[+-]?\d+")
+_SPACE = " \t\v\f\r"  # what COLMAP's StringTrim and stream extraction treat as blanks (the C locale's isspace)
+_SPLIT = re.compile(r"[ \t\v\f\r]+")
+_CONTROL = re.compile(r"[\x00-\x08\x0e-\x1f\x7f]")  # in a text file: binary data (tab, newlines, \v \f allowed)
+_EXPORT_NAME = re.compile(r"(?:.*/)?frame_(\d{5,})\.png")  # a ttsa3r run's own frames (run_writer.frame_name)
 
 
 class KnownCameras:
@@ -33,75 +96,327 @@ class KnownCameras:
     def __len__(self) -> int:
         return int(self.c2w.shape[0])
 
+    def take(self, index) -> KnownCameras:
+        """The cameras ``index`` (a list of positions), in that order."""
+        index = np.asarray(index, np.int64)
+        return KnownCameras(
+            self.c2w[index],
+            None if self.intrinsics is None else self.intrinsics[index],
+            self.image_size,
+            None if self.names is None else [self.names[i] for i in index],
+            self.path,
+        )
 
-def _numbers(line: str, path, lineno: int) -> list[float]:
+
+# ---------------------------------------------------------------------------------------------------------------------
+# text, numbers and JSON
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def read_text(path, what: str = "a text file") -> str:
+    """The UTF-8 text of ``path`` (a leading byte-order mark dropped); one :class:`UserError` naming the file for a
+    missing file, a directory, a file over :data:`MAX_FILE_BYTES`, bytes that are not UTF-8, or binary data (NUL or
+    other control bytes)."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"{p}: no such file (expected {what})")
     try:
-        return [float(v) for v in line.replace(",", " ").split()]
-    except ValueError:
-        raise UserError(f"{path}:{lineno}: not a line of numbers: {line.strip()[:80]!r}") from None
+        size = p.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise UserError(f"{p}: {size} bytes, too large for {what} (at most {MAX_FILE_BYTES >> 20} MiB)")
+        data = p.read_bytes()
+    except OSError as err:
+        raise UserError(f"{p}: cannot read it ({err.strerror or err})") from None
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise UserError(
+            f"{p}: not UTF-8 text (byte 0x{data[err.start]:02x} at offset {err.start}); expected {what}"
+        ) from None
+    bad = _CONTROL.search(text)
+    if bad:
+        raise UserError(
+            f"{p}: binary data, not text (control byte 0x{ord(bad.group()):02x} at character {bad.start()}); "
+            f"expected {what}"
+        )
+    return text
 
 
-def _read_tum(path: Path) -> KnownCameras:
-    rows = []
-    for i, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        vals = _numbers(line, path, i)
-        if len(vals) != 8:
-            raise UserError(f"{path}:{i}: a TUM line holds 8 numbers (timestamp tx ty tz qx qy qz qw), got {len(vals)}")
-        rows.append(vals)
-    if not rows:
-        raise UserError(f"{path}: no poses in the TUM trajectory")
-    data = np.asarray(rows, np.float64)
-    quat = np.concatenate([data[:, 7:8], data[:, 4:7]], axis=1)  # w, x, y, z
-    return KnownCameras(
-        _c2w(np.asarray(quaternion_to_rotation(quat), np.float64), data[:, 1:4], path, quat), path=str(path)
+def _lines(text: str) -> list[str]:
+    """Lines split at '\\n' only and trimmed of ASCII blanks (as COLMAP's getline + StringTrim)."""
+    return [ln.strip(_SPACE) for ln in text.split("\n")]
+
+
+def _tokens(line: str) -> list[str]:
+    return [t for t in _SPLIT.split(line) if t]
+
+
+def parse_float(token: str, where: str) -> float:
+    """A finite number written as an ASCII decimal (``1``, ``-2.5``, ``3e-4``), else one error naming ``where``."""
+    if not _FLOAT.fullmatch(token):
+        raise UserError(f"{where}: {token[:40]!r} is not a number")
+    value = float(token)
+    if not math.isfinite(value):
+        raise UserError(f"{where}: {token[:40]!r} is out of range")
+    return value
+
+
+def parse_int(token: str, where: str, low: int | None = None, high: int | None = None) -> int:
+    """An integer of at most :data:`MAX_INT_DIGITS` digits in ``[low, high]``."""
+    if not _INT.fullmatch(token) or len(token.lstrip("+-")) > MAX_INT_DIGITS:
+        raise UserError(f"{where}: {token[:40]!r} is not an integer")
+    value = int(token)
+    if (low is not None and value < low) or (high is not None and value > high):
+        raise UserError(f"{where}: {value} is out of range ({low} to {high})")
+    return value
+
+
+def _json_int(text: str) -> int | float:
+    if len(text.lstrip("-")) > MAX_INT_DIGITS:
+        return math.inf  # refused as out of range where a number is read
+    return int(text)
+
+
+def _json_depth(value, limit: int) -> int:
+    stack, deepest = [(value, 1)], 0
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, (dict, list)):
+            deepest = max(deepest, d)
+            if deepest > limit:
+                return deepest
+            stack.extend((c, d + 1) for c in (v.values() if isinstance(v, dict) else v))
+    return deepest
+
+
+def read_json(path, what: str = "a JSON file"):
+    """The parsed JSON of ``path`` (:func:`read_text`); bounded: nesting deeper than :data:`MAX_JSON_DEPTH`, integers
+    of more than :data:`MAX_INT_DIGITS` digits (read as out of range) and duplicate keys are refused."""
+    p = Path(path)
+    text = read_text(p, what)
+
+    def pairs(items):
+        out = {}
+        for k, v in items:
+            if k in out:
+                raise UserError(f"{p}: the key {k[:40]!r} appears twice in one object")
+            out[k] = v
+        return out
+
+    try:
+        value = json.loads(text, parse_int=_json_int, object_pairs_hook=pairs)
+    except RecursionError:
+        raise UserError(f"{p}: JSON nested too deeply (at most {MAX_JSON_DEPTH} levels); expected {what}") from None
+    except json.JSONDecodeError as err:
+        raise UserError(f"{p}: not JSON ({err.msg} at line {err.lineno} column {err.colno}); expected {what}") from None
+    except ValueError as err:  # a number json cannot convert
+        raise UserError(f"{p}: not JSON ({err}); expected {what}") from None
+    if _json_depth(value, MAX_JSON_DEPTH) > MAX_JSON_DEPTH:
+        raise UserError(f"{p}: JSON nested too deeply (at most {MAX_JSON_DEPTH} levels); expected {what}")
+    return value
+
+
+def _type_name(value) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "true/false", type(None): "null"}.get(
+        type(value), "a number"
     )
 
 
-def _c2w(rot, trans, path, quat=None) -> np.ndarray:
-    if quat is not None:
-        norms = np.linalg.norm(quat, axis=-1)
-        bad = np.flatnonzero(~np.isfinite(norms) | (np.abs(norms - 1.0) > 1e-2))
-        if len(bad):
-            raise UserError(f"{path}: pose {int(bad[0])} has a quaternion of norm {norms[bad[0]]:.4g}, not a rotation")
+def json_field(obj, key: str, where: str, kind, required: bool = True):
+    """``obj[key]`` of JSON type ``kind`` (``dict``, ``list``, ``str``, ``bool``, ``float`` (any finite number),
+    ``int``); ``where``: the file and the path of ``obj`` (e.g. ``transforms.json: frames[3]``). None when absent and
+    not ``required``."""
+    if not isinstance(obj, dict):
+        raise UserError(f"{where}: expected an object, got {_type_name(obj)}")
+    if key not in obj:
+        if required:
+            raise UserError(f"{where}: no field {key!r}")
+        return None
+    return json_value(obj[key], f"{where}.{key}" if where and not where.endswith(":") else f"{where} {key}", kind)
+
+
+def json_value(value, where: str, kind):
+    """``value`` checked to be of JSON type ``kind`` (see :func:`json_field`)."""
+    if kind is float or kind is int:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise UserError(f"{where}: expected a number, got {_type_name(value)}")
+        if not math.isfinite(value):
+            raise UserError(f"{where}: {value} is not a finite number")
+        if kind is int:
+            if value != int(value):
+                raise UserError(f"{where}: expected an integer, got {value}")
+            return int(value)
+        return float(value)
+    if not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
+        raise UserError(f"{where}: expected {_type_name(kind())}, got {_type_name(value)}")
+    return value
+
+
+def json_matrix(value, where: str, rows: int, cols: int) -> np.ndarray:
+    """A ``rows x cols`` list of lists of finite numbers -> float64 array."""
+    if not isinstance(value, list) or len(value) != rows:
+        got = f"{len(value)} rows" if isinstance(value, list) else _type_name(value)
+        raise UserError(f"{where}: expected a {rows}x{cols} matrix (a list of {rows} rows), got {got}")
+    out = np.empty((rows, cols), np.float64)
+    for i, row in enumerate(value):
+        if not isinstance(row, list) or len(row) != cols:
+            got = f"{len(row)} values" if isinstance(row, list) else _type_name(row)
+            raise UserError(f"{where}[{i}]: expected a row of {cols} numbers, got {got}")
+        for j, v in enumerate(row):
+            out[i, j] = json_value(v, f"{where}[{i}][{j}]", float)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# the checks every source of cameras goes through
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def check_intrinsics(k, where: str) -> np.ndarray:
+    """``(N, 3, 3)`` pinhole intrinsics ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``, finite, with ``fx, fy > 0``: the
+    one check of intrinsics from ``--intrinsics``, ``cameras.txt``, ``transforms.json`` and a run's ``cameras.json``."""
+    k = np.asarray(k, np.float64)
+    if k.ndim != 3 or k.shape[1:] != (3, 3) or not len(k):
+        raise UserError(f"{where}: expected (N, 3, 3) intrinsics, got shape {k.shape}")
+    bad = np.flatnonzero(~np.isfinite(k).all(axis=(1, 2)))
+    if len(bad):
+        raise UserError(f"{where}: the intrinsics of camera {int(bad[0])} hold non-finite values")
+    bad = np.flatnonzero((k[:, 0, 0] <= 0) | (k[:, 1, 1] <= 0))
+    if len(bad):
+        i = int(bad[0])
+        raise UserError(
+            f"{where}: focal lengths must be positive (camera {i}: fx {k[i, 0, 0]:.6g}, fy {k[i, 1, 1]:.6g})"
+        )
+    if np.abs(k[:, 2] - np.array([0, 0, 1.0])).max() > 1e-9 or np.abs(k[:, 1, 0]).max() > 0:
+        raise UserError(f"{where}: not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    return k
+
+
+def check_image_size(h, w, where: str) -> tuple[int, int]:
+    """An image size ``(h, w)`` of positive integers below 10^6."""
+    for name, v in (("height", h), ("width", w)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 < v < 1_000_000:
+            raise UserError(f"{where}: the image {name} must be an integer from 1 to 999999, got {v!r}")
+    return int(h), int(w)
+
+
+def check_rigid(c2w, what: str = "poses") -> np.ndarray:
+    """Refuse poses that are not finite rigid transforms (rotation part orthonormal with det +1, last row
+    0 0 0 1)."""
+    c2w = np.asarray(c2w, np.float64)
+    if c2w.ndim != 3 or c2w.shape[1:] != (4, 4):
+        raise UserError(f"{what}: expected (N, 4, 4) camera-to-world poses, got shape {c2w.shape}")
+    if not len(c2w):
+        raise UserError(f"{what}: no poses")
+    bad = np.flatnonzero(~np.isfinite(c2w).all(axis=(1, 2)))
+    if len(bad):
+        raise UserError(f"{what}: pose {int(bad[0])} holds non-finite values")
+    rot = c2w[:, :3, :3]
+    ortho = np.abs(np.einsum("nji,njk->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(rot)
+    bad = np.flatnonzero((ortho > ROTATION_TOLERANCE) | (np.abs(det - 1.0) > ROTATION_TOLERANCE))
+    if len(bad):
+        i = int(bad[0])
+        raise UserError(f"{what}: pose {i} is not a rotation (|R^T R - I| = {ortho[i]:.3g}, det {det[i]:.4g})")
+    bad = np.flatnonzero(np.abs(c2w[:, 3] - np.array([0, 0, 0, 1.0])).max(axis=1) > 1e-6)
+    if len(bad):
+        raise UserError(f"{what}: the last row of every pose must be 0 0 0 1 (pose {int(bad[0])})")
+    return c2w
+
+
+def _pinhole(fx, fy, cx, cy) -> np.ndarray:
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
+
+
+def _rotations(quat_wxyz: np.ndarray, where) -> np.ndarray:
+    """Rotation matrices of quaternions (w, x, y, z), each of unit length within :data:`QUATERNION_TOLERANCE`."""
+    norms = np.linalg.norm(quat_wxyz, axis=-1)
+    bad = np.flatnonzero(~np.isfinite(norms) | (np.abs(norms - 1.0) > QUATERNION_TOLERANCE))
+    if len(bad):
+        raise UserError(f"{where[int(bad[0])]}: a quaternion of norm {norms[bad[0]]:.4g}, not a rotation")
+    return np.asarray(quaternion_to_rotation(quat_wxyz), np.float64)
+
+
+def _c2w(rot, trans) -> np.ndarray:
     out = np.tile(np.eye(4), (rot.shape[0], 1, 1))
     out[:, :3, :3] = rot
     out[:, :3, 3] = trans
     return out
 
 
-def _read_colmap_images(path: Path) -> KnownCameras:
-    lines = [ln for ln in path.read_text().splitlines() if not ln.lstrip().startswith("#")]
-    entries = []
-    for i in range(0, len(lines), 2):
-        head = lines[i].split()
-        if not head:
+# ---------------------------------------------------------------------------------------------------------------------
+# the formats
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def _read_tum(path: Path) -> KnownCameras:
+    rows, where = [], []
+    for i, line in enumerate(_lines(read_text(path, "a TUM trajectory")), 1):
+        if not line or line.startswith("#"):
             continue
-        if len(head) < 10:
+        toks = _tokens(line.replace(",", " "))
+        if len(toks) != 8:
             raise UserError(
-                f"{path}: an image line holds IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got "
-                f"{lines[i].strip()[:80]!r}"
+                f"{path}:{i}: a TUM line holds 8 numbers (timestamp tx ty tz qx qy qz qw), got {len(toks)} values"
             )
-        try:
-            entries.append((int(head[0]), [float(v) for v in head[1:8]], int(head[8]), " ".join(head[9:])))
-        except ValueError:
-            raise UserError(f"{path}: cannot read the image line {lines[i].strip()[:80]!r}") from None
+        rows.append([parse_float(t, f"{path}:{i}") for t in toks])
+        where.append(f"{path}:{i}")
+    if not rows:
+        raise UserError(f"{path}: no poses in the TUM trajectory")
+    data = np.asarray(rows, np.float64)
+    quat = np.concatenate([data[:, 7:8], data[:, 4:7]], axis=1)  # w, x, y, z
+    return KnownCameras(_c2w(_rotations(quat, where), data[:, 1:4]), path=str(path))
+
+
+def _read_colmap_images(path: Path) -> KnownCameras:
+    """``images.txt`` as COLMAP reads it (``ReadImagesText``): blank and comment lines are skipped before an image
+    line; the line after it is its POINTS2D line whatever it holds (empty for a model without points)."""
+    lines = _lines(read_text(path, "a COLMAP images.txt"))
+    entries, ids, names = [], {}, {}
+    i = 0
+    while i < len(lines):
+        line, lineno = lines[i], i + 1
+        i += 1
+        if not line or line.startswith("#"):
+            continue
+        at = f"{path}:{lineno}"
+        toks = _tokens(line)
+        if len(toks) != 10:
+            raise UserError(
+                f"{at}: an image line holds IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME (10 values, no spaces in "
+                f"NAME), got {len(toks)}: {line[:80]!r}"
+            )
+        image_id = parse_int(toks[0], f"{at}: IMAGE_ID", 0, 2**32 - 2)
+        vals = [parse_float(t, f"{at}: {key}") for t, key in zip(toks[1:8], ("QW", "QX", "QY", "QZ", "TX", "TY", "TZ"))]
+        cam_id = parse_int(toks[8], f"{at}: CAMERA_ID", 0, 2**32 - 2)
+        name = toks[9]
+        if image_id in ids:
+            raise UserError(f"{at}: IMAGE_ID {image_id} again (first at line {ids[image_id]})")
+        if name in names:
+            raise UserError(f"{at}: the image name {name!r} again (first at line {names[name]})")
+        ids[image_id], names[name] = lineno, lineno
+        if i < len(lines):  # the POINTS2D line: X Y POINT3D_ID triples, or empty
+            _check_points2d(lines[i], f"{path}:{i + 1}", image_id)
+            i += 1
+        entries.append((image_id, vals, cam_id, name, at))
     if not entries:
         raise UserError(f"{path}: no images in the COLMAP model")
     entries.sort(key=lambda e: e[0])
     vals = np.asarray([e[1] for e in entries], np.float64)
-    quat, t = vals[:, :4], vals[:, 4:7]
-    rot_w2c = np.asarray(quaternion_to_rotation(quat), np.float64)
+    rot_w2c = _rotations(vals[:, :4], [e[4] for e in entries])
     rot = np.transpose(rot_w2c, (0, 2, 1))
-    c2w = _c2w(rot, -np.einsum("nij,nj->ni", rot, t), path, quat)
+    c2w = _c2w(rot, -np.einsum("nij,nj->ni", rot, vals[:, 4:7]))
     intrinsics, size = None, None
     cams_file = path.with_name("cameras.txt")
     if cams_file.is_file():
         cams = _read_colmap_cameras(cams_file)
-        missing = sorted({e[2] for e in entries} - set(cams))
-        if missing:
-            raise UserError(f"{cams_file}: no camera {missing[0]} (named in {path.name})")
+        for e in entries:
+            if e[2] not in cams:
+                raise UserError(f"{e[4]}: CAMERA_ID {e[2]} is not in {cams_file}")
+            if isinstance(cams[e[2]], str):
+                raise UserError(cams[e[2]])
         sizes = {cams[e[2]][1] for e in entries}
         if len(sizes) == 1:
             intrinsics = np.stack([cams[e[2]][0] for e in entries])
@@ -109,56 +424,109 @@ def _read_colmap_images(path: Path) -> KnownCameras:
     return KnownCameras(c2w, intrinsics, size, [e[3] for e in entries], str(path))
 
 
+def _check_points2d(line: str, at: str, image_id: int) -> None:
+    if not line or line.startswith("#"):
+        return
+    toks = _tokens(line)
+    ok = len(toks) % 3 == 0 and all(_FLOAT.fullmatch(t) for t in toks) and all(_INT.fullmatch(t) for t in toks[2::3])
+    if not ok:
+        raise UserError(
+            f"{at}: the POINTS2D line of image {image_id} holds X Y POINT3D_ID triples (COLMAP's images.txt has two "
+            f"lines per image, the second may be empty), got {line[:80]!r}"
+        )
+
+
 def _read_colmap_cameras(path: Path) -> dict:
+    """``cameras.txt``: ``{camera_id: (K (3, 3), (h, w))}``, or the error message for a camera whose model is not
+    read (raised only where an image uses it)."""
     cams = {}
-    for ln in path.read_text().splitlines():
-        parts = ln.split()
-        if not parts or ln.lstrip().startswith("#"):
+    for lineno, line in enumerate(_lines(read_text(path, "a COLMAP cameras.txt")), 1):
+        if not line or line.startswith("#"):
             continue
-        try:
-            cam_id, model, w, h = int(parts[0]), parts[1], int(parts[2]), int(parts[3])
-            p = [float(v) for v in parts[4:]]
-        except (ValueError, IndexError):
-            raise UserError(f"{path}: cannot read the camera line {ln.strip()[:80]!r}") from None
-        if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") and len(p) >= 3:
-            fx = fy = p[0]
-            cx, cy = p[1], p[2]
-        elif model in ("PINHOLE", "OPENCV", "FULL_OPENCV") and len(p) >= 4:
-            fx, fy, cx, cy = p[:4]
-        else:
-            raise UserError(
-                f"{path}: camera model {model} is not supported (PINHOLE, SIMPLE_PINHOLE, OPENCV; "
-                "distortion is ignored)"
+        at = f"{path}:{lineno}"
+        toks = _tokens(line)
+        if len(toks) < 4:
+            raise UserError(f"{at}: a camera line holds CAMERA_ID MODEL WIDTH HEIGHT PARAMS[], got {line[:80]!r}")
+        cam_id = parse_int(toks[0], f"{at}: CAMERA_ID", 0, 2**32 - 2)
+        model = toks[1]
+        h, w = check_image_size(
+            parse_int(toks[3], f"{at}: HEIGHT", 1, 999_999), parse_int(toks[2], f"{at}: WIDTH", 1, 999_999), at
+        )
+        count = _PINHOLE_MODELS.get(model, _OTHER_MODELS.get(model))
+        if count is None:
+            raise UserError(f"{at}: {model[:40]!r} is not a COLMAP camera model")
+        if len(toks) - 4 != count:
+            raise UserError(f"{at}: a {model} camera has {count} parameters, got {len(toks) - 4}")
+        p = [parse_float(t, f"{at}: parameter {j + 1}") for j, t in enumerate(toks[4:])]
+        if cam_id in cams:
+            raise UserError(f"{at}: CAMERA_ID {cam_id} again")
+        if model not in _PINHOLE_MODELS:
+            cams[cam_id] = (
+                f"{at}: the {model} camera model is not supported (PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL, "
+                "OPENCV, FULL_OPENCV; their distortion is ignored)"
             )
-        cams[cam_id] = (np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64), (h, w))
+            continue
+        fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else p[:4]
+        cams[cam_id] = (check_intrinsics(_pinhole(fx, fy, cx, cy)[None], at)[0], (h, w))
     return cams
 
 
 def _read_transforms(path: Path) -> KnownCameras:
-    try:
-        meta = json.loads(path.read_text())
-        frames = meta["frames"]
-        gl = np.asarray([f["transform_matrix"] for f in frames], np.float64)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
-        raise UserError(f"{path}: not a nerfstudio transforms.json ({err})") from None
-    if gl.ndim != 3 or gl.shape[1:] != (4, 4) or not len(gl):
-        raise UserError(f"{path}: every frame needs a 4x4 transform_matrix")
-    c2w = gl.copy()
-    c2w[:, :3, 1:3] *= -1.0  # OpenGL -> OpenCV camera axes
-    intrinsics, size = None, None
+    """nerfstudio's ``transforms.json``: ``frames[i].transform_matrix`` (OpenGL camera axes), the intrinsics
+    ``fl_x fl_y cx cy`` and ``w h`` per frame or at the top level (a frame's own value first)."""
+    top = f"{path}:"
+    meta = read_json(path, "a nerfstudio transforms.json")
+    if not isinstance(meta, dict):
+        raise UserError(f"{top} expected an object with 'frames', got {_type_name(meta)}")
+    frames = json_field(meta, "frames", top, list)
+    if not frames:
+        raise UserError(f"{top} 'frames' is empty")
+    model = json_field(meta, "camera_model", top, str, required=False)
+    if model is not None and model not in _NERFSTUDIO_PERSPECTIVE:
+        raise UserError(f"{top} camera_model {model[:40]!r} is not supported (OPENCV, PINHOLE; distortion is ignored)")
     keys = ("fl_x", "fl_y", "cx", "cy")
-    try:
-        if all(k in meta for k in keys) or all(all(k in f for k in keys) for f in frames):
-            ks = []
-            for f in frames:
-                fx, fy, cx, cy = (float(f.get(k, meta.get(k))) for k in keys)
-                ks.append([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
-            intrinsics = np.asarray(ks, np.float64)
-            if "w" in meta and "h" in meta:
-                size = (int(meta["h"]), int(meta["w"]))
-    except (TypeError, ValueError) as err:
-        raise UserError(f"{path}: cannot read the intrinsics ({err})") from None
-    return KnownCameras(c2w, intrinsics, size, [str(f.get("file_path", "")) for f in frames], str(path))
+    top_k = {k: json_field(meta, k, top, float, required=False) for k in keys}
+    top_k.update({k: json_field(meta, k, top, int, required=False) for k in ("w", "h")})
+    gl, ks, sizes, names = [], [], [], []
+    for i, frame in enumerate(frames):
+        where = f"{path}: frames[{i}]"
+        if not isinstance(frame, dict):
+            raise UserError(f"{where}: expected an object, got {_type_name(frame)}")
+        gl.append(json_matrix(json_field(frame, "transform_matrix", where, list), f"{where}.transform_matrix", 4, 4))
+        own = {k: json_field(frame, k, where, float, required=False) for k in keys}
+        own.update({k: json_field(frame, k, where, int, required=False) for k in ("w", "h")})
+        vals = {k: own[k] if own[k] is not None else top_k[k] for k in keys + ("w", "h")}
+        given = [k for k in keys if vals[k] is not None]
+        if given and len(given) != 4:
+            missing = next(k for k in keys if vals[k] is None)
+            raise UserError(f"{where}: intrinsics {', '.join(given)} without {missing} (in the frame or at the top)")
+        ks.append(None if not given else _pinhole(*(vals[k] for k in keys)))
+        if (vals["w"] is None) != (vals["h"] is None):
+            raise UserError(f"{where}: 'w' and 'h' go together")
+        sizes.append(None if vals["w"] is None else check_image_size(vals["h"], vals["w"], where))
+        names.append(json_field(frame, "file_path", where, str, required=False))
+    if any(k is None for k in ks) and not all(k is None for k in ks):
+        i = next(i for i, k in enumerate(ks) if k is None)
+        raise UserError(f"{path}: frames[{i}] has no intrinsics, other frames have")
+    intrinsics, size = None, None
+    if ks[0] is not None:
+        intrinsics = check_intrinsics(np.stack(ks), f"{path}: intrinsics")
+        if len(set(sizes)) == 1:
+            size = sizes[0]
+        else:
+            intrinsics = None  # frames of several sizes: their intrinsics are not used (as for COLMAP)
+    if any(n is None for n in names) and not all(n is None for n in names):
+        i = next(i for i, n in enumerate(names) if n is None)
+        raise UserError(f"{path}: frames[{i}] has no file_path, other frames have")
+    if names[0] is not None:
+        seen = {}
+        for i, n in enumerate(names):
+            if n in seen:
+                raise UserError(f"{path}: frames[{i}].file_path {n[:80]!r} again (first frames[{seen[n]}])")
+            seen[n] = i
+    c2w = np.stack(gl)
+    c2w[:, :3, 1:3] *= -1.0  # OpenGL -> OpenCV camera axes
+    return KnownCameras(c2w, intrinsics, size, None if names[0] is None else names, str(path))
 
 
 def read_trajectory(path) -> KnownCameras:
@@ -177,24 +545,81 @@ def read_trajectory(path) -> KnownCameras:
     return cams
 
 
-def check_rigid(c2w, what: str = "poses") -> np.ndarray:
-    """Refuse poses that are not finite rigid transforms (rotation part orthonormal with det +1, last row
-    0 0 0 1)."""
-    c2w = np.asarray(c2w, np.float64)
-    if c2w.ndim != 3 or c2w.shape[1:] != (4, 4):
-        raise UserError(f"{what}: expected (N, 4, 4) camera-to-world poses, got shape {c2w.shape}")
-    if not np.isfinite(c2w).all():
-        raise UserError(f"{what}: poses hold non-finite values")
-    rot = c2w[:, :3, :3]
-    ortho = np.abs(np.einsum("nji,njk->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(rot)
-    bad = np.flatnonzero((ortho > ROTATION_TOLERANCE) | (np.abs(det - 1.0) > ROTATION_TOLERANCE))
-    if len(bad):
-        i = int(bad[0])
-        raise UserError(f"{what}: pose {i} is not a rotation (|R^T R - I| = {ortho[i]:.3g}, det {det[i]:.4g})")
-    if np.abs(c2w[:, 3] - np.array([0, 0, 0, 1.0])).max() > 1e-6:
-        raise UserError(f"{what}: the last row of every pose must be 0 0 0 1")
-    return c2w
+# ---------------------------------------------------------------------------------------------------------------------
+# matching to the input's frames
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def _parts(name: str) -> tuple[str, ...]:
+    return tuple(p for p in name.replace("\\", "/").split("/") if p not in ("", "."))
+
+
+def match_frames(cams: KnownCameras, frame_files, input_path, what: str) -> KnownCameras:
+    """The cameras of ``cams`` in the order of the input's frames ``frame_files`` (their paths; None for a video).
+
+    A trajectory without names (TUM) is kept in its order (its count is checked where the frames are counted). A
+    named one (COLMAP ``NAME``, nerfstudio ``file_path``) gives each input frame the pose whose name ends its path
+    (``img_003.jpg`` or ``images/img_003.jpg`` for ``/data/images/img_003.jpg``), else the one pose of its file
+    name (``images/img_003.jpg`` for ``/tmp/copy/img_003.jpg``); poses of other images are left out.
+    A ttsa3r run's own export, whose names are its frames ``frame_XXXXX.png``, gives processed frame XXXXX its pose
+    when the input's own names match none. Any input frame without a pose is one :class:`UserError`.
+    """
+    if cams.names is None:
+        return cams
+    names = cams.names
+    order: list[int | None] = []
+    if frame_files is not None:
+        by_base: dict[str, list[tuple[tuple[str, ...], int]]] = {}
+        for j, n in enumerate(names):
+            parts = _parts(n)
+            if parts:
+                by_base.setdefault(parts[-1], []).append((parts, j))
+        for f in frame_files:
+            fparts = _parts(os.path.abspath(f))
+            same_base = by_base.get(fparts[-1], [])
+            hits = [j for parts, j in same_base if fparts[-len(parts) :] == parts]
+            if not hits:  # folders named otherwise (images copied elsewhere): the file name alone
+                hits = [j for _, j in same_base]
+            if len(hits) > 1:
+                raise UserError(
+                    f"{what}: the input frame {f} matches several poses ({', '.join(repr(names[j]) for j in hits)})"
+                )
+            order.append(hits[0] if hits else None)
+        taken = [j for j in order if j is not None]
+        if len(set(taken)) != len(taken):
+            j = next(j for j in taken if taken.count(j) > 1)
+            raise UserError(f"{what}: the pose {names[j]!r} matches several input frames (give unique names)")
+    n_frames = len(frame_files) if frame_files is not None else None
+    if not any(j is not None for j in order):  # no input name: a ttsa3r run's own frames?
+        index = [_EXPORT_NAME.fullmatch(n.replace("\\", "/")) for n in names]
+        if all(index):
+            by_index = {int(m.group(1)): j for j, m in enumerate(index)}
+            count = n_frames if n_frames is not None else len(names)
+            order = [by_index.get(i) for i in range(count)]
+            if None in order:
+                raise UserError(
+                    f"{what}: names a ttsa3r run's frames, but not frame_{order.index(None):05d}.png "
+                    f"(one pose per processed frame)"
+                )
+            return cams.take(order)
+        if frame_files is None:
+            raise UserError(
+                f"{what} names its frames ({names[0]!r}, ...) but the input {input_path} is a video, whose frames "
+                "have no file names: extract the frames into a folder, or give a TUM trajectory (matched by order)"
+            )
+    if None in order:
+        k = order.index(None)
+        matched = sum(j is not None for j in order)
+        raise UserError(
+            f"{what}: no pose for the input frame {frame_files[k]} ({matched} of {len(order)} input frames are "
+            f"named in it, e.g. {names[0]!r}); poses are matched to the input frames by file name"
+        )
+    return cams.take(order)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# intrinsics and the model's frames
+# ---------------------------------------------------------------------------------------------------------------------
 
 
 def relative_to_first(c2w) -> tuple[np.ndarray, np.ndarray]:
@@ -210,11 +635,10 @@ def parse_intrinsics(text: str, n: int | None = None) -> np.ndarray:
     float64 (N = 1 for one camera shared by every frame); ``n``: the number of frames (a per-frame file must match).
     """
     if os.path.isfile(text):
-        rows = [
-            _numbers(ln, text, i)
-            for i, ln in enumerate(Path(text).read_text().splitlines(), 1)
-            if ln.strip() and not ln.lstrip().startswith("#")
-        ]
+        rows = []
+        for i, ln in enumerate(_lines(read_text(text, "an intrinsics file")), 1):
+            if ln and not ln.startswith("#"):
+                rows.append([parse_float(t, f"{text}:{i}") for t in _tokens(ln.replace(",", " "))])
         flat = [v for r in rows for v in r]
         if len(flat) == 4 or (len(flat) == 9 and len(rows) in (1, 3)):
             rows = [flat]
@@ -224,27 +648,15 @@ def parse_intrinsics(text: str, n: int | None = None) -> np.ndarray:
             )
         where = text
     else:
-        try:
-            rows = [[float(v) for v in text.split(",")]]
-        except ValueError:
-            raise UserError(f"--intrinsics must be fx,fy,cx,cy or a file, got {text!r}") from None
-        if len(rows[0]) != 4:
-            raise UserError(f"--intrinsics must be four numbers fx,fy,cx,cy, got {len(rows[0])}")
+        parts = text.split(",")
+        if len(parts) != 4:
+            if len(parts) == 1 and not _FLOAT.fullmatch(text.strip()):
+                raise UserError(f"--intrinsics must be fx,fy,cx,cy or a file, got {text[:80]!r} (no such file)")
+            raise UserError(f"--intrinsics must be four numbers fx,fy,cx,cy, got {len(parts)}")
+        rows = [[parse_float(p.strip(), "--intrinsics fx,fy,cx,cy") for p in parts]]
         where = "--intrinsics"
-    ks = []
-    for r in rows:
-        if len(r) == 4:
-            fx, fy, cx, cy = r
-            ks.append([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
-        else:
-            ks.append(np.reshape(r, (3, 3)))
-    k = np.asarray(ks, np.float64)
-    if not np.isfinite(k).all():
-        raise UserError(f"{where}: intrinsics hold non-finite values")
-    if (k[:, 0, 0] <= 0).any() or (k[:, 1, 1] <= 0).any():
-        raise UserError(f"{where}: focal lengths must be positive")
-    if np.abs(k[:, 2] - np.array([0, 0, 1.0])).max() > 1e-9 or np.abs(k[:, 1, 0]).max() > 0:
-        raise UserError(f"{where}: not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    k = np.asarray([_pinhole(*r) if len(r) == 4 else np.reshape(r, (3, 3)) for r in rows], np.float64)
+    check_intrinsics(k, where)
     if n is not None and len(k) not in (1, n):
         raise UserError(f"{where}: {len(k)} intrinsics for {n} frames (give one, or one per frame)")
     return k

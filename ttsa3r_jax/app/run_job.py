@@ -129,7 +129,8 @@ class _KnownRays:
     the intrinsics at the model's frames (app/known_cameras.py); checked before anything is computed."""
 
     def __init__(self, opts: RunOptions, source: FrameSource):
-        cams = kc.read_trajectory(opts.poses)
+        # COLMAP / nerfstudio name their images: each input frame gets the pose of its file name (TUM: by order)
+        cams = kc.match_frames(kc.read_trajectory(opts.poses), source.files, source.path, opts.poses)
         if source.num_frames is not None:
             kc.check_count(len(cams), source.num_frames, opts.poses)
         self.num = len(cams)
