@@ -2,6 +2,7 @@
 
   * `pointcloud`: fuse_point_cloud, write_ply (binary PLY);
   * `glb`: write_glb (binary glTF scene: points and camera frusta), frustum_corners_world;
+  * `colmap_model`: write_colmap_binary (the binary COLMAP model sparse/0/ of a splatting-ready folder, pycolmap);
   * `cameras`: write_tum (TUM trajectory), write_colmap_text (COLMAP text model), write_transforms_json
     (nerfstudio), opencv_to_nerfstudio_c2w;
   * `depth_png`: write_depth_png16 / read_depth_png16 (16-bit depth PNGs), write_preview_png (colour-mapped);
@@ -21,6 +22,7 @@ Conventions shared by every function here:
 """
 
 from .cameras import opencv_to_nerfstudio_c2w, write_colmap_text, write_transforms_json, write_tum
+from .colmap_model import SPARSE_DIR, write_colmap_binary
 from .common import atomic_write_bytes, colors_to_uint8
 from .depth_png import read_depth_png16, write_depth_png16, write_preview_png
 from .glb import OPENCV_TO_GLTF, frustum_corners_world, write_glb
@@ -35,6 +37,8 @@ __all__ = [
     "write_glb",
     "write_tum",
     "write_colmap_text",
+    "write_colmap_binary",
+    "SPARSE_DIR",
     "write_transforms_json",
     "write_depth_png16",
     "read_depth_png16",

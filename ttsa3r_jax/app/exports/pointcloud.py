@@ -18,8 +18,10 @@ def fuse_point_cloud(
     conf_percentile: float | None = None,
     stride: int = 1,
     voxel_size: float | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Merge per-frame world points into one coloured cloud: (points (N,3) float32, colours (N,3) uint8).
+    return_conf: bool = False,
+) -> tuple[np.ndarray, ...]:
+    """Merge per-frame world points into one coloured cloud: (points (N,3) float32, colours (N,3) uint8), and with
+    `return_conf` the points' confidences (N,) float32 as a third element (the mean of a voxel's members).
 
     Pixel selection: a pixel is kept when its confidence is >= `conf_threshold` (an ABSOLUTE value on the model's
     confidence, which is >= 1; 1.5 matches the official demo's default viewer threshold) AND, when `conf_percentile`
@@ -52,15 +54,16 @@ def fuse_point_cloud(
     if conf_percentile is not None and np.any(finite_conf):
         thr = max(thr, float(np.percentile(cf[finite_conf], float(conf_percentile))))
     keep = finite_conf & (np.where(finite_conf, cf, -np.inf) >= thr) & np.all(np.isfinite(pts), axis=1)
-    pts, col = pts[keep], col[keep]
+    pts, col, cf = pts[keep], col[keep], cf[keep]
 
     if voxel_size is not None and len(pts):
-        pts, col = _voxel_average(pts, col, float(voxel_size))
-    return np.ascontiguousarray(pts, dtype=np.float32), np.ascontiguousarray(col, dtype=np.uint8)
+        pts, col, cf = _voxel_average(pts, col, float(voxel_size), cf)
+    out = np.ascontiguousarray(pts, dtype=np.float32), np.ascontiguousarray(col, dtype=np.uint8)
+    return out + (np.ascontiguousarray(cf, dtype=np.float32),) if return_conf else out
 
 
-def _voxel_average(pts: np.ndarray, col: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Average points and colours per occupied voxel of size `voxel` (pure numpy, sorted by cell)."""
+def _voxel_average(pts: np.ndarray, col: np.ndarray, voxel: float, conf: np.ndarray):
+    """Average points, colours and confidences per occupied voxel of size `voxel` (pure numpy, sorted by cell)."""
     cells = np.floor(pts.astype(np.float64) / voxel).astype(np.int64)
     cells -= cells.min(axis=0)
     extent = cells.max(axis=0) + 1
@@ -78,21 +81,31 @@ def _voxel_average(pts: np.ndarray, col: np.ndarray, voxel: float) -> tuple[np.n
     mean_c = (
         np.stack([np.bincount(inverse, col[:, i].astype(np.float64), n) for i in range(3)], axis=1) / count[:, None]
     )
-    return mean_p.astype(np.float32), np.clip(np.rint(mean_c), 0, 255).astype(np.uint8)
+    mean_f = np.bincount(inverse, conf.astype(np.float64), n) / count
+    return mean_p.astype(np.float32), np.clip(np.rint(mean_c), 0, 255).astype(np.uint8), mean_f
 
 
-def write_ply(path, points, colors_uint8) -> None:
-    """Write a binary little-endian PLY with float32 x,y,z and uchar red,green,blue per vertex."""
+def write_ply(path, points, colors_uint8, confidence=None) -> None:
+    """Write a binary little-endian PLY with float32 x,y,z and uchar red,green,blue per vertex, and with
+    `confidence` (N,) a float32 `confidence` property after them."""
     pts, col = check_points_colors(points, colors_uint8)
-    rec = np.empty(
-        len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    )
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    if confidence is not None:
+        conf = check_array(confidence, "confidence", 1, (), "(N,)")
+        if len(conf) != len(pts):
+            raise ValueError(f"confidence must have {len(pts)} values like points, got {len(conf)}")
+        fields.append(("confidence", "<f4"))
+    rec = np.empty(len(pts), dtype=fields)
     rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     rec["red"], rec["green"], rec["blue"] = col[:, 0], col[:, 1], col[:, 2]
+    if confidence is not None:
+        rec["confidence"] = conf
     header = (
         "ply\nformat binary_little_endian 1.0\ncomment written by ttsa3r_jax\n"
         f"element vertex {len(pts)}\n"
         "property float x\nproperty float y\nproperty float z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+        + ("property float confidence\n" if confidence is not None else "")
+        + "end_header\n"
     )
     atomic_write_bytes(path, header.encode("ascii") + rec.tobytes())
