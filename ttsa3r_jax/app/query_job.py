@@ -19,6 +19,7 @@ Output layout (``QDIR/``, written into a hidden sibling and renamed when complet
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -155,15 +156,18 @@ def _contact_sheet(path: Path, rgb: np.ndarray, depth: np.ndarray) -> None:
     import matplotlib.pyplot as plt
 
     k = len(rgb)
-    fig, axes = plt.subplots(2, k, figsize=(2.6 * k + 0.4, 4.4), squeeze=False)
+    cols = k if k <= 4 else math.ceil(math.sqrt(k))  # a grid of cameras, each its colour above its depth
+    rows = math.ceil(k / cols)
+    fig, axes = plt.subplots(2 * rows, cols, figsize=(2.6 * cols + 0.4, 4.4 * rows), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
     for i in range(k):
-        axes[0, i].imshow(rgb[i])
-        axes[0, i].set_title(f"camera {i}: colour", fontsize=9)
+        top, col = 2 * (i // cols), i % cols
+        axes[top, col].imshow(rgb[i])
+        axes[top, col].set_title(f"camera {i}: colour", fontsize=9)
         d = np.where(depth[i] > 0, depth[i], np.nan)
-        axes[1, i].imshow(d, cmap="turbo")
-        axes[1, i].set_title("depth", fontsize=9)
-        for ax in axes[:, i]:
-            ax.axis("off")
+        axes[top + 1, col].imshow(d, cmap="turbo")
+        axes[top + 1, col].set_title("depth", fontsize=9)
     fig.suptitle("novel views rendered from the saved state", fontsize=10)
     fig.tight_layout()
     tmp = path.with_name("." + path.name + ".tmp.png")
