@@ -4,6 +4,9 @@ from .api import query, reconstruct, reconstruct_sweep
 from .core.gates import GateConfig, gate_config
 from .core.predictions import Predictions
 from .core.sequence import StreamState, forward
+from .core.spec import PoseChaining, ReadOnly, ResetPose, RunSpec
+from .core.stacking import Stacking
+from .streaming import Reconstructor
 from .geometry import ray_map
 from .images import load_images
 from .loading import Model, load_model, with_dtype
@@ -13,6 +16,12 @@ from .training.default_model import load_default_model  # the bundled synthetic-
 __all__ = [
     "Model",
     "Predictions",
+    "RunSpec",
+    "PoseChaining",
+    "ReadOnly",
+    "ResetPose",
+    "Stacking",
+    "Reconstructor",
     "load_model",
     "reconstruct",
     "reconstruct_sweep",

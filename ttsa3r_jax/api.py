@@ -9,6 +9,7 @@ from chunk to chunk and padding views are skipped), so a new length compiles not
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Sequence
 
@@ -16,110 +17,113 @@ import jax
 import numpy as np
 
 from . import sharding as sharding_lib
-from .core import gates as gates_lib
-from .core.checks import (
-    check_outputs,  # noqa: F401
-    check_pose_chaining,
-    check_reset_every,
-    check_stacking,
-    check_views,
-    pad_axis,
-)
-from .core.predictions import OUTPUTS, STATE_OUTPUTS, Predictions, add_camera_geometry, heads_for  # noqa: F401
-from .core.recurrent import StepOptions, check_read_only
+from .core.checks import Views, check_views, pad_axis
+from .core.predictions import OUTPUTS, STATE_OUTPUTS, Predictions
+from .core.recurrent import StepOptions
 from .core.sequence import (
     QUERY_OUTPUTS,
     Schedule,
     StreamState,
-    check_resets,
-    check_revisit,
-    gather_views,  # noqa: F401
+    gather_views,
     query_views,
     run_views,
     schedule,
     start_state,
-    step_options,
 )
+from .core.spec import PoseChaining, RunSpec, check_outputs
+from .core.stacking import Stacking, resolve_stacking
 from .errors import UserError
-from .loading import Model, load_model, with_dtype  # noqa: F401  (re-exported)
+from .loading import Model, load_model, with_dtype
 from .memory import trim_after_compile
 from .model.config import ModelConfig
 
+__all__ = [
+    "reconstruct",
+    "reconstruct_sweep",
+    "query",
+    "RunSpec",
+    "Model",
+    "load_model",
+    "with_dtype",
+    "OUTPUTS",
+    "STATE_OUTPUTS",
+    "CHUNK_VIEWS",
+    "run_spec",
+]
+
 CHUNK_VIEWS = 8  # views per call of the compiled chunk program (padding skipped: a short chunk costs its views)
+
+
+def run_spec(spec: RunSpec | str | None = None, **settings) -> RunSpec:
+    """The :class:`RunSpec` of an entry point's arguments: ``spec`` (a RunSpec, or a rule's name as shorthand for
+    ``RunSpec(update=name)``; None: the defaults) with the keyword ``settings`` (RunSpec's fields) applied."""
+    if spec is None or isinstance(spec, str):
+        settings = {"update": spec, **settings} if isinstance(spec, str) else settings
+        spec = RunSpec()
+    elif not isinstance(spec, RunSpec):
+        raise TypeError(f"spec must be a ttsa3r_jax.RunSpec or an update rule's name, got {type(spec).__name__}")
+    fields = {f.name for f in dataclasses.fields(RunSpec)}
+    unknown = sorted(set(settings) - fields)
+    if unknown:
+        raise TypeError(
+            f"unknown setting(s) {', '.join(unknown)}; the settings are RunSpec's: {', '.join(sorted(fields))}"
+        )
+    return spec.replace(**settings) if settings else spec
 
 
 @functools.lru_cache(maxsize=32)
 def chunk_program(
     cfg: ModelConfig,
     options: StepOptions,
-    sweep: bool,
-    batched: bool,
-    pose_chaining: str = "anchored",
-    outputs: tuple[str, ...] | None = None,
-    stacking: str = "vmap",
+    pose_chaining: PoseChaining,
+    outputs: tuple[str, ...] | None,
+    stacking: Stacking,
 ):
-    """The jitted chunk ``(params, gate, state, views) -> (state, outputs)`` (:func:`sequence.run_views`); its
-    program cache keys on the model config (numerics included), the step's options and the layout."""
+    """The jitted chunk ``(params, gate, state, views) -> (state, outputs)`` (:func:`sequence.run_views`, axes
+    ``(V, B, K, ...)``); its program cache keys on the model config (numerics included), the step's options and
+    the layout. The carried state is donated: each chunk's state replaces the one before in place."""
 
     def run(params, gate, state, views):
-        return run_views(
-            params,
-            cfg,
-            gate,
-            state,
-            views,
-            options,
-            pose_chaining,
-            sweep=sweep,
-            batched=batched,
-            stacking=stacking,
-            outputs=outputs,
-        )
+        return run_views(params, cfg, gate, state, views, options, pose_chaining, stacking, outputs)
 
-    return jax.jit(run)
+    return jax.jit(run, donate_argnums=(2,))
 
 
 @functools.lru_cache(maxsize=32)
 def start_program(cfg: ModelConfig, hw: tuple, lead: tuple = ()):
-    """The jitted :func:`~ttsa3r_jax.core.sequence.start_state` for frames of size ``hw`` (eager Flax would trace the
-    state's initialisation op by op on every call)."""
+    """The jitted :func:`~ttsa3r_jax.core.sequence.start_state` for frames of size ``hw`` (eager Flax would trace
+    the state's initialisation op by op on every call)."""
     return jax.jit(lambda params: start_state(params, cfg, hw, lead))
+
+
+def stacked_gate(spec: RunSpec):
+    """The spec's gate with a leading K axis (K = 1 for a single run)."""
+    gate = spec.gate()
+    return gate if spec.sweep else jax.tree_util.tree_map(lambda x: np.asarray(x)[None], gate)
 
 
 def run_schedule(
     model: Model,
-    gate,
+    spec: RunSpec,
     sched: Schedule,
-    imgs,
-    ray_maps,
-    image_mask,
-    ray_mask,
-    write_mask,
-    options: StepOptions,
-    pose_chaining: str,
-    outputs,
+    views: Views,
     *,
-    sweep: bool = False,
-    lengths=None,
-    stacking: str = "vmap",
     state: StreamState | None = None,
     mesh=None,
-    n_sweep: int = 0,
     progress=None,
 ):
-    """Run the views of ``sched`` through the chunk program, carrying ``state`` (None: a new sequence).
-    Host arrays in; returns ``(final state, per-view host outputs (V, [B], [K], ...))``. ``progress``: called with
-    the number of views done after every chunk."""
-    batched = lengths is not None
+    """Run the views of ``sched`` through the chunk program, carrying ``state`` (None: a new sequence; leading
+    axes ``(B, K)``). ``views`` must have the video axis (:meth:`Views.with_batch_axis`). Returns
+    ``(final state, per-view host outputs (V, B, K, ...))``, zero past a video's length. ``progress``: called
+    with the number of views done after every chunk."""
     cfg = model.cfg
-    hw = tuple(imgs.shape[-3:-1])
-    lead = ((imgs.shape[0],) if batched else ()) + ((n_sweep,) if sweep else ())
+    gate = stacked_gate(spec)
+    n_videos, n_k = views.images.shape[0], gate.tau.shape[0]
     if state is None:
-        state = start_program(cfg, hw, lead)(model.params)
-    views = gather_views(np, sched, imgs, ray_maps, image_mask, ray_mask, write_mask, frame_axis=int(batched))
-    if batched:
-        views = views.replace(valid=sched.frame[:, None] < np.asarray(lengths)[None, :])
-    fn = chunk_program(cfg, options, sweep, batched, pose_chaining, outputs, stacking)
+        state = start_program(cfg, views.frame_size, (n_videos, n_k))(model.params)
+    inputs = gather_views(np, sched, views)
+    stacking = resolve_stacking(spec.stacking, mesh=mesh is not None)
+    fn = chunk_program(cfg, spec.step_options(), spec.pose_chaining, spec.outputs, stacking)
     params = model.params
     if mesh is not None:
         params = sharding_lib.replicate(params, mesh)
@@ -129,7 +133,9 @@ def run_schedule(
     chunks = []
     with trim_after_compile():
         for lo in range(0, n, CHUNK_VIEWS):
-            part = jax.tree_util.tree_map(lambda x: pad_axis(np.asarray(x)[lo : lo + CHUNK_VIEWS], CHUNK_VIEWS), views)
+            part = jax.tree_util.tree_map(
+                lambda x, lo=lo: pad_axis(np.asarray(x)[lo : lo + CHUNK_VIEWS], CHUNK_VIEWS), inputs
+            )
             if mesh is not None:
                 part = sharding_lib.place_views(mesh, part)
             state, out = fn(params, gate, state, part)
@@ -137,253 +143,112 @@ def run_schedule(
             if progress is not None:
                 progress(min(lo + CHUNK_VIEWS, n))
     out = {k: np.concatenate([o[k][:m] for m, o in chunks], axis=0) for k in chunks[0][1]}
-    if batched:  # views past a video's length: zeros
-        valid = views.valid
+    valid = inputs.valid
+    if not valid.all():  # views past a video's length: zeros
         out = {
             k: np.where(valid.reshape(valid.shape + (1,) * (v.ndim - 2)), v, 0).astype(v.dtype) for k, v in out.items()
         }
     return state, out
 
 
-def _to_frames(out: dict, kept, lead: int, sweep: bool) -> dict:
-    """Per-view outputs ``(V, [B], [K], ...)`` -> the kept views as ``([K], [B], T, ...)``."""
+def to_frames(out: dict, kept, views: Views, spec: RunSpec) -> dict:
+    """Per-view outputs ``(V, B, K, ...)`` -> the kept views as ``([K], [B], T, ...)``: the video axis only for a
+    batch, the setting axis only for a sweep (the API's layout)."""
     res = {}
     for k, v in out.items():
-        v = np.take(v, kept, axis=0)
-        v = np.moveaxis(v, 0, lead)  # ([B], [K], T, ...)
-        if sweep and lead == 2:
-            v = np.moveaxis(v, 1, 0)  # (K, B, T, ...)
+        v = np.moveaxis(np.take(v, kept, axis=0), 0, 2)  # (B, K, T, ...)
+        v = np.moveaxis(v, 1, 0)  # (K, B, T, ...)
+        if not views.batched:
+            v = v[:, 0]
+        if not spec.sweep:
+            v = v[0]
         res[k] = v
     return res
+
+
+def squeeze_state(state: StreamState, views: Views, spec: RunSpec) -> StreamState:
+    """The carried state with the API's leading axes: ``([B], [K])``."""
+    index = (slice(None) if views.batched else 0, slice(None) if spec.sweep else 0)
+    return jax.tree_util.tree_map(lambda x: x[index], state)
 
 
 def reconstruct(
     model: Model,
     images,
-    update: str = "cut3r",
+    spec: RunSpec | str | None = None,
     *,
-    tau: float = gates_lib.DEFAULT_TAU,
-    fusion: str = "mul",
-    abs_after_mean: bool = True,
-    reset_every: int | None = None,
-    resets: Sequence[int] | None = None,
-    reset_pose: str | None = None,
-    pose_chaining: str = "anchored",
     lengths: Sequence[int] | None = None,
-    return_states: bool = False,
-    outputs: Sequence[str] | None = None,
-    mesh=None,
-    stacking: str | None = None,
     ray_maps=None,
     image_mask=None,
     ray_mask=None,
     write_mask=None,
-    read_only: str = "freeze",
-    revisit: int = 1,
-    freeze: bool = False,
-    return_final_state: bool = False,
+    mesh=None,
+    **settings,
 ) -> Predictions:
-    """Reconstruct a video ``(T, H, W, 3)`` (or a batch ``(B, T, H, W, 3)`` with ``lengths``).
+    """Reconstruct a video ``images (T, H, W, 3)`` in [-1, 1] (or a batch ``(B, T, H, W, 3)`` with ``lengths``,
+    one length per video) as ``spec`` says: a :class:`RunSpec` (its docstring documents every setting), a rule's
+    name (``reconstruct(model, images, "ttt3r")``), or None, the defaults: **TTSA3R**, tau = 1.5, fusion
+    ``mul``. Keyword ``settings`` are RunSpec's fields (``reconstruct(model, images, update="cut3r",
+    reset_every=100)``) and replace the spec's. A spec with a sweep (a tuple in a gate field) gives every output a
+    leading K axis, as :func:`reconstruct_sweep`.
 
-    ``update``: cut3r | ttt3r | ttsa3r | taum | scum. ``reset_every=N`` resets state and memory after every N-th
-    frame, ``resets`` after the listed frame indices (TTT3R's reset path, poses chained into one world frame).
-    ``reset_pose``: what the view after a reset uses as pose token: 'token' (the pose_token parameter, TTT3R) or
-    'inquire' (read the reset memory, TTSA3R); default follows the rule's own official code. ``pose_chaining``:
-    'anchored' (chunk k starts at the last pose of chunk k-1, its own first pose divided out) or 'ttt3r_demo'
-    (TTT3R demo.prepare_output: left-multiplied by the product of earlier reset views' poses).
-    ``outputs``: names of the outputs to compute and return (``api.OUTPUTS``; a list or a comma-separated string),
-    e.g. ``("depth", "cam_to_world")``; only the head branches they need run. None (default): everything.
-
-    Views (CUT3R's view model, :func:`ttsa3r_jax.forward`): ``ray_maps (T, H, W, 6)``
-    (:func:`ttsa3r_jax.ray_map`, ``(B, T, ...)`` in a batch) used where ``ray_mask (T,)`` holds; ``image_mask
-    (T,)`` (where False the image may be NaN); ``write_mask (T,)`` (False: decoded from the state, writes
-    nothing); ``read_only`` "freeze" (default: such a view leaves the whole carry as it was) or "official" (each
-    rule's official code: TTSA3R's still gates the state). ``revisit=R`` / ``freeze``: the official demo's and
-    eval's revisit passes; the last pass is returned. ``return_final_state``: the state after the last view as
-    ``pred.final_state`` (for :func:`query`).
+    Views (CUT3R's view model, :func:`ttsa3r_jax.forward`): ``ray_maps (T, H, W, 6)`` (:func:`ttsa3r_jax.ray_map`,
+    ``(B, T, ...)`` in a batch) used where ``ray_mask (T,)`` holds; ``image_mask (T,)`` (where False the image may
+    be NaN); ``write_mask (T,)`` (False: decoded from the state, writes nothing).
 
     Every length runs through one compiled chunk program (``CHUNK_VIEWS`` views, the state carried between
-    chunks, padding skipped). Arrays come back as numpy arrays on the host.
+    chunks, padding skipped). Arrays come back as numpy arrays on the host, ``([K], [B], T, ...)``.
     ``mesh``: a ``jax.sharding.Mesh`` (``ttsa3r_jax.sharding.make_mesh()``) to split a batch over its devices
-    (:mod:`ttsa3r_jax.sharding`; one jitted program, the batch axis placed with ``NamedSharding``).
-    ``stacking``: how the videos of a batch share the program: ``"map"`` (one after the other: each video's result
-    equals its own single run bit for bit) or ``"vmap"`` (batched arithmetic: equal up to float32 summation
-    order); None: ``"map"`` on CPU, ``"vmap"`` on accelerators and over a mesh.
+    (one jitted program, the batch axis placed with ``NamedSharding``).
     """
-    gate = gates_lib.gate_config(update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
-    return _run(
-        model,
-        images,
-        gate,
-        update,
-        reset_every,
-        resets,
-        reset_pose,
-        pose_chaining,
-        lengths,
-        return_states,
-        sweep=False,
-        outputs=outputs,
-        mesh=mesh,
-        stacking=stacking,
-        ray_maps=ray_maps,
-        image_mask=image_mask,
-        ray_mask=ray_mask,
-        write_mask=write_mask,
-        read_only=read_only,
-        revisit=revisit,
-        freeze=freeze,
-        return_final_state=return_final_state,
-    )
-
-
-def reconstruct_sweep(
-    model: Model,
-    images,
-    update="ttsa3r",
-    *,
-    tau=gates_lib.DEFAULT_TAU,
-    fusion="mul",
-    abs_after_mean=True,
-    reset_every: int | None = None,
-    resets=None,
-    reset_pose: str | None = None,
-    pose_chaining: str = "anchored",
-    lengths: Sequence[int] | None = None,
-    return_states: bool = False,
-    outputs: Sequence[str] | None = None,
-    mesh=None,
-    stacking: str | None = None,
-    ray_maps=None,
-    image_mask=None,
-    ray_mask=None,
-    write_mask=None,
-    read_only: str = "freeze",
-    revisit: int = 1,
-    freeze: bool = False,
-    return_final_state: bool = False,
-) -> Predictions:
-    """Run K gate settings in one program: any of ``update``, ``tau``, ``fusion``, ``abs_after_mean`` may be a list
-    (lists broadcast). The encoder runs once per view for all settings; only the recurrence runs per setting,
-    as ``stacking`` says (see :func:`reconstruct`; on CPU by default one setting after the other, so each slice
-    equals the single run with that setting bit for bit). Arrays gain a leading K axis."""
-    gate, k = gates_lib.stack_gate_configs(update=update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
-    return _run(
-        model,
-        images,
-        gate,
-        None,
-        reset_every,
-        resets,
-        reset_pose,
-        pose_chaining,
-        lengths,
-        return_states,
-        sweep=True,
-        outputs=outputs,
-        mesh=mesh,
-        stacking=stacking,
-        ray_maps=ray_maps,
-        image_mask=image_mask,
-        ray_mask=ray_mask,
-        write_mask=write_mask,
-        read_only=read_only,
-        revisit=revisit,
-        freeze=freeze,
-        return_final_state=return_final_state,
-        n_sweep=k,
-    )
-
-
-def _run(
-    model,
-    images,
-    gate,
-    update,
-    reset_every,
-    resets,
-    reset_pose,
-    pose_chaining,
-    lengths,
-    return_states,
-    sweep,
-    outputs=None,
-    mesh=None,
-    stacking=None,
-    ray_maps=None,
-    image_mask=None,
-    ray_mask=None,
-    write_mask=None,
-    read_only="freeze",
-    revisit=1,
-    freeze=False,
-    return_final_state=False,
-    n_sweep=0,
-):
     if not isinstance(model, Model):
         raise TypeError(f"model must be a ttsa3r_jax.Model (from load_model), got {type(model).__name__}")
-    check_pose_chaining(pose_chaining)
-    check_read_only(read_only)
-    revisit = check_revisit(revisit)
-    cfg = model.cfg
-    batched = lengths is not None
-    views_in = check_views(
+    spec = run_spec(spec, **settings)
+    views = check_views(
         images,
-        cfg.patch_size,
-        batched,
+        model.cfg.patch_size,
+        lengths=lengths,
         ray_maps=ray_maps,
         image_mask=image_mask,
         ray_mask=ray_mask,
         write_mask=write_mask,
     )
-    imgs = views_in["images"]
-    reset_every = check_reset_every(reset_every)
-    t = imgs.shape[-4]
-    resets = check_resets(resets, t)
-    outputs = check_outputs(outputs, return_states)
-    stacking = check_stacking(stacking if mesh is None else (stacking or "vmap"))
-    if batched:
-        lengths = np.asarray(lengths)
-        if lengths.ndim != 1 or lengths.shape[0] != imgs.shape[0]:
-            raise UserError(f"lengths must list one length per video ({imgs.shape[0]}), got {lengths.tolist()}")
-        if (lengths < 1).any() or (lengths > t).any():
-            raise UserError(f"every length must be in [1, {t}] (frames in the batch), got {lengths.tolist()}")
-    n_videos = imgs.shape[0] if batched else None
-    rays = views_in["ray_maps"]
+    bad = [r for r in spec.resets if r >= views.num_frames]
+    if bad:
+        raise UserError(f"reset frame indices must lie in [0, {views.num_frames}), got {list(spec.resets)}")
+    stacked = views.with_batch_axis()
+    n_videos = stacked.images.shape[0]
     if mesh is not None:  # batch padded to a multiple of the mesh's devices (ttsa3r_jax.sharding)
-        if not batched:
+        if not views.batched:
             raise UserError("mesh= splits a batch of videos: pass lengths= (one video: a batch of one)")
-        imgs, lengths, rays = sharding_lib.pad_batch(mesh, imgs, lengths, rays)
-    # the rule stays traced (GateConfig.rule): one program serves every gate setting
-    options = step_options(None, outputs, return_states, reset_pose, read_only, rays is not None)
-    sched = schedule(t, reset_every, resets, revisit, freeze)
-    # a single run has nothing to stack: one program whatever ``stacking`` says
-    state, out = run_schedule(
-        model,
-        gate,
-        sched,
-        imgs,
-        rays,
-        views_in["image_mask"],
-        views_in["ray_mask"],
-        views_in["write_mask"],
-        options,
-        pose_chaining,
-        outputs,
-        sweep=sweep,
-        lengths=lengths,
-        stacking=stacking if (sweep or batched) else "vmap",
-        mesh=mesh,
-        n_sweep=n_sweep,
-    )
-    lead = int(batched) + int(sweep)
-    pred = _to_frames(out, sched.kept, lead, sweep)
+        imgs, lens, rays = sharding_lib.pad_batch(mesh, stacked.images, stacked.lengths, stacked.ray_maps)
+        stacked = dataclasses.replace(stacked, images=imgs, lengths=lens, ray_maps=rays)
+    sched = schedule(views.num_frames, spec.reset_every, spec.resets, spec.revisit, spec.freeze)
+    state, out = run_schedule(model, spec, sched, stacked, mesh=mesh)
     if mesh is not None:
-        pred = sharding_lib.unpad_batch(pred, n_videos, sweep)
-    pred = Predictions(pred)
-    if return_final_state:
-        pred.final_state = state
+        out = {k: v[:, :n_videos] for k, v in out.items()}
+        state = jax.tree_util.tree_map(lambda x: x[:n_videos], state)
+    pred = Predictions(to_frames(out, sched.kept, views, spec))
+    if spec.return_final_state:
+        pred.final_state = squeeze_state(state, views, spec)
     return pred
+
+
+def reconstruct_sweep(model: Model, images, spec: RunSpec | str | None = None, **kwargs) -> Predictions:
+    """:func:`reconstruct` over K gate settings in one program: any of ``update``, ``tau``, ``fusion``,
+    ``abs_after_mean`` may be a list (lists broadcast; a scalar is a list of one). The encoder runs once per view
+    for all settings; only the recurrence runs per setting (on CPU one setting after the other, so each slice
+    equals the single run with that setting bit for bit: ``RunSpec.stacking``). Arrays gain a leading K axis."""
+    spec = run_spec(spec, **{k: v for k, v in kwargs.items() if k in _SETTING_NAMES})
+    as_sweep = {
+        n: getattr(spec, n) if isinstance(getattr(spec, n), tuple) else (getattr(spec, n),)
+        for n in ("update", "tau", "fusion", "abs_after_mean")
+    }
+    rest = {k: v for k, v in kwargs.items() if k not in _SETTING_NAMES}
+    return reconstruct(model, images, spec.replace(**as_sweep), **rest)
+
+
+_SETTING_NAMES = frozenset(f.name for f in dataclasses.fields(RunSpec))
 
 
 def query(model: Model, final_state: StreamState, ray_maps, outputs: Sequence[str] | None = None) -> Predictions:
@@ -417,7 +282,7 @@ def query(model: Model, final_state: StreamState, ray_maps, outputs: Sequence[st
         )
     if not np.isfinite(rays).all():
         raise UserError("ray_maps hold non-finite values")
-    names = None if outputs is None else check_outputs(outputs, False)
+    names = None if outputs is None else check_outputs(outputs)
     with trim_after_compile():
         out = jax.device_get(_query_program(model.cfg)(model.params, final_state, rays))
     if names is not None:

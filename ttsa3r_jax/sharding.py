@@ -31,7 +31,6 @@ __all__ = [
     "replicated",
     "place_batch",
     "place_views",
-    "unpad_batch",
 ]
 
 BATCH_AXIS = "batch"
@@ -127,9 +126,3 @@ def place_views(mesh: Mesh, views):
         write=jax.device_put(views.write, rep),
         reset_after=jax.device_put(views.reset_after, rep),
     )
-
-
-def unpad_batch(pred: dict, n: int, sweep: bool) -> dict:
-    """Drop the padding videos: keep the first ``n`` entries of the batch axis (axis 1 for a sweep, else 0)."""
-    index = (slice(None),) * int(sweep) + (slice(0, n),)
-    return {k: v[index] for k, v in pred.items()}

@@ -10,6 +10,7 @@ is refused.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -20,11 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import api
-from .core import gates as gates_lib
-from .core.checks import check_outputs, check_pose_chaining, check_reset_every, check_views
+from .core.checks import check_views
 from .core.predictions import Predictions
-from .core.recurrent import check_read_only
-from .core.sequence import PoseChain, StreamState, check_resets, schedule, step_options
+from .core.sequence import PoseChain, StreamState, schedule
+from .core.spec import RunSpec
 from .errors import UserError
 from .loading import Model
 from .model.config import config_to_string
@@ -40,66 +40,121 @@ def params_digest(params) -> str:
     return h.hexdigest()
 
 
-class Reconstructor:
-    """``Reconstructor(model, update="ttsa3r", ...)``; ``push(frame)`` -> one frame's :class:`Predictions`.
+STREAM_META_FIELDS = {"frame_size": list, "frames_seen": int, "settings": dict, "weights_digest": str}
+_MAX_META_BYTES = 16 << 20
 
-    ``frame``: ``(H, W, 3)`` float in [-1, 1] (as ``load_images`` / ``images.preprocess_frame`` give). Every frame
-    of a stream must have the same size. Options are those of :func:`ttsa3r_jax.reconstruct` (``outputs``,
-    ``resets`` (absolute frame indices) and ``read_only`` too); ``push`` / ``push_chunk`` take the per-frame view
-    arguments (``ray_maps``, ``image_mask``, ``ray_mask``, ``write_mask``). Every push runs through the one
-    fixed-size chunk program, so a stream compiles once whatever its chunk sizes.
+
+def read_stream_meta(path) -> dict:
+    """``stream.json`` of a saved stream folder ``path``, checked: JSON (bounded in size and nesting) holding an
+    object with ``frame_size`` (two positive integers), ``frames_seen`` (>= 0), ``settings`` and ``weights_digest``,
+    and the orbax folder ``state/`` beside it. One :class:`UserError` naming the folder and what is wrong."""
+    path = Path(path)
+    meta_file = path / "stream.json"
+    if not meta_file.is_file():
+        raise UserError(f"{path} is not a saved stream (no stream.json)")
+    try:
+        data = meta_file.read_bytes()[: _MAX_META_BYTES + 1]
+        if len(data) > _MAX_META_BYTES:
+            raise UserError(f"the saved stream {path} is damaged: stream.json is over {_MAX_META_BYTES >> 20} MiB")
+        meta = json.loads(data.decode("utf-8-sig"))
+    except (UnicodeDecodeError, ValueError, RecursionError) as err:
+        if isinstance(err, UserError):
+            raise
+        why = "not UTF-8 text" if isinstance(err, UnicodeDecodeError) else "not JSON"
+        raise UserError(f"the saved stream {path} is damaged: stream.json is {why} ({str(err)[:120]})") from None
+    except OSError as err:
+        raise UserError(f"the saved stream {path}: cannot read stream.json ({err.strerror or err})") from None
+    if not isinstance(meta, dict):
+        raise UserError(f"the saved stream {path} is damaged: stream.json does not hold an object")
+    for key, kind in STREAM_META_FIELDS.items():
+        if key not in meta:
+            raise UserError(f"the saved stream {path} is damaged: stream.json has no field {key!r}")
+        value = meta[key]
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise UserError(f"the saved stream {path} is damaged: stream.json's {key!r} is not a {kind.__name__}")
+    hw = meta["frame_size"]
+    if len(hw) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and 0 < v < 100_000 for v in hw):
+        raise UserError(f"the saved stream {path} is damaged: stream.json's frame_size {str(hw)[:80]} is not H, W")
+    if meta["frames_seen"] < 0:
+        raise UserError(f"the saved stream {path} is damaged: stream.json's frames_seen is negative")
+    passes = meta.get("passes", {})
+    if not isinstance(passes, dict) or any(
+        not isinstance(passes.get(k, 0), int) or isinstance(passes.get(k, 0), bool) for k in ("index", "start")
+    ):
+        raise UserError(f"the saved stream {path} is damaged: stream.json's 'passes' is not an object of integers")
+    if not (path / "state").is_dir():
+        raise UserError(f"the saved stream {path} is damaged: no state/ folder (the saved carry) beside stream.json")
+    return meta
+
+
+def _restore_tree(ocp, path: Path, abstract) -> dict:
+    """The orbax tree of ``path/state`` shaped as ``abstract``; a missing, truncated or garbled file of it, or
+    arrays of other shapes or with non-finite values, are one :class:`UserError` naming the folder."""
+    try:
+        with ocp.StandardCheckpointer() as ckptr:
+            tree = ckptr.restore(path / "state", abstract)
+    except Exception as err:  # orbax / tensorstore raise many types for damaged files; none is a bug of ours
+        msg = " ".join(str(err).split())[:200] or type(err).__name__
+        raise UserError(f"the saved stream {path} is damaged: its state/ cannot be restored ({msg})") from None
+    want = jax.tree_util.tree_leaves_with_path(abstract)
+    got = jax.tree_util.tree_leaves(tree)
+    if len(got) != len(want):
+        raise UserError(f"the saved stream {path} is damaged: its state/ holds {len(got)} arrays, not {len(want)}")
+    for (key, ref), arr in zip(want, got):
+        arr = np.asarray(arr)
+        name = jax.tree_util.keystr(key)
+        if arr.shape != ref.shape or arr.dtype != ref.dtype:
+            raise UserError(
+                f"the saved stream {path} is damaged: state{name} is {arr.dtype}{list(arr.shape)}, "
+                f"expected {ref.dtype}{list(ref.shape)}"
+            )
+        if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
+            raise UserError(f"the saved stream {path} is damaged: state{name} holds non-finite values")
+    return tree
+
+
+class Reconstructor:
+    """``Reconstructor(model, spec)``; ``push(frame)`` -> one frame's :class:`Predictions`.
+
+    ``spec``: a :class:`~ttsa3r_jax.RunSpec` (or a rule's name; None: the defaults, TTSA3R), and keyword settings
+    as :func:`ttsa3r_jax.reconstruct` takes them (``resets`` are absolute frame indices). ``frame``: ``(H, W, 3)``
+    float in [-1, 1] (as ``load_images`` / ``images.preprocess_frame`` give); every frame of a stream has the same
+    size. ``push`` / ``push_chunk`` take the per-frame view arguments (``ray_maps``, ``image_mask``, ``ray_mask``,
+    ``write_mask``). Every push runs through the one fixed-size chunk program, so a stream compiles once whatever
+    its chunk sizes. The carried state is donated to the next push: keep :attr:`final_state` only until then.
+
+    Revisit passes (``spec.revisit``): push the frames once, call :meth:`next_pass`, push them again; the listed
+    ``resets`` apply in every pass and, with ``spec.freeze``, the passes after the first do not write.
     """
 
-    def __init__(
-        self,
-        model: Model,
-        update: str = "ttsa3r",
-        *,
-        tau: float = gates_lib.DEFAULT_TAU,
-        fusion: str = "mul",
-        abs_after_mean: bool = True,
-        reset_every: int | None = None,
-        resets=None,
-        reset_pose: str | None = None,
-        pose_chaining: str = "anchored",
-        return_states: bool = False,
-        outputs=None,
-        read_only: str = "freeze",
-    ):
+    def __init__(self, model: Model, spec: RunSpec | str | None = None, **settings):
+        spec = api.run_spec(spec, **settings)
+        if spec.sweep:
+            raise UserError("a Reconstructor streams one gate setting; sweep with ttsa3r_jax.reconstruct_sweep")
         self.model = model
-        self.gate = gates_lib.gate_config(update, tau=tau, fusion=fusion, abs_after_mean=abs_after_mean)
-        self.reset_every = check_reset_every(reset_every)
-        self.resets = check_resets(resets)
-        self.outputs = check_outputs(outputs, return_states)
-        self.read_only = check_read_only(read_only)
-        self.reset_pose = reset_pose
-        step_options(update, self.outputs, return_states, reset_pose, read_only)  # checks reset_pose now
-        self.return_states = bool(return_states)
-        self.pose_chaining = check_pose_chaining(pose_chaining)
-        # every setting that shapes the stream's results; a saved stream resumes only under the same ones
-        self.settings = {
-            "update": update,
-            "tau": float(tau),
-            "fusion": fusion,
-            "abs_after_mean": bool(abs_after_mean),
-            "reset_every": self.reset_every,
-            "resets": list(self.resets),
-            "reset_pose": reset_pose,
-            "pose_chaining": pose_chaining,
-            "read_only": read_only,
-            "return_states": bool(return_states),
-            "outputs": None if self.outputs is None else list(self.outputs),
-            "model_config": config_to_string(model.cfg),
-            "compute_dtype": model.cfg.compute_dtype,
-        }
+        self.spec = spec
         self.frame_size: tuple[int, int] | None = None
         self.final_state: StreamState | None = None
         self.frames_seen = 0
+        self.pass_index = 0
+        self.pass_start = 0  # frames_seen when this pass began
+        self.pass_frames: int | None = None  # frames of the first pass
+        self.added_resets: tuple[int, ...] = ()  # resets requested while streaming (add_reset)
         self._digest: str | None = None
 
     @property
+    def settings(self) -> dict:
+        """Every setting that shapes the stream's results (a saved stream resumes only under the same ones)."""
+        return {
+            **self.spec.describe(),
+            "added_resets": list(self.added_resets),
+            "model_config": config_to_string(self.model.cfg),
+            "compute_dtype": self.model.cfg.compute_dtype,
+        }
+
+    @property
     def update(self) -> str:
-        return self.settings["update"]
+        return self.spec.update
 
     @property
     def state(self):
@@ -109,6 +164,34 @@ class Reconstructor:
     @property
     def chain(self) -> PoseChain:
         return PoseChain.start() if self.final_state is None else self.final_state.chain
+
+    # --- passes and resets ---------------------------------------------------------------------------------------
+    def next_pass(self) -> None:
+        """Start the next revisit pass (``spec.revisit`` passes in all): the frames are pushed again from the
+        first; the spec's ``resets`` apply again, and with ``spec.freeze`` the pass does not write."""
+        if self.pass_index + 1 >= self.spec.revisit:
+            raise UserError(f"the spec has {self.spec.revisit} pass(es); pass {self.pass_index + 2} cannot start")
+        seen = self.frames_seen - self.pass_start
+        if self.pass_frames is None:
+            self.pass_frames = seen
+        elif seen != self.pass_frames:
+            raise UserError(f"pass {self.pass_index + 1} pushed {seen} frames, the first {self.pass_frames}")
+        self.pass_index += 1
+        self.pass_start = self.frames_seen
+
+    def add_reset(self, frame: int | None = None) -> int:
+        """Reset state and memory after absolute frame ``frame`` (default: the next frame to be pushed), as a
+        listed reset would; recorded in :attr:`settings`. Returns the frame index."""
+        frame = self.frames_seen if frame is None else int(frame)
+        if frame < self.frames_seen:
+            raise UserError(f"frame {frame} has been pushed already (frames seen: {self.frames_seen})")
+        self.added_resets = tuple(sorted(set(self.added_resets) | {frame}))
+        return frame
+
+    def _resets_in(self, first: int, n: int) -> list[int]:
+        """The chunk-local resets of frames ``first .. first + n - 1`` (absolute indices)."""
+        listed = [r + self.pass_start for r in self.spec.resets]  # per pass
+        return sorted({r - first for r in (*listed, *self.added_resets) if 0 <= r - first < n})
 
     # --- pushing -----------------------------------------------------------------------------------------------
     def push(
@@ -130,54 +213,38 @@ class Reconstructor:
         views = check_views(
             frames,
             self.model.cfg.patch_size,
-            False,
             ray_maps=ray_maps,
             image_mask=image_mask,
             ray_mask=ray_mask,
             write_mask=write_mask,
         )
-        imgs = views["images"]
-        hw = tuple(imgs.shape[1:3])
+        hw = views.frame_size
         if self.frame_size is None:
             self.frame_size = hw
-            self.final_state = api.start_program(self.model.cfg, hw)(self.model.params)
+            self.final_state = api.start_program(self.model.cfg, hw, (1, 1))(self.model.params)
+            self.final_state = jax.tree_util.tree_map(lambda x: x[0, 0], self.final_state)
         elif hw != self.frame_size:
             raise UserError(
                 f"frame size {hw[0]}x{hw[1]} differs from the stream's {self.frame_size[0]}x"
                 f"{self.frame_size[1]} (HxW); start a new Reconstructor"
             )
-        n_frames = imgs.shape[0]
-        local_resets = [r - self.frames_seen for r in self.resets if 0 <= r - self.frames_seen < n_frames]
-        sched = schedule(n_frames, self.reset_every, local_resets, start=self.frames_seen)
-        options = step_options(
-            None, self.outputs, self.return_states, self.reset_pose, self.read_only, views["ray_maps"] is not None
+        if self.spec.freeze and self.pass_index > 0:
+            views = dataclasses.replace(views, write_mask=np.zeros_like(views.write_mask))
+        n_frames = views.num_frames
+        sched = schedule(
+            n_frames, self.spec.reset_every, self._resets_in(self.frames_seen, n_frames), start=self.frames_seen
         )
-        self.final_state, out = api.run_schedule(
-            self.model,
-            self.gate,
-            sched,
-            imgs,
-            views["ray_maps"],
-            views["image_mask"],
-            views["ray_mask"],
-            views["write_mask"],
-            options,
-            self.pose_chaining,
-            self.outputs,
-            state=self.final_state,
-        )
+        state = jax.tree_util.tree_map(lambda x: x[None, None], self.final_state)
+        state, out = api.run_schedule(self.model, self.spec, sched, views.with_batch_axis(), state=state)
+        self.final_state = jax.tree_util.tree_map(lambda x: x[0, 0], state)
         self.frames_seen += n_frames
-        return Predictions({k: np.take(v, sched.kept, axis=0) for k, v in out.items()})
+        return Predictions({k: np.take(v[:, 0, 0], sched.kept, axis=0) for k, v in out.items()})
 
     def query(self, ray_maps, outputs=None) -> Predictions:
         """Render virtual cameras ``ray_maps (K, H, W, 6)`` from the stream's state (:func:`ttsa3r_jax.query`)."""
         if self.final_state is None:
             raise UserError("nothing to query: no frame has been pushed (or restored) yet")
         return api.query(self.model, self.final_state, ray_maps, outputs)
-
-    def _num_tokens(self, hw) -> int:
-        patch = self.model.cfg.patch_size
-        return (hw[0] // patch) * (hw[1] // patch)
 
     def _weights_digest(self) -> str:
         if self._digest is None:
@@ -197,6 +264,7 @@ class Reconstructor:
         meta = {
             "frame_size": list(self.frame_size),
             "frames_seen": self.frames_seen,
+            "passes": {"index": self.pass_index, "start": self.pass_start, "first_frames": self.pass_frames},
             "settings": self.settings,
             "weights_digest": self._weights_digest(),
         }
@@ -210,12 +278,13 @@ class Reconstructor:
         import orbax.checkpoint as ocp
 
         path = Path(path).resolve()
-        meta_file = path / "stream.json"
-        if not meta_file.is_file():
-            raise FileNotFoundError(f"{path} is not a saved stream (no stream.json)")
-        meta = json.loads(meta_file.read_text())
-        saved = meta.get("settings", {})
-        differ = [f"{k}={saved.get(k)!r} (now {v!r})" for k, v in self.settings.items() if saved.get(k) != v]
+        meta = read_stream_meta(path)  # a damaged folder: one UserError naming it, before anything changes
+        saved = meta["settings"]
+        differ = [
+            f"{k}={saved.get(k)!r} (now {v!r})"
+            for k, v in self.settings.items()
+            if k != "added_resets" and saved.get(k) != v
+        ]
         if differ:
             raise UserError(f"the saved stream {path} used other settings: {'; '.join(differ)}")
         if meta.get("weights_digest") != self._weights_digest():
@@ -226,11 +295,14 @@ class Reconstructor:
         hw = tuple(meta["frame_size"])
         start = api.start_program(self.model.cfg, hw)(self.model.params)
         abstract = jax.tree_util.tree_map(np.asarray, {"carry": start.carry, "chain": start.chain})
-        with ocp.StandardCheckpointer() as ckptr:
-            tree = ckptr.restore(path / "state", abstract)
+        tree = _restore_tree(ocp, path, abstract)
         self.final_state = StreamState(
             carry=jax.tree_util.tree_map(jnp.asarray, tree["carry"]),
             chain=jax.tree_util.tree_map(jnp.asarray, tree["chain"]),
         )
         self.frame_size, self.frames_seen = hw, int(meta["frames_seen"])
+        passes = meta.get("passes", {})
+        self.pass_index, self.pass_start = int(passes.get("index", 0)), int(passes.get("start", 0))
+        self.pass_frames = passes.get("first_frames")
+        self.added_resets = tuple(saved.get("added_resets", ()))
         return self

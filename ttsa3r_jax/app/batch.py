@@ -40,7 +40,7 @@ from ..provenance import load_model_cached
 from .distributed import add_distributed_arguments, initialize, setup_from_args
 from .exports import atomic_write_bytes
 from .options import RunOptions, add_model_options, add_output_options, image_size, positive_int, run_options
-from .run_job import EXPORT_OUTPUTS
+from .run_job import export_spec
 from .run_writer import RUN_INFO_NAME, RunWriter, is_run_output, run_provenance
 from .video import FrameSource
 
@@ -413,23 +413,9 @@ def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opt
     images = np.zeros((len(order), t_max) + first.shape[1:], np.float32)
     for b, i in enumerate(order):
         images[b, : lengths[b]] = np.concatenate([c.images for c in loaded[i][1]])
-    outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
     t0 = time.perf_counter()
     try:
-        pred = reconstruct(
-            model,
-            images,
-            opts.update,
-            tau=opts.tau,
-            fusion=opts.fusion,
-            reset_every=opts.reset_every,
-            resets=opts.reset_at,
-            reset_pose=opts.reset_pose,
-            pose_chaining=opts.pose_chaining,
-            lengths=lengths,
-            outputs=outputs,
-            mesh=mesh,
-        )
+        pred = reconstruct(model, images, export_spec(opts.spec), lengths=lengths, mesh=mesh)
     except Exception as err:
         for i in order:
             rows[i].status, rows[i].error = "failed", f"batch of {len(order)} failed: {_one_line(err)}"
@@ -453,7 +439,7 @@ def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opt
                 out_dir / names[i],
                 opts,
                 info=run_provenance(source, model, checkpoint, opts),
-                title=f"{Path(source.path).name}: {opts.update}",
+                title=f"{Path(source.path).name}: {opts.spec.update}",
                 log=lambda msg: None,
             ) as writer:
                 done = 0

@@ -229,7 +229,7 @@ def score_run(run_dir: Path, model, opts, log=lambda msg: None) -> dict:
             trajectory=gt["trajectory"],
             stride=gt["stride"],
         ),
-        update=opts.update,
+        update=opts.spec.update,
         size=opts.size,
         model_input_hw=list(depth.shape[1:]),
         depth_resized_to_ground_truth=resized,

@@ -100,7 +100,7 @@ def run_ga_job(
     fewer than 2, and ``reset_every`` (each pair sequence starts from a fresh state already).
     """
     opts = (options or RunOptions()).validate()
-    if opts.reset_every is not None:
+    if opts.spec.reset_every is not None:
         raise UserError(
             "--reset-every does not apply to --global-align (every pair sequence starts from a fresh state)"
         )
@@ -148,7 +148,7 @@ def _run(source, frames, model, checkpoint, out: Path, opts: RunOptions, log, ni
     n, h, w = chunk.images.shape[:3]
     log(f"global alignment of {n} frames: {num_pairs(n)} pairs")
     t0 = time.perf_counter()
-    pairs = pair_predictions(model, chunk.images, update=opts.update, tau=opts.tau, fusion=opts.fusion)
+    pairs = pair_predictions(model, chunk.images, opts.spec)
     model_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = global_align(

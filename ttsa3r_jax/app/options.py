@@ -12,20 +12,20 @@ import argparse
 import dataclasses
 import math
 
-from ..core.checks import POSE_CHAININGS
-from ..core.gates import DEFAULT_FUSION, DEFAULT_RULE, DEFAULT_TAU, FUSIONS, RULES, check_tau
+from ..core.gates import FUSIONS, RULES, check_tau
+from ..core.spec import PoseChaining, ResetPose, RunSpec, check_count, check_outputs
 from ..errors import UserError
 
 __all__ = [
     "RunOptions",
     "run_options",
+    "recorded_options",
     "add_model_options",
     "add_view_options",
     "add_output_options",
     "positive_int",
     "positive_float",
     "finite_float",
-    "tau",
     "output_list",
     "image_size",
     "port",
@@ -34,18 +34,20 @@ __all__ = [
 
 #: demo resolution: the default model's training resolution (128x128 frames stay 128x128)
 DEMO_SIZE = 128
-#: the layouts of a run's output folder: ours, or ours plus the CUT3R demo.py folders
-LAYOUTS = ("default", "official")
+#: the layouts of a run's output folder: ours, ours plus the CUT3R demo.py folders, or ours plus the binary COLMAP
+#: model sparse/0/ beside images/ (the scene folder Gaussian-splatting trainers and nerfstudio open)
+LAYOUTS = ("default", "official", "colmap")
+#: RunOptions fields of the outputs for the next tools; run_info.json records them only when set
+NEXT_TOOL_FIELDS = ("source_resolution", "ply_confidence", "conf_percentile", "metric_poses", "scale_distance")
 
 
 @dataclasses.dataclass
 class RunOptions:
-    """Every option of a run (the CLI flags, one to one)."""
+    """Every option of a run: ``spec``, how the sequence is reconstructed (the rule and its settings, resets,
+    pose chaining, revisit passes, the outputs asked for beside those the exports need), and the fields of input
+    and output (the CLI flags, one to one)."""
 
-    update: str = DEFAULT_RULE
-    tau: float = DEFAULT_TAU
-    fusion: str = DEFAULT_FUSION
-    reset_every: int | None = None
+    spec: RunSpec = dataclasses.field(default_factory=RunSpec)  # how the sequence is reconstructed
     size: int = 512
     square_ok: bool = False  # square frames stay square (official loader: cropped to 4:3 unless square_ok)
     frame_interval: int = 1
@@ -62,49 +64,47 @@ class RunOptions:
     overwrite: bool = False
     progress: bool = True
     seed: int = 0
-    outputs: tuple | None = None  # extra outputs for predictions.npz (None: all); EXPORT_OUTPUTS always
-    reset_at: tuple = ()  # frame indices after which state and memory reset
-    reset_pose: str | None = None  # None: each rule's official path; "token" or "inquire"
-    pose_chaining: str = "anchored"
-    revisit: int = 1
-    freeze: bool = False
     poses: str | None = None  # a trajectory file: every frame gets image + ray map (app/known_cameras.py)
     intrinsics: str | None = None  # fx,fy,cx,cy or a file, for the source frames (with poses)
     save_state: bool = True  # the final state in OUT/state/ (for ttsa3r query)
+    source_resolution: bool = False  # images/, depth_source/ and the camera files at the input frames' size
+    ply_confidence: bool = False  # pointcloud.ply carries a confidence property
+    conf_percentile: float | None = None  # relative cut of the cloud, beside conf_threshold
+    metric_poses: str | None = None  # a metric trajectory of some frames: every length scaled to metres
+    scale_distance: tuple | None = None  # (i, j, d): the distance d between the cameras of frames i and j
 
     def validate(self) -> RunOptions:
         """Raise UserError naming the first bad option."""
-        from ..core.gates import gate_config
-
-        gate_config(self.update, tau=self.tau, fusion=self.fusion)  # the one check of rule, fusion and tau
-        for name in ("frame_interval", "chunk_size", "stride", "max_points"):
-            _check_count(getattr(self, name), name)
-        for name in ("reset_every", "max_frames"):
-            if getattr(self, name) is not None:
-                _check_count(getattr(self, name), name)
-        _check_count(self.size, "size")
+        if not isinstance(self.spec, RunSpec):
+            raise UserError(f"RunOptions.spec must be a RunSpec, got {type(self.spec).__name__}")
+        if self.spec.sweep:
+            raise UserError("a run reconstructs with one gate setting (sweeps: ttsa3r_jax.reconstruct_sweep)")
+        for name in ("frame_interval", "chunk_size", "stride", "max_points", "size"):
+            check_count(getattr(self, name), _flag(name))
+        check_count(self.max_frames, _flag("max_frames"), allow_none=True)
         if self.layout not in LAYOUTS:
-            raise UserError(f"--layout must be 'default' or 'official', got {self.layout!r}")
+            raise UserError(f"--layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
         if self.size != 224 and (self.size % 16 or self.size < 32):
             raise UserError(
                 f"--size must be 224 or a multiple of 16 that is >= 32 (512 for the 512 models), got {self.size}"
             )
         if not (isinstance(self.conf_threshold, (int, float)) and math.isfinite(self.conf_threshold)):
             raise UserError(f"--conf-threshold must be a finite number, got {self.conf_threshold!r}")
-        if self.outputs is not None:
-            from ..core.checks import check_outputs
-
-            check_outputs(self.outputs, False)
-        from ..core.checks import POSE_CHAININGS, reset_pose_param
-        from ..core.sequence import check_resets, check_revisit
-
-        self.reset_at = check_resets(self.reset_at)
-        reset_pose_param(self.reset_pose)
-        if self.pose_chaining not in POSE_CHAININGS:
-            raise UserError(f"--pose-chaining must be one of {', '.join(POSE_CHAININGS)}, got {self.pose_chaining!r}")
-        check_revisit(self.revisit)
-        if self.intrinsics is not None and self.poses is None:
-            raise UserError("--intrinsics needs --poses (the cameras they belong to)")
+        if self.intrinsics is not None and self.poses is None and self.spec.outputs is not None:
+            missing = {"pts3d_in_other_view", "conf"} - set(self.spec.outputs)
+            if missing:
+                need = ", ".join(sorted(missing))
+                raise UserError(f"--intrinsics without --poses solves the poses from {need}: add it to --outputs")
+        if self.conf_percentile is not None and not (
+            isinstance(self.conf_percentile, (int, float)) and 0 <= self.conf_percentile <= 100
+        ):
+            raise UserError(f"--conf-percentile must lie in [0, 100], got {self.conf_percentile!r}")
+        if self.metric_poses is not None and self.scale_distance is not None:
+            raise UserError("--metric-poses and --scale-distance both set the scale: give one")
+        if self.scale_distance is not None:
+            i, j, d = self.scale_distance
+            if i == j or min(i, j) < 0 or not (math.isfinite(d) and d > 0):
+                raise UserError(f"--scale-distance needs two frames I != J and a distance D > 0, got {i},{j},{d}")
         if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
             raise UserError(f"--voxel-size must be a positive number, got {self.voxel_size!r}")
         return self
@@ -113,11 +113,28 @@ class RunOptions:
 _DEFAULTS = RunOptions()
 
 
-def _check_count(value, name: str) -> None:
-    import numpy as np
+def spec_flags(spec: RunSpec) -> dict:
+    """A spec's settings as the flags name them (``reset_at`` for ``resets``, ``reset_pose`` None for each rule's
+    own): the flags' defaults, and ``run_info.json``'s options."""
+    return {
+        "update": spec.update,
+        "tau": spec.tau,
+        "fusion": spec.fusion,
+        "reset_every": spec.reset_every,
+        "reset_at": spec.resets,
+        "reset_pose": None if spec.reset_pose is ResetPose.RULE else spec.reset_pose.value,
+        "pose_chaining": spec.pose_chaining.value,
+        "revisit": spec.revisit,
+        "freeze": spec.freeze,
+        "outputs": spec.outputs,
+    }
 
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise UserError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
+
+_SPEC_FLAGS = spec_flags(_DEFAULTS.spec)
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -163,10 +180,8 @@ def finite_float(text: str) -> float:
 
 
 def output_list(text: str) -> tuple:
-    from ..core.checks import check_outputs
-
     try:
-        return check_outputs(text, False)
+        return check_outputs(text)
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
 
@@ -180,6 +195,20 @@ def frame_list(text: str) -> tuple:
     if not vals or min(vals) < 0:
         raise argparse.ArgumentTypeError(f"expected frame indices >= 0 like 120,240, got {text!r}")
     return vals
+
+
+def scale_distance(text: str) -> tuple:
+    """``0,10,2.5`` -> (0, 10, 2.5): two frame indices and a positive distance."""
+    parts = text.split(",")
+    try:
+        i, j, d = int(parts[0]), int(parts[1]), float(parts[2])
+        if len(parts) != 3:
+            raise ValueError
+    except (ValueError, IndexError):
+        raise argparse.ArgumentTypeError(f"expected I,J,D like 0,10,2.5, got {text!r}") from None
+    if i < 0 or j < 0 or i == j or not (math.isfinite(d) and d > 0):
+        raise argparse.ArgumentTypeError(f"expected two different frames >= 0 and a distance > 0, got {text!r}")
+    return i, j, d
 
 
 def image_size(text: str) -> int:
@@ -212,27 +241,27 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--update",
         choices=RULES,
-        default=_DEFAULTS.update,
+        default=_SPEC_FLAGS["update"],
         help="state update rule: cut3r (full update), ttt3r (attention-based rate), ttsa3r (temporal x "
         "spatial gate, default), taum (temporal gate only), scum (spatial gate only)",
     )
     g.add_argument(
         "--tau",
         type=tau,
-        default=_DEFAULTS.tau,
+        default=_SPEC_FLAGS["tau"],
         metavar="T",
         help="temporal threshold of the ttsa3r/taum gate (default: %(default)s, the official value)",
     )
     g.add_argument(
         "--fusion",
         choices=FUSIONS,
-        default=_DEFAULTS.fusion,
+        default=_SPEC_FLAGS["fusion"],
         help="how ttsa3r fuses its temporal and spatial rates (default: %(default)s)",
     )
     g.add_argument(
         "--reset-every",
         type=positive_int,
-        default=_DEFAULTS.reset_every,
+        default=_SPEC_FLAGS["reset_every"],
         metavar="N",
         help="reset state and memory after every N-th frame (TTT3R's long-video mode); poses are "
         "chained into one world frame (default: never)",
@@ -240,21 +269,21 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--reset-at",
         type=frame_list,
-        default=_DEFAULTS.reset_at,
+        default=_SPEC_FLAGS["reset_at"],
         metavar="I,J,...",
         help="reset state and memory after these frame indices (0-based, beside --reset-every)",
     )
     g.add_argument(
         "--reset-pose",
         choices=("token", "inquire"),
-        default=_DEFAULTS.reset_pose,
+        default=_SPEC_FLAGS["reset_pose"],
         help="pose token of the view after a reset: the pose_token parameter (TTT3R) or a read of the "
         "reset memory (TTSA3R); default: each rule's official code",
     )
     g.add_argument(
         "--pose-chaining",
-        choices=POSE_CHAININGS,
-        default=_DEFAULTS.pose_chaining,
+        choices=[m.value for m in PoseChaining],
+        default=_SPEC_FLAGS["pose_chaining"],
         help="how the poses of chunks between resets join: anchored (each chunk starts at the last pose "
         "of the one before) or ttt3r_demo (TTT3R demo.py); default: %(default)s",
     )
@@ -266,7 +295,7 @@ def add_view_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--revisit",
         type=positive_int,
-        default=_DEFAULTS.revisit,
+        default=_SPEC_FLAGS["revisit"],
         metavar="R",
         help="show the frames R times (official demo/eval --revisit); the last pass is written",
     )
@@ -288,8 +317,9 @@ def add_view_options(p: argparse.ArgumentParser) -> None:
         "--intrinsics",
         default=None,
         metavar="fx,fy,cx,cy|FILE",
-        help="intrinsics of the input frames for --poses (default: those in TRAJ); mapped through the "
-        "loader's resize and crop",
+        help="intrinsics of the input frames, mapped through the loader's resize and crop: with --poses, their "
+        "cameras (default: those in TRAJ); alone, the exports, unprojection and point cloud use them and each "
+        "frame's pose is solved with them from the predicted points (as eval --solve-pose)",
     )
     g.add_argument(
         "--no-state",
@@ -337,6 +367,19 @@ def add_output_options(p: argparse.ArgumentParser) -> None:
         help="keep pixels whose confidence (conf_self, always >= 1) is >= C (default: %(default)s)",
     )
     g.add_argument(
+        "--conf-percentile",
+        type=finite_float,
+        default=_DEFAULTS.conf_percentile,
+        metavar="P",
+        help="a relative cut beside --conf-threshold: keep the cloud's points whose confidence is at least the "
+        "P-th percentile (0..100) of its points' confidences (50 keeps the better half)",
+    )
+    g.add_argument(
+        "--ply-confidence",
+        action="store_true",
+        help="give pointcloud.ply a float 'confidence' vertex property (the cut's confidence of each point)",
+    )
+    g.add_argument(
         "--stride",
         type=positive_int,
         default=_DEFAULTS.stride,
@@ -361,7 +404,7 @@ def add_output_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--outputs",
         type=output_list,
-        default=_DEFAULTS.outputs,
+        default=_SPEC_FLAGS["outputs"],
         metavar="LIST",
         help="comma-separated outputs to compute and keep in predictions.npz besides those the exports "
         "need (pts3d_in_self_view, conf_self, depth, focal, intrinsics, cam_to_world, update_rate); "
@@ -381,17 +424,39 @@ def add_output_options(p: argparse.ArgumentParser) -> None:
         choices=LAYOUTS,
         default=_DEFAULTS.layout,
         help="official: also write the CUT3R demo.py folders depth/%%06d.npy, conf/%%06d.npy, "
-        "color/%%06d.png, camera/%%06d.npz (pose, intrinsics)",
+        "color/%%06d.png, camera/%%06d.npz (pose, intrinsics); colmap: also the binary COLMAP model "
+        "sparse/0/{cameras,images,points3D}.bin beside images/, the scene folder of Gaussian-splatting trainers "
+        "and nerfstudio (needs pycolmap: the colmap extra)",
+    )
+    g.add_argument(
+        "--source-resolution",
+        action="store_true",
+        help="images/ hold the input frames at their original size and every camera file (COLMAP, "
+        "transforms.json, cameras/) their intrinsics; depth_source/ holds the depth upsampled to that size "
+        "(PNG16 and .npy)",
+    )
+    g = p.add_argument_group("metric scale")
+    g.add_argument(
+        "--metric-poses",
+        default=_DEFAULTS.metric_poses,
+        metavar="TRAJ",
+        help="a metric trajectory of some or all frames (TUM matched by timestamp, COLMAP images.txt or "
+        "transforms.json by file name): the reconstruction is scaled to it by a Sim(3) alignment; every length "
+        "written is then in metres",
+    )
+    g.add_argument(
+        "--scale-distance",
+        type=scale_distance,
+        default=_DEFAULTS.scale_distance,
+        metavar="I,J,D",
+        help="the known distance D (metres) between the cameras of frames I and J: every length is scaled by it",
     )
     g.add_argument("--overwrite", action="store_true", help="replace DIR if it exists and is not empty")
     g.add_argument("--quiet", action="store_true", help="no progress bar and no messages")
 
 
 _FLAG_FIELDS = (
-    "update",
     "tau",
-    "fusion",
-    "reset_every",
     "size",
     "square_ok",
     "frame_interval",
@@ -402,21 +467,25 @@ _FLAG_FIELDS = (
     "stride",
     "max_points",
     "overwrite",
-    "outputs",
     "layout",
-    "reset_at",
-    "reset_pose",
-    "pose_chaining",
-    "revisit",
-    "freeze",
     "poses",
     "intrinsics",
+    "source_resolution",
+    "ply_confidence",
+    "conf_percentile",
+    "metric_poses",
+    "scale_distance",
 )
 
 
 def run_options(args: argparse.Namespace, **overrides) -> RunOptions:
-    """The :class:`RunOptions` of parsed flags (those a command lacks keep their defaults), then ``overrides``."""
+    """The :class:`RunOptions` of parsed flags (those a command lacks keep their defaults; the run settings
+    become its ``spec``), then ``overrides``."""
     fields = {f: getattr(args, f) for f in _FLAG_FIELDS if hasattr(args, f)}
+    flags = {f: getattr(args, f) for f in _SPEC_FLAGS if hasattr(args, f)}
+    if "reset_at" in flags:
+        flags["resets"] = flags.pop("reset_at")
+    fields["spec"] = RunSpec(**flags)
     fields.update(
         glb=not getattr(args, "no_glb", False),
         previews=not getattr(args, "no_previews", False),
@@ -426,3 +495,14 @@ def run_options(args: argparse.Namespace, **overrides) -> RunOptions:
     )
     fields.update(overrides)
     return RunOptions(**fields)
+
+
+def recorded_options(opts: RunOptions) -> dict:
+    """``run_info.json``'s ``options``: every field, but those of :data:`NEXT_TOOL_FIELDS` only when set (a run
+    without them records what it recorded before they existed)."""
+    record = {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts) if f.name != "spec"}
+    record.update(spec_flags(opts.spec))
+    for name in NEXT_TOOL_FIELDS:
+        if record[name] == getattr(_DEFAULTS, name):
+            del record[name]
+    return record

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.spec import RunSpec
 from ..errors import UserError
 from ..geometry import ray_map
 from ..images import crop_geometry
@@ -103,22 +104,16 @@ def run_job(
         source.close()
 
 
-def reconstructor_for(model, opts: RunOptions):
-    """The streaming :class:`~ttsa3r_jax.streaming.Reconstructor` of a run: its rule, gate, reset and pose-chaining
-    options, and the outputs it asked for plus those the exports need (None: all)."""
+def reconstructor_for(model, opts: RunOptions) -> Reconstructor:
+    """The streaming :class:`~ttsa3r_jax.streaming.Reconstructor` of a run: its spec, with the outputs it asked
+    for plus those the exports need (None: all)."""
+    return Reconstructor(model, export_spec(opts.spec))
 
-    outputs = None if opts.outputs is None else tuple(sorted(set(opts.outputs) | set(EXPORT_OUTPUTS)))
-    return Reconstructor(
-        model,
-        opts.update,
-        tau=opts.tau,
-        fusion=opts.fusion,
-        reset_every=opts.reset_every,
-        resets=opts.reset_at,
-        reset_pose=opts.reset_pose,
-        pose_chaining=opts.pose_chaining,
-        outputs=outputs,
-    )
+
+def export_spec(spec: RunSpec) -> RunSpec:
+    """``spec`` with the outputs the exports need added to those it asks for (None: all)."""
+    outputs = None if spec.outputs is None else tuple(sorted(set(spec.outputs) | set(EXPORT_OUTPUTS)))
+    return spec.replace(outputs=outputs)
 
 
 CAMERAS_NAME = "cameras.json"  # in STATE_DIR: how the run's frames and world relate to the input (ttsa3r query)
@@ -166,13 +161,13 @@ def _run(source: FrameSource, model, checkpoint, out: Path, opts: RunOptions, lo
 
     rec = reconstructor_for(model, opts)
     rays = _KnownRays(opts, source) if opts.poses else None
-    total = None if source.num_frames is None else source.num_frames * opts.revisit
-    n_frames, compute_s = None, 0.0
+    total = None if source.num_frames is None else source.num_frames * opts.spec.revisit
+    compute_s = 0.0
     with RunWriter(
         out,
         opts,
         info=run_provenance(source, model, checkpoint, opts),
-        title=f"{Path(source.path).name}: {opts.update}",
+        title=f"{Path(source.path).name}: {opts.spec.update}",
         finalize=finalize,
         truth=truth,
         log=log,
@@ -187,27 +182,22 @@ def _run(source: FrameSource, model, checkpoint, out: Path, opts: RunOptions, lo
             file=sys.stderr,
         )
         try:
-            for p in range(opts.revisit):  # revisit passes: only the last one is written
+            for p in range(opts.spec.revisit):  # revisit passes: only the last one is written
+                if p > 0:
+                    rec.next_pass()
                 src = source if p == 0 else reopen(source)
-                last, seen = p == opts.revisit - 1, 0
-                if p == 1 and opts.reset_at:  # the listed resets apply in every pass
-                    rec.resets = tuple(r + q * n_frames for q in range(opts.revisit) for r in opts.reset_at)
-                    rec.settings["resets"] = list(rec.resets)
+                last, seen = p == opts.spec.revisit - 1, 0
                 for chunk in src.chunks(opts.chunk_size):
                     t0 = time.perf_counter()
                     kw = {}
                     if rays is not None:
                         kw["ray_maps"] = rays.for_frames(seen, len(chunk), chunk.images.shape[1:3])
-                    if opts.freeze and p > 0:
-                        kw["write_mask"] = np.zeros(len(chunk), bool)
                     pred = {k: np.asarray(v) for k, v in rec.push_chunk(chunk.images, **kw).items()}
                     compute_s += time.perf_counter() - t0
                     seen += len(chunk)
                     bar.update(writer.add_chunk(pred, chunk) if last else len(chunk))
-                if p == 0:
-                    n_frames = seen
-                elif seen != n_frames:
-                    raise UserError(f"{source.path}: pass {p + 1} read {seen} frames, the first {n_frames}")
+                if p > 0 and seen != rec.pass_frames:
+                    raise UserError(f"{source.path}: pass {p + 1} read {seen} frames, the first {rec.pass_frames}")
         finally:
             bar.close()
         if writer.num_frames == 0:

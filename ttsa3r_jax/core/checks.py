@@ -1,4 +1,5 @@
-"""Checks of the user's arguments, shared by ``reconstruct``, ``reconstruct_sweep`` and the ``Reconstructor``.
+"""Checks of a sequence's arrays, shared by ``reconstruct``, ``reconstruct_sweep`` and the ``Reconstructor``: the
+images, the views (:class:`Views`, the one host struct of images, ray maps and masks) and padding.
 
 Every check runs on the host before anything is traced or compiled; each failure is one clear ``ValueError``
 (or ``TypeError``) naming the argument.
@@ -6,13 +7,12 @@ Every check runs on the host before anything is traced or compiled; each failure
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 
 from ..errors import UserError
-from .predictions import OUTPUTS, STATE_OUTPUTS
-
-POSE_CHAININGS = ("anchored", "ttt3r_demo")
 
 
 def check_images(images, patch: int, batched: bool) -> np.ndarray:
@@ -64,69 +64,10 @@ def check_image_values(arr: np.ndarray) -> None:
 IMAGE_RANGE_SLACK = 1e-3  # rounding of resized or re-encoded images may step just past +-1
 
 
-def check_reset_every(reset_every) -> int | None:
-    if reset_every is None:
-        return None
-    if isinstance(reset_every, bool) or not isinstance(reset_every, (int, np.integer)) or reset_every < 1:
-        raise UserError(f"reset_every must be an integer >= 1 or None, got {reset_every!r}")
-    return int(reset_every)
-
-
-def reset_pose_param(reset_pose: str | None) -> bool | None:
-    """``StepOptions.pose_param_after_reset`` for the user's ``reset_pose`` (None: each rule's official path)."""
-    if reset_pose is None:
-        return None
-    if reset_pose not in ("token", "inquire"):
-        raise UserError(f"reset_pose must be 'token', 'inquire' or None, got {reset_pose!r}")
-    return reset_pose == "token"
-
-
-def check_outputs(outputs, return_states: bool) -> tuple[str, ...] | None:
-    """Requested outputs as a sorted tuple (None: all of them)."""
-    if outputs is None:
-        return None
-    if isinstance(outputs, str):
-        outputs = [o for o in outputs.split(",") if o]
-    outputs = tuple(sorted(set(outputs)))
-    allowed = tuple(OUTPUTS) + (STATE_OUTPUTS if return_states else ())
-    bad = [o for o in outputs if o not in allowed]
-    if bad or not outputs:
-        raise UserError(f"unknown output(s) {', '.join(bad) or '(none requested)'}; choose from {', '.join(allowed)}")
-    return outputs
-
-
-def check_pose_chaining(pose_chaining: str) -> str:
-    if pose_chaining not in POSE_CHAININGS:
-        raise UserError(f"pose_chaining must be one of {', '.join(POSE_CHAININGS)}, got {pose_chaining!r}")
-    return pose_chaining
-
-
 def pad_axis(x: np.ndarray, size: int, axis: int = 0) -> np.ndarray:
     pad = [(0, 0)] * x.ndim
     pad[axis] = (0, size - x.shape[axis])
     return np.pad(x, pad)
-
-
-STACKINGS = ("map", "vmap")
-
-
-def default_stacking() -> str:
-    """How a sweep's settings and a batch's videos share one program: ``"map"`` (a loop, one setting / video at a
-    time: every slice runs exactly the computation of its own single run, so it equals that run bit for bit) on
-    CPU, where batching gains little (measured at the released size: B = 4 videos ran at 1.07x the frames/s of one);
-    ``"vmap"`` (batched arithmetic, equal to single runs up to float32 summation order) on accelerators, where
-    batching is the point."""
-    return "map" if jax.default_backend() == "cpu" else "vmap"
-
-
-def check_stacking(stacking: str | None) -> str:
-    if stacking is None:
-        return default_stacking()
-    if stacking not in STACKINGS:
-        raise UserError(
-            f"stacking must be one of {', '.join(STACKINGS)} (or None for the backend's default), got {stacking!r}"
-        )
-    return stacking
 
 
 def _check_mask(mask, t: int, name: str) -> np.ndarray | None:
@@ -142,14 +83,58 @@ def _check_mask(mask, t: int, name: str) -> np.ndarray | None:
     return arr.astype(bool)
 
 
+@dataclasses.dataclass(frozen=True)
+class Views:
+    """A sequence's views on the host, checked once (:func:`check_views`): CUT3R's view model.
+
+    ``images (T, H, W, 3)`` float32 in [-1, 1] (``(B, T, ...)`` for a batch of videos, with ``lengths (B,)``);
+    ``ray_maps`` of the same frame size with 6 channels, or None; ``image_mask``, ``ray_mask`` and ``write_mask``
+    ``(T,)`` bool, one flag per frame (all True, True where ray maps are given, all True by default).
+    """
+
+    images: np.ndarray
+    ray_maps: np.ndarray | None
+    image_mask: np.ndarray
+    ray_mask: np.ndarray
+    write_mask: np.ndarray
+    lengths: np.ndarray | None = None
+
+    @property
+    def batched(self) -> bool:
+        return self.lengths is not None
+
+    @property
+    def num_frames(self) -> int:
+        return self.images.shape[-4]
+
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        return tuple(self.images.shape[-3:-1])
+
+    @property
+    def num_videos(self) -> int:
+        return self.images.shape[0] if self.batched else 1
+
+    def with_batch_axis(self) -> Views:
+        """The same views with a leading video axis (a single video as a batch of one, its length its frames)."""
+        if self.batched:
+            return self
+        return dataclasses.replace(
+            self,
+            images=self.images[None],
+            ray_maps=None if self.ray_maps is None else self.ray_maps[None],
+            lengths=np.array([self.num_frames]),
+        )
+
+
 def check_views(
-    images, patch: int, batched: bool, ray_maps=None, image_mask=None, ray_mask=None, write_mask=None
-) -> dict:
-    """Check a sequence's views (CUT3R's view model): images ``(T, H, W, 3)`` (``(B, T, ...)`` when batched),
-    ``ray_maps`` of the same frame size with 6 channels, per-frame masks ``(T,)``. Images may be NaN only where
-    ``image_mask`` is False (they are ignored there and replaced by zeros); every view needs an image or a ray
-    map. Returns the host arrays as a dict (``images``, ``ray_maps``, ``image_mask``, ``ray_mask``,
-    ``write_mask``; None where not given)."""
+    images, patch: int, *, lengths=None, ray_maps=None, image_mask=None, ray_mask=None, write_mask=None
+) -> Views:
+    """Check a sequence's views (CUT3R's view model) and return them as :class:`Views`: images ``(T, H, W, 3)``
+    (``(B, T, ...)`` when ``lengths`` lists one length per video), ``ray_maps`` of the same frame size with 6
+    channels, per-frame masks ``(T,)``. Images may be NaN only where ``image_mask`` is False (they are ignored
+    there and replaced by zeros); every view needs an image or a ray map."""
+    batched = lengths is not None
     shape = tuple(np.shape(images))
     t = shape[-4] if len(shape) == (5 if batched else 4) else None
     img_mask = _check_mask(image_mask, t, "image_mask") if t is not None else None
@@ -185,10 +170,19 @@ def check_views(
     if len(empty):
         raise UserError(f"view(s) {empty.tolist()} have neither an image (image_mask) nor a ray map (ray_mask)")
     w_mask = _check_mask(write_mask, t, "write_mask")
-    return {
-        "images": imgs,
-        "ray_maps": rays,
-        "image_mask": img_mask,
-        "ray_mask": r_mask if rays is not None else None,
-        "write_mask": w_mask,
-    }
+    if batched:
+        lengths = np.asarray(lengths)
+        if lengths.ndim != 1 or lengths.shape[0] != imgs.shape[0]:
+            raise UserError(f"lengths must list one length per video ({imgs.shape[0]}), got {lengths.tolist()}")
+        if not np.issubdtype(lengths.dtype, np.integer) or (lengths < 1).any() or (lengths > t).any():
+            raise UserError(
+                f"every length must be an integer in [1, {t}] (frames in the batch), got {lengths.tolist()}"
+            )
+    return Views(
+        images=imgs,
+        ray_maps=rays,
+        image_mask=i_mask,
+        ray_mask=r_mask,
+        write_mask=np.ones(t, bool) if w_mask is None else w_mask,
+        lengths=lengths,
+    )

@@ -52,6 +52,16 @@ OUTPUTS = {
     "spatial_signal": None,
     "ttt3r_logit_mean": None,
 }
+# the gate signals of a step (outputs of every rule but the fast cut3r path)
+GATE_OUTPUTS = (
+    "update_rate",
+    "temporal_mask",
+    "spatial_mask",
+    "state_change",
+    "feat_dissimilarity",
+    "spatial_signal",
+    "ttt3r_logit_mean",
+)
 STATE_OUTPUTS = ("state_in", "state_cand", "state_out", "mem_in", "mem_cand", "mem_out", "pose_in", "pose_out")
 
 

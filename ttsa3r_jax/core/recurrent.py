@@ -23,23 +23,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import UserError
 from ..model.config import ModelConfig
 from ..model.encoder import patch_positions
 from ..model.network import CUT3RNet
 from ..model.postprocess import HEADS
 from . import gates as gates_lib
-
-READ_ONLY_MODES = ("freeze", "official")
-GATE_OUTPUTS = (
-    "update_rate",
-    "temporal_mask",
-    "spatial_mask",
-    "state_change",
-    "feat_dissimilarity",
-    "spatial_signal",
-    "ttt3r_logit_mean",
-)
+from .predictions import GATE_OUTPUTS
+from .stacking import over_axis
 
 
 @flax.struct.dataclass
@@ -61,7 +51,6 @@ class StepOptions:
     ``pose_token`` parameter (TTT3R forward_recurrent_lighter), ttsa3r/taum/scum read the reset memory (TTSA3R
     forward_recurrent). True / False force one behaviour for every rule.
     ``read_only``: what a view that does not write does to the carry (module docstring).
-    ``rays``: whether any view carries a ray map (False: the ray-map encoder is not part of the program).
     ``static_rule``: the rule's name when every setting uses it (lets the program drop the other rules' signals);
     None: the traced ``GateConfig.rule`` picks. ``gate_outputs``: compute the gate signals as outputs.
     ``pose_quat_norm``: also return the pose head's quaternion norm before normalisation (training).
@@ -71,7 +60,6 @@ class StepOptions:
     return_states: bool = flax.struct.field(pytree_node=False, default=False)
     heads: tuple = flax.struct.field(pytree_node=False, default=HEADS)  # head branches to run
     read_only: str = flax.struct.field(pytree_node=False, default="freeze")
-    rays: bool = flax.struct.field(pytree_node=False, default=False)
     static_rule: str | None = flax.struct.field(pytree_node=False, default=None)
     gate_outputs: bool = flax.struct.field(pytree_node=False, default=True)
     pose_quat_norm: bool = flax.struct.field(pytree_node=False, default=False)
@@ -93,12 +81,6 @@ class ViewInputs:
     write: jax.Array
     reset_after: jax.Array
     valid: jax.Array
-
-
-def check_read_only(read_only: str) -> str:
-    if read_only not in READ_ONLY_MODES:
-        raise UserError(f"read_only must be one of {', '.join(READ_ONLY_MODES)}, got {read_only!r}")
-    return read_only
 
 
 def initial_carry(params, cfg: ModelConfig, num_tokens: int) -> RecurrentState:
@@ -156,7 +138,7 @@ def step(
     hw,
     reset_after=False,
     valid=True,
-    options: StepOptions = StepOptions(),
+    options: StepOptions | None = None,
     initial=None,
     need_abs=None,
     write=True,
@@ -173,6 +155,7 @@ def step(
     a sweep passes one unbatched flag so that the choice stays a real branch under ``vmap``).
     """
     net = CUT3RNet(cfg)
+    options = StepOptions() if options is None else options
     if options.pose_param_after_reset is None:
         ttt3r_path = (gate.rule == gates_lib.RULES.index("cut3r")) | (gate.rule == gates_lib.RULES.index("ttt3r"))
     else:
@@ -304,27 +287,15 @@ def view_schedule(num_frames: int, reset_every: int | None, start: int = 0, rese
     return np.array(frames, np.int32), np.array(flags, bool), np.array(dups, bool)
 
 
-def _over_leading(fn, in_axes, stacking: str):
-    """``fn`` over the leading axis of the arguments whose ``in_axes`` entry is 0 (others passed whole): ``vmap``,
-    or ``lax.map`` (sequential) for ``"map"``."""
-    if stacking == "vmap":
-        return jax.vmap(fn, in_axes=in_axes)
-    mapped_at = [i for i, a in enumerate(in_axes) if a == 0]
-
-    def looped(*args):
-        def one(xs):
-            full = list(args)
-            for i, x in zip(mapped_at, xs):
-                full[i] = x
-            return fn(*full)
-
-        return jax.lax.map(one, tuple(args[i] for i in mapped_at))
-
-    return looped
-
-
 def broadcast_carry(carry: RecurrentState, lead: tuple) -> RecurrentState:
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, lead + x.shape), carry)
+
+
+def resolve_encode_views(cfg: ModelConfig, backend: str | None = None) -> str:
+    """ "batched" or "per_view" for ``cfg.encode_views`` ("auto": batched on accelerators, per-view on CPU)."""
+    if cfg.encode_views != "auto":
+        return cfg.encode_views
+    return "per_view" if (backend or jax.default_backend()) == "cpu" else "batched"
 
 
 def scan_views(
@@ -334,44 +305,40 @@ def scan_views(
     carry: RecurrentState,
     views: ViewInputs,
     options: StepOptions,
-    sweep: bool = False,
-    batched: bool = False,
-    stacking: str = "vmap",
+    stacking,
 ):
     """``lax.scan`` of :func:`step` over ``views`` (:class:`ViewInputs`), starting from ``carry``: each view is
-    encoded (:func:`encode_view`), then decoded by the recurrent step (over a stacked ``gate`` when ``sweep``, and
-    over videos when ``batched``; ``stacking`` says how: ``"vmap"`` or ``"map"``, see
-    :func:`ttsa3r_jax.core.checks.default_stacking`).
+    encoded (:func:`encode_view`), then decoded by the recurrent step for every video of the batch (B) and every
+    setting of the gate (K; ``gate`` has a leading K axis), mapped as ``stacking`` says
+    (:func:`ttsa3r_jax.core.stacking.over_axis`; an axis of size 1 runs the unstacked computation).
 
-    A view that is invalid for every video (padding) is skipped by a ``lax.cond``: it costs nothing, its outputs
-    are zero and the carry passes through. In a batch, a view valid for some videos only is computed for all and
-    the others keep their carry (``step``'s ``valid``).
-    The carry has leading axes ``([B], [K])``. Returns ``(final carry, stacked outputs)`` with output axes
-    ``(V, [B], [K], ...)``. Reverse-differentiable.
+    Axes are always ``(V, B, K, ...)``: the carry has leading ``(B, K)``, images and ray maps ``(V, B, ...)``,
+    ``valid`` ``(V, B)``; the outputs come back as ``(V, B, K, ...)``. A view that is invalid for every video
+    (padding) is skipped by a ``lax.cond``: it costs nothing, its outputs are zero and the carry passes through. A
+    view valid for some videos only is computed for all and the others keep their carry (``step``'s ``valid``).
+    With ``cfg.encode_views`` resolving to "batched", a chunk without padding encodes its views in one batched call
+    before the scan (a chunk with padding encodes per view, so padding stays free). Reverse-differentiable.
     """
+    n_b, n_k = views.valid.shape[1], gate.tau.shape[0]
     hw = views.image.shape[-3:-1]
     initial = CUT3RNet(cfg).apply({"params": params}, method=CUT3RNet.initial_state)
-    need_abs = (
-        False
-        if options.static_rule == "cut3r" and not options.gate_outputs
-        else jnp.any(~jnp.asarray(gate.abs_after_mean))
-    )  # one flag for all settings of a sweep
+    fast_cut3r = options.static_rule == "cut3r" and not options.gate_outputs
+    need_abs = False if fast_cut3r else jnp.any(~jnp.asarray(gate.abs_after_mean))  # one flag for all settings
+    has_rays = views.ray_map is not None
 
-    def run(params, gate, c, v):
-        ray_map = v.ray_map
+    def encode_one(v):
+        """A view's tokens for every video: ``(B, N, C)`` and the positions ``(N, 2)``."""
 
         def enc(im, rm):
             return encode_view(params, cfg, im, rm, v.has_image, v.has_ray)
 
-        if batched:
-            if ray_map is None:
-                feat, pos = _over_leading(lambda im: enc(im, None), (0,), stacking)(v.image)
-            else:
-                feat, pos = _over_leading(enc, (0, 0), stacking)(v.image, ray_map)
-            pos = pos[0]
+        if has_rays:
+            feat, pos = over_axis(enc, n_b, stacking, (0, 0))(v.image, v.ray_map)
         else:
-            feat, pos = enc(v.image, ray_map)
+            feat, pos = over_axis(lambda im: enc(im, None), n_b, stacking, (0,))(v.image)
+        return feat, pos[0]
 
+    def decode(params, gate, c, v, feat, pos):
         def rec(c1, g, f, ok):
             return step(
                 params,
@@ -390,11 +357,12 @@ def scan_views(
                 has_image=v.has_image,
             )
 
-        if sweep:
-            rec = _over_leading(rec, (0, 0, None, None), stacking)
-        if batched:
-            rec = _over_leading(rec, (0, None, 0, 0), stacking)
-        return rec(c, gate, feat, v.valid)
+        per_setting = over_axis(rec, n_k, stacking, (0, 0, None, None))
+        return over_axis(per_setting, n_b, stacking, (0, None, 0, 0))(c, gate, feat, v.valid)
+
+    def run(params, gate, c, v):
+        feat, pos = encode_one(v)
+        return decode(params, gate, c, v, feat, pos)
 
     # one trace of the view's computation, shared by the shapes of the skipped branch and the scan body (jit's
     # trace cache)
@@ -402,10 +370,37 @@ def scan_views(
     first = jax.tree_util.tree_map(lambda x: x[0], views)
     _, out_shapes = jax.eval_shape(run, params, gate, carry, first)
 
-    def body(c, v):
-        def skip(params, gate, c, v):
-            return c, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shapes)
+    def skip(*_):
+        return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shapes)
 
-        return jax.lax.cond(jnp.any(v.valid), run, skip, params, gate, c, v)
+    if resolve_encode_views(cfg) == "per_view":
 
-    return jax.lax.scan(body, carry, views)
+        def body(c, v):
+            return jax.lax.cond(jnp.any(v.valid), run, lambda p, g, c, v: (c, skip()), params, gate, c, v)
+
+        return jax.lax.scan(body, carry, views)
+
+    # batched: every view of a chunk without padding encoded at once (vmap over V), then the scan decodes
+    full = jnp.all(views.valid)
+    n_tokens = (hw[0] // cfg.patch_size) * (hw[1] // cfg.patch_size)
+    feat_shape = jax.ShapeDtypeStruct((views.valid.shape[0], n_b, n_tokens, cfg.enc_embed_dim), jnp.float32)
+    feats = jax.lax.cond(
+        full,
+        lambda vs: jax.vmap(lambda v: encode_one(v)[0])(vs),
+        lambda vs: jnp.zeros(feat_shape.shape, feat_shape.dtype),
+        views,
+    )
+    pos = patch_positions(hw[0] // cfg.patch_size, hw[1] // cfg.patch_size)
+
+    def body_batched(c, xs):
+        v, f = xs
+
+        def pre_encoded(params, gate, c, v):
+            return decode(params, gate, c, v, f, pos)
+
+        def per_view(params, gate, c, v):
+            return jax.lax.cond(jnp.any(v.valid), run, lambda p, g, c, v: (c, skip()), params, gate, c, v)
+
+        return jax.lax.cond(full, pre_encoded, per_view, params, gate, c, v)
+
+    return jax.lax.scan(body_batched, carry, (views, feats))

@@ -8,15 +8,15 @@ construction (one :class:`~ttsa3r_jax.errors.UserError` per bad field, naming it
 from :meth:`RunSpec.replace`. Every layer takes the spec whole: the chunk program, :func:`ttsa3r_jax.forward`,
 the ``Reconstructor``, the run writer's provenance, the command line's ``RunOptions``, batch and the evaluation.
 
-The modes are enums, each resolved by one function (:func:`resolve_stacking` chooses between ``vmap`` and
-``lax.map`` for the backend, :func:`resolve_reset_pose` maps the pose after a reset to the step's flag).
+The modes are enums, each resolved by one function (:func:`~ttsa3r_jax.core.stacking.resolve_stacking` chooses
+between ``vmap`` and ``lax.map`` for the backend, :func:`resolve_reset_pose` maps the pose after a reset to the
+step's flag).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import enum
-from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -24,8 +24,8 @@ import numpy as np
 
 from ..errors import UserError
 from . import gates as gates_lib
-from .predictions import OUTPUTS, STATE_OUTPUTS, heads_for
-from .recurrent import GATE_OUTPUTS, StepOptions
+from .predictions import GATE_OUTPUTS, OUTPUTS, STATE_OUTPUTS, heads_for
+from .stacking import Stacking
 
 
 class PoseChaining(enum.Enum):
@@ -48,14 +48,6 @@ class ResetPose(enum.Enum):
     RULE = "rule"  # each rule's official code: cut3r/ttt3r the pose_token parameter, the TTSA3R family inquire
     TOKEN = "token"  # the pose_token parameter (TTT3R forward_recurrent_lighter)
     INQUIRE = "inquire"  # a read of the reset memory (TTSA3R forward_recurrent)
-
-
-class Stacking(enum.Enum):
-    """How the videos of a batch and the settings of a sweep share one program."""
-
-    AUTO = "auto"  # MAP on CPU, VMAP on accelerators and over a mesh (resolve_stacking)
-    MAP = "map"  # one after the other (lax.map): each slice equals its own single run bit for bit
-    VMAP = "vmap"  # batched arithmetic: equal to single runs up to float32 summation order
 
 
 def _enum(kind: type[enum.Enum], value, name: str) -> enum.Enum:
@@ -221,9 +213,11 @@ class RunSpec:
         return rules.pop() if len(rules) == 1 else None
 
     # --- the step -----------------------------------------------------------------------------------------------
-    def step_options(self, *, traced_gate: bool = False, train_signals: bool = False) -> StepOptions:
+    def step_options(self, *, traced_gate: bool = False, train_signals: bool = False):
         """The step's static options. ``traced_gate``: the gate is given as data (e.g. ``tau`` under ``vmap``),
         so no rule is assumed. ``train_signals``: also the pose head's quaternion norm (the trainer's)."""
+        from .recurrent import StepOptions  # the model's modules load only when a program is built
+
         outputs = self.outputs
         return StepOptions(
             pose_param_after_reset=resolve_reset_pose(self.reset_pose),
@@ -260,38 +254,3 @@ def resolve_reset_pose(reset_pose: ResetPose) -> bool | None:
     """``StepOptions.pose_param_after_reset``: None (each rule's official path, traced per setting), True (the
     pose_token parameter) or False (inquire the reset memory)."""
     return {ResetPose.RULE: None, ResetPose.TOKEN: True, ResetPose.INQUIRE: False}[reset_pose]
-
-
-def resolve_stacking(stacking: Stacking, *, mesh: bool = False, backend: str | None = None) -> Stacking:
-    """MAP or VMAP for ``stacking`` (AUTO: MAP on CPU, where batching gains little: B = 4 videos ran at 1.07x the
-    frames/s of one at the released size, and each slice then equals its own single run bit for bit; VMAP on
-    accelerators and over a mesh, where batching is the point)."""
-    if stacking is not Stacking.AUTO:
-        return stacking
-    if mesh:
-        return Stacking.VMAP
-    return Stacking.MAP if (backend or jax.default_backend()) == "cpu" else Stacking.VMAP
-
-
-def over_axis(fn, size: int, stacking: Stacking, in_axes: Sequence[int | None]):
-    """``fn`` mapped over a leading axis of ``size`` (the arguments whose ``in_axes`` entry is 0; the others are
-    passed whole): the one place that chooses between ``vmap`` and ``lax.map``. An axis of size 1 is squeezed and
-    restored around one call, so a single video or setting runs exactly the unstacked computation."""
-    mapped = [i for i, a in enumerate(in_axes) if a == 0]
-
-    def call(xs, args):
-        full = list(args)
-        for i, x in zip(mapped, xs):
-            full[i] = x
-        return fn(*full)
-
-    def run(*args):
-        xs = tuple(args[i] for i in mapped)
-        if size == 1:
-            out = call(jax.tree_util.tree_map(lambda x: x[0], xs), args)
-            return jax.tree_util.tree_map(lambda y: y[None], out)
-        if stacking is Stacking.VMAP:
-            return jax.vmap(lambda *m: call(m, args))(*xs)
-        return jax.lax.map(lambda m: call(m, args), xs)
-
-    return run

@@ -13,11 +13,12 @@ from collections.abc import Sequence
 import numpy as np
 
 from .. import api
+from ..core.spec import RunSpec
+from ..core.stacking import Stacking
 
 # Reading of demo_ga: pairs come from sequences with a stride of 2 (``forward_backward_permutations(n, interval=2)``).
 DEFAULT_INTERVAL = 2
 # The official demo's model is the TTSA3R network of its repository, i.e. the ttsa3r state update.
-DEFAULT_UPDATE = "ttsa3r"
 PAIR_OUTPUTS = ("pts3d_in_self_view", "conf_self", "pts3d_in_other_view", "conf")
 
 
@@ -63,11 +64,12 @@ def num_pairs(n: int, interval: int = DEFAULT_INTERVAL) -> int:
 
 
 def pair_predictions(
-    model, images, *, update: str = DEFAULT_UPDATE, interval: int = DEFAULT_INTERVAL, **reconstruct_kw
+    model, images, spec: RunSpec | None = None, *, interval: int = DEFAULT_INTERVAL, mesh=None
 ) -> dict:
     """Run the official pair sequences through the network and collect the per-edge arrays.
 
-    ``images (n, H, W, 3)`` in [-1, 1] (as ``load_images`` returns). Every sequence starts from a fresh state (a
+    ``images (n, H, W, 3)`` in [-1, 1] (as ``load_images`` returns); ``spec``: how each sequence is
+    reconstructed (default ``RunSpec()``; its outputs are the pairs' own). Every sequence starts from a fresh state (a
     batch of videos, one per sequence, each with its own length). Returns a dict with ``edges (E, 2)`` in the
     official order and the four aligner inputs: ``pred1_pts3d_in_self_view (E, H, W, 3)`` and ``pred1_conf_self
     (E, H, W)`` (output of the sequence's first view), ``pred2_pts3d_in_other_view (E, H, W, 3)`` and ``pred2_conf
@@ -95,8 +97,10 @@ def pair_predictions(
     # pair predictions of stacking="map" differ from it by ~2e-5 (both within the model parity bar of the
     # official outputs), and on the tiny random-weight test model the aligner amplifies that into a 0.44 change of
     # its loss, as the official aligner does under changes of this size (README "Sensitivity").
-    reconstruct_kw.setdefault("stacking", "vmap")
-    pred = api.reconstruct(model, batch, update, lengths=lengths, outputs=PAIR_OUTPUTS, **reconstruct_kw)
+    spec = RunSpec() if spec is None else spec
+    if spec.stacking is Stacking.AUTO:
+        spec = spec.replace(stacking=Stacking.VMAP)
+    pred = api.reconstruct(model, batch, spec.replace(outputs=PAIR_OUTPUTS), lengths=lengths, mesh=mesh)
     src = source[order]
     b_idx = np.asarray([slot[s] for s in src[:, 0]], np.int64)
     k_idx = src[:, 1].astype(np.int64)

@@ -66,6 +66,11 @@ class ModelConfig:
     # the CPU query tile of XLA's attention (0: off). See ttsa3r_jax/model/layers.py.
     attention: str = "auto"
     attention_query_tile: int = 256
+    # How a chunk's views are encoded (not an official field; static): "per_view" (inside the recurrence's scan, one
+    # view per step), "batched" (the chunk's views in one batched encoder call before the scan, as CUT3R's training
+    # forward does; a chunk with padding views falls back to per-view encoding so that padding stays free) or
+    # "auto" (batched on accelerators, per-view on CPU, where the GEMM rate is flat in the batch).
+    encode_views: str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "img_size", _pair(self.img_size))
@@ -128,6 +133,8 @@ class ModelConfig:
             or self.attention_query_tile < 0
         ):
             problems.append(f"attention_query_tile={self.attention_query_tile!r} (expected an integer >= 0)")
+        if self.encode_views not in ENCODE_VIEWS:
+            problems.append(f"encode_views={self.encode_views!r} (expected one of {', '.join(ENCODE_VIEWS)})")
         if not str(self.pos_embed).startswith("RoPE"):
             problems.append(f"pos_embed={self.pos_embed!r} (only RoPE<freq> is supported)")
         if self.output_mode != "pts3d+pose" or not self.pose_head:
@@ -187,9 +194,11 @@ def _pair(x) -> tuple[int, int]:
     return (int(x), int(x))
 
 
-NUMERICS_FIELDS = ("encoder_fp16_rope", "compute_dtype", "attention", "attention_query_tile")  # not official
+# not official fields
+NUMERICS_FIELDS = ("encoder_fp16_rope", "compute_dtype", "attention", "attention_query_tile", "encode_views")
 FIELD_NAMES = frozenset(f.name for f in dataclasses.fields(ModelConfig)) - set(NUMERICS_FIELDS)
 COMPUTE_DTYPES = ("float32", "bfloat16")
+ENCODE_VIEWS = ("auto", "batched", "per_view")
 ATTENTION_IMPLS = ("auto", "xla", "cpu_kernel", "fused")  # = layers.ATTENTION_IMPLS (layers imports no config)
 
 

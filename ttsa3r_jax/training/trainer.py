@@ -23,7 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ..core.sequence import forward
+from ..core.sequence import train_forward
+from ..core.spec import RunSpec
 from ..errors import UserError
 from ..eval.sequence_metrics import depth_errors, trajectory_errors
 from ..geometry import pose_encoding_to_c2w
@@ -221,14 +222,16 @@ def make_batch(tc: TrainConfig, plan) -> dict:
 # model forward over a clip (differentiable)
 
 HEAD_KEYS = ("pts3d_in_self_view", "conf_self", "pts3d_in_other_view", "conf", "camera_pose", "rgb")
+#: how a training clip is reconstructed: CUT3R's own update (the objective trains the network, not a gate)
+TRAIN_SPEC = RunSpec(update="cut3r", outputs=HEAD_KEYS)
 
 
 def forward_clip(params, cfg: ModelConfig, images):
-    """``images (T, H, W, 3)`` -> per-view head outputs stacked on T: :func:`ttsa3r_jax.forward` with CUT3R's
-    update (differentiated through its ``lax.scan``), the head outputs of :data:`HEAD_KEYS` only (the program then
-    drops the gate signals and derived outputs the loss does not read), and ``pose_quat_norm (T,)``, the pose
+    """``images (T, H, W, 3)`` -> per-view head outputs stacked on T: :func:`ttsa3r_jax.forward` as
+    ``TRAIN_SPEC`` says (CUT3R's update, differentiated through its ``lax.scan``; the head outputs of
+    :data:`HEAD_KEYS` only, so the program drops the gate signals and derived outputs the loss does not read), and ``pose_quat_norm (T,)``, the pose
     head's quaternion norm before normalisation."""
-    _, out = forward(params, cfg, images, update="cut3r", outputs=HEAD_KEYS, pose_quat_norm=True)
+    _, out = train_forward(params, cfg, images, TRAIN_SPEC)
     return out
 
 
