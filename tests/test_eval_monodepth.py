@@ -1,5 +1,5 @@
 """Single-image depth protocol (`ttsa3r eval monodepth`), the pose options --solve-pose / --pose-eval-stride and
-the per-sequence dumps (--dump): golden parity with the official metric code, known answers, and the runner end to
+the per-sequence dumps (--dump): golden parity with the official metric code, known answers, and the drivers end to
 end on tiny datasets laid out on disk with the tiny DPT checkpoint."""
 
 import csv
@@ -13,15 +13,18 @@ import pytest
 from helpers import eval_cli, eval_parser
 from scipy.spatial.transform import Rotation
 
+from ttsa3r_jax.core.spec import RunSpec
 from ttsa3r_jax.eval import depth_metrics as D
-from ttsa3r_jax.eval import dumps, monodepth, runner
+from ttsa3r_jax.eval import dumps, monodepth, predict, protocols
+from ttsa3r_jax.eval.common import Setup, Timer, expand_settings
 from ttsa3r_jax.eval.pose_metrics import solve_pose, weighted_procrustes
+from ttsa3r_jax.eval.tasks import pose, video_depth
 
 FIXTURES = Path(__file__).parent / "fixtures"
 GOLDEN = FIXTURES / "eval_monodepth" / "monodepth_public.npz"
 CKPT = str(FIXTURES / "tiny_dpt.pth")
 DATASETS = ("nyu", "sintel", "bonn", "kitti")
-BAR = 1e-6  # relative, per frame and for the averages (issue 25)
+BAR = 1e-6  # relative, per frame and for the averages
 
 
 @pytest.fixture(scope="module")
@@ -309,13 +312,13 @@ def make_tum(root, n=6):
 def test_pose_solve_pose_stride_and_dumps(tmp_path, monkeypatch):
     tum = make_tum(tmp_path / "tum")
     seen = []
-    plain = runner.predict
+    plain = predict.predict
 
-    def spy(model, images, settings, keys, timer, sweep=True, **kw):
+    def spy(model, images, spec, settings, keys, timer, sweep=True):
         seen.append((len(images), tuple(keys)))
-        return plain(model, images, settings, keys, timer, sweep, **kw)
+        return plain(model, images, spec, settings, keys, timer, sweep)
 
-    monkeypatch.setattr(runner, "predict", spy)
+    monkeypatch.setattr(predict, "predict", spy)
     out = tmp_path / "pose"
     assert (
         _eval(
@@ -335,7 +338,7 @@ def test_pose_solve_pose_stride_and_dumps(tmp_path, monkeypatch):
         )
         == 0
     )
-    assert seen == [(3, ("cam_to_world",) + runner.SOLVE_POSE_KEYS + ("focal",))]  # frames [::2] of 6
+    assert seen == [(3, ("cam_to_world",) + pose.SOLVE_POSE_KEYS + ("focal",))]  # frames [::2] of 6
     info = json.loads((out / "run_info.json").read_text(encoding="utf-8"))
     assert info["protocol"]["pose_eval_stride"] == 2 and "Procrustes" in info["protocol"]["prediction"]
     seq = out / "predictions" / "cut3r" / "rgbd_dataset_freiburg3_walking_xyz"
@@ -388,24 +391,21 @@ def test_revisit_and_freeze_reach_reconstruct(tmp_path, monkeypatch):
     model = load_model_cached(CKPT)
     rng = np.random.default_rng(6)
     images = rng.uniform(-1, 1, (2, 32, 64, 3)).astype(np.float32)
-    cfg = runner.EvalConfig(
-        "pose", "tum", str(tmp_path), CKPT, runner.expand_settings(["cut3r"], []), revisit=2, freeze=True
-    )
-    (got,) = runner._predict_group(model, [images], cfg, ["depth"], runner.Timer())
+    setup = Setup("tum", str(tmp_path), CKPT, expand_settings(["cut3r"], []))
+    (got,) = predict.predict_group(model, [images], setup, RunSpec(revisit=2, freeze=True), ["depth"], Timer())
     ref = reconstruct(model, images, "cut3r", revisit=2, freeze=True, outputs=["depth"])
     plain = reconstruct(model, images, "cut3r", outputs=["depth"])
     assert np.array_equal(got[0]["depth"], np.asarray(ref["depth"]))
     assert not np.array_equal(got[0]["depth"], np.asarray(plain["depth"]))
-    assert runner._revisit_kw(runner.EvalConfig("pose", "tum", "", CKPT, [])) == {}
 
     seen = []
-    spied = runner.predict
+    spied = predict.predict
 
-    def spy(*args, **kw):
-        seen.append({k: kw[k] for k in ("revisit", "freeze") if k in kw})
-        return spied(*args, **kw)
+    def spy(model, images, spec, *args):
+        seen.append({"revisit": spec.revisit, "freeze": spec.freeze})
+        return spied(model, images, spec, *args)
 
-    monkeypatch.setattr(runner, "predict", spy)
+    monkeypatch.setattr(predict, "predict", spy)
     nyu = make_nyu(tmp_path / "nyu", n=1)
     out = tmp_path / "out"
     assert (
@@ -450,13 +450,13 @@ def test_video_depth_resizes_inputs_and_dumps_frames(tmp_path, monkeypatch):
     """video_depth loads its frames with crop=False (the official launch's no_crop) and --dump writes
     <seq>/frame_%04d.npy that score to the reported numbers."""
     crops = []
-    plain = runner.load_frames
+    plain = video_depth.load_frames
 
     def spy(paths, size, progress=False, desc="frames", crop=True):
         crops.append(crop)
         return plain(paths, size, progress, desc, crop)
 
-    monkeypatch.setattr(runner, "load_frames", spy)
+    monkeypatch.setattr(video_depth, "load_frames", spy)
     root = make_bonn(tmp_path / "bonn")
     out = tmp_path / "out"
     assert (
@@ -543,12 +543,12 @@ def test_monodepth_loaders_and_gt_dtypes(tmp_path):
     assert [s.name for s in seqs] == ["alley_2", "zzz_extra"] and all(len(s.image_paths) == 2 for s in seqs)
     assert monodepth.read_gt("sintel", seqs[0].depth_paths[0]).dtype == np.float32
     bonn = tmp_path / "bonn"
-    for seq in runner.P.BONN_SEQUENCES:
+    for seq in protocols.BONN_SEQUENCES:
         d = bonn / "rgbd_bonn_dataset" / f"rgbd_bonn_{seq}"
         _rgb(d / "rgb_110" / "1.png", rng)
         _png16(d / "depth_110" / "1.png", np.full((30, 50), 6000))
     seqs = monodepth.load_monodepth("bonn", bonn)
-    assert [s.name for s in seqs] == list(runner.P.BONN_SEQUENCES)
+    assert [s.name for s in seqs] == list(protocols.BONN_SEQUENCES)
     gt = monodepth.read_gt("bonn", seqs[0].depth_paths[0])
     assert gt.dtype == np.float64 and gt[0, 0] == 1.2
     nyu = make_nyu(tmp_path / "nyu", n=2)

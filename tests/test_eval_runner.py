@@ -15,7 +15,8 @@ from helpers import eval_cli, eval_parser
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from ttsa3r_jax.eval import cli, report, runner
+from ttsa3r_jax.eval import cli, common, predict, report, sequences
+from ttsa3r_jax.eval.tasks import recon
 
 FIXTURES = Path(__file__).parent / "fixtures"
 CKPT = str(FIXTURES / "tiny_dpt.pth")
@@ -146,14 +147,14 @@ def data(tmp_path_factory):
 
 
 def test_settings_expansion_and_parsing():
-    s = runner.expand_settings(["cut3r", "ttsa3r", "cut3r"], [1.0, 2.0])
+    s = common.expand_settings(["cut3r", "ttsa3r", "cut3r"], [1.0, 2.0])
     assert [x.label for x in s] == LABELS
     assert cli._split(["cut3r,ttt3r", "ttsa3r"], str, "--update") == ["cut3r", "ttt3r", "ttsa3r"]
     with pytest.raises(ValueError, match="unknown update rule 'foo'"):
-        runner.expand_settings(["foo"], [])
+        common.expand_settings(["foo"], [])
     with pytest.raises(ValueError, match="bad --tau value"):
         cli._split(["1.0,x"], float, "--tau")
-    assert runner.input_geometry(640, 480, 512) == ((512, 384), (0, 0, 512, 384))
+    assert recon.input_geometry(640, 480, 512) == ((512, 384), (0, 0, 512, 384))
 
 
 @pytest.mark.parametrize("w,h", [(640, 480), (1920, 1080), (500, 500), (333, 250), (250, 333)])
@@ -164,7 +165,7 @@ def test_input_geometry_matches_image_preprocessing(w, h, size):
 
     rng = np.random.default_rng(w + h)
     img = Image.fromarray(rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
-    (rw, rh), box = runner.input_geometry(w, h, size)
+    (rw, rh), box = recon.input_geometry(w, h, size)
     ours = np.asarray(img.resize((rw, rh), Image.LANCZOS if max(w, h) > max(rw, rh) else Image.BICUBIC).crop(box))
     assert np.array_equal(ours, np.asarray(resize_and_crop(img, size)))
 
@@ -256,23 +257,22 @@ def test_recon_7scenes(data):
 
 
 def test_long_tum(data, monkeypatch):
-    import ttsa3r_jax.api as api
-
     calls = []
-    plain = api.reconstruct
+    plain = predict.reconstruct
 
-    def spy(model, images, update="cut3r", **kw):
-        calls.append((update, kw.get("reset_every"), len(images)))
-        return plain(model, images, update, **kw)
+    def spy(model, images, spec, **kw):
+        calls.append((spec.update, spec.reset_every, len(images)))
+        return plain(model, images, spec, **kw)
 
-    monkeypatch.setattr(api, "reconstruct", spy)
+    monkeypatch.setattr(predict, "reconstruct", spy)
     out = data["out"] / "long"
     # the default reset baseline (every 100 frames) never fires on 3 frames, which keeps the test to the
     # programs compiled by the other tests; the spy checks that the baseline really asks for the resets
     assert (
         _eval("long", "--dataset", "tum", "--root", data["long_tum"], "--out", out, "--lengths", "2,3", *SETTINGS) == 0
     )
-    assert calls == [("cut3r", 100, T)]  # prefix mode: one run of the longest clip; the sweep is not a plain call
+    # prefix mode: one run of the longest clip, the three settings swept in one call, the baseline in another
+    assert calls == [(("cut3r", "ttsa3r", "ttsa3r"), None, T), ("cut3r", 100, T)]
     rows = _rows(out / "results.csv")
     labels = LABELS + ["cut3r + reset@100"]
     assert [(r["setting"], int(r["length"])) for r in rows] == [(s, L) for s in labels for L in (2, 3)]
@@ -369,7 +369,7 @@ def test_frame_progress_path_matches_load_images(data):
     from ttsa3r_jax import load_images
 
     paths = sorted(str(p) for p in (data["tum"] / "rgbd_dataset_freiburg3_walking_xyz" / "rgb_90").iterdir())
-    assert np.array_equal(runner.load_frames(paths, 64, progress=True), load_images(paths, size=64))
+    assert np.array_equal(sequences.load_frames(paths, 64, progress=True), load_images(paths, size=64))
 
 
 def test_task_specific_options_rejected(data, capsys):
@@ -378,7 +378,7 @@ def test_task_specific_options_rejected(data, capsys):
 
 
 def test_atomic_write_replaces_earlier_report(tmp_path):
-    res = runner.EvalResult(
+    res = common.EvalResult(
         "pose", "tum", ["ate"], [{"setting": "a", "ate": 1.0}], [], {"x": 1}, {"fps": 1.0, "frames": 1}
     )
     info = {
@@ -400,5 +400,5 @@ def test_atomic_write_replaces_earlier_report(tmp_path):
 def test_batch_sequences_flag_reaches_the_config(tmp_path):
     """``ttsa3r eval --batch-sequences N`` runs N sequences per batched (device-sharded) call; 1 by default."""
     base = ["eval", "pose", "--dataset", "tum", "--root", str(tmp_path), "--checkpoint", CKPT]
-    assert cli.config_from_args(_parser().parse_args(base)).batch_sequences == 1
-    assert cli.config_from_args(_parser().parse_args(base + ["--batch-sequences", "3"])).batch_sequences == 3
+    assert cli.config_from_args(_parser().parse_args(base)).setup.batch_sequences == 1
+    assert cli.config_from_args(_parser().parse_args(base + ["--batch-sequences", "3"])).setup.batch_sequences == 3

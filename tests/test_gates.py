@@ -491,7 +491,7 @@ def test_tau_has_one_check_for_api_cli_and_eval():
     """tau: finite and >= 0, the same rule in gate_config, sweeps, the run options and the CLI flag."""
     from ttsa3r_jax.app.options import RunOptions
     from ttsa3r_jax.app.options import tau as tau_flag
-    from ttsa3r_jax.eval.runner import expand_settings
+    from ttsa3r_jax.eval.common import expand_settings
 
     gate_config("ttsa3r", tau=0.0)
     for bad in (-1.0, float("nan")):

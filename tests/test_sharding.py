@@ -159,22 +159,22 @@ def test_eval_runner_batches_sequences(tmp_path):
 
     from test_eval_runner import CKPT, make_tum
 
-    from ttsa3r_jax.eval import runner
+    from ttsa3r_jax.eval.common import Setup, expand_settings
+    from ttsa3r_jax.eval.tasks import pose
 
     root = make_tum(tmp_path / "tum")
     results = {}
     for n in (1, 2):
-        cfg = runner.EvalConfig(
-            task="pose",
+        setup = Setup(
             dataset="tum",
             root=str(root),
             checkpoint=str(CKPT),
             size=64,
-            settings=runner.expand_settings(["ttsa3r"], [1.0, 2.0]),
+            settings=expand_settings(["ttsa3r"], [1.0, 2.0]),
             batch_sequences=n,
             progress=False,
         )
-        results[n] = runner.run(cfg)
+        results[n] = pose.run(pose.Config(setup))
     assert "2 sequences per call" in results[2].protocol["execution"]
     one = {(r["setting"], r["sequence"]): r for r in results[1].per_sequence}
     two = {(r["setting"], r["sequence"]): r for r in results[2].per_sequence}

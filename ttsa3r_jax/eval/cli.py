@@ -8,18 +8,22 @@ Example: ``ttsa3r eval video_depth --dataset bonn --root data/bonn --checkpoint 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shutil
 import sys
 from pathlib import Path
 
 from .. import provenance
 from ..core.gates import RULES
+from ..core.spec import RunSpec
 from ..errors import UserError
 from . import protocols as P
-from . import report, runner
+from . import report, tasks
+from .common import DUMP_FOLDER, Setup, check_dataset, expand_settings
 from .depth_metrics import ALIGN_MODES
-from .runner import TASK_DATASETS, TASKS, EvalConfig, expand_settings
+from .tasks import TASK_DATASETS, TASKS, long, monodepth, pose, recon, video_depth
 
+# The rows of the papers' tables: the two baselines and TTSA3R (RunSpec's default rule, tau 1.5, fusion mul).
 DEFAULT_UPDATES = ("cut3r", "ttt3r", "ttsa3r")
 ERROR_PREFIX = "ttsa3r: error: "
 
@@ -169,13 +173,8 @@ def add_eval_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def config_from_args(args):
-    """Validated `EvalConfig` from parsed arguments (ValueError with a one-line message on bad input)."""
-
-    if args.dataset not in TASK_DATASETS[args.task]:
-        raise UserError(
-            f"dataset {args.dataset!r} is not a {args.task} benchmark; "
-            f"expected one of {', '.join(TASK_DATASETS[args.task])}"
-        )
+    """The task module's validated ``Config`` from parsed arguments (UserError with a one-line message)."""
+    check_dataset(args.task, args.dataset, TASK_DATASETS[args.task])
     for name in ("size", "reset_every", "max_sequences", "max_frames", "kf_every", "crop"):
         v = getattr(args, name)
         if v is not None and v < 1:
@@ -202,37 +201,50 @@ def config_from_args(args):
     lengths = _split(args.lengths, int, "--lengths") or None
     if args.task == "long" and lengths and min(lengths) < 2:
         raise UserError(f"--lengths must be >= 2, got {lengths}")
-
     if args.reset_baseline_update not in RULES:
         raise UserError(f"unknown --reset-baseline-update {args.reset_baseline_update!r}; valid: {', '.join(RULES)}")
-    return EvalConfig(
-        task=args.task,
+    setup = Setup(
         dataset=args.dataset,
         root=args.root,
         checkpoint=args.checkpoint,
         settings=expand_settings(updates, taus, args.reset_every),
         size=args.size,
-        align=args.align,
         max_sequences=args.max_sequences,
         sequences=_split(args.sequences, str, "--sequences") or None,
         max_frames=args.max_frames,
         sweep=not args.no_sweep,
-        recon_protocol=args.recon_protocol,
-        kf_every=args.kf_every,
-        recon_crop=args.crop,
-        icp_threshold=args.icp_threshold,
-        icp_backend=args.icp_backend,
-        pose_decimals=None if args.pose_decimals < 0 else args.pose_decimals,
+        batch_sequences=args.batch_sequences,
+        progress=not args.quiet,
+    )
+    spec = RunSpec(revisit=args.revisit, freeze=args.freeze)
+    decimals = None if args.pose_decimals < 0 else args.pose_decimals
+    if args.task == "video_depth":
+        return video_depth.Config(setup, spec, align=args.align)
+    if args.task == "monodepth":
+        return monodepth.Config(setup, spec)
+    if args.task == "pose":
+        return pose.Config(
+            setup, spec, pose_decimals=decimals, solve_pose=args.solve_pose, pose_eval_stride=args.pose_eval_stride
+        )
+    if args.task == "recon":
+        return recon.Config(
+            setup,
+            spec,
+            protocol=args.recon_protocol,
+            kf_every=args.kf_every,
+            crop=args.crop,
+            icp_threshold=args.icp_threshold,
+            icp_backend=args.icp_backend,
+        )
+    return long.Config(
+        setup,
+        spec,
         lengths=lengths,
         reset_baseline=args.reset_baseline or None,
         reset_baseline_update=args.reset_baseline_update,
         long_source=args.long_source,
-        progress=not args.quiet,
-        batch_sequences=args.batch_sequences,
-        solve_pose=args.solve_pose,
-        pose_eval_stride=args.pose_eval_stride,
-        revisit=args.revisit,
-        freeze=args.freeze,
+        align=args.align,
+        pose_decimals=decimals,
     )
 
 
@@ -259,18 +271,20 @@ def run_eval(args) -> int:
 
     try:
         cfg = config_from_args(args)
-        out = Path(args.out) if args.out else Path("eval_results") / f"{cfg.task}_{cfg.dataset}"
+        checkpoint = cfg.setup.checkpoint
+        out = Path(args.out) if args.out else Path("eval_results") / f"{cfg.task}_{cfg.setup.dataset}"
         report.check_out_dir(out)
-        if not Path(cfg.checkpoint).exists():
+        if not Path(checkpoint).exists():
             raise FileNotFoundError(
-                f"no checkpoint at {cfg.checkpoint} (expected an official .pth file or a converted directory)"
+                f"no checkpoint at {checkpoint} (expected an official .pth file or a converted directory)"
             )
         dump = report.dump_staging(out) if getattr(args, "dump", False) else None
         try:
-            cfg.dump_dir = None if dump is None else str(dump)
-            result = runner.run(cfg)  # loads the sequence lists first: a missing folder fails before the model loads
-            info = report.build_run_info(result, cfg.checkpoint, provenance.checkpoint_sha256(cfg.checkpoint))
-            report.write_report(result, out, info, extra={runner.DUMP_FOLDER: dump} if dump is not None else None)
+            if dump is not None:
+                cfg = dataclasses.replace(cfg, setup=dataclasses.replace(cfg.setup, dump_dir=str(dump)))
+            result = tasks.run(cfg)  # loads the sequence lists first: a missing folder fails before the model loads
+            info = report.build_run_info(result, checkpoint, provenance.checkpoint_sha256(checkpoint))
+            report.write_report(result, out, info, extra={DUMP_FOLDER: dump} if dump is not None else None)
         finally:
             if dump is not None:
                 shutil.rmtree(dump, ignore_errors=True)

@@ -327,6 +327,16 @@ def average_sequences(results: Iterable[Mapping]) -> dict:
     return out
 
 
+def summarize_sequences(results: list[Mapping]) -> dict:
+    """A report's summary row: :func:`average_sequences`, or NaN metrics (with a note) where nothing is left."""
+    if not results:
+        return {k: float("nan") for k in METRIC_KEYS}
+    try:
+        return average_sequences(results)
+    except ValueError as e:  # every sequence without valid pixels
+        return {**{k: float("nan") for k in METRIC_KEYS}, "num_sequences": len(results), "note": str(e)}
+
+
 # ------------------------------------------------------------------------------------ single image
 # Per-dataset caps of the single-image protocol (eval/monodepth/eval_metrics.py): (max_depth, post_clip_max).
 MONODEPTH_CAPS = {"nyu": (None, None), "sintel": (70.0, 70.0), "bonn": (70.0, None), "kitti": (None, None)}

@@ -6,7 +6,7 @@ crop=False)``: the long side is resized to 512 and the image is then *resized* (
 multiples of 16 instead of centre-cropped (``preprocess_no_crop``). The depth (z of ``pts3d_in_self_view``)
 is scored per frame by :func:`~ttsa3r_jax.eval.depth_metrics.monodepth_metrics` and averaged over all frames
 with the valid-pixel counts as weights (:func:`~ttsa3r_jax.eval.depth_metrics.average_frames`); the driver is
-``runner.run_monodepth``.
+:mod:`ttsa3r_jax.eval.tasks.monodepth`.
 
 Layouts (the official ``data/`` folders; ``--root`` points at the dataset's own folder):
 
@@ -121,35 +121,3 @@ def load_frames_no_crop(paths, size: int) -> np.ndarray:
     if len(shapes) > 1:
         raise UserError(f"frames preprocess to different sizes {sorted(shapes)}")
     return np.stack(frames)
-
-
-def protocol_record(cfg, num_frames: int) -> dict:
-    max_depth, clip = MONODEPTH_CAPS[cfg.dataset]
-    record = {
-        "protocol": f"CUT3R eval/monodepth ({cfg.dataset})",
-        "input": "each image alone (a sequence of one); long side resized to the input size, then resized "
-        "(LANCZOS) to multiples of 16 instead of cropped (official load_images_for_eval, crop=False)",
-        "alignment": "per frame: median(gt) / median(pred) over valid pixels (torch's lower median)",
-        "gt_valid_mask": "gt > 0" + (f" and gt < {max_depth:g}" if max_depth is not None else ""),
-        "pred_clip_after_alignment": clip,
-        "pred_resize_to_gt": "OpenCV INTER_CUBIC, always",
-        "gt_dtype": {
-            "nyu": "as stored in the .npy (float32)",
-            "sintel": "float32 (.dpt)",
-            "bonn": "float64 (PNG / 5000)",
-            "kitti": "float64 (PNG / 256)",
-        }[cfg.dataset],
-        "frame_average": "every metric weighted by the frame's valid pixel count (np.average), over all frames",
-        "prediction": "depth = z of pts3d_in_self_view",
-        "update_rules": "a single view is decoded from the initial state and every rule writes a first view "
-        "whole (rate 1), so every update rule gives the same depth, with --revisit too",
-        "num_frames": num_frames,
-    }
-    if cfg.dataset == "sintel":
-        record["sequences"] = (
-            "every folder under training/final (the official launch sets full_seq for Sintel; "
-            "eval_metrics.py then scores every .dpt)"
-        )
-    if cfg.size != OFFICIAL_SIZE:
-        record["deviation_size"] = f"input size {cfg.size} instead of the official {OFFICIAL_SIZE}"
-    return record

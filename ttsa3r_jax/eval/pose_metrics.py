@@ -162,6 +162,42 @@ def mean_over_sequences(results: Mapping[str, PoseResult], decimals: int | None 
     return out
 
 
+POSE_KEYS = ("ate", "rpe_trans", "rpe_rot")
+
+
+def score_poses(pred_c2w, gt_c2w) -> PoseResult:
+    """:func:`evaluate_poses`, with a non-finite prediction reported as a skipped sequence instead of an abort."""
+    if not np.all(np.isfinite(pred_c2w)):
+        nan = float("nan")
+        return PoseResult(nan, nan, nan, len(gt_c2w), degenerate=True, reason="non-finite predicted poses")
+    return evaluate_poses(pred_c2w, gt_c2w)
+
+
+def result_row(result: PoseResult) -> dict:
+    """A sequence's row of a report."""
+    return {
+        "ate": result.ate,
+        "rpe_trans": result.rpe_trans,
+        "rpe_rot": result.rpe_rot,
+        "num_poses": result.num_poses,
+        "sim3_scale": result.scale,
+        "degenerate": result.degenerate,
+        "note": result.reason,
+    }
+
+
+def summarize(results: Mapping[str, PoseResult], decimals: int | None) -> dict:
+    """A report's summary row: :func:`mean_over_sequences`, the skipped sequences counted and named."""
+    avg = mean_over_sequences(results, decimals=decimals)
+    out = {k: avg[k] for k in POSE_KEYS}
+    out["num_sequences"] = avg["num_sequences"]
+    out["skipped"] = len(avg["skipped"])
+    if avg["skipped"]:
+        empty = " (no sequence left: metrics NaN)" if not avg["num_sequences"] else ""
+        out["note"] = "degenerate alignment, skipped: " + " ".join(avg["skipped"]) + empty
+    return out
+
+
 def weighted_procrustes(src, dst, weights) -> np.ndarray:
     """Rigid (R, t) minimising sum_i w_i |R src_i + t - dst_i|^2, as a (4,4) matrix (no scale).
 

@@ -141,3 +141,49 @@ def long_pose_protocol(name: str, length: int) -> PoseProtocol:
 
 DEPTH_PROTOCOLS = {p.name: p for p in (SINTEL_DEPTH, BONN_DEPTH, KITTI_DEPTH)}
 POSE_PROTOCOLS = {p.name: p for p in (SINTEL_POSE, TUM_POSE, SCANNET_POSE)}
+
+
+# ------------------------------------------------------------------------------------- report records
+def frames_text(sel: FrameSelection) -> str:
+    """The frame selection as the report writes it: raw[start::stride][:num_frames]."""
+    stop = "" if sel.num_frames is None else f"[:{sel.num_frames}]"
+    return f"raw[{sel.start}::{sel.stride}]{stop}" + (" (whole strides only)" if sel.whole_strides else "")
+
+
+def depth_record(proto: DepthProtocol, align: str) -> dict:
+    """The video-depth entries of a report's protocol record."""
+    return {
+        "protocol": proto.name,
+        "alignment": align,
+        "alignment_details": {
+            "scale": "per sequence, all frames pooled: mean-ratio start + 10 IRLS steps, s >= 1e-3",
+            "scale&shift": "per sequence: Adam lr 1e-4, <= 1000 steps, L1, median-ratio start, t = 0",
+            "metric": "none",
+        }[align],
+        "gt_valid_mask": "gt > 0" + (f" and gt < {proto.max_depth:g}" if proto.max_depth is not None else ""),
+        "pred_clip_after_alignment": proto.clip_pred,
+        "pred_resize_to_gt": "OpenCV INTER_CUBIC, always; negative undershoot not masked",
+        "frames": f"{frames_text(proto.frames)} of the raw sequence, as prepared by the official script "
+        "(the runner caps the prepared clip at that length)",
+        "sequence_average": "weighted by valid pixel count",
+        "prediction": "depth = z of pts3d_in_self_view",
+        "input": "long side resized to the input size, then resized (LANCZOS) to multiples of 16 instead of "
+        "cropped (official video_depth launch: no_crop=True, load_images_for_eval(crop=False))",
+    }
+
+
+def pose_record(proto: PoseProtocol, decimals: int | None) -> dict:
+    """The camera-pose entries of a report's protocol record."""
+    average = f" of values rounded to {decimals} decimals (official)" if decimals is not None else " at full precision"
+    return {
+        "protocol": proto.name,
+        "frames": f"{frames_text(proto.frames)} of the raw sequence, as prepared by the official script "
+        "(the runner caps the prepared clip at that length)",
+        "trajectory_format": proto.traj_format,
+        "ate": "translation APE RMSE after Sim(3) Umeyama alignment with scale",
+        "rpe": "delta 1 frame, all pairs, RMSE, on the aligned estimate (official order); rotation in degrees",
+        "degenerate_alignment": "sequence skipped (evo's absolute rank test), listed in 'skipped'",
+        "sequence_average": "plain mean" + average,
+        "pose_backend": "numpy re-implementation of evo's APE/RPE (evo not called)",
+        "prediction": "cam_to_world",
+    }

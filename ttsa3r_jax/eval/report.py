@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import provenance
-from .runner import EvalResult
+from .common import EvalResult
 
 # Which way is better, for the arrows of the markdown header.
 LOWER_IS_BETTER = {
