@@ -3,7 +3,11 @@ attention against a float64 reference, at every shape the models use and at awkw
 its gradient is the explicit attention's; it is what the model runs on CPU where it is built, and a machine that
 cannot build it keeps XLA's attention with nothing half-written."""
 
+import json
+import os
 import stat
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -158,3 +162,69 @@ def test_a_machine_that_cannot_build_it(tmp_path, monkeypatch):
     first = kernel._build(compiler)
     mtime = first.stat().st_mtime_ns
     assert kernel._build(compiler) == first and first.stat().st_mtime_ns == mtime
+
+
+def test_the_cache_is_keyed_on_jaxlib_and_the_ffi_api(monkeypatch, tmp_path):
+    """Another jaxlib or FFI API version is another library: one built before jax was changed is never loaded."""
+    compiler = kernel._compiler()
+    if compiler is None:
+        pytest.skip("no C++ compiler")
+    monkeypatch.setenv("TTSA3R_KERNEL_CACHE", str(tmp_path))
+    here = kernel.library_path(compiler)
+    ffi = kernel.ffi_api_version(jax.ffi.include_dir())
+    assert ffi != "unknown" and f"_ffi{ffi}_" in here.name and f"jaxlib{kernel.jaxlib_version()}" in here.name
+    monkeypatch.setattr(kernel, "jaxlib_version", lambda: "0.0.1")
+    assert kernel.library_path(compiler) != here
+    monkeypatch.undo()
+    monkeypatch.setenv("TTSA3R_KERNEL_CACHE", str(tmp_path))
+    monkeypatch.setattr(kernel, "ffi_api_version", lambda include: "0.999")
+    assert kernel.library_path(compiler) != here
+    monkeypatch.undo()
+    assert kernel.ffi_api_version(str(tmp_path)) == "unknown"  # headers that do not say
+
+
+# Run in a fresh interpreter, so that a library that takes the CPU backend down cannot take this process with it:
+# the kernel's registration comes first (before anything sets the backend up), then an attention, then what
+# run_info.json records.
+_CHILD = """
+import json
+import numpy as np
+from ttsa3r_jax.kernels import attention as kernel
+available = kernel.available()
+from ttsa3r_jax import provenance
+from ttsa3r_jax.model import layers
+q = np.random.default_rng(0).normal(size=(20, 2, 8)).astype(np.float32)
+out = np.asarray(layers.attention(q, q, q, 0.3, need_logits=False)[0])
+print(json.dumps({"available": available, "reason": kernel.unavailable_reason(),
+                  "attention": provenance.device_info()["attention"], "finite": bool(np.isfinite(out).all())}))
+"""
+
+
+@pytest.mark.parametrize("entry", ["newer_ffi_api", "garbage"])
+def test_a_stale_library_in_the_cache_falls_back_to_xla(tmp_path, monkeypatch, entry):
+    """A library at this jaxlib's key that cannot register (built against a newer FFI API than the runtime's: the
+    failure a cache not keyed on jaxlib met after a downgrade) or cannot load (not a library) leaves XLA's attention,
+    the reason named where run_info.json reads it; never a crash."""
+    compiler = kernel._compiler()
+    if compiler is None:
+        pytest.skip("no C++ compiler")
+    monkeypatch.setenv("TTSA3R_KERNEL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("TTSA3R_CPU_ATTENTION", raising=False)
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    lib = kernel.library_path(compiler)  # the key the fresh interpreter computes too
+    lib.parent.mkdir(parents=True)
+    if entry == "garbage":
+        lib.write_bytes(b"not a shared library\n" * 8)
+        expect = "OSError"
+    else:  # the same source, its handler declaring FFI API minor version 999
+        shim = tmp_path / "newer_ffi.h"
+        shim.write_text('#include "xla/ffi/api/c_api.h"\n#undef XLA_FFI_API_MINOR\n#define XLA_FFI_API_MINOR 999\n')
+        cmd = [compiler, "-O0", "-w", "-std=c++17", "-shared", "-fPIC", f"-I{jax.ffi.include_dir()}"]
+        subprocess.run([*cmd, "-include", str(shim), str(kernel.SOURCE), "-o", str(lib)], check=True)
+        expect = "API version"
+    proc = subprocess.run([sys.executable, "-c", _CHILD], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["available"] is False and got["finite"], got
+    assert expect in got["reason"] and str(lib) in got["reason"], got
+    assert got["attention"].startswith("XLA (") and expect in got["attention"], got

@@ -7,9 +7,12 @@ queries at a time in L1, on XLA's intra-op thread pool.
 
 It is compiled once per machine, on first use, with the system's C++ compiler (``$CXX`` or ``c++``, ``-O3
 -march=native``) into ``$TTSA3R_KERNEL_CACHE`` (default ``~/.cache/ttsa3r_jax/kernels``), keyed on the source, the
-compiler, its flags and the CPU. :func:`available` is False (and the model keeps XLA's attention) when there is no
-compiler, the build fails, jaxlib has no FFI, or ``TTSA3R_CPU_ATTENTION=0``; the reason is in
-:func:`unavailable_reason`.
+compiler, its flags, the CPU, jaxlib's version and the XLA FFI API version of the headers it was built against (both
+also in the file's name): a library built for another jaxlib is never loaded after jax is upgraded or downgraded in
+the same environment (a handler of a newer FFI API than the runtime's fails to register). :func:`available` is
+False (and the model keeps XLA's attention) when there is no compiler, the build fails, the library does not load or
+register, jaxlib has no FFI, or ``TTSA3R_CPU_ATTENTION=0``; the reason is in :func:`unavailable_reason` (and in a
+run's ``run_info.json``, ``provenance.device_info``).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import functools
 import hashlib
 import os
 import platform
+import re
 import shutil
 import subprocess
 import tempfile
@@ -47,13 +51,40 @@ def _cpu_signature() -> str:
         return platform.processor() or platform.machine()
 
 
-def _build(compiler: str) -> Path:
+def jaxlib_version() -> str:
+    try:
+        import jaxlib
+
+        return str(jaxlib.__version__)
+    except (ImportError, AttributeError):
+        return jax.__version__
+
+
+def ffi_api_version(include: str) -> str:
+    """``MAJOR.MINOR`` of the XLA FFI API the headers under ``include`` declare (``c_api.h``), "unknown" where they
+    do not say."""
+    try:
+        text = (Path(include) / "xla" / "ffi" / "api" / "c_api.h").read_text()
+    except OSError:
+        return "unknown"
+    found = [re.search(rf"#define\s+XLA_FFI_API_{part}\s+(\d+)", text) for part in ("MAJOR", "MINOR")]
+    return ".".join(m.group(1) for m in found) if all(found) else "unknown"
+
+
+def library_path(compiler: str) -> Path:
+    """Where the library built by ``compiler`` for this source, CPU, jaxlib and FFI API lives in the cache."""
     include = jax.ffi.include_dir()
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=True).stdout
-    key = hashlib.sha256(
-        "\0".join([SOURCE.read_text(), compiler, version, " ".join(FLAGS), include, _cpu_signature()]).encode()
-    ).hexdigest()[:16]
-    lib = cache_dir() / f"attention_cpu_{key}.so"
+    jaxlib, ffi = jaxlib_version(), ffi_api_version(include)
+    parts = [SOURCE.read_text(), compiler, version, " ".join(FLAGS), include, _cpu_signature(), jaxlib, ffi]
+    key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
+    tag = re.sub(r"[^0-9A-Za-z.]", "_", f"jaxlib{jaxlib}_ffi{ffi}")
+    return cache_dir() / f"attention_cpu_{tag}_{key}.so"
+
+
+def _build(compiler: str) -> Path:
+    include = jax.ffi.include_dir()
+    lib = library_path(compiler)
     if lib.is_file():
         return lib
     lib.parent.mkdir(parents=True, exist_ok=True)
@@ -85,11 +116,18 @@ def _register() -> bool:
     if not compiler:
         _reason = "no C++ compiler found (set $CXX)"
         return False
+    path = None
     try:
-        lib = ctypes.cdll.LoadLibrary(str(_build(compiler)))
+        # The CPU backend first: a target registered before it exists is registered inside its setup, where a
+        # failure (a handler of another FFI API version) takes the backend down for the process; registered after,
+        # the failure is raised here.
+        jax.devices("cpu")
+        path = _build(compiler)
+        lib = ctypes.cdll.LoadLibrary(str(path))
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.Ttsa3rAttentionF32), platform="cpu")
-    except Exception as err:  # a failed build or load leaves XLA's attention in place
-        _reason = f"{type(err).__name__}: {err}"
+    except Exception as err:  # a failed build, load or registration leaves XLA's attention in place
+        where = f" (library {path}; delete it to rebuild)" if path is not None else ""
+        _reason = f"{type(err).__name__}: {str(err).strip()[:600]}{where}"
         return False
     return True
 
