@@ -87,9 +87,11 @@ def read_stream_meta(path) -> dict:
     return meta
 
 
-def _restore_tree(ocp, path: Path, abstract) -> dict:
-    """The orbax tree of ``path/state`` shaped as ``abstract``; a missing, truncated or garbled file of it, or
-    arrays of other shapes or with non-finite values, are one :class:`UserError` naming the folder."""
+def _restore_tree(ocp, path: Path, abstract, digest: str | None = None) -> dict:
+    """The orbax tree of ``path/state`` shaped as ``abstract``; a missing, truncated or garbled file of it, arrays
+    of other shapes or with non-finite values, or (where stream.json records it: ``state_digest``, the
+    :func:`params_digest` of the saved tree) other bytes than were saved, are one :class:`UserError` naming the
+    folder."""
     try:
         with ocp.StandardCheckpointer() as ckptr:
             tree = ckptr.restore(path / "state", abstract)
@@ -110,6 +112,8 @@ def _restore_tree(ocp, path: Path, abstract) -> dict:
             )
         if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
             raise UserError(f"the saved stream {path} is damaged: state{name} holds non-finite values")
+    if digest is not None and params_digest(tree) != digest:
+        raise UserError(f"the saved stream {path} is damaged: its state/ does not hold the arrays saved (digest)")
     return tree
 
 
@@ -295,7 +299,7 @@ class Reconstructor:
         hw = tuple(meta["frame_size"])
         start = api.start_program(self.model.cfg, hw)(self.model.params)
         abstract = jax.tree_util.tree_map(np.asarray, {"carry": start.carry, "chain": start.chain})
-        tree = _restore_tree(ocp, path, abstract)
+        tree = _restore_tree(ocp, path, abstract, meta.get("state_digest"))
         self.final_state = StreamState(
             carry=jax.tree_util.tree_map(jnp.asarray, tree["carry"]),
             chain=jax.tree_util.tree_map(jnp.asarray, tree["chain"]),
