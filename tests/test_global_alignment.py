@@ -636,7 +636,7 @@ def test_cli_global_align_exports(tmp_path, tiny_pairs, goldens):
     img = cv2.imread(str(out / "ga_loss.png"))
     assert img is not None and img.shape[0] > 100 and img.std() > 0
     # the viewer / Rerun reader accepts the output like a plain run's
-    from ttsa3r_jax.app.viewer import RunOutput
+    from ttsa3r_jax.app.viewer.run_output import RunOutput
 
     run = RunOutput.open(out)
     assert run.num_frames == 4 and (run.height, run.width) == (64, 128)

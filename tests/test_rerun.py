@@ -15,7 +15,7 @@ rr = pytest.importorskip("rerun", reason="the rerun extra (rerun-sdk) is not ins
 from ttsa3r_jax.app import cli, rerun_log  # noqa: E402
 from ttsa3r_jax.app.cli import main  # noqa: E402
 from ttsa3r_jax.app.rerun_log import ENTITIES, TIMELINE, write_recording  # noqa: E402
-from ttsa3r_jax.app.viewer import RunOutput  # noqa: E402
+from ttsa3r_jax.app.viewer.run_output import RunOutput  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 TINY = HERE / "fixtures" / "tiny_dpt.pth"

@@ -5,6 +5,8 @@ with ``--view``, whose end-of-run viewer call is intercepted; the tests then bui
 without blocking and check its page, its scene nodes and what its controls select against predictions.npz.
 """
 
+import signal
+import threading
 import urllib.request
 from pathlib import Path
 
@@ -16,9 +18,11 @@ viser = pytest.importorskip("viser", reason="the viewer extra (viser) is not ins
 import viser.transforms as vtf  # noqa: E402
 
 from ttsa3r_jax.app import cli  # noqa: E402
-from ttsa3r_jax.app import viewer as viewer_mod
 from ttsa3r_jax.app.cli import main  # noqa: E402
-from ttsa3r_jax.app.viewer import build_viewer, find_chromium, screenshot  # noqa: E402
+from ttsa3r_jax.app.viewer import gui as viewer_gui  # noqa: E402
+from ttsa3r_jax.app.viewer.gui import build_viewer  # noqa: E402
+from ttsa3r_jax.app.viewer.run_output import RunOutput, npz_arrays  # noqa: E402
+from ttsa3r_jax.app.viewer.screenshot import find_chromium, screenshot  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 TINY = HERE / "fixtures" / "tiny_dpt.pth"
@@ -84,8 +88,6 @@ def _sorted_rows(a):
 
 
 def _expected_points(pred, run_dir, source, thr, frames):
-    from ttsa3r_jax.app.viewer import RunOutput
-
     run = RunOutput.open(run_dir)
     pts, cols = [], []
     for i in frames:
@@ -167,9 +169,9 @@ def test_frame_slider_modes_and_frusta(view, pred, run_dir):
     want, _ = _expected_points(pred, run_dir, "self view + pose", thr, [1])
     np.testing.assert_array_equal(_sorted_rows(view.points.points), _sorted_rows(want))
     assert [f.color for f in view.frusta] == [
-        viewer_mod._CAMERA_COLOUR,
-        viewer_mod._CURRENT_COLOUR,
-        viewer_mod._CAMERA_COLOUR,
+        viewer_gui.CAMERA_COLOUR,
+        viewer_gui.CURRENT_COLOUR,
+        viewer_gui.CAMERA_COLOUR,
     ]
     view.gui["show"].value = "frames up to current"
     want, _ = _expected_points(pred, run_dir, "self view + pose", thr, [0, 1])
@@ -199,7 +201,7 @@ def test_play_advances_frames(view):
 
 
 def test_predictions_are_memory_mapped_unchanged(run_dir, pred):
-    arrays = viewer_mod._npz_arrays(run_dir / "predictions.npz")
+    arrays = npz_arrays(run_dir / "predictions.npz")
     assert sorted(arrays) == sorted(pred)
     for key, value in pred.items():
         assert isinstance(arrays[key], np.memmap), key
@@ -226,19 +228,19 @@ def test_run_without_the_world_frame_head_offers_only_self_view(run_dir, pred, t
 def test_view_command_prints_the_url_serves_and_stops(run_dir, capsys, monkeypatch):
     """``ttsa3r view DIR --port 0``: prints the URL, serves the page until Ctrl-C, then stops the server."""
     built, pages = [], []
-    real_build = viewer_mod.build_viewer
+    real_build = viewer_gui.build_viewer
+
+    def user():  # loads the page, then presses Ctrl-C (SIGINT to the main thread, which serves)
+        with urllib.request.urlopen(built[0].url, timeout=30) as r:
+            pages.append(r.status)
+        signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
 
     def build(*args, **kwargs):
         built.append(real_build(*args, **kwargs))
+        threading.Thread(target=user, daemon=True).start()
         return built[-1]
 
-    def block():  # stands for the user: load the page, then press Ctrl-C
-        with urllib.request.urlopen(built[0].url, timeout=30) as r:
-            pages.append(r.status)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(viewer_mod, "build_viewer", build)
-    monkeypatch.setattr(viewer_mod, "_block", block)
+    monkeypatch.setattr(viewer_gui, "build_viewer", build)
     assert main(["view", str(run_dir), "--port", "0"]) == 0
     out = capsys.readouterr().out
     assert pages == [200] and built[0].url in out and f"({T} frames)" in out
@@ -275,7 +277,7 @@ def test_view_rejects_a_run_output_with_missing_predictions(run_dir, tmp_path, c
 
 
 def test_run_view_without_viser_fails_before_running(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(viewer_mod, "viser_missing", lambda: "the viewer needs viser (test)")
+    monkeypatch.setattr(viewer_gui, "viser_missing", lambda: "the viewer needs viser (test)")
     out = tmp_path / "out"
     rc = main(
         [str(a) for a in ("run", EXAMPLES, "--checkpoint", TINY, "--out", out, "--size", 64, "--quiet", "--view")]
@@ -458,7 +460,7 @@ def test_render_from_this_viewpoint_queries_the_saved_state(run_dir, pred, tmp_p
         assert got["depth"].shape == (1, h, w)
     finally:
         v.close()
-    from ttsa3r_jax.app.viewer import NovelViews
+    from ttsa3r_jax.app.viewer.queries import NovelViews
     from ttsa3r_jax.errors import UserError
 
     with pytest.raises(UserError, match="no saved state"):

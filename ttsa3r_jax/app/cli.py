@@ -159,6 +159,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_view(sub)
     _add_query(sub)
+    from .live.cli import add_live_parser  # ttsa3r live: cameras, streams, growing folders (app/live/)
+
+    add_live_parser(sub)
     from .batch import add_batch_parser  # ttsa3r batch: many inputs, device-sized batches (app/batch.py)
 
     add_batch_parser(sub)
@@ -242,13 +245,20 @@ def _cmd_convert(args) -> int:
 
 
 def _cmd_run(args) -> int:
+    from .live.cli import live_viewable, run_with_live_viewer
     from .run_job import run_job
 
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     finalize, view = _viewer_hooks(args, log)  # extras and the .rrd path are checked before anything runs
+    options = run_options(args)
     if getattr(args, "global_align", False):
-        from .ga_job import run_ga_job as run_job  # same outputs, from the globally aligned result
-    result = run_job(args.input, args.checkpoint, args.out, run_options(args), log=log, finalize=finalize)
+        from .ga_job import run_ga_job  # same outputs, from the globally aligned result
+
+        result = run_ga_job(args.input, args.checkpoint, args.out, options, log=log, finalize=finalize)
+    elif view is not None and live_viewable(args.input, options.validate()):  # the viewer opens before chunk 1
+        result = run_with_live_viewer(args, options, log, finalize)
+    else:
+        result = run_job(args.input, args.checkpoint, args.out, options, log=log, finalize=finalize)
     if not args.quiet:
         print(
             f"{result.num_frames} frames at {result.frame_size[1]}x{result.frame_size[0]} (WxH), "
@@ -379,20 +389,21 @@ def _add_view(sub) -> None:
 
 
 def _serve_viewer(out_dir, port: int, max_points: int = 1_000_000, checkpoint=None) -> None:
-    from .viewer import serve
+    from .viewer.gui import serve
 
     serve(out_dir, port=port, max_points=max_points, checkpoint=checkpoint, log=lambda msg: print(msg, flush=True))
 
 
 def _cmd_view(args) -> int:
-    from .viewer import RunOutput, viser_missing
+    from .viewer.gui import viser_missing
+    from .viewer.run_output import RunOutput
 
     RunOutput.open(args.out_dir)  # a clear error for a directory that is not a run output, before the extra
     missing = viser_missing()
     if missing:
         _fail(missing)
     if args.checkpoint is not None:
-        from .viewer import NovelViews
+        from .viewer.queries import NovelViews
 
         NovelViews(args.out_dir, args.checkpoint)  # a run without a saved state: one clear error, before serving
     _serve_viewer(args.out_dir, args.port, args.max_points, args.checkpoint)
@@ -403,7 +414,7 @@ def _viewer_hooks(args, log):
     """(finalize, view) for run_job from --rerun / --view, after checking the extras and the .rrd path."""
     finalize = view = None
     if getattr(args, "view", False):
-        from .viewer import viser_missing
+        from .viewer.gui import viser_missing
 
         missing = viser_missing()
         if missing:

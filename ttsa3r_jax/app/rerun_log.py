@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UserError
-from .viewer import RunOutput
+from .viewer.run_output import RunOutput
 
-__all__ = ["write_recording", "rerun_missing", "check_rrd_path", "ENTITIES", "TIMELINE"]
+__all__ = ["write_recording", "log_frame", "rerun_missing", "check_rrd_path", "ENTITIES", "TIMELINE"]
 
 TIMELINE = "frame"
 #: the entities logged on every frame
@@ -107,27 +107,64 @@ def write_recording(
 
 
 def _log_run(rec, rr, run: RunOutput, thr: float, step: int) -> None:
-    h, w = run.height, run.width
     a = run.arrays
     rec.log("world", rr.ViewCoordinates.RDF, static=True)
     centres = run.cam_to_world[:, :3, 3].astype(np.float32)
     for i in range(run.num_frames):
-        rec.set_time(TIMELINE, sequence=i)
-        c2w = run.cam_to_world[i]
         image = run.image(i)
-        pts = run.world_points(i, "pts3d_in_self_view", step).reshape(-1, 3)
-        conf_s = np.asarray(a["conf_self"][i, ::step, ::step], np.float32).reshape(-1)
-        keep = (conf_s >= thr) & np.all(np.isfinite(pts), axis=1)
-        rec.log("world/trajectory", rr.LineStrips3D([centres[: i + 1]], colors=[(230, 120, 20)]))
-        rec.log("world/points", rr.Points3D(pts[keep], colors=image[::step, ::step].reshape(-1, 3)[keep]))
-        rec.log("world/camera", rr.Transform3D(translation=c2w[:3, 3], mat3x3=c2w[:3, :3]))
-        rec.log(
-            "world/camera/image",
-            rr.Pinhole(image_from_camera=run.intrinsics[i], resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF),
-        )
-        rec.log("world/camera/image/rgb", rr.Image(image))
         depth = np.asarray(a["depth"][i] if "depth" in a else a["pts3d_in_self_view"][i, ..., 2], np.float32)
-        rec.log("world/camera/image/depth", rr.DepthImage(depth, meter=1.0))
-        rec.log("world/camera/image/confidence", rr.Image(np.asarray(a["conf_self"][i], np.float32)))
-        if "update_rate" in a:
-            rec.log("metrics/mean_update_rate", rr.Scalars(float(np.mean(a["update_rate"][i]))))
+        log_frame(
+            rec,
+            rr,
+            i,
+            cam_to_world=run.cam_to_world[i],
+            intrinsics=run.intrinsics[i],
+            image=image,
+            points=run.world_points(i, "pts3d_in_self_view", step),
+            conf_self=np.asarray(a["conf_self"][i], np.float32),
+            depth=depth,
+            update_rate=np.asarray(a["update_rate"][i]) if "update_rate" in a else None,
+            centres=centres[: i + 1],
+            conf_threshold=thr,
+            stride=step,
+        )
+
+
+def log_frame(
+    rec,
+    rr,
+    i: int,
+    *,
+    cam_to_world,
+    intrinsics,
+    image,
+    points,
+    conf_self,
+    depth,
+    update_rate,
+    centres,
+    conf_threshold: float,
+    stride: int,
+) -> None:
+    """Log frame ``i`` (the :data:`ENTITIES`) to the recording stream ``rec``: ``points`` (h', w', 3) its world
+    points at pixel stride ``stride``, ``image`` (H, W, 3) uint8, ``conf_self``/``depth`` (H, W), ``centres`` the
+    camera centres up to this frame. The .rrd recording and the live stream (``ttsa3r live --rerun-*``) both log
+    through here, so they hold the same entities."""
+    h, w = depth.shape
+    c2w = np.asarray(cam_to_world, np.float64)
+    rec.set_time(TIMELINE, sequence=int(i))
+    pts = np.asarray(points, np.float32).reshape(-1, 3)
+    conf_s = np.asarray(conf_self[::stride, ::stride], np.float32).reshape(-1)
+    keep = (conf_s >= conf_threshold) & np.all(np.isfinite(pts), axis=1)
+    rec.log("world/trajectory", rr.LineStrips3D([np.asarray(centres, np.float32)], colors=[(230, 120, 20)]))
+    rec.log("world/points", rr.Points3D(pts[keep], colors=image[::stride, ::stride].reshape(-1, 3)[keep]))
+    rec.log("world/camera", rr.Transform3D(translation=c2w[:3, 3], mat3x3=c2w[:3, :3]))
+    rec.log(
+        "world/camera/image",
+        rr.Pinhole(image_from_camera=intrinsics, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF),
+    )
+    rec.log("world/camera/image/rgb", rr.Image(image))
+    rec.log("world/camera/image/depth", rr.DepthImage(np.asarray(depth, np.float32), meter=1.0))
+    rec.log("world/camera/image/confidence", rr.Image(np.asarray(conf_self, np.float32)))
+    if update_rate is not None:
+        rec.log("metrics/mean_update_rate", rr.Scalars(float(np.mean(update_rate))))

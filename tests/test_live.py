@@ -1,0 +1,346 @@
+"""``ttsa3r live``: fake live sources (a video played at its fps, a folder a thread fills, an HTTP MJPEG stream on
+127.0.0.1 read through OpenCV) give the run folder ``ttsa3r run`` writes on the same frames; Ctrl-C mid-stream
+leaves the complete folder of the frames seen, a second Ctrl-C nothing; the live viewer's client sees frusta and
+points grow chunk by chunk within the point budget.
+
+Frames are 64x48 (the tiny checkpoint at --size 64 keeps them as they are: no resize, no crop), so the frames a
+live run recorded (its images/) are exactly the model's inputs.
+"""
+
+from __future__ import annotations
+
+import http.server
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from helpers import FIXTURES
+from run_folders import folder_digest
+
+from ttsa3r_jax.app.cli import main
+from ttsa3r_jax.app.run_writer import is_run_output
+
+TINY = FIXTURES / "tiny_dpt.pth"
+EXAMPLES = Path(__file__).resolve().parent.parent / "ttsa3r_jax" / "examples"
+N = 6
+COMMON = ["--checkpoint", str(TINY), "--size", "64", "--no-glb", "--no-previews", "--quiet"]
+#: run_info fields of a live run that a 'ttsa3r run' folder has not, or has other values of
+LIVE_INFO = ("live", "command", "input_description", "input", "input_kind", "source_fps")
+
+
+def _frames(n: int = N) -> list[np.ndarray]:
+    """n BGR frames of 64x48 (example photos)."""
+    files = sorted(EXAMPLES.glob("*.jpg"))
+    return [
+        cv2.resize(cv2.imread(str(files[i % len(files)])), (64, 48), interpolation=cv2.INTER_AREA) for i in range(n)
+    ]
+
+
+def _same_run(live_dir: Path, run_dir: Path, ignore_npz=()) -> None:
+    """Every file equal, digest for digest; run_info equal but for the live fields (and the measured ones)."""
+    a, b = folder_digest(live_dir), folder_digest(run_dir)
+    differ = sorted(
+        k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in ("run_info.json", "predictions.npz")
+    )
+    assert not differ, differ
+    la, lb = (json.loads((d / "run_info.json").read_text()) for d in (live_dir, run_dir))
+    drop = ("timing", "created_unix", "source_frames") + LIVE_INFO
+    assert {k: v for k, v in la.items() if k not in drop} == {k: v for k, v in lb.items() if k not in drop}
+    with np.load(live_dir / "predictions.npz") as za, np.load(run_dir / "predictions.npz") as zb:
+        assert za.files == zb.files
+        for k in za.files:
+            if k not in ignore_npz:
+                np.testing.assert_array_equal(za[k], zb[k], err_msg=k)
+
+
+def _live_info(out: Path) -> dict:
+    return json.loads((out / "run_info.json").read_text())["live"]
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# fake live sources against ttsa3r run
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def test_video_played_at_its_fps_equals_run(tmp_path):
+    fps = 20.0
+    video = tmp_path / "clip.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), fps, (64, 48))
+    for f in _frames():
+        w.write(f)
+    w.release()
+    live, run = tmp_path / "live", tmp_path / "run"
+    assert main(["live", str(video), "--out", str(live), "--keep-all", "--chunk-size", "4", *COMMON]) == 0
+    assert main(["run", str(video), "--out", str(run), *COMMON]) == 0
+    info = _live_info(live)
+    assert info["ended"] == "end of file" and info["frames_read"] == N and info["frames_dropped"] == 0
+    assert info["source_fps_measured"] <= fps * 1.25  # played at its frame rate, not as fast as it decodes
+    assert info["capture_to_display_latency_s"]["count"] == N
+    _same_run(live, run)
+
+
+def test_folder_filled_by_a_thread_followed(tmp_path):
+    folder, live, run = tmp_path / "incoming", tmp_path / "live", tmp_path / "run"
+    folder.mkdir()
+
+    def fill():
+        for i, f in enumerate(_frames()):
+            time.sleep(0.15)
+            tmp = folder / f"frame_{i:03d}.part"  # written whole, then renamed into the watched name
+            cv2.imwrite(str(tmp) + ".png", f)
+            os.replace(str(tmp) + ".png", folder / f"frame_{i:03d}.png")
+
+    filler = threading.Thread(target=fill)
+    filler.start()
+    args = ["live", str(folder), "--follow", "--max-frames", str(N), "--keep-all", "--out", str(live), *COMMON]
+    try:
+        assert main(args) == 0
+    finally:
+        filler.join()
+    info = _live_info(live)
+    assert info["ended"] == "max_frames" and info["frames_dropped"] == 0
+    assert main(["run", str(folder), "--out", str(run), *COMMON]) == 0
+    _same_run(live, run)
+
+
+class _MJPEG(http.server.BaseHTTPRequestHandler):
+    frames: list[bytes] = []
+    fps = 20.0
+
+    def do_GET(self):  # noqa: N802
+        self.send_response(200)
+        self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
+        self.end_headers()
+        for jpg in self.frames:
+            self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\n")
+            self.wfile.write(f"Content-Length: {len(jpg)}\r\n\r\n".encode() + jpg + b"\r\n")
+            self.wfile.flush()
+            time.sleep(1.0 / self.fps)
+
+    def log_message(self, *args):
+        pass
+
+
+def test_http_mjpeg_stream_read_through_opencv(tmp_path):
+    _MJPEG.frames = [cv2.imencode(".jpg", f, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes() for f in _frames()]
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _MJPEG)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_address[1]}/stream.mjpg"
+    live, run = tmp_path / "live", tmp_path / "run"
+    try:
+        assert main(["live", url, "--out", str(live), "--keep-all", *COMMON]) == 0
+    finally:
+        server.shutdown()
+    info = _live_info(live)
+    assert info["source_kind"] == "stream" and info["ended"] == "stream ended"
+    assert info["frames_read"] == N and info["frames_dropped"] == 0
+    # the same frames through ttsa3r run: those the stream delivered, as the live run recorded them
+    assert main(["run", str(live / "images"), "--out", str(run), *COMMON]) == 0
+    _same_run(live, run, ignore_npz=("source_index", "timestamp"))
+
+
+def test_newest_frames_win_when_the_model_is_slower(tmp_path):
+    """A video played at 200 fps outruns the model: frames are dropped and counted, the written ones are the
+    newest of each wait, in order, and their predictions are those of ttsa3r run on exactly those frames."""
+    video = tmp_path / "fast.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 200.0, (64, 48))
+    for f in _frames(60):
+        w.write(f)
+    w.release()
+    live = tmp_path / "live"
+    assert main(["live", str(video), "--out", str(live), "--chunk-size", "2", *COMMON]) == 0
+    info, got = _live_info(live), json.loads((live / "run_info.json").read_text())
+    with np.load(live / "predictions.npz") as z:
+        idx = z["source_index"]
+    assert info["frames_read"] == 60 and info["frames_dropped"] > 0
+    assert len(idx) + info["frames_dropped"] + info["frames_unprocessed"] == 60
+    assert got["frames"] == len(idx) and np.all(np.diff(idx) > 0)
+
+
+def test_unopenable_source_and_live_only_options_fail_cleanly(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["live", "rtsp://127.0.0.1:1/none", "--out", str(out), *COMMON]) == 2
+    assert "cannot open stream" in capsys.readouterr().err
+    assert main(["live", str(tmp_path / "missing.mp4"), "--out", str(out), *COMMON]) == 2
+    assert "live source not found" in capsys.readouterr().err
+    assert main(["live", str(tmp_path), "--revisit", "2", "--out", str(out), *COMMON]) == 2
+    assert "seen once" in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.glob(".out.partial-*"))
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Ctrl-C
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def _start_cli(folder: Path, out: Path) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "ttsa3r_jax", "live", str(folder), "--follow", "--out", str(out), "--chunk-size", "2"]
+    cmd += [a for a in COMMON if a != "--quiet"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+
+
+def _wait_for(proc: subprocess.Popen, text: str, timeout: float = 240) -> list[str]:
+    lines, start = [], time.monotonic()
+    while time.monotonic() - start < timeout:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        lines.append(line)
+        if text in line:
+            return lines
+    raise AssertionError(f"no {text!r} in: {''.join(lines)}")
+
+
+@pytest.mark.slow  # two CLI processes, each loading jax and compiling (~30-60 s)
+def test_sigint_mid_stream_writes_the_frames_seen_and_a_second_aborts(tmp_path):
+    folder = tmp_path / "incoming"
+    folder.mkdir()
+    for i, f in enumerate(_frames(4)):
+        cv2.imwrite(str(folder / f"frame_{i:03d}.png"), f)
+    out = tmp_path / "out"
+    proc = _start_cli(folder, out)
+    _wait_for(proc, "frames ")  # a chunk is written; the folder is followed, so the stream never ends alone
+    proc.send_signal(signal.SIGINT)
+    rest = proc.communicate(timeout=240)[1]
+    assert proc.returncode == 0, rest
+    info = json.loads((out / "run_info.json").read_text())
+    assert is_run_output(out) and info["live"]["ended"] == "interrupted"
+    assert info["frames"] == 4 == len(list((out / "images").iterdir()))
+    with np.load(out / "predictions.npz") as z:
+        assert len(z["depth"]) == 4
+
+    out2 = tmp_path / "out2"
+    proc = _start_cli(folder, out2)
+    _wait_for(proc, "frames ")
+    proc.send_signal(signal.SIGINT)
+    _wait_for(proc, "stopping")  # the first Ctrl-C is being handled: the folder is being written
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=240)
+    assert proc.returncode == 130
+    assert not out2.exists() and not list(tmp_path.glob(".out2.partial-*"))
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# the live viewer
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+class _ViserClient:
+    """A websocket client of a viser server that decodes what it is sent: the scene nodes created (name -> message
+    type) and each point cloud's number of points."""
+
+    def __init__(self, url: str):
+        import msgspec
+        import viser
+        import websockets.sync.client
+        import zstandard
+
+        self.nodes: dict[str, str] = {}
+        self.points: dict[str, int] = {}
+        self.removed: set[str] = set()
+        self._lock = threading.Lock()
+        self._ws = websockets.sync.client.connect(
+            url.replace("http://", "ws://"), subprotocols=[f"viser-v{viser.__version__}"], max_size=None
+        )
+        self._msgpack, self._zstd = msgspec.msgpack, zstandard.ZstdDecompressor()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        try:
+            for raw in self._ws:
+                size, csize = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+                body = self._msgpack.decode(self._zstd.decompress(raw[16 : 16 + csize], max_output_size=size))
+                lengths = body.get("binaryBufferLengths", ())
+                for m in body["messages"]:
+                    kind, name = m.get("type", ""), m.get("name")
+                    with self._lock:
+                        if kind == "RemoveSceneNodeMessage":
+                            self.removed.add(name)
+                            self.nodes.pop(name, None)
+                        elif kind.endswith("Message") and isinstance(name, str) and name.startswith("/live/"):
+                            self.nodes[name] = kind
+                            self.removed.discard(name)
+                        if kind == "PointCloudMessage" or (kind == "SceneNodeUpdateMessage" and "points" in str(m)):
+                            pts = (m.get("props") or m.get("updates") or {}).get("points")
+                            if isinstance(pts, dict) and "__binary_index" in pts:
+                                self.points[name] = lengths[pts["__binary_index"]] // 12
+        except Exception:
+            pass
+
+    def snapshot(self) -> tuple[dict, dict]:
+        with self._lock:
+            return dict(self.nodes), dict(self.points)
+
+    def close(self) -> None:
+        self._ws.close()
+
+
+def test_viewer_client_sees_frusta_and_points_grow_chunk_by_chunk(tmp_path):
+    pytest.importorskip("viser", reason="the viewer extra (viser) is not installed")
+    from ttsa3r_jax.app.live.session import Controls, LiveOptions, live_job
+    from ttsa3r_jax.app.live.viewer import LiveViewer
+    from ttsa3r_jax.app.options import RunOptions
+
+    video = tmp_path / "clip.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (64, 48))
+    for f in _frames():
+        w.write(f)
+    w.release()
+    controls = Controls()
+    viewer = LiveViewer(controls, port=0, stride=1, conf_threshold=1.0, max_frusta=4)
+    small = LiveViewer(controls, port=0, stride=1, conf_threshold=1.0, max_points=2000)
+    client = _ViserClient(viewer.url)
+    seen, budget = [], []
+
+    class Watch:  # after each chunk: what the client has been sent
+        def add_chunk(self, pred, chunk, first):
+            last = f"/live/cameras/frame_{first + len(chunk) - 1:06d}"
+            deadline = time.monotonic() + 30
+            while last not in client.snapshot()[0] and time.monotonic() < deadline:
+                time.sleep(0.02)
+            nodes, points = client.snapshot()
+            seen.append(
+                (
+                    sorted(n for n, k in nodes.items() if k == "CameraFrustumMessage"),
+                    sum(v for n, v in points.items() if n in nodes),
+                    sum(1 for k in nodes.values() if k == "PointCloudMessage"),
+                )
+            )
+            budget.append(small.num_points)
+
+        def status(self, st):
+            pass
+
+    try:
+        opts = RunOptions(size=64, chunk_size=2, stride=1, glb=False, previews=False, progress=False)
+        live_job(
+            video,
+            TINY,
+            tmp_path / "out",
+            opts,
+            LiveOptions(keep_all=True),
+            log=lambda m: None,
+            sinks=(viewer, small, Watch()),
+            controls=controls,
+        )
+    finally:
+        client.close()
+        viewer.close()
+        small.close()
+    assert len(seen) == N // 2  # three chunks of two
+    frusta = [len(f) for f, _, _ in seen]
+    assert frusta == [2, 4, 4] or frusta == [2, 4, 3], frusta  # grows, then older frusta are thinned (max 4)
+    assert seen[-1][0][-1] == f"/live/cameras/frame_{N - 1:06d}"
+    assert [c for _, _, c in seen] == [1, 2, 3]  # one point-cloud node per chunk
+    assert seen[0][1] > 0 and seen[0][1] < seen[1][1] < seen[2][1]  # points grow
+    assert max(budget) <= 2000 and budget[-1] > 0  # the point budget holds (older chunks thinned)
