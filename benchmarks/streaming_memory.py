@@ -1,5 +1,5 @@
-"""Peak RSS of the streaming CLI (``ttsa3r run``) against the number of frames (issue 8, item 5: 64 frames within
-5 % of 8 frames).
+"""Peak RSS of the streaming CLI (``ttsa3r run``) against the number of frames (the target: 64 frames within 5 %
+of 8 frames).
 
     python benchmarks/streaming_memory.py                                    # tiny test model, 256x128, 8 and 64
     python benchmarks/streaming_memory.py --checkpoint ttsa3r_jax/examples/default_model/cut3r_small_synthetic.pth --size 128 --square

@@ -24,7 +24,7 @@ WORKERS = 2
 ADDRESS_SPACE = 6 << 30  # a worker with JAX imported and the tiny model traced maps ~1.8 GiB
 CASE_SECONDS = 20.0  # per case (typical: milliseconds; a trace of a new tiny config: seconds)
 # RSS high-water mark above the case's starting RSS: converting the tiny model itself peaks at ~235 MiB (its
-# overlapping pooled views expand 7 MB of records into 230 MB of parameters); the bombs of the issue were GiBs.
+# overlapping pooled views expand 7 MB of records into 230 MB of parameters); the bombs ask for GiBs (2**31 bytes).
 CASE_PEAK = 512 << 20
 CLEAR = ("checkpoint_error", "config_error", "conversion_error")
 CLI_CASES = ("stride_amplification", "container_bombs", "config_bombs")

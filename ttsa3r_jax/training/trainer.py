@@ -78,7 +78,7 @@ def model_preset(name: str) -> ModelConfig:
             ray_enc_depth=0,
             img_size=(128, 128),
         )
-    elif name == "base":  # the size the issue suggested (42.7 M parameters; too big to bundle)
+    elif name == "base":  # a mid-size model (42.7 M parameters; too big to bundle)
         cfg = ModelConfig(
             **common,
             enc_embed_dim=256,
