@@ -39,7 +39,6 @@ import os
 import shutil
 import tempfile
 import time
-import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -51,9 +50,11 @@ from ..model.config import config_to_string
 from ..provenance import checkpoint_sha256, device_info, software_versions
 from . import (
     exports,
+    scale,
     summary_plot,  # looked up at call time (tests wrap plot_summary)
 )
-from .options import RunOptions
+from .options import RunOptions, recorded_options
+from .run_buffers import NpzStream, PointSample, PointsKept
 
 __all__ = [
     "RunWriter",
@@ -197,110 +198,6 @@ def write_staged(out: Path, write: Callable[[Path], object], finalize=None):
 
 
 # ---------------------------------------------------------------------------------------------------------------------
-# bounded-memory accumulators
-# ---------------------------------------------------------------------------------------------------------------------
-
-
-class _NpzStream:
-    """Append per-frame arrays key by key to raw files; :meth:`write` assembles an uncompressed ``.npz``
-    (standard ``np.load`` format, the bytes ``np.savez`` writes) by streaming those files, so the arrays are never
-    all in memory."""
-
-    def __init__(self, folder: Path):
-        self.folder = folder
-        folder.mkdir()
-        self.meta: dict[str, tuple[np.dtype, tuple, int]] = {}
-
-    def append(self, key: str, array) -> None:
-        a = np.ascontiguousarray(array)
-        if key not in self.meta:
-            self.meta[key] = (a.dtype, a.shape[1:], 0)
-        dtype, tail, n = self.meta[key]
-        if a.dtype != dtype or a.shape[1:] != tail:
-            raise RuntimeError(f"prediction {key!r} changed from {dtype}{tail} to {a.dtype}{a.shape[1:]}")
-        with open(self.folder / f"{key}.raw", "ab") as f:
-            f.write(a.tobytes())
-        self.meta[key] = (dtype, tail, n + a.shape[0])
-
-    def memmap(self, key: str) -> np.ndarray:
-        dtype, tail, n = self.meta[key]
-        return np.memmap(self.folder / f"{key}.raw", dtype=dtype, mode="r", shape=(n,) + tail)
-
-    def write(self, path: Path) -> None:
-        with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
-            for key, (dtype, tail, n) in self.meta.items():
-                with zf.open(f"{key}.npy", "w", force_zip64=True) as dst:
-                    header = {
-                        "descr": np.lib.format.dtype_to_descr(dtype),
-                        "fortran_order": False,
-                        "shape": (n,) + tail,
-                    }
-                    np.lib.format.write_array_header_1_0(dst, header)
-                    with open(self.folder / f"{key}.raw", "rb") as src:
-                        shutil.copyfileobj(src, dst, 16 << 20)
-
-    def remove(self) -> None:
-        shutil.rmtree(self.folder, ignore_errors=True)
-
-
-class _PointSample:
-    """Uniform sample without replacement of at most ``cap`` points from a stream (each point gets a random key;
-    the ``cap`` smallest keys are kept), pruned whenever the buffer exceeds twice the cap."""
-
-    def __init__(self, cap: int, seed: int):
-        self.cap = cap
-        self.rng = np.random.default_rng(seed)
-        self.parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        self.count = 0
-        self.seen = 0
-
-    def add(self, pts: np.ndarray, col: np.ndarray) -> None:
-        if not len(pts):
-            return
-        self.parts.append((pts, col, self.rng.random(len(pts))))
-        self.count += len(pts)
-        self.seen += len(pts)
-        if self.count > 2 * self.cap:
-            self._prune()
-
-    def _prune(self) -> None:
-        pts, col, keys = (np.concatenate(x) for x in zip(*self.parts))
-        if len(keys) > self.cap:
-            keep = np.sort(np.argpartition(keys, self.cap - 1)[: self.cap])
-            pts, col, keys = pts[keep], col[keep], keys[keep]
-        self.parts, self.count = [(pts, col, keys)], len(keys)
-
-    def result(self) -> tuple[np.ndarray, np.ndarray]:
-        if not self.parts:
-            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
-        self._prune()
-        return self.parts[0][0], self.parts[0][1]
-
-
-class _PointsKept:
-    """Every point added, subsampled once at the end to at most ``cap`` (a sorted uniform choice): the cloud of a
-    result that arrives whole (global alignment)."""
-
-    def __init__(self, cap: int, seed: int):
-        self.cap, self.seed = cap, seed
-        self.parts: list[tuple[np.ndarray, np.ndarray]] = []
-        self.seen = 0
-
-    def add(self, pts: np.ndarray, col: np.ndarray) -> None:
-        self.parts.append((pts, col))
-        self.seen += len(pts)
-
-    def result(self) -> tuple[np.ndarray, np.ndarray]:
-        if not self.parts:
-            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
-        pts, col = self.parts[0] if len(self.parts) == 1 else (np.concatenate(x) for x in zip(*self.parts))
-        if len(pts) > self.cap:
-            keep = np.sort(np.random.default_rng(self.seed).choice(len(pts), self.cap, replace=False))
-            pts, col = pts[keep], col[keep]
-        return pts, col
-
-
-# ---------------------------------------------------------------------------------------------------------------------
 # helpers
 # ---------------------------------------------------------------------------------------------------------------------
 
@@ -362,7 +259,7 @@ def run_provenance(source, model, checkpoint, opts: RunOptions) -> dict:
         "checkpoint": os.path.abspath(os.fspath(checkpoint)),
         "checkpoint_sha256": checkpoint_sha256(checkpoint),
         "model_config": _model_config_string(model),
-        "options": dataclasses.asdict(opts),
+        "options": recorded_options(opts),
     }
 
 
@@ -427,11 +324,12 @@ class RunWriter:
             ["depth", "images"]
             + (["depth_preview", "conf_preview"] if options.previews else [])
             + (["cameras"] if options.save_cameras else [])
+            + (["depth_source"] if options.source_resolution else [])
         )
         for name in folders:
             (self.path / name).mkdir()
-        self._arrays = _NpzStream(self.path / ".arrays")
-        self._cloud = (_PointSample if cloud == "posed" else _PointsKept)(options.max_points, options.seed)
+        self._arrays = NpzStream(self.path / ".arrays")
+        self._cloud = (PointSample if cloud == "posed" else PointsKept)(options.max_points, options.seed)
         self.stats: list[FrameStats] = []
         self._thumbs_rgb: list = []
         self._thumbs_depth: list = []
@@ -442,6 +340,7 @@ class RunWriter:
         self.replaced: list[int] = []
         self.num_frames = 0
         self.frame_size: tuple[int, int] | None = None
+        self.geometry = scale.OutputGeometry(options)  # --intrinsics alone, --source-resolution, metric scale
         self._closed = False
 
     # --- context manager ---------------------------------------------------------------------------------------
@@ -476,27 +375,29 @@ class RunWriter:
         self.frame_size = (h, w)
         k_exp, replaced = export_intrinsics(pred["focal"], pred["intrinsics"], h, w)
         c2w = pred["cam_to_world"].astype(np.float64)
+        c2w, k_exp, pts_self, sources = self.geometry.chunk(pred, frames, c2w, k_exp)
         for key, value in pred.items():
             self._arrays.append(key, value)
         self._arrays.append("source_index", frames.indices)
         self._arrays.append("timestamp", frames.timestamps)
         self._arrays.append("focal_replaced", replaced)
         if self.cloud_kind == "posed":
-            world = np.einsum("tij,thwj->thwi", c2w[:, :3, :3], pred["pts3d_in_self_view"]) + c2w[:, None, None, :3, 3]
+            world = np.einsum("tij,thwj->thwi", c2w[:, :3, :3], pts_self) + c2w[:, None, None, :3, 3]
             world, cloud_conf = world.astype(np.float32), pred["conf_self"]
         else:
             world, cloud_conf = pred["pts3d_in_other_view"], conf
-        pts, col = exports.fuse_point_cloud(
+        pts, col, pts_conf = exports.fuse_point_cloud(
             world,
             frames.rgb,
             cloud_conf,
             conf_threshold=opts.conf_threshold,
             stride=opts.stride,
             voxel_size=opts.voxel_size,
+            return_conf=True,
         )
-        self._cloud.add(pts, col)
+        self._cloud.add(pts, col, pts_conf)
         for j in range(n):
-            self._write_frame(self.num_frames + j, frames, j, pred, conf, c2w, k_exp)
+            self._write_frame(self.num_frames + j, frames, j, pred, conf, c2w, k_exp, sources)
             if replaced[j]:
                 self.replaced.append(self.num_frames + j)
         if opts.layout == "official":
@@ -516,20 +417,24 @@ class RunWriter:
         self.num_frames += n
         return n
 
-    def _write_frame(self, i: int, frames, j: int, pred: dict, conf, c2w, k_exp) -> None:
+    def _write_frame(self, i: int, frames, j: int, pred: dict, conf, c2w, k_exp, sources) -> None:
         """Frame ``i`` (row ``j`` of its chunk): depth PNG, image, previews, camera file, statistics, thumbnails."""
         opts, tmp = self.opts, self.path
         stem = frame_name(i)
         depth = masked_depth(pred["depth"][j])  # z <= 0: invalid
-        exports.write_depth_png16(tmp / "depth" / f"{stem}.png", pred["depth"][j], scale=DEPTH_PNG_SCALE)
-        _write_png_rgb(tmp / "images" / f"{stem}.png", frames.rgb[j])
+        self._write_depth(i, pred["depth"][j])
+        _write_png_rgb(tmp / "images" / f"{stem}.png", frames.rgb[j] if sources is None else sources[j])
         if opts.previews:
             exports.write_preview_png(tmp / "depth_preview" / f"{stem}.png", depth)
             exports.write_preview_png(tmp / "conf_preview" / f"{stem}.png", conf[j], cmap="viridis")
         if opts.save_cameras:
             with open(tmp / "cameras" / f"{stem}.npz", "wb") as f:
                 np.savez(
-                    f, cam_to_world=c2w[j], intrinsics=k_exp[j], focal=pred["focal"][j], source_index=frames.indices[j]
+                    f,
+                    cam_to_world=c2w[j],
+                    intrinsics=self.geometry.camera_files(k_exp[j], None)[0],
+                    focal=pred["focal"][j],
+                    source_index=frames.indices[j],
                 )
         finite = np.isfinite(depth)
         rate = pred.get("update_rate")
@@ -546,6 +451,11 @@ class RunWriter:
         )
         self._thumbs_rgb.append(thumbnail(frames.rgb[j]))
         self._thumbs_depth.append(thumbnail(depth.astype(np.float32)))
+
+    def _write_depth(self, i: int, depth) -> None:
+        """Frame ``i``'s depth PNG (and with --source-resolution its depth_source/ files)."""
+        exports.write_depth_png16(self.path / "depth" / f"{frame_name(i)}.png", depth, scale=DEPTH_PNG_SCALE)
+        self.geometry.write_source_depth(self.path, frame_name(i), depth, DEPTH_PNG_SCALE)
 
     # --- the end -----------------------------------------------------------------------------------------------
     def finish(self, model_seconds: float, timing: dict | None = None) -> RunResult:
@@ -587,7 +497,7 @@ class RunWriter:
             "frame_size_hw": list(self.frame_size),
             "source_frames": self.names,
             "depth_png_scale": DEPTH_PNG_SCALE,
-            "depth_png_note": self.depth_note,
+            "depth_png_note": self.depth_note if self.metric is None else self.depth_note + "; scaled to metres",
             "pointcloud": {
                 "points": int(len(points)),
                 "points_before_sampling": int(self._cloud.seen),
@@ -596,6 +506,8 @@ class RunWriter:
             },
             "focal_replaced_frames": self.replaced,
             **({"focal_note": _FOCAL_NOTE} if self.focal_note else {}),
+            **({"metric_scale": self.metric} if self.metric is not None else {}),
+            **self.geometry.finish(n),
             "timing": {"total_seconds": round(seconds, 3), **timing},
             "device": device_info(),
             "versions": software_versions(),
@@ -621,16 +533,35 @@ class RunWriter:
         c2w = np.concatenate(self._c2w)
         k_exp = np.concatenate(self._intrinsics)
         ts = np.concatenate(self._timestamps)
-        points, colors = self._cloud.result()
+        points, colors, conf = self._cloud.result()
         if self.cloud_kind == "posed" and opts.voxel_size is not None and len(points):
             n_pts = len(points)  # merge cells shared by points of different chunks
-            points, colors = exports.fuse_point_cloud(
+            points, colors, conf = exports.fuse_point_cloud(
                 points.reshape(1, n_pts, 1, 3),
                 colors.reshape(1, n_pts, 1, 3),
-                np.full((1, n_pts, 1), 2.0, np.float32),
-                conf_threshold=1.0,
+                conf.reshape(1, n_pts, 1),
+                conf_threshold=-np.inf,
                 voxel_size=opts.voxel_size,
+                return_conf=True,
             )
+        if opts.conf_percentile is not None and len(conf):  # the relative cut, over the cloud's points
+            keep = conf >= np.percentile(conf, opts.conf_percentile)
+            points, colors, conf = points[keep], colors[keep], conf[keep]
+        self.metric = scale.metric_scale(opts, c2w, self.names, ts)
+        if self.metric is not None:  # every length of the run times s
+            s = self.metric["scale"]
+            scale.scale_predictions(self._arrays, s)
+            c2w[:, :3, 3] *= s
+            points = (points * s).astype(np.float32)
+            for st in self.stats:
+                st.position, st.depth_min, st.depth_max = (
+                    tuple(v * s for v in st.position),
+                    st.depth_min * s,
+                    st.depth_max * s,
+                )
+            depth = self._arrays.memmap("depth")
+            scale.rescale_frame_files(tmp, s, depth, self._write_depth, opts.layout == "official", opts.save_cameras)
+            del depth
         self._arrays.write(tmp / "predictions.npz")
         update_rate = np.array(self._arrays.memmap("update_rate")) if "update_rate" in self._arrays.meta else None
         shown = {}
@@ -641,7 +572,19 @@ class RunWriter:
                 truth_depth=np.stack([thumbnail(masked_depth(d).astype(np.float32)) for d in gt["depth"]]),
             )
         self._arrays.remove()
-        write_scene_exports(tmp, c2w, k_exp, self.frame_size, ts, points, colors, glb=opts.glb)
+        k_cam, hw_cam = self.geometry.camera_files(k_exp, self.frame_size)
+        write_scene_exports(
+            tmp,
+            c2w,
+            k_cam,
+            hw_cam,
+            ts,
+            points,
+            colors,
+            glb=opts.glb,
+            confidence=conf if opts.ply_confidence else None,
+            colmap_binary=opts.layout == "colmap",
+        )
         summary_plot.plot_summary(
             tmp / "summary.png",
             c2w,
@@ -654,12 +597,17 @@ class RunWriter:
         return points, update_rate
 
 
-def write_scene_exports(tmp: Path, c2w, k_exp, hw, timestamps, points, colors, glb: bool) -> None:
-    """The camera and scene files of a run folder: TUM trajectory, COLMAP text, transforms.json, PLY, GLB."""
+def write_scene_exports(
+    tmp: Path, c2w, k_exp, hw, timestamps, points, colors, glb: bool, confidence=None, colmap_binary: bool = False
+) -> None:
+    """The camera and scene files of a run folder: TUM trajectory, COLMAP text, transforms.json, PLY (with
+    ``confidence``: its property), GLB, and with ``colmap_binary`` the binary model ``sparse/0/``."""
     image_names = [f"{frame_name(i)}.png" for i in range(len(c2w))]
     exports.write_tum(tmp / "trajectory_tum.txt", c2w, timestamps=timestamps)
     exports.write_colmap_text(tmp / "colmap", c2w, k_exp, hw, image_names, points=points, colors=colors)
     exports.write_transforms_json(tmp / "transforms.json", c2w, k_exp, hw, [f"images/{name}" for name in image_names])
-    exports.write_ply(tmp / "pointcloud.ply", points, colors)
+    exports.write_ply(tmp / "pointcloud.ply", points, colors, confidence=confidence)
+    if colmap_binary:
+        exports.write_colmap_binary(tmp / exports.SPARSE_DIR, c2w, k_exp, hw, image_names, points, colors)
     if glb:
         exports.write_glb(tmp / "scene.glb", points, colors, c2w, k_exp, hw)
