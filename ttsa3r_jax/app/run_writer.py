@@ -549,18 +549,9 @@ class RunWriter:
             points, colors, conf = points[keep], colors[keep], conf[keep]
         self.metric = scale.metric_scale(opts, c2w, self.names, ts)
         if self.metric is not None:  # every length of the run times s
-            s = self.metric["scale"]
-            scale.scale_predictions(self._arrays, s)
-            c2w[:, :3, 3] *= s
-            points = (points * s).astype(np.float32)
-            for st in self.stats:
-                st.position, st.depth_min, st.depth_max = (
-                    tuple(v * s for v in st.position),
-                    st.depth_min * s,
-                    st.depth_max * s,
-                )
-            depth = self._arrays.memmap("depth")
-            scale.rescale_frame_files(tmp, s, depth, self._write_depth, opts.layout == "official", opts.save_cameras)
+            points = scale.apply_scale(self.metric["scale"], self._arrays, c2w, points, self.stats)
+            depth, official = self._arrays.memmap("depth"), opts.layout == "official"
+            scale.rescale_frame_files(tmp, self.metric["scale"], depth, self._write_depth, official, opts.save_cameras)
             del depth
         self._arrays.write(tmp / "predictions.npz")
         update_rate = np.array(self._arrays.memmap("update_rate")) if "update_rate" in self._arrays.meta else None

@@ -27,6 +27,7 @@ __all__ = [
     "KnownIntrinsics",
     "metric_scale",
     "scale_predictions",
+    "apply_scale",
     "rescale_frame_files",
     "LENGTH_KEYS",
     "unproject",
@@ -165,6 +166,16 @@ def metric_scale(opts, c2w, names: list[str], timestamps) -> dict | None:
         "note": "every length written (depth, points, poses, PLY, COLMAP, predictions.npz) is multiplied by scale; "
         "out_to_trajectory maps the scaled world onto the trajectory's (None: centres on a line)",
     }
+
+
+def apply_scale(s: float, arrays, c2w, points, stats) -> np.ndarray:
+    """Scale by ``s`` the writer's raw prediction arrays (in place), its poses ``c2w`` (translations, in place), its
+    per-frame statistics; returns the scaled cloud ``points``."""
+    scale_predictions(arrays, s)
+    c2w[:, :3, 3] *= s
+    for st in stats:
+        st.position, st.depth_min, st.depth_max = tuple(v * s for v in st.position), st.depth_min * s, st.depth_max * s
+    return (np.asarray(points) * s).astype(np.float32)
 
 
 def scale_predictions(arrays, s: float) -> None:
