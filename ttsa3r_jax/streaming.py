@@ -42,6 +42,16 @@ def params_digest(params) -> str:
 
 STREAM_META_FIELDS = {"frame_size": list, "frames_seen": int, "settings": dict, "weights_digest": str}
 _MAX_META_BYTES = 16 << 20
+_MAX_COUNT = 10**12  # frames and passes of a stream
+
+
+def _unique_keys(pairs) -> dict:
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise ValueError(f"the key {k[:40]!r} appears twice in one object")
+        out[k] = v
+    return out
 
 
 def read_stream_meta(path) -> dict:
@@ -56,7 +66,7 @@ def read_stream_meta(path) -> dict:
         data = meta_file.read_bytes()[: _MAX_META_BYTES + 1]
         if len(data) > _MAX_META_BYTES:
             raise UserError(f"the saved stream {path} is damaged: stream.json is over {_MAX_META_BYTES >> 20} MiB")
-        meta = json.loads(data.decode("utf-8-sig"))
+        meta = json.loads(data.decode("utf-8-sig"), object_pairs_hook=_unique_keys)
     except (UnicodeDecodeError, ValueError, RecursionError) as err:
         if isinstance(err, UserError):
             raise
@@ -75,11 +85,14 @@ def read_stream_meta(path) -> dict:
     hw = meta["frame_size"]
     if len(hw) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and 0 < v < 100_000 for v in hw):
         raise UserError(f"the saved stream {path} is damaged: stream.json's frame_size {str(hw)[:80]} is not H, W")
-    if meta["frames_seen"] < 0:
-        raise UserError(f"the saved stream {path} is damaged: stream.json's frames_seen is negative")
+    if not 0 <= meta["frames_seen"] < _MAX_COUNT:
+        raise UserError(f"the saved stream {path} is damaged: stream.json's frames_seen is out of range")
     passes = meta.get("passes", {})
     if not isinstance(passes, dict) or any(
-        not isinstance(passes.get(k, 0), int) or isinstance(passes.get(k, 0), bool) for k in ("index", "start")
+        not isinstance(passes.get(k, 0), int)
+        or isinstance(passes.get(k, 0), bool)
+        or not 0 <= passes.get(k, 0) < _MAX_COUNT
+        for k in ("index", "start")
     ):
         raise UserError(f"the saved stream {path} is damaged: stream.json's 'passes' is not an object of integers")
     if not (path / "state").is_dir():

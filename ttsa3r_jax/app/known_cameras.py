@@ -78,12 +78,12 @@ _OTHER_MODELS = {
 # nerfstudio camera_model values read as a pinhole camera (distortion ignored)
 _NERFSTUDIO_PERSPECTIVE = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "PERSPECTIVE")
 
-_FLOAT = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
-_INT = re.compile(r"[+-]?\d+")
+_FLOAT = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")  # ASCII digits only
+_INT = re.compile(r"[+-]?[0-9]+")
 _SPACE = " \t\v\f\r"  # what COLMAP's StringTrim and stream extraction treat as blanks (the C locale's isspace)
 _SPLIT = re.compile(r"[ \t\v\f\r]+")
 _CONTROL = re.compile(r"[\x00-\x08\x0e-\x1f\x7f]")  # in a text file: binary data (tab, newlines, \v \f allowed)
-_EXPORT_NAME = re.compile(r"(?:.*/)?frame_(\d{5,})\.png")  # a ttsa3r run's own frames (run_writer.frame_name)
+_EXPORT_NAME = re.compile(r"(?:.*/)?frame_([0-9]{5,9})\.png")  # a ttsa3r run's own frames (run_writer.frame_name)
 
 
 class KnownCameras:

@@ -18,7 +18,6 @@ Output layout (``QDIR/``, written into a hidden sibling and renamed when complet
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -28,45 +27,84 @@ import numpy as np
 from ..errors import UserError
 from ..geometry import ray_map
 from ..provenance import load_model_cached
-from ..streaming import Reconstructor
+from ..streaming import Reconstructor, read_stream_meta
 from . import exports
 from . import known_cameras as kc
 from .run_job import CAMERAS_NAME, DEPTH_PNG_SCALE, STATE_DIR, check_output_dir, write_staged
 
-__all__ = ["query_job", "load_run_state", "query_rays"]
+__all__ = ["query_job", "load_run_state", "query_rays", "read_cameras_meta"]
 
 
 def load_run_state(run_dir, model):
     """The ``Reconstructor`` of a run folder, restored from ``DIR/state/`` with the run's settings, and its
-    ``cameras.json``. A missing state, or one made with other weights or settings, is one clear error."""
+    ``cameras.json`` (checked: :func:`read_cameras_meta`). A missing or damaged state (a file deleted, truncated or
+    garbled, a JSON that is not JSON or lacks a field), or one made with other weights or settings, is one
+    :class:`UserError` naming the folder, raised before anything is written."""
 
     state_dir = Path(run_dir) / STATE_DIR
     meta_file, cams_file = state_dir / "stream.json", state_dir / CAMERAS_NAME
-    if not meta_file.is_file() or not cams_file.is_file():
+    if not state_dir.is_dir() or not meta_file.is_file() and not cams_file.is_file():
         raise UserError(
             f"{run_dir} holds no saved state ({state_dir}/stream.json and {CAMERAS_NAME}); "
             "reconstruct with 'ttsa3r run' (it saves the state unless --no-state)"
         )
-    settings = json.loads(meta_file.read_text()).get("settings", {})
+    for f in (meta_file, cams_file):
+        if not f.is_file():
+            raise UserError(f"the saved state {state_dir} is damaged: no {f.name}")
+    cams_meta = read_cameras_meta(cams_file)
+    stream = read_stream_meta(state_dir)  # a damaged stream.json or state/: one error naming it
+    settings = stream["settings"]
+    if cams_meta["frame_size"] != stream["frame_size"]:
+        raise UserError(f"the saved state {state_dir} is damaged: {CAMERAS_NAME} and stream.json differ in frame_size")
+    kwargs = {k: v for k, v in settings.items() if k not in _NOT_RUN_SETTINGS}
     try:
-        rec = Reconstructor(
-            model,
-            settings["update"],
-            tau=settings["tau"],
-            fusion=settings["fusion"],
-            abs_after_mean=settings["abs_after_mean"],
-            reset_every=settings["reset_every"],
-            resets=settings.get("resets"),
-            reset_pose=settings["reset_pose"],
-            pose_chaining=settings["pose_chaining"],
-            return_states=settings["return_states"],
-            outputs=settings["outputs"],
-            read_only=settings.get("read_only", "freeze"),
-        )
-    except (KeyError, TypeError) as err:
+        rec = Reconstructor(model, kwargs.pop("update"), **kwargs)
+    except (KeyError, TypeError, ValueError) as err:  # a field missing, unknown or of the wrong type
         raise UserError(f"{meta_file}: not a state saved by ttsa3r run ({err})") from None
-    rec.restore(state_dir)  # refuses other weights or settings (digest, model config)
-    return rec, json.loads(cams_file.read_text())
+    rec.restore(state_dir)  # refuses other weights or settings (digest, model config) and a damaged state/
+    return rec, cams_meta
+
+
+# recorded in stream.json's settings, but not settings of the Reconstructor (the restore compares them)
+_NOT_RUN_SETTINGS = ("added_resets", "model_config", "compute_dtype")
+
+
+def read_cameras_meta(path) -> dict:
+    """A run's ``state/cameras.json``, checked field by field (one :class:`UserError` naming the file and the
+    field): ``frame_size`` and ``source_size`` (or null) ``[h, w]``, ``intrinsics`` 3x3
+    (:func:`known_cameras.check_intrinsics`), ``size`` > 0, ``square_ok`` true/false, ``input_to_run`` (or null) a
+    rigid 4x4."""
+    top = f"{path}:"
+    meta = kc.read_json(path, f"a run's {CAMERAS_NAME}")
+    if not isinstance(meta, dict):
+        raise UserError(f"{top} expected an object, got {type(meta).__name__}")
+    out = {"frame_size": _hw(kc.json_field(meta, "frame_size", top, list), f"{path}: frame_size")}
+    k = kc.json_matrix(kc.json_field(meta, "intrinsics", top, list), f"{path}: intrinsics", 3, 3)
+    out["intrinsics"] = kc.check_intrinsics(k[None], f"{path}: intrinsics")[0].tolist()
+    out["size"] = kc.json_field(meta, "size", top, int)
+    if not 0 < out["size"] < 100_000:
+        raise UserError(f"{path}: size must be a positive image size, got {out['size']}")
+    out["square_ok"] = kc.json_field(meta, "square_ok", top, bool)
+    source = _nullable(meta, "source_size", path)
+    out["source_size"] = None if source is None else _hw(source, f"{path}: source_size")
+    to_run = _nullable(meta, "input_to_run", path)
+    if to_run is not None:
+        m = kc.json_matrix(to_run, f"{path}: input_to_run", 4, 4)
+        to_run = kc.check_rigid(m[None], f"{path}: input_to_run")[0].tolist()
+    out["input_to_run"] = to_run
+    return {**meta, **out}
+
+
+def _nullable(meta: dict, key: str, path) -> list | None:
+    if key not in meta:
+        raise UserError(f"{path}: no field {key!r}")
+    return None if meta[key] is None else kc.json_value(meta[key], f"{path}: {key}", list)
+
+
+def _hw(value, where: str) -> list[int]:
+    if len(value) != 2:
+        raise UserError(f"{where}: expected [height, width], got {len(value)} values")
+    return list(kc.check_image_size(*(kc.json_value(v, where, int) for v in value), where))
 
 
 def query_rays(cams_meta: dict, state, poses: str, intrinsics: str | None = None):
