@@ -407,3 +407,82 @@ def test_fuzz_command_line_one_error_line_nothing_written(tmp_path, capsys, kind
     lines = err.strip().splitlines()
     assert rc == 2 and len(lines) == 1 and lines[0].startswith("ttsa3r: error: "), err
     assert not out.exists() and not any(p.name.startswith(".out") for p in tmp_path.iterdir())
+
+
+@pytest.mark.slow  # a stream of the tiny model is pushed and saved (compiles), then restored per case
+def test_fuzz_damaged_state_folder(tmp_path, tiny_dpt):
+    """Every file of a saved state deleted, truncated or byte-flipped, and stream.json / cameras.json garbled: one
+    UserError naming the folder, or (a file orbax does not read) the very state that was saved."""
+    import jax
+
+    from ttsa3r_jax import load_images
+    from ttsa3r_jax.app.query_job import load_run_state
+    from ttsa3r_jax.streaming import Reconstructor, params_digest
+
+    run = tmp_path / "run"
+    state = run / "state"
+    rec = Reconstructor(tiny_dpt, "ttt3r")
+    rec.push_chunk(load_images(EXAMPLES, size=64)[:2])
+    rec.save(state)
+    meta = json.loads((state / "stream.json").read_text())
+    tree = jax.tree_util.tree_map(np.asarray, {"carry": rec.final_state.carry, "chain": rec.final_state.chain})
+    meta.setdefault("state_digest", params_digest(tree))  # what save records, so that flipped data is caught
+    (state / "stream.json").write_text(json.dumps(meta))
+    (state / "cameras.json").write_text(
+        json.dumps(
+            {
+                "frame_size": list(rec.frame_size),
+                "intrinsics": [[50.0, 0, 32], [0, 50.0, 16], [0, 0, 1]],
+                "size": 64,
+                "square_ok": False,
+                "source_size": None,
+                "input_to_run": None,
+            }
+        )
+    )
+    ref = jax.tree_util.tree_leaves(load_run_state(run, tiny_dpt)[0].final_state)
+    rng = random.Random(SEED)
+    cases = []
+    for f in sorted(p.relative_to(run) for p in state.rglob("*") if p.is_file()):
+        cases += [(f"delete {f}", f, None), (f"truncate {f}", f, "truncate"), (f"flip {f}", f, "flip")]
+    for key in meta:
+        cases.append((f"stream.json without {key}", Path("state/stream.json"), ("drop", key)))
+    cases.append(("stream.json settings not an object", Path("state/stream.json"), ("set", "settings", [1])))
+    cases.append(("stream.json update unknown", Path("state/stream.json"), ("update", "no_such_rule")))
+    cases.append(("cameras.json frame_size other", Path("state/cameras.json"), ("cam", "frame_size", [64, 64])))
+    problems = []
+    for name, rel, how in cases:
+        work = tmp_path / "case"
+        shutil.rmtree(work, ignore_errors=True)
+        shutil.copytree(run, work)
+        target = work / rel
+        if how is None:
+            target.unlink()
+        elif how == "truncate":
+            target.write_bytes(target.read_bytes()[: len(target.read_bytes()) // 2])
+        elif how == "flip":
+            b = bytearray(target.read_bytes())
+            for _ in range(3):
+                i = rng.randrange(len(b))
+                b[i] ^= 1 << rng.randrange(8)
+            target.write_bytes(bytes(b))
+        else:
+            doc = json.loads(target.read_text())
+            if how[0] == "drop":
+                del doc[how[1]]
+            elif how[0] == "update":
+                doc["settings"]["update"] = how[1]
+            else:
+                doc[how[1]] = how[2]
+            target.write_text(json.dumps(doc))
+        try:
+            got = jax.tree_util.tree_leaves(load_run_state(work, tiny_dpt)[0].final_state)
+            if not all(np.array_equal(a, b) for a, b in zip(ref, got)):
+                problems.append(f"{name}: restored a different state, silently")
+        except UserError as err:
+            if str(work) not in str(err) or "\n" in str(err):
+                problems.append(f"{name}: {err} (does not name the folder in one line)")
+        except Exception as err:  # noqa: BLE001 - what the fuzz is looking for
+            problems.append(f"{name}: {type(err).__name__}: {err}")
+    assert len(cases) >= 30
+    assert not problems, "\n".join(problems)
