@@ -487,8 +487,11 @@ def test_video_depth_resizes_inputs_and_dumps_frames(tmp_path, monkeypatch):
         "bonn", sorted(str(p) for p in (root / "rgbd_bonn_dataset" / "rgbd_bonn_balloon2" / "depth_110").glob("*.png"))
     )
     ref = D.depth_metrics(pred, gt, "scale", max_depth=70)
-    (row,) = _rows(out / "results.csv")
+    (row,) = _rows(out / "per_sequence.csv")
     assert all(float(row[k]) == ref[k] for k in D.METRIC_KEYS)
+    # the summary is the pixel-weighted average of that one sequence (x * w / w: equal to the last bit or two)
+    (summary,) = _rows(out / "results.csv")
+    assert all(math.isclose(float(summary[k]), ref[k], rel_tol=1e-15, abs_tol=1e-300) for k in D.METRIC_KEYS)
     assert "no_crop=True" in json.loads((out / "run_info.json").read_text(encoding="utf-8"))["protocol"]["input"]
 
 

@@ -36,7 +36,8 @@ class EvalSequence:
     pose_valid: np.ndarray | None = None  # (T,) bool (NRGBD marks NaN poses invalid)
 
 
-def _need_dir(path: Path, layout: str) -> Path:
+def need_dir(path: Path, layout: str) -> Path:
+    """``path``, a folder, or FileNotFoundError naming the expected ``layout``."""
     if not path.is_dir():
         raise FileNotFoundError(f"missing {path}; expected layout {layout}")
     return path
@@ -48,11 +49,13 @@ def _need_file(path: Path, layout: str) -> Path:
     return path
 
 
-def _list(folder: Path, exts=IMAGE_EXTS) -> list[str]:
+def list_files(folder: Path, exts=IMAGE_EXTS) -> list[str]:
+    """The files of ``folder`` ending in one of ``exts`` (any case), as sorted paths."""
     return sorted(str(folder / n) for n in os.listdir(folder) if n.lower().endswith(exts))
 
 
-def _subdirs(folder: Path) -> list[str]:
+def subdirs(folder: Path) -> list[str]:
+    """The names of ``folder``'s sub-folders, sorted."""
     return sorted(n for n in os.listdir(folder) if (folder / n).is_dir())
 
 
@@ -132,13 +135,13 @@ def load_sintel(root, sequences=P.SINTEL_SEQUENCES, with_poses: bool = True) -> 
     root = Path(root)
     out = []
     for seq in sequences:
-        img_dir = _need_dir(root / "training" / "final" / seq, SINTEL_LAYOUT)
-        depth_dir = _need_dir(root / "training" / "depth" / seq, SINTEL_LAYOUT)
-        images, depths = _list(img_dir), _list(depth_dir, (".dpt",))
+        img_dir = need_dir(root / "training" / "final" / seq, SINTEL_LAYOUT)
+        depth_dir = need_dir(root / "training" / "depth" / seq, SINTEL_LAYOUT)
+        images, depths = list_files(img_dir), list_files(depth_dir, (".dpt",))
         s = EvalSequence(seq, images, depths)
         if with_poses:
-            cam_dir = _need_dir(root / "training" / "camdata_left" / seq, SINTEL_LAYOUT)
-            cams = _list(cam_dir, (".cam",))
+            cam_dir = need_dir(root / "training" / "camdata_left" / seq, SINTEL_LAYOUT)
+            cams = list_files(cam_dir, (".cam",))
             ks, w2c = zip(*(read_sintel_cam(c) for c in cams)) if cams else ((), ())
             c2w = np.tile(np.eye(4), (len(cams), 1, 1))
             for i, e in enumerate(w2c):
@@ -157,9 +160,9 @@ def load_bonn(root, num_frames: int = 110, sequences=P.BONN_SEQUENCES) -> list[E
     root = Path(root)
     out = []
     for seq in sequences:
-        base = _need_dir(root / "rgbd_bonn_dataset" / f"rgbd_bonn_{seq}", BONN_LAYOUT)
-        images = _list(_need_dir(base / f"rgb_{num_frames}", BONN_LAYOUT))
-        depths = _list(_need_dir(base / f"depth_{num_frames}", BONN_LAYOUT))
+        base = need_dir(root / "rgbd_bonn_dataset" / f"rgbd_bonn_{seq}", BONN_LAYOUT)
+        images = list_files(need_dir(base / f"rgb_{num_frames}", BONN_LAYOUT))
+        depths = list_files(need_dir(base / f"depth_{num_frames}", BONN_LAYOUT))
         ts, c2w = read_tum_trajectory(_need_file(base / f"groundtruth_{num_frames}.txt", BONN_LAYOUT))
         out.append(EvalSequence(seq, images, depths, c2w=c2w, timestamps=ts))
     return out
@@ -172,16 +175,16 @@ KITTI_LAYOUT = (
 
 def load_kitti(root, num_frames: int = 110) -> list[EvalSequence]:
     """KITTI depth-selection val drives; folders '*_gathered_<N>' (long) or '*_gathered' (N=110)."""
-    base = _need_dir(Path(root) / "depth_selection" / "val_selection_cropped", KITTI_LAYOUT)
+    base = need_dir(Path(root) / "depth_selection" / "val_selection_cropped", KITTI_LAYOUT)
     suffix = f"_{num_frames}"
     if not (base / f"groundtruth_depth_gathered{suffix}").is_dir() and num_frames == 110:
         suffix = ""
-    img_root = _need_dir(base / f"image_gathered{suffix}", KITTI_LAYOUT)
-    gt_root = _need_dir(base / f"groundtruth_depth_gathered{suffix}", KITTI_LAYOUT)
+    img_root = need_dir(base / f"image_gathered{suffix}", KITTI_LAYOUT)
+    gt_root = need_dir(base / f"groundtruth_depth_gathered{suffix}", KITTI_LAYOUT)
     out = []
-    for drive in _subdirs(gt_root):
-        images = _list(_need_dir(img_root / drive, KITTI_LAYOUT))
-        out.append(EvalSequence(drive, images, _list(gt_root / drive)))
+    for drive in subdirs(gt_root):
+        images = list_files(need_dir(img_root / drive, KITTI_LAYOUT))
+        out.append(EvalSequence(drive, images, list_files(gt_root / drive)))
     return out
 
 
@@ -190,10 +193,10 @@ TUM_LAYOUT = "<root>/<seq>/rgb_<N>/*.png + <root>/<seq>/groundtruth_<N>.txt"
 
 def load_tum(root, num_frames: int = 90) -> list[EvalSequence]:
     """TUM-dynamics clips prepared as rgb_<N>/ and groundtruth_<N>.txt (every sequence folder)."""
-    root = _need_dir(Path(root), TUM_LAYOUT)
+    root = need_dir(Path(root), TUM_LAYOUT)
     out = []
-    for seq in _subdirs(root):
-        images = _list(_need_dir(root / seq / f"rgb_{num_frames}", TUM_LAYOUT))
+    for seq in subdirs(root):
+        images = list_files(need_dir(root / seq / f"rgb_{num_frames}", TUM_LAYOUT))
         ts, c2w = read_tum_trajectory(_need_file(root / seq / f"groundtruth_{num_frames}.txt", TUM_LAYOUT))
         out.append(EvalSequence(seq, images, c2w=c2w, timestamps=ts))
     return out
@@ -204,10 +207,10 @@ SCANNET_LAYOUT = "<root>/<scene>/color_<N>/*.jpg + <root>/<scene>/pose_<N>.txt"
 
 def load_scannet(root, num_frames: int = 90) -> list[EvalSequence]:
     """ScanNet clips prepared as color_<N>/ and pose_<N>.txt (flat camera-to-world rows)."""
-    root = _need_dir(Path(root), SCANNET_LAYOUT)
+    root = need_dir(Path(root), SCANNET_LAYOUT)
     out = []
-    for seq in _subdirs(root):
-        images = _list(_need_dir(root / seq / f"color_{num_frames}", SCANNET_LAYOUT))
+    for seq in subdirs(root):
+        images = list_files(need_dir(root / seq / f"color_{num_frames}", SCANNET_LAYOUT))
         c2w = read_flat_poses(_need_file(root / seq / f"pose_{num_frames}.txt", SCANNET_LAYOUT))
         out.append(EvalSequence(seq, images, c2w=c2w, timestamps=np.arange(len(c2w), dtype=np.float64)))
     return out
@@ -224,18 +227,16 @@ def _intrinsics(fx, fy, cx, cy) -> np.ndarray:
 
 def load_7scenes(root, kf_every: int = 200, max_frames: int | None = None, split: str = "test") -> list[EvalSequence]:
     """7-Scenes split sequences, frames range(n)[::kf_every][:max_frames] (scenes sorted by name)."""
-    root = _need_dir(Path(root), SEVEN_SCENES_LAYOUT)
+    root = need_dir(Path(root), SEVEN_SCENES_LAYOUT)
     split_file = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}.get(split)
     if split_file is None:
         raise UserError(f"split must be 'train' or 'test', got {split!r}")
     k = _intrinsics(*P.SEVEN_SCENES_INTRINSICS)
     out = []
-    for scene in _subdirs(root):
+    for scene in subdirs(root):
         lines = _need_file(root / scene / split_file, SEVEN_SCENES_LAYOUT).read_text().splitlines()
         for line in filter(str.strip, lines):
-            seq_dir = _need_dir(
-                root / scene / f"seq-{''.join(filter(str.isdigit, line)).zfill(2)}", SEVEN_SCENES_LAYOUT
-            )
+            seq_dir = need_dir(root / scene / f"seq-{''.join(filter(str.isdigit, line)).zfill(2)}", SEVEN_SCENES_LAYOUT)
             n = sum("color" in name for name in os.listdir(seq_dir))
             ids = [f"{i:06d}" for i in range(n)][::kf_every][:max_frames]
             c2w = np.stack([np.loadtxt(seq_dir / f"frame-{i}.pose.txt") for i in ids]) if ids else np.zeros((0, 4, 4))
@@ -268,11 +269,11 @@ def read_nrgbd_poses(path) -> tuple[np.ndarray, np.ndarray]:
 
 def load_nrgbd(root, kf_every: int = 500, max_frames: int | None = None) -> list[EvalSequence]:
     """NRGBD scenes, frames range(n)[::min(kf_every, n // 2)][:max_frames]; poses converted GL -> CV."""
-    root = _need_dir(Path(root), NRGBD_LAYOUT)
+    root = need_dir(Path(root), NRGBD_LAYOUT)
     k = _intrinsics(*P.NRGBD_INTRINSICS)
     out = []
-    for scene in _subdirs(root):
-        img_dir = _need_dir(root / scene / "images", NRGBD_LAYOUT)
+    for scene in subdirs(root):
+        img_dir = need_dir(root / scene / "images", NRGBD_LAYOUT)
         n = len(os.listdir(img_dir))
         step = min(kf_every, n // 2)
         if step < 1:

@@ -46,42 +46,42 @@ def load_monodepth(dataset: str, root, sequences=None) -> list[DS.EvalSequence]:
     """The benchmark's folders as EvalSequences of (image, GT depth) pairs, sorted by file name."""
     root = Path(root)
     if dataset == "nyu":
-        img = DS._need_dir(root / "val" / "nyu_images", NYU_LAYOUT)
-        dep = DS._need_dir(root / "val" / "nyu_depths", NYU_LAYOUT)
-        return [_pair("nyu", DS._list(img, (".png",)), DS._list(dep, (".npy",)))]
+        img = DS.need_dir(root / "val" / "nyu_images", NYU_LAYOUT)
+        dep = DS.need_dir(root / "val" / "nyu_depths", NYU_LAYOUT)
+        return [_pair("nyu", DS.list_files(img, (".png",)), DS.list_files(dep, (".npy",)))]
     if dataset == "sintel":
-        final = DS._need_dir(root / "training" / "final", SINTEL_LAYOUT)
-        names = list(sequences) if sequences else DS._subdirs(final)
+        final = DS.need_dir(root / "training" / "final", SINTEL_LAYOUT)
+        names = list(sequences) if sequences else DS.subdirs(final)
         return [
             _pair(
                 s,
-                DS._list(DS._need_dir(final / s, SINTEL_LAYOUT), (".png",)),
-                DS._list(DS._need_dir(root / "training" / "depth" / s, SINTEL_LAYOUT), (".dpt",)),
+                DS.list_files(DS.need_dir(final / s, SINTEL_LAYOUT), (".png",)),
+                DS.list_files(DS.need_dir(root / "training" / "depth" / s, SINTEL_LAYOUT), (".dpt",)),
             )
             for s in names
         ]
     if dataset == "bonn":
         out = []
         for s in list(sequences) if sequences else P.BONN_SEQUENCES:
-            base = DS._need_dir(root / "rgbd_bonn_dataset" / f"rgbd_bonn_{s}", BONN_LAYOUT)
+            base = DS.need_dir(root / "rgbd_bonn_dataset" / f"rgbd_bonn_{s}", BONN_LAYOUT)
             out.append(
                 _pair(
                     s,
-                    DS._list(DS._need_dir(base / "rgb_110", BONN_LAYOUT), (".png",)),
-                    DS._list(DS._need_dir(base / "depth_110", BONN_LAYOUT), (".png",)),
+                    DS.list_files(DS.need_dir(base / "rgb_110", BONN_LAYOUT), (".png",)),
+                    DS.list_files(DS.need_dir(base / "depth_110", BONN_LAYOUT), (".png",)),
                 )
             )
         return out
     if dataset == "kitti":
-        base = DS._need_dir(root / "depth_selection" / "val_selection_cropped", KITTI_LAYOUT)
-        img_root = DS._need_dir(base / "image_gathered", KITTI_LAYOUT)
-        gt_root = DS._need_dir(base / "groundtruth_depth_gathered", KITTI_LAYOUT)
-        names = list(sequences) if sequences else DS._subdirs(img_root)
+        base = DS.need_dir(root / "depth_selection" / "val_selection_cropped", KITTI_LAYOUT)
+        img_root = DS.need_dir(base / "image_gathered", KITTI_LAYOUT)
+        gt_root = DS.need_dir(base / "groundtruth_depth_gathered", KITTI_LAYOUT)
+        names = list(sequences) if sequences else DS.subdirs(img_root)
         return [
             _pair(
                 d,
-                DS._list(DS._need_dir(img_root / d, KITTI_LAYOUT), (".png",)),
-                DS._list(DS._need_dir(gt_root / d, KITTI_LAYOUT), (".png",)),
+                DS.list_files(DS.need_dir(img_root / d, KITTI_LAYOUT), (".png",)),
+                DS.list_files(DS.need_dir(gt_root / d, KITTI_LAYOUT), (".png",)),
             )
             for d in names
         ]
