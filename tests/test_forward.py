@@ -13,6 +13,15 @@ from helpers import golden
 
 import ttsa3r_jax
 from ttsa3r_jax.core.sequence import forward
+from ttsa3r_jax.core.spec import RunSpec
+
+# The same arithmetic compiled as two programs (one jit of forward against reconstruct's chunk programs; vmapped
+# over tau against one tau at a time): XLA fuses, orders sums and contracts multiply-adds (FMA) differently in each,
+# and differently in each XLA build, so every product and sum may round differently, an ulp or so each, compounded
+# over the model's layers and frames. Relative to the output's largest value: within 1e-6 (vmap: 2e-6) with jaxlib
+# 0.10.2, 1.07e-6 (9 ulps of the largest value) and 2.3e-6 (vmap) with 0.12.1. The bar, 1e-5 (84 ulps), is ~4x the
+# worst measured; a wrong tau shows far above it (tau 0.5 vs 0.51 moves depth by 2e-4 relative).
+SAME_ARITHMETIC = 1e-5
 
 
 @pytest.fixture(scope="module")
@@ -39,37 +48,37 @@ def _primitives(jaxpr) -> set:
 
 
 def test_forward_is_a_scan_without_while(tiny_dpt, images):
-    jaxpr = jax.make_jaxpr(lambda p, im: forward(p, tiny_dpt.cfg, im, update="ttsa3r"))(tiny_dpt.params, images)
+    jaxpr = jax.make_jaxpr(lambda p, im: forward(p, tiny_dpt.cfg, im, RunSpec()))(tiny_dpt.params, images)
     prims = _primitives(jaxpr)
     assert "scan" in prims
     assert "while" not in prims, "a while loop cannot be reverse-differentiated"
 
 
 def test_forward_equals_reconstruct(tiny_dpt, images):
-    fn = jax.jit(functools.partial(forward, cfg=tiny_dpt.cfg, update="ttsa3r", reset_every=2))
+    fn = jax.jit(functools.partial(forward, cfg=tiny_dpt.cfg, spec=RunSpec(reset_every=2)))
     state, out = fn(tiny_dpt.params, images=jnp.asarray(images))
     ref = ttsa3r_jax.reconstruct(tiny_dpt, images, "ttsa3r", reset_every=2, return_final_state=True)
     assert sorted(out) == sorted(ref)
     for key in ref:
         assert isinstance(out[key], jax.Array)
         np.testing.assert_allclose(
-            np.asarray(out[key]), ref[key], rtol=0, atol=1e-6 * max(1.0, np.abs(ref[key]).max()), err_msg=key
+            np.asarray(out[key]), ref[key], rtol=0, atol=SAME_ARITHMETIC * max(1.0, np.abs(ref[key]).max()), err_msg=key
         )
-    np.testing.assert_allclose(np.asarray(state.carry.state), np.asarray(ref.final_state.carry.state), atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(state.carry.state), np.asarray(ref.final_state.carry.state), atol=SAME_ARITHMETIC
+    )
 
 
 def test_vmap_over_tau(tiny_dpt, images):
     taus = jnp.asarray([0.5, 2.0])
     depth = jax.jit(
         jax.vmap(
-            lambda t: forward(tiny_dpt.params, tiny_dpt.cfg, images, update="ttsa3r", tau=t, outputs=("depth",))[1][
-                "depth"
-            ]
+            lambda t: forward(tiny_dpt.params, tiny_dpt.cfg, images, RunSpec(outputs=("depth",)), tau=t)[1]["depth"]
         )
     )(taus)
     for i, tau in enumerate((0.5, 2.0)):
         ref = ttsa3r_jax.reconstruct(tiny_dpt, images, "ttsa3r", tau=tau, outputs=("depth",))["depth"]
-        np.testing.assert_allclose(np.asarray(depth[i]), ref, rtol=0, atol=2e-6 * np.abs(ref).max())
+        np.testing.assert_allclose(np.asarray(depth[i]), ref, rtol=0, atol=SAME_ARITHMETIC * np.abs(ref).max())
     assert np.abs(np.asarray(depth[0] - depth[1])).max() > 0  # tau reaches the state update
 
 
@@ -83,7 +92,7 @@ def test_grad_agrees_with_a_finite_difference(tiny_dpt, images):
     def loss(scale, tau):
         p = dict(params)
         p["enc_norm"] = dict(p["enc_norm"], scale=p["enc_norm"]["scale"] * scale)
-        _, out = forward(p, cfg, images, update="ttsa3r", tau=tau, outputs=("pts3d_in_self_view", "conf"))
+        _, out = forward(p, cfg, images, RunSpec(outputs=("pts3d_in_self_view", "conf")), tau=tau)
         return jnp.mean(out["pts3d_in_self_view"] ** 2) + jnp.mean(jnp.log(out["conf"]))
 
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)))(1.0, 1.5)

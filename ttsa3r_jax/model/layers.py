@@ -76,7 +76,8 @@ class PatchConv(nn.Module):
     """``nn.Conv(features, (k, k), strides=k, padding="VALID")`` written as one matrix product over patches.
 
     Same parameters (``kernel (k, k, C_in, C_out)``, ``bias``, same initialisers) and the same values up to float32
-    summation order (bit for bit at the model's shapes, measured on CPU); XLA's CPU convolution is slower for these
+    summation order: the two are different XLA operations, whose accumulation order depends on the XLA build and the
+    backend (bit for bit with jaxlib 0.10 on CPU, a few ulps apart with 0.12); XLA's CPU convolution is slower for these
     shapes (a 1x1 convolution to 4 channels at 512x144: 33 ms as a convolution, 2.8 ms as a product). ``k = 1`` is
     the pointwise convolution of the heads, ``k = patch`` the patch embedding. Input ``(H, W, C_in)``, output
     ``(H // k, W // k, C_out)``.
@@ -101,8 +102,8 @@ class PatchConv(nn.Module):
 class PatchConvTranspose(nn.Module):
     """``nn.ConvTranspose(features, (k, k), strides=k, padding="VALID")`` (stride equal to the kernel, so output
     blocks do not overlap) as one product: every input pixel writes a ``k x k`` block. flax correlates a dilated
-    input, so block offset ``(a, b)`` takes the kernel's ``(k-1-a, k-1-b)`` tap. Same parameters and the same
-    values (bit for bit at the model's shapes on CPU) as the flax module."""
+    input, so block offset ``(a, b)`` takes the kernel's ``(k-1-a, k-1-b)`` tap. Same parameters as the flax module,
+    and the same values up to float32 summation order (which XLA's build and backend choose)."""
 
     features: int
     size: int
