@@ -1,5 +1,7 @@
 """Evaluation metrics and dataset protocols matching the official CUT3R/TTT3R/TTSA3R `eval/` code.
 
+Drivers: tasks/ (one module per task, each with its Config), common (settings, Setup, EvalResult), sequences
+(selection and frame loading), predict (the model on a clip), cli (``ttsa3r eval``), report (the output files).
 Modules: depth_metrics (video and single-image depth), pose_metrics (ATE/RPE, the --solve-pose Procrustes fit),
 recon_metrics (acc/comp/NC), protocols (official sequence lists, frame ranges, strides), datasets (loaders for the
 data layouts), monodepth (the single-image benchmark's layouts), dumps (the official scripts' per-sequence files).
