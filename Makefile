@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test demo notebooks clean
+.PHONY: venv test test-compat demo notebooks clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -28,6 +28,35 @@ test: $(STAMP)
 	  if [ $$rc -eq 124 ]; then echo "make test: stopped at the suite's limit of $(TEST_TIMEOUT_MIN) min" \
 	    "(TEST_TIMEOUT_MIN); the report above shows where each test stood"; fi; exit $$rc
 
+# The compatibility run: Python 3.12 (PY312: python3.12 on PATH, else pyenv's), the newest jax, flax, optax and
+# orbax-checkpoint that pip resolves, no torch (the torch tests skip by their marker), the quick loop
+# (-m "not slow and not torch"). A venv of its own, rebuilt from scratch whenever pyproject.toml changes.
+PY312 ?= $(shell for p in python3.12 $(HOME)/.pyenv/versions/3.12*/bin/python3.12; do \
+  $$p -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { echo $$p; break; }; done)
+COMPAT := .venv-compat
+COMPAT_STAMP := $(COMPAT)/.installed
+COMPAT_TIMEOUT_MIN ?= 45
+# the test extra (pyproject.toml) without torch
+COMPAT_TEST_PKGS := pytest 'pytest-xdist>=3.8' 'pytest-timeout>=2.3' chex nbclient nbformat ipykernel trimesh plyfile \
+  scipy evo 'viser>=1.1' 'rerun-sdk>=0.46'
+
+$(COMPAT_STAMP): pyproject.toml
+	@test -n "$(PY312)" || { echo "make test-compat: no Python 3.12 found (set PY312=/path/to/python3.12)"; exit 1; }
+	rm -rf $(COMPAT)
+	$(PY312) -m venv $(COMPAT)
+	$(COMPAT)/bin/pip install -q --upgrade pip
+	$(COMPAT)/bin/pip install -q --upgrade -e . jax flax optax orbax-checkpoint $(COMPAT_TEST_PKGS)
+	touch $(COMPAT_STAMP)
+
+test-compat: $(COMPAT_STAMP)
+	@$(COMPAT)/bin/python -c 'import sys, jax, jaxlib, flax, optax; print("make test-compat: python", \
+	  sys.version.split()[0], "jax", jax.__version__, "jaxlib", jaxlib.__version__, "flax", flax.__version__, \
+	  "optax", optax.__version__)'
+	@timeout --signal=INT --kill-after=60 $(COMPAT_TIMEOUT_MIN)m \
+	  $(COMPAT)/bin/python -m pytest -n $(TEST_JOBS) --dist loadfile -m "not slow and not torch" $(PYTEST_ARGS); \
+	  rc=$$?; if [ $$rc -eq 124 ]; then echo "make test-compat: stopped at its limit of $(COMPAT_TIMEOUT_MIN) min"; fi; \
+	  exit $$rc
+
 demo: $(STAMP)
 	$(BIN)/ttsa3r demo --out demo_output
 
@@ -36,4 +65,4 @@ notebooks: $(STAMP)
 	$(BIN)/python notebooks/execute.py
 
 clean:
-	rm -rf $(VENV) demo_output
+	rm -rf $(VENV) $(COMPAT) demo_output
