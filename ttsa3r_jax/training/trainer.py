@@ -192,6 +192,12 @@ TRAIN_PRESETS = {
         pose_gauge=True,
     ),
     "base": TrainConfig(model="base", lr=2e-4),
+    # one accelerator run of the bundled architecture (benchmarks/gpu_recipe.py, ~8 minutes, time-boxed there):
+    # 13,500 steps of 128 clips of 4 views = 6.9M views, 50x the bundled default's CPU stages (5,200 x 8 single
+    # views + 12,000 x 2 x 4 = 137,600 views); not yet run on an accelerator
+    "small-gpu": TrainConfig(
+        model="small", batch_size=128, lr=1e-3, warmup=300, steps=13500, metric=False, val_every=500, ckpt_every=500
+    ),
 }
 
 
