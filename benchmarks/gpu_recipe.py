@@ -3,7 +3,7 @@
     python benchmarks/gpu_recipe.py --out /tmp/gpu_run            # the "small-gpu" recipe, time-boxed
     python benchmarks/gpu_recipe.py --out /tmp/dry --dry-run       # CPU, 2 steps at 32x32: the same code path
 
-The recipe is ``ttsa3r train --config small-gpu`` (``ttsa3r_jax/training/trainer.py``): 128 clips of 4 views per
+The recipe is ``ttsa3r train --config small-gpu`` (``ttsa3r_jax/training/recipes.py``): 128 clips of 4 views per
 step, 13,500 steps, 50x the views of the bundled default's CPU training. Training stops at ``--minutes`` (the
 latest checkpoint is kept, every 500 steps), the final parameters are written as an official-layout ``.pth``
 (``training/default_model.export``, read back bit for bit; at most 16 MiB, else the run fails), and
@@ -44,11 +44,12 @@ def main(argv=None) -> int:
     from ttsa3r_jax.loading import load_model
     from ttsa3r_jax.synthetic.clips import TEST_SEED_BASE
     from ttsa3r_jax.training import default_model, evaluate, trainer
+    from ttsa3r_jax.training import recipes as R
 
     overrides = {}
     if args.dry_run:
         overrides = dict(size=(32, 32), batch_size=1, clip_len=2, steps=2, warmup=1, ckpt_every=1, val_sequences=0)
-    tc = trainer.train_config("small-gpu", **overrides)
+    tc = R.train_config("small-gpu", **overrides)
     out = Path(args.out)
     t0 = time.perf_counter()
     deadline = t0 + 60 * args.minutes

@@ -81,3 +81,25 @@ def eval_cli(*argv) -> int:
         ["eval", *map(str, argv), "--checkpoint", str(FIXTURES / "tiny_dpt.pth"), "--size", "64", "--quiet"]
     )
     return cli.run_eval(args)
+
+
+def chunk_call(model, spec, images):
+    """The compiled chunk program of ``spec`` and its inputs for one video ``images (T, H, W, 3)`` (T <= the chunk
+    size, padded to it): ``(program, gate, fresh_state, views)``; ``fresh_state()`` gives a new start state each
+    call (the program donates the state it is given)."""
+    from ttsa3r_jax import api
+    from ttsa3r_jax.core.checks import check_views, pad_axis
+    from ttsa3r_jax.core.sequence import gather_views, schedule
+    from ttsa3r_jax.core.stacking import resolve_stacking
+
+    views = check_views(images, model.cfg.patch_size).with_batch_axis()
+    inputs = gather_views(np, schedule(views.num_frames, spec), views)
+    import jax
+
+    inputs = jax.tree_util.tree_map(lambda x: pad_axis(np.asarray(x), api.CHUNK_VIEWS), inputs)
+    gate = api.stacked_gate(spec)
+    lead = (1, gate.tau.shape[0])
+    program = api.chunk_program(
+        model.cfg, spec.step_options(), spec.pose_chaining, spec.outputs, resolve_stacking(spec.stacking)
+    )
+    return program, gate, lambda: api.start_program(model.cfg, views.frame_size, lead)(model.params), inputs

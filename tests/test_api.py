@@ -139,9 +139,10 @@ def test_bad_images(tiny_dpt, images, monkeypatch):
 def test_memory_does_not_grow_with_frames(tiny_dpt, images):
     """The compiled scan's temporary buffers are the same for 6 and 24 frames (only the stacked outputs grow)."""
     from ttsa3r_jax.core.sequence import forward
+    from ttsa3r_jax.core.spec import RunSpec
 
     cfg = tiny_dpt.cfg
-    fn = jax.jit(lambda p, im: forward(p, cfg, im, update="ttsa3r"))
+    fn = jax.jit(lambda p, im: forward(p, cfg, im, RunSpec()))
     temps = []
     for t in (6, 24):
         imgs = np.resize(images, (t,) + images.shape[1:])

@@ -64,13 +64,16 @@ def test_attention_settings_key_the_program_cache(tiny_dpt, images):
     """The attention settings are static fields of the model config: another setting gets its own compiled
     program (no module global read while tracing, no stale program)."""
     from ttsa3r_jax import api
-    from ttsa3r_jax.core.sequence import step_options
+    from ttsa3r_jax.core.spec import RunSpec
+    from ttsa3r_jax.core.stacking import Stacking
 
-    opts = step_options("cut3r", None)
-    base = api.chunk_program(tiny_dpt.cfg, opts, False, False)
-    assert api.chunk_program(tiny_dpt.cfg, opts, False, False) is base
-    for change in ({"attention": "fused"}, {"attention": "xla"}, {"attention_query_tile": 0}):
-        assert api.chunk_program(tiny_dpt.cfg.replace(**change), opts, False, False) is not base
+    spec = RunSpec(update="cut3r")
+    layout = (spec.step_options(), spec.pose_chaining, spec.outputs, Stacking.MAP)
+    base = api.chunk_program(tiny_dpt.cfg, *layout)
+    assert api.chunk_program(tiny_dpt.cfg, *layout) is base
+    changes = ({"attention": "fused"}, {"attention": "xla"}, {"attention_query_tile": 0}, {"encode_views": "batched"})
+    for change in changes:
+        assert api.chunk_program(tiny_dpt.cfg.replace(**change), *layout) is not base
     with pytest.raises(ValueError, match="attention"):
         tiny_dpt.cfg.replace(attention="magic").validate()
 

@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import FIXTURES, golden, rel_err
 
 import ttsa3r_jax
-from ttsa3r_jax.core import gates
-from ttsa3r_jax.core.recurrent import StepOptions, encode, initial_carry
+from ttsa3r_jax.core.checks import check_views
+from ttsa3r_jax.core.recurrent import encode, initial_carry
 from ttsa3r_jax.core.sequence import gather_views, run_views, schedule, start_state
+from ttsa3r_jax.core.spec import RunSpec
+from ttsa3r_jax.core.stacking import Stacking
 
 REPORT = json.loads((FIXTURES / "crosscheck_report.json").read_text())
 
@@ -65,18 +68,23 @@ def test_reset_paths(tiny_dpt, images, mode):
     """After a reset the state is the initial one; whether the view after it takes the ``pose_token`` parameter
     (TTT3R path) or reads the reset memory (TTSA3R path) is our default per rule, compared with what the report
     measured on the official code (``pose_in_after_reset_equals_frame0_pose_in``, ``reset_state_equals_init``)."""
-    sched = schedule(images.shape[0], 3)
+    sched = schedule(images.shape[0], RunSpec(reset_every=3))
     dups = sched.duplicate
-    opts = StepOptions(return_states=True)  # pose_param_after_reset=None: each rule's official path, our choice
-    state = start_state(tiny_dpt.params, tiny_dpt.cfg, images.shape[1:3])
+    spec = RunSpec(update=mode, return_states=True)  # reset_pose "rule": each rule's official path, our choice
+    views = check_views(images, tiny_dpt.cfg.patch_size).with_batch_axis()
+    gate = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], spec.gate())
+    state = start_state(tiny_dpt.params, tiny_dpt.cfg, images.shape[1:3], (1, 1))
     _, out = run_views(
         tiny_dpt.params,
         tiny_dpt.cfg,
-        gates.gate_config(mode),
+        gate,
         state,
-        gather_views(jnp, sched, jnp.asarray(images)),
-        opts,
+        gather_views(jnp, sched, views),
+        spec.step_options(),
+        spec.pose_chaining,
+        Stacking.MAP,
     )
+    out = {k: v[:, 0, 0] for k, v in out.items()}
     token = np.asarray(tiny_dpt.params["pose_token"][0, 0])
     init = np.asarray(out["state_in"][0])
     after = np.flatnonzero(dups)

@@ -12,6 +12,7 @@ jax.config.update("jax_default_matmul_precision", "highest")
 
 from ttsa3r_jax.core import gates  # noqa: E402
 from ttsa3r_jax.core.gates import GateInputs, apply_update, gate_config, stack_gate_configs, update_rate  # noqa: E402
+from ttsa3r_jax.core.spec import RunSpec  # noqa: E402
 
 FIXTURES = Path(__file__).parent / "fixtures"
 BAR = 1e-5  # max abs err / max |golden|
@@ -500,7 +501,7 @@ def test_tau_has_one_check_for_api_cli_and_eval():
         with pytest.raises(ValueError, match="tau must be"):
             stack_gate_configs(tau=[1.0, bad])
         with pytest.raises(ValueError, match="tau must be"):
-            RunOptions(tau=bad).validate()
+            RunOptions(spec=RunSpec(tau=bad)).validate()
         with pytest.raises(ValueError, match="tau must be"):
             expand_settings(["ttsa3r"], [bad])
         with pytest.raises(argparse.ArgumentTypeError, match="tau must be"):

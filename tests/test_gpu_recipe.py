@@ -9,15 +9,15 @@ import sys
 import pytest
 from helpers import FIXTURES
 
-from ttsa3r_jax.training import trainer
+from ttsa3r_jax.training import recipes as R
 
 SCRIPT = FIXTURES.parent.parent / "benchmarks" / "gpu_recipe.py"
 
 
 def test_the_recipe_is_the_bundled_architecture_at_50x_its_cpu_views():
-    tc = trainer.train_config("small-gpu")
+    tc = R.train_config("small-gpu")
     card = json.loads((FIXTURES.parent.parent / "ttsa3r_jax/examples/default_model/model_card.json").read_text())
-    assert trainer.model_preset(tc.model) == trainer.model_preset(card["recipe"]["model"])
+    assert R.model_preset(tc.model) == R.model_preset(card["recipe"]["model"])
     cpu_views = 0
     for stage in card["stages"]:
         cpu_views += stage["steps"] * stage["recipe"]["batch_size"] * stage["recipe"]["clip_len"]

@@ -170,6 +170,64 @@ def test_no_private_names_across_modules():
         warnings.warn(f"no longer imported, remove them from ALLOWED_PRIVATE: {stale}", stacklevel=2)
 
 
+def _module_aliases(module: str) -> dict:
+    """``{local name: our module}`` for the names a module binds to modules of ours by import."""
+    path, is_pkg = MODULES[module]
+    out = {}
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.asname and alias.name in MODULES:
+                    out[alias.asname] = alias.name
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = module.split(".") if is_pkg else module.split(".")[:-1]
+                base = base[: len(base) - node.level + 1]
+                source = ".".join(base + ([node.module] if node.module else []))
+            else:
+                source = node.module
+            for alias in node.names:
+                if f"{source}.{alias.name}" in MODULES:
+                    out[alias.asname or alias.name] = f"{source}.{alias.name}"
+    return out
+
+
+def private_attribute_uses(module: str) -> list:
+    """``[(line, "module._name")]``: private names of another module of ours read as attributes
+    (``geometry._matmul``)."""
+    aliases = _module_aliases(module)
+    path, _ = MODULES[module]
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if (
+            isinstance(node, ast.Attribute)
+            and isinstance(node.value, ast.Name)
+            and node.value.id in aliases
+            and aliases[node.value.id] != module
+            and node.attr.startswith("_")
+            and not node.attr.startswith("__")
+        ):
+            found.append((node.lineno, f"{aliases[node.value.id]}.{node.attr}"))
+    return found
+
+
+def test_no_private_attributes_across_modules():
+    bad = [f"{m}:{line} reads {name}" for m in MODULES for line, name in private_attribute_uses(m)]
+    assert not bad, "private names of other modules read as attributes (make them public):\n" + "\n".join(bad)
+
+
+def test_private_attribute_uses_are_found(tmp_path):
+    # the check itself: a module reading another's private function is reported
+    assert private_attribute_uses("ttsa3r_jax.core.sequence") == []
+    probe = {"ttsa3r_jax.probe_a": (tmp_path / "a.py", False)}
+    (tmp_path / "a.py").write_text("from . import geometry\n\n\ndef f(a, b):\n    return geometry._hidden(a, b)\n")
+    MODULES.update(probe)
+    try:
+        assert private_attribute_uses("ttsa3r_jax.probe_a") == [(5, "ttsa3r_jax.geometry._hidden")]
+    finally:
+        del MODULES["ttsa3r_jax.probe_a"]
+
+
 def test_protocols_and_training_never_import_the_application():
     bad = [
         _where(m, t)

@@ -10,13 +10,15 @@ import pytest
 from ttsa3r_jax.app import options
 from ttsa3r_jax.app.cli import build_parser
 from ttsa3r_jax.core import gates
+from ttsa3r_jax.core.spec import RunSpec
 
 
 def test_run_options_take_the_library_defaults():
     opts = options.RunOptions()
-    assert (opts.update, opts.tau, opts.fusion) == (gates.DEFAULT_RULE, gates.DEFAULT_TAU, gates.DEFAULT_FUSION)
+    spec = opts.spec
+    assert (spec.update, spec.tau, spec.fusion) == (gates.DEFAULT_RULE, gates.DEFAULT_TAU, gates.DEFAULT_FUSION)
     cfg = gates.gate_config()  # the library's own defaults
-    assert gates.gate_config(opts.update, tau=opts.tau, fusion=opts.fusion) == cfg
+    assert gates.gate_config(spec.update, tau=spec.tau, fusion=spec.fusion) == cfg
     assert opts.validate() is opts
 
 
@@ -77,12 +79,10 @@ def test_every_flag_reaches_its_field():
             "--quiet",
         ]
     )
-    got = dataclasses.asdict(options.run_options(args))
+    opts = options.run_options(args)
+    got = dataclasses.asdict(opts)
+    assert opts.spec == RunSpec(update="ttt3r", tau=0.5, fusion="max", reset_every=8, outputs=("depth",))
     want = dict(
-        update="ttt3r",
-        tau=0.5,
-        fusion="max",
-        reset_every=8,
         size=224,
         square_ok=True,
         frame_interval=2,
@@ -92,7 +92,6 @@ def test_every_flag_reaches_its_field():
         voxel_size=0.1,
         stride=3,
         max_points=7,
-        outputs=("depth",),
         glb=False,
         previews=False,
         save_cameras=True,

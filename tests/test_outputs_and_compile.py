@@ -12,10 +12,11 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from helpers import EXAMPLES, FIXTURES, golden
+from helpers import EXAMPLES, FIXTURES, chunk_call, golden
 
 import ttsa3r_jax
-from ttsa3r_jax import api, gates
+from ttsa3r_jax import api
+from ttsa3r_jax.core.spec import RunSpec
 from ttsa3r_jax.streaming import Reconstructor
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -67,17 +68,10 @@ def test_requested_outputs_are_bit_identical_to_a_full_run(tiny_dpt, images, ful
 @pytest.mark.slow  # 50-180 s on the loaded 2-core box (compiles)
 def test_outputs_skip_the_heads_they_do_not_need(tiny_dpt, images):
     """XLA's cost analysis of the program shrinks when heads are left out (they are not computed at all)."""
-    from ttsa3r_jax.core.sequence import gather_views, schedule, start_state, step_options
-
-    sched = schedule(4)
-    gate = gates.gate_config("ttsa3r")
-    views = gather_views(np, sched, images[:4])
-    state = start_state(tiny_dpt.params, tiny_dpt.cfg, images.shape[1:3])
     flops = {}
     for name, outputs in [("all", None), ("depth+pose", ("depth", "cam_to_world")), ("pose", ("cam_to_world",))]:
-        opts = step_options(None, outputs)
-        program = api.chunk_program(tiny_dpt.cfg, opts, False, False, "anchored", outputs)
-        cost = program.lower(tiny_dpt.params, gate, state, views).compile().cost_analysis()
+        program, gate, state, views = chunk_call(tiny_dpt, RunSpec(outputs=outputs), images[:4])
+        cost = program.lower(tiny_dpt.params, gate, state(), views).compile().cost_analysis()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
         flops[name] = cost["flops"]
     # three DPT heads dominate the tiny model: one head left is about a third, none is a small fraction
@@ -121,25 +115,18 @@ def test_a_new_length_compiles_nothing(tiny_dpt, images, full):
 def test_padding_views_are_skipped(tiny_dpt, images):
     """A chunk's padding views take the lax.cond branch that computes nothing: their outputs are exactly zero
     and the state after them is the state after the last real view."""
-    from ttsa3r_jax.core.checks import pad_axis
-    from ttsa3r_jax.core.sequence import gather_views, schedule, start_state, step_options
-
-    sched = schedule(5)
-    views = gather_views(np, sched, images[:5])
-    padded = jax.tree_util.tree_map(lambda x: pad_axis(np.asarray(x), 8), views)
-    opts = step_options(None, None)
-    program = api.chunk_program(tiny_dpt.cfg, opts, False, False)
-    state0 = start_state(tiny_dpt.params, tiny_dpt.cfg, images.shape[1:3])
-    gate = gates.gate_config("ttsa3r")
-    state, out = program(tiny_dpt.params, gate, state0, padded)
-    state5, out5 = program(
-        tiny_dpt.params, gate, state0, jax.tree_util.tree_map(lambda x: pad_axis(np.asarray(x)[:5], 8), views)
-    )
+    spec = RunSpec(return_states=True)
+    program, gate, fresh, views = chunk_call(tiny_dpt, spec, images[:5])
+    state, out = program(tiny_dpt.params, gate, fresh(), views)
     assert np.all(np.asarray(out["pts3d_in_self_view"][5:]) == 0)
     assert np.all(np.asarray(out["update_rate"][5:]) == 0)
-    assert np.abs(np.asarray(out["pts3d_in_self_view"][:5])).min() >= 0 and np.any(out["pts3d_in_self_view"][4])
-    for a, b in zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(state5)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.any(np.asarray(out["pts3d_in_self_view"][4]))
+    # the three padding views left the carry as the fifth view wrote it: it is what a sixth real view reads
+    program6, _, fresh6, views6 = chunk_call(tiny_dpt, spec, images[:6])
+    _, out6 = program6(tiny_dpt.params, gate, fresh6(), views6)
+    np.testing.assert_array_equal(np.asarray(state.carry.state[0, 0]), np.asarray(out6["state_in"][5, 0, 0]))
+    np.testing.assert_array_equal(np.asarray(state.carry.mem[0, 0]), np.asarray(out6["mem_in"][5, 0, 0]))
+    assert int(state.carry.index[0, 0]) == 5
 
 
 def test_padded_run_equals_the_unpadded_frames(tiny_dpt, images, full):

@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 SHARD_BAR = 1e-5
 
 
-def test_pad_and_unpad_batch():
+def test_pad_batch():
     mesh = sharding.make_mesh()
     n = sharding.mesh_size(mesh)
     imgs = np.ones((3, 2, 16, 16, 3), np.float32)
@@ -41,9 +41,6 @@ def test_pad_and_unpad_batch():
     assert lengths.tolist()[:3] == [2, 1, 2] and all(v == 1 for v in lengths.tolist()[3:])
     assert not padded[3:].any() and not padded_rays[3:].any()
     assert sharding.pad_batch(mesh, imgs, [2, 1, 2])[2] is None
-    pred = {"a": np.arange(padded.shape[0] * 2).reshape(padded.shape[0], 2)}
-    assert sharding.unpad_batch(pred, 3, sweep=False)["a"].shape == (3, 2)
-    assert sharding.unpad_batch({"a": np.zeros((5, padded.shape[0], 2))}, 3, sweep=True)["a"].shape == (5, 3, 2)
 
 
 def test_mesh_errors(tiny_dpt):
@@ -96,8 +93,11 @@ _SCRIPT = textwrap.dedent("""
     # the batch really is split: one video of the padded batch of 4 per device
     placed = sharding.place_batch(mesh, np.zeros((4, 2, 32, 32, 3), np.float32), axis=0)
     shards = sorted((s.device.id, s.data.shape[0]) for s in placed.addressable_shards)
+    from ttsa3r_jax.core.checks import check_views
     from ttsa3r_jax.core.sequence import gather_views, schedule
-    views = gather_views(np, schedule(2), np.zeros((4, 2, 32, 32, 3), np.float32), frame_axis=1)
+    from ttsa3r_jax.core.spec import RunSpec
+    host = check_views(np.zeros((4, 2, 32, 32, 3), np.float32), 16, lengths=[2, 2, 2, 2])
+    views = gather_views(np, schedule(2, RunSpec()), host)
     views = sharding.place_views(mesh, views)
     view_shards = sorted((s.device.id, s.data.shape) for s in views.image.addressable_shards)
 

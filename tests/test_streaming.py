@@ -8,6 +8,7 @@ import pytest
 from helpers import golden, max_rel_predictions
 
 import ttsa3r_jax
+from ttsa3r_jax.errors import UserError
 from ttsa3r_jax.streaming import Reconstructor
 
 
@@ -60,7 +61,7 @@ def test_save_and_restore_resume_the_stream(tiny_dpt, images, tmp_path):
     other = ttsa3r_jax.Model(tiny_dpt.cfg, jax.tree_util.tree_map(lambda x: x * 1.0001, tiny_dpt.params))
     with pytest.raises(ValueError, match="other weights"):
         Reconstructor(other, "ttt3r", reset_every=4).restore(tmp_path / "stream")
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(UserError, match="not a saved stream"):
         Reconstructor(tiny_dpt, "ttt3r").restore(tmp_path / "nothing")
 
 

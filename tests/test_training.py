@@ -11,16 +11,17 @@ import numpy as np
 import pytest
 
 from ttsa3r_jax.synthetic import render_sequence
+from ttsa3r_jax.training import recipes as R
 from ttsa3r_jax.training import trainer as T
 
 # A short recipe for the tests: the tiny architecture, no validation unless asked.
 # The tiny recipe with checkpoints every 2 steps and no validation: its training step is the one the 200-step run
 # below compiles (make_train_step caches on the fields the step depends on), so the suite compiles it once.
-QUICK = T.train_config("tiny", ckpt_every=2, keep=2, val_sequences=0)
+QUICK = R.train_config("tiny", ckpt_every=2, keep=2, val_sequences=0)
 
 
 def test_batch_plan_is_a_function_of_key_and_position():
-    tc = T.train_config("tiny", batch_size=3)
+    tc = R.train_config("tiny", batch_size=3)
     a = T.batch_plan(tc, jax.random.PRNGKey(5), 12)
     assert a == T.batch_plan(tc, jax.random.PRNGKey(5), 12)
     assert [s for s, _, _ in a] == [12, 13, 14]
@@ -37,17 +38,17 @@ def test_render_clip_is_the_strided_sequence():
 
 def test_recipe_checks():
     with pytest.raises(ValueError, match="multiples of 16"):
-        T.TrainConfig(size=(30, 32))
+        R.TrainConfig(size=(30, 32))
     with pytest.raises(ValueError, match="clip_len"):
-        T.TrainConfig(clip_len=0)
+        R.TrainConfig(clip_len=0)
     with pytest.raises(ValueError, match="unknown training config"):
-        T.train_config("huge")
-    tc = T.train_config("small", steps=7)
-    assert T.TrainConfig.from_json(tc.to_json()) == tc
-    stages = [T.train_config(n) for n in ("small-mono", "small-clips", "small-clips-gauge")]  # the default's
+        R.train_config("huge")
+    tc = R.train_config("small", steps=7)
+    assert R.TrainConfig.from_json(tc.to_json()) == tc
+    stages = [R.train_config(n) for n in ("small-mono", "small-clips", "small-clips-gauge")]  # the default's
     assert all(t.model == "small" and not t.metric for t in stages) and [t.clip_len for t in stages] == [1, 4, 4]
     assert [t.pose_gauge for t in stages] == [False, False, True]
-    probe = T.train_config("small-consecutive-gauge")  # training/README.md's probe: consecutive frames, gauge on
+    probe = R.train_config("small-consecutive-gauge")  # training/README.md's probe: consecutive frames, gauge on
     assert probe.max_stride == 1 and probe.pose_gauge and probe.model == "small" and not probe.metric
 
 
@@ -57,7 +58,7 @@ def test_lean_forward_equals_inference_step():
     import ttsa3r_jax
     from ttsa3r_jax import Model
 
-    cfg = T.model_preset("tiny")
+    cfg = R.model_preset("tiny")
     params = T.init_state(QUICK)["params"]
     images = jnp.asarray(T.render_clip(3, 3, (32, 32))["images"])
     ours = T.forward_jit(params, cfg, images)  # the validation's forward (shared compile with the run below)
@@ -70,7 +71,7 @@ def test_lean_forward_equals_inference_step():
 def test_pose_gauge_keeps_the_pose_and_rescales_the_quaternion():
     """``regauge_pose_quaternion`` changes no output (the quaternion is normalised) but scales the raw norm; a
     training step with ``pose_gauge`` brings a blown-up norm (x50) back to about 1."""
-    cfg = T.model_preset("tiny")
+    cfg = R.model_preset("tiny")
     params = T.init_state(QUICK)["params"]
     images = jnp.asarray(T.render_clip(3, 3, (32, 32))["images"])
     ref = T.forward_jit(params, cfg, images)
@@ -102,7 +103,7 @@ def _params_equal(a, b):
 def test_resume_is_bit_exact(tmp_path):
     """4 steps in one go == 2 steps, stop, resume from the checkpoint, 2 more (params, optimizer state, key,
     data position and the logged losses all identical, bit for bit)."""
-    assert T.make_train_step(QUICK) is T.make_train_step(T.train_config("tiny", val_every=100, val_sequences=1))
+    assert T.make_train_step(QUICK) is T.make_train_step(R.train_config("tiny", val_every=100, val_sequences=1))
     full = T.train(QUICK, tmp_path / "full", stop_at=4, progress=False)
     part = T.train(QUICK, tmp_path / "part", stop_at=2, progress=False)
     assert int(part["state"]["step"]) == 2
@@ -168,7 +169,7 @@ def test_warm_start_from_a_model_directory(tmp_path):
     from ttsa3r_jax.training.default_model import export, run_lineage
 
     src = T.init_state(dataclasses.replace(QUICK, seed=3))["params"]
-    export(src, T.model_preset("tiny"), tmp_path / "bundle", meta={"steps": 7})
+    export(src, R.model_preset("tiny"), tmp_path / "bundle", meta={"steps": 7})
     model = tmp_path / "bundle" / DEFAULT_MODEL.name  # the one bundled layout: the official .pth
     assert T.is_model_dir(model) and not T.is_model_dir(tmp_path)
     warm = dataclasses.replace(QUICK, init_from=str(model))
@@ -179,7 +180,7 @@ def test_warm_start_from_a_model_directory(tmp_path):
         T.init_state(dataclasses.replace(QUICK, init_from=f"{model}@5"))
     with pytest.raises(ValueError, match="not the 'tiny' architecture"):
         T.init_state(dataclasses.replace(QUICK, init_from=str(DEFAULT_MODEL)))
-    assert ttsa3r_jax.load_default_model().cfg == T.model_preset("small")  # so the default can start a 'small' run
+    assert ttsa3r_jax.load_default_model().cfg == R.model_preset("small")  # so the default can start a 'small' run
     with pytest.raises(ValueError, match="no training run .* and no model"):
         T.init_state(dataclasses.replace(QUICK, init_from=str(tmp_path / "nothing")))
     with pytest.raises(ValueError, match="cannot be bundled"):
@@ -189,7 +190,7 @@ def test_warm_start_from_a_model_directory(tmp_path):
 @pytest.mark.slow
 def test_tiny_run_loss_falls(tmp_path):
     """200 steps of the tiny recipe with validation: the loss falls and every artefact is written."""
-    tc = T.train_config("tiny", val_every=100, val_sequences=1, val_len=3)
+    tc = R.train_config("tiny", val_every=100, val_sequences=1, val_len=3)
     result = T.train(tc, tmp_path / "run", progress=False)
     with open(tmp_path / "run" / "metrics.csv") as f:
         rows = list(csv.DictReader(f))

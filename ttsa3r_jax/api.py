@@ -223,7 +223,7 @@ def reconstruct(
             raise UserError("mesh= splits a batch of videos: pass lengths= (one video: a batch of one)")
         imgs, lens, rays = sharding_lib.pad_batch(mesh, stacked.images, stacked.lengths, stacked.ray_maps)
         stacked = dataclasses.replace(stacked, images=imgs, lengths=lens, ray_maps=rays)
-    sched = schedule(views.num_frames, spec.reset_every, spec.resets, spec.revisit, spec.freeze)
+    sched = schedule(views.num_frames, spec)
     state, out = run_schedule(model, spec, sched, stacked, mesh=mesh)
     if mesh is not None:
         out = {k: v[:, :n_videos] for k, v in out.items()}

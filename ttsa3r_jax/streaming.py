@@ -248,9 +248,8 @@ class Reconstructor:
         if self.spec.freeze and self.pass_index > 0:
             views = dataclasses.replace(views, write_mask=np.zeros_like(views.write_mask))
         n_frames = views.num_frames
-        sched = schedule(
-            n_frames, self.spec.reset_every, self._resets_in(self.frames_seen, n_frames), start=self.frames_seen
-        )
+        local = self.spec.replace(resets=self._resets_in(self.frames_seen, n_frames), revisit=1, freeze=False)
+        sched = schedule(n_frames, local, start=self.frames_seen)
         state = jax.tree_util.tree_map(lambda x: x[None, None], self.final_state)
         state, out = api.run_schedule(self.model, self.spec, sched, views.with_batch_axis(), state=state)
         self.final_state = jax.tree_util.tree_map(lambda x: x[0, 0], state)
@@ -286,6 +285,7 @@ class Reconstructor:
             "weights_digest": self._weights_digest(),
         }
         tree = jax.tree_util.tree_map(np.asarray, {"carry": self.final_state.carry, "chain": self.final_state.chain})
+        meta["state_digest"] = params_digest(tree)  # restore refuses other bytes than these
         with ocp.StandardCheckpointer() as ckptr:
             ckptr.save(path / "state", tree)
         (path / "stream.json").write_text(json.dumps(meta, indent=2))

@@ -32,6 +32,7 @@ from ..assets import (
     EXAMPLE_PHOTOS_DIR,
 )
 from ..assets import DEMO_SEQUENCE_DIR as DEMO_SEQUENCE
+from ..core.spec import RunSpec
 from ..eval.pose_metrics import DegenerateAlignmentError
 from ..eval.sequence_metrics import aligned_position_errors, depth_errors, trajectory_errors
 from ..images import load_images
@@ -65,7 +66,7 @@ def run_demo(
     # conf_threshold 1: every pixel in the point cloud (the default model's confidences are all close to 1, so
     # the usual threshold of 1.5 would keep no point)
     opts = RunOptions(
-        update=update,
+        spec=RunSpec(update=update),
         size=size,
         square_ok=not photos,
         chunk_size=chunk_size,

@@ -20,8 +20,6 @@ anything is written:
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import re
 from pathlib import Path
@@ -31,6 +29,19 @@ import numpy as np
 from ..errors import UserError
 from ..geometry import quaternion_to_rotation
 from ..images import intrinsics_after_crop
+from .user_files import (
+    FLOAT_RE,
+    INT_RE,
+    content_lines,
+    json_field,
+    json_matrix,
+    line_tokens,
+    parse_float,
+    parse_int,
+    read_json,
+    read_text,
+    type_name,
+)
 
 __all__ = [
     "KnownCameras",
@@ -49,9 +60,6 @@ __all__ = [
 
 ROTATION_TOLERANCE = 1e-3  # |R^T R - I| and |det R - 1|: poses written with 6+ significant digits pass
 QUATERNION_TOLERANCE = 1e-2  # | |q| - 1 |: a quaternion further from unit length is a damaged file, not rounding
-MAX_FILE_BYTES = 256 << 20  # a camera file of 10^6 frames is ~100 MB; anything larger is not a camera file
-MAX_JSON_DEPTH = 16  # transforms.json nests 4 deep (frames -> frame -> matrix -> row)
-MAX_INT_DIGITS = 19  # |n| < 10^19: every id, size and count of these formats
 
 # COLMAP camera models and their parameter counts (COLMAP's src/colmap/sensor/models.h); the first group is read
 # as a pinhole camera (its distortion ignored), the second refused.
@@ -78,11 +86,6 @@ _OTHER_MODELS = {
 # nerfstudio camera_model values read as a pinhole camera (distortion ignored)
 _NERFSTUDIO_PERSPECTIVE = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "PERSPECTIVE")
 
-_FLOAT = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")  # ASCII digits only
-_INT = re.compile(r"[+-]?[0-9]+")
-_SPACE = " \t\v\f\r"  # what COLMAP's StringTrim and stream extraction treat as blanks (the C locale's isspace)
-_SPLIT = re.compile(r"[ \t\v\f\r]+")
-_CONTROL = re.compile(r"[\x00-\x08\x0e-\x1f\x7f]")  # in a text file: binary data (tab, newlines, \v \f allowed)
 _EXPORT_NAME = re.compile(r"(?:.*/)?frame_([0-9]{5,9})\.png")  # a ttsa3r run's own frames (run_writer.frame_name)
 
 
@@ -106,167 +109,6 @@ class KnownCameras:
             None if self.names is None else [self.names[i] for i in index],
             self.path,
         )
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# text, numbers and JSON
-# ---------------------------------------------------------------------------------------------------------------------
-
-
-def read_text(path, what: str = "a text file") -> str:
-    """The UTF-8 text of ``path`` (a leading byte-order mark dropped); one :class:`UserError` naming the file for a
-    missing file, a directory, a file over :data:`MAX_FILE_BYTES`, bytes that are not UTF-8, or binary data (NUL or
-    other control bytes)."""
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"{p}: no such file (expected {what})")
-    try:
-        size = p.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise UserError(f"{p}: {size} bytes, too large for {what} (at most {MAX_FILE_BYTES >> 20} MiB)")
-        data = p.read_bytes()
-    except OSError as err:
-        raise UserError(f"{p}: cannot read it ({err.strerror or err})") from None
-    if data.startswith(b"\xef\xbb\xbf"):
-        data = data[3:]
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise UserError(
-            f"{p}: not UTF-8 text (byte 0x{data[err.start]:02x} at offset {err.start}); expected {what}"
-        ) from None
-    bad = _CONTROL.search(text)
-    if bad:
-        raise UserError(
-            f"{p}: binary data, not text (control byte 0x{ord(bad.group()):02x} at character {bad.start()}); "
-            f"expected {what}"
-        )
-    return text
-
-
-def _lines(text: str) -> list[str]:
-    """Lines split at '\\n' only and trimmed of ASCII blanks (as COLMAP's getline + StringTrim)."""
-    return [ln.strip(_SPACE) for ln in text.split("\n")]
-
-
-def _tokens(line: str) -> list[str]:
-    return [t for t in _SPLIT.split(line) if t]
-
-
-def parse_float(token: str, where: str) -> float:
-    """A finite number written as an ASCII decimal (``1``, ``-2.5``, ``3e-4``), else one error naming ``where``."""
-    if not _FLOAT.fullmatch(token):
-        raise UserError(f"{where}: {token[:40]!r} is not a number")
-    value = float(token)
-    if not math.isfinite(value):
-        raise UserError(f"{where}: {token[:40]!r} is out of range")
-    return value
-
-
-def parse_int(token: str, where: str, low: int | None = None, high: int | None = None) -> int:
-    """An integer of at most :data:`MAX_INT_DIGITS` digits in ``[low, high]``."""
-    if not _INT.fullmatch(token) or len(token.lstrip("+-")) > MAX_INT_DIGITS:
-        raise UserError(f"{where}: {token[:40]!r} is not an integer")
-    value = int(token)
-    if (low is not None and value < low) or (high is not None and value > high):
-        raise UserError(f"{where}: {value} is out of range ({low} to {high})")
-    return value
-
-
-def _json_int(text: str) -> int | float:
-    if len(text.lstrip("-")) > MAX_INT_DIGITS:
-        return math.inf  # refused as out of range where a number is read
-    return int(text)
-
-
-def _json_depth(value, limit: int) -> int:
-    stack, deepest = [(value, 1)], 0
-    while stack:
-        v, d = stack.pop()
-        if isinstance(v, (dict, list)):
-            deepest = max(deepest, d)
-            if deepest > limit:
-                return deepest
-            stack.extend((c, d + 1) for c in (v.values() if isinstance(v, dict) else v))
-    return deepest
-
-
-def read_json(path, what: str = "a JSON file"):
-    """The parsed JSON of ``path`` (:func:`read_text`); bounded: nesting deeper than :data:`MAX_JSON_DEPTH`, integers
-    of more than :data:`MAX_INT_DIGITS` digits (read as out of range) and duplicate keys are refused."""
-    p = Path(path)
-    text = read_text(p, what)
-
-    def pairs(items):
-        out = {}
-        for k, v in items:
-            if k in out:
-                raise UserError(f"{p}: the key {k[:40]!r} appears twice in one object")
-            out[k] = v
-        return out
-
-    try:
-        value = json.loads(text, parse_int=_json_int, object_pairs_hook=pairs)
-    except RecursionError:
-        raise UserError(f"{p}: JSON nested too deeply (at most {MAX_JSON_DEPTH} levels); expected {what}") from None
-    except json.JSONDecodeError as err:
-        raise UserError(f"{p}: not JSON ({err.msg} at line {err.lineno} column {err.colno}); expected {what}") from None
-    except ValueError as err:  # a number json cannot convert
-        raise UserError(f"{p}: not JSON ({err}); expected {what}") from None
-    if _json_depth(value, MAX_JSON_DEPTH) > MAX_JSON_DEPTH:
-        raise UserError(f"{p}: JSON nested too deeply (at most {MAX_JSON_DEPTH} levels); expected {what}")
-    return value
-
-
-def _type_name(value) -> str:
-    return {dict: "an object", list: "a list", str: "a string", bool: "true/false", type(None): "null"}.get(
-        type(value), "a number"
-    )
-
-
-def json_field(obj, key: str, where: str, kind, required: bool = True):
-    """``obj[key]`` of JSON type ``kind`` (``dict``, ``list``, ``str``, ``bool``, ``float`` (any finite number),
-    ``int``); ``where``: the file and the path of ``obj`` (e.g. ``transforms.json: frames[3]``). None when absent and
-    not ``required``."""
-    if not isinstance(obj, dict):
-        raise UserError(f"{where}: expected an object, got {_type_name(obj)}")
-    if key not in obj:
-        if required:
-            raise UserError(f"{where}: no field {key!r}")
-        return None
-    return json_value(obj[key], f"{where}.{key}" if where and not where.endswith(":") else f"{where} {key}", kind)
-
-
-def json_value(value, where: str, kind):
-    """``value`` checked to be of JSON type ``kind`` (see :func:`json_field`)."""
-    if kind is float or kind is int:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise UserError(f"{where}: expected a number, got {_type_name(value)}")
-        if not math.isfinite(value):
-            raise UserError(f"{where}: {value} is not a finite number")
-        if kind is int:
-            if value != int(value):
-                raise UserError(f"{where}: expected an integer, got {value}")
-            return int(value)
-        return float(value)
-    if not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
-        raise UserError(f"{where}: expected {_type_name(kind())}, got {_type_name(value)}")
-    return value
-
-
-def json_matrix(value, where: str, rows: int, cols: int) -> np.ndarray:
-    """A ``rows x cols`` list of lists of finite numbers -> float64 array."""
-    if not isinstance(value, list) or len(value) != rows:
-        got = f"{len(value)} rows" if isinstance(value, list) else _type_name(value)
-        raise UserError(f"{where}: expected a {rows}x{cols} matrix (a list of {rows} rows), got {got}")
-    out = np.empty((rows, cols), np.float64)
-    for i, row in enumerate(value):
-        if not isinstance(row, list) or len(row) != cols:
-            got = f"{len(row)} values" if isinstance(row, list) else _type_name(row)
-            raise UserError(f"{where}[{i}]: expected a row of {cols} numbers, got {got}")
-        for j, v in enumerate(row):
-            out[i, j] = json_value(v, f"{where}[{i}][{j}]", float)
-    return out
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -353,10 +195,10 @@ def _c2w(rot, trans) -> np.ndarray:
 
 def _read_tum(path: Path) -> KnownCameras:
     rows, where = [], []
-    for i, line in enumerate(_lines(read_text(path, "a TUM trajectory")), 1):
+    for i, line in enumerate(content_lines(read_text(path, "a TUM trajectory")), 1):
         if not line or line.startswith("#"):
             continue
-        toks = _tokens(line.replace(",", " "))
+        toks = line_tokens(line.replace(",", " "))
         if len(toks) != 8:
             raise UserError(
                 f"{path}:{i}: a TUM line holds 8 numbers (timestamp tx ty tz qx qy qz qw), got {len(toks)} values"
@@ -373,7 +215,7 @@ def _read_tum(path: Path) -> KnownCameras:
 def _read_colmap_images(path: Path) -> KnownCameras:
     """``images.txt`` as COLMAP reads it (``ReadImagesText``): blank and comment lines are skipped before an image
     line; the line after it is its POINTS2D line whatever it holds (empty for a model without points)."""
-    lines = _lines(read_text(path, "a COLMAP images.txt"))
+    lines = content_lines(read_text(path, "a COLMAP images.txt"))
     entries, ids, names = [], {}, {}
     i = 0
     while i < len(lines):
@@ -382,7 +224,7 @@ def _read_colmap_images(path: Path) -> KnownCameras:
         if not line or line.startswith("#"):
             continue
         at = f"{path}:{lineno}"
-        toks = _tokens(line)
+        toks = line_tokens(line)
         if len(toks) != 10:
             raise UserError(
                 f"{at}: an image line holds IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME (10 values, no spaces in "
@@ -427,8 +269,9 @@ def _read_colmap_images(path: Path) -> KnownCameras:
 def _check_points2d(line: str, at: str, image_id: int) -> None:
     if not line or line.startswith("#"):
         return
-    toks = _tokens(line)
-    ok = len(toks) % 3 == 0 and all(_FLOAT.fullmatch(t) for t in toks) and all(_INT.fullmatch(t) for t in toks[2::3])
+    toks = line_tokens(line)
+    numbers = all(FLOAT_RE.fullmatch(t) for t in toks) and all(INT_RE.fullmatch(t) for t in toks[2::3])
+    ok = len(toks) % 3 == 0 and numbers
     if not ok:
         raise UserError(
             f"{at}: the POINTS2D line of image {image_id} holds X Y POINT3D_ID triples (COLMAP's images.txt has two "
@@ -440,11 +283,11 @@ def _read_colmap_cameras(path: Path) -> dict:
     """``cameras.txt``: ``{camera_id: (K (3, 3), (h, w))}``, or the error message for a camera whose model is not
     read (raised only where an image uses it)."""
     cams = {}
-    for lineno, line in enumerate(_lines(read_text(path, "a COLMAP cameras.txt")), 1):
+    for lineno, line in enumerate(content_lines(read_text(path, "a COLMAP cameras.txt")), 1):
         if not line or line.startswith("#"):
             continue
         at = f"{path}:{lineno}"
-        toks = _tokens(line)
+        toks = line_tokens(line)
         if len(toks) < 4:
             raise UserError(f"{at}: a camera line holds CAMERA_ID MODEL WIDTH HEIGHT PARAMS[], got {line[:80]!r}")
         cam_id = parse_int(toks[0], f"{at}: CAMERA_ID", 0, 2**32 - 2)
@@ -477,7 +320,7 @@ def _read_transforms(path: Path) -> KnownCameras:
     top = f"{path}:"
     meta = read_json(path, "a nerfstudio transforms.json")
     if not isinstance(meta, dict):
-        raise UserError(f"{top} expected an object with 'frames', got {_type_name(meta)}")
+        raise UserError(f"{top} expected an object with 'frames', got {type_name(meta)}")
     frames = json_field(meta, "frames", top, list)
     if not frames:
         raise UserError(f"{top} 'frames' is empty")
@@ -491,7 +334,7 @@ def _read_transforms(path: Path) -> KnownCameras:
     for i, frame in enumerate(frames):
         where = f"{path}: frames[{i}]"
         if not isinstance(frame, dict):
-            raise UserError(f"{where}: expected an object, got {_type_name(frame)}")
+            raise UserError(f"{where}: expected an object, got {type_name(frame)}")
         gl.append(json_matrix(json_field(frame, "transform_matrix", where, list), f"{where}.transform_matrix", 4, 4))
         own = {k: json_field(frame, k, where, float, required=False) for k in keys}
         own.update({k: json_field(frame, k, where, int, required=False) for k in ("w", "h")})
@@ -636,9 +479,9 @@ def parse_intrinsics(text: str, n: int | None = None) -> np.ndarray:
     """
     if os.path.isfile(text):
         rows = []
-        for i, ln in enumerate(_lines(read_text(text, "an intrinsics file")), 1):
+        for i, ln in enumerate(content_lines(read_text(text, "an intrinsics file")), 1):
             if ln and not ln.startswith("#"):
-                rows.append([parse_float(t, f"{text}:{i}") for t in _tokens(ln.replace(",", " "))])
+                rows.append([parse_float(t, f"{text}:{i}") for t in line_tokens(ln.replace(",", " "))])
         flat = [v for r in rows for v in r]
         if len(flat) == 4 or (len(flat) == 9 and len(rows) in (1, 3)):
             rows = [flat]
@@ -650,7 +493,7 @@ def parse_intrinsics(text: str, n: int | None = None) -> np.ndarray:
     else:
         parts = text.split(",")
         if len(parts) != 4:
-            if len(parts) == 1 and not _FLOAT.fullmatch(text.strip()):
+            if len(parts) == 1 and not FLOAT_RE.fullmatch(text.strip()):
                 raise UserError(f"--intrinsics must be fx,fy,cx,cy or a file, got {text[:80]!r} (no such file)")
             raise UserError(f"--intrinsics must be four numbers fx,fy,cx,cy, got {len(parts)}")
         rows = [[parse_float(p.strip(), "--intrinsics fx,fy,cx,cy") for p in parts]]

@@ -26,6 +26,7 @@ __all__ = [
     "positive_int",
     "positive_float",
     "finite_float",
+    "tau",
     "output_list",
     "image_size",
     "port",
@@ -456,7 +457,6 @@ def add_output_options(p: argparse.ArgumentParser) -> None:
 
 
 _FLAG_FIELDS = (
-    "tau",
     "size",
     "square_ok",
     "frame_interval",

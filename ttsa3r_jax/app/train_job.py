@@ -6,7 +6,8 @@ from __future__ import annotations
 import argparse
 
 from ..errors import UserError
-from ..training.trainer import TRAIN_PRESETS, TrainConfig, train, train_config
+from ..training.recipes import TRAIN_PRESETS, TrainConfig, train_config
+from ..training.trainer import train
 from .options import positive_int as _positive
 
 

@@ -11,17 +11,15 @@ pose memory and advances its previous-view signals). A view without an image nev
 
 Resets follow the official TTT3R path: a view after which the state is reset is processed, then state and memory
 return to their initial values and the SAME view is decoded again as the first view of the next chunk (rate 1);
-that duplicate's outputs are dropped. Views are laid out once, statically, by :func:`view_schedule`.
+that duplicate's outputs are dropped. Views are laid out once, statically, by
+:func:`ttsa3r_jax.core.sequence.schedule`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import flax
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ..model.config import ModelConfig
 from ..model.encoder import patch_positions
@@ -262,29 +260,6 @@ def step(
             pose_out=d["pose_out"],
         )
     return nxt, out
-
-
-def view_schedule(num_frames: int, reset_every: int | None, start: int = 0, resets: Sequence[int] = ()):
-    """Static view layout for a sequence: ``(frame_of_view, reset_after, is_duplicate)`` numpy arrays.
-
-    Without resets, views are the frames. A frame after which the state resets (every frame whose index + 1 is a
-    multiple of ``reset_every``, the last frame included, and the frame indices in ``resets``) is followed by a
-    reset and by a duplicate view of itself, exactly as TTT3R's ``prepare_input(reset_interval=N)`` lays the views
-    out. ``start`` offsets the frame numbering (for chunks of a longer stream; ``resets`` are absolute indices);
-    returned frame indices are relative to the chunk.
-    """
-    reset_at = {int(r) for r in resets}
-    frames, flags, dups = [], [], []
-    for t in range(num_frames):
-        is_reset = (bool(reset_every) and (start + t + 1) % reset_every == 0) or (start + t) in reset_at
-        frames.append(t)
-        flags.append(is_reset)
-        dups.append(False)
-        if is_reset:
-            frames.append(t)
-            flags.append(False)
-            dups.append(True)
-    return np.array(frames, np.int32), np.array(flags, bool), np.array(dups, bool)
 
 
 def broadcast_carry(carry: RecurrentState, lead: tuple) -> RecurrentState:

@@ -10,7 +10,6 @@ outputs. The carry between calls is a :class:`StreamState`: the recurrent carry 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 
 import flax
 import jax
@@ -31,9 +30,8 @@ from .recurrent import (
     initial_carry,
     scan_views,
     step,
-    view_schedule,
 )
-from .spec import PoseChaining, RunSpec, check_count
+from .spec import PoseChaining, RunSpec
 from .stacking import Stacking, over_axis, resolve_stacking
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -127,36 +125,38 @@ class Schedule:
         return len(self.frame)
 
 
-def schedule(
-    num_frames: int,
-    reset_every: int | None = None,
-    resets: Sequence[int] = (),
-    revisit: int = 1,
-    freeze: bool = False,
-    start: int = 0,
-) -> Schedule:
-    """The views of ``num_frames`` frames shown ``revisit`` times (the official demo's and eval's ``--revisit``;
-    ``freeze``: the passes after the first do not write). ``reset_every`` counts views of all passes from
-    ``start``; ``resets`` are frame indices (applied in every pass)."""
-    revisit = check_count(revisit, "revisit")
-    parts, write = [], []
-    for p in range(revisit):
-        frames, flags, dups = view_schedule(
-            num_frames, reset_every, start=start + p * num_frames, resets=[r + start + p * num_frames for r in resets]
-        )
-        parts.append((frames, flags, dups))
-        write.append(np.full(frames.shape, not (freeze and p > 0)))
-    frame = np.concatenate([f for f, _, _ in parts])
-    reset_after = np.concatenate([r for _, r, _ in parts])
-    duplicate = np.concatenate([d for _, _, d in parts])
-    offset = sum(len(f) for f, _, _ in parts[:-1])
-    kept = (offset + np.flatnonzero(~parts[-1][2])).astype(np.int32)
+def schedule(num_frames: int, spec: RunSpec, start: int = 0) -> Schedule:
+    """The views of ``num_frames`` frames as ``spec`` lays them out: shown ``spec.revisit`` times (the official
+    demo's and eval's ``--revisit``; ``spec.freeze``: the passes after the first do not write), with resets.
+
+    A frame after which the state resets (every frame whose index + 1, counted over all passes from ``start``, is
+    a multiple of ``spec.reset_every``, the last frame included, and the frame indices of ``spec.resets`` in every
+    pass) is followed by a reset and by a duplicate view of itself, exactly as TTT3R's
+    ``prepare_input(reset_interval=N)`` lays the views out. ``start`` offsets the frame numbering (a chunk of a
+    longer stream, whose ``spec.resets`` are then chunk-local)."""
+    every, listed = spec.reset_every, set(spec.resets)
+    frame, reset_after, duplicate, write, kept = [], [], [], [], []
+    for p in range(spec.revisit):
+        offset = start + p * num_frames
+        for t in range(num_frames):
+            is_reset = (bool(every) and (offset + t + 1) % every == 0) or t in listed
+            if p == spec.revisit - 1:
+                kept.append(len(frame))
+            frame.append(t)
+            reset_after.append(is_reset)
+            duplicate.append(False)
+            write.append(not (spec.freeze and p > 0))
+            if is_reset:
+                frame.append(t)
+                reset_after.append(False)
+                duplicate.append(True)
+                write.append(not (spec.freeze and p > 0))
     return Schedule(
-        frame=frame.astype(np.int32),
-        reset_after=reset_after,
-        duplicate=duplicate,
-        pass_write=np.concatenate(write),
-        kept=kept,
+        frame=np.array(frame, np.int32),
+        reset_after=np.array(reset_after, bool),
+        duplicate=np.array(duplicate, bool),
+        pass_write=np.array(write, bool),
+        kept=np.array(kept, np.int32),
     )
 
 
@@ -237,7 +237,7 @@ def _sequence(
 ):
     """:func:`forward` with the trainer's extra signal (the pose head's quaternion norm)."""
     t = images.shape[0]
-    sched = schedule(t, spec.reset_every, spec.resets, spec.revisit, spec.freeze)
+    sched = schedule(t, spec)
     gate = spec.gate()
     if tau is not None:  # data: may be traced
         gate = gate.replace(tau=jnp.broadcast_to(jnp.asarray(tau, jnp.float32), jnp.shape(gate.tau)))

@@ -70,17 +70,17 @@ def check_count(value, name: str, *, allow_none: bool = False) -> int | None:
     return int(value)
 
 
-def check_resets(resets, num_frames: int | None = None) -> tuple[int, ...]:
-    """``resets``: frame indices after which state and memory reset (None or empty: none); a comma-separated
-    string is accepted. Returns them sorted and unique."""
-    if resets is None:
+def check_resets(value, num_frames: int | None = None) -> tuple[int, ...]:
+    """Reset frame indices, after which state and memory reset (None or empty: none); a comma-separated string is
+    accepted. Returns them sorted and unique."""
+    if value is None:
         return ()
-    if isinstance(resets, str):
-        resets = [r for r in resets.split(",") if r.strip()]
+    if isinstance(value, str):
+        value = [r for r in value.split(",") if r.strip()]
     try:
-        out = sorted({int(r) for r in resets})
+        out = sorted({int(r) for r in value})
     except (TypeError, ValueError):
-        raise UserError(f"resets must be frame indices (integers), got {resets!r}") from None
+        raise UserError(f"resets must be frame indices (integers), got {value!r}") from None
     if any(r < 0 for r in out) or (num_frames is not None and any(r >= num_frames for r in out)):
         where = f"[0, {num_frames})" if num_frames is not None else ">= 0"
         raise UserError(f"reset frame indices must lie in {where}, got {out}")
@@ -159,7 +159,7 @@ class RunSpec:
         columns = {name: _gate_column(getattr(self, name), name) for name in GATE_FIELDS}
         lengths = {name: len(col) for name, col in columns.items() if isinstance(col, tuple)}
         if lengths and len(set(lengths.values()) - {1}) > 1:
-            raise UserError(f"sweep settings must have length 1 or a common length; got lengths {lengths}")
+            raise UserError(f"gate sweep lists must have length 1 or a common length; got lengths {lengths}")
         for name in GATE_FIELDS:
             col = columns[name]
             items = col if isinstance(col, tuple) else (col,)

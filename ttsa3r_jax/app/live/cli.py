@@ -171,7 +171,7 @@ def live_viewable(input_path, opts) -> bool:
 
     path = os.fspath(input_path)
     readable = os.path.isdir(path) or (os.path.isfile(path) and not path.lower().endswith(IMAGE_EXTENSIONS))
-    return readable and opts.revisit == 1 and not opts.freeze and opts.poses is None
+    return readable and opts.spec.revisit == 1 and not opts.spec.freeze and opts.poses is None
 
 
 def run_with_live_viewer(args, opts, log, finalize):

@@ -145,14 +145,6 @@ def _save_state(folder: Path, rec, opts: RunOptions, writer: RunWriter) -> None:
     exports.atomic_write_bytes(folder / CAMERAS_NAME, (json.dumps(meta, indent=2) + "\n").encode())
 
 
-def _request_reset(rec, frame: int) -> int:
-    """Reset the state after absolute frame ``frame`` (the next frame pushed): the Reconstructor takes absolute
-    reset indices (its ``resets``; kept in its settings, which a saved state records)."""
-    rec.resets = tuple(sorted(set(rec.resets) | {int(frame)}))
-    rec.settings["resets"] = list(rec.resets)
-    return int(frame)
-
-
 def _percentiles(values: list[float]) -> dict:
     if not values:
         return {"median": None, "p95": None, "max": None, "count": 0}
@@ -167,7 +159,7 @@ def _percentiles(values: list[float]) -> dict:
 
 def check_live_options(opts: RunOptions, live: LiveOptions) -> None:
     """The run options a live source cannot honour, refused before anything runs."""
-    if opts.revisit != 1 or opts.freeze:
+    if opts.spec.revisit != 1 or opts.spec.freeze:
         raise UserError("--revisit/--freeze show the frames again: a live source is seen once (use ttsa3r run)")
     if opts.poses is not None:
         raise UserError("--poses is not supported with a live source (use ttsa3r run on the recorded frames)")
@@ -224,7 +216,7 @@ def live_job(
                 out,
                 opts,
                 info=info,
-                title=f"{Path(spec).name or spec}: {opts.update} (live)",
+                title=f"{Path(spec).name or spec}: {opts.spec.update}",
                 finalize=finalize,
                 log=log,
                 save_state=(lambda folder: _save_state(folder, rec, opts, writer)) if opts.save_state else None,
@@ -287,7 +279,7 @@ def _loop(capture, rec, writer, opts, live, stop, controls, sinks, log, spec) ->
                 continue
             if controls.reset_requested.is_set():
                 controls.reset_requested.clear()
-                resets.append(_request_reset(rec, rec.frames_seen))
+                resets.append(rec.add_reset())  # after the next frame pushed
                 log(f"reset of the state after frame {resets[-1]}")
             chunk = _stack(got)
             t0 = time.perf_counter()
