@@ -50,10 +50,10 @@ def attentions_alone(repeats: int) -> None:
         q, k, v = (jax.numpy.asarray(rng.normal(size=(n, heads, dh)).astype(np.float32)) for n in (nq, nk, nk))
         scale = dh**-0.5
 
-        def xla(q, k, v):
+        def xla(q, k, v, scale=scale):
             return layers.attention(q, k, v, scale, need_logits=False, impl="xla")[0]
 
-        fns = {"xla": jax.jit(xla), "kernel": jax.jit(lambda q, k, v: kernel.attention(q, k, v, scale))}
+        fns = {"xla": jax.jit(xla), "kernel": jax.jit(lambda q, k, v, scale=scale: kernel.attention(q, k, v, scale))}
         for fn in fns.values():
             jax.block_until_ready(fn(q, k, v))
         best = _best(fns, (q, k, v), repeats)

@@ -9,6 +9,7 @@ Prints one line per update rule. Timings exclude compilation (the first call) an
 from __future__ import annotations
 
 import argparse
+import functools
 import platform
 import resource
 import time
@@ -97,7 +98,7 @@ def main() -> None:
         t0 = time.perf_counter()
         ttsa3r_jax.reconstruct(model, images, update=update)
         first = time.perf_counter() - t0
-        best = best_of(lambda: ttsa3r_jax.reconstruct(model, images, update=update), args.repeats)
+        best = best_of(functools.partial(ttsa3r_jax.reconstruct, model, images, update=update), args.repeats)
         print(
             f"{update:8s} first call {first:7.1f} s ({compile_summary()})  {best / args.frames:7.3f} s/frame  "
             f"{args.frames / best:6.2f} frames/s  peak RSS {peak_rss_gib():.2f} GiB",
@@ -111,7 +112,8 @@ def main() -> None:
             batch = np.stack([np.roll(images, i, axis=0) for i in range(b)])
             lengths = [args.frames] * b
             ttsa3r_jax.reconstruct(model, batch, update="ttsa3r", lengths=lengths)
-            best = best_of(lambda: ttsa3r_jax.reconstruct(model, batch, update="ttsa3r", lengths=lengths), args.repeats)
+            call = functools.partial(ttsa3r_jax.reconstruct, model, batch, update="ttsa3r", lengths=lengths)
+            best = best_of(call, args.repeats)
             fps = b * args.frames / best
             base = base or fps
             print(f"| {b} | {best:.2f} | {fps:.3f} | {fps / base:.2f}x |", flush=True)

@@ -54,14 +54,14 @@ def main() -> None:
     f32 = ttsa3r_jax.load_model(path)
     results, times = {}, {}
     for name, model in (("float32", f32), ("bfloat16", ttsa3r_jax.with_dtype(f32, "bfloat16"))):
-        run = lambda: ttsa3r_jax.reconstruct(model, images, update=args.update, return_states=True)
+        run = lambda model=model: ttsa3r_jax.reconstruct(model, images, update=args.update, return_states=True)
         run()
         t0 = time.perf_counter()
         results[name] = run()
         times[name] = (time.perf_counter() - t0) / args.frames
     print(
-        f"# {Path(path).name}, {args.frames} frames {h}x{w}, {args.update}; {platform.processor() or platform.machine()}, "
-        f"{jax.devices()[0].device_kind}, jax {jax.__version__}"
+        f"# {Path(path).name}, {args.frames} frames {h}x{w}, {args.update}; "
+        f"{platform.processor() or platform.machine()}, {jax.devices()[0].device_kind}, jax {jax.__version__}"
     )
     print(f"# s/frame: float32 {times['float32']:.2f}, bfloat16 {times['bfloat16']:.2f}")
     print("| output | max abs error | max abs / max abs float32 |")

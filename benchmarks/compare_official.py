@@ -399,10 +399,11 @@ def ours_worker(args) -> dict:
                 **{k: np.asarray(v) for k, v in pred.items() if k in CHECK_KEYS or k == "depth"},
             )
         del pred
-        best = _best_of(
-            lambda _: jax.block_until_ready(dict(ttsa3r_jax.reconstruct(model, images, update=rule, **kwargs))),
-            args.repeats,
-        )
+
+        def timed(_, rule=rule):
+            return jax.block_until_ready(dict(ttsa3r_jax.reconstruct(model, images, update=rule, **kwargs)))
+
+        best = _best_of(timed, args.repeats)
         result["rules"][rule] = _rule_result(first, best, args)
     result["memory"] = _memory()
     return result

@@ -31,14 +31,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from ttsa3r_jax.app.live.session import Controls, LiveOptions, live_job  # noqa: E402
-from ttsa3r_jax.app.live.viewer import LiveViewer  # noqa: E402
-from ttsa3r_jax.app.options import RunOptions  # noqa: E402
-from ttsa3r_jax.app.run_job import run_job  # noqa: E402
-from ttsa3r_jax.provenance import load_model_cached  # noqa: E402
+from ttsa3r_jax.app.live.session import Controls, LiveOptions, live_job
+from ttsa3r_jax.app.live.viewer import LiveViewer
+from ttsa3r_jax.app.options import RunOptions
+from ttsa3r_jax.app.run_job import run_job
+from ttsa3r_jax.provenance import load_model_cached
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def cpu_name() -> str:
@@ -199,7 +200,7 @@ def main() -> None:
                 extra=(rss,),
             )
             s = rss.samples
-            pick = lambda q: s[min(len(s) - 1, int(q * len(s)))]  # noqa: E731
+            pick = lambda q: s[min(len(s) - 1, int(q * len(s)))]
             half = s[len(s) // 2 :]
             frames = np.array([f for f, _ in half], float)
             mb = np.array([m for _, m in half])

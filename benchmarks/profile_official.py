@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import compare_official as co  # noqa: E402  (the shared official-code arrangements)
+import compare_official as co  # the shared official-code arrangements
 
 
 def best_ms(call, repeats: int) -> float:

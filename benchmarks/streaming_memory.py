@@ -1,8 +1,9 @@
-"""Peak RSS of the streaming CLI (``ttsa3r run``) against the number of frames (the target: 64 frames within 5 %
+r"""Peak RSS of the streaming CLI (``ttsa3r run``) against the number of frames (the target: 64 frames within 5 %
 of 8 frames).
 
     python benchmarks/streaming_memory.py                                    # tiny test model, 256x128, 8 and 64
-    python benchmarks/streaming_memory.py --checkpoint ttsa3r_jax/examples/default_model/cut3r_small_synthetic.pth --size 128 --square
+    python benchmarks/streaming_memory.py --size 128 --square \
+        --checkpoint ttsa3r_jax/examples/default_model/cut3r_small_synthetic.pth
 
 Each run is a fresh process (``ttsa3r run`` on a folder of rendered synthetic frames, chunks of ``--chunk-size``,
 compile cache off, every export on) whose peak RSS (``VmHWM``) is read from ``/proc/self/status`` when it ends.

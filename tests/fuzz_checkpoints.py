@@ -768,7 +768,7 @@ def worker(spec_json: str, results_jsonl: str, address_space: int, case_timeout:
                 del params, flat, sd
             except CaseTimeout:
                 result.update(outcome="timeout", message="")
-            except BaseException as err:  # noqa: BLE001 -- every other exception is a finding
+            except BaseException as err:  # every other exception is a finding
                 chain, e = [], err
                 while e is not None and len(chain) < 8:
                     chain.append(type(e).__name__)

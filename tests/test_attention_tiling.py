@@ -1,5 +1,6 @@
-"""Long attentions on CPU run one query tile after the other (``query_tile``, ``ModelConfig.attention_query_tile``): the same
-arithmetic per query as the whole attention, so the same outputs (measured bit-identical on the released-size step).
+"""Long attentions on CPU run one query tile after the other (``query_tile``, ``ModelConfig.attention_query_tile``):
+the same arithmetic per query as the whole attention, so the same outputs (measured bit-identical on the released-size
+step).
 
 The tiny test models never reach the tile size, so this is where the tiled path is checked, at released-model
 shapes (768 state tokens, 16 heads of 64) and at a token count that is not a multiple of the tile.

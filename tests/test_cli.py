@@ -205,13 +205,13 @@ def test_tum_trajectory(example_run, predictions):
 @pytest.mark.slow  # uses the module's CLI run / reference reconstruction (compiles the tiny model)
 def test_colmap_text(example_run, predictions):
     colmap = example_run / "colmap"
-    cams = [l.split() for l in (colmap / "cameras.txt").read_text().splitlines() if not l.startswith("#")]
+    cams = [ln.split() for ln in (colmap / "cameras.txt").read_text().splitlines() if not ln.startswith("#")]
     assert len(cams) >= 1
     for c in cams:
         assert len(c) == 8 and c[1] == "PINHOLE" and (int(c[2]), int(c[3])) == (W, H)
         assert all(float(v) > 0 for v in c[4:])
     cam_ids = {int(c[0]) for c in cams}
-    lines = [l for l in (colmap / "images.txt").read_text().split("\n")[:-1] if not l.startswith("#")]
+    lines = [ln for ln in (colmap / "images.txt").read_text().split("\n")[:-1] if not ln.startswith("#")]
     assert len(lines) == 2 * T
     c2w = predictions["cam_to_world"].astype(np.float64)
     for i in range(T):
@@ -223,7 +223,7 @@ def test_colmap_text(example_run, predictions):
         np.testing.assert_allclose(w2c_rot, c2w[i, :3, :3].T, atol=1e-5)
         np.testing.assert_allclose(t, -c2w[i, :3, :3].T @ c2w[i, :3, 3], atol=1e-5)
         assert (example_run / "images" / head[9]).is_file()
-    pts_lines = [l.split() for l in (colmap / "points3D.txt").read_text().splitlines() if not l.startswith("#")]
+    pts_lines = [ln.split() for ln in (colmap / "points3D.txt").read_text().splitlines() if not ln.startswith("#")]
     ply_pts, ply_col = _ply_points(example_run / "pointcloud.ply")
     assert len(pts_lines) == len(ply_pts)
     for row in pts_lines[:100]:

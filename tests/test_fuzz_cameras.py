@@ -321,7 +321,7 @@ def test_fuzz_camera_readers_end_in_one_clear_error(tmp_path):
             result, outcome = _read(reader, case_files), "ok"
         except UserError as err:
             result, outcome = str(err), "error"
-        except Exception as err:  # noqa: BLE001 - what the fuzz is looking for
+        except Exception as err:  # what the fuzz is looking for
             result, outcome = f"{type(err).__name__}: {err}", "bug"
         seconds = time.perf_counter() - t0
         peak = tracemalloc.get_traced_memory()[1] - start_mem
@@ -482,7 +482,7 @@ def test_fuzz_damaged_state_folder(tmp_path, tiny_dpt):
         except UserError as err:
             if str(work) not in str(err) or "\n" in str(err):
                 problems.append(f"{name}: {err} (does not name the folder in one line)")
-        except Exception as err:  # noqa: BLE001 - what the fuzz is looking for
+        except Exception as err:  # what the fuzz is looking for
             problems.append(f"{name}: {type(err).__name__}: {err}")
     assert len(cases) >= 30
     assert not problems, "\n".join(problems)

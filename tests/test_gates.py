@@ -8,11 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-jax.config.update("jax_default_matmul_precision", "highest")
+from ttsa3r_jax.core import gates
+from ttsa3r_jax.core.gates import GateInputs, apply_update, gate_config, stack_gate_configs, update_rate
+from ttsa3r_jax.core.spec import RunSpec
 
-from ttsa3r_jax.core import gates  # noqa: E402
-from ttsa3r_jax.core.gates import GateInputs, apply_update, gate_config, stack_gate_configs, update_rate  # noqa: E402
-from ttsa3r_jax.core.spec import RunSpec  # noqa: E402
+jax.config.update("jax_default_matmul_precision", "highest")
 
 FIXTURES = Path(__file__).parent / "fixtures"
 BAR = 1e-5  # max abs err / max |golden|
@@ -247,21 +247,21 @@ def test_reset_views_ttt3r_row_by_row():
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def random_inputs(seed=0, s=12, d=16, n=9, c=20, l=3, h=4):
+def random_inputs(seed=0, s=12, d=16, n=9, c=20, layers=3, h=4):
     rng = np.random.default_rng(seed)
-    arr = lambda *shape: rng.standard_normal(shape).astype(np.float32)  # noqa: E731
-    logits = arr(l, h, s, n + 1) * 2.0
+    arr = lambda *shape: rng.standard_normal(shape).astype(np.float32)
+    logits = arr(layers, h, s, n + 1) * 2.0
     x = inputs_from_logits(logits, arr(s, d), arr(s, d), arr(n, c), arr(n, c))
     return x, logits
 
 
 def numpy_gates(x: GateInputs, logits: np.ndarray, tau: float, abs_after_mean: bool) -> dict[str, np.ndarray]:
-    sig = lambda z: 1.0 / (1.0 + np.exp(-z))  # noqa: E731
-    f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    sig = lambda z: 1.0 / (1.0 + np.exp(-z))
+    f64 = lambda a: np.asarray(a, np.float64)
     cand, prev_cand, feat, prev_feat, lg = map(f64, (x.cand, x.prev_cand, x.feat, x.prev_feat, logits))
     c = np.linalg.norm(cand - prev_cand, axis=-1)
     temporal = sig(c / c.mean() - tau)
-    unit = lambda a: a / np.linalg.norm(a, axis=-1, keepdims=True)  # noqa: E731
+    unit = lambda a: a / np.linalg.norm(a, axis=-1, keepdims=True)
     dissim = 1.0 - np.sum(unit(feat) * unit(prev_feat), axis=-1)
     mag = np.abs(lg.mean(axis=(0, 1)))[:, 1:] if abs_after_mean else np.abs(lg).mean(axis=(0, 1))[:, 1:]
     spatial = sig(np.max(mag * dissim[None, :], axis=-1))

@@ -3,14 +3,13 @@
 from pathlib import Path
 
 import jax
+import numpy as np
+import pytest
+
+from ttsa3r_jax import geometry as geo
 
 jax.config.update("jax_enable_x64", False)
 jax.config.update("jax_default_matmul_precision", "highest")
-
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-from ttsa3r_jax import geometry as geo  # noqa: E402
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 MODE_FILES = ["tiny_dpt_cut3r", "tiny_dpt_ttt3r", "tiny_dpt_ttsa3r", "tiny_linear_cut3r", "tiny_linear_ttsa3r"]

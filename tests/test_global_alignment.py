@@ -13,8 +13,9 @@ Bars (all max-abs or max-rel, never means), and why:
   init state rel 1e-5. Case ``tiny`` init depths: rel 1e-2 (ill-conditioned: 1e-7 input perturbations of the
   official code itself move them by 1.6e-3..3.2e-3, 1e-5 ones by 7.3e-3; sensitivity_report tiny p7a/p7b/p5).
 * the first two optimiser steps from the stored states: gradients abs 1e-3 of each array's max (except the tiny
-  case's quaternion gradients, float32 noise in the golden, see GRAD_NOISE), raw parameters after the step abs 1e-5 except where the golden gradient is below 1e-4 of its array's max or below 1e-6 = 100 eps (there
-  Adam's first steps lr * g / (|g| + eps) amplify rounding of g, or turn noise into a full step of either sign).
+  case's quaternion gradients, float32 noise in the golden, see GRAD_NOISE), raw parameters after the step abs 1e-5
+  except where the golden gradient is below 1e-4 of its array's max or below 1e-6 = 100 eps (there Adam's first
+  steps lr * g / (|g| + eps) amplify rounding of g, or turn noise into a full step of either sign).
 * after 300 iterations the official trajectory is not reproducible even by itself (2 threads instead of 1 moves the
   final focals by 2.2e-3, depths 4.3e-3, camera centres 2.0e-2 of their spread, see README "Sensitivity"), so the
   README's bars: synpnp focals rel 5e-3, depths rel 1e-2, centres 5e-2 of the spread, rotations 0.1 deg, loss

@@ -1,4 +1,5 @@
-"""Image preprocessing: bit-exact parity with the official loader goldens, input forms, EXIF, resize branches, errors."""
+"""Image preprocessing: bit-exact parity with the official loader goldens, input forms, EXIF, resize branches,
+errors."""
 
 from pathlib import Path
 

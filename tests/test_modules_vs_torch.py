@@ -1,32 +1,26 @@
 """Module-by-module parity of the Flax building blocks against small torch re-statements written in this file.
 
 Every torch module here is written from the documented semantics (tests/fixtures/OFFICIAL_README.md), not copied from
-the official code; weights go torch -> flax through ``ttsa3r_convert.key_table`` (``classify`` + ``to_flax``), so the layout
-rules are exercised too. Errors are max abs and max abs / max |torch| (never means), all in float32.
+the official code; weights go torch -> flax through ``ttsa3r_convert.key_table`` (``classify`` + ``to_flax``), so the
+layout rules are exercised too. Errors are max abs and max abs / max |torch| (never means), all in float32.
 """
 
 from __future__ import annotations
 
+import flax.linen as nn
 import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ttsa3r_convert import key_table
+from ttsa3r_jax.model import dpt_head, layers, linear_head, postprocess
 
 jax.config.update("jax_default_matmul_precision", "highest")
-
-import flax.linen as nn  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
 
 torch = pytest.importorskip("torch")
 F = torch.nn.functional
 tnn = torch.nn
-
-from ttsa3r_convert import key_table  # noqa: E402
-from ttsa3r_jax.model import (
-    dpt_head,
-    layers,
-    linear_head,
-    postprocess,  # noqa: E402
-)
 
 BASE = 100.0  # RoPE100
 REL_BAR = 1e-6  # single module: max abs err / max |torch|
@@ -104,7 +98,7 @@ def assert_same_tree(params, module: nn.Module, *args):
     """The converted tree has exactly the parameter names and shapes that ``module.init`` creates."""
     want = jax.eval_shape(lambda: module.init(jax.random.PRNGKey(0), *args))
     shapes = lambda t: {
-        "/".join(str(getattr(k, "key", k)) for k in p): tuple(v.shape)  # noqa: E731
+        "/".join(str(getattr(k, "key", k)) for k in p): tuple(v.shape)
         for p, v in jax.tree_util.tree_flatten_with_path(t)[0]
     }
     got, exp = shapes(params), shapes(want)
@@ -568,7 +562,7 @@ def test_conv_transpose_kernel_flip(k):
     fm = nn.ConvTranspose(co, (k, k), strides=(k, k), padding="VALID")
     run = lambda kern: np.asarray(
         jax.jit(fm.apply)(
-            {"params": {"kernel": jnp.asarray(kern), "bias": jnp.asarray(b)}},  # noqa
+            {"params": {"kernel": jnp.asarray(kern), "bias": jnp.asarray(b)}},
             jnp.asarray(x),
         )
     )
@@ -627,7 +621,7 @@ def test_feature_fusion_block_matches_torch():
     fm = dpt_head.FeatureFusionBlock()
     params = flax_params(tm)
     assert_same_tree(params, fm, jnp.asarray(x), jnp.asarray(skip))
-    to_t = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None]  # noqa: E731
+    to_t = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None]
     with torch.no_grad():
         ref = t2n(tm(to_t(x), to_t(skip)))[0].transpose(1, 2, 0)
         ref_noskip = t2n(tm(to_t(x)))[0].transpose(1, 2, 0)

@@ -115,7 +115,7 @@ def test_heads_teacher_forced(tiny_dpt, inputs, ref):
     hooks = tiny_dpt.cfg.head_hooks
     fn = jax.jit(lambda hi, pos: _apply(tiny_dpt, CUT3RNet.head, hi, pos, hw))
     for t in range(ref["dec_img"].shape[0]):
-        dec = [inputs["enc_feat"][t]] + [ref["dec_img"][t, l] for l in range(tiny_dpt.cfg.dec_depth)]
+        dec = [inputs["enc_feat"][t]] + [ref["dec_img"][t, layer] for layer in range(tiny_dpt.cfg.dec_depth)]
         head_in = [dec[0], dec[hooks[1]][1:], dec[hooks[2]][1:], dec[hooks[3]]]
         out = fn(head_in, inputs["enc_pos"][t])
         for key in HEAD_KEYS:

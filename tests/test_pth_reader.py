@@ -1,4 +1,5 @@
-"""Tests for ttsa3r_convert.pth_reader: torch-free checkpoint reading, bit-exact against torch.load, and refusal of bad files."""
+"""Tests for ttsa3r_convert.pth_reader: torch-free checkpoint reading, bit-exact against torch.load, and refusal of
+bad files."""
 
 import argparse
 import collections

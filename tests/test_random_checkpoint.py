@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+from ttsa3r_convert.pth_reader import read_checkpoint
 
-from ttsa3r_convert.pth_reader import read_checkpoint  # noqa: E402
+torch = pytest.importorskip("torch")
 
 ROOT = Path(__file__).resolve().parent.parent
 MANIFEST = ROOT / "tests" / "fixtures" / "tiny_dpt_weights_manifest.json"

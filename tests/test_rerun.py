@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-rr = pytest.importorskip("rerun", reason="the rerun extra (rerun-sdk) is not installed")
+from ttsa3r_jax.app import cli, rerun_log
+from ttsa3r_jax.app.cli import main
+from ttsa3r_jax.app.rerun_log import ENTITIES, TIMELINE, write_recording
+from ttsa3r_jax.app.viewer.run_output import RunOutput
 
-from ttsa3r_jax.app import cli, rerun_log  # noqa: E402
-from ttsa3r_jax.app.cli import main  # noqa: E402
-from ttsa3r_jax.app.rerun_log import ENTITIES, TIMELINE, write_recording  # noqa: E402
-from ttsa3r_jax.app.viewer.run_output import RunOutput  # noqa: E402
+rr = pytest.importorskip("rerun", reason="the rerun extra (rerun-sdk) is not installed")
 
 HERE = Path(__file__).resolve().parent
 TINY = HERE / "fixtures" / "tiny_dpt.pth"

@@ -13,16 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-viser = pytest.importorskip("viser", reason="the viewer extra (viser) is not installed")
+from ttsa3r_jax.app import cli
+from ttsa3r_jax.app.cli import main
+from ttsa3r_jax.app.viewer import gui as viewer_gui
+from ttsa3r_jax.app.viewer.gui import build_viewer
+from ttsa3r_jax.app.viewer.run_output import RunOutput, npz_arrays
+from ttsa3r_jax.app.viewer.screenshot import find_chromium, screenshot
 
-import viser.transforms as vtf  # noqa: E402
-
-from ttsa3r_jax.app import cli  # noqa: E402
-from ttsa3r_jax.app.cli import main  # noqa: E402
-from ttsa3r_jax.app.viewer import gui as viewer_gui  # noqa: E402
-from ttsa3r_jax.app.viewer.gui import build_viewer  # noqa: E402
-from ttsa3r_jax.app.viewer.run_output import RunOutput, npz_arrays  # noqa: E402
-from ttsa3r_jax.app.viewer.screenshot import find_chromium, screenshot  # noqa: E402
+vtf = pytest.importorskip("viser.transforms", reason="the viewer extra (viser) is not installed")
 
 HERE = Path(__file__).resolve().parent
 TINY = HERE / "fixtures" / "tiny_dpt.pth"
@@ -333,7 +331,10 @@ with open({str(log)!r}, "a") as f:
     f.write(budget + "\\n")
 n = len(open({str(log)!r}).read().split())
 blank = int(open({str(tmp_path / "blank.txt")!r}).read())
-img = np.full((8, 8, 3), 255, np.uint8) if n <= blank else np.random.default_rng(n).integers(0, 255, (8, 8, 3), np.uint8)
+if n <= blank:
+    img = np.full((8, 8, 3), 255, np.uint8)
+else:
+    img = np.random.default_rng(n).integers(0, 255, (8, 8, 3), np.uint8)
 Image.fromarray(img).save(out)
 """,
     )

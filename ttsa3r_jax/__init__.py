@@ -6,11 +6,11 @@ from .core.predictions import Predictions
 from .core.sequence import StreamState, forward
 from .core.spec import PoseChaining, ReadOnly, ResetPose, RunSpec
 from .core.stacking import Stacking
-from .streaming import Reconstructor
 from .geometry import ray_map
 from .images import load_images
 from .loading import Model, load_model, with_dtype
 from .model.config import ModelConfig, cut3r_224_linear, cut3r_512_dpt, parse_config_string
+from .streaming import Reconstructor
 from .training.default_model import load_default_model  # the bundled synthetic-trained model
 
 __all__ = [

@@ -16,7 +16,6 @@ from __future__ import annotations
 import glob
 import os
 from collections.abc import Iterable, Sequence
-from typing import Union
 
 import numpy as np
 import PIL.Image
@@ -38,7 +37,7 @@ __all__ = [
 #: File endings treated as images when a directory or glob pattern is given.
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
-FrameLike = Union[str, os.PathLike, PIL.Image.Image, np.ndarray]
+FrameLike = str | os.PathLike | PIL.Image.Image | np.ndarray
 
 
 def _check_size(size) -> int:

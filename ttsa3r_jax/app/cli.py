@@ -420,7 +420,7 @@ def _viewer_hooks(args, log):
         if missing:
             _fail(missing)
         port = args.port
-        view = lambda out_dir: _serve_viewer(out_dir, port)  # noqa: E731
+        view = lambda out_dir: _serve_viewer(out_dir, port)
     if getattr(args, "rerun", None):
         from .rerun_log import check_rrd_path, rerun_missing, write_recording
 

@@ -20,6 +20,7 @@ optional ``rerun`` extra (``pip install 'ttsa3r-jax[rerun]'``, i.e. rerun-sdk).
 
 from __future__ import annotations
 
+import importlib
 import os
 import uuid
 from pathlib import Path
@@ -48,7 +49,7 @@ ENTITIES = (
 def rerun_missing() -> str | None:
     """None when rerun-sdk can be imported, otherwise the message to show."""
     try:
-        import rerun  # noqa: F401
+        importlib.import_module("rerun")
     except ImportError as err:
         return f"--rerun needs rerun-sdk ({err}); install it with: pip install 'ttsa3r-jax[rerun]'"
     return None

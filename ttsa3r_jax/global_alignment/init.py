@@ -271,7 +271,7 @@ def mst_init(
     # init_from_pts3d: every pairwise pose from a registration onto the world points
     e_count = edges.shape[0]
     pw = np.zeros((e_count, 8), F32)
-    for e, (i, j) in enumerate(edges):
+    for e, (i, _j) in enumerate(edges):
         s, rot, t = weighted_umeyama(pts_i[e], mst_pts[i], conf_i[e])
         pw[e, :4] = rotmat_to_quat_xyzw(rot)
         pw[e, 4:7] = signed_log1p((t / F32(s)).astype(F32))

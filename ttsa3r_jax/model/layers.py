@@ -7,7 +7,7 @@ so the converter is a table of renames. Shapes are written per sample: ``(N, C)`
 from __future__ import annotations
 
 import functools
-from typing import Any, Optional
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -61,7 +61,7 @@ def apply_rope(x: Array, pos: Array | None, base: float | None, fp16: bool) -> A
     return _round_fp16(rope_2d(_round_fp16(x), pos, base))
 
 
-Dtype = Optional[Any]  # compute dtype of the matmuls and convolutions: None = float32 (the parity path)
+Dtype = Any | None  # compute dtype of the matmuls and convolutions: None = float32 (the parity path)
 
 
 def _conv_parameters(module: nn.Module, x: Array, size: int, features: int, use_bias: bool):

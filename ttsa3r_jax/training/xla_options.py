@@ -35,7 +35,7 @@ def _accepted(options: tuple) -> bool:
     """Whether this jax / jaxlib compiles a trivial program with ``options`` (once per process and setting)."""
     try:
         jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(1.0).compile()
-    except Exception:  # noqa: BLE001 - an unknown option, or a jax.jit without compiler_options
+    except Exception:  # an unknown option, or a jax.jit without compiler_options
         return False
     return True
 

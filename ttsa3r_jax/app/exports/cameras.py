@@ -65,7 +65,8 @@ def write_colmap_text(
     intrinsics' convention and COLMAP's (pixel centres at +0.5). `shared_camera`: None shares one camera when all
     intrinsics are equal, True always shares one (the mean of the per-frame fx, fy, cx, cy), False writes one per image.
     images.txt holds the WORLD-TO-CAMERA pose (qw qx qy qz tx ty tz) and an empty POINTS2D line per image.
-    points3D.txt lists `points` with `colors` (uint8, or float in [0,1]), error 0 and an empty track, or only its header.
+    points3D.txt lists `points` with `colors` (uint8, or float in [0,1]), error 0 and an empty track, or only its
+    header.
     """
     c2w = check_poses(cam_to_world)
     n = c2w.shape[0]

@@ -56,7 +56,8 @@ def shape_str(shape) -> str:
 
 
 def check_array(x, name: str, ndim: int, tail: tuple = (), expected: str = "") -> np.ndarray:
-    """Return `x` as an ndarray with `ndim` dims whose trailing dims equal `tail`; ValueError naming `name` otherwise."""
+    """Return `x` as an ndarray with `ndim` dims whose trailing dims equal `tail`; ValueError naming `name`
+    otherwise."""
     a = np.asarray(x)
     if a.ndim != ndim or (tail and tuple(a.shape[ndim - len(tail) :]) != tuple(tail)):
         raise ValueError(f"{name} must have shape {expected}, got {shape_str(a.shape)}")

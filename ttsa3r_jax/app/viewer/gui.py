@@ -25,6 +25,7 @@ viewpoint" are in :mod:`.queries`, the headless screenshots in :mod:`.screenshot
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
 import threading
 import time
@@ -62,7 +63,7 @@ TRAJECTORY_COLOUR = (230, 120, 20)
 def viser_missing() -> str | None:
     """None when viser can be imported, otherwise the message to show."""
     try:
-        import viser  # noqa: F401
+        importlib.import_module("viser")
     except ImportError as err:
         return f"the viewer needs viser ({err}); install it with: pip install 'ttsa3r-jax[viewer]'"
     return None
