@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-compat demo notebooks clean
+.PHONY: venv lint test test-compat demo notebooks clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -12,6 +12,11 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 venv: $(STAMP)
+
+# ruff (pyproject.toml's [tool.ruff]): the lint rules and the formatting, checked, nothing changed
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 # The suite in TEST_JOBS pytest-xdist workers, whole test modules each (their module fixtures compile once; the
 # suite is mostly XLA compiles, about one core each). PYTEST_ARGS adds pytest arguments (e.g. -m "not slow").

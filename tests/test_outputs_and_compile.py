@@ -16,6 +16,7 @@ from helpers import EXAMPLES, FIXTURES, chunk_call, golden
 
 import ttsa3r_jax
 from ttsa3r_jax import api
+from ttsa3r_jax.core.predictions import heads_for
 from ttsa3r_jax.core.spec import RunSpec
 from ttsa3r_jax.streaming import Reconstructor
 
@@ -80,10 +81,10 @@ def test_outputs_skip_the_heads_they_do_not_need(tiny_dpt, images):
 
 
 def test_heads_for_outputs():
-    assert api.heads_for(None) == ("self", "cross", "rgb")
-    assert api.heads_for(("depth", "camera_pose")) == ("self",)
-    assert api.heads_for(("conf",)) == ("cross",)
-    assert api.heads_for(("update_rate", "cam_to_world")) == ()
+    assert heads_for(None) == ("self", "cross", "rgb")
+    assert heads_for(("depth", "camera_pose")) == ("self",)
+    assert heads_for(("conf",)) == ("cross",)
+    assert heads_for(("update_rate", "cam_to_world")) == ()
 
 
 def test_bad_outputs_fail_before_compiling(tiny_dpt, images, monkeypatch):
