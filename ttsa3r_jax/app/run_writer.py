@@ -51,7 +51,7 @@ from ..provenance import checkpoint_sha256, device_info, software_versions
 from . import (
     exports,
     scale,
-    summary_plot,  # looked up at call time (tests wrap plot_summary)
+    summary_plot,
 )
 from .options import RunOptions, recorded_options
 from .run_buffers import NpzStream, PointSample, PointsKept
