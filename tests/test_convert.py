@@ -12,8 +12,8 @@ import chex
 import jax
 import numpy as np
 import pytest
-from helpers import FIXTURES
 from flax.traverse_util import flatten_dict
+from helpers import FIXTURES
 
 import ttsa3r_jax
 from ttsa3r_convert import (
