@@ -4,7 +4,10 @@ leaves the complete folder of the frames seen, a second Ctrl-C nothing; the live
 points grow chunk by chunk within the point budget.
 
 Frames are 64x48 (the tiny checkpoint at --size 64 keeps them as they are: no resize, no crop), so the frames a
-live run recorded (its images/) are exactly the model's inputs.
+live run recorded (its images/) are exactly the model's inputs. The runs compared push one frame at a time
+(``--chunk-size 1``): a live run pushes what has arrived, and where two runs split the stream into other pushes,
+``cam_to_world`` can differ in the last float32 bit (the pose chain is composed per push); every other array is
+the same whatever the split.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ TINY = FIXTURES / "tiny_dpt.pth"
 EXAMPLES = Path(__file__).resolve().parent.parent / "ttsa3r_jax" / "examples"
 N = 6
 COMMON = ["--checkpoint", str(TINY), "--size", "64", "--no-glb", "--no-previews", "--quiet"]
+ONE = ["--chunk-size", "1"]  # the same pushes in the live run and ttsa3r run
 #: run_info fields of a live run that a 'ttsa3r run' folder has not, or has other values of
 LIVE_INFO = ("live", "command", "input_description", "input", "input_kind", "source_fps")
 
@@ -78,8 +82,8 @@ def test_video_played_at_its_fps_equals_run(tmp_path):
         w.write(f)
     w.release()
     live, run = tmp_path / "live", tmp_path / "run"
-    assert main(["live", str(video), "--out", str(live), "--keep-all", "--chunk-size", "4", *COMMON]) == 0
-    assert main(["run", str(video), "--out", str(run), *COMMON]) == 0
+    assert main(["live", str(video), "--out", str(live), "--keep-all", *ONE, *COMMON]) == 0
+    assert main(["run", str(video), "--out", str(run), *ONE, *COMMON]) == 0
     info = _live_info(live)
     assert info["ended"] == "end of file" and info["frames_read"] == N and info["frames_dropped"] == 0
     assert info["source_fps_measured"] <= fps * 1.25  # played at its frame rate, not as fast as it decodes
@@ -100,14 +104,14 @@ def test_folder_filled_by_a_thread_followed(tmp_path):
 
     filler = threading.Thread(target=fill)
     filler.start()
-    args = ["live", str(folder), "--follow", "--max-frames", str(N), "--keep-all", "--out", str(live), *COMMON]
+    args = ["live", str(folder), "--follow", "--max-frames", str(N), "--keep-all", "--out", str(live), *ONE, *COMMON]
     try:
         assert main(args) == 0
     finally:
         filler.join()
     info = _live_info(live)
     assert info["ended"] == "max_frames" and info["frames_dropped"] == 0
-    assert main(["run", str(folder), "--out", str(run), *COMMON]) == 0
+    assert main(["run", str(folder), "--out", str(run), *ONE, *COMMON]) == 0
     _same_run(live, run)
 
 
@@ -136,14 +140,14 @@ def test_http_mjpeg_stream_read_through_opencv(tmp_path):
     url = f"http://127.0.0.1:{server.server_address[1]}/stream.mjpg"
     live, run = tmp_path / "live", tmp_path / "run"
     try:
-        assert main(["live", url, "--out", str(live), "--keep-all", *COMMON]) == 0
+        assert main(["live", url, "--out", str(live), "--keep-all", *ONE, *COMMON]) == 0
     finally:
         server.shutdown()
     info = _live_info(live)
     assert info["source_kind"] == "stream" and info["ended"] == "stream ended"
     assert info["frames_read"] == N and info["frames_dropped"] == 0
     # the same frames through ttsa3r run: those the stream delivered, as the live run recorded them
-    assert main(["run", str(live / "images"), "--out", str(run), *COMMON]) == 0
+    assert main(["run", str(live / "images"), "--out", str(run), *ONE, *COMMON]) == 0
     _same_run(live, run, ignore_npz=("source_index", "timestamp"))
 
 
@@ -263,17 +267,17 @@ class _ViserClient:
                 lengths = body.get("binaryBufferLengths", ())
                 for m in body["messages"]:
                     kind, name = m.get("type", ""), m.get("name")
+                    if not (isinstance(name, str) and name.startswith("/live/")):
+                        continue
                     with self._lock:
                         if kind == "RemoveSceneNodeMessage":
-                            self.removed.add(name)
                             self.nodes.pop(name, None)
-                        elif kind.endswith("Message") and isinstance(name, str) and name.startswith("/live/"):
+                        elif "props" in m and not m.get("virtual"):  # a node created (or made anew)
                             self.nodes[name] = kind
-                            self.removed.discard(name)
-                        if kind == "PointCloudMessage" or (kind == "SceneNodeUpdateMessage" and "points" in str(m)):
-                            pts = (m.get("props") or m.get("updates") or {}).get("points")
-                            if isinstance(pts, dict) and "__binary_index" in pts:
-                                self.points[name] = lengths[pts["__binary_index"]] // 12
+                        fields = m.get("props") if "props" in m else m.get("updates")
+                        colors = fields.get("colors") if isinstance(fields, dict) else None
+                        if isinstance(colors, dict) and "__binary_index" in colors:  # (N, 3) uint8
+                            self.points[name] = lengths[colors["__binary_index"]] // 3
         except Exception:
             pass
 

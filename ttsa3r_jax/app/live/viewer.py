@@ -132,9 +132,13 @@ class LiveViewer:
             world, conf, col = world[keep], conf[keep], col[keep]
         k, _ = export_intrinsics(np.asarray(pred["focal"]), np.asarray(pred["intrinsics"]), h, w)
         with self._lock:
-            if self.scale is None:
-                extent, _ = scene_extent(world, c2w[:, :3, 3])
-                self.scale = extent / 12.0
+            if self.scale is None:  # the first chunk sets the scale and the start view: behind and above camera 0
+                extent, middle = scene_extent(world, c2w[:, :3, 3])
+                self.scale = extent / 20.0
+                c0 = c2w[0]
+                self.server.initial_camera.position = tuple(c0[:3, 3] - c0[:3, 2] * extent - c0[:3, 1] * 0.5 * extent)
+                self.server.initial_camera.look_at = tuple(middle)
+                self.server.initial_camera.up = tuple(-c0[:3, 1])
                 self.gui["point_size"].value = float(np.clip(extent / 600.0, 0.0005, 0.05))
             name = f"/live/points/chunk_{len(self.chunks):06d}"
             node = self.server.scene.add_point_cloud(
@@ -178,11 +182,13 @@ class LiveViewer:
 
     def _thin_points(self) -> None:
         """Halve the older chunks' points until all fit ``max_points``."""
-        while sum(len(c["pts"]) for c in self.chunks) > self.max_points and len(self.chunks) > 1:
-            for c in self.chunks[:-1]:
-                if len(c["pts"]) > 1:
-                    c["pts"], c["col"], c["conf"] = c["pts"][::2], c["col"][::2], c["conf"][::2]
-                    c["stale"] = True
+        while sum(len(c["pts"]) for c in self.chunks) > self.max_points:
+            older = [c for c in self.chunks[:-1] if len(c["pts"]) > 1]
+            for c in older or self.chunks[-1:]:  # the older ones first; the newest too once they are spent
+                c["pts"], c["col"], c["conf"] = c["pts"][::2], c["col"][::2], c["conf"][::2]
+                c["stale"] = True
+            if not older and len(self.chunks[-1]["pts"]) <= 1:  # one point per chunk left: drop the oldest
+                self.chunks.pop(0)["node"].remove()
 
     def _thin_frusta(self) -> None:
         if len(self.frusta) <= self.max_frusta:
