@@ -218,9 +218,11 @@ def test_sigint_mid_stream_writes_the_frames_seen_and_a_second_aborts(tmp_path):
     assert proc.returncode == 0, rest
     info = json.loads((out / "run_info.json").read_text())
     assert is_run_output(out) and info["live"]["ended"] == "interrupted"
-    assert info["frames"] == 4 == len(list((out / "images").iterdir()))
+    n = info["frames"]  # the frames processed before Ctrl-C: those are the folder's
+    assert 1 <= n <= 4 and n == len(list((out / "images").iterdir()))
+    assert n + info["live"]["frames_unprocessed"] + info["live"]["frames_dropped"] == info["live"]["frames_read"]
     with np.load(out / "predictions.npz") as z:
-        assert len(z["depth"]) == 4
+        assert len(z["depth"]) == n
 
     out2 = tmp_path / "out2"
     proc = _start_cli(folder, out2)
