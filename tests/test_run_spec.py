@@ -156,3 +156,14 @@ def test_every_entry_point_runs_the_same_default_spec(tiny_dpt, monkeypatch):
     run_args = parser.parse_args(["run", "in.mp4", "--checkpoint", "c.pth", "--out", "o"])
     batch_args = parser.parse_args(["batch", "in.mp4", "--checkpoint", "c.pth", "--out", "o"])
     assert run_options(run_args).spec == run_options(batch_args).spec == RunOptions().spec == RunSpec()
+
+
+def test_every_evaluation_task_runs_the_default_spec():
+    """Each task's options hold how its sequences are reconstructed: RunSpec() unless the task says otherwise."""
+    import dataclasses as dc
+
+    from ttsa3r_jax.eval import tasks
+
+    for name, module in tasks.MODULES.items():
+        field = {f.name: f for f in dc.fields(module.Config)}["spec"]
+        assert field.default == RunSpec(), name

@@ -216,7 +216,11 @@ def run_views(
     per_setting = over_axis(chain, n_k, Stacking.VMAP, (0, 0, 0))
     world, chained = over_axis(per_setting, valid.shape[0], Stacking.VMAP, (0, 0, 0))(state.chain, local, valid)
     raw["cam_to_world"] = jnp.moveaxis(world, 2, 0)
-    out = add_camera_geometry(raw)
+    if valid.shape[0] == 1 and n_k == 1:  # one video, one setting: the derived outputs of the unstacked program
+        flat = add_camera_geometry({k: v[:, 0, 0] for k, v in raw.items()})
+        out = {k: v[:, None, None] for k, v in flat.items()}
+    else:
+        out = add_camera_geometry(raw)
     if outputs is not None:
         out = {k: out[k] for k in outputs + (("pose_quat_norm",) if options.pose_quat_norm else ())}
     return StreamState(carry=carry, chain=chained), out
