@@ -12,7 +12,9 @@ from ttsa3r_jax.core.recurrent import resolve_encode_views
 from ttsa3r_jax.loading import Model
 
 # the same arithmetic (encoder, decoders, heads) compiled into two programs of other shapes: XLA may order float32
-# sums differently, a few ulps of each output's magnitude; a skipped or misplaced view moves outputs by O(1)
+# sums differently, a few ulps of each output's magnitude, which the recurrence carries from view to view; the
+# official encoder's float16 rounding of q and k around RoPE is switched off here, since it turns such ulps into
+# flipped roundings (~1e-4, helpers.ENCODER_BAR). A skipped or misplaced view moves outputs by O(1).
 SAME_ARITHMETIC = 1e-5
 
 
@@ -32,8 +34,9 @@ def test_auto_is_per_view_on_cpu_and_batched_on_accelerators(tiny_dpt):
 def test_batched_encoding_equals_per_view(tiny_dpt, images):
     """11 views: one full chunk (batched encoding) and one chunk of 3 views with padding (per-view fallback);
     every output and the state after every view agree, and so do a batch of videos and a reset."""
-    per_view = Model(tiny_dpt.cfg.replace(encode_views="per_view"), tiny_dpt.params)
-    batched = Model(tiny_dpt.cfg.replace(encode_views="batched"), tiny_dpt.params)
+    cfg = tiny_dpt.cfg.replace(encoder_fp16_rope=False)
+    per_view = Model(cfg.replace(encode_views="per_view"), tiny_dpt.params)
+    batched = Model(cfg.replace(encode_views="batched"), tiny_dpt.params)
     kw = dict(return_states=True, reset_every=5)
     a = ttsa3r_jax.reconstruct(per_view, images, **kw)
     b = ttsa3r_jax.reconstruct(batched, images, **kw)

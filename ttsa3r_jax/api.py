@@ -123,7 +123,8 @@ def run_schedule(
         state = start_program(cfg, views.frame_size, (n_videos, n_k))(model.params)
     inputs = gather_views(np, sched, views)
     stacking = resolve_stacking(spec.stacking, mesh=mesh is not None)
-    fn = chunk_program(cfg, spec.step_options(), spec.pose_chaining, spec.outputs, stacking)
+    # the rule stays data (GateConfig.rule): one program serves every gate setting and rule
+    fn = chunk_program(cfg, spec.step_options(traced_gate=True), spec.pose_chaining, spec.outputs, stacking)
     params = model.params
     if mesh is not None:
         params = sharding_lib.replicate(params, mesh)

@@ -30,6 +30,7 @@ from ..provenance import load_model_cached
 from ..streaming import Reconstructor, read_stream_meta
 from . import exports
 from . import known_cameras as kc
+from . import user_files as uf
 from .run_job import CAMERAS_NAME, DEPTH_PNG_SCALE, STATE_DIR, check_output_dir, write_staged
 
 __all__ = ["query_job", "load_run_state", "query_rays", "read_cameras_meta"]
@@ -75,21 +76,21 @@ def read_cameras_meta(path) -> dict:
     (:func:`known_cameras.check_intrinsics`), ``size`` > 0, ``square_ok`` true/false, ``input_to_run`` (or null) a
     rigid 4x4."""
     top = f"{path}:"
-    meta = kc.read_json(path, f"a run's {CAMERAS_NAME}")
+    meta = uf.read_json(path, f"a run's {CAMERAS_NAME}")
     if not isinstance(meta, dict):
         raise UserError(f"{top} expected an object, got {type(meta).__name__}")
-    out = {"frame_size": _hw(kc.json_field(meta, "frame_size", top, list), f"{path}: frame_size")}
-    k = kc.json_matrix(kc.json_field(meta, "intrinsics", top, list), f"{path}: intrinsics", 3, 3)
+    out = {"frame_size": _hw(uf.json_field(meta, "frame_size", top, list), f"{path}: frame_size")}
+    k = uf.json_matrix(uf.json_field(meta, "intrinsics", top, list), f"{path}: intrinsics", 3, 3)
     out["intrinsics"] = kc.check_intrinsics(k[None], f"{path}: intrinsics")[0].tolist()
-    out["size"] = kc.json_field(meta, "size", top, int)
+    out["size"] = uf.json_field(meta, "size", top, int)
     if not 0 < out["size"] < 100_000:
         raise UserError(f"{path}: size must be a positive image size, got {out['size']}")
-    out["square_ok"] = kc.json_field(meta, "square_ok", top, bool)
+    out["square_ok"] = uf.json_field(meta, "square_ok", top, bool)
     source = _nullable(meta, "source_size", path)
     out["source_size"] = None if source is None else _hw(source, f"{path}: source_size")
     to_run = _nullable(meta, "input_to_run", path)
     if to_run is not None:
-        m = kc.json_matrix(to_run, f"{path}: input_to_run", 4, 4)
+        m = uf.json_matrix(to_run, f"{path}: input_to_run", 4, 4)
         to_run = kc.check_rigid(m[None], f"{path}: input_to_run")[0].tolist()
     out["input_to_run"] = to_run
     return {**meta, **out}
@@ -98,13 +99,13 @@ def read_cameras_meta(path) -> dict:
 def _nullable(meta: dict, key: str, path) -> list | None:
     if key not in meta:
         raise UserError(f"{path}: no field {key!r}")
-    return None if meta[key] is None else kc.json_value(meta[key], f"{path}: {key}", list)
+    return None if meta[key] is None else uf.json_value(meta[key], f"{path}: {key}", list)
 
 
 def _hw(value, where: str) -> list[int]:
     if len(value) != 2:
         raise UserError(f"{where}: expected [height, width], got {len(value)} values")
-    return list(kc.check_image_size(*(kc.json_value(v, where, int) for v in value), where))
+    return list(kc.check_image_size(*(uf.json_value(v, where, int) for v in value), where))
 
 
 def query_rays(cams_meta: dict, state, poses: str, intrinsics: str | None = None):
