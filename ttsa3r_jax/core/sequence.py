@@ -216,11 +216,12 @@ def run_views(
     per_setting = over_axis(chain, n_k, Stacking.VMAP, (0, 0, 0))
     world, chained = over_axis(per_setting, valid.shape[0], Stacking.VMAP, (0, 0, 0))(state.chain, local, valid)
     raw["cam_to_world"] = jnp.moveaxis(world, 2, 0)
-    if valid.shape[0] == 1 and n_k == 1:  # one video, one setting: the derived outputs of the unstacked program
-        flat = add_camera_geometry({k: v[:, 0, 0] for k, v in raw.items()})
-        out = {k: v[:, None, None] for k, v in flat.items()}
-    else:
-        out = add_camera_geometry(raw)
+    # the derived outputs of each video and setting in its own shape (V, ...): the (iterative) Weiszfeld focal then
+    # rounds as a single run's does, whatever is stacked around it
+    per_setting = over_axis(add_camera_geometry, n_k, stacking, (0,))
+    stacked = {k: jnp.moveaxis(v, 0, 2) for k, v in raw.items()}  # (B, K, V, ...)
+    out = over_axis(per_setting, valid.shape[0], stacking, (0,))(stacked)
+    out = {k: jnp.moveaxis(v, 2, 0) for k, v in out.items()}
     if outputs is not None:
         out = {k: out[k] for k in outputs + (("pose_quat_norm",) if options.pose_quat_norm else ())}
     return StreamState(carry=carry, chain=chained), out
