@@ -162,34 +162,11 @@ def step(
     fast_cut3r = options.static_rule == "cut3r" and not options.gate_outputs
     if need_abs is None:
         need_abs = False if fast_cut3r else ~jnp.asarray(gate.abs_after_mean)
-    method = CUT3RNet.decode
+    args = (carry.state, carry.mem, feat, pos, use_pose_param, hw, options.heads, need_abs)
     if options.pose_quat_norm:
-        d, sown = net.apply(
-            {"params": params},
-            carry.state,
-            carry.mem,
-            feat,
-            pos,
-            use_pose_param,
-            hw,
-            options.heads,
-            need_abs,
-            method=method,
-            mutable=["intermediates"],
-        )
+        d, sown = net.apply({"params": params}, *args, method=CUT3RNet.decode, mutable=["intermediates"])
     else:
-        d = net.apply(
-            {"params": params},
-            carry.state,
-            carry.mem,
-            feat,
-            pos,
-            use_pose_param,
-            hw,
-            options.heads,
-            need_abs,
-            method=method,
-        )
+        d = net.apply({"params": params}, *args, method=CUT3RNet.decode)
     if fast_cut3r:  # cut3r's rate is 1 everywhere; the other rules' signals are not computed
         g = {"update_rate": jnp.ones(d["cand"].shape[:1], jnp.float32)}
     else:
@@ -345,37 +322,31 @@ def scan_views(
     first = jax.tree_util.tree_map(lambda x: x[0], views)
     _, out_shapes = jax.eval_shape(run, params, gate, carry, first)
 
-    def skip(*_):
-        return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shapes)
+    def per_view(params, gate, c, v):
+        """The view encoded and decoded, or skipped (padding for every video: zero outputs, the carry kept)."""
+
+        def skip(params, gate, c, v):
+            return c, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shapes)
+
+        return jax.lax.cond(jnp.any(v.valid), run, skip, params, gate, c, v)
 
     if resolve_encode_views(cfg) == "per_view":
-
-        def body(c, v):
-            return jax.lax.cond(jnp.any(v.valid), run, lambda p, g, c, v: (c, skip()), params, gate, c, v)
-
-        return jax.lax.scan(body, carry, views)
+        return jax.lax.scan(lambda c, v: per_view(params, gate, c, v), carry, views)
 
     # batched: every view of a chunk without padding encoded at once (vmap over V), then the scan decodes
     full = jnp.all(views.valid)
     n_tokens = (hw[0] // cfg.patch_size) * (hw[1] // cfg.patch_size)
-    feat_shape = jax.ShapeDtypeStruct((views.valid.shape[0], n_b, n_tokens, cfg.enc_embed_dim), jnp.float32)
+    feat_shape = (views.valid.shape[0], n_b, n_tokens, cfg.enc_embed_dim)
     feats = jax.lax.cond(
         full,
         lambda vs: jax.vmap(lambda v: encode_one(v)[0])(vs),
-        lambda vs: jnp.zeros(feat_shape.shape, feat_shape.dtype),
+        lambda vs: jnp.zeros(feat_shape, jnp.float32),
         views,
     )
     pos = patch_positions(hw[0] // cfg.patch_size, hw[1] // cfg.patch_size)
 
     def body_batched(c, xs):
         v, f = xs
-
-        def pre_encoded(params, gate, c, v):
-            return decode(params, gate, c, v, f, pos)
-
-        def per_view(params, gate, c, v):
-            return jax.lax.cond(jnp.any(v.valid), run, lambda p, g, c, v: (c, skip()), params, gate, c, v)
-
-        return jax.lax.cond(full, pre_encoded, per_view, params, gate, c, v)
+        return jax.lax.cond(full, lambda p, g, c, v: decode(p, g, c, v, f, pos), per_view, params, gate, c, v)
 
     return jax.lax.scan(body_batched, carry, (views, feats))
