@@ -262,7 +262,7 @@ def test_pth_writer_round_trips_through_our_reader_and_torch_load(tmp_path):
     ``torch.load(weights_only=True)`` both give back every tensor bit for bit, the config string and the epoch."""
     import argparse
 
-    import torch
+    torch = pytest.importorskip("torch")
 
     from ttsa3r_convert.pth_writer import write_checkpoint
 
