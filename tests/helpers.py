@@ -99,7 +99,6 @@ def chunk_call(model, spec, images):
     inputs = jax.tree_util.tree_map(lambda x: pad_axis(np.asarray(x), api.CHUNK_VIEWS), inputs)
     gate = api.stacked_gate(spec)
     lead = (1, gate.tau.shape[0])
-    program = api.chunk_program(
-        model.cfg, spec.step_options(traced_gate=True), spec.pose_chaining, spec.outputs, resolve_stacking(spec.stacking)
-    )
+    options = spec.step_options(traced_gate=True)
+    program = api.chunk_program(model.cfg, options, spec.pose_chaining, spec.outputs, resolve_stacking(spec.stacking))
     return program, gate, lambda: api.start_program(model.cfg, views.frame_size, lead)(model.params), inputs

@@ -198,7 +198,11 @@ def _bad_traj(tmp_path, kind):
 
 @pytest.mark.parametrize(
     "kind,needle",
-    [("count", "4 poses for 6 frames"), ("nonfinite", "non-finite|not a number|not a rotation"), ("rotation", "not a rotation")],
+    [
+        ("count", "4 poses for 6 frames"),
+        ("nonfinite", "non-finite|not a number|not a rotation"),
+        ("rotation", "not a rotation"),
+    ],
 )
 def test_bad_poses_are_one_error_and_nothing_written(tmp_path, capsys, kind, needle):
     traj = _bad_traj(tmp_path, kind)
