@@ -97,7 +97,7 @@ def chunk_call(model, spec, images):
     import jax
 
     inputs = jax.tree_util.tree_map(lambda x: pad_axis(np.asarray(x), api.CHUNK_VIEWS), inputs)
-    gate = api.stacked_gate(spec)
+    gate = spec.stacked_gate()
     lead = (1, gate.tau.shape[0])
     options = spec.step_options(traced_gate=True)
     program = api.chunk_program(model.cfg, options, spec.pose_chaining, spec.outputs, resolve_stacking(spec.stacking))

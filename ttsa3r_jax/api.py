@@ -96,12 +96,6 @@ def start_program(cfg: ModelConfig, hw: tuple, lead: tuple = ()):
     return jax.jit(lambda params: start_state(params, cfg, hw, lead))
 
 
-def stacked_gate(spec: RunSpec):
-    """The spec's gate with a leading K axis (K = 1 for a single run)."""
-    gate = spec.gate()
-    return gate if spec.sweep else jax.tree_util.tree_map(lambda x: np.asarray(x)[None], gate)
-
-
 def run_schedule(
     model: Model,
     spec: RunSpec,
@@ -117,7 +111,7 @@ def run_schedule(
     ``(final state, per-view host outputs (V, B, K, ...))``, zero past a video's length. ``progress``: called
     with the number of views done after every chunk."""
     cfg = model.cfg
-    gate = stacked_gate(spec)
+    gate = spec.stacked_gate()
     n_videos, n_k = views.images.shape[0], gate.tau.shape[0]
     if state is None:
         state = start_program(cfg, views.frame_size, (n_videos, n_k))(model.params)

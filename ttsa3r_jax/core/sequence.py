@@ -243,11 +243,9 @@ def _sequence(
     """:func:`forward` with the trainer's extra signal (the pose head's quaternion norm)."""
     t = images.shape[0]
     sched = schedule(t, spec)
-    gate = spec.gate()
+    gate = spec.stacked_gate()
     if tau is not None:  # data: may be traced
         gate = gate.replace(tau=jnp.broadcast_to(jnp.asarray(tau, jnp.float32), jnp.shape(gate.tau)))
-    if not spec.sweep:
-        gate = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], gate)
     options = spec.step_options(train_signals=train_signals)
     ones = np.ones(t, bool)
     views = Views(

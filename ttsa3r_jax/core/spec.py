@@ -206,6 +206,11 @@ class RunSpec:
         rows = [gates_lib.gate_config(**s) for s in self.settings()]
         return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *rows)
 
+    def stacked_gate(self) -> gates_lib.GateConfig:
+        """The gate with a leading K axis whatever the spec (K = 1 for a single run): the recurrence's layout."""
+        gate = self.gate()
+        return gate if self.sweep else jax.tree_util.tree_map(lambda x: x[None], gate)
+
     @property
     def static_rule(self) -> str | None:
         """The rule's name when every setting uses it (the program drops the other rules' signals), else None."""
