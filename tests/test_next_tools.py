@@ -448,3 +448,304 @@ def test_query_png_is_a_grid(tmp_path):
     query_job._contact_sheet(tmp_path / "q.png", rgb, np.ones((16, 32, 32)))
     w, h = PIL.Image.open(tmp_path / "q.png").size
     assert w < 1.5 * h and w < 1300, (w, h)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# ttsa3r query (and the viewer's novel view) on a run scaled to metres
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def test_run_scale_is_read_from_run_info(tmp_path):
+    from ttsa3r_jax.app.query_job import run_scale
+
+    assert run_scale(tmp_path) == 1.0  # no run_info.json (a state saved by hand)
+    info = tmp_path / "run_info.json"
+    info.write_text(json.dumps({"frames": 2}))
+    assert run_scale(tmp_path) == 1.0
+    info.write_text(json.dumps({"metric_scale": {"scale": 2.75, "unit": "metre"}}))
+    assert run_scale(tmp_path) == 2.75
+    for bad, needle in [
+        ('{"metric_scale": {"scale": -1}}', "positive"),
+        ('{"metric_scale": {"scale": "big"}}', "expected a number"),
+        ('{"metric_scale": {}}', "scale"),
+        ('{"metric_scale": 3}', "metric_scale"),
+        ("not json", "run_info.json"),
+    ]:
+        info.write_text(bad)
+        with pytest.raises(UserError, match=needle) as err:
+            run_scale(tmp_path)
+        assert str(info) in str(err.value), bad
+
+
+def test_scaled_lengths_scale_lengths_only():
+    rng = np.random.default_rng(3)
+    pred = {
+        "depth": rng.uniform(1, 2, (2, 4, 4)).astype(np.float32),
+        "pts3d_in_self_view": rng.normal(size=(2, 4, 4, 3)).astype(np.float32),
+        "pts3d_in_other_view": rng.normal(size=(2, 4, 4, 3)).astype(np.float32),
+        "cam_to_world": np.tile(np.eye(4, dtype=np.float32), (2, 1, 1)),
+        "camera_pose": rng.normal(size=(2, 7)).astype(np.float32),
+        "conf": rng.uniform(1, 2, (2, 4, 4)).astype(np.float32),
+        "focal": np.array([50.0, 51.0], np.float32),
+    }
+    pred["cam_to_world"][:, :3, 3] = [[1, 2, 3], [4, 5, 6]]
+    before = {k: v.copy() for k, v in pred.items()}
+    got = scale.scaled_lengths(pred, 2.5)
+    for key in ("depth", "pts3d_in_self_view", "pts3d_in_other_view"):
+        np.testing.assert_array_equal(got[key], before[key] * np.float32(2.5))
+        assert got[key].dtype == np.float32
+    np.testing.assert_array_equal(got["cam_to_world"][:, :3, 3], before["cam_to_world"][:, :3, 3] * 2.5)
+    np.testing.assert_array_equal(got["cam_to_world"][:, :3, :3], before["cam_to_world"][:, :3, :3])
+    np.testing.assert_array_equal(got["camera_pose"][:, :3], before["camera_pose"][:, :3] * np.float32(2.5))
+    np.testing.assert_array_equal(got["camera_pose"][:, 3:], before["camera_pose"][:, 3:])
+    for key in ("conf", "focal"):
+        np.testing.assert_array_equal(got[key], before[key])
+    for key in pred:  # the input is left as it was
+        np.testing.assert_array_equal(pred[key], before[key])
+
+
+@pytest.mark.slow  # two runs and two queries of the tiny model (compiles)
+def test_query_of_a_metric_run_is_the_scale_times_the_plain_query(photos, tmp_path):
+    """A run scaled by --scale-distance keeps the state in the model's units; ttsa3r query and the viewer's novel view
+    take cameras in the run's metres and answer in metres: s times the query of the same run unscaled."""
+    import math
+
+    import plyfile
+
+    from ttsa3r_jax.app.known_cameras import read_trajectory
+    from ttsa3r_jax.app.viewer.queries import NovelViews
+
+    flags = ["--checkpoint", str(FIXTURES / "tiny_dpt.pth"), "--size", "64", "--quiet", "--no-glb", "--no-previews"]
+    plain, metric = tmp_path / "plain", tmp_path / "metric"
+    assert main(["run", str(photos), "--out", str(plain), *flags]) == 0
+    assert main(["run", str(photos), "--out", str(metric), *flags, "--scale-distance", "0,1,2.5"]) == 0
+    s = json.loads((metric / "run_info.json").read_text())["metric_scale"]["scale"]
+    assert abs(s - 1.0) > 0.1  # a scale that shows
+    c2w = read_trajectory(plain / "trajectory_tum.txt").c2w  # the run's cameras, and one between them
+    mid = c2w[0].copy()
+    mid[:3, 3] = 0.5 * (c2w[0, :3, 3] + c2w[1, :3, 3])
+    cams = np.concatenate([c2w, mid[None]])
+    cams_m = cams.copy()
+    cams_m[:, :3, 3] *= s  # the same cameras in the metric run's world
+    got = read_trajectory(metric / "trajectory_tum.txt").c2w[:, :3, 3]
+    np.testing.assert_allclose(got, cams_m[:2, :3, 3], rtol=1e-6, atol=1e-7)
+    exports.write_tum(tmp_path / "q.txt", cams)
+    exports.write_tum(tmp_path / "q_m.txt", cams_m)
+    common = ["--checkpoint", str(FIXTURES / "tiny_dpt.pth"), "--quiet", "--conf-threshold", "1.0"]
+    assert main(["query", str(plain), "--poses", str(tmp_path / "q.txt"), "--out", str(tmp_path / "qp"), *common]) == 0
+    assert (
+        main(["query", str(metric), "--poses", str(tmp_path / "q_m.txt"), "--out", str(tmp_path / "qm"), *common]) == 0
+    )
+    a, b = np.load(tmp_path / "qp" / "predictions.npz"), np.load(tmp_path / "qm" / "predictions.npz")
+    assert sorted(a.files) == sorted(b.files)
+    for key in a.files:
+        want = a[key].astype(np.float64)
+        if key in scale.LENGTH_KEYS:
+            want = want * s
+        elif key in ("cam_to_world", "query_c2w"):
+            want[:, :3, 3] *= s
+        elif key == "camera_pose":
+            want[:, :3] *= s
+        np.testing.assert_allclose(b[key], want, rtol=1e-5, atol=1e-6 * max(1.0, np.abs(want).max()), err_msg=key)
+    assert np.abs(a["depth"]).max() > 0 and not np.allclose(a["depth"], b["depth"], rtol=1e-2)
+    pa = plyfile.PlyData.read(str(tmp_path / "qp" / "points.ply"))["vertex"]
+    pb = plyfile.PlyData.read(str(tmp_path / "qm" / "points.ply"))["vertex"]
+    assert len(pa) == len(pb) > 0
+    for axis in "xyz":
+        np.testing.assert_allclose(pb[axis], pa[axis] * s, rtol=1e-5, atol=1e-5 * s)
+
+    # the viewer's "render from this viewpoint": the camera in the viewer's (the run's written) world
+    va = NovelViews(plain, FIXTURES / "tiny_dpt.pth").render(mid, math.radians(55.0))
+    vb = NovelViews(metric, FIXTURES / "tiny_dpt.pth").render(cams_m[-1], math.radians(55.0))
+    np.testing.assert_allclose(vb["depth"], va["depth"] * s, rtol=1e-5)
+    np.testing.assert_allclose(vb["pts3d_in_self_view"], va["pts3d_in_self_view"] * s, rtol=1e-5, atol=1e-6 * s)
+    np.testing.assert_allclose(vb["cam_to_world"][:, :3, 3], va["cam_to_world"][:, :3, 3] * s, rtol=1e-5, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# every front end: what it does with the options for the next tools
+# ---------------------------------------------------------------------------------------------------------------------
+
+NEXT_FLAGS = [
+    ["--layout", "colmap"],
+    ["--source-resolution"],
+    ["--ply-confidence"],
+    ["--conf-percentile", "50"],
+    ["--intrinsics", "1500,1500,960,540"],
+    ["--metric-poses", "traj.txt"],
+    ["--scale-distance", "0,1,2"],
+]
+
+
+def _refused(argv, out: Path, capsys, needle: str) -> None:
+    capsys.readouterr()
+    assert main(argv) == 2, argv
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ttsa3r: error: ") and needle in err, (argv, err)
+    assert not out.exists() and not list(out.parent.glob(f".{out.name}*")), argv
+
+
+def test_front_ends_refuse_what_they_cannot_honour(photos, tmp_path, capsys):
+    traj = tmp_path / "traj.txt"
+    traj.write_text("0 0 0 0 0 0 0 1\n1 1 0 0 0 0 0 1\n")
+    out = tmp_path / "out"
+    # ttsa3r demo has none of them (its run is fixed): a usage error, nothing written
+    for flags in NEXT_FLAGS:
+        flags = [str(traj) if f == "traj.txt" else f for f in flags]
+        _refused(["demo", "--out", str(out), "--quiet", *flags], out, capsys, "unrecognized arguments")
+    # ttsa3r batch: a metric trajectory belongs to one input
+    manifest = tmp_path / "manifest.txt"
+    manifest.write_text(f"{photos}\n")
+    tiny = ["--checkpoint", str(FIXTURES / "tiny_dpt.pth"), "--size", "64", "--quiet"]
+    _refused(["batch", str(manifest), "--out", str(out), *tiny, "--metric-poses", str(traj)], out, capsys, "one input")
+    # --global-align optimises its own poses and focals
+    ga = ["run", str(photos), "--out", str(out), *tiny, "--global-align"]
+    _refused([*ga, "--intrinsics", "1500,1500,960,540"], out, capsys, "--intrinsics does not apply to --global-align")
+    _refused([*ga, "--poses", str(traj)], out, capsys, "--poses does not apply to --global-align")
+
+
+def _tum_line(t, c2w):
+    return f"{t} " + " ".join(f"{v:.12g}" for v in _tum(c2w))
+
+
+@pytest.mark.slow  # a run of the tiny model (compiles)
+def test_run_known_intrinsics_through_the_crop_and_metric_poses(photos, tmp_path):
+    """``ttsa3r run`` on 1920x1080 photos at --size 64 (a real resize and crop): the exports carry the given K mapped
+    through the loader's crop, the poses are those solved with it, and --metric-poses puts the two cameras the
+    trajectory's distance apart (two frames: the scale is the ratio of the spreads)."""
+    from ttsa3r_jax.app.known_cameras import read_trajectory
+    from ttsa3r_jax.eval.pose_metrics import solve_pose
+
+    k = np.array([[1500.0, 0, 955.0], [0, 1490.0, 545.0], [0, 0, 1]])
+    traj = tmp_path / "metric.txt"
+    far = np.eye(4)
+    far[:3, 3] = [3.0, 0.0, 4.0]  # 5 m from the first
+    traj.write_text(_tum_line(0, np.eye(4)) + "\n" + _tum_line(1, far) + "\n")
+    out = tmp_path / "run"
+    flags = ["--intrinsics", "1500,1490,955,545", "--metric-poses", str(traj), "--save-cameras"]
+    assert main(["run", str(photos), "--out", str(out), *TINY, *flags]) == 0
+    m = CropMapping(PHOTO_HW, 64, False)
+    want = intrinsics_after_crop(k, PHOTO_HW[1], PHOTO_HW[0], 64)
+    assert not np.allclose(want, k)  # the crop does change K
+    tj = json.loads((out / "transforms.json").read_text())
+    assert (tj["w"], tj["h"]) == (m.hw[1], m.hw[0])
+    assert (tj["fl_x"], tj["fl_y"], tj["cx"], tj["cy"]) == pytest.approx(
+        (want[0, 0], want[1, 1], want[0, 2], want[1, 2]), rel=1e-7
+    )
+    for i in range(2):
+        np.testing.assert_allclose(np.load(out / "cameras" / f"frame_{i:05d}.npz")["intrinsics"], want, rtol=1e-9)
+    info = json.loads((out / "run_info.json").read_text())
+    s = info["metric_scale"]["scale"]
+    pred = np.load(out / "predictions.npz")  # the model's own values, in metres
+    solved = solve_pose(
+        scale.unproject(pred["depth"] / s, np.broadcast_to(want, (2, 3, 3))),
+        pred["pts3d_in_other_view"] / s,
+        pred["conf_self"],
+        pred["conf"],
+    )
+    c2w = read_trajectory(out / "trajectory_tum.txt").c2w
+    np.testing.assert_allclose(c2w[:, :3, :3], solved[:, :3, :3], atol=1e-5)
+    np.testing.assert_allclose(c2w[:, :3, 3], solved[:, :3, 3] * s, atol=1e-5 * max(1.0, s))
+    assert np.linalg.norm(c2w[1, :3, 3] - c2w[0, :3, 3]) == pytest.approx(5.0, rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def four_photos(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("four")
+    for p in sorted(EXAMPLES.glob("frame_000[1-4].jpg")):
+        shutil.copy(p, folder / p.name)
+    return folder
+
+
+def _check_next_tool_folder(out: Path, n: int, distance: float | None, k_source=None) -> dict:
+    """The splatting folder at the photos' size read back by pycolmap and the scene reader, the PLY's confidence,
+    the cameras ``distance`` apart (frames 0 and 1), the source K where given."""
+    pycolmap = pytest.importorskip("pycolmap")
+    plyfile = pytest.importorskip("plyfile")
+    from ttsa3r_jax.app.known_cameras import read_trajectory
+
+    info = json.loads((out / "run_info.json").read_text())
+    cams, images = read_scene(out)  # every image has its camera's size
+    assert len(images) == n and all(c[1:3] == (PHOTO_HW[1], PHOTO_HW[0]) for c in cams.values())
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert rec.num_images() == n and rec.num_points3D() == info["pointcloud"]["points"] > 0
+    if k_source is not None:
+        for cam in rec.cameras.values():
+            np.testing.assert_allclose(cam.calibration_matrix(), k_source, rtol=1e-9)
+    v = plyfile.PlyData.read(str(out / "pointcloud.ply"))["vertex"]
+    assert "confidence" in [p.name for p in v.properties] and len(v) == info["pointcloud"]["points"]
+    before = info["pointcloud"]["points_before_sampling"]
+    assert 0.4 * before <= len(v) <= 0.6 * before + 1  # --conf-percentile 50
+    if distance is not None:
+        c2w = read_trajectory(out / "trajectory_tum.txt").c2w
+        assert np.linalg.norm(c2w[1, :3, 3] - c2w[0, :3, 3]) == pytest.approx(distance, rel=1e-6)
+        assert info["metric_scale"]["unit"] == "metre"
+    return info
+
+
+@pytest.mark.slow  # a batch of the tiny model (compiles)
+def test_batch_writes_the_next_tool_folder(photos, tmp_path):
+    manifest = tmp_path / "manifest.txt"
+    manifest.write_text(f"{photos}\n")
+    flags = ["--layout", "colmap", "--source-resolution", "--ply-confidence", "--conf-percentile", "50"]
+    flags += ["--intrinsics", "1500,1490,955,545", "--scale-distance", "0,1,2.5", "--conf-threshold", "1.0"]
+    tiny = ["--checkpoint", str(FIXTURES / "tiny_dpt.pth"), "--size", "64", "--quiet"]
+    assert main(["batch", str(manifest), "--out", str(tmp_path / "b"), *tiny, *flags]) == 0
+    k = np.array([[1500.0, 0, 955.0], [0, 1490.0, 545.0], [0, 0, 1]])
+    info = _check_next_tool_folder(tmp_path / "b" / photos.name, 2, 2.5, k_source=k)
+    assert info["options"]["intrinsics"] == "1500,1490,955,545" and "cameras" in info
+
+
+@pytest.mark.slow  # pair predictions of the tiny model and a short global alignment
+def test_global_align_writes_the_next_tool_folder(four_photos, tmp_path):
+    from ttsa3r_jax.app.ga_job import run_ga_job
+
+    opts = RunOptions(
+        size=128,  # the tiny model's Weiszfeld focal is 0 on some photos at 64 (the aligner refuses)
+        layout="colmap",
+        source_resolution=True,
+        ply_confidence=True,
+        conf_percentile=50.0,
+        scale_distance=(0, 1, 2.5),
+        conf_threshold=1.0,
+        progress=False,
+    )
+    run_ga_job(four_photos, FIXTURES / "tiny_dpt.pth", tmp_path / "ga", opts, log=lambda _: None, niter=30)
+    info = _check_next_tool_folder(tmp_path / "ga", 4, 2.5)
+    assert info["global_align"]["niter"] == 30
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# poses matched by name on the command line
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def _colmap_of_photos(folder: Path, names: list[str], c2w) -> Path:
+    k = np.tile([[1500.0, 0, 960.0], [0, 1500.0, 540.0], [0, 0, 1]], (len(names), 1, 1))
+    folder.mkdir()
+    exports.write_colmap_text(folder, c2w, k, PHOTO_HW, names)
+    return folder / "images.txt"
+
+
+def test_a_colmap_model_of_other_images_is_refused_with_nothing_written(photos, tmp_path, capsys):
+    images = _colmap_of_photos(
+        tmp_path / "m", ["other_1.jpg", "other_2.jpg"], _random_poses(2, np.random.default_rng(5))
+    )
+    out = tmp_path / "out"
+    argv = ["run", str(photos), "--out", str(out), *TINY, "--poses", str(images)]
+    _refused(argv, out, capsys, "no pose for the input frame")
+
+
+@pytest.mark.slow  # a run of the tiny model with ray maps (compiles)
+def test_a_shuffled_colmap_model_gives_each_frame_the_pose_of_its_name(photos, tmp_path):
+    """IMAGE_ID 1 is the second photo: matched by order, the first frame would get its pose. The run's world is its
+    first frame's camera (state/cameras.json's input_to_run = inv(c2w of frame_0001.jpg))."""
+    c2w = _random_poses(2, np.random.default_rng(6))  # c2w[0] belongs to frame_0002.jpg, c2w[1] to frame_0001.jpg
+    images = _colmap_of_photos(tmp_path / "m", ["frame_0002.jpg", "frame_0001.jpg"], c2w)
+    out = tmp_path / "run"
+    flags = [f for f in TINY if f != "--no-state"]
+    assert main(["run", str(photos), "--out", str(out), *flags, "--poses", str(images)]) == 0
+    meta = json.loads((out / "state" / "cameras.json").read_text())
+    np.testing.assert_allclose(meta["input_to_run"], np.linalg.inv(c2w[1]), atol=1e-6)  # (9-digit text)
+    assert not np.allclose(meta["input_to_run"], np.linalg.inv(c2w[0]), atol=1e-2)

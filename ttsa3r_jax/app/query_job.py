@@ -14,6 +14,12 @@ Output layout (``QDIR/``, written into a hidden sibling and renamed when complet
                             cam_to_world (predicted), depth, focal, intrinsics, and query_c2w / query_intrinsics
                             (the cameras asked for, in the run's world)
     query.png               a contact sheet: colour and depth of every camera
+
+Units: the state lives in the model's units. A run scaled to metres (``--metric-poses``, ``--scale-distance``:
+``run_info.json``'s ``metric_scale.scale`` s) writes every length times s, so the cameras asked for are in its
+written world (metres) and divided by s before they become ray maps, and every length of the answer (depth, points,
+camera positions) is multiplied by s again: the query of a metric run is s times the query of the same run unscaled.
+A trajectory in the frame of a run's ``--poses`` (``input_to_run``) is in the state's own units: mapped, not divided.
 """
 
 from __future__ import annotations
@@ -28,17 +34,18 @@ from ..errors import UserError
 from ..geometry import ray_map
 from ..provenance import load_model_cached
 from ..streaming import Reconstructor, read_stream_meta
-from . import exports
+from . import exports, scale
 from . import known_cameras as kc
 from . import user_files as uf
-from .run_job import CAMERAS_NAME, DEPTH_PNG_SCALE, STATE_DIR, check_output_dir, write_staged
+from .run_job import CAMERAS_NAME, DEPTH_PNG_SCALE, RUN_INFO_NAME, STATE_DIR, check_output_dir, write_staged
 
-__all__ = ["query_job", "load_run_state", "query_rays", "read_cameras_meta"]
+__all__ = ["query_job", "load_run_state", "query_rays", "read_cameras_meta", "run_scale", "render_cameras", "decode"]
 
 
 def load_run_state(run_dir, model):
     """The ``Reconstructor`` of a run folder, restored from ``DIR/state/`` with the run's settings, and its
-    ``cameras.json`` (checked: :func:`read_cameras_meta`). A missing or damaged state (a file deleted, truncated or
+    ``cameras.json`` (checked: :func:`read_cameras_meta`) with ``length_scale``, the scale of its written lengths
+    (:func:`run_scale`). A missing or damaged state (a file deleted, truncated or
     garbled, a JSON that is not JSON or lacks a field), or one made with other weights or settings, is one
     :class:`UserError` naming the folder, raised before anything is written."""
 
@@ -52,7 +59,7 @@ def load_run_state(run_dir, model):
     for f in (meta_file, cams_file):
         if not f.is_file():
             raise UserError(f"the saved state {state_dir} is damaged: no {f.name}")
-    cams_meta = read_cameras_meta(cams_file)
+    cams_meta = {**read_cameras_meta(cams_file), "length_scale": run_scale(run_dir)}
     stream = read_stream_meta(state_dir)  # a damaged stream.json or state/: one error naming it
     settings = stream["settings"]
     if cams_meta["frame_size"] != stream["frame_size"]:
@@ -96,6 +103,25 @@ def read_cameras_meta(path) -> dict:
     return {**meta, **out}
 
 
+def run_scale(run_dir) -> float:
+    """The one scale a run multiplied every length it wrote by (``run_info.json``'s ``metric_scale.scale``, from
+    ``--metric-poses`` or ``--scale-distance``); 1.0 for a run in the model's units, or a folder without
+    ``run_info.json``. A damaged record is one :class:`UserError` naming the file."""
+    path = Path(run_dir) / RUN_INFO_NAME
+    if not path.is_file():
+        return 1.0
+    info = uf.read_json(path, f"a run's {RUN_INFO_NAME}")
+    if not isinstance(info, dict):
+        raise UserError(f"{path}: expected an object, got {type(info).__name__}")
+    record = uf.json_field(info, "metric_scale", f"{path}:", dict, required=False)
+    if record is None:
+        return 1.0
+    s = float(uf.json_field(record, "scale", f"{path}: metric_scale", float))
+    if not s > 0:
+        raise UserError(f"{path}: metric_scale: scale must be positive, got {s}")
+    return s
+
+
 def _nullable(meta: dict, key: str, path) -> list | None:
     if key not in meta:
         raise UserError(f"{path}: no field {key!r}")
@@ -109,13 +135,18 @@ def _hw(value, where: str) -> list[int]:
 
 
 def query_rays(cams_meta: dict, state, poses: str, intrinsics: str | None = None):
-    """Ray maps ``(K, H, W, 6)`` of the cameras of ``poses`` in the state's frame, their world poses in the run's
-    world ``(K, 4, 4)`` and intrinsics at the run's frame size ``(K, 3, 3)``."""
+    """Ray maps ``(K, H, W, 6)`` of the cameras of ``poses`` in the state's frame and units, their poses in the
+    run's written world ``(K, 4, 4)`` (metres for a metric run: module docstring) and intrinsics at the run's frame
+    size ``(K, 3, 3)``."""
 
     cams = kc.read_trajectory(poses)
-    c2w = cams.c2w
-    if cams_meta.get("input_to_run") is not None:  # the run's world is its first input camera
-        c2w = np.asarray(cams_meta["input_to_run"], np.float64) @ c2w
+    s = cams_meta.get("length_scale", 1.0)
+    if cams_meta.get("input_to_run") is not None:  # the run's world is its first input camera, in the state's units
+        model_c2w = np.asarray(cams_meta["input_to_run"], np.float64) @ cams.c2w
+        c2w = _scale_positions(model_c2w, s)
+    else:
+        c2w = np.asarray(cams.c2w, np.float64)
+        model_c2w = _scale_positions(c2w, 1.0 / s)
     h, w = cams_meta["frame_size"]
     if intrinsics is not None:
         k = kc.parse_intrinsics(intrinsics, len(cams))
@@ -126,7 +157,29 @@ def query_rays(cams_meta: dict, state, poses: str, intrinsics: str | None = None
     else:
         k = np.asarray(cams_meta["intrinsics"], np.float64)[None]  # the run's first frame
     k = np.broadcast_to(k, (len(cams), 3, 3)) if len(k) == 1 else k
-    return state_rays(state, c2w, k, (h, w)), c2w, k
+    return state_rays(state, model_c2w, k, (h, w)), c2w, k
+
+
+def _scale_positions(c2w, s: float) -> np.ndarray:
+    out = np.array(c2w, np.float64)
+    if s != 1.0:
+        out[:, :3, 3] *= s
+    return out
+
+
+def render_cameras(rec, cams_meta: dict, cam_to_world, intrinsics) -> dict:
+    """The predictions of cameras ``cam_to_world (K, 4, 4)`` given in the run's written world (metres for a
+    metric run) with ``intrinsics (K, 3, 3)`` at the run's frame size, decoded against ``rec``'s state
+    (:func:`load_run_state`), every length in the run's written units (the viewer's "render from this
+    viewpoint")."""
+    s = cams_meta.get("length_scale", 1.0)
+    rays = state_rays(rec.final_state, _scale_positions(cam_to_world, 1.0 / s), intrinsics, cams_meta["frame_size"])
+    return decode(rec, rays, s)
+
+
+def decode(rec, rays, s: float = 1.0) -> dict:
+    """``rec.query(rays)`` as numpy arrays, every length times ``s`` (the run's scale: :func:`run_scale`)."""
+    return scale.scaled_lengths({key: np.asarray(v) for key, v in rec.query(rays).items()}, s)
 
 
 def state_rays(state, cam_to_world, intrinsics, hw) -> np.ndarray:
@@ -155,7 +208,7 @@ def query_job(
         model = load_model_cached(checkpoint)
     rec, cams_meta = load_run_state(run_dir, model)
     rays, c2w, k = query_rays(cams_meta, rec.final_state, poses, intrinsics)
-    pred = {key: np.asarray(v) for key, v in rec.query(rays).items()}
+    pred = decode(rec, rays, cams_meta["length_scale"])
     pred["query_c2w"], pred["query_intrinsics"] = c2w.astype(np.float32), k.astype(np.float32)
     write_staged(out, lambda tmp: _write(tmp, pred, conf_threshold))
     log(f"rendered {len(rays)} camera(s) into {out}")

@@ -27,6 +27,7 @@ __all__ = [
     "KnownIntrinsics",
     "metric_scale",
     "scale_predictions",
+    "scaled_lengths",
     "apply_scale",
     "rescale_frame_files",
     "LENGTH_KEYS",
@@ -193,6 +194,27 @@ def scale_predictions(arrays, s: float) -> None:
                     block *= s
             a.flush()
             del a
+
+
+def scaled_lengths(pred: dict, s: float) -> dict:
+    """A copy of the prediction arrays ``pred`` with every length times ``s`` (:data:`LENGTH_KEYS`, the
+    translations of ``cam_to_world (..., 4, 4)`` and ``camera_pose (..., 7)``); the rest (confidences, colours,
+    focals, intrinsics) as they are. ``s == 1``: the same arrays."""
+    if s == 1.0:
+        return dict(pred)
+    out = {}
+    for key, value in pred.items():
+        a = np.asarray(value)
+        if key in LENGTH_KEYS:
+            a = (a * s).astype(a.dtype)
+        elif key in ("cam_to_world", "camera_pose"):
+            a = a.copy()
+            if key == "cam_to_world":
+                a[..., :3, 3] *= s
+            else:
+                a[..., :3] *= s
+        out[key] = a
+    return out
 
 
 def rescale_frame_files(tmp: Path, s: float, depth, write_depth, official: bool, cameras: bool) -> None:

@@ -10,7 +10,7 @@ import numpy as np
 
 from ...errors import UserError
 from ...provenance import load_model_cached
-from ..query_job import STATE_DIR, load_run_state, state_rays
+from ..query_job import STATE_DIR, load_run_state, render_cameras
 
 __all__ = ["NovelViews", "novel_view_scene"]
 
@@ -34,8 +34,8 @@ class NovelViews:
         h, w = self._meta["frame_size"]
         f = (h / 2.0) / math.tan(fov_y / 2.0)
         k = np.array([[f, 0, w / 2.0], [0, f, h / 2.0], [0, 0, 1.0]])
-        rays = state_rays(self._rec.final_state, cam_to_world[None], k[None], (h, w))
-        pred = {key: np.asarray(v) for key, v in self._rec.query(rays).items()}
+        # the viewer's world is the run's written one (metres for a metric run): render_cameras converts
+        pred = render_cameras(self._rec, self._meta, cam_to_world[None], k[None])
         pred["query_c2w"] = cam_to_world[None].astype(np.float32)
         return pred
 
