@@ -7,7 +7,10 @@ need little padding), and reconstructs ``--batch-size`` of them at a time with o
 :func:`ttsa3r_jax.reconstruct` call whose batch axis is split over this process's devices
 (:mod:`ttsa3r_jax.sharding`). Each input's predictions then go, chunk by chunk, to the run writer
 (:class:`~ttsa3r_jax.app.run_writer.RunWriter`), so ``DIR/<name>/`` holds the files ``ttsa3r run INPUT --out
-DIR/<name> --no-state`` writes, produced in a hidden sibling and renamed when complete.
+DIR/<name> --no-state`` writes, produced in a hidden sibling and renamed when complete. The output options of
+``ttsa3r run`` apply to every input alike (``--layout colmap``, ``--source-resolution``, ``--ply-confidence``,
+``--conf-percentile``, ``--intrinsics`` of one camera, ``--scale-distance`` between each input's own frames I and
+J); ``--metric-poses``, a trajectory of one input's frames, is refused (:func:`refuse_options`).
 
 Resuming: an input whose ``DIR/<name>/run_info.json`` exists is finished and skipped; a killed run leaves at most
 hidden ``.<name>.partial-*`` folders, removed when that input is redone. An input that cannot be read or written
@@ -52,6 +55,7 @@ __all__ = [
     "run_batch",
     "SUMMARY_NAME",
     "SUMMARY_FIELDS",
+    "refuse_options",
 ]
 
 SUMMARY_NAME = "summary.csv"
@@ -278,6 +282,7 @@ def run_batch(
 
     # save_state: a batch's reconstruct call keeps no streaming state (run_info says so)
     opts = dataclasses.replace(options or RunOptions(), progress=False, overwrite=False, save_state=False).validate()
+    refuse_options(opts)
     show = (options or RunOptions()).progress
     inputs = read_manifest(manifest)
     names = output_names(inputs)
@@ -394,6 +399,18 @@ def run_batch(
     return BatchResult(out_dir=out_dir, rows=sorted(result_rows, key=lambda r: r.index), failed=failed, summary=summary)
 
 
+def refuse_options(opts: RunOptions) -> None:
+    """The run options a batch cannot honour, refused before anything is read or written: the trajectories of one
+    input (``--poses``, ``--metric-poses``)."""
+    if opts.poses is not None:
+        raise UserError("ttsa3r batch takes no --poses (a trajectory belongs to one input): use 'ttsa3r run'")
+    if opts.metric_poses is not None:
+        raise UserError(
+            "ttsa3r batch takes no --metric-poses (a metric trajectory belongs to one input): use 'ttsa3r run' "
+            "for each input, or --scale-distance I,J,D, which scales every input by its own frames I and J"
+        )
+
+
 def _run_one_batch(members, inputs, names, rows, out_dir, model, checkpoint, opts, mesh, bar_in, bar_fr):
     loaded = {}
     for i in members:
@@ -506,6 +523,14 @@ def add_batch_parser(sub) -> None:
         "multiple of the device count",
     )
     add_model_options(p)
+    p.add_argument(
+        "--intrinsics",
+        default=None,
+        metavar="fx,fy,cx,cy|FILE",
+        help="intrinsics of every input's frames (one camera for all inputs; a file of one line per frame needs "
+        "inputs of that many frames), mapped through the loader's resize and crop: the exports, unprojection and "
+        "point cloud use them and each frame's pose is solved with them from the predicted points, as in 'ttsa3r run'",
+    )
     add_output_options(p)
     add_distributed_arguments(p)
     p.set_defaults(_ttsa3r_handler=cmd_batch)

@@ -14,6 +14,10 @@ and the aligned result goes, as one chunk, to the run writer (``run_writer.RunWr
 * ``ga_loss.png``: the loss curve; the other files as in a plain run, ``--layout official`` included (no update-rate
   panel: the pair sequences have no single state-update history).
 
+The output options for the next tools work as in a plain run (``--layout colmap``, ``--source-resolution``,
+``--ply-confidence``, ``--conf-percentile``, ``--metric-poses``, ``--scale-distance``: the writer applies them to the
+aligned result); known cameras (``--poses``, ``--intrinsics``) are refused: the aligner has no fixed poses or focals.
+
 The number of pairs grows as n^2 (n = 16 frames: 120 pairs of full-resolution point maps), so the frame count
 is capped at ``GA_MAX_FRAMES``; subsample with ``--frame-interval`` / ``--max-frames``.
 """
@@ -103,6 +107,11 @@ def run_ga_job(
     if opts.spec.reset_every is not None:
         raise UserError(
             "--reset-every does not apply to --global-align (every pair sequence starts from a fresh state)"
+        )
+    if opts.poses is not None or opts.intrinsics is not None:
+        raise UserError(
+            f"{'--poses' if opts.poses is not None else '--intrinsics'} does not apply to --global-align (the "
+            "aligner optimises its own poses and focals from the pair predictions): run without --global-align"
         )
     out = check_output_dir(out, opts.overwrite, protected=(input_path, checkpoint))
     source = FrameSource(
