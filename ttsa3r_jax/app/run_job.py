@@ -55,6 +55,8 @@ __all__ = [
     "STATE_DIR",
     "CAMERAS_NAME",
     "EXPORT_OUTPUTS",
+    "KnownRays",
+    "save_state",
 ]
 
 
@@ -119,17 +121,27 @@ def export_spec(spec: RunSpec) -> RunSpec:
 CAMERAS_NAME = "cameras.json"  # in STATE_DIR: how the run's frames and world relate to the input (ttsa3r query)
 
 
-class _KnownRays:
-    """Ray maps of the frames of a run with ``--poses``: the trajectory re-expressed relative to its first pose,
-    the intrinsics at the model's frames (app/known_cameras.py); checked before anything is computed."""
+class KnownRays:
+    """Ray maps of the frames of a run with ``--poses``: the trajectory re-expressed relative to the pose of its
+    frame ``first`` (the run's first frame: its world), the intrinsics at the model's frames (app/known_cameras.py);
+    checked before anything is computed. ``source``: the run's FrameSource or a live source (its ``files``, None
+    for a video, a camera or a stream: poses by order; ``original_size()``: its frames' (h, w) before the resize)."""
 
-    def __init__(self, opts: RunOptions, source: FrameSource):
+    def __init__(self, opts: RunOptions, source, first: int = 0):
+        cams, files = kc.read_trajectory(opts.poses), getattr(source, "files", None)
+        if cams.names is not None and files is None and source.kind == "images":
+            raise UserError(
+                f"{opts.poses} names its frames, but a followed folder's frames are not known ahead: give a TUM "
+                "trajectory (matched by order), or leave out --follow"
+            )
         # COLMAP / nerfstudio name their images: each input frame gets the pose of its file name (TUM: by order)
-        cams = kc.match_frames(kc.read_trajectory(opts.poses), source.files, source.path, opts.poses)
+        cams = kc.match_frames(cams, files, source.path, opts.poses)
         if source.num_frames is not None:
             kc.check_count(len(cams), source.num_frames, opts.poses)
-        self.num = len(cams)
-        self.rel, self.to_run = kc.relative_to_first(cams.c2w)
+        self.num, self.what = len(cams), opts.poses
+        self.c2w = np.asarray(cams.c2w, np.float64)
+        self.to_run = np.linalg.inv(self.c2w[first])  # as known_cameras.relative_to_first, from frame ``first``
+        self.rel = self.to_run @ self.c2w
         self.source_size = source.original_size()
         (_, _), box = crop_geometry(self.source_size[1], self.source_size[0], opts.size, opts.square_ok)
         box = [int(round(v)) for v in box]
@@ -145,14 +157,16 @@ class _KnownRays:
         )
         self.k = np.broadcast_to(k, (len(cams), 3, 3)) if len(k) == 1 else k
 
-    def for_frames(self, first: int, n: int, hw) -> np.ndarray:
-        if first + n > self.num:
-            raise UserError(f"the input has more frames than the {self.num} poses of the trajectory")
+    def for_frames(self, positions, hw) -> np.ndarray:
+        """The ray maps of the frames at ``positions`` (their order among the input's kept frames)."""
+        positions = np.asarray(positions, np.int64)
+        if len(positions) and positions.max() >= self.num:
+            raise UserError(f"the input has more frames than the {self.num} poses of the trajectory {self.what}")
         if tuple(hw) != self.frame_size:
             raise UserError(
                 f"frames are {hw[1]}x{hw[0]}, the intrinsics were mapped for {self.frame_size[1]}x{self.frame_size[0]}"
             )
-        return np.asarray(ray_map(self.rel[first : first + n], self.k[first : first + n], hw[0], hw[1]))
+        return np.asarray(ray_map(self.rel[positions], self.k[positions], hw[0], hw[1]))
 
 
 def _run(source: FrameSource, model, checkpoint, out: Path, opts: RunOptions, log, finalize, truth) -> RunResult:
@@ -160,7 +174,7 @@ def _run(source: FrameSource, model, checkpoint, out: Path, opts: RunOptions, lo
     from tqdm import tqdm
 
     rec = reconstructor_for(model, opts)
-    rays = _KnownRays(opts, source) if opts.poses else None
+    rays = KnownRays(opts, source) if opts.poses else None
     total = None if source.num_frames is None else source.num_frames * opts.spec.revisit
     compute_s = 0.0
     with RunWriter(
@@ -171,7 +185,7 @@ def _run(source: FrameSource, model, checkpoint, out: Path, opts: RunOptions, lo
         finalize=finalize,
         truth=truth,
         log=log,
-        save_state=(lambda folder: _save_state(folder, rec, opts, rays, writer)) if opts.save_state else None,
+        save_state=(lambda folder: save_state(folder, rec, opts, rays, writer)) if opts.save_state else None,
     ) as writer:
         bar = tqdm(
             total=total,
@@ -191,7 +205,7 @@ def _run(source: FrameSource, model, checkpoint, out: Path, opts: RunOptions, lo
                     t0 = time.perf_counter()
                     kw = {}
                     if rays is not None:
-                        kw["ray_maps"] = rays.for_frames(seen, len(chunk), chunk.images.shape[1:3])
+                        kw["ray_maps"] = rays.for_frames(np.arange(seen, seen + len(chunk)), chunk.images.shape[1:3])
                     pred = {k: np.asarray(v) for k, v in rec.push_chunk(chunk.images, **kw).items()}
                     compute_s += time.perf_counter() - t0
                     seen += len(chunk)
@@ -218,7 +232,7 @@ def reopen(source: FrameSource) -> FrameSource:
     )
 
 
-def _save_state(folder: Path, rec, opts: RunOptions, rays: _KnownRays | None, writer: RunWriter) -> None:
+def save_state(folder: Path, rec, opts: RunOptions, rays: KnownRays | None, writer: RunWriter) -> None:
     """The run's final state (``Reconstructor.save``) and ``cameras.json``: the frames' size, the first frame's
     intrinsics at that size, and the transform from the input trajectory's world to the run's (``--poses``)."""
     rec.save(folder)

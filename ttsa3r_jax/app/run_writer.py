@@ -7,7 +7,9 @@ and renames the folder into place. Memory stays bounded:
 * per-frame prediction arrays are appended to raw files on disk and assembled into ``predictions.npz`` at the end
   (streamed, never loaded as a whole);
 * the fused point cloud keeps a uniform random sample of at most ``max_points`` points (exact reservoir sampling);
-* the summary plot uses small thumbnails (long side <= 192 px), the only per-frame images kept in memory.
+* the per-frame poses, intrinsics, timestamps and the summary plot's small thumbnails (long side <= 192 px) go to
+  raw files too (read back as memory maps at the end), so a stream of any length keeps only its frame names and
+  statistics in memory.
 
 Everything is written into a hidden temporary sibling of the output directory, which is renamed to the output
 directory only once complete (and removed on any error), so the output is never half-written.
@@ -331,11 +333,7 @@ class RunWriter:
         self._arrays = NpzStream(self.path / ".arrays")
         self._cloud = (PointSample if cloud == "posed" else PointsKept)(options.max_points, options.seed)
         self.stats: list[FrameStats] = []
-        self._thumbs_rgb: list = []
-        self._thumbs_depth: list = []
-        self._c2w: list = []
-        self._intrinsics: list = []
-        self._timestamps: list = []
+        self._frames = NpzStream(self.path / ".frames")  # poses, intrinsics, timestamps, thumbnails
         self.names: list[str] = []
         self.replaced: list[int] = []
         self.num_frames = 0
@@ -359,7 +357,7 @@ class RunWriter:
     @property
     def intrinsics(self) -> np.ndarray:
         """(n, 3, 3) export intrinsics of the frames written so far."""
-        return np.concatenate(self._intrinsics)
+        return np.array(self._frames.memmap("intrinsics"))
 
     # --- chunks ------------------------------------------------------------------------------------------------
     def add_chunk(self, predictions: dict, frames) -> int:
@@ -396,10 +394,8 @@ class RunWriter:
             return_conf=True,
         )
         self._cloud.add(pts, col, pts_conf)
-        for j in range(n):
-            self._write_frame(self.num_frames + j, frames, j, pred, conf, c2w, k_exp, sources)
-            if replaced[j]:
-                self.replaced.append(self.num_frames + j)
+        thumbs = [self._write_frame(self.num_frames + j, frames, j, pred, conf, c2w, k_exp, sources) for j in range(n)]
+        self.replaced.extend(self.num_frames + j for j in range(n) if replaced[j])
         if opts.layout == "official":
             exports.write_official_frames(
                 tmp,
@@ -410,15 +406,17 @@ class RunWriter:
                 pred["cam_to_world"],
                 pred["intrinsics"],
             )
-        self._c2w.append(c2w)
-        self._intrinsics.append(k_exp)
+        for key, value in (("c2w", c2w), ("intrinsics", k_exp), ("timestamp", frames.timestamps)):
+            self._frames.append(key, value)
+        self._frames.append("thumb_rgb", np.stack([thumbnail(frames.rgb[j]) for j in range(n)]))
+        self._frames.append("thumb_depth", np.stack(thumbs))
         self.names.extend(frames.names)
-        self._timestamps.append(frames.timestamps)
         self.num_frames += n
         return n
 
-    def _write_frame(self, i: int, frames, j: int, pred: dict, conf, c2w, k_exp, sources) -> None:
-        """Frame ``i`` (row ``j`` of its chunk): depth PNG, image, previews, camera file, statistics, thumbnails."""
+    def _write_frame(self, i: int, frames, j: int, pred: dict, conf, c2w, k_exp, sources) -> np.ndarray:
+        """Frame ``i`` (row ``j`` of its chunk): depth PNG, image, previews, camera file, statistics; returns its
+        depth thumbnail."""
         opts, tmp = self.opts, self.path
         stem = frame_name(i)
         depth = masked_depth(pred["depth"][j])  # z <= 0: invalid
@@ -449,8 +447,7 @@ class RunWriter:
                 mean_update_rate=float(np.mean(rate[j])) if rate is not None else float("nan"),
             )
         )
-        self._thumbs_rgb.append(thumbnail(frames.rgb[j]))
-        self._thumbs_depth.append(thumbnail(depth.astype(np.float32)))
+        return thumbnail(depth.astype(np.float32))
 
     def _write_depth(self, i: int, depth) -> None:
         """Frame ``i``'s depth PNG (and with --source-resolution its depth_source/ files)."""
@@ -530,9 +527,7 @@ class RunWriter:
         Returns the exported points and the update rates (None when the predictions have none)."""
 
         opts, tmp = self.opts, self.path
-        c2w = np.concatenate(self._c2w)
-        k_exp = np.concatenate(self._intrinsics)
-        ts = np.concatenate(self._timestamps)
+        c2w, k_exp, ts = (np.array(self._frames.memmap(key)) for key in ("c2w", "intrinsics", "timestamp"))
         points, colors, conf = self._cloud.result()
         if self.cloud_kind == "posed" and opts.voxel_size is not None and len(points):
             n_pts = len(points)  # merge cells shared by points of different chunks
@@ -579,12 +574,13 @@ class RunWriter:
         summary_plot.plot_summary(
             tmp / "summary.png",
             c2w,
-            np.stack(self._thumbs_rgb),
-            np.stack(self._thumbs_depth),
+            self._frames.memmap("thumb_rgb"),
+            self._frames.memmap("thumb_depth"),
             update_rate=update_rate,
             title=f"{self.title}, {self.num_frames} frames",
             **shown,
         )
+        self._frames.remove()
         return points, update_rate
 
 
