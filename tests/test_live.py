@@ -308,11 +308,15 @@ def test_viewer_client_sees_frusta_and_points_grow_chunk_by_chunk(tmp_path):
     client = _ViserClient(viewer.url)
     seen, budget = [], []
 
-    class Watch:  # after each chunk: what the client has been sent
+    class Watch:  # after each chunk: what the client has been sent (its frusta: the viewer's, this chunk's last)
         def add_chunk(self, pred, chunk, first):
             last = f"/live/cameras/frame_{first + len(chunk) - 1:06d}"
+            want = {f"/live/cameras/frame_{i:06d}" for i in viewer.frusta}
             deadline = time.monotonic() + 30
-            while last not in client.snapshot()[0] and time.monotonic() < deadline:
+            while time.monotonic() < deadline:
+                nodes = client.snapshot()[0]
+                if last in nodes and {n for n, k in nodes.items() if k == "CameraFrustumMessage"} == want:
+                    break
                 time.sleep(0.02)
             nodes, points = client.snapshot()
             seen.append(
@@ -351,3 +355,320 @@ def test_viewer_client_sees_frusta_and_points_grow_chunk_by_chunk(tmp_path):
     assert [c for _, _, c in seen] == list(range(1, len(seen) + 1))  # one point-cloud node per chunk
     assert all(b > a for a, b in zip([p for _, p, _ in seen], [p for _, p, _ in seen][1:]))  # points grow
     assert max(budget) <= 2000 and budget[-1] > 0  # the point budget holds (older chunks thinned)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# known cameras
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def _video(path: Path, fps: float = 20.0, n: int = N) -> Path:
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (64, 48))
+    for f in _frames(n):
+        w.write(f)
+    w.release()
+    return path
+
+
+def test_known_cameras_live_equals_run(tmp_path):
+    """--poses (a TUM trajectory, matched by order) and --intrinsics: the live run of a video played at its fps
+    gives the folder ttsa3r run gives with them (the ray maps reach the model: the depth differs from a run
+    without them), and state/cameras.json records the input's world."""
+    from ttsa3r_jax.app.exports import write_tum
+
+    video = _video(tmp_path / "clip.avi")
+    c2w = np.tile(np.eye(4), (N, 1, 1))
+    c2w[:, 0, 3] = 0.3 + 0.05 * np.arange(N)  # the first pose is not the identity: re-expressed relative to it
+    c2w[:, 2, 3] = 0.02 * np.arange(N)
+    traj = tmp_path / "traj.txt"
+    write_tum(traj, c2w)
+    cams = ["--poses", str(traj), "--intrinsics", "50,50,32,24"]
+    live, run, plain = tmp_path / "live", tmp_path / "run", tmp_path / "plain"
+    assert main(["live", str(video), "--out", str(live), "--keep-all", *cams, *ONE, *COMMON]) == 0
+    assert main(["run", str(video), "--out", str(run), *cams, *ONE, *COMMON]) == 0
+    assert _live_info(live)["frames_dropped"] == 0
+    _same_run(live, run)
+    assert main(["run", str(video), "--out", str(plain), *ONE, *COMMON]) == 0
+    with np.load(live / "predictions.npz") as a, np.load(plain / "predictions.npz") as b:
+        assert np.abs(a["depth"] - b["depth"]).max() > 1e-6
+    meta = json.loads((live / "state" / "cameras.json").read_text())
+    np.testing.assert_allclose(np.asarray(meta["input_to_run"]) @ c2w[0], np.eye(4), atol=1e-9)
+
+
+def test_known_cameras_a_short_trajectory_fails_cleanly(tmp_path, capsys):
+    from ttsa3r_jax.app.exports import write_tum
+
+    video = _video(tmp_path / "clip.avi")
+    traj = tmp_path / "traj.txt"
+    write_tum(traj, np.tile(np.eye(4), (3, 1, 1)))  # 3 poses for 6 frames: the 4th frame has none
+    out = tmp_path / "out"
+    args = ["live", str(video), "--out", str(out), "--keep-all", "--poses", str(traj), "--intrinsics", "50,50,32,24"]
+    assert main([*args, *ONE, *COMMON]) == 2
+    assert "more frames than the 3 poses" in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.glob(".out.partial-*"))
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# the model loop and the writer's thread; bounded memory
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def test_chunk_worker_keeps_the_order_propagates_errors_and_aborts():
+    from ttsa3r_jax.app.live.pipeline import ChunkWorker
+
+    done = []
+    with ChunkWorker(lambda i: (time.sleep(0.002), done.append(i)), depth=2) as w:
+        for i in range(20):
+            w.put(i)
+        w.drain()
+    assert done == list(range(20))
+
+    def fail(i):
+        if i == 3:
+            raise OSError("disk full")
+        done.append(i)
+
+    done.clear()
+    with pytest.raises(OSError, match="disk full"):
+        with ChunkWorker(fail, depth=2) as w:
+            for i in range(50):
+                w.put(i)
+            w.drain()
+    assert done == [0, 1, 2]  # nothing after the failed item
+
+    done.clear()
+    started, gate = threading.Event(), threading.Event()
+    w = ChunkWorker(lambda i: (started.set(), gate.wait(5), done.append(i)), depth=2)
+    w.put(0)
+    assert started.wait(5)
+    w.put(1)
+    threading.Timer(0.2, gate.set).start()
+    w.abort()  # item 0, being handled, finishes (abort waits for it); item 1, waiting, is dropped
+    assert done == [0] and not w.running
+
+
+def test_latency_sample_is_bounded_and_exact_while_small():
+    from ttsa3r_jax.app.live.pipeline import LatencySample
+
+    values = np.random.default_rng(0).exponential(0.2, 5000)
+    small = LatencySample(cap=10_000)
+    for v in values:
+        small.add(v)
+    s = small.summary()
+    assert s["count"] == 5000 and s["median"] == round(float(np.median(values)), 4)
+    assert s["p95"] == round(float(np.percentile(values, 95)), 4) and s["max"] == round(float(values.max()), 4)
+    big = LatencySample(cap=1000)
+    for v in np.concatenate([values] * 10):
+        big.add(v)
+    s = big.summary()
+    assert big.values.shape == (1000,) and s["count"] == 50_000 and s["max"] == round(float(values.max()), 4)
+    assert abs(s["median"] - np.median(values)) < 0.03  # a uniform sample of the stream
+
+
+def _fake_chunk(first: int, n: int, h: int = 48, w: int = 64):
+    from ttsa3r_jax.app.video import FrameChunk
+
+    rng = np.random.default_rng(first)
+    c2w = np.tile(np.eye(4, dtype=np.float32), (n, 1, 1))
+    c2w[:, 0, 3] = 0.01 * np.arange(first, first + n)
+    depth = rng.uniform(1.0, 2.0, (n, h, w)).astype(np.float32)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    pts = np.stack([(xs - w / 2) / 50 * depth, (ys - h / 2) / 50 * depth, depth], axis=-1)
+    k = np.array([[50, 0, w / 2], [0, 50, h / 2], [0, 0, 1]], np.float32)
+    pred = {
+        "depth": depth,
+        "pts3d_in_self_view": pts.astype(np.float32),
+        "conf_self": rng.uniform(1.0, 3.0, (n, h, w)).astype(np.float32),
+        "focal": np.full(n, 50.0, np.float32),
+        "intrinsics": np.tile(k, (n, 1, 1)),
+        "cam_to_world": c2w,
+        "update_rate": rng.uniform(0.0, 1.0, (n, 16)).astype(np.float32),
+    }
+    rgb = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+    chunk = FrameChunk(
+        images=(rgb / 127.5 - 1.0).astype(np.float32),
+        rgb=rgb,
+        indices=np.arange(first, first + n),
+        names=[f"f{i}" for i in range(first, first + n)],
+        timestamps=np.arange(first, first + n, dtype=np.float64),
+    )
+    return pred, chunk
+
+
+def test_run_writer_memory_does_not_grow_with_the_frames(tmp_path):
+    """The run writer keeps no per-frame arrays in memory (poses, thumbnails: raw files): what it allocates per
+    frame past the point cloud's budget is its name and statistics, far below one 64x48 thumbnail pair (21 KB)."""
+    import tracemalloc
+
+    from ttsa3r_jax.app.options import RunOptions
+    from ttsa3r_jax.app.run_writer import RunWriter
+
+    opts = RunOptions(size=64, max_points=500, glb=False, previews=False, progress=False, save_state=False)
+    writer = RunWriter(tmp_path / "out", opts, info={"input": "fake"}, title="fake", log=lambda m: None)
+    tracemalloc.start()
+    try:
+        first = 0
+        for _ in range(10):  # the point cloud reaches its budget
+            writer.add_chunk(*_fake_chunk(first, 4))
+            first += 4
+        before = tracemalloc.get_traced_memory()[0]
+        for _ in range(40):
+            writer.add_chunk(*_fake_chunk(first, 4))
+            first += 4
+        per_frame = (tracemalloc.get_traced_memory()[0] - before) / 160
+    finally:
+        tracemalloc.stop()
+    assert per_frame < 3000, per_frame
+    res = writer.finish(1.0)
+    assert res.num_frames == 200 and (tmp_path / "out" / "summary.png").is_file()
+    assert not (tmp_path / "out" / ".frames").exists() and not (tmp_path / "out" / ".arrays").exists()
+    with np.load(tmp_path / "out" / "predictions.npz") as z:
+        np.testing.assert_array_equal(z["cam_to_world"][:, 0, 3], (0.01 * np.arange(200)).astype(np.float32))
+
+
+def test_viewer_holds_a_bounded_scene_over_many_chunks():
+    pytest.importorskip("viser", reason="the viewer extra (viser) is not installed")
+    from ttsa3r_jax.app.live.session import Controls
+    from ttsa3r_jax.app.live.viewer import LiveViewer
+
+    v = LiveViewer(Controls(), port=0, max_points=3000, max_frusta=6, max_trajectory=16, max_chunks=5, stride=2)
+    try:
+        first = 0
+        for _ in range(60):
+            pred, chunk = _fake_chunk(first, 3)
+            v.add_chunk(pred, chunk, first)
+            first += 3
+            assert v.num_points <= 3000 and len(v.chunks) <= 5
+            assert len(v.frusta) <= 6 + 3 and len(v.centres) <= 16 + 3
+        assert v.num_points > 0 and first - 1 in v.frusta  # the newest camera is shown
+    finally:
+        v.close()
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Rerun live
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def _read_rrd(path) -> dict:
+    """{entity path: {frame: {column: value}}} of an .rrd (a growing one: up to its last complete message)."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    out: dict = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a file still being written has no footer yet
+        chunks = RrdReader(path).stream().to_chunks()
+    for chunk in chunks:
+        batch = chunk.to_record_batch()
+        cols = {n: batch.column(n).to_pylist() for n in batch.schema.names if ":" in n}
+        frames = batch.column("frame").to_pylist() if "frame" in batch.schema.names else [None] * batch.num_rows
+        entity = out.setdefault(chunk.entity_path.lstrip("/"), {})
+        for row, frame in enumerate(frames):
+            entity[frame] = {n: v[row] for n, v in cols.items()}
+    return out
+
+
+def _same_value(a, b) -> bool:
+    if a == b:
+        return True
+    try:
+        return bool(np.allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-5, atol=1e-6))
+    except (TypeError, ValueError):
+        return False
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rerun_saver(rrd: Path) -> tuple[subprocess.Popen, str]:
+    """``rerun --port P --save FILE``: a Rerun gRPC server on 127.0.0.1 that writes what it receives to FILE."""
+    import socket
+
+    port = _free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rerun", "--port", str(port), "--save", str(rrd)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return proc, f"rerun+http://127.0.0.1:{port}/proxy"
+        except OSError:
+            time.sleep(0.1)
+    proc.kill()
+    pytest.skip("the rerun CLI did not start a gRPC server")
+
+
+def test_rerun_connect_streams_each_chunk_with_the_recording_entities(tmp_path):
+    """A live run sent to a real Rerun gRPC server (``rerun --save``): after each chunk, the server has received
+    that chunk's frames on every entity; the whole stream holds the entity paths, frames and values of the .rrd
+    recording that ``ttsa3r run --rerun`` writes of the same frames."""
+    pytest.importorskip("rerun", reason="the rerun extra (rerun-sdk) is not installed")
+    pytest.importorskip("rerun.chunk", reason="this rerun-sdk has no RRD reader")
+    from ttsa3r_jax.app.live.rerun_stream import RerunStream
+    from ttsa3r_jax.app.live.session import LiveOptions, live_job
+    from ttsa3r_jax.app.options import RunOptions
+    from ttsa3r_jax.app.rerun_log import ENTITIES
+
+    video = _video(tmp_path / "clip.avi")
+    saved = tmp_path / "live.rrd"
+    proc, url = _rerun_saver(saved)
+    opts = RunOptions(size=64, chunk_size=1, glb=False, previews=False, progress=False)
+    arrived = []
+    try:
+        stream = RerunStream(connect=url, conf_threshold=opts.conf_threshold, stride=opts.stride)
+
+        class Watch:  # after each chunk has gone to Rerun: what the server has written
+            def add_chunk(self, pred, chunk, first):
+                stream.rec.flush()
+                want = set(range(first + len(chunk)))
+                deadline, got = time.monotonic() + 30, {}
+                while time.monotonic() < deadline:
+                    got = _read_rrd(saved) if saved.exists() else {}
+                    if all(want <= set(got.get(e, ())) for e in ENTITIES):
+                        break
+                    time.sleep(0.05)
+                arrived.append({e: sorted(f for f in got.get(e, ()) if f is not None) for e in ENTITIES})
+
+            def status(self, st):
+                pass
+
+        try:
+            live_job(
+                video,
+                TINY,
+                tmp_path / "live",
+                opts,
+                LiveOptions(keep_all=True),
+                log=lambda m: None,
+                sinks=(stream, Watch()),
+            )
+        finally:
+            stream.close()
+        time.sleep(0.5)
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    assert len(arrived) == N  # one frame per chunk
+    for k, entities in enumerate(arrived):  # chunk k: frames 0..k have arrived, on every entity
+        assert all(frames == list(range(k + 1)) for frames in entities.values()), (k, entities)
+    rrd = tmp_path / "run.rrd"
+    assert main(["run", str(video), "--out", str(tmp_path / "run"), "--rerun", str(rrd), *ONE, *COMMON]) == 0
+    live, ref = _read_rrd(saved), _read_rrd(rrd)
+    assert sorted(live) == sorted(ref) and set(ENTITIES) <= set(live)
+    for entity in ENTITIES:
+        assert sorted(live[entity]) == sorted(ref[entity]) == list(range(N)), entity
+        for frame in range(N):
+            a, b = live[entity][frame], ref[entity][frame]
+            assert sorted(a) == sorted(b), (entity, frame)
+            for col in a:  # the same frames and predictions: images equal, positions to float32 rounding
+                assert _same_value(a[col], b[col]), (entity, frame, col)

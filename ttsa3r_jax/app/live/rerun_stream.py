@@ -38,8 +38,9 @@ class RerunStream:
 
         self.rr = rr
         self.rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4().hex)
-        if serve:
-            self.url = self.rec.serve_grpc()
+        if serve:  # a relay in this process (rerun-sdk >= 0.28 names it so; serve_grpc before)
+            serve_relay = getattr(self.rec, "serve_relay", None) or self.rec.serve_grpc
+            self.url = serve_relay()
         else:
             self.rec.connect_grpc(connect)
             self.url = connect

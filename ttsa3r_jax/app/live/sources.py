@@ -80,6 +80,7 @@ class OpenCVSource:
         self.source_fps = float(fps) if math.isfinite(fps) and 0 < fps < 1000 else None
         self.size_hw = (int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)), int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)))
         self.num_frames = None
+        self.files = None  # frames without file names (known cameras: by order)
         self.end_reason: str | None = None
 
     def describe(self) -> str:
@@ -142,7 +143,9 @@ class FolderSource:
         self.num_frames = None
         self.end_reason: str | None = None
         self._first: str | None = None
-        if not follow and not self._listing():
+        # the frames read, as ttsa3r run lists them (known cameras match them by name); a followed folder's: unknown
+        self.files = None if follow else self._listing()[:: self.frame_interval]
+        if not follow and not self.files:
             raise FileNotFoundError(f"no image files ({', '.join(IMAGE_EXTENSIONS)}) found for directory {path}")
 
     def _listing(self) -> list[str]:
@@ -225,6 +228,7 @@ class Capture:
         self.error: BaseException | None = None
         self.first_read: float | None = None
         self.last_read: float | None = None
+        self.prepare_s = 0.0  # seconds spent preprocessing frames (this thread)
         self._buf: collections.deque[Captured] = collections.deque()
         self._cond = threading.Condition()
         self._stop = threading.Event()
@@ -264,6 +268,7 @@ class Capture:
             for raw, index, name, timestamp in self.source.raw_frames(self._stop):
                 captured = time.monotonic()
                 item = Captured(self._prepare(raw, index, name, timestamp), captured)
+                self.prepare_s += time.monotonic() - captured
                 with self._cond:
                     while self.keep_all and len(self._buf) >= self.capacity and not self._stop.is_set():
                         self._cond.wait(0.1)

@@ -5,7 +5,8 @@ confidence kept so that the slider can filter them), its camera frusta textured 
 trajectory so far. Memory stays flat over hours:
 
 * at most ``max_points`` points are held (and drawn): when a chunk would exceed the budget, the older chunks are
-  thinned (every second point kept) until it fits;
+  thinned (every second point kept) until it fits; at most ``max_chunks`` point-cloud nodes exist: beyond, the two
+  oldest are merged into one;
 * at most ``max_frusta`` camera frusta are shown: when there are more, every second older one is removed (the
   newest ``max_frusta // 2`` are always kept);
 * the trajectory keeps at most ``max_trajectory`` camera centres, thinned the same way.
@@ -43,6 +44,7 @@ class LiveViewer:
         max_points: int = 300_000,
         max_frusta: int = 120,
         max_trajectory: int = 4096,
+        max_chunks: int = 64,
         stride: int = 2,
         conf_threshold: float = 1.5,
         image_side: int = 96,
@@ -55,10 +57,13 @@ class LiveViewer:
 
         self.controls, self.host = controls, host
         self.max_points, self.max_frusta, self.max_trajectory = int(max_points), int(max_frusta), int(max_trajectory)
+        self.max_chunks = max(2, int(max_chunks))
+        self._chunk_count = 0  # chunks added (the nodes' names)
         self.stride, self.image_side = max(1, int(stride)), int(image_side)
         self._lock = threading.RLock()
         self.chunks: list[dict] = []  # per chunk: name, pts (N,3) float32, col (N,3) uint8, conf (N,), node
         self.frusta: dict[int, object] = {}  # frame index -> frustum handle
+        self._current = None  # the frustum drawn in the current colour
         self.centres = np.zeros((0, 3), np.float32)
         self.centre_frames = np.zeros((0,), np.int64)
         self.trajectory = None
@@ -140,7 +145,8 @@ class LiveViewer:
                 self.server.initial_camera.look_at = tuple(middle)
                 self.server.initial_camera.up = tuple(-c0[:3, 1])
                 self.gui["point_size"].value = float(np.clip(extent / 600.0, 0.0005, 0.05))
-            name = f"/live/points/chunk_{len(self.chunks):06d}"
+            name = f"/live/points/chunk_{self._chunk_count:06d}"
+            self._chunk_count += 1
             node = self.server.scene.add_point_cloud(
                 name,
                 np.zeros((1, 3), np.float32),
@@ -151,12 +157,14 @@ class LiveViewer:
             )
             self.chunks.append({"name": name, "pts": world, "col": col, "conf": conf, "node": node})
             self._thin_points()
+            self._merge_chunks()
             for c in self.chunks[:-1]:
                 if c.get("stale"):
                     self._draw(c)
             self._draw(self.chunks[-1])
-            for prev in self.frusta.values():
-                prev.color = CAMERA_COLOUR
+            if self._current is not None and self._current in self.frusta:
+                self.frusta[self._current].color = CAMERA_COLOUR  # the one current frustum before this chunk
+            self._current = first + n - 1
             for j in range(n):
                 i = first + j
                 self.frusta[i] = self.server.scene.add_camera_frustum(
@@ -189,6 +197,15 @@ class LiveViewer:
                 c["stale"] = True
             if not older and len(self.chunks[-1]["pts"]) <= 1:  # one point per chunk left: drop the oldest
                 self.chunks.pop(0)["node"].remove()
+
+    def _merge_chunks(self) -> None:
+        """Merge the two oldest chunks into one node while there are more than ``max_chunks``."""
+        while len(self.chunks) > self.max_chunks:
+            a, b = self.chunks[0], self.chunks.pop(1)
+            for key in ("pts", "col", "conf"):
+                a[key] = np.concatenate([a[key], b[key]])
+            a["stale"] = True
+            b["node"].remove()
 
     def _thin_frusta(self) -> None:
         if len(self.frusta) <= self.max_frusta:
