@@ -440,7 +440,7 @@ def test_zero_state_change_on_regular_frame_is_finite():
         (dict(tau="1.5"), "tau must be a finite real number"),
         (dict(tau=1j), "tau must be a finite real number"),
         (dict(update=3), "unknown update rule 3"),
-        (dict(abs_after_mean=1), "abs_after_mean must be a bool"),
+        (dict(abs_after_mean=1), "abs_after_mean must be True or False"),
     ],
 )
 def test_gate_config_rejects_bad_values(kwargs, match):

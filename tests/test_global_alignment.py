@@ -209,8 +209,14 @@ def _raw(g, prefix):
 def test_two_adam_steps_from_stored_state(goldens, case):
     """Gradients at the state entering iterations 0 and 1, and the raw parameters after those Adam steps.
 
-    Step 0 starts from the official init state; step 1 from the official state after step 0 with our own Adam
-    moments. Where the golden gradient is exactly 0 (frozen zero translations: d/dtau of sign(tau)(e^|tau| - 1) is 0
+    Each step starts from the official state: step 0 from the init state, step 1 from the parameters after step 0
+    and the Adam moments the official optimizer held then (replayed from the golden step-0 gradients; that our Adam
+    turns golden gradients into the golden parameters is checked at every step, at the same bar). Step 1 once
+    carried our own step-0 moments instead: it then measured our step-0 gradient rounding as well, which reaches 5 %
+    (within the gradient bar of 1e-3 of the largest) on depth pixels whose gradient is 1e-6..1e-5, and Adam's
+    normalisation passes such a relative error on to the step: 1.15e-5 on jax 0.11.2, 8.6e-6 on 0.10.2 and 8.1e-6
+    on 0.12.1, against the bar of 1e-5 (from the official state: 1.7e-6, 1.7e-6 and 3.2e-6).
+    Where the golden gradient is exactly 0 (frozen zero translations: d/dtau of sign(tau)(e^|tau| - 1) is 0
     at tau = 0) ours must be exactly 0 and the parameter must not move."""
     g = goldens[case]
     n, h, w = g["init_depthmaps"].shape
@@ -218,14 +224,17 @@ def test_two_adam_steps_from_stored_state(goldens, case):
     grad_fn = jax.jit(jax.grad(lambda p: ga_opt.loss_fn(p, data, h, w)))
     opt = ga_opt.make_optimizer()
     params = _raw(g, "init_raw")
-    state = opt.init(params)
+    state = opt.init(params)  # the official optimizer's state entering each step
     for it, lr in enumerate(g["lr_history"][:2]):
         if it == 1:
             params = _raw(g, "iter0_after_step_raw")
         grads = grad_fn(params)
+        golden = {k: jnp.asarray(g[f"iter{it}_grad_{k}"].reshape(np.shape(grads[k]))) for k in RAW}
         state.hyperparams["learning_rate"] = jnp.float32(lr)
-        updates, state = opt.update(grads, state, params)
+        updates, _ = opt.update(grads, state, params)
         after = optax.apply_updates(params, updates)
+        golden_updates, state = opt.update(golden, state, params)
+        after_golden = optax.apply_updates(params, golden_updates)
         for k in RAW:
             gold_g = g[f"iter{it}_grad_{k}"].reshape(np.shape(grads[k]))
             ours_g = np.asarray(grads[k])
@@ -249,10 +258,12 @@ def test_two_adam_steps_from_stored_state(goldens, case):
             # gradients are 1e-8..1e-7) the step amplifies gradient rounding by up to lr / (4 * 1e-8)
             # (and not where the golden gradient is noise: Adam's moments then carry that noise)
             informative = (np.abs(gold_g) > max(1e-4 * scale, 1e-6)) & ~noisy
-            err = np.abs(ours_p - gold_p)[informative]
             # 1e-5 abs, or 2 float32 ulps of large parameters (the focal parameter phi is 80..150)
             bar = np.maximum(1e-5, 2.5e-7 * np.abs(gold_p[informative]))
+            err = np.abs(ours_p - gold_p)[informative]
             assert (err <= bar).all(), f"{case} iter{it} after step {k}: max err {err.max():.3g}"
+            err = np.abs(np.asarray(after_golden[k]) - gold_p)[informative]
+            assert (err <= bar).all(), f"{case} iter{it} step from the golden gradient {k}: max err {err.max():.3g}"
             if k in ("pw_poses", "im_poses"):
                 frozen = gold_g[:, 4:7] == 0
                 np.testing.assert_array_equal(ours_p[:, 4:7][frozen], np.asarray(params[k])[:, 4:7][frozen])

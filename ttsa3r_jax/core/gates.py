@@ -86,9 +86,10 @@ def check_tau(tau) -> float:
     return float(tau)
 
 
-def _check_bool(flag) -> bool:
-    if not isinstance(flag, (bool, np.bool_)):
-        raise UserError(f"abs_after_mean must be a bool, got {flag!r}")
+def check_abs_after_mean(flag) -> bool:
+    """The one check of ``abs_after_mean`` (API, sweeps, the run spec): a Python or numpy bool."""
+    if not isinstance(flag, bool | np.bool_):
+        raise UserError(f"abs_after_mean must be True or False, got {flag!r}")
     return bool(flag)
 
 
@@ -99,7 +100,7 @@ def gate_config(
     rule_i = _index_of(update, RULES, "update rule")
     fusion_i = _index_of(fusion, FUSIONS, "fusion")
     tau_f = check_tau(tau)
-    flag = _check_bool(abs_after_mean)
+    flag = check_abs_after_mean(abs_after_mean)
     return GateConfig(
         rule=jnp.asarray(rule_i, jnp.int32),
         fusion=jnp.asarray(fusion_i, jnp.int32),
@@ -142,7 +143,7 @@ def stack_gate_configs(
     rules = [_index_of(u, RULES, "update rule") for u in columns["update"]]  # validate everything first
     fusions = [_index_of(f, FUSIONS, "fusion") for f in columns["fusion"]]
     taus = [check_tau(t) for t in columns["tau"]]
-    flags = [_check_bool(a) for a in columns["abs_after_mean"]]
+    flags = [check_abs_after_mean(a) for a in columns["abs_after_mean"]]
     stacked = GateConfig(
         rule=jnp.asarray(rules, jnp.int32),
         fusion=jnp.asarray(fusions, jnp.int32),

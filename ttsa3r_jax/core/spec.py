@@ -252,7 +252,7 @@ def _check_gate_value(name: str, value):
         return value
     if name == "tau":
         return gates_lib.check_tau(value)
-    return _check_flag(value, "abs_after_mean")
+    return gates_lib.check_abs_after_mean(value)
 
 
 def resolve_reset_pose(reset_pose: ResetPose) -> bool | None:
