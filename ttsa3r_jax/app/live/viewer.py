@@ -125,9 +125,9 @@ class LiveViewer:
         s = self.stride
         c2w = np.asarray(pred["cam_to_world"], np.float64)
         n, h, w = pred["depth"].shape
-        pts = np.asarray(pred["pts3d_in_self_view"][:, ::s, ::s], np.float64)
-        world = np.einsum("tij,thwj->thwi", c2w[:, :3, :3], pts) + c2w[:, None, None, :3, 3]
-        world = world.reshape(-1, 3).astype(np.float32)
+        pts = np.asarray(pred["pts3d_in_self_view"][:, ::s, ::s], np.float32).reshape(n, -1, 3)
+        r, t = c2w[:, :3, :3].astype(np.float32), c2w[:, None, :3, 3].astype(np.float32)
+        world = (pts @ r.transpose(0, 2, 1) + t).reshape(-1, 3)  # float32 matmul: what the viewer draws
         conf = np.asarray(pred["conf_self"][:, ::s, ::s], np.float32).reshape(-1)
         col = np.asarray(chunk.rgb[:, ::s, ::s]).reshape(-1, 3)
         ok = np.all(np.isfinite(world), axis=1)
