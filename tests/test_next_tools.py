@@ -749,3 +749,32 @@ def test_a_shuffled_colmap_model_gives_each_frame_the_pose_of_its_name(photos, t
     meta = json.loads((out / "state" / "cameras.json").read_text())
     np.testing.assert_allclose(meta["input_to_run"], np.linalg.inv(c2w[1]), atol=1e-6)  # (9-digit text)
     assert not np.allclose(meta["input_to_run"], np.linalg.inv(c2w[0]), atol=1e-2)
+
+
+def test_readme_next_tools_has_the_commands_and_every_output_unit():
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    section = readme.split("\n## Next tools\n", 1)[1].split("\n## ", 1)[0]
+    commands = section.split("```bash\n", 1)[1].split("```", 1)[0]
+    assert "ttsa3r run" in commands and "--layout colmap" in commands
+    assert "train.py -s" in commands and "ns-train splatfacto" in commands  # the two trainers a user types
+    table = section.split("| output | without | with |", 1)[1].split("\n\n", 1)[0]
+    for name in (
+        "depth/*.png",
+        "depth_source/",
+        "predictions.npz",
+        "pointcloud.ply",
+        "scene.glb",
+        "points3D",
+        "trajectory_tum.txt",
+        "colmap/images.txt",
+        "sparse/0/images.bin",
+        "transforms.json",
+        "cameras/*.npz",
+        "camera/*.npz",
+        "summary.png",
+        "millimetres",
+        "metres",
+        "model units",
+    ):
+        assert name in table, name
+    assert "ttsa3r query" in section and "render from this viewpoint" in section
