@@ -307,7 +307,9 @@ def _add_query(sub) -> None:
         "predictions.npz and a contact sheet query.png in QDIR.",
         epilog="TRAJ poses are in the run's world frame (the run's own trajectory_tum.txt, transforms.json or "
         "colmap/images.txt are), or in the frame of the --poses trajectory of the run, which is mapped "
-        "the same way. Example: ttsa3r query out/clip --poses novel.txt --checkpoint cut3r_512 --out q",
+        "the same way. A run put in metres (--metric-poses, --scale-distance) takes TRAJ in metres and answers in "
+        "metres (its run_info.json's metric_scale). Example: ttsa3r query out/clip --poses novel.txt "
+        "--checkpoint cut3r_512 --out q",
     )
     p.add_argument("out_dir", metavar="OUT_DIR", help="a directory written by 'ttsa3r run' (with its state/)")
     p.add_argument(
