@@ -220,9 +220,11 @@ def main() -> None:
         print(f"offline ttsa3r run: {med['run']:.2f} fps (frame loop: read, model, run writer; warm)")
         print(f"offline ttsa3r run, model time alone: {med['run_model']:.2f} fps")
         for key, what in (("live", "no sinks"), ("live_viewer", "viewer + client")):
+            paired = np.median(np.asarray(rows[key]) / np.asarray(rows["run"]))  # each live run / the run before it
             print(
                 f"live (not paced, --keep-all, {what}): {med[key]:.2f} fps; overhead "
-                f"{100 * (1 - med[key] / med['run']):+.1f} % of the offline run's fps, "
+                f"{100 * (1 - med[key] / med['run']):+.1f} % of the offline run's fps "
+                f"(median of the paired ratios: {100 * (1 - paired):+.1f} %), "
                 f"{100 * (1 - med[key] / med['run_model']):+.1f} % of its model-time fps"
             )
         print(
