@@ -1,7 +1,10 @@
 """``ttsa3r live``: fake live sources (a video played at its fps, a folder a thread fills, an HTTP MJPEG stream on
 127.0.0.1 read through OpenCV) give the run folder ``ttsa3r run`` writes on the same frames; Ctrl-C mid-stream
 leaves the complete folder of the frames seen, a second Ctrl-C nothing; the live viewer's client sees frusta and
-points grow chunk by chunk within the point budget.
+points grow chunk by chunk within the point budget; known cameras (--poses) give the folder of ttsa3r run with
+them; Rerun live (--rerun-connect to ``rerun --port P --save FILE``, --rerun-serve read by ``rerun URL --save
+FILE``) delivers each chunk as it is shown with the entities and values of the --rerun recording; the writer's
+thread keeps the order and raises its errors; the run writer, the viewer and the latency record stay bounded.
 
 Frames are 64x48 (the tiny checkpoint at --size 64 keeps them as they are: no resize, no crop), so the frames a
 live run recorded (its images/) are exactly the model's inputs. The runs compared push one frame at a time
@@ -587,79 +590,90 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _rerun_saver(rrd: Path) -> tuple[subprocess.Popen, str]:
-    """``rerun --port P --save FILE``: a Rerun gRPC server on 127.0.0.1 that writes what it receives to FILE."""
-    import socket
+class _RrdWatch:
+    """A sink after the Rerun stream: after each chunk, waits until the .rrd the Rerun process writes holds the
+    chunk's frames on every entity, and records the frames each entity holds then."""
 
-    port = _free_port()
+    def __init__(self, stream, saved: Path):
+        self.stream, self.saved, self.arrived = stream, saved, []
+
+    def add_chunk(self, pred, chunk, first):
+        from ttsa3r_jax.app.rerun_log import ENTITIES
+
+        self.stream.rec.flush()
+        want = set(range(first + len(chunk)))
+        deadline, got = time.monotonic() + 30, {}
+        while time.monotonic() < deadline:
+            got = _read_rrd(self.saved) if self.saved.exists() else {}
+            if all(want <= set(got.get(e, ())) for e in ENTITIES):
+                break
+            time.sleep(0.05)
+        self.arrived.append({e: sorted(f for f in got.get(e, ()) if f is not None) for e in ENTITIES})
+
+    def status(self, st):
+        pass
+
+
+def _live_to_rerun(tmp_path, video, stream_kw: dict, rerun_args) -> tuple[list, Path]:
+    """A live run of ``video`` (one frame a chunk) into a RerunStream(**stream_kw) and a Rerun CLI process saving
+    what it receives (``rerun_args(None, file)``, started first, for a server the stream connects to;
+    ``rerun_args(stream, file)`` for a client of the stream served here); returns what had arrived after each
+    chunk and the saved file."""
+    from ttsa3r_jax.app.live.rerun_stream import RerunStream
+    from ttsa3r_jax.app.live.session import LiveOptions, live_job
+    from ttsa3r_jax.app.options import RunOptions
+
+    opts = RunOptions(size=64, chunk_size=1, glb=False, previews=False, progress=False)
+    saved = tmp_path / "live.rrd"
+    connect = stream_kw.get("connect")
+    proc = _rerun_process(rerun_args(None, saved), connect) if connect else None  # the server first
+    stream = None
+    try:
+        stream = RerunStream(conf_threshold=opts.conf_threshold, stride=opts.stride, **stream_kw)
+        if proc is None:  # a client of the stream served here
+            proc = _rerun_process(rerun_args(stream, saved), None)
+        watch = _RrdWatch(stream, saved)
+        live_job(
+            video, TINY, tmp_path / "live", opts, LiveOptions(keep_all=True), log=lambda m: None, sinks=(stream, watch)
+        )
+    finally:
+        if stream is not None:
+            stream.close()
+        if proc is not None:
+            time.sleep(0.5)
+            proc.terminate()
+            proc.wait(30)
+    return watch.arrived, saved
+
+
+def _rerun_process(args: list, url: str | None) -> subprocess.Popen:
+    """``python -m rerun ARGS``; with ``url`` (a server it starts), once that accepts connections."""
+    import socket
+    from urllib.parse import urlparse
+
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rerun", "--port", str(port), "--save", str(rrd)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        [sys.executable, "-m", "rerun", *map(str, args)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
+    if url is None:
+        return proc
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline and proc.poll() is None:
         try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-            return proc, f"rerun+http://127.0.0.1:{port}/proxy"
+            socket.create_connection(("127.0.0.1", urlparse(url).port), timeout=0.5).close()
+            return proc
         except OSError:
             time.sleep(0.1)
     proc.kill()
     pytest.skip("the rerun CLI did not start a gRPC server")
 
 
-def test_rerun_connect_streams_each_chunk_with_the_recording_entities(tmp_path):
-    """A live run sent to a real Rerun gRPC server (``rerun --save``): after each chunk, the server has received
-    that chunk's frames on every entity; the whole stream holds the entity paths, frames and values of the .rrd
-    recording that ``ttsa3r run --rerun`` writes of the same frames."""
-    pytest.importorskip("rerun", reason="the rerun extra (rerun-sdk) is not installed")
-    pytest.importorskip("rerun.chunk", reason="this rerun-sdk has no RRD reader")
-    from ttsa3r_jax.app.live.rerun_stream import RerunStream
-    from ttsa3r_jax.app.live.session import LiveOptions, live_job
-    from ttsa3r_jax.app.options import RunOptions
+def _check_rerun_stream(tmp_path, video, arrived: list, saved: Path) -> None:
+    """After chunk k, frames 0..k on every entity; the whole stream as the ``ttsa3r run --rerun`` recording of
+    the same frames: entity paths, frames, columns, values."""
     from ttsa3r_jax.app.rerun_log import ENTITIES
 
-    video = _video(tmp_path / "clip.avi")
-    saved = tmp_path / "live.rrd"
-    proc, url = _rerun_saver(saved)
-    opts = RunOptions(size=64, chunk_size=1, glb=False, previews=False, progress=False)
-    arrived = []
-    try:
-        stream = RerunStream(connect=url, conf_threshold=opts.conf_threshold, stride=opts.stride)
-
-        class Watch:  # after each chunk has gone to Rerun: what the server has written
-            def add_chunk(self, pred, chunk, first):
-                stream.rec.flush()
-                want = set(range(first + len(chunk)))
-                deadline, got = time.monotonic() + 30, {}
-                while time.monotonic() < deadline:
-                    got = _read_rrd(saved) if saved.exists() else {}
-                    if all(want <= set(got.get(e, ())) for e in ENTITIES):
-                        break
-                    time.sleep(0.05)
-                arrived.append({e: sorted(f for f in got.get(e, ()) if f is not None) for e in ENTITIES})
-
-            def status(self, st):
-                pass
-
-        try:
-            live_job(
-                video,
-                TINY,
-                tmp_path / "live",
-                opts,
-                LiveOptions(keep_all=True),
-                log=lambda m: None,
-                sinks=(stream, Watch()),
-            )
-        finally:
-            stream.close()
-        time.sleep(0.5)
-    finally:
-        proc.terminate()
-        proc.wait(30)
     assert len(arrived) == N  # one frame per chunk
-    for k, entities in enumerate(arrived):  # chunk k: frames 0..k have arrived, on every entity
+    for k, entities in enumerate(arrived):
         assert all(frames == list(range(k + 1)) for frames in entities.values()), (k, entities)
     rrd = tmp_path / "run.rrd"
     assert main(["run", str(video), "--out", str(tmp_path / "run"), "--rerun", str(rrd), *ONE, *COMMON]) == 0
@@ -672,3 +686,32 @@ def test_rerun_connect_streams_each_chunk_with_the_recording_entities(tmp_path):
             assert sorted(a) == sorted(b), (entity, frame)
             for col in a:  # the same frames and predictions: images equal, positions to float32 rounding
                 assert _same_value(a[col], b[col]), (entity, frame, col)
+
+
+def test_rerun_connect_streams_each_chunk_with_the_recording_entities(tmp_path):
+    """--rerun-connect: a live run sent to a real Rerun gRPC server (``rerun --port P --save FILE``); after each
+    chunk the server has received that chunk's frames on every entity, and the whole stream holds the entity
+    paths, frames and values of the .rrd recording that ``ttsa3r run --rerun`` writes of the same frames."""
+    pytest.importorskip("rerun", reason="the rerun extra (rerun-sdk) is not installed")
+    pytest.importorskip("rerun.chunk", reason="this rerun-sdk has no RRD reader")
+    video = _video(tmp_path / "clip.avi")
+    port = _free_port()
+    arrived, saved = _live_to_rerun(
+        tmp_path,
+        video,
+        {"connect": f"rerun+http://127.0.0.1:{port}/proxy"},
+        lambda stream, saved: ["--port", port, "--save", saved],
+    )
+    _check_rerun_stream(tmp_path, video, arrived, saved)
+
+
+def test_rerun_serve_is_read_by_a_rerun_client(tmp_path):
+    """--rerun-serve: a Rerun client (``rerun URL --save FILE``) connected to the stream this process serves
+    receives each chunk as it is shown, with the entities of the recording."""
+    pytest.importorskip("rerun", reason="the rerun extra (rerun-sdk) is not installed")
+    pytest.importorskip("rerun.chunk", reason="this rerun-sdk has no RRD reader")
+    video = _video(tmp_path / "clip.avi")
+    arrived, saved = _live_to_rerun(
+        tmp_path, video, {"serve": True}, lambda stream, saved: [stream.url, "--port", _free_port(), "--save", saved]
+    )
+    _check_rerun_stream(tmp_path, video, arrived, saved)
