@@ -355,14 +355,29 @@ def _tum(c2w):
     return [*c2w[:3, 3], q[1], q[2], q[3], q[0]]
 
 
-def test_scale_distance_sets_the_distance_between_two_cameras(tmp_path):
-    _, c2w, _ = _room()
+def test_scale_distance_sets_the_distance_between_two_cameras(tmp_path, monkeypatch):
+    from ttsa3r_jax.app import run_writer, summary_plot
+
+    plotted = {}
+    plot = summary_plot.plot_summary
+
+    def recording_plot(path, c2w, rgb, depth, **kw):
+        plotted.update(c2w=np.array(c2w), depth=np.array(depth), unit=kw.get("depth_unit"))
+        plot(path, c2w, rgb, depth, **kw)
+
+    monkeypatch.setattr(summary_plot, "plot_summary", recording_plot)
+    depth, c2w, _ = _room()
     d = float(np.linalg.norm(c2w[0, :3, 3] - c2w[15, :3, 3]))
     opts = RunOptions(size=128, square_ok=True, previews=False, glb=False, scale_distance=(0, 15, d))
     out = _write_exact(tmp_path / "run", opts, s_model=0.4)
     info = json.loads((out / "run_info.json").read_text())["metric_scale"]
     assert abs(info["scale"] - 0.4) < 1e-5
-    np.testing.assert_allclose(np.load(out / "predictions.npz")["depth"], _room()[0], rtol=1e-5)
+    np.testing.assert_allclose(np.load(out / "predictions.npz")["depth"], depth, rtol=1e-5)
+    # summary.png: the trajectory and the depth tiles in metres, and says so
+    assert plotted["unit"] == "m" and (out / "summary.png").is_file()
+    tiles = np.stack([run_writer.thumbnail(d) for d in depth])
+    np.testing.assert_allclose(plotted["depth"], tiles, rtol=1e-5)
+    np.testing.assert_allclose(plotted["c2w"][:, :3, 3], c2w[:, :3, 3], rtol=1e-5, atol=1e-6)
 
 
 def test_known_intrinsics_give_the_exports_k_and_poses_solved_with_it(tmp_path):

@@ -571,15 +571,20 @@ class RunWriter:
             confidence=conf if opts.ply_confidence else None,
             colmap_binary=opts.layout == "colmap",
         )
+        thumb_depth = self._frames.memmap("thumb_depth")
+        if self.metric is not None:  # the depth tiles in metres, as the trajectory
+            thumb_depth = np.asarray(thumb_depth, np.float32) * np.float32(self.metric["scale"])
+            shown["depth_unit"] = "m"
         summary_plot.plot_summary(
             tmp / "summary.png",
             c2w,
             self._frames.memmap("thumb_rgb"),
-            self._frames.memmap("thumb_depth"),
+            thumb_depth,
             update_rate=update_rate,
             title=f"{self.title}, {self.num_frames} frames",
             **shown,
         )
+        del thumb_depth
         self._frames.remove()
         return points, update_rate
 

@@ -25,7 +25,7 @@ def strip_frame_indices(num_frames: int, max_frames: int = _MAX_STRIP) -> np.nda
     return np.unique(np.rint(np.linspace(0, num_frames - 1, min(max_frames, num_frames))).astype(int))
 
 
-def _draw_trajectory(ax, c2w: np.ndarray, marked: np.ndarray, truth: np.ndarray | None = None) -> None:
+def _draw_trajectory(ax, c2w: np.ndarray, marked: np.ndarray, truth: np.ndarray | None = None, unit: str = "") -> None:
     """Top view (x-z plane, seen from above, i.e. from -y in the OpenCV world) with heading arrows; ``truth``:
     ground-truth poses in the same frame, drawn dashed with their own arrows."""
     x, z = c2w[:, 0, 3], c2w[:, 2, 3]
@@ -78,8 +78,8 @@ def _draw_trajectory(ax, c2w: np.ndarray, marked: np.ndarray, truth: np.ndarray 
     ax.set_xlim(cx - half, cx + half)
     ax.set_ylim(cz - half, cz + half)
     ax.set_aspect("equal", adjustable="box")
-    ax.set_xlabel("x")
-    ax.set_ylabel("z (forward of the world frame)")
+    ax.set_xlabel(f"x{unit}")
+    ax.set_ylabel(f"z{unit} (forward of the world frame)")
     ax.set_title("Camera trajectory, top view (arrows: viewing direction)", fontsize=10)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
@@ -108,6 +108,7 @@ def plot_summary(
     title: str = "",
     truth_depth=None,
     truth_cam_to_world=None,
+    depth_unit: str | None = None,
 ) -> None:
     """Save a PNG with the trajectory top view, up to 6 evenly spaced frames above their depth maps, and
     (when `update_rate` (T,S) is given and not all ones) the per-frame mean update rate with its min-max band.
@@ -115,7 +116,9 @@ def plot_summary(
     Exact ground truth, when known: `truth_depth` (T,h,w) in the prediction's units (e.g. divided by the median
     scale of the depth metrics) gets a row under the predicted depth, on the same colour scale;
     `truth_cam_to_world` (T,4,4) in the prediction's world (e.g. moved by the ATE's Sim(3) alignment,
-    ``eval.sequence_metrics.ground_truth_in_prediction_frame``) is drawn dashed in the trajectory panel."""
+    ``eval.sequence_metrics.ground_truth_in_prediction_frame``) is drawn dashed in the trajectory panel.
+    ``depth_unit`` (e.g. "m"): the unit of ``depth`` and of the positions, named on the colour bar and the axes
+    (None: the model's scale-free units)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -169,7 +172,8 @@ def plot_summary(
         ax_rate.text(
             0.5, 0.5, rate_note, ha="center", va="center", fontsize=11, color="0.4", transform=ax_rate.transAxes
         )
-    _draw_trajectory(ax_traj, c2w, shown, gt_c2w)
+    unit = "" if depth_unit is None else f" in {depth_unit}"
+    _draw_trajectory(ax_traj, c2w, shown, gt_c2w, unit)
 
     finite = dep[shown][np.isfinite(dep[shown])]
     vmin, vmax = np.percentile(finite, [2, 98]) if finite.size else (0.0, 1.0)
@@ -190,7 +194,7 @@ def plot_summary(
     axes[1, 0].set_ylabel("depth" if gt_dep is None else "predicted depth", fontsize=9)
     if gt_dep is not None:
         axes[2, 0].set_ylabel("ground-truth depth\n(/ median scale)", fontsize=9)
-    bottom.colorbar(im, ax=axes.ravel().tolist(), label="depth (2-98 percentile range)", shrink=0.9)
+    bottom.colorbar(im, ax=axes.ravel().tolist(), label=f"depth{unit} (2-98 percentile range)", shrink=0.9)
     if title:
         fig.suptitle(title, fontsize=13)
 
