@@ -172,14 +172,18 @@ def test_newest_frames_win_when_the_model_is_slower(tmp_path):
     assert got["frames"] == len(idx) and np.all(np.diff(idx) > 0)
 
 
-def test_unopenable_source_and_live_only_options_fail_cleanly(tmp_path, capsys):
+def test_unopenable_source_and_live_only_options_fail_cleanly(tmp_path, capfd):
     out = tmp_path / "out"
     assert main(["live", "rtsp://127.0.0.1:1/none", "--out", str(out), *COMMON]) == 2
-    assert "cannot open stream" in capsys.readouterr().err
+    assert "cannot open stream" in capfd.readouterr().err
+    # a camera that is not there (none on a CI machine): one line, without OpenCV's own warnings on stderr
+    assert main(["live", "7", "--out", str(out), *COMMON]) == 2
+    err = capfd.readouterr().err
+    assert err.strip().splitlines() == ["ttsa3r: error: cannot open camera 7: OpenCV cannot read it"], err
     assert main(["live", str(tmp_path / "missing.mp4"), "--out", str(out), *COMMON]) == 2
-    assert "live source not found" in capsys.readouterr().err
+    assert "live source not found" in capfd.readouterr().err
     assert main(["live", str(tmp_path), "--revisit", "2", "--out", str(out), *COMMON]) == 2
-    assert "seen once" in capsys.readouterr().err
+    assert "seen once" in capfd.readouterr().err
     assert not out.exists() and not list(tmp_path.glob(".out.partial-*"))
 
 

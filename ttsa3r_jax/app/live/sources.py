@@ -46,6 +46,20 @@ class Captured:
     captured: float
 
 
+def _open_quietly(cv2, target):
+    """``cv2.VideoCapture(target)`` without OpenCV's own warnings on stderr (a camera that is not there: the
+    error names it once)."""
+    logging = getattr(getattr(cv2, "utils", None), "logging", None)
+    if logging is None:
+        return cv2.VideoCapture(target)
+    level = logging.getLogLevel()
+    logging.setLogLevel(logging.LOG_LEVEL_ERROR)
+    try:
+        return cv2.VideoCapture(target)
+    finally:
+        logging.setLogLevel(level)
+
+
 class OpenCVSource:
     """A camera index or device, a network stream URL, or a video file, read with ``cv2.VideoCapture``.
 
@@ -71,7 +85,7 @@ class OpenCVSource:
             )
         self.path = os.path.abspath(spec) if self.kind == "video" else spec
         self.frame_interval, self.pace = int(frame_interval), bool(pace)
-        cap = cv2.VideoCapture(target)
+        cap = _open_quietly(cv2, target)
         if not cap.isOpened():
             cap.release()
             raise UserError(f"cannot open {self.kind} {spec}: OpenCV cannot read it")
