@@ -292,7 +292,9 @@ def load_converted(src: str | os.PathLike):
     src = Path(src).resolve()
     meta_path = src / "config.json"
     if not meta_path.is_file() or not (src / "params").is_dir():
-        raise FileNotFoundError(f"{src} is not a converted model directory (expected config.json and params/)")
+        pths = sorted(p.name for p in src.glob("*.pth")) if src.is_dir() else []
+        hint = f"; it holds {', '.join(pths)}: pass that file as the checkpoint" if pths else ""
+        raise FileNotFoundError(f"{src} is not a converted model directory (expected config.json and params/){hint}")
     meta = json.loads(meta_path.read_text())
     cfg = parse_config_string(meta["model_config"]).replace(encoder_fp16_rope=bool(meta.get("encoder_fp16_rope", True)))
     abstract = abstract_params(cfg)

@@ -87,6 +87,15 @@ def test_tiny_key_set_equals_full_key_set_at_tiny_depth():
     assert {k for k in full if restrict(k)} == set(sd)
 
 
+def test_a_folder_holding_a_pth_names_it(tmp_path):
+    """A folder given where a converted model is expected: the error says what it lacks, and which .pth to pass."""
+    (tmp_path / "cut3r_small.pth").write_bytes(b"")
+    with pytest.raises(FileNotFoundError, match=r"expected config.json and params/\); it holds cut3r_small.pth"):
+        load_converted(tmp_path)
+    with pytest.raises(FileNotFoundError, match=r"expected config.json and params/\)$"):
+        load_converted(tmp_path / "missing")
+
+
 def test_converted_directory_loads_and_reconstructs_identically(tmp_path):
     summary = convert_checkpoint(FIXTURES / "tiny_dpt.pth", tmp_path / "model")
     assert summary["n_parameters"] > 0 and summary["unused_keys"]
