@@ -507,3 +507,17 @@ def test_help_texts(capsys):
     ):
         assert flag in text
     assert run_cli() == 2  # no command: a usage error
+
+
+def test_a_size_other_than_the_trained_one_is_noted():
+    """``run``/``live`` say when ``--size`` is not the long side the model was trained at (its img_size): the
+    bundled 128-px model at the CLI's default 512, for example; nothing for the released models at their size."""
+    from ttsa3r_jax.app.run_job import size_note
+    from ttsa3r_jax.model.config import PRESETS
+
+    small = PRESETS["cut3r_512_dpt"]().replace(img_size=(128, 128))
+    assert size_note(small, 128) is None
+    note = size_note(small, 512)
+    assert note.startswith("note: this model was trained at 128 px") and "--size 128" in note
+    assert size_note(PRESETS["cut3r_512_dpt"](), 512) is None
+    assert size_note(PRESETS["cut3r_224_linear"](), 224) is None

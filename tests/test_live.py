@@ -608,7 +608,10 @@ class _RrdWatch:
         want = set(range(first + len(chunk)))
         deadline, got = time.monotonic() + 30, {}
         while time.monotonic() < deadline:
-            got = _read_rrd(self.saved) if self.saved.exists() else {}
+            try:
+                got = _read_rrd(self.saved) if self.saved.exists() else {}
+            except ValueError:  # the Rerun process has created the file, not yet written its recording's header
+                got = {}
             if all(want <= set(got.get(e, ())) for e in ENTITIES):
                 break
             time.sleep(0.05)

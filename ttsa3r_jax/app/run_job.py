@@ -101,9 +101,24 @@ def run_job(
     try:
         if model is None:
             model = load_model_cached(checkpoint)
+        note = size_note(model.cfg, opts.size)
+        if note:
+            log(note)
         return _run(source, model, checkpoint, out, opts, log, finalize, truth)
     finally:
         source.close()
+
+
+def size_note(cfg, size: int) -> str | None:
+    """A note when ``--size`` is not the long side the model was trained at (its config's ``img_size``: 512 for
+    the released 512 models, 224 for the 224 one, 128 for the bundled default model), else None."""
+    trained = max(cfg.img_size)
+    if int(size) == trained:
+        return None
+    return (
+        f"note: this model was trained at {trained} px (its img_size {cfg.img_size[1]}x{cfg.img_size[0]}) and "
+        f"runs at --size {size} here; --size {trained} matches its training"
+    )
 
 
 def reconstructor_for(model, opts: RunOptions) -> Reconstructor:

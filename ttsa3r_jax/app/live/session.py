@@ -33,7 +33,7 @@ from ...images import crop_geometry
 from ...provenance import load_model_cached
 from .. import known_cameras as kc
 from ..options import RunOptions
-from ..run_job import KnownRays, reconstructor_for, save_state
+from ..run_job import KnownRays, reconstructor_for, save_state, size_note
 from ..run_writer import RunResult, RunWriter, check_output_dir, run_provenance
 from ..video import FrameChunk
 from .pipeline import ChunkWorker, LatencySample
@@ -174,6 +174,9 @@ def live_job(
     try:
         if model is None:
             model = load_model_cached(checkpoint)
+        note = size_note(model.cfg, opts.size)
+        if note:
+            log(note)
         rec = reconstructor_for(model, opts)
         info = run_provenance(source, model, checkpoint, opts)
         info["command"] = command
