@@ -43,9 +43,9 @@ COMPAT_STAMP := $(COMPAT)/.installed
 COMPAT_TIMEOUT_MIN ?= 45
 # the test extra (pyproject.toml) without torch
 COMPAT_TEST_PKGS := pytest 'pytest-xdist>=3.8' 'pytest-timeout>=2.3' chex nbclient nbformat ipykernel trimesh plyfile \
-  scipy evo 'viser>=1.1' 'rerun-sdk>=0.46'
+  scipy evo 'viser>=1.1' 'rerun-sdk>=0.46' 'pycolmap>=4'
 
-$(COMPAT_STAMP): pyproject.toml
+$(COMPAT_STAMP): pyproject.toml Makefile
 	@test -n "$(PY312)" || { echo "make test-compat: no Python 3.12 found (set PY312=/path/to/python3.12)"; exit 1; }
 	rm -rf $(COMPAT)
 	$(PY312) -m venv $(COMPAT)

@@ -68,3 +68,21 @@ def test_no_oversized_module():
         if n > MAX_LINES and not rel.startswith(LARGE_BY_NATURE):
             big[rel] = n
     assert not big, f"modules over {MAX_LINES} lines (split them by what they do): {big}"
+
+
+def test_the_compatibility_run_installs_the_test_extra_but_torch():
+    """``make test-compat`` installs the test extra of pyproject.toml without torch (and ruff, which only lints):
+    a test dependency added to the extra and not there would make its tests skip or fail in that run only."""
+    import re
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    extra = tomllib.loads((root / "pyproject.toml").read_text())["project"]["optional-dependencies"]["test"]
+    found = re.search(r"^COMPAT_TEST_PKGS := (.*?)(?<!\\)$", (root / "Makefile").read_text(), re.S | re.M)
+    assert found, "COMPAT_TEST_PKGS not found in the Makefile"
+
+    def names(reqs):
+        return {re.split(r"[<>=!~\[ ;]", r.strip("'\""), maxsplit=1)[0].lower() for r in reqs}
+
+    compat = names(found.group(1).replace("\\\n", " ").split())
+    assert compat == names(extra) - {"torch", "ruff"}, (sorted(compat), sorted(names(extra)))

@@ -191,12 +191,17 @@ def test_source_depth_samples_the_model_depth_bilinearly():
 # ---------------------------------------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def photos(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("photos")
-    for p in sorted(EXAMPLES.glob("frame_000[1-2].jpg")):
+def _example_photos(tmp_path_factory, name: str, pattern: str) -> Path:
+    """A folder holding the example photos that match ``pattern``."""
+    folder = tmp_path_factory.mktemp(name)
+    for p in sorted(EXAMPLES.glob(pattern)):
         shutil.copy(p, folder / p.name)
     return folder
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory):
+    return _example_photos(tmp_path_factory, "photos", "frame_000[1-2].jpg")
 
 
 @pytest.mark.slow  # the tiny checkpoint's compile at 64x32 (~50 s on 2 cores without the compile cache)
@@ -667,10 +672,7 @@ def test_run_known_intrinsics_through_the_crop_and_metric_poses(photos, tmp_path
 
 @pytest.fixture(scope="module")
 def four_photos(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("four")
-    for p in sorted(EXAMPLES.glob("frame_000[1-4].jpg")):
-        shutil.copy(p, folder / p.name)
-    return folder
+    return _example_photos(tmp_path_factory, "four", "frame_000[1-4].jpg")
 
 
 def _check_next_tool_folder(out: Path, n: int, distance: float | None, k_source=None) -> dict:
