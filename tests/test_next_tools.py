@@ -385,6 +385,30 @@ def test_scale_distance_sets_the_distance_between_two_cameras(tmp_path, monkeypa
     np.testing.assert_allclose(plotted["c2w"][:, :3, 3], c2w[:, :3, 3], rtol=1e-5, atol=1e-6)
 
 
+def test_metric_scale_reaches_the_official_layout_and_the_camera_files(tmp_path):
+    """--layout official and --save-cameras with a metric scale: the official depth/*.npy and camera/*.npz poses,
+    and cameras/*.npz, in metres like the rest."""
+    depth, c2w, _ = _room()
+    d = float(np.linalg.norm(c2w[0, :3, 3] - c2w[15, :3, 3]))
+    opts = RunOptions(
+        size=128,
+        square_ok=True,
+        previews=False,
+        glb=False,
+        layout="official",
+        save_cameras=True,
+        scale_distance=(0, 15, d),
+    )
+    out = _write_exact(tmp_path / "run", opts, s_model=0.4)
+    np.testing.assert_allclose(np.load(out / "depth" / "000005.npy"), depth[5], rtol=1e-5)
+    with np.load(out / "camera" / "000007.npz") as z:
+        np.testing.assert_allclose(z["pose"][:3, 3], c2w[7, :3, 3], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(z["pose"][:3, :3], c2w[7, :3, :3], atol=1e-6)
+    cams = sorted((out / "cameras").glob("*.npz"))
+    with np.load(cams[7]) as z:
+        np.testing.assert_allclose(z["cam_to_world"], c2w[7], rtol=1e-5, atol=1e-6)
+
+
 def test_known_intrinsics_give_the_exports_k_and_poses_solved_with_it(tmp_path):
     depth, c2w, k = _room()
     kk = k[0]

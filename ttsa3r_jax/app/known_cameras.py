@@ -465,11 +465,12 @@ def match_frames(cams: KnownCameras, frame_files, input_path, what: str) -> Know
 # ---------------------------------------------------------------------------------------------------------------------
 
 
-def relative_to_first(c2w) -> tuple[np.ndarray, np.ndarray]:
-    """Poses re-expressed relative to the first (``inv(c2w[0]) @ c2w``, the first becomes the identity, as in
-    CUT3R's training data), and the transform applied (``inv(c2w[0])``: world of the run <- input world)."""
+def relative_to_first(c2w, first: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Poses re-expressed relative to pose ``first`` (``inv(c2w[first]) @ c2w``, that one becomes the identity, as
+    the first in CUT3R's training data), and the transform applied (``inv(c2w[first])``: world of the run <- input
+    world)."""
     c2w = np.asarray(c2w, np.float64)
-    to_run = np.linalg.inv(c2w[0])
+    to_run = np.linalg.inv(c2w[first])
     return to_run @ c2w, to_run
 
 

@@ -162,8 +162,7 @@ def query_rays(cams_meta: dict, state, poses: str, intrinsics: str | None = None
 
 def _scale_positions(c2w, s: float) -> np.ndarray:
     out = np.array(c2w, np.float64)
-    if s != 1.0:
-        out[:, :3, 3] *= s
+    scale.scale_in_place("cam_to_world", out, s)
     return out
 
 

@@ -154,9 +154,7 @@ class KnownRays:
         if source.num_frames is not None:
             kc.check_count(len(cams), source.num_frames, opts.poses)
         self.num, self.what = len(cams), opts.poses
-        self.c2w = np.asarray(cams.c2w, np.float64)
-        self.to_run = np.linalg.inv(self.c2w[first])  # as known_cameras.relative_to_first, from frame ``first``
-        self.rel = self.to_run @ self.c2w
+        self.rel, self.to_run = kc.relative_to_first(cams.c2w, first)
         self.source_size = source.original_size()
         (_, _), box = crop_geometry(self.source_size[1], self.source_size[0], opts.size, opts.square_ok)
         box = [int(round(v)) for v in box]

@@ -28,6 +28,8 @@ __all__ = [
     "metric_scale",
     "scale_predictions",
     "scaled_lengths",
+    "scale_in_place",
+    "holds_lengths",
     "apply_scale",
     "rescale_frame_files",
     "LENGTH_KEYS",
@@ -173,46 +175,51 @@ def apply_scale(s: float, arrays, c2w, points, stats) -> np.ndarray:
     """Scale by ``s`` the writer's raw prediction arrays (in place), its poses ``c2w`` (translations, in place), its
     per-frame statistics; returns the scaled cloud ``points``."""
     scale_predictions(arrays, s)
-    c2w[:, :3, 3] *= s
+    scale_in_place("cam_to_world", c2w, s)
     for st in stats:
         st.position, st.depth_min, st.depth_max = tuple(v * s for v in st.position), st.depth_min * s, st.depth_max * s
     return (np.asarray(points) * s).astype(np.float32)
 
 
+def holds_lengths(key: str) -> bool:
+    """Whether the prediction array ``key`` holds lengths (:data:`LENGTH_KEYS`, or a pose's translation)."""
+    return key in LENGTH_KEYS or key in ("cam_to_world", "camera_pose")
+
+
+def scale_in_place(key: str, a: np.ndarray, s: float) -> None:
+    """Multiply the lengths of the prediction array ``a`` named ``key`` by ``s`` in place: all of
+    :data:`LENGTH_KEYS`, the translations of ``cam_to_world (..., 4, 4)`` and ``camera_pose (..., 7)``; nothing of
+    the others (confidences, colours, focals, intrinsics)."""
+    if key in LENGTH_KEYS:
+        a *= s
+    elif key == "cam_to_world":
+        a[..., :3, 3] *= s
+    elif key == "camera_pose":
+        a[..., :3] *= s
+
+
 def scale_predictions(arrays, s: float) -> None:
     """Multiply the lengths of the writer's raw prediction arrays (an ``_NpzStream``) by ``s`` in place."""
     for key in arrays.meta:
-        if key in LENGTH_KEYS or key in ("cam_to_world", "camera_pose"):
+        if holds_lengths(key):
             a = arrays.memmap(key, mode="r+")
             for lo in range(0, len(a), 64):
-                block = a[lo : lo + 64]
-                if key == "cam_to_world":
-                    block[:, :3, 3] *= s
-                elif key == "camera_pose":
-                    block[:, :3] *= s
-                else:
-                    block *= s
+                scale_in_place(key, a[lo : lo + 64], s)
             a.flush()
             del a
 
 
 def scaled_lengths(pred: dict, s: float) -> dict:
-    """A copy of the prediction arrays ``pred`` with every length times ``s`` (:data:`LENGTH_KEYS`, the
-    translations of ``cam_to_world (..., 4, 4)`` and ``camera_pose (..., 7)``); the rest (confidences, colours,
-    focals, intrinsics) as they are. ``s == 1``: the same arrays."""
+    """A copy of the prediction arrays ``pred`` with every length times ``s`` (:func:`scale_in_place`); the rest as
+    they are. ``s == 1``: the same arrays."""
     if s == 1.0:
         return dict(pred)
     out = {}
     for key, value in pred.items():
         a = np.asarray(value)
-        if key in LENGTH_KEYS:
-            a = (a * s).astype(a.dtype)
-        elif key in ("cam_to_world", "camera_pose"):
+        if holds_lengths(key):
             a = a.copy()
-            if key == "cam_to_world":
-                a[..., :3, 3] *= s
-            else:
-                a[..., :3] *= s
+            scale_in_place(key, a, s)
         out[key] = a
     return out
 
@@ -227,26 +234,24 @@ def rescale_frame_files(tmp: Path, s: float, depth, write_depth, official: bool,
 
     for i in range(len(depth)):
         write_depth(i, np.asarray(depth[i]))
-    if cameras:
-        for p in sorted((tmp / "cameras").glob("*.npz")):
+
+    def rescale_poses(folder: Path, key: str, factor) -> None:  # each .npz's 4x4 pose ``key``: its translation
+        for p in sorted(folder.glob("*.npz")):
             with np.load(p) as z:
                 data = {k: z[k] for k in z.files}
-            data["cam_to_world"][:3, 3] *= s
+            data[key][:3, 3] *= factor
             buf = io.BytesIO()
             np.savez(buf, **data)
             exports.atomic_write_bytes(p, buf.getvalue())
+
+    if cameras:
+        rescale_poses(tmp / "cameras", "cam_to_world", s)
     if official:
         for p in sorted((tmp / "depth").glob("*.npy")):
             buf = io.BytesIO()
             np.save(buf, (np.load(p) * np.float32(s)).astype(np.float32))
             exports.atomic_write_bytes(p, buf.getvalue())
-        for p in sorted((tmp / "camera").glob("*.npz")):
-            with np.load(p) as z:
-                data = {k: z[k] for k in z.files}
-            data["pose"][:3, 3] *= np.float32(s)
-            buf = io.BytesIO()
-            np.savez(buf, **data)
-            exports.atomic_write_bytes(p, buf.getvalue())
+        rescale_poses(tmp / "camera", "pose", np.float32(s))
 
 
 class OutputGeometry:
